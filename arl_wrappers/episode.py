@@ -1,0 +1,101 @@
+"""The episode record that flows from the env to the learner.
+
+An :class:`Episode` is what an integration hands to
+:meth:`arl_wrappers.ActiveRewardLearner.update`: the low-dimensional outcome
+vector the reward model sees, an id, the env's own return when it is known (for
+monitoring only — it never reaches the reward model), and what is needed to show
+the episode to a human again (a :class:`Replay` handle and, optionally, the
+recorded :class:`Trajectory`).
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from arl_wrappers._validation import as_vector, check_finite_scalar
+from arl_wrappers.errors import ValueRangeError
+
+__all__ = ["Episode", "Replay", "Trajectory"]
+
+_counter = itertools.count()
+
+
+@dataclass
+class Trajectory:
+    """What happened in one episode, step by step.
+
+    Attributes:
+        observations: ``T+1`` observations (the reset observation first).
+        actions: ``T`` actions.
+        rewards: ``(T,)`` the env's own rewards.
+        infos: ``T`` info dicts, one per step.
+    """
+
+    observations: list[Any] = field(default_factory=list)
+    actions: list[Any] = field(default_factory=list)
+    rewards: list[float] = field(default_factory=list)
+    infos: list[dict[str, Any]] = field(default_factory=list)
+
+    def __len__(self) -> int:
+        return len(self.actions)
+
+
+@dataclass
+class Replay:
+    """How to re-simulate an episode in a fresh env.
+
+    Attributes:
+        seed: the seed passed to ``env.reset(seed=...)``, or None.
+        actions: ``T`` actions in the order they were taken.
+        initial_state: optional simulator state (e.g. MuJoCo ``qpos``/``qvel``) to
+            restore after the reset, for envs whose reset is not seedable.
+        env_id: optional registered id of the env that produced the episode.
+        reset_options: the ``options`` passed to ``env.reset``.
+    """
+
+    seed: int | None = None
+    actions: list[Any] = field(default_factory=list)
+    initial_state: Any = None
+    env_id: str | None = None
+    reset_options: dict[str, Any] | None = None
+
+
+@dataclass
+class Episode:
+    """One finished episode as the reward learner sees it.
+
+    Attributes:
+        outcome: ``(d,)`` float64 outcome vector o = φ(τ).
+        episode_id: unique id (a string); generated when not given.
+        true_return: the env's own return (monitoring only), or None.
+        trajectory: the recorded :class:`Trajectory`, or None.
+        replay: a :class:`Replay` handle, or None.
+        info: free-form metadata (iteration, env index, ...).
+    """
+
+    outcome: np.ndarray
+    episode_id: str | None = None
+    true_return: float | None = None
+    trajectory: Trajectory | None = None
+    replay: Replay | None = None
+    info: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        self.outcome = as_vector(self.outcome, "outcome")
+        if self.episode_id is None:
+            self.episode_id = f"ep-{next(_counter)}"
+        elif not isinstance(self.episode_id, str) or not self.episode_id:
+            raise ValueRangeError(
+                f"episode_id: expected a non-empty string, got {self.episode_id!r}"
+            )
+        if self.true_return is not None:
+            self.true_return = check_finite_scalar(self.true_return, "true_return")
+
+    @property
+    def outcome_dim(self) -> int:
+        """Length d of the outcome vector."""
+        return int(self.outcome.shape[0])
