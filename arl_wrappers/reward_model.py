@@ -1,0 +1,729 @@
+"""Gaussian-process reward model over episode outcomes (paper Section 2.1).
+
+The model is an exact GP defined with GPyTorch: zero-mean prior, squared-exponential
+kernel with one lengthscale per outcome dimension (ARD) and an output scale θ0²,
+Gaussian rating noise β with a floor. Hyper-parameters maximise the log marginal
+likelihood (L-BFGS-B through BoTorch's ``fit_gpytorch_mll_scipy``, with restarts).
+
+Units. Everything public is in the user's units: outcomes in outcome units,
+``predict`` in rating units, ``lengthscale`` in outcome units (d,), ``outputscale``
+(θ0²) and ``noise`` (β) as variances in rating units². Internally the GP works on
+scaled outcomes z = (o − shift) / scale and, with ``standardize=True``, on
+standardised ratings (y − y_mean) / y_std. The ARD-SE kernel makes input scaling an
+exact re-parameterisation (a scaled lengthscale), so scaling only conditions the
+optimisation: its statistics come from *all* outcomes the model was shown
+(:meth:`GPRewardModel.observe`), not just the few rated ones, so that lengthscales
+are initialised and bounded relative to the spread of the outcomes the policy
+actually produces. The transforms are refreshed by :meth:`fit` (and by :meth:`add`
+while the model has never been fitted) and stay frozen otherwise, so fantasies
+(:meth:`condition`) and the rank-one EPD updates see fixed hyper-parameters.
+
+Prediction is written out by hand on top of the cached Cholesky factor (mean
+O(N·m·d), variance O(N·m²), chunked over N) instead of GPyTorch's lazy posterior:
+the EPD needs the same factors (``posterior``: columns of the N×N latent
+covariance on demand), and the explicit form is both faster here and exactly the
+textbook formula of Section 2.1.
+"""
+
+from __future__ import annotations
+
+import math
+import pickle
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import gpytorch
+import numpy as np
+import torch
+from botorch.models.gpytorch import GPyTorchModel
+
+from arl_wrappers._validation import as_matrix, as_vector, check_positive
+from arl_wrappers.errors import (
+    ConfigurationError,
+    NotFittedError,
+    ShapeError,
+    StoreError,
+    ValueRangeError,
+)
+
+__all__ = ["GPPosterior", "GPRewardModel", "NumericalWarning"]
+
+_FORMAT_VERSION = 1
+_PREDICT_CHUNK = 8192
+
+
+class NumericalWarning(RuntimeWarning):
+    """A kernel matrix needed added jitter to be positive definite."""
+
+
+class _ExactGP(gpytorch.models.ExactGP, GPyTorchModel):
+    """Zero-mean GP with a scaled ARD squared-exponential kernel.
+
+    The BoTorch mixin only supplies what ``fit_gpytorch_mll_scipy`` expects of a model
+    (input transforms: none here).
+    """
+
+    _num_outputs = 1
+
+    def __init__(
+        self,
+        train_x: torch.Tensor | None,
+        train_y: torch.Tensor | None,
+        likelihood: gpytorch.likelihoods.GaussianLikelihood,
+        dim: int,
+        lengthscale_bounds: tuple[float, float],
+    ) -> None:
+        super().__init__(train_x, train_y, likelihood)
+        self.mean_module = gpytorch.means.ZeroMean()
+        self.covar_module = gpytorch.kernels.ScaleKernel(
+            gpytorch.kernels.RBFKernel(
+                ard_num_dims=dim,
+                lengthscale_constraint=gpytorch.constraints.Interval(*lengthscale_bounds),
+            ),
+            outputscale_constraint=gpytorch.constraints.Interval(1e-6, 1e6),
+        )
+
+    def forward(self, x: torch.Tensor) -> gpytorch.distributions.MultivariateNormal:
+        return gpytorch.distributions.MultivariateNormal(self.mean_module(x), self.covar_module(x))
+
+
+@dataclass
+class _Stats:
+    """Running count/mean/M2 (parallel Welford) of observed outcomes, (d,) each."""
+
+    count: int
+    mean: np.ndarray
+    m2: np.ndarray
+
+    def merge(self, x: np.ndarray) -> None:
+        n_b = x.shape[0]
+        if n_b == 0:
+            return
+        mean_b = x.mean(axis=0)
+        m2_b = ((x - mean_b) ** 2).sum(axis=0)
+        n = self.count + n_b
+        delta = mean_b - self.mean
+        self.mean = self.mean + delta * (n_b / n)
+        self.m2 = self.m2 + m2_b + delta**2 * (self.count * n_b / n)
+        self.count = n
+
+    @property
+    def std(self) -> np.ndarray:
+        if self.count < 2:
+            return np.ones_like(self.mean)
+        return np.sqrt(self.m2 / (self.count - 1))
+
+
+class GPPosterior:
+    """The latent posterior f(O) | D at N outcomes, in rating units.
+
+    Holds the mean ``(N,)``, the latent variance ``(N,)`` (β excluded) and the factor
+    ``V = L⁻¹ k(X, O)`` ``(m, N)`` so that columns of the N×N latent covariance
+    ``C = k(O, O) − Vᵀ V`` can be formed on demand (``covariance(cols)``) without
+    ever holding all of C: EPD chunks over candidate columns with it.
+
+    Attributes:
+        outcomes: ``(N, d)`` the outcomes (raw units), float64.
+        mean: ``(N,)`` posterior mean μ in rating units.
+        variance: ``(N,)`` latent posterior variance (without β), rating units².
+        noise: β, the rating-noise variance (rating units²).
+    """
+
+    def __init__(self, model: GPRewardModel, outcomes: torch.Tensor) -> None:
+        self._model = model
+        self.outcomes = outcomes
+        self._z = model._scale_x(outcomes)
+        self.mean, self.variance, self._v = model._latent_moments(self._z, keep_factor=True)
+        self.noise = model.noise
+
+    def __len__(self) -> int:
+        return int(self.outcomes.shape[0])
+
+    def covariance(self, cols: torch.Tensor | slice | None = None) -> torch.Tensor:
+        """Columns of the latent posterior covariance C, ``(N, len(cols))``, rating units².
+
+        Args:
+            cols: indices (or a slice) of the columns; None for the full ``(N, N)``.
+        """
+        if cols is None:
+            cols = slice(None)
+        z_cols = self._z[cols]
+        k = self._model._kernel(self._z, z_cols)
+        if self._v is not None:
+            k = k - self._v.T @ self._v[:, cols]
+        return k * self._model._y_std**2
+
+
+class GPRewardModel:
+    """Exact GP reward model p(R | o, D) over d-dimensional outcomes.
+
+    Args:
+        outcome_dim: d, the length of an outcome vector.
+        standardize: standardise ratings internally (zero mean, unit variance of the
+            ratings at fit time). ``False``: a raw zero-mean GP on the ratings.
+        scale_outcomes: scale outcomes by the mean/std of all observed outcomes.
+        device: torch device of all tensors (``"cpu"``, ``"cuda"``).
+        noise_floor: lower bound of β in the internal units (standardised ratings
+            when ``standardize``, else rating units²).
+        n_restarts: L-BFGS restarts of :meth:`fit` (the first starts from the
+            current/heuristic hyper-parameters, the others from random ones).
+        max_iter: L-BFGS iterations per restart.
+        seed: seed of the restart initialisations.
+        optimizer: ``"scipy"`` — L-BFGS-B through BoTorch's ``fit_gpytorch_mll_scipy``
+            (default); ``"torch"`` — ``torch.optim.LBFGS`` with a strong-Wolfe line
+            search on GPyTorch's unconstrained parameters (kept as the reference
+            that ``benchmarks/speed/bench_gp.py`` measures BoTorch's helper against).
+
+    Example:
+        >>> import numpy as np
+        >>> model = GPRewardModel(outcome_dim=2, standardize=False, scale_outcomes=False)
+        >>> model.add(np.array([[0.0, 0.0], [1.0, 1.0]]), np.array([1.0, -1.0]))
+        >>> model.set_hyperparameters(lengthscale=1.0, outputscale=1.0, noise=0.01)
+        >>> mean, std = model.predict(np.array([[0.0, 0.0]]))
+        >>> round(float(mean[0]), 3)
+        0.989
+    """
+
+    def __init__(
+        self,
+        outcome_dim: int,
+        standardize: bool = True,
+        scale_outcomes: bool = True,
+        device: str | torch.device = "cpu",
+        noise_floor: float = 1e-4,
+        n_restarts: int = 3,
+        max_iter: int = 200,
+        seed: int = 0,
+        optimizer: str = "scipy",
+    ) -> None:
+        if optimizer not in ("scipy", "torch"):
+            raise ConfigurationError(f"optimizer: expected 'scipy' or 'torch', got {optimizer!r}")
+        self.optimizer = optimizer
+        if not isinstance(outcome_dim, int | np.integer) or outcome_dim < 1:
+            raise ConfigurationError(f"outcome_dim: expected an int >= 1, got {outcome_dim!r}")
+        if not isinstance(n_restarts, int | np.integer) or n_restarts < 1:
+            raise ConfigurationError(f"n_restarts: expected an int >= 1, got {n_restarts!r}")
+        if not isinstance(max_iter, int | np.integer) or max_iter < 1:
+            raise ConfigurationError(f"max_iter: expected an int >= 1, got {max_iter!r}")
+        self.outcome_dim = int(outcome_dim)
+        self.standardize = bool(standardize)
+        self.scale_outcomes = bool(scale_outcomes)
+        try:
+            self.device = torch.device(device)
+        except (RuntimeError, TypeError) as exc:
+            raise ConfigurationError(f"device: expected a torch device, got {device!r}") from exc
+        self.noise_floor = check_positive(noise_floor, "noise_floor")
+        self.n_restarts = int(n_restarts)
+        self.max_iter = int(max_iter)
+        self.seed = int(seed)
+        self.dtype = torch.float64
+
+        d = self.outcome_dim
+        self._stats = _Stats(0, np.zeros(d), np.zeros(d))
+        self._x = torch.empty(0, d, dtype=self.dtype, device=self.device)  # raw outcomes
+        self._y = torch.empty(0, dtype=self.dtype, device=self.device)  # raw ratings
+        self._fitted = False
+        # frozen transforms (see module docstring)
+        self._x_shift = torch.zeros(d, dtype=self.dtype, device=self.device)
+        self._x_scale = torch.ones(d, dtype=self.dtype, device=self.device)
+        self._y_mean = 0.0
+        self._y_std = 1.0
+        self._likelihood = gpytorch.likelihoods.GaussianLikelihood(
+            noise_constraint=gpytorch.constraints.GreaterThan(self.noise_floor)
+        )
+        self._gp = _ExactGP(None, None, self._likelihood, d, (1e-3, 1e3))
+        self._gp.to(device=self.device, dtype=self.dtype)
+        self._likelihood.to(device=self.device, dtype=self.dtype)
+        self._set_internal(lengthscale=np.ones(d), outputscale=1.0, noise=0.1)
+        self._cache: tuple[torch.Tensor, torch.Tensor] | None = None  # (L, alpha)
+
+    # ------------------------------------------------------------------ data
+    @property
+    def n_ratings(self) -> int:
+        """m, the number of rated outcomes in the training set."""
+        return int(self._y.shape[0])
+
+    @property
+    def train_outcomes(self) -> torch.Tensor:
+        """``(m, d)`` rated outcomes, raw units (a copy)."""
+        return self._x.clone()
+
+    @property
+    def train_ratings(self) -> torch.Tensor:
+        """``(m,)`` ratings, rating units (a copy)."""
+        return self._y.clone()
+
+    @property
+    def n_observed(self) -> int:
+        """How many outcomes fed the scaling statistics."""
+        return self._stats.count
+
+    def _as_outcomes(self, outcomes: Any, name: str = "outcomes") -> torch.Tensor:
+        if isinstance(outcomes, torch.Tensor) and outcomes.ndim == 2:
+            if outcomes.shape[1] != self.outcome_dim:
+                raise ShapeError(
+                    f"{name}: expected shape (N, {self.outcome_dim}), got {tuple(outcomes.shape)}"
+                )
+            if outcomes.shape[0] == 0:
+                raise ValueRangeError(f"{name}: expected at least one row, got an empty array")
+            out = outcomes.to(device=self.device, dtype=self.dtype)
+            if not bool(torch.isfinite(out).all()):
+                raise ValueRangeError(f"{name}: expected finite values, got NaN/inf entries")
+            return out
+        arr = as_matrix(outcomes, name, dim=self.outcome_dim)
+        return torch.as_tensor(arr, dtype=self.dtype, device=self.device)
+
+    def observe(self, outcomes: Any) -> None:
+        """Feed outcomes (rated or not) into the outcome-scaling statistics.
+
+        Args:
+            outcomes: ``(n, d)`` outcomes in raw units.
+        """
+        x = self._as_outcomes(outcomes)
+        self._stats.merge(x.detach().cpu().numpy())
+
+    def add(self, outcomes: Any, ratings: Any, observe: bool = True) -> None:
+        """Add rated outcomes to the training set (no re-fit).
+
+        Args:
+            outcomes: ``(m, d)`` outcomes in raw units (a single ``(d,)`` vector is one row).
+            ratings: ``(m,)`` ratings in rating units.
+            observe: also feed the outcomes to the scaling statistics; pass False for
+                outcomes already given to :meth:`observe`.
+        """
+        x = self._as_outcomes(outcomes)
+        y = torch.as_tensor(
+            as_vector(ratings, "ratings", length=x.shape[0]), dtype=self.dtype, device=self.device
+        )
+        if observe:
+            self._stats.merge(x.detach().cpu().numpy())
+        self._x = torch.cat([self._x, x])
+        self._y = torch.cat([self._y, y])
+        if not self._fitted:
+            self._refresh_transforms()
+        self._cache = None
+
+    # ------------------------------------------------------------ transforms
+    def _refresh_transforms(self) -> None:
+        """Recompute the frozen outcome/rating transforms, keeping raw hyper-parameters."""
+        raw = self._raw_hyperparameters()
+        d = self.outcome_dim
+        if self.scale_outcomes:
+            stats = self._stats
+            if stats.count == 0 and self.n_ratings > 0:
+                stats = _Stats(0, np.zeros(d), np.zeros(d))
+                stats.merge(self._x.detach().cpu().numpy())
+            std = stats.std
+            std = np.where(std > 1e-12, std, 1.0)
+            self._x_shift = torch.as_tensor(stats.mean, dtype=self.dtype, device=self.device)
+            self._x_scale = torch.as_tensor(std, dtype=self.dtype, device=self.device)
+        if self.standardize and self.n_ratings > 0:
+            self._y_mean = float(self._y.mean())
+            std = float(self._y.std()) if self.n_ratings > 1 else 0.0
+            self._y_std = std if std > 1e-12 else 1.0
+        self._set_raw(**raw)
+
+    def _scale_x(self, x: torch.Tensor) -> torch.Tensor:
+        return (x - self._x_shift) / self._x_scale
+
+    def _scaled_y(self) -> torch.Tensor:
+        return (self._y - self._y_mean) / self._y_std
+
+    # ------------------------------------------------------- hyper-parameters
+    def _set_internal(self, lengthscale: Any, outputscale: float, noise: float) -> None:
+        kern = self._gp.covar_module
+        with torch.no_grad():
+            ls = torch.as_tensor(lengthscale, dtype=self.dtype, device=self.device)
+            lo, hi = 1.0001e-3, 0.9999e3
+            kern.base_kernel.lengthscale = ls.clamp(lo, hi).reshape(1, -1)
+            kern.outputscale = torch.as_tensor(outputscale, dtype=self.dtype).clamp(1.0001e-6, 1e6)
+            floor = self.noise_floor * 1.0001
+            self._likelihood.noise = torch.as_tensor(max(float(noise), floor), dtype=self.dtype)
+        self._cache = None
+
+    def _internal(self) -> tuple[torch.Tensor, float, float]:
+        kern = self._gp.covar_module
+        ls = kern.base_kernel.lengthscale.detach().reshape(-1)
+        return ls, float(kern.outputscale.detach()), float(self._likelihood.noise.detach())
+
+    def _raw_hyperparameters(self) -> dict[str, Any]:
+        ls, os_, noise = self._internal()
+        return {
+            "lengthscale": (ls * self._x_scale).cpu().numpy(),
+            "outputscale": os_ * self._y_std**2,
+            "noise": noise * self._y_std**2,
+        }
+
+    def _set_raw(self, lengthscale: Any, outputscale: float, noise: float) -> None:
+        ls = torch.as_tensor(lengthscale, dtype=self.dtype, device=self.device) / self._x_scale
+        self._set_internal(ls, outputscale / self._y_std**2, noise / self._y_std**2)
+
+    @property
+    def lengthscale(self) -> torch.Tensor:
+        """``(d,)`` ARD lengthscales θ1 in outcome units."""
+        return torch.as_tensor(self._raw_hyperparameters()["lengthscale"], dtype=self.dtype)
+
+    @property
+    def outputscale(self) -> float:
+        """θ0², the prior variance of the reward, rating units²."""
+        return float(self._raw_hyperparameters()["outputscale"])
+
+    @property
+    def noise(self) -> float:
+        """β, the rating-noise variance, rating units²."""
+        return float(self._raw_hyperparameters()["noise"])
+
+    def set_hyperparameters(
+        self,
+        lengthscale: Any | None = None,
+        outputscale: float | None = None,
+        noise: float | None = None,
+    ) -> None:
+        """Set hyper-parameters in user units (see the class attributes); None keeps one.
+
+        Args:
+            lengthscale: a scalar or ``(d,)`` lengthscales in outcome units.
+            outputscale: θ0², rating units².
+            noise: β, rating units² (raised to the noise floor if below it).
+        """
+        raw = self._raw_hyperparameters()
+        if lengthscale is not None:
+            ls = as_vector(np.atleast_1d(np.asarray(lengthscale, dtype=float)), "lengthscale")
+            if ls.shape[0] not in (1, self.outcome_dim):
+                raise ShapeError(
+                    f"lengthscale: expected a scalar or {self.outcome_dim} entries, "
+                    f"got {ls.shape[0]}"
+                )
+            if np.any(ls <= 0):
+                raise ValueRangeError(f"lengthscale: expected positive values, got {ls}")
+            raw["lengthscale"] = np.broadcast_to(ls, (self.outcome_dim,)).copy()
+        if outputscale is not None:
+            raw["outputscale"] = check_positive(outputscale, "outputscale")
+        if noise is not None:
+            raw["noise"] = check_positive(noise, "noise")
+        self._set_raw(**raw)
+
+    # ------------------------------------------------------------------- fit
+    def fit(self) -> dict[str, Any]:
+        """Maximise the log marginal likelihood over (lengthscale, outputscale, β).
+
+        Runs L-BFGS-B (BoTorch's ``fit_gpytorch_mll_scipy``) from ``n_restarts``
+        starting points and keeps the best. Refreshes the frozen transforms first.
+
+        Returns:
+            dict with the fitted hyper-parameters (user units) and ``mll`` (the
+            per-datum log marginal likelihood of the best restart, internal units).
+
+        Raises:
+            NotFittedError: with no ratings.
+        """
+        from botorch.optim.fit import fit_gpytorch_mll_scipy
+
+        if self.n_ratings == 0:
+            raise NotFittedError("fit: the model has no ratings; add(outcomes, ratings) first")
+        self._refresh_transforms()
+        x, y = self._scale_x(self._x), self._scaled_y()
+        self._gp.set_train_data(x, y, strict=False)
+        mll = gpytorch.mlls.ExactMarginalLogLikelihood(self._likelihood, self._gp)
+        d = self.outcome_dim
+        rng = np.random.default_rng(self.seed + self.n_ratings)
+        current = self._internal()
+        starts: list[tuple[Any, float, float]] = [
+            (current[0].cpu().numpy(), current[1], current[2]),
+        ]
+        if self._fitted is False:
+            starts[0] = (np.full(d, math.sqrt(d) * 0.5), 1.0, 0.1)
+        for _ in range(self.n_restarts - 1):
+            starts.append(
+                (
+                    np.exp(rng.uniform(math.log(0.1), math.log(5.0), size=d)),
+                    float(np.exp(rng.uniform(math.log(0.3), math.log(3.0)))),
+                    float(np.exp(rng.uniform(math.log(1e-3), math.log(0.5)))),
+                )
+            )
+        best: tuple[float, dict[str, torch.Tensor]] | None = None
+        self._gp.train()
+        self._likelihood.train()
+        for ls, os_, noise in starts:
+            self._set_internal(ls, os_, noise)
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                try:
+                    if self.optimizer == "scipy":
+                        fit_gpytorch_mll_scipy(mll, options={"maxiter": self.max_iter})
+                    else:
+                        self._fit_torch_lbfgs(mll, x, y)
+                except (RuntimeError, ValueError):  # pragma: no cover - numerical failure
+                    continue
+                with torch.no_grad(), gpytorch.settings.max_cholesky_size(10**6):
+                    value = float(mll(self._gp(x), y))
+            if math.isfinite(value) and (best is None or value > best[0]):
+                best = (value, {k: v.detach().clone() for k, v in self._state().items()})
+        self._gp.eval()
+        self._likelihood.eval()
+        if best is None:  # pragma: no cover - all restarts failed
+            raise NotFittedError("fit: every L-BFGS restart failed; check the ratings")
+        self._load_state(best[1])
+        self._fitted = True
+        self._cache = None
+        out = {k: v for k, v in self._raw_hyperparameters().items()}
+        out["mll"] = best[0]
+        return out
+
+    def _fit_torch_lbfgs(
+        self, mll: gpytorch.mlls.ExactMarginalLogLikelihood, x: torch.Tensor, y: torch.Tensor
+    ) -> None:
+        params = [p for p in mll.parameters() if p.requires_grad]
+        opt = torch.optim.LBFGS(
+            params,
+            lr=1.0,
+            max_iter=self.max_iter,
+            line_search_fn="strong_wolfe",
+            tolerance_grad=1e-6,
+            tolerance_change=1e-10,
+        )
+
+        def closure() -> torch.Tensor:
+            opt.zero_grad()
+            loss = -mll(self._gp(x), y)
+            loss.backward()
+            return loss
+
+        opt.step(closure)
+
+    def _state(self) -> dict[str, torch.Tensor]:
+        ls, os_, noise = self._internal()
+        return {
+            "lengthscale": ls,
+            "outputscale": torch.tensor(os_),
+            "noise": torch.tensor(noise),
+        }
+
+    def _load_state(self, state: dict[str, torch.Tensor]) -> None:
+        self._set_internal(state["lengthscale"], float(state["outputscale"]), float(state["noise"]))
+
+    # ------------------------------------------------------------ prediction
+    def _kernel(self, z1: torch.Tensor, z2: torch.Tensor) -> torch.Tensor:
+        """Prior covariance in internal units between scaled outcomes, ``(n1, n2)``."""
+        ls, os_, _ = self._internal()
+        a = z1 / ls
+        b = z2 / ls
+        # in place: ‖a‖² + ‖b‖² − 2abᵀ, then os·exp(−½·); one (n1, n2) buffer
+        out = torch.addmm((b * b).sum(-1)[None, :], a, b.T, beta=1.0, alpha=-2.0)
+        out.add_((a * a).sum(-1)[:, None]).clamp_(min=0.0).mul_(-0.5).exp_()
+        return out.mul_(os_)
+
+    def _factor(self) -> tuple[torch.Tensor, torch.Tensor] | None:
+        """Cached (L, α) with L Lᵀ = K + βI and α = (K + βI)⁻¹ y (internal units)."""
+        if self.n_ratings == 0:
+            return None
+        if self._cache is None:
+            z = self._scale_x(self._x)
+            _, _, noise = self._internal()
+            k = self._kernel(z, z)
+            eye = torch.eye(k.shape[0], dtype=self.dtype, device=self.device)
+            k = 0.5 * (k + k.T) + noise * eye
+            chol = _robust_cholesky(k)
+            alpha = torch.cholesky_solve(self._scaled_y()[:, None], chol).squeeze(-1)
+            self._cache = (chol, alpha)
+        return self._cache
+
+    def _latent_moments(
+        self, z: torch.Tensor, keep_factor: bool = False, with_var: bool = True
+    ) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
+        """Latent mean/variance at scaled outcomes ``z`` (N, d), in rating units."""
+        _, os_, _ = self._internal()
+        factor = self._factor()
+        n = z.shape[0]
+        if factor is None:
+            mean = torch.full((n,), self._y_mean, dtype=self.dtype, device=self.device)
+            var = torch.full((n,), os_ * self._y_std**2, dtype=self.dtype, device=self.device)
+            return mean, (var if with_var else None), None
+        chol, alpha = factor
+        zx = self._scale_x(self._x)
+        means, variances, factors = [], [], []
+        for start in range(0, n, _PREDICT_CHUNK):
+            kxo = self._kernel(zx, z[start : start + _PREDICT_CHUNK])  # (m, chunk)
+            means.append(kxo.T @ alpha)
+            if with_var or keep_factor:
+                v = torch.linalg.solve_triangular(chol, kxo, upper=False)
+                if with_var:
+                    variances.append((os_ - (v * v).sum(0)).clamp_min(0.0))
+                if keep_factor:
+                    factors.append(v)
+        mean = torch.cat(means) * self._y_std + self._y_mean
+        var = torch.cat(variances) * self._y_std**2 if with_var else None
+        v_all = torch.cat(factors, dim=1) if keep_factor else None
+        return mean, var, v_all
+
+    def predict(
+        self, outcomes: Any, observation_noise: bool = False
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Posterior mean and standard deviation of the reward at ``outcomes``.
+
+        Args:
+            outcomes: ``(N, d)`` outcomes, raw units.
+            observation_noise: include β, i.e. the std of a *rating*:
+                σ² = k(o,o) − kᵀK⁻¹k + β (paper Section 2.1). False: latent std.
+
+        Returns:
+            ``(mean, std)``, two ``(N,)`` float64 tensors in rating units.
+        """
+        z = self._scale_x(self._as_outcomes(outcomes))
+        mean, var, _ = self._latent_moments(z)
+        assert var is not None
+        if observation_noise:
+            var = var + self.noise
+        return mean, var.sqrt()
+
+    def mean(self, outcomes: Any) -> torch.Tensor:
+        """Posterior mean μ(o) only (the reward given to the agent), ``(N,)`` rating units."""
+        z = self._scale_x(self._as_outcomes(outcomes))
+        return self._latent_moments(z, with_var=False)[0]
+
+    def posterior(self, outcomes: Any) -> GPPosterior:
+        """Latent posterior at ``outcomes`` ``(N, d)`` with on-demand covariance columns."""
+        return GPPosterior(self, self._as_outcomes(outcomes))
+
+    # ------------------------------------------------------------- fantasies
+    def condition(self, outcomes: Any, ratings: Any) -> GPRewardModel:
+        """A new model with ``(outcomes, ratings)`` added, hyper-parameters and transforms fixed.
+
+        Args:
+            outcomes: ``(k, d)`` fantasised outcomes.
+            ratings: ``(k,)`` fantasised ratings.
+
+        Returns:
+            The fantasised model; ``self`` is unchanged.
+        """
+        x = self._as_outcomes(outcomes)
+        y = torch.as_tensor(
+            as_vector(ratings, "ratings", length=x.shape[0]), dtype=self.dtype, device=self.device
+        )
+        new = self._copy()
+        new._x = torch.cat([self._x, x])
+        new._y = torch.cat([self._y, y])
+        new._fitted = True  # freeze the transforms: a fantasy never refreshes them
+        new._cache = None
+        return new
+
+    def _copy(self) -> GPRewardModel:
+        new = GPRewardModel(
+            self.outcome_dim,
+            standardize=self.standardize,
+            scale_outcomes=self.scale_outcomes,
+            device=self.device,
+            noise_floor=self.noise_floor,
+            n_restarts=self.n_restarts,
+            max_iter=self.max_iter,
+            seed=self.seed,
+            optimizer=self.optimizer,
+        )
+        new.load_state_dict(self.state_dict())
+        return new
+
+    # ------------------------------------------------------------ save/load
+    def state_dict(self) -> dict[str, Any]:
+        """Everything needed to rebuild the model (tensors on CPU, plain types)."""
+        ls, os_, noise = self._internal()
+        return {
+            "format_version": _FORMAT_VERSION,
+            "config": {
+                "outcome_dim": self.outcome_dim,
+                "standardize": self.standardize,
+                "scale_outcomes": self.scale_outcomes,
+                "noise_floor": self.noise_floor,
+                "n_restarts": self.n_restarts,
+                "max_iter": self.max_iter,
+                "seed": self.seed,
+                "optimizer": self.optimizer,
+            },
+            "train_x": self._x.cpu(),
+            "train_y": self._y.cpu(),
+            "stats_count": self._stats.count,
+            "stats_mean": torch.as_tensor(self._stats.mean),
+            "stats_m2": torch.as_tensor(self._stats.m2),
+            "x_shift": self._x_shift.cpu(),
+            "x_scale": self._x_scale.cpu(),
+            "y_mean": self._y_mean,
+            "y_std": self._y_std,
+            "fitted": self._fitted,
+            "lengthscale": ls.cpu(),
+            "outputscale": os_,
+            "noise": noise,
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore from :meth:`state_dict` (config must match ``outcome_dim``)."""
+        if state.get("format_version") != _FORMAT_VERSION:
+            raise StoreError(
+                f"state: unsupported format_version {state.get('format_version')!r}, "
+                f"expected {_FORMAT_VERSION}"
+            )
+        if int(state["config"]["outcome_dim"]) != self.outcome_dim:
+            raise ShapeError(
+                f"state: outcome_dim {state['config']['outcome_dim']} does not match "
+                f"{self.outcome_dim}"
+            )
+        kw = {"dtype": self.dtype, "device": self.device}
+        self._x = state["train_x"].to(**kw)
+        self._y = state["train_y"].to(**kw)
+        self._stats = _Stats(
+            int(state["stats_count"]),
+            state["stats_mean"].numpy().astype(np.float64),
+            state["stats_m2"].numpy().astype(np.float64),
+        )
+        self._x_shift = state["x_shift"].to(**kw)
+        self._x_scale = state["x_scale"].to(**kw)
+        self._y_mean = float(state["y_mean"])
+        self._y_std = float(state["y_std"])
+        self._fitted = bool(state["fitted"])
+        self._set_internal(state["lengthscale"].to(**kw), state["outputscale"], state["noise"])
+
+    def save(self, path: str | Path) -> None:
+        """Write the model (data, scaling statistics, hyper-parameters) to ``path``."""
+        torch.save(self.state_dict(), Path(path))
+
+    @classmethod
+    def load(cls, path: str | Path, device: str | torch.device = "cpu") -> GPRewardModel:
+        """Read a model written by :meth:`save`."""
+        try:
+            state = torch.load(Path(path), map_location="cpu", weights_only=True)
+        except (OSError, RuntimeError, EOFError, pickle.UnpicklingError) as exc:
+            raise StoreError(f"path: cannot read a GPRewardModel from {path!s}: {exc}") from exc
+        cfg = dict(state["config"])
+        model = cls(device=device, **cfg)
+        model.load_state_dict(state)
+        return model
+
+    def __repr__(self) -> str:
+        ls = ", ".join(f"{v:.3g}" for v in self.lengthscale.tolist())
+        return (
+            f"GPRewardModel(outcome_dim={self.outcome_dim}, n_ratings={self.n_ratings}, "
+            f"lengthscale=[{ls}], outputscale={self.outputscale:.4g}, noise={self.noise:.4g})"
+        )
+
+
+def _robust_cholesky(k: torch.Tensor, max_tries: int = 8) -> torch.Tensor:
+    """Cholesky factor of ``k``; on failure adds growing jitter and warns."""
+    chol, info = torch.linalg.cholesky_ex(k)
+    if int(info) == 0:
+        return chol
+    scale = float(k.diagonal().mean().abs()) or 1.0
+    eye = torch.eye(k.shape[0], dtype=k.dtype, device=k.device)
+    jitter = 1e-10 * scale
+    for _ in range(max_tries):
+        chol, info = torch.linalg.cholesky_ex(k + jitter * eye)
+        if int(info) == 0:
+            warnings.warn(
+                f"kernel matrix not positive definite; added jitter {jitter:.3g}",
+                NumericalWarning,
+                stacklevel=3,
+            )
+            return chol
+        jitter *= 100.0
+    raise ValueRangeError(  # pragma: no cover - only for pathological inputs
+        "kernel matrix: not positive definite even with jitter; check the outcomes"
+    )
