@@ -1,0 +1,484 @@
+"""Acquisition functions over a finite set of candidate outcomes (paper Sections 3-5.4).
+
+An acquisition function is a small class with
+
+- ``score(model, candidates, policy_update=None, samples=None) -> (N,)``: one score per
+  candidate outcome, all candidates at once;
+- ``wants_query(score, model, outcome) -> bool``: whether the learner should ask the
+  oracle about the nominee (the argmax of the scores);
+- ``after_query(model)``: called after a rating was added to the model (GP-Hedge
+  updates its gains there; a no-op otherwise).
+
+The classic functions (PI, EI, GP-UCB, LCB, GP-Hedge, Random) use the paper's noise
+threshold: query only if σ(o)/√β > λ, where σ²(o) = k(o,o) − kᵀK⁻¹k + β is the
+predictive variance *of a rating* (it includes β, paper Section 2.1), so the ratio is
+always ≥ 1. Their scores use the latent σ (β excluded), the usual convention for PI/EI.
+EPD (Section 4) scores the expected KL divergence between the policy update with and
+without a fantasised rating and queries when EPD ≥ κ.
+
+Why PI/EI/UCB are written out instead of taken from BoTorch: BoTorch's analytic
+acquisitions need a BoTorch ``Model`` posterior; the reward model here is scored on a
+fixed candidate set with its own cached factors, and the closed forms are three lines
+each (``tests/test_acquisition.py`` checks them against SciPy). EPD is written by hand
+because no library computes it: it is the paper's contribution (see :class:`EPD`).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
+
+import numpy as np
+import torch
+
+from arl_wrappers._validation import check_positive, check_probability
+from arl_wrappers.errors import ConfigurationError, ShapeError
+from arl_wrappers.policy_search.reps import reps_log_weights
+
+if TYPE_CHECKING:
+    from arl_wrappers.reward_model import GPRewardModel
+
+__all__ = [
+    "EI",
+    "EPD",
+    "LCB",
+    "PI",
+    "UCB",
+    "Acquisition",
+    "Hedge",
+    "PolicyUpdate",
+    "REPSPolicyUpdate",
+    "Random",
+    "gp_ucb_beta",
+]
+
+_INV_SQRT_2PI = 1.0 / math.sqrt(2.0 * math.pi)
+
+
+def _normal_pdf(z: torch.Tensor) -> torch.Tensor:
+    return torch.exp(-0.5 * z * z) * _INV_SQRT_2PI
+
+
+@runtime_checkable
+class PolicyUpdate(Protocol):
+    """Maps reward vectors over the iteration's N policy samples to sample weights.
+
+    ``__call__(rewards (B, N)) -> weights (B, N)``, rows non-negative summing to 1.
+    An implementation may also offer ``log_weights(rewards) -> (B, N)`` (exact logs,
+    used by EPD where weights would underflow).
+    """
+
+    def __call__(self, rewards: torch.Tensor) -> torch.Tensor: ...
+
+
+class REPSPolicyUpdate:
+    """Episodic REPS weighting of N samples: γ ∝ exp(R/η*) with KL(γ‖uniform) = ε.
+
+    The policy update of non-contextual REPS (paper Table 1, no baseline). The SB3
+    callback uses it as the surrogate of how the agent's update would move.
+
+    Args:
+        epsilon: the KL bound ε (nats), > 0.
+    """
+
+    def __init__(self, epsilon: float = 0.5) -> None:
+        self.epsilon = check_positive(epsilon, "epsilon")
+
+    def log_weights(self, rewards: torch.Tensor) -> torch.Tensor:
+        """``(B, N)`` log sample weights."""
+        return reps_log_weights(rewards, self.epsilon)  # type: ignore[return-value]
+
+    def __call__(self, rewards: torch.Tensor) -> torch.Tensor:
+        """``(B, N)`` sample weights."""
+        return self.log_weights(rewards).exp()
+
+    def __repr__(self) -> str:
+        return f"REPSPolicyUpdate(epsilon={self.epsilon})"
+
+
+class Acquisition:
+    """Base class: the interface the learner calls (see the module docstring)."""
+
+    #: True for acquisitions whose score depends on the policy update (EPD).
+    uses_policy_update = False
+
+    def score(
+        self,
+        model: GPRewardModel,
+        candidates: torch.Tensor,
+        policy_update: PolicyUpdate | None = None,
+        samples: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """Scores of ``candidates`` ``(N, d)`` → ``(N,)`` float64 (higher is better)."""
+        raise NotImplementedError
+
+    def wants_query(self, score: float, model: GPRewardModel, outcome: torch.Tensor) -> bool:
+        """Whether to ask the oracle about the nominee ``outcome`` ``(d,)``."""
+        raise NotImplementedError
+
+    def after_query(self, model: GPRewardModel) -> None:  # noqa: B027 - optional hook
+        """Called after a rating has been added to ``model``."""
+
+
+class _NoiseThresholded(Acquisition):
+    """Classic acquisition with the paper's query rule σ(o)/√β > λ (σ includes β)."""
+
+    def __init__(self, threshold: float | None) -> None:
+        if threshold is not None:
+            threshold = check_positive(threshold, "threshold")
+        self.threshold = threshold
+
+    def noise_ratio(self, model: GPRewardModel, outcome: torch.Tensor) -> float:
+        """σ(o)/√β with σ the predictive std of a rating (β included), ≥ 1."""
+        _, std = model.predict(outcome.reshape(1, -1), observation_noise=True)
+        return float(std[0]) / math.sqrt(model.noise)
+
+    def wants_query(self, score: float, model: GPRewardModel, outcome: torch.Tensor) -> bool:
+        if self.threshold is None:
+            return True
+        return self.noise_ratio(model, outcome) > self.threshold
+
+
+def _incumbent(model: GPRewardModel) -> float:
+    """f(o*): the best posterior mean over rated outcomes (prior mean with none)."""
+    if model.n_ratings == 0:
+        return float(model.mean(torch.zeros(1, model.outcome_dim, dtype=torch.float64))[0])
+    return float(model.mean(model.train_outcomes).max())
+
+
+def _rating_scale(model: GPRewardModel) -> float:
+    """Std of the ratings the model standardised with (1 without standardising)."""
+    return float(getattr(model, "_y_std", 1.0))
+
+
+class PI(_NoiseThresholded):
+    """Probability of improvement Φ((μ(o) − f(o*) − ξ)/σ(o)) (paper Section 5.4).
+
+    Args:
+        xi: ξ ≥ 0, the exploration margin, in units of the rating std the model
+            standardises with (ξ = 0.01 as suggested by Hoffman et al.).
+        threshold: λ of the query rule σ(o)/√β > λ; None queries whenever nominated.
+    """
+
+    def __init__(self, xi: float = 0.01, threshold: float | None = 1.1) -> None:
+        super().__init__(threshold)
+        self.xi = check_positive(xi, "xi", strict=False)
+
+    def _z(self, model: GPRewardModel, candidates: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        mean, std = model.predict(candidates)
+        improvement = mean - _incumbent(model) - self.xi * _rating_scale(model)
+        std = std.clamp_min(1e-12)
+        return improvement, std, improvement / std
+
+    def score(self, model, candidates, policy_update=None, samples=None) -> torch.Tensor:
+        _, _, z = self._z(model, candidates)
+        return torch.special.log_ndtr(z).exp()  # accurate far in the lower tail
+
+    def __repr__(self) -> str:
+        return f"PI(xi={self.xi}, threshold={self.threshold})"
+
+
+class EI(PI):
+    """Expected improvement (μ − f* − ξ)Φ(M) + σ φ(M), M = (μ − f* − ξ)/σ (Section 5.4).
+
+    Args: as :class:`PI`.
+    """
+
+    def score(self, model, candidates, policy_update=None, samples=None) -> torch.Tensor:
+        improvement, std, z = self._z(model, candidates)
+        return improvement * torch.special.log_ndtr(z).exp() + std * _normal_pdf(z)
+
+    def __repr__(self) -> str:
+        return f"EI(xi={self.xi}, threshold={self.threshold})"
+
+
+def gp_ucb_beta(n: int, dim: int, delta: float) -> float:
+    """γ_n = 2 log(n^{d/2+2} π² / (3δ)), the GP-UCB schedule as the paper writes it.
+
+    Args:
+        n: the sample index t ≥ 1 (ratings so far + 1).
+        dim: d, the outcome dimension.
+        delta: δ ∈ (0, 1).
+    """
+    return 2.0 * ((dim / 2.0 + 2.0) * math.log(n) + math.log(math.pi**2 / (3.0 * delta)))
+
+
+class UCB(_NoiseThresholded):
+    """GP-UCB μ(o) + √(v γ_n) σ(o), γ_n per :func:`gp_ucb_beta` (Srinivas et al.).
+
+    Args:
+        delta: δ ∈ (0, 1) of the schedule.
+        threshold: λ of the query rule.
+        v: the scale v of γ_n (1 in the paper; Srinivas et al.'s experiments use 0.2).
+    """
+
+    sign = 1.0
+
+    def __init__(self, delta: float = 0.1, threshold: float | None = 1.1, v: float = 1.0) -> None:
+        super().__init__(threshold)
+        self.delta = check_probability(delta, "delta")
+        self.v = check_positive(v, "v")
+
+    def kappa(self, model: GPRewardModel) -> float:
+        """√(v γ_n) for the model's current number of ratings."""
+        return math.sqrt(self.v * gp_ucb_beta(model.n_ratings + 1, model.outcome_dim, self.delta))
+
+    def score(self, model, candidates, policy_update=None, samples=None) -> torch.Tensor:
+        mean, std = model.predict(candidates)
+        return mean + self.sign * self.kappa(model) * std
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}(delta={self.delta}, threshold={self.threshold}, v={self.v})"
+
+
+class LCB(UCB):
+    """Lower confidence bound μ(o) − √(v γ_n) σ(o): a pessimistic, conservative score."""
+
+    sign = -1.0
+
+
+class Random(_NoiseThresholded):
+    """Uniformly random scores (a baseline); same query rule as the classic functions.
+
+    Args:
+        threshold: λ of the query rule (None: always query the nominee).
+        seed: seed of the generator.
+    """
+
+    def __init__(self, threshold: float | None = 1.1, seed: int | None = None) -> None:
+        super().__init__(threshold)
+        self._gen = torch.Generator().manual_seed(0 if seed is None else int(seed))
+
+    def score(self, model, candidates, policy_update=None, samples=None) -> torch.Tensor:
+        return torch.rand(candidates.shape[0], generator=self._gen, dtype=torch.float64)
+
+    def __repr__(self) -> str:
+        return f"Random(threshold={self.threshold})"
+
+
+class Hedge(_NoiseThresholded):
+    """GP-Hedge (Hoffman et al. 2011): a softmax portfolio over acquisition functions.
+
+    Each member nominates its argmax; member j is picked with probability
+    ``exp(η g_j) / Σ exp(η g_i)``; after each query every member's gain grows by the
+    updated posterior mean at its own nominee (in units of the rating std, so η ≈ 1
+    is meaningful). ``score`` returns the picked member's scores.
+
+    Args:
+        portfolio: the member acquisitions (default PI, EI, UCB).
+        eta: η > 0, the softmax temperature.
+        threshold: λ of the query rule.
+        seed: seed of the member draws.
+    """
+
+    def __init__(
+        self,
+        portfolio: Sequence[Acquisition] | None = None,
+        eta: float = 1.0,
+        threshold: float | None = 1.1,
+        seed: int | None = None,
+    ) -> None:
+        super().__init__(threshold)
+        members = list(portfolio) if portfolio is not None else [PI(), EI(), UCB()]
+        if not members or not all(isinstance(m, Acquisition) for m in members):
+            raise ConfigurationError("portfolio: expected a non-empty list of Acquisition objects")
+        if any(m.uses_policy_update for m in members):
+            raise ConfigurationError("portfolio: EPD cannot be a GP-Hedge member")
+        self.portfolio = members
+        self.eta = check_positive(eta, "eta")
+        self.gains = np.zeros(len(members))
+        self._rng = np.random.default_rng(seed)
+        self._nominees: torch.Tensor | None = None
+        self.last_choice: int | None = None
+
+    def probabilities(self) -> np.ndarray:
+        """``(J,)`` current softmax probabilities of the members."""
+        z = self.eta * (self.gains - self.gains.max())
+        p = np.exp(z)
+        return p / p.sum()
+
+    def score(self, model, candidates, policy_update=None, samples=None) -> torch.Tensor:
+        all_scores = [m.score(model, candidates) for m in self.portfolio]
+        self._nominees = torch.stack([candidates[int(s.argmax())] for s in all_scores])
+        self.last_choice = int(self._rng.choice(len(self.portfolio), p=self.probabilities()))
+        return all_scores[self.last_choice]
+
+    def after_query(self, model: GPRewardModel) -> None:
+        if self._nominees is None:
+            return
+        self.gains = self.gains + (model.mean(self._nominees) / _rating_scale(model)).numpy()
+        self._nominees = None
+
+    def __repr__(self) -> str:
+        return f"Hedge(portfolio={self.portfolio}, eta={self.eta}, threshold={self.threshold})"
+
+
+_STRATEGIES = ("sigma", "ucb", "lcb", "mc")
+
+
+class EPD(Acquisition):
+    """Expected policy divergence (paper Section 4, Eqs. 3, 4 and 6), batched.
+
+    EPD(o_j) = E_{R ~ p(R|o_j, D)} KL(γ*(j, R) ‖ γ̃): γ̃ are the policy-update weights
+    of the N policy samples under the current posterior mean, γ*(j, R) the weights
+    after a fantasised rating R at candidate j (hyper-parameters fixed). Computed for
+    all candidates at once (ALGORITHMS.md §7.5): with C the latent posterior covariance
+    between samples and candidates, a fantasy R = μ_j + s changes the sample means to
+    μ + s·G[:, j] with G[i, j] = C_ij / (C_jj + β) (exact rank-one update); all P·N
+    fantasised mean vectors go through one batched ``policy_update`` call per chunk of
+    candidate columns (memory bounded by ``max_elements``), and the KL is taken in
+    weight space (Eq. 6).
+
+    Args:
+        kappa: κ, query when EPD ≥ κ (Eq. 4).
+        strategy: how E_R is approximated — ``"sigma"``: sigma points μ ± σ (the mean
+            point dropped: it does not move the weights); ``"ucb"``: μ + σ; ``"lcb"``:
+            μ − σ; ``"mc"``: ``n_samples`` draws R ~ N(μ, σ²). σ is the predictive std
+            of a rating (β included), as in the paper.
+        remove_human_noise: use σ − √β instead of σ (Section 4.1), clamped at ≥ 0
+            (for ``"mc"``: draws with the latent std).
+        n_samples: draws for ``"mc"``.
+        epsilon: ε of the default policy update (:class:`REPSPolicyUpdate`) used when
+            ``score`` gets no ``policy_update``.
+        max_elements: bound on the elements of one fantasised-means block
+            (P × chunk × N float64); the candidate columns are processed in chunks.
+        seed: seed of the ``"mc"`` draws (common random numbers for all candidates).
+    """
+
+    uses_policy_update = True
+
+    def __init__(
+        self,
+        kappa: float = 0.02,
+        strategy: str = "sigma",
+        remove_human_noise: bool = False,
+        n_samples: int = 10,
+        epsilon: float = 0.5,
+        max_elements: int = 2**24,
+        seed: int | None = 0,
+    ) -> None:
+        self.kappa = check_positive(kappa, "kappa", strict=False)
+        if strategy not in _STRATEGIES:
+            raise ConfigurationError(f"strategy: expected one of {_STRATEGIES}, got {strategy!r}")
+        if not isinstance(n_samples, int) or n_samples < 1:
+            raise ConfigurationError(f"n_samples: expected an int >= 1, got {n_samples!r}")
+        if not isinstance(max_elements, int) or max_elements < 1:
+            raise ConfigurationError(f"max_elements: expected an int >= 1, got {max_elements!r}")
+        self.strategy = strategy
+        self.remove_human_noise = bool(remove_human_noise)
+        self.n_samples = n_samples
+        self.default_update = REPSPolicyUpdate(epsilon)
+        self.max_elements = max_elements
+        self.seed = seed
+
+    def _unit_offsets(self, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
+        """``(P,)`` offsets in units of the spread: ±1, +1, −1 or standard normal draws."""
+        if self.strategy == "sigma":
+            return torch.tensor([1.0, -1.0], dtype=dtype, device=device)
+        if self.strategy == "ucb":
+            return torch.tensor([1.0], dtype=dtype, device=device)
+        if self.strategy == "lcb":
+            return torch.tensor([-1.0], dtype=dtype, device=device)
+        gen = torch.Generator().manual_seed(0 if self.seed is None else int(self.seed))
+        draws = torch.randn(self.n_samples, generator=gen, dtype=dtype)
+        return draws.to(device)
+
+    def _spread(self, latent_var: torch.Tensor, noise: float) -> torch.Tensor:
+        """Per-candidate spread of the fantasised rating, ``(N_c,)``."""
+        if self.strategy == "mc" and self.remove_human_noise:
+            return latent_var.clamp_min(0.0).sqrt()
+        sigma = (latent_var + noise).sqrt()
+        if self.remove_human_noise:
+            return (sigma - math.sqrt(noise)).clamp_min(0.0)
+        return sigma
+
+    def score(
+        self,
+        model: GPRewardModel,
+        candidates: torch.Tensor,
+        policy_update: PolicyUpdate | Callable[[torch.Tensor], torch.Tensor] | None = None,
+        samples: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """EPD of every candidate, ``(N_c,)`` nats (≥ 0).
+
+        Args:
+            model: the current reward model.
+            candidates: ``(N_c, d)`` outcomes that could be rated.
+            policy_update: rewards ``(B, N_s)`` → weights ``(B, N_s)`` of the policy
+                samples; default :class:`REPSPolicyUpdate` with this EPD's ε.
+            samples: ``(N_s, d)`` outcomes of the policy samples the update weighs;
+                default: the candidates themselves.
+        """
+        update = policy_update if policy_update is not None else self.default_update
+        log_fn = getattr(update, "log_weights", None)
+
+        def log_weights(rewards: torch.Tensor) -> torch.Tensor:
+            if log_fn is not None:
+                return log_fn(rewards)
+            w = update(rewards)
+            if not isinstance(w, torch.Tensor) or w.shape != rewards.shape:
+                raise ShapeError(
+                    f"policy_update: expected weights of shape {tuple(rewards.shape)}, "
+                    f"got {getattr(w, 'shape', type(w))}"
+                )
+            return torch.log(w.to(torch.float64))
+
+        n_c = candidates.shape[0]
+        if samples is None:
+            post = model.posterior(candidates)
+            n_s, offset = n_c, 0
+        else:
+            post = model.posterior(torch.cat([samples, candidates]))
+            n_s, offset = samples.shape[0], samples.shape[0]
+        mu_s = post.mean[:n_s]
+        dtype, device = mu_s.dtype, mu_s.device
+        log_base = log_weights(mu_s[None, :])[0]  # (N_s,)
+        spread = self._spread(post.variance[offset:], post.noise)  # (N_c,)
+        units = self._unit_offsets(dtype, device)  # (P,)
+        p = units.shape[0]
+        chunk = max(1, self.max_elements // max(1, p * n_s))
+        scores = torch.empty(n_c, dtype=dtype, device=device)
+        for start in range(0, n_c, chunk):
+            cols = torch.arange(start, min(start + chunk, n_c), device=device)
+            cov = post.covariance(cols + offset)[:n_s]  # (N_s, J)
+            gain = cov / (post.variance[cols + offset] + post.noise)  # G[:, j]
+            shift = units[:, None] * spread[cols][None, :]  # (P, J)
+            means = mu_s + shift[:, :, None] * gain.T[None, :, :]  # (P, J, N_s)
+            log_star = log_weights(means.reshape(-1, n_s)).reshape(p, len(cols), n_s)
+            kl = (log_star.exp() * (log_star - log_base)).sum(-1)  # (P, J)
+            scores[cols] = kl.clamp_min(0.0).mean(0)
+        return scores
+
+    def wants_query(self, score: float, model: GPRewardModel, outcome: torch.Tensor) -> bool:
+        """EPD(o) ≥ κ (Eq. 4)."""
+        return score >= self.kappa
+
+    def __repr__(self) -> str:
+        return (
+            f"EPD(kappa={self.kappa}, strategy={self.strategy!r}, "
+            f"remove_human_noise={self.remove_human_noise})"
+        )
+
+
+def make_acquisition(spec: str | Acquisition, **kwargs: Any) -> Acquisition:
+    """An acquisition from a name (``"epd"``, ``"pi"``, ``"ei"``, ``"ucb"``, ``"lcb"``,
+    ``"hedge"``, ``"random"``) and its keyword arguments, or ``spec`` itself."""
+    if isinstance(spec, Acquisition):
+        return spec
+    table: dict[str, type[Acquisition]] = {
+        "epd": EPD,
+        "pi": PI,
+        "ei": EI,
+        "ucb": UCB,
+        "lcb": LCB,
+        "hedge": Hedge,
+        "random": Random,
+    }
+    try:
+        cls = table[str(spec).lower()]
+    except KeyError:
+        raise ConfigurationError(
+            f"acquisition: expected one of {sorted(table)} or an Acquisition, got {spec!r}"
+        ) from None
+    return cls(**kwargs)

@@ -1,0 +1,361 @@
+"""The per-iteration query loop of active reward learning (paper Table 1, Section 3.1).
+
+Once per policy-learning iteration an integration (the bundled REPS agents, the SB3
+callback, the TorchRL hook) hands the iteration's finished episodes to
+:meth:`ActiveRewardLearner.update`. The learner
+
+1. feeds their outcomes to the reward model's scaling statistics;
+2. scores the candidates — this iteration's episodes, a window of earlier iterations
+   (``history``), and the already rated outcomes — with the acquisition function;
+3. nominates the argmax; stops if it is already rated (``sparse=True``; otherwise it
+   takes the best unrated candidate) or fails the acquisition's query rule, or a
+   budget is spent; otherwise asks the oracle, stores the rating (the store commits
+   before anything else sees it), adds it to the GP, re-scores, and repeats;
+4. re-fits the GP hyper-parameters once after the iteration's queries;
+
+and then :meth:`reward` gives the posterior mean μ(o) the agent trains on.
+
+This loop is written by hand because it is the paper's algorithm: no library runs a
+sample-based, sparse, thresholded query loop over a policy learner's own outcomes.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from arl_wrappers._validation import as_matrix
+from arl_wrappers.acquisition import EPD, Acquisition, PolicyUpdate, make_acquisition
+from arl_wrappers.episode import Episode
+from arl_wrappers.errors import ConfigurationError, ShapeError, ValueRangeError
+from arl_wrappers.oracle import rater_name
+from arl_wrappers.reward_model import GPRewardModel
+from arl_wrappers.store import RatingStore
+
+__all__ = ["ActiveRewardLearner", "IterationLog", "Query"]
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class Query:
+    """One rating the learner asked for and got.
+
+    Attributes:
+        episode_id: id of the rated episode.
+        outcome: ``(d,)`` its outcome.
+        rating: the oracle's rating (rating units).
+        score: the acquisition score that nominated it.
+        iteration: the learner iteration it was asked in.
+        rater: the oracle's name.
+    """
+
+    episode_id: str
+    outcome: np.ndarray
+    rating: float
+    score: float
+    iteration: int
+    rater: str
+
+
+@dataclass
+class IterationLog:
+    """What one :meth:`ActiveRewardLearner.update` did (forwarded to loggers).
+
+    Attributes:
+        iteration: index of the update (0-based).
+        n_episodes: episodes handed in.
+        n_candidates: candidates scored (episodes + history + rated).
+        queries: ratings obtained this iteration.
+        skipped: episode ids the oracle skipped.
+        total_queries: ratings obtained so far (this run, resumed ones included).
+        stop_reason: why the loop stopped ("rated", "threshold", "budget", "no candidates").
+        max_score: the last nominee's score (None if nothing was scored).
+        hyperparameters: lengthscale (list), outputscale, noise after the update.
+        seconds: wall time of the update.
+    """
+
+    iteration: int
+    n_episodes: int
+    n_candidates: int
+    queries: list[Query] = field(default_factory=list)
+    skipped: list[str] = field(default_factory=list)
+    total_queries: int = 0
+    stop_reason: str = ""
+    max_score: float | None = None
+    hyperparameters: dict[str, Any] = field(default_factory=dict)
+    seconds: float = 0.0
+
+    def as_dict(self) -> dict[str, Any]:
+        """Flat scalars for a logger (``arl/...`` keys are up to the integration)."""
+        out: dict[str, Any] = {
+            "iteration": self.iteration,
+            "queries": len(self.queries),
+            "total_queries": self.total_queries,
+            "n_candidates": self.n_candidates,
+            "skipped": len(self.skipped),
+            "stop_reason": self.stop_reason,
+            "max_score": self.max_score,
+            "seconds": self.seconds,
+            "outputscale": self.hyperparameters.get("outputscale"),
+            "noise": self.hyperparameters.get("noise"),
+        }
+        for i, ls in enumerate(self.hyperparameters.get("lengthscale", [])):
+            out[f"lengthscale_{i}"] = ls
+        return out
+
+
+class ActiveRewardLearner:
+    """Decides which episodes to rate, asks, stores, and serves rewards μ(o).
+
+    Args:
+        model: the reward model (its ``outcome_dim`` fixes d).
+        oracle: anything with ``rate(episode) -> float | None`` (None = skipped).
+        acquisition: an :class:`~arl_wrappers.acquisition.Acquisition`, or a name
+            (``"epd"``, ``"pi"``, ...) built with default parameters; default EPD().
+        store: a :class:`RatingStore`, a path to one, or None (ratings kept in memory
+            only — not recommended with a human rater).
+        history: how many *earlier* iterations' episodes stay candidates besides the
+            current ones (``None``: all; 0: only the current iteration — the paper's
+            "history limited to the last iteration", Section 6.2.2).
+        sparse: stop the iteration's queries as soon as the nominee is already rated
+            (Section 3.1). False: nominate the best unrated candidate instead.
+        max_queries_per_iteration: per-update query budget (None: unlimited).
+        max_queries: total query budget over the run, resumed ratings included.
+        refit: re-fit the GP hyper-parameters after an iteration with new ratings.
+        run_id: run id in the store; ratings of this run are what ``resume`` reloads.
+        resume: load this run's ratings from the store into the model at start.
+        seed_ratings: also load ratings of these other runs (reward transfer).
+    """
+
+    def __init__(
+        self,
+        model: GPRewardModel,
+        oracle: Any,
+        acquisition: Acquisition | str | None = None,
+        store: RatingStore | str | Path | None = None,
+        history: int | None = 0,
+        sparse: bool = True,
+        max_queries_per_iteration: int | None = None,
+        max_queries: int | None = None,
+        refit: bool = True,
+        run_id: str = "default",
+        resume: bool = False,
+        seed_ratings: list[str] | None = None,
+    ) -> None:
+        if not isinstance(model, GPRewardModel):
+            raise ConfigurationError(f"model: expected a GPRewardModel, got {type(model).__name__}")
+        if not callable(getattr(oracle, "rate", None)):
+            raise ConfigurationError("oracle: expected an object with rate(episode) -> float")
+        for name, value in (
+            ("history", history),
+            ("max_queries_per_iteration", max_queries_per_iteration),
+            ("max_queries", max_queries),
+        ):
+            if value is not None and (not isinstance(value, int) or value < 0):
+                raise ConfigurationError(f"{name}: expected None or an int >= 0, got {value!r}")
+        self.model = model
+        self.oracle = oracle
+        self.acquisition = make_acquisition(acquisition if acquisition is not None else EPD())
+        if isinstance(store, str | Path):
+            store = RatingStore(store, run_id=run_id, outcome_dim=model.outcome_dim)
+        if store is not None and not isinstance(store, RatingStore):
+            raise ConfigurationError(f"store: expected a RatingStore or a path, got {store!r}")
+        self.store = store
+        self.run_id = store.run_id if store is not None else run_id
+        self.history = history
+        self.sparse = bool(sparse)
+        self.max_queries_per_iteration = max_queries_per_iteration
+        self.max_queries = max_queries
+        self.refit = bool(refit)
+        self.iteration = 0
+        self.total_queries = 0
+        self.logs: list[IterationLog] = []
+        self._rated_ids: set[str] = set()
+        # earlier iterations' episodes, newest first; maxlen None keeps all, 0 none
+        self._past: deque[list[Episode]] = deque(maxlen=history)
+        if resume or seed_ratings:
+            self._load_ratings(resume, seed_ratings or [])
+
+    # ----------------------------------------------------------------- resume
+    def _load_ratings(self, resume: bool, seed_runs: list[str]) -> None:
+        if self.store is None:
+            raise ConfigurationError("store: resume/seed_ratings need a RatingStore")
+        runs = ([self.run_id] if resume else []) + list(seed_runs)
+        loaded = 0
+        for run in runs:
+            records = self.store.records(run)
+            if not records:
+                continue
+            x = np.stack([r.outcome for r in records])
+            y = np.array([r.rating for r in records])
+            self.model.add(x, y)
+            loaded += len(records)
+            if run == self.run_id:
+                self._rated_ids.update(r.episode_id for r in records)
+                self.total_queries += len(records)
+        if loaded:
+            self.model.fit()
+            logger.info("loaded %d ratings from %s (runs %s)", loaded, self.store.path, runs)
+
+    # ------------------------------------------------------------- the loop
+    def _episodes(self, episodes: Any) -> list[Episode]:
+        if isinstance(episodes, Episode):
+            episodes = [episodes]
+        episodes = list(episodes)
+        for i, ep in enumerate(episodes):
+            if not isinstance(ep, Episode):
+                raise ConfigurationError(
+                    f"episodes: item {i} is a {type(ep).__name__}, expected an Episode"
+                )
+            if ep.outcome_dim != self.model.outcome_dim:
+                raise ShapeError(
+                    f"episodes: item {i} has outcome of length {ep.outcome_dim}, "
+                    f"expected {self.model.outcome_dim}"
+                )
+        ids = [ep.episode_id for ep in episodes]
+        if len(set(ids)) != len(ids):
+            raise ValueRangeError("episodes: episode_id values must be unique within an update")
+        return episodes
+
+    def _budget_left(self, made: int) -> bool:
+        if self.max_queries_per_iteration is not None and made >= self.max_queries_per_iteration:
+            return False
+        return self.max_queries is None or self.total_queries < self.max_queries
+
+    def update(self, episodes: Any, policy_update: PolicyUpdate | None = None) -> list[Query]:
+        """Run one iteration's query loop over ``episodes``.
+
+        Args:
+            episodes: the iteration's finished :class:`Episode` records (the policy
+                samples whose rewards the agent will use).
+            policy_update: rewards ``(B, N)`` → sample weights ``(B, N)`` over these
+                episodes, for EPD (default: episodic REPS with EPD's ε).
+
+        Returns:
+            The queries made (also in ``self.logs[-1]``).
+        """
+        t0 = time.perf_counter()
+        current = self._episodes(episodes)
+        log = IterationLog(self.iteration, len(current), 0)
+        if current:
+            self.model.observe(np.stack([ep.outcome for ep in current]))
+        pool: list[Episode] = list(current)
+        seen = {ep.episode_id for ep in pool}
+        for past in self._past:
+            pool.extend(ep for ep in past if ep.episode_id not in seen)
+        n_pool = len(pool)
+        rated_x = self.model.train_outcomes
+        pool_x = np.stack([ep.outcome for ep in pool]) if pool else np.empty((0, rated_x.shape[1]))
+        candidates = torch.cat([torch.as_tensor(pool_x).to(rated_x), rated_x])
+        rated = torch.zeros(candidates.shape[0], dtype=torch.bool)
+        rated[n_pool:] = True
+        for i, ep in enumerate(pool):
+            rated[i] = ep.episode_id in self._rated_ids
+        excluded = torch.zeros_like(rated)  # skipped by the oracle this iteration
+        samples = (
+            candidates[: len(current)] if self.acquisition.uses_policy_update and current else None
+        )
+        log.n_candidates = int(candidates.shape[0])
+        stop = "no candidates"
+        while candidates.shape[0] > 0 and bool((~excluded).any()):
+            if not self._budget_left(len(log.queries)):
+                stop = "budget"
+                break
+            scores = self.acquisition.score(
+                self.model, candidates, policy_update=policy_update, samples=samples
+            ).to("cpu")
+            scores = scores.masked_fill(excluded, -torch.inf)
+            if not self.sparse:
+                scores = scores.masked_fill(rated, -torch.inf)
+            j = int(scores.argmax())
+            if not torch.isfinite(scores[j]):
+                stop = "rated"
+                break
+            log.max_score = float(scores[j])
+            if bool(rated[j]):
+                stop = "rated"
+                break
+            if not self.acquisition.wants_query(log.max_score, self.model, candidates[j]):
+                stop = "threshold"
+                break
+            episode = pool[j]
+            rating = self.oracle.rate(episode)
+            if rating is None:
+                log.skipped.append(str(episode.episode_id))
+                excluded[j] = True
+                continue
+            query = self._record(episode, float(rating), log.max_score)
+            log.queries.append(query)
+            rated[j] = True
+            self.acquisition.after_query(self.model)
+        log.stop_reason = stop
+        if log.queries and self.refit:
+            self.model.fit()
+        self._past.appendleft(current)
+        log.total_queries = self.total_queries
+        log.hyperparameters = {
+            "lengthscale": self.model.lengthscale.tolist(),
+            "outputscale": self.model.outputscale,
+            "noise": self.model.noise,
+        }
+        log.seconds = time.perf_counter() - t0
+        self.logs.append(log)
+        self.iteration += 1
+        return log.queries
+
+    def _record(self, episode: Episode, rating: float, score: float) -> Query:
+        """Store first (commit), then add to the GP."""
+        rater = rater_name(self.oracle)
+        if self.store is not None:
+            self.store.add_episode(
+                episode,
+                rating,
+                rater=rater,
+                metadata={"iteration": self.iteration, "score": score},
+            )
+        elif not np.isfinite(rating):
+            raise ValueRangeError(f"rating: the oracle returned a non-finite rating {rating}")
+        self.model.add(episode.outcome[None, :], np.array([rating]), observe=False)
+        self._rated_ids.add(str(episode.episode_id))
+        self.total_queries += 1
+        return Query(
+            episode_id=str(episode.episode_id),
+            outcome=episode.outcome.copy(),
+            rating=rating,
+            score=score,
+            iteration=self.iteration,
+            rater=rater,
+        )
+
+    # --------------------------------------------------------------- rewards
+    def reward(self, outcomes: Any) -> torch.Tensor:
+        """μ(o), the posterior mean reward, ``(N,)`` rating units, for ``(N, d)`` outcomes."""
+        if isinstance(outcomes, list) and outcomes and isinstance(outcomes[0], Episode):
+            outcomes = np.stack([ep.outcome for ep in outcomes])
+        x = as_matrix(outcomes, "outcomes", dim=self.model.outcome_dim)
+        return self.model.mean(x)
+
+    def rewards_for(self, episodes: list[Episode]) -> np.ndarray:
+        """μ(o) of each episode's outcome as a float64 numpy array ``(N,)``."""
+        if not episodes:
+            return np.empty(0)
+        return self.reward(np.stack([ep.outcome for ep in episodes])).cpu().numpy()
+
+    @property
+    def last_log(self) -> IterationLog | None:
+        """The log of the latest update, or None before the first."""
+        return self.logs[-1] if self.logs else None
+
+    def __repr__(self) -> str:
+        return (
+            f"ActiveRewardLearner(acquisition={self.acquisition!r}, history={self.history}, "
+            f"sparse={self.sparse}, total_queries={self.total_queries})"
+        )

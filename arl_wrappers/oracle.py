@@ -1,0 +1,566 @@
+"""Who gives the ratings: the :class:`Oracle` protocol and ready-made oracles.
+
+An oracle is any object with ``rate(episode) -> float | None``: it looks at one
+finished :class:`~arl_wrappers.Episode` and returns a numeric rating, or None when
+the rater skips the episode. An optional ``name: str`` attribute names the rater in
+the rating store's ``rater`` column (:func:`rater_name`).
+
+Provided here:
+
+- :class:`NoisyOracle` — the paper's programmed expert: a known reward function of
+  the episode plus Gaussian rating noise N(0, noise_std²).
+- :class:`ConsoleOracle` — a human at a terminal, asked for a number.
+- Simulated imperfect raters for robustness studies, after B-Pref's simulated
+  teachers (Lee et al., 2021) but for numeric ratings: :class:`GaussianRater`,
+  :class:`MyopicRater`, :class:`SkippingRater`, :class:`MistakeRater`,
+  :class:`QuantizedRater`, :class:`BiasedRater`. They share
+  :class:`SimulatedRater`, so each also takes ``noise_std`` (composition: a biased
+  *and* noisy rater is ``BiasedRater(f, 0.5, 10.0, noise_std=5.0)``).
+
+Example:
+    >>> import numpy as np
+    >>> from arl_wrappers import Episode
+    >>> from arl_wrappers.oracle import NoisyOracle
+    >>> oracle = NoisyOracle(lambda ep: -float(np.sum(ep.outcome**2)), noise_std=0.0)
+    >>> oracle.rate(Episode(outcome=[1.0, 2.0], episode_id="e0"))
+    -5.0
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any, Protocol, runtime_checkable
+
+import numpy as np
+
+from arl_wrappers._validation import (
+    as_vector,
+    check_finite_scalar,
+    check_positive,
+    check_probability,
+    check_range,
+)
+from arl_wrappers.episode import Episode
+from arl_wrappers.errors import ConfigurationError, ValueRangeError
+
+__all__ = [
+    "BiasedRater",
+    "ConsoleOracle",
+    "GaussianRater",
+    "MistakeRater",
+    "MyopicRater",
+    "NoisyOracle",
+    "Oracle",
+    "QuantizedRater",
+    "SimulatedRater",
+    "SkippingRater",
+    "describe_episode",
+    "rater_name",
+]
+
+RewardFn = Callable[[Episode], float]
+SeedLike = int | np.random.Generator | None
+
+
+@runtime_checkable
+class Oracle(Protocol):
+    """Anything that rates episodes.
+
+    ``rate(episode)`` returns the rating (a finite float, in the units of the
+    ratings the reward model is trained on), or None when the rater skips the
+    episode. By convention an oracle may carry a ``name: str`` attribute, stored as
+    the ``rater`` of its ratings (see :func:`rater_name`); it is not required, so it
+    is not part of the runtime ``isinstance`` check.
+    """
+
+    def rate(self, episode: Episode) -> float | None:
+        """Rate one episode; None means skipped."""
+        ...
+
+
+def rater_name(oracle: Any) -> str:
+    """The ``rater`` label of an oracle: its ``name`` attribute, else its class name."""
+    name = getattr(oracle, "name", None)
+    return name if isinstance(name, str) and name else type(oracle).__name__
+
+
+def _format_vector(vec: np.ndarray) -> str:
+    return "[" + ", ".join(f"{float(x):.6g}" for x in vec) + "]"
+
+
+def describe_episode(episode: Episode, video_path: str | Path | None = None) -> str:
+    """A short multi-line text summary of an episode, for showing it to a rater.
+
+    Lists the episode id, the outcome vector ``(d,)`` (6 significant digits), the
+    env's own return when known, and ``video_path`` when given.
+    """
+    lines = [
+        f"Episode {episode.episode_id}",
+        f"  outcome (d={episode.outcome.shape[0]}): {_format_vector(episode.outcome)}",
+    ]
+    if episode.true_return is not None:
+        lines.append(f"  true return: {episode.true_return:.6g}")
+    if video_path is not None:
+        lines.append(f"  video: {video_path}")
+    return "\n".join(lines)
+
+
+def _make_rng(seed: SeedLike) -> np.random.Generator:
+    if isinstance(seed, np.random.Generator):
+        return seed
+    if seed is not None and (isinstance(seed, bool) or not isinstance(seed, int | np.integer)):
+        raise ConfigurationError(
+            f"seed: expected an int, a numpy Generator or None, got {type(seed).__name__}"
+        )
+    try:
+        return np.random.default_rng(seed)
+    except ValueError as exc:
+        raise ConfigurationError(f"seed: {exc}") from exc
+
+
+class SimulatedRater:
+    """Base of the programmed raters: perceive a value, add noise, respond.
+
+    ``rate(episode)`` computes :meth:`perceive` (the noiseless value the rater sees;
+    by default ``reward_fn(episode)``), then :meth:`_respond`, which by default adds
+    N(0, ``noise_std``²) noise and, with ``clip``, clips into ``rating_range``.
+    Subclasses change one of these two steps.
+
+    Args:
+        reward_fn: ``reward_fn(episode) -> float``, the rater's notion of the true
+            value of an episode; must return a finite number.
+        noise_std: standard deviation of the additive Gaussian rating noise, in
+            rating units (>= 0; 0 is noiseless). β = noise_std² in the paper.
+        seed: int, a ``np.random.Generator`` (used as is, shared), or None (fresh
+            entropy). All randomness comes from this generator (attribute ``rng``).
+        rating_range: optional ``(low, high)`` of valid ratings.
+        clip: clip ratings into ``rating_range`` (requires one). With ``clip=False``
+            ratings outside the range are returned as they are — a
+            :class:`~arl_wrappers.store.RatingStore` with the same range would then
+            reject them.
+        name: the ``rater`` label; defaults to the class name.
+
+    Raises:
+        ConfigurationError: ``reward_fn`` not callable, bad ``seed``, or ``clip``
+            without ``rating_range``.
+        ValueRangeError: ``noise_std`` negative or not finite, bad ``rating_range``.
+    """
+
+    def __init__(
+        self,
+        reward_fn: RewardFn,
+        noise_std: float = 0.0,
+        seed: SeedLike = None,
+        rating_range: Sequence[float] | None = None,
+        clip: bool = False,
+        *,
+        name: str | None = None,
+    ) -> None:
+        if not callable(reward_fn):
+            raise ConfigurationError(
+                "reward_fn: expected a callable reward_fn(episode) -> float, "
+                f"got {type(reward_fn).__name__}"
+            )
+        self.reward_fn = reward_fn
+        self.noise_std = check_positive(noise_std, "noise_std", strict=False)
+        self.rating_range: tuple[float, float] | None = check_range(rating_range, "rating_range")
+        if clip and self.rating_range is None:
+            raise ConfigurationError("clip: clip=True needs a rating_range")
+        self.clip = bool(clip)
+        self.rng = _make_rng(seed)
+        self.name = name if name else type(self).__name__
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}(name={self.name!r}, noise_std={self.noise_std})"
+
+    def perceive(self, episode: Episode) -> float:
+        """The noiseless value the rater assigns to ``episode`` (``reward_fn``'s)."""
+        value = self.reward_fn(episode)
+        try:
+            arr = np.asarray(value, dtype=np.float64)
+        except (TypeError, ValueError) as exc:
+            raise ValueRangeError(
+                f"reward_fn: expected a finite number from reward_fn(episode), got {value!r}"
+            ) from exc
+        if arr.size != 1 or not np.isfinite(arr).all():
+            raise ValueRangeError(
+                f"reward_fn: expected a finite number from reward_fn(episode), got {value!r}"
+            )
+        return float(arr.reshape(()))
+
+    def rate(self, episode: Episode) -> float | None:
+        """Rate one episode (None: skipped)."""
+        return self._respond(self.perceive(episode))
+
+    def _noisy(self, value: float) -> float:
+        """``value`` plus one N(0, noise_std²) draw (no draw when noise_std is 0)."""
+        if self.noise_std > 0:
+            return value + float(self.rng.normal(0.0, self.noise_std))
+        return value
+
+    def _finish(self, value: float) -> float:
+        """Last step of a rating: clip into the range when ``clip`` is set."""
+        if self.clip and self.rating_range is not None:
+            low, high = self.rating_range
+            value = min(max(value, low), high)
+        return float(value)
+
+    def _respond(self, value: float) -> float | None:
+        """Turn the perceived value into the rating given (default: noise, clip)."""
+        return self._finish(self._noisy(value))
+
+
+class NoisyOracle(SimulatedRater):
+    """The paper's programmed expert: ``reward_fn(episode) + N(0, noise_std²)``.
+
+    Same arguments as :class:`SimulatedRater`; only the default ``noise_std`` (20,
+    in rating units) differs. With ``clip=False`` and a ``rating_range``, noisy
+    ratings outside the range are still returned.
+
+    Example:
+        >>> from arl_wrappers import Episode
+        >>> oracle = NoisyOracle(lambda ep: 100.0, noise_std=20.0, seed=0)
+        >>> round(oracle.rate(Episode(outcome=[0.0])), 3)
+        102.515
+    """
+
+    def __init__(
+        self,
+        reward_fn: RewardFn,
+        noise_std: float = 20.0,
+        seed: SeedLike = None,
+        rating_range: Sequence[float] | None = None,
+        clip: bool = False,
+        *,
+        name: str | None = None,
+    ) -> None:
+        super().__init__(reward_fn, noise_std, seed, rating_range, clip, name=name)
+
+
+#: B-Pref's "stochastic" teacher for numeric ratings: the same as :class:`NoisyOracle`.
+GaussianRater = NoisyOracle
+
+
+class MyopicRater(SimulatedRater):
+    """Weighs recent steps more: rating = Σ_t γ^(T−1−t) r_t (+ noise).
+
+    The last step has weight 1, the one before γ, and so on, over the episode's
+    ``T`` per-step rewards ``r`` (like B-Pref's myopic teacher).
+
+    Args:
+        step_reward_fn: ``step_reward_fn(episode) -> (T,)`` per-step rewards; None
+            uses ``episode.trajectory.rewards`` (the env's own rewards).
+        gamma: discount of older steps, in (0, 1]; 1 gives the plain return.
+        normalize: rescale to the return's scale: ``T · Σ_t w_t r_t / Σ_t w_t``
+            (a constant per-step reward r then rates ``T·r`` for every γ).
+        noise_std, seed, rating_range, clip, name: as in :class:`SimulatedRater`.
+
+    Raises:
+        ValueRangeError: (from ``rate``, naming ``episode``) the episode has no
+            trajectory or no steps while ``step_reward_fn`` is None; (naming
+            ``step rewards``) non-finite per-step rewards.
+    """
+
+    def __init__(
+        self,
+        step_reward_fn: Callable[[Episode], Any] | None = None,
+        gamma: float = 0.9,
+        *,
+        normalize: bool = False,
+        noise_std: float = 0.0,
+        seed: SeedLike = None,
+        rating_range: Sequence[float] | None = None,
+        clip: bool = False,
+        name: str | None = None,
+    ) -> None:
+        if step_reward_fn is not None and not callable(step_reward_fn):
+            raise ConfigurationError(
+                "step_reward_fn: expected a callable step_reward_fn(episode) -> (T,) "
+                f"or None, got {type(step_reward_fn).__name__}"
+            )
+        gamma = check_finite_scalar(gamma, "gamma")
+        if not 0 < gamma <= 1:
+            raise ValueRangeError(f"gamma: expected a number in (0, 1], got {gamma}")
+        self.gamma = gamma
+        self.step_reward_fn = step_reward_fn
+        self.normalize = bool(normalize)
+        super().__init__(self._discounted_return, noise_std, seed, rating_range, clip, name=name)
+
+    def step_rewards(self, episode: Episode) -> np.ndarray:
+        """The episode's per-step rewards, ``(T,)`` float64."""
+        if self.step_reward_fn is not None:
+            raw = self.step_reward_fn(episode)
+        else:
+            if episode.trajectory is None:
+                raise ValueRangeError(
+                    f"episode: MyopicRater needs episode.trajectory (per-step rewards) or a "
+                    f"step_reward_fn; episode {episode.episode_id!r} has no trajectory"
+                )
+            raw = episode.trajectory.rewards
+        rewards = as_vector(raw, "step rewards", allow_empty=True)
+        if rewards.shape[0] == 0:
+            raise ValueRangeError(f"episode: episode {episode.episode_id!r} has no steps to rate")
+        return rewards
+
+    def weights(self, n_steps: int) -> np.ndarray:
+        """Step weights ``w_t = γ^(T−1−t)``, shape ``(T,)`` for ``T = n_steps``."""
+        return self.gamma ** np.arange(n_steps - 1, -1, -1, dtype=np.float64)
+
+    def _discounted_return(self, episode: Episode) -> float:
+        rewards = self.step_rewards(episode)
+        w = self.weights(rewards.shape[0])
+        value = float(w @ rewards)
+        if self.normalize:
+            value *= rewards.shape[0] / float(w.sum())
+        return value
+
+
+class SkippingRater(SimulatedRater):
+    """Skips (returns None) episodes whose noiseless value is below ``skip_below``.
+
+    Like B-Pref's skip teacher: the decision uses the perceived value *before*
+    noise, so the same episode is always skipped or always rated.
+
+    Args:
+        reward_fn: as in :class:`SimulatedRater`.
+        skip_below: threshold in rating units; values ``< skip_below`` are skipped.
+        noise_std, seed, rating_range, clip, name: as in :class:`SimulatedRater`.
+    """
+
+    def __init__(
+        self,
+        reward_fn: RewardFn,
+        skip_below: float,
+        *,
+        noise_std: float = 0.0,
+        seed: SeedLike = None,
+        rating_range: Sequence[float] | None = None,
+        clip: bool = False,
+        name: str | None = None,
+    ) -> None:
+        super().__init__(reward_fn, noise_std, seed, rating_range, clip, name=name)
+        self.skip_below = check_finite_scalar(skip_below, "skip_below")
+
+    def _respond(self, value: float) -> float | None:
+        if value < self.skip_below:
+            return None
+        return super()._respond(value)
+
+
+class MistakeRater(SimulatedRater):
+    """With probability ``mistake_prob`` gives a wrong rating.
+
+    Each call first computes the ordinary (noisy) rating ``y``, then flips a coin:
+    with probability ``mistake_prob`` the rating is replaced by
+
+    - ``mode="uniform"`` (default): a uniform draw from ``[low, high]``, unrelated to
+      the episode;
+    - ``mode="mirror"``: ``y`` mirrored about the middle of the range,
+      ``low + high − y`` (good episodes rated bad and vice versa, like B-Pref's
+      mistake teacher flipping a preference).
+
+    Args:
+        reward_fn: as in :class:`SimulatedRater`.
+        mistake_prob: probability of a mistake, in [0, 1].
+        rating_range: ``(low, high)``, required.
+        mode: ``"uniform"`` or ``"mirror"``.
+        noise_std, seed, clip, name: as in :class:`SimulatedRater`.
+    """
+
+    _MODES = ("uniform", "mirror")
+
+    def __init__(
+        self,
+        reward_fn: RewardFn,
+        mistake_prob: float,
+        rating_range: Sequence[float],
+        *,
+        mode: str = "uniform",
+        noise_std: float = 0.0,
+        seed: SeedLike = None,
+        clip: bool = False,
+        name: str | None = None,
+    ) -> None:
+        if rating_range is None:
+            raise ConfigurationError("rating_range: MistakeRater needs a (low, high) range")
+        if mode not in self._MODES:
+            raise ConfigurationError(f"mode: expected one of {self._MODES}, got {mode!r}")
+        super().__init__(reward_fn, noise_std, seed, rating_range, clip, name=name)
+        self.mistake_prob = check_probability(mistake_prob, "mistake_prob", open_interval=False)
+        self.mode = mode
+
+    def _respond(self, value: float) -> float | None:
+        assert self.rating_range is not None
+        low, high = self.rating_range
+        rating = self._noisy(value)
+        if self.rng.random() < self.mistake_prob:
+            if self.mode == "uniform":
+                rating = float(self.rng.uniform(low, high))
+            else:
+                rating = low + high - rating
+        return self._finish(rating)
+
+
+class QuantizedRater(SimulatedRater):
+    """Answers on a scale of ``levels`` evenly spaced values (like a 1–5 star scale).
+
+    The (noisy) rating is rounded to the nearest of ``np.linspace(low, high,
+    levels)`` (attribute ``grid``); values outside the range go to the nearest end.
+
+    Args:
+        reward_fn: as in :class:`SimulatedRater`.
+        levels: number of grid values, an int >= 2.
+        rating_range: ``(low, high)``, the first and last grid value.
+        noise_std, seed, name: as in :class:`SimulatedRater`.
+    """
+
+    def __init__(
+        self,
+        reward_fn: RewardFn,
+        levels: int,
+        rating_range: Sequence[float],
+        *,
+        noise_std: float = 0.0,
+        seed: SeedLike = None,
+        name: str | None = None,
+    ) -> None:
+        if rating_range is None:
+            raise ConfigurationError("rating_range: QuantizedRater needs a (low, high) range")
+        if isinstance(levels, bool) or not isinstance(levels, int | np.integer) or levels < 2:
+            raise ValueRangeError(f"levels: expected an int >= 2, got {levels!r}")
+        super().__init__(reward_fn, noise_std, seed, rating_range, False, name=name)
+        assert self.rating_range is not None
+        self.levels = int(levels)
+        self.grid = np.linspace(*self.rating_range, self.levels)
+
+    def _finish(self, value: float) -> float:
+        return float(self.grid[int(np.argmin(np.abs(self.grid - value)))])
+
+
+class BiasedRater(SimulatedRater):
+    """A systematically biased rater: ``scale · reward_fn(episode) + offset`` (+ noise).
+
+    Args:
+        reward_fn: as in :class:`SimulatedRater`.
+        scale: multiplicative bias a (finite; negative inverts the order).
+        offset: additive bias b, in rating units.
+        noise_std, seed, rating_range, clip, name: as in :class:`SimulatedRater`.
+    """
+
+    def __init__(
+        self,
+        reward_fn: RewardFn,
+        scale: float = 1.0,
+        offset: float = 0.0,
+        *,
+        noise_std: float = 0.0,
+        seed: SeedLike = None,
+        rating_range: Sequence[float] | None = None,
+        clip: bool = False,
+        name: str | None = None,
+    ) -> None:
+        super().__init__(reward_fn, noise_std, seed, rating_range, clip, name=name)
+        self.scale = check_finite_scalar(scale, "scale")
+        self.offset = check_finite_scalar(offset, "offset")
+
+    def perceive(self, episode: Episode) -> float:
+        return self.scale * super().perceive(episode) + self.offset
+
+
+class ConsoleOracle:
+    """A human rating at a terminal: shows an episode summary and reads a number.
+
+    For each episode it prints :func:`describe_episode` (id, outcome, true return
+    when known, and the video path when ``video_path_fn`` gives one), then asks for a
+    rating until the answer is a finite number inside ``rating_range``, saying what
+    is expected after each invalid answer. ``s`` or ``skip`` (any case) skips the
+    episode (None); so does end of input (``input_fn`` raising ``EOFError``), and so
+    does reaching ``max_attempts`` invalid answers.
+
+    Args:
+        rating_range: ``(low, high)`` of accepted ratings (inclusive), or None for
+            any finite number.
+        input_fn: ``input_fn(prompt) -> str``; the builtin ``input`` by default.
+        print_fn: ``print_fn(text)``; the builtin ``print`` by default.
+        max_attempts: invalid answers allowed per episode before it is skipped;
+            None asks forever.
+        video_path_fn: optional ``video_path_fn(episode) -> path | None`` (e.g. a
+            renderer writing an mp4); a returned path is shown to the rater.
+        name: the ``rater`` label.
+    """
+
+    def __init__(
+        self,
+        rating_range: Sequence[float] | None = (-1000, 1000),
+        input_fn: Callable[[str], str] = input,
+        print_fn: Callable[[str], Any] = print,
+        max_attempts: int | None = None,
+        video_path_fn: Callable[[Episode], str | Path | None] | None = None,
+        *,
+        name: str = "console",
+    ) -> None:
+        self.rating_range: tuple[float, float] | None = check_range(rating_range, "rating_range")
+        for arg, fn in (("input_fn", input_fn), ("print_fn", print_fn)):
+            if not callable(fn):
+                raise ConfigurationError(f"{arg}: expected a callable, got {type(fn).__name__}")
+        if video_path_fn is not None and not callable(video_path_fn):
+            raise ConfigurationError(
+                f"video_path_fn: expected a callable or None, got {type(video_path_fn).__name__}"
+            )
+        if max_attempts is not None and (
+            isinstance(max_attempts, bool)
+            or not isinstance(max_attempts, int | np.integer)
+            or max_attempts < 1
+        ):
+            raise ValueRangeError(
+                f"max_attempts: expected an int >= 1 or None, got {max_attempts!r}"
+            )
+        self.input_fn = input_fn
+        self.print_fn = print_fn
+        self.max_attempts = None if max_attempts is None else int(max_attempts)
+        self.video_path_fn = video_path_fn
+        self.name = name
+
+    def _expected(self) -> str:
+        if self.rating_range is None:
+            return "a finite number, or 's' to skip"
+        low, high = self.rating_range
+        return f"a number in [{low:g}, {high:g}], or 's' to skip"
+
+    def _parse(self, answer: str) -> tuple[float | None, str | None]:
+        """``(rating, None)`` for a valid answer, else ``(None, message)``."""
+        try:
+            value = float(answer)
+        except ValueError:
+            return None, f"{answer!r} is not a number; expected {self._expected()}."
+        if not np.isfinite(value):
+            return None, f"{answer!r} is not a finite number; expected {self._expected()}."
+        if self.rating_range is not None:
+            low, high = self.rating_range
+            if not low <= value <= high:
+                return None, f"{value:g} is outside the rating range; expected {self._expected()}."
+        return value, None
+
+    def rate(self, episode: Episode) -> float | None:
+        """Show ``episode``, ask for its rating; None when skipped."""
+        video = self.video_path_fn(episode) if self.video_path_fn is not None else None
+        self.print_fn(describe_episode(episode, video_path=video))
+        prompt = f"Rating for {episode.episode_id} ({self._expected()}): "
+        invalid = 0
+        while True:
+            try:
+                answer = str(self.input_fn(prompt)).strip()
+            except EOFError:
+                self.print_fn(f"No more input (end of file): skipping {episode.episode_id}.")
+                return None
+            if answer.lower() in ("s", "skip"):
+                return None
+            value, problem = self._parse(answer)
+            if problem is None:
+                return value
+            self.print_fn(problem)
+            invalid += 1
+            if self.max_attempts is not None and invalid >= self.max_attempts:
+                self.print_fn(f"{invalid} invalid answers: skipping {episode.episode_id}.")
+                return None

@@ -1,0 +1,875 @@
+"""Episodic REPS and contextual REPS (C-REPS) sample weights, solved batched over rows.
+
+Episodic REPS (Peters et al. 2010; Deisenroth, Neumann & Peters 2013) turns the returns
+``R_1..R_N`` of samples drawn from the current search distribution into sample weights
+
+    gamma_i = exp(R_i / eta*) / sum_k exp(R_k / eta*),
+
+where the temperature ``eta* > 0`` minimises the dual
+
+    g(eta) = eta * epsilon + eta * log( (1/N) sum_i exp(R_i / eta) ).
+
+At the optimum the sample KL divergence ``KL(gamma || uniform)`` equals ``epsilon``
+whenever the bound is active. Contextual REPS adds a value baseline ``V(s) = theta^T phi(s)``
+and the weights become ``exp((R_i - theta^T phi(s_i)) / eta)`` (see :func:`creps_weights`).
+``ALGORITHMS.md`` section 1 has the derivations.
+
+Why this is hand-written
+------------------------
+The EPD acquisition function (``ALGORITHMS.md`` section 7.5) needs the REPS weights of
+*thousands* of reward vectors at once: one per fantasised rating, typically ``B = 2 N``
+rows of ``N`` samples, every time the learner considers a query. Existing REPS code
+(MushroomRL, bolero, PyCREPS) solves one dual at a time with ``scipy.optimize`` on
+NumPy arrays; a Python loop of ``B`` SciPy solves is orders of magnitude too slow and
+cannot run on a GPU. No library we know solves batches of REPS / C-REPS duals on torch
+tensors. The solvers here are vectorised over rows (no Python loop over rows, only over
+a few solver iterations), run in float64 on the device of the input tensor, and use
+memory ``O(B N)``.
+
+Numerics
+--------
+- Each row is normalised first, ``r = (R - max R) / (max R - min R)`` in ``[-1, 0]``. The
+  weights are invariant under positive affine maps of ``R`` (``eta`` simply rescales), so
+  this changes nothing but the units of ``eta``: every ``eta`` returned to the caller is in
+  the caller's reward units (``eta_raw = eta_normalised * (max R - min R)``), while the
+  lower bound ``eta_min`` is given in normalised units (bolero's convention).
+- Episodic REPS: the dual is 1-D and convex, and ``KL(w_eta || u)`` falls monotonically
+  in ``eta``. The optimality condition ``g'(eta) = epsilon - KL(w_eta || u) = 0`` is solved
+  per row by a safeguarded Newton iteration on ``log KL`` as a function of ``log eta``
+  (quadratic convergence; a bisection step replaces any Newton step leaving the current
+  bracket). The bracket ``[eta_min, -mean(r) / epsilon]`` always contains the root, since
+  ``KL(w_eta || u) <= -mean(r) / eta`` by Jensen's inequality.
+- Rows whose KL cannot reach ``epsilon`` even at ``eta_min`` (in the limit, whenever
+  ``epsilon >= log(N / n_max)`` with ``n_max`` samples tied at the maximum) get
+  ``eta = eta_min``: the bound-constrained dual optimum. The weights are then concentrated
+  on the maximal samples, ties sharing equally.
+- Rows whose rewards are all equal get uniform weights; their ``eta`` is undefined and is
+  reported as ``+inf``.
+- Log-weights are formed as ``z - logsumexp(z)``, so :func:`reps_log_weights` is exact
+  even where :func:`reps_weights` underflows to 0.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+import torch
+
+from arl_wrappers._validation import check_positive
+from arl_wrappers.errors import ShapeError, ValueRangeError
+
+__all__ = [
+    "DEFAULT_ETA_MIN",
+    "creps_dual",
+    "creps_dual_grad",
+    "creps_log_weights",
+    "creps_weights",
+    "reps_dual",
+    "reps_dual_grad",
+    "reps_log_weights",
+    "reps_weights",
+]
+
+DEFAULT_ETA_MIN = 1e-8
+"""Default lower bound on the temperature, in units of the row's reward range."""
+
+_TINY = 1e-300
+
+
+# --------------------------------------------------------------------------------------
+# input handling
+# --------------------------------------------------------------------------------------
+
+
+def _as_tensor(value: Any, name: str, device: torch.device | None = None) -> torch.Tensor:
+    """Return ``value`` as a float64 tensor (on ``device``, else where it already is)."""
+    if isinstance(value, torch.Tensor):
+        if torch.is_complex(value):
+            raise ValueRangeError(f"{name}: expected real numbers, got a complex tensor")
+        out = value.detach().to(dtype=torch.float64)
+    else:
+        try:
+            arr = np.asarray(value, dtype=np.float64)
+        except (TypeError, ValueError) as exc:
+            raise ValueRangeError(f"{name}: expected numbers, got {type(value).__name__}") from exc
+        out = torch.from_numpy(arr.copy())
+    if device is not None:
+        out = out.to(device)
+    return out
+
+
+def _check_finite(t: torch.Tensor, name: str) -> None:
+    finite = torch.isfinite(t)
+    if not bool(finite.all()):
+        bad = int((~finite).sum())
+        raise ValueRangeError(f"{name}: expected finite values, got {bad} NaN/inf entries")
+
+
+def _rewards_2d(rewards: Any, name: str = "rewards") -> tuple[torch.Tensor, bool]:
+    """Validate ``rewards`` (B, N) or (N,); return a (B, N) float64 tensor and 1-D flag."""
+    r = _as_tensor(rewards, name)
+    if r.ndim not in (1, 2):
+        raise ShapeError(f"{name}: expected shape (B, N) or (N,), got {tuple(r.shape)}")
+    one_d = r.ndim == 1
+    if one_d:
+        r = r[None, :]
+    if r.shape[0] == 0 or r.shape[1] == 0:
+        raise ValueRangeError(
+            f"{name}: expected at least one row of at least one sample, got shape "
+            f"{tuple(r.shape[1:] if one_d else r.shape)}"
+        )
+    _check_finite(r, name)
+    return r, one_d
+
+
+def _normalise_rows(R: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Return ``r = (R - max) / span`` in [-1, 0], ``span`` (B,), and ``const`` mask (B,).
+
+    Constant rows (``span == 0``) get ``r = 0``. The row maximum maps to exactly 0.
+    """
+    rmax = R.amax(dim=-1)
+    span = rmax - R.amin(dim=-1)
+    const = span <= 0
+    safe = torch.where(const, torch.ones_like(span), span)
+    r = torch.sub(R, rmax[:, None]).div_(safe[:, None])  # constant rows: exactly 0
+    return r, span, const
+
+
+def _check_eta_min(eta_min: Any) -> float:
+    out = check_positive(eta_min, "eta_min")
+    return out
+
+
+def _check_iter(value: Any, name: str) -> int:
+    if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 1:
+        raise ValueRangeError(f"{name}: expected an integer >= 1, got {value!r}")
+    return int(value)
+
+
+# --------------------------------------------------------------------------------------
+# episodic REPS
+# --------------------------------------------------------------------------------------
+
+
+class _Workspace:
+    """Two reusable (B, N) float64 buffers, so solver iterations allocate nothing big."""
+
+    def __init__(self, like: torch.Tensor) -> None:
+        self.z = torch.empty_like(like)
+        self.e = torch.empty_like(like)
+
+
+def _kl_var(
+    r: torch.Tensor, inv_eta: torch.Tensor, log_n: float, ws: _Workspace | None = None
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """KL(w || u) and Var_w(z) for ``z = r / eta``, rows with ``max r = 0`` (B, N).
+
+    Returns two (B,) tensors. With ``max z = 0`` the sum of ``exp(z)`` lies in [1, N]:
+    no max-shift is needed.
+    """
+    if ws is None:
+        ws = _Workspace(r)
+    z = torch.mul(r, inv_eta[:, None], out=ws.z)
+    e = torch.exp(z, out=ws.e)
+    s = e.sum(dim=-1)
+    e.mul_(z)
+    m1 = e.sum(dim=-1) / s
+    e.mul_(z)
+    m2 = e.sum(dim=-1) / s
+    kl = log_n + m1 - torch.log(s)
+    var = (m2 - m1 * m1).clamp_min(0.0)
+    return kl.clamp_min(0.0), var
+
+
+def _solve_log_eta(
+    r: torch.Tensor,
+    epsilon: torch.Tensor,
+    log_eta_min: float,
+    tol: float,
+    max_iter: int,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Solve ``KL(softmax(r / eta) || u) = epsilon`` for ``log eta``, batched over rows.
+
+    Args:
+        r: (B, N) normalised rewards, row max exactly 0, not all zero.
+        epsilon: (B,) KL bounds (> 0).
+        log_eta_min: lower bound on ``log eta``.
+        tol: tolerance on ``|log KL - log epsilon|``.
+        max_iter: maximum number of Newton/bisection iterations.
+
+    Returns:
+        ``(log_eta, greedy)``, both (B,): ``greedy`` marks rows where the bound
+        ``eta >= eta_min`` is active (``KL`` at ``eta_min`` is already below ``epsilon``).
+
+    Safeguarded Newton ("rtsafe") on ``h(u) = log KL(u) - log epsilon``, ``u = log eta``,
+    ``h'(u) = -Var_w(z) / KL``: ``h`` is nearly linear for large ``eta`` (``KL ~ c /
+    eta^2``) and flattens towards the greedy limit, where a bisection step takes over.
+    A row whose ``|h|`` falls below ``sqrt(tol) / 10`` takes one final Newton step
+    without re-checking (quadratic convergence puts it at ``~tol``), saving a pass.
+    """
+    B, N = r.shape
+    log_n = math.log(N)
+    ws = _Workspace(r)
+    log_eps = torch.log(epsilon)
+    lo = torch.full((B,), log_eta_min, dtype=r.dtype, device=r.device)
+    kl_lo, _ = _kl_var(r, torch.exp(-lo), log_n, ws)
+    greedy = kl_lo <= epsilon
+    # KL(eta) <= -mean(r) / eta (Jensen): the root lies below log(-mean(r) / epsilon).
+    mean_r = r.mean(dim=-1)
+    hi = torch.log((-mean_r).clamp_min(_TINY) / epsilon)
+    hi = torch.maximum(hi, lo + 1e-12)
+    # Start: small-KL asymptote KL ~ Var_u(r) / (2 eta^2).
+    var_u = r.var(dim=-1, unbiased=False)
+    u = 0.5 * torch.log(var_u.clamp_min(_TINY) / (2.0 * epsilon))
+    u = torch.minimum(torch.maximum(u, lo), hi)
+    done = greedy.clone()
+    finish = 0.1 * math.sqrt(tol)
+    for _ in range(max_iter):
+        if bool(done.all()):
+            break
+        kl, var = _kl_var(r, torch.exp(-u), log_n, ws)
+        kl_safe = kl.clamp_min(_TINY)
+        h = torch.log(kl_safe) - log_eps
+        too_small = h > 0  # KL > epsilon: eta too small, the root lies above u
+        lo = torch.where(too_small, u, lo)
+        hi = torch.where(too_small, hi, u)
+        conv = (h.abs() <= tol) | ((hi - lo) <= 1e-14 * torch.clamp(u.abs(), min=1.0))
+        # Newton on h(u) = log KL(u) - log eps, dh/du = -Var_w(z) / KL.
+        u_new = u + h * kl_safe / var.clamp_min(_TINY)
+        bad = ~torch.isfinite(u_new) | (u_new <= lo) | (u_new >= hi)
+        last = ~bad & (h.abs() <= finish)
+        u_new = torch.where(bad, 0.5 * (lo + hi), u_new)
+        u = torch.where(done | conv, u, u_new)
+        done = done | conv | last
+    u = torch.where(greedy, torch.full_like(u, log_eta_min), u)
+    return u, greedy
+
+
+def _reps_core(
+    rewards: Any,
+    epsilon: Any,
+    eta_min: Any,
+    tol: float,
+    max_iter: Any,
+    want_log: bool,
+) -> tuple[torch.Tensor, torch.Tensor, bool]:
+    """Return (log-weights or weights (B, N), eta_raw (B,), one_d)."""
+    R, one_d = _rewards_2d(rewards)
+    eps = check_positive(epsilon, "epsilon")
+    eta_min_f = _check_eta_min(eta_min)
+    tol_f = check_positive(tol, "tol")
+    n_iter = _check_iter(max_iter, "max_iter")
+    B, N = R.shape
+    r, span, const = _normalise_rows(R)
+    log_eta = torch.zeros(B, dtype=R.dtype, device=R.device)
+    live = ~const
+    if bool(live.any()):
+        all_live = bool(live.all())
+        r_live = r if all_live else r[live]
+        eps_t = torch.full((r_live.shape[0],), eps, dtype=R.dtype, device=R.device)
+        u, _ = _solve_log_eta(r_live, eps_t, math.log(eta_min_f), tol_f, n_iter)
+        if all_live:
+            log_eta = u
+        else:
+            log_eta[live] = u
+    # Constant rows have r = 0, hence z = 0 and uniform weights. max z = 0 in every row.
+    z = r.mul_(torch.exp(-log_eta)[:, None])
+    e = torch.exp(z)
+    s = e.sum(dim=-1, keepdim=True)
+    out = z.sub_(torch.log(s)) if want_log else e.div_(s)
+    eta_raw = torch.where(const, torch.full_like(span, math.inf), torch.exp(log_eta) * span)
+    return out, eta_raw, one_d
+
+
+def reps_log_weights(
+    rewards: Any,
+    epsilon: float,
+    *,
+    return_eta: bool = False,
+    eta_min: float = DEFAULT_ETA_MIN,
+    tol: float = 1e-12,
+    max_iter: int = 100,
+) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
+    """Log of the episodic REPS sample weights, batched over rows.
+
+    Same solution as :func:`reps_weights`, returned as ``log gamma`` computed as
+    ``z - logsumexp(z)``: exact (finite) even where ``gamma`` underflows to 0.
+
+    Args:
+        rewards: (B, N) or (N,) returns, a torch tensor (any real dtype, any device) or
+            array-like.
+        epsilon: the KL bound, > 0 (nats).
+        return_eta: also return the optimal temperatures.
+        eta_min: lower bound on ``eta`` in units of each row's reward range
+            ``max R - min R``.
+        tol: convergence tolerance on ``|log KL(w||u) - log epsilon|``.
+        max_iter: maximum solver iterations (all rows advance together).
+
+    Returns:
+        ``log_w`` (B, N) or (N,), float64 on the input tensor's device (CPU for
+        array-likes); with ``return_eta``, also ``eta`` (B,) or a 0-d tensor, in reward
+        units (``+inf`` for rows of equal rewards).
+
+    Raises:
+        ShapeError: ``rewards`` is not 1-D or 2-D.
+        ValueRangeError: ``rewards`` empty or not finite; ``epsilon``, ``eta_min`` or
+            ``tol`` not > 0; ``max_iter`` not an integer >= 1.
+    """
+    log_w, eta, one_d = _reps_core(rewards, epsilon, eta_min, tol, max_iter, want_log=True)
+    if one_d:
+        log_w, eta = log_w[0], eta[0]
+    return (log_w, eta) if return_eta else log_w
+
+
+def reps_weights(
+    rewards: Any,
+    epsilon: float,
+    *,
+    return_eta: bool = False,
+    eta_min: float = DEFAULT_ETA_MIN,
+    tol: float = 1e-12,
+    max_iter: int = 100,
+) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
+    """Episodic REPS sample weights ``gamma = softmax(R / eta*)``, batched over rows.
+
+    Each row of ``rewards`` is an independent REPS problem: ``eta*`` minimises
+    ``g(eta) = eta epsilon + eta log((1/N) sum_i exp(R_i / eta))`` subject to
+    ``eta >= eta_min * (max R - min R)``, so that ``KL(gamma || uniform) = epsilon``
+    whenever that bound is active. Solved for all rows at once in float64 (see the
+    module docstring), memory ``O(B N)``.
+
+    Args:
+        rewards: (B, N) or (N,) returns, a torch tensor (any real dtype, any device) or
+            array-like.
+        epsilon: the KL bound, > 0 (nats). Keep it well below ``log N``: for
+            ``epsilon >= log(N / n_max)`` the bound can never be active and the
+            weights become greedy (concentrated on the maximal samples).
+        return_eta: also return the optimal temperatures.
+        eta_min: lower bound on ``eta`` in units of each row's reward range.
+        tol: convergence tolerance on ``|log KL(w||u) - log epsilon|``.
+        max_iter: maximum solver iterations (all rows advance together).
+
+    Returns:
+        ``w`` (B, N) or (N,), float64 on the input tensor's device (CPU for
+        array-likes), each row non-negative and summing to 1 (uniform for rows of equal
+        rewards); with ``return_eta``, also ``eta`` (B,) or 0-d, in reward units
+        (``+inf`` for rows of equal rewards, where it is undefined).
+
+    Raises:
+        ShapeError: ``rewards`` is not 1-D or 2-D.
+        ValueRangeError: ``rewards`` empty or not finite; ``epsilon``, ``eta_min`` or
+            ``tol`` not > 0; ``max_iter`` not an integer >= 1.
+
+    Example:
+        >>> w = reps_weights([[0.0, 1.0, 2.0], [5.0, 5.0, 5.0]], epsilon=0.1)
+        >>> w.shape, [round(float(s), 12) for s in w.sum(dim=1)]
+        (torch.Size([2, 3]), [1.0, 1.0])
+    """
+    w, eta, one_d = _reps_core(rewards, epsilon, eta_min, tol, max_iter, want_log=False)
+    if one_d:
+        w, eta = w[0], eta[0]
+    return (w, eta) if return_eta else w
+
+
+def _eta_vector(eta: Any, B: int, device: torch.device, name: str = "eta") -> torch.Tensor:
+    e = _as_tensor(eta, name, device)
+    if e.ndim == 0:
+        e = e.expand(B)
+    if e.ndim != 1 or e.shape[0] != B:
+        raise ShapeError(f"{name}: expected a scalar or shape ({B},), got {tuple(e.shape)}")
+    _check_finite(e, name)
+    if bool((e <= 0).any()):
+        raise ValueRangeError(f"{name}: expected values > 0")
+    return e
+
+
+def reps_dual(eta: Any, rewards: Any, epsilon: float) -> torch.Tensor:
+    """The episodic REPS dual ``g(eta) = eta eps + eta log((1/N) sum exp(R_i / eta))``.
+
+    Reference and test helper (the solver does not call it). Evaluated stably as
+    ``eta eps + max R + eta (logsumexp((R - max R) / eta) - log N)``.
+
+    Args:
+        eta: temperature(s) > 0 in reward units, a scalar or (B,).
+        rewards: (B, N) or (N,) returns.
+        epsilon: the KL bound, > 0.
+
+    Returns:
+        ``g`` (B,), or a 0-d tensor for 1-D ``rewards``; float64.
+    """
+    R, one_d = _rewards_2d(rewards)
+    eps = check_positive(epsilon, "epsilon")
+    e = _eta_vector(eta, R.shape[0], R.device)
+    rmax = R.amax(dim=-1)
+    z = (R - rmax[:, None]) / e[:, None]
+    g = e * eps + rmax + e * (torch.logsumexp(z, dim=-1) - math.log(R.shape[1]))
+    return g[0] if one_d else g
+
+
+def reps_dual_grad(eta: Any, rewards: Any, epsilon: float) -> torch.Tensor:
+    """Derivative ``g'(eta) = eps - KL(w_eta || uniform)`` of :func:`reps_dual`.
+
+    Args:
+        eta: temperature(s) > 0 in reward units, a scalar or (B,).
+        rewards: (B, N) or (N,) returns.
+        epsilon: the KL bound, > 0.
+
+    Returns:
+        ``g'(eta)`` (B,), or a 0-d tensor for 1-D ``rewards``; float64.
+    """
+    R, one_d = _rewards_2d(rewards)
+    eps = check_positive(epsilon, "epsilon")
+    e = _eta_vector(eta, R.shape[0], R.device)
+    z = (R - R.amax(dim=-1, keepdim=True)) / e[:, None]
+    log_w = z - torch.logsumexp(z, dim=-1, keepdim=True)
+    kl = (torch.exp(log_w) * log_w).sum(dim=-1) + math.log(R.shape[1])
+    grad = eps - kl
+    return grad[0] if one_d else grad
+
+
+# --------------------------------------------------------------------------------------
+# contextual REPS
+# --------------------------------------------------------------------------------------
+
+
+def _features_2d(features: Any, n: int, device: torch.device) -> torch.Tensor:
+    F = _as_tensor(features, "features", device)
+    if F.ndim == 1:
+        F = F[:, None]
+    if F.ndim != 2 or F.shape[0] != n:
+        raise ShapeError(f"features: expected shape ({n}, k), got {tuple(F.shape)}")
+    if F.shape[1] == 0:
+        raise ValueRangeError("features: expected at least one feature column, got 0")
+    _check_finite(F, "features")
+    return F
+
+
+def _whiten_features(F: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Centre and whiten (N, k) features; drop constant and linearly dependent directions.
+
+    Returns ``Fw`` (N, k') with zero mean and ``Fw^T Fw / N = I``, and ``T`` (k, k') with
+    ``(F - mean F) T = Fw``; ``theta = T xi`` maps whitened multipliers back (the
+    minimum-norm ``theta``, zero along dropped directions).
+    """
+    N, k = F.shape
+    Fc = F - F.mean(dim=0, keepdim=True)
+    U, S, Vh = torch.linalg.svd(Fc, full_matrices=False)
+    smax = float(S.max()) if S.numel() else 0.0
+    thresh = smax * max(N, k) * torch.finfo(F.dtype).eps
+    keep = thresh < S if smax > 0 else torch.zeros_like(S, dtype=torch.bool)
+    sq = math.sqrt(N)
+    Fw = U[:, keep] * sq
+    T = Vh[keep].T / S[keep] * sq
+    return Fw, T
+
+
+def _creps_eval(
+    r: torch.Tensor,
+    Fw: torch.Tensor,
+    FF: torch.Tensor,
+    log_eta: torch.Tensor,
+    xi: torch.Tensor,
+    eps: float,
+    log_n: float,
+    with_hessian: bool,
+) -> dict[str, torch.Tensor]:
+    """Dual value, gradient and Hessian (in (eta, xi)) of whitened, normalised C-REPS.
+
+    ``g(eta, xi) = eta eps + eta log((1/N) sum exp((r - Fw xi) / eta))`` (the
+    ``theta^T phi_hat`` term vanishes for centred features). Shapes: r (B, N), Fw (N, k),
+    FF (N, k*k), log_eta (B,), xi (B, k).
+    """
+    eta = torch.exp(log_eta)
+    y = r - xi @ Fw.T
+    m = y.amax(dim=-1)
+    z = (y - m[:, None]) / eta[:, None]
+    e = torch.exp(z)
+    s = e.sum(dim=-1)
+    log_s = torch.log(s)
+    g = eta * eps + m + eta * (log_s - log_n)
+    out = {"g": g}
+    if not with_hessian:
+        return out
+    w = e / s[:, None]
+    wz = w * z
+    Ez = wz.sum(dim=-1)
+    kl = log_n + Ez - log_s
+    EF = w @ Fw  # (B, k)
+    k = Fw.shape[1]
+    Ezz = (wz * z).sum(dim=-1)
+    EzF = wz @ Fw
+    EFF = (w @ FF).reshape(-1, k, k)
+    var_z = (Ezz - Ez * Ez).clamp_min(0.0)
+    cov_zF = EzF - Ez[:, None] * EF
+    cov_FF = EFF - EF[:, :, None] * EF[:, None, :]
+    H = torch.empty(r.shape[0], k + 1, k + 1, dtype=r.dtype, device=r.device)
+    H[:, 0, 0] = var_z
+    H[:, 0, 1:] = cov_zF
+    H[:, 1:, 0] = cov_zF
+    H[:, 1:, 1:] = cov_FF
+    H = H / eta[:, None, None]
+    out.update(g_eta=eps - kl, g_xi=-EF, H=H, kl=kl)
+    return out
+
+
+def _damped_solve(H: torch.Tensor, rhs: torch.Tensor) -> torch.Tensor:
+    """Solve ``(H + lambda I) X = rhs`` per row with the smallest damping that works.
+
+    ``H`` (B, p, p) is a covariance-type (PSD) matrix, ``rhs`` (B, p, m). The damping
+    starts at ``1e-10`` of the mean diagonal of ``H`` and grows 100x for rows whose
+    Cholesky factorisation fails (or gives non-finite values). Rows that never factor
+    get ``X = rhs / mean diag(H)`` (a scaled gradient step).
+    """
+    B, p, _ = H.shape
+    eye = torch.eye(p, dtype=H.dtype, device=H.device)
+    scale = torch.diagonal(H, dim1=-2, dim2=-1).mean(dim=-1).clamp_min(1e-300)
+    X = rhs / scale[:, None, None]  # fallback
+    pending = torch.ones(B, dtype=torch.bool, device=H.device)
+    rel = 1e-10
+    for _ in range(8):
+        L, info = torch.linalg.cholesky_ex(H + (rel * scale)[:, None, None] * eye)
+        ok = (info == 0) & pending
+        if bool(ok.any()):
+            sol = torch.cholesky_solve(rhs, L)
+            good = ok & torch.isfinite(sol).flatten(1).all(dim=-1)
+            X = torch.where(good[:, None, None], sol, X)
+            pending = pending & ~good
+        if not bool(pending.any()):
+            break
+        rel *= 100.0
+    return X
+
+
+def _solve_creps(
+    r: torch.Tensor,
+    Fw: torch.Tensor,
+    eps: float,
+    log_eta_min: float,
+    tol: float,
+    max_iter: int,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Batched damped Newton on the whitened C-REPS dual in ``(log eta, xi)``.
+
+    Args:
+        r: (B, N) normalised rewards (row max 0, min -1).
+        Fw: (N, k) whitened centred features (``Fw^T Fw / N = I``), k >= 1.
+        eps: the KL bound.
+        log_eta_min: lower bound on ``log eta``.
+        tol: gradient tolerance (normalised units).
+        max_iter: maximum Newton iterations.
+
+    Returns:
+        ``(log_eta (B,), xi (B, k), converged (B,))``.
+
+    Each iteration, per row:
+
+    - The Hessian in ``(eta, xi)`` is PSD (a ``w``-weighted covariance of ``[z, Fw]``
+      divided by ``eta``: the dual is jointly convex).
+    - *Centring.* ``g`` is a log-sum-exp at temperature ``eta``; Newton steps are
+      reliable only within about ``eta`` (in dual units) of ``min_xi g(eta, .)``. If the
+      Newton decrement in ``xi`` alone, ``lambda^2 = g_xi^T H_xixi^-1 g_xi``, exceeds
+      ``eta / 2``, the step moves ``xi`` only. Otherwise the step is the joint Newton step,
+      applied multiplicatively in ``eta`` (``log eta += d_eta / eta``, a descent direction
+      in ``(log eta, xi)`` that keeps ``eta > 0``), with ``|d log eta| <= 2``. This is a
+      continuation in ``eta``: when the bound is loose and ``eta`` must fall to
+      ``eta_min`` (the near-linear-programme regime), ``xi`` follows the central path
+      instead of getting stranded far from it at a tiny temperature. A trust region
+      ``||d_xi|| <= 1`` (whitened units, i.e. about one reward range) bounds the steps
+      that near-singular ``H_xixi`` (weights on fewer than ``k + 1`` samples) produce.
+    - Per-row Armijo backtracking; ``eta`` is projected onto ``[eta_min, inf)`` and rows
+      at the bound with ``dg/deta > 0`` keep ``eta`` fixed.
+    - Singular systems get growing Levenberg damping, then a gradient step.
+    """
+    B, N = r.shape
+    k = Fw.shape[1]
+    log_n = math.log(N)
+    dev, dt = r.device, r.dtype
+    FF = (Fw[:, :, None] * Fw[:, None, :]).reshape(N, k * k)
+    # Start from the non-contextual solution (xi = 0), but keep eta off the bound so the
+    # first Newton steps are well conditioned.
+    eps_t = torch.full((B,), eps, dtype=dt, device=dev)
+    kl_min, _ = _kl_var(r, torch.full_like(eps_t, math.exp(-log_eta_min)), log_n)
+    eps0 = torch.minimum(eps_t, 0.5 * kl_min).clamp_min(1e-3 * eps)
+    log_eta, _ = _solve_log_eta(r, eps0, log_eta_min, 1e-6, 60)
+    xi = torch.zeros(B, k, dtype=dt, device=dev)
+    converged = torch.zeros(B, dtype=torch.bool, device=dev)
+    active = torch.ones(B, dtype=torch.bool, device=dev)
+    for _ in range(max_iter):
+        idx = active.nonzero().squeeze(-1)
+        if idx.numel() == 0:
+            break
+        ra, ua, xa = r[idx], log_eta[idx], xi[idx]
+        ev = _creps_eval(ra, Fw, FF, ua, xa, eps, log_n, with_hessian=True)
+        eta = torch.exp(ua)
+        g0, g_eta, g_xi, H = ev["g"], ev["g_eta"], ev["g_xi"], ev["H"]
+        at_bound = (ua <= log_eta_min + 1e-12) & (g_eta > 0)
+        g_eta_eff = torch.where(at_bound, torch.zeros_like(g_eta), g_eta)
+        gnorm = torch.maximum(g_eta_eff.abs(), g_xi.abs().amax(dim=-1))
+        # Block elimination of the Newton system: with Hxx = H_xixi, hxe = H_xi,eta,
+        #   d_xi = d0 - v d_eta,  d0 = -Hxx^-1 g_xi,  v = Hxx^-1 hxe,
+        #   d_eta = -(g_eta + hxe . d0) / s,  s = H_etaeta - hxe . v (Schur complement).
+        hee, hxe = H[:, 0, 0], H[:, 1:, 0]
+        sol = _damped_solve(H[:, 1:, 1:], torch.stack([-g_xi, hxe], dim=-1))
+        d0, v = sol[..., 0], sol[..., 1]
+        lam2 = -(g_xi * d0).sum(dim=-1)  # Newton decrement of the xi-subproblem
+        schur = hee - (hxe * v).sum(dim=-1)
+        numer = g_eta + (hxe * d0).sum(dim=-1)
+        # Centred: close enough to min_xi g(eta, .) for a joint step. Where eta barely
+        # matters (tiny Schur complement: the weights sit on a vertex of the feature
+        # polytope), also require that the xi residual cannot flip the sign of the eta
+        # step (|hxe . d0| <= sqrt(hee) lambda must be well below |g_eta|).
+        degenerate = schur <= 1e-3 * hee
+        clean = lam2 * hee <= (0.1 * g_eta) ** 2
+        centred = (lam2 <= 0.5 * eta) & (~degenerate | clean) & ~at_bound
+        d_eta = -numer / schur.clamp_min(1e-300)
+        d_u = (d_eta / eta).clamp(-2.0, 2.0)
+        d_u = torch.where(schur > 1e-14 * hee, d_u, -2.0 * torch.sign(numer))
+        d_u = torch.where(centred, d_u, torch.zeros_like(d_u))
+        d_xi = d0 - v * (d_u * eta)[:, None]
+        # Trust region in whitened units: ||d_xi|| <= 1 moves the baseline by at most
+        # about the reward range (near-singular H_xixi gives huge damped steps otherwise).
+        cap = (1.0 / torch.linalg.vector_norm(d_xi, dim=-1).clamp_min(1e-300)).clamp(max=1.0)
+        d_u, d_xi = d_u * cap, d_xi * cap[:, None]
+        g_u = eta * g_eta_eff  # dg/d(log eta)
+        slope = g_u * d_u + (g_xi * d_xi).sum(dim=-1)
+        # Not a descent direction (round-off in a near-singular system): steepest descent.
+        nondesc = ~(torch.isfinite(slope) & (slope < 0))
+        if bool(nondesc.any()):
+            d_u = torch.where(nondesc, -g_u, d_u)
+            d_xi = torch.where(nondesc[:, None], -g_xi, d_xi)
+            slope = torch.where(nondesc, -(g_u * g_u + (g_xi * g_xi).sum(dim=-1)), slope)
+        # Converged, or a tiny Newton decrement: take the full step and stop.
+        final = (gnorm <= tol) | (~nondesc & (-slope <= 1e-20) & (centred | at_bound))
+        # Truncate steps that would cross the eta bound.
+        cross = (ua + d_u) < log_eta_min
+        t = torch.where(cross, (log_eta_min - ua) / torch.where(cross, d_u, -1.0), 1.0)
+        t = t.clamp(0.0, 1.0)
+        new_u, new_xi = ua.clone(), xa.clone()
+        new_u[final] = torch.clamp(ua[final] + t[final] * d_u[final], min=log_eta_min)
+        new_xi[final] = xa[final] + t[final, None] * d_xi[final]
+        searching = ~final
+        for _ls in range(50):
+            sidx = searching.nonzero().squeeze(-1)
+            if sidx.numel() == 0:
+                break
+            tu = torch.clamp(ua[sidx] + t[sidx] * d_u[sidx], min=log_eta_min)
+            tx = xa[sidx] + t[sidx, None] * d_xi[sidx]
+            g_try = _creps_eval(ra[sidx], Fw, FF, tu, tx, eps, log_n, False)["g"]
+            gs = g0[sidx]
+            ok = torch.isfinite(g_try) & (
+                g_try <= gs + 1e-4 * t[sidx] * slope[sidx] + 1e-15 * gs.abs()
+            )
+            acc = sidx[ok]
+            new_u[acc] = tu[ok]
+            new_xi[acc] = tx[ok]
+            searching[acc] = False
+            t[sidx[~ok]] *= 0.5
+        stalled = searching  # line search exhausted: no further progress possible
+        log_eta[idx] = new_u
+        xi[idx] = new_xi
+        converged[idx] = final | (stalled & (gnorm <= 1e3 * tol))
+        active[idx] = ~(final | stalled)
+    return log_eta, xi, converged
+
+
+def _creps_core(
+    rewards: Any,
+    features: Any,
+    epsilon: Any,
+    eta_min: Any,
+    tol: Any,
+    max_iter: Any,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, bool]:
+    R, one_d = _rewards_2d(rewards)
+    B, N = R.shape
+    F = _features_2d(features, N, R.device)
+    eps = check_positive(epsilon, "epsilon")
+    eta_min_f = _check_eta_min(eta_min)
+    tol_f = check_positive(tol, "tol")
+    n_iter = _check_iter(max_iter, "max_iter")
+    r, span, const = _normalise_rows(R)
+    Fw, T = _whiten_features(F)
+    kw = Fw.shape[1]
+    log_eta = torch.zeros(B, dtype=R.dtype, device=R.device)
+    xi = torch.zeros(B, kw, dtype=R.dtype, device=R.device)
+    converged = torch.ones(B, dtype=torch.bool, device=R.device)
+    live = ~const
+    if bool(live.any()):
+        r_live = r[live]
+        if kw == 0:  # every feature constant: plain REPS
+            eps_t = torch.full((r_live.shape[0],), eps, dtype=R.dtype, device=R.device)
+            u, _ = _solve_log_eta(r_live, eps_t, math.log(eta_min_f), 1e-12, 100)
+            log_eta[live] = u
+        else:
+            u, x, c = _solve_creps(r_live, Fw, eps, math.log(eta_min_f), tol_f, n_iter)
+            log_eta[live], xi[live], converged[live] = u, x, c
+    y = r - xi @ Fw.T if kw else r
+    z = y / torch.exp(log_eta)[:, None]
+    z = torch.where(const[:, None], torch.zeros_like(z), z)
+    log_w = z - torch.logsumexp(z, dim=-1, keepdim=True)
+    eta_raw = torch.where(const, torch.full_like(span, math.inf), torch.exp(log_eta) * span)
+    theta = (xi @ T.T) * span[:, None]  # (B, k); zero when every feature is constant
+    return log_w, eta_raw, theta, converged, one_d
+
+
+def creps_log_weights(
+    rewards: Any,
+    features: Any,
+    epsilon: float,
+    *,
+    return_params: bool = False,
+    eta_min: float = DEFAULT_ETA_MIN,
+    tol: float = 1e-10,
+    max_iter: int = 100,
+) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Log of the contextual REPS weights; see :func:`creps_weights` (same arguments).
+
+    Returns ``log w`` (B, N) (exact where ``w`` underflows), and with ``return_params``
+    also ``eta`` (B,), ``theta`` (B, k) and ``converged`` (B,) as in
+    :func:`creps_weights`.
+    """
+    log_w, eta, theta, conv, one_d = _creps_core(rewards, features, epsilon, eta_min, tol, max_iter)
+    if one_d:
+        log_w, eta, theta, conv = log_w[0], eta[0], theta[0], conv[0]
+    return (log_w, eta, theta, conv) if return_params else log_w
+
+
+def creps_weights(
+    rewards: Any,
+    features: Any,
+    epsilon: float,
+    *,
+    return_params: bool = False,
+    eta_min: float = DEFAULT_ETA_MIN,
+    tol: float = 1e-10,
+    max_iter: int = 100,
+) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Contextual REPS (C-REPS) sample weights, batched over rows of rewards.
+
+    Weights ``w_i ∝ exp((R_i - theta^T phi(s_i)) / eta)`` where ``(eta, theta)`` minimise
+
+        g(eta, theta) = eta eps + theta^T phi_hat + eta log((1/N) sum_i exp(delta_i / eta)),
+        delta_i = R_i - theta^T phi(s_i),   phi_hat = (1/N) sum_i phi(s_i),
+
+    subject to ``eta >= eta_min * (max R - min R)``. At the optimum the weighted feature
+    mean matches the sample mean, ``sum_i w_i phi(s_i) = phi_hat``, and
+    ``KL(w || uniform) = eps`` when the bound is active. All rows share the same contexts
+    (``features``), as in EPD, where the rows are fantasised reward vectors.
+
+    Solver: batched damped Newton in ``(log eta, theta)`` with a ``(1+k) x (1+k)`` Hessian
+    per row (``torch.linalg`` batched Cholesky solves, growing damping where a
+    factorisation fails, gradient-descent fallback), per-row Armijo backtracking, started
+    from the episodic REPS solution. Rewards are normalised per row and features centred
+    and whitened internally; results are mapped back to the caller's units.
+
+    **Constant and redundant features.** A constant column of ``phi`` is redundant: adding
+    ``c`` to its coefficient changes ``theta^T phi_hat`` and every ``theta^T phi(s_i)`` by the
+    same amount, so ``g`` does not change (the normalisation constraint already fixes it)
+    and its Hessian is singular. Such columns, and more generally every linearly
+    dependent direction of the centred features, are **dropped automatically** (no error):
+    ``theta`` is returned as the minimum-norm solution, zero along the dropped
+    directions, and the weights are unaffected. Passing ``phi(s) = [1, s]`` is therefore
+    fine. If every column is constant, the result is plain episodic REPS.
+
+    Args:
+        rewards: (B, N) or (N,) returns (tensor or array-like).
+        features: (N, k) context features ``phi(s_i)`` (or (N,) for k = 1), e.g. the raw
+            contexts, or ``[s, upper-triangle of s s^T]`` for a curved baseline.
+        epsilon: the KL bound, > 0 (nats).
+        return_params: also return ``eta``, ``theta`` and a convergence flag.
+        eta_min: lower bound on ``eta`` in units of each row's reward range.
+        tol: convergence tolerance on the dual gradient in normalised units,
+            ``max(|eps - KL(w||u)|, max_j |(sum_i w_i phi_w(s_i))_j|)`` with ``phi_w`` the
+            whitened features.
+        max_iter: maximum Newton iterations.
+
+    Returns:
+        ``w`` (B, N) or (N,), float64 on the rewards' device, rows summing to 1 (uniform
+        for rows of equal rewards). With ``return_params``: ``(w, eta, theta, converged)``
+        with ``eta`` (B,) in reward units (``+inf`` for rows of equal rewards), ``theta``
+        (B, k) in reward units per feature unit, ``converged`` (B,) bool. Rows hitting
+        ``eta_min`` (``epsilon`` too large to be active) are ill-conditioned and may end
+        with ``converged = False``; their weights are still valid (non-negative, sum 1).
+
+    Raises:
+        ShapeError: wrong ``rewards``/``features`` shapes or mismatched ``N``.
+        ValueRangeError: empty or non-finite inputs, ``epsilon``/``eta_min``/``tol`` not
+            > 0, ``max_iter`` not an integer >= 1.
+    """
+    out = creps_log_weights(
+        rewards,
+        features,
+        epsilon,
+        return_params=return_params,
+        eta_min=eta_min,
+        tol=tol,
+        max_iter=max_iter,
+    )
+    if return_params:
+        log_w, eta, theta, conv = out
+        return torch.exp(log_w), eta, theta, conv
+    return torch.exp(out)
+
+
+def _theta_matrix(theta: Any, B: int, k: int, device: torch.device) -> torch.Tensor:
+    t = _as_tensor(theta, "theta", device)
+    if t.ndim == 1 and t.shape[0] == k:
+        t = t[None, :].expand(B, k)
+    if t.ndim != 2 or tuple(t.shape) != (B, k):
+        raise ShapeError(f"theta: expected shape ({k},) or ({B}, {k}), got {tuple(t.shape)}")
+    _check_finite(t, "theta")
+    return t
+
+
+def creps_dual(eta: Any, theta: Any, rewards: Any, features: Any, epsilon: float) -> torch.Tensor:
+    """The C-REPS dual ``g(eta, theta)`` (reference and test helper), evaluated stably.
+
+    Args:
+        eta: scalar or (B,) temperatures > 0, reward units.
+        theta: (k,) or (B, k) baseline coefficients.
+        rewards: (B, N) or (N,) returns.
+        features: (N, k) context features.
+        epsilon: the KL bound, > 0.
+
+    Returns:
+        ``g`` (B,), or 0-d for 1-D ``rewards``; float64.
+    """
+    R, one_d = _rewards_2d(rewards)
+    B, N = R.shape
+    F = _features_2d(features, N, R.device)
+    eps = check_positive(epsilon, "epsilon")
+    e = _eta_vector(eta, B, R.device)
+    th = _theta_matrix(theta, B, F.shape[1], R.device)
+    delta = R - th @ F.T
+    dmax = delta.amax(dim=-1)
+    z = (delta - dmax[:, None]) / e[:, None]
+    g = e * eps + th @ F.mean(dim=0) + dmax + e * (torch.logsumexp(z, dim=-1) - math.log(N))
+    return g[0] if one_d else g
+
+
+def creps_dual_grad(
+    eta: Any, theta: Any, rewards: Any, features: Any, epsilon: float
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Gradient of :func:`creps_dual`: ``(dg/deta, dg/dtheta)``.
+
+    ``dg/deta = eps - KL(w || uniform)`` and ``dg/dtheta = phi_hat - sum_i w_i phi(s_i)``
+    with ``w = softmax(delta / eta)``. Shapes (B,) and (B, k) (0-d and (k,) for 1-D
+    ``rewards``).
+    """
+    R, one_d = _rewards_2d(rewards)
+    B, N = R.shape
+    F = _features_2d(features, N, R.device)
+    eps = check_positive(epsilon, "epsilon")
+    e = _eta_vector(eta, B, R.device)
+    th = _theta_matrix(theta, B, F.shape[1], R.device)
+    delta = R - th @ F.T
+    z = (delta - delta.amax(dim=-1, keepdim=True)) / e[:, None]
+    log_w = z - torch.logsumexp(z, dim=-1, keepdim=True)
+    w = torch.exp(log_w)
+    g_eta = eps - ((w * log_w).sum(dim=-1) + math.log(N))
+    g_theta = F.mean(dim=0)[None, :] - w @ F
+    if one_d:
+        return g_eta[0], g_theta[0]
+    return g_eta, g_theta

@@ -1,0 +1,138 @@
+"""EPD: batched (arl_wrappers.acquisition.EPD) vs the naive per-candidate loop.
+
+Run: ``python -m benchmarks.speed.bench_epd`` (from the repository root).
+Goals (issue 3): batched ≥ 100× the naive loop at N = 1000, n = 200; EPD over
+N = 10,000 candidates < 30 s with memory bounded by chunking (peak RSS reported).
+
+The naive loop (``arl_wrappers._reference.naive_epd``) refits per candidate and solves
+each REPS dual with SciPy; where it would take longer than ``--naive-budget`` seconds it
+is timed on a subset of candidates and extrapolated linearly (it is a loop over
+candidates, each costing the same), which the table marks with ``~``.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import resource
+import statistics
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from arl_wrappers import GPRewardModel
+from arl_wrappers._args import parse_args
+from arl_wrappers._reference import naive_epd
+from arl_wrappers.acquisition import EPD
+
+
+@dataclass
+class Args:
+    """Arguments of the EPD benchmark."""
+
+    n_candidates: list[int] = field(
+        default_factory=lambda: [100, 1000, 5000], metadata={"help": "N, candidates = samples"}
+    )
+    n_ratings: list[int] = field(default_factory=lambda: [20, 200], metadata={"help": "n"})
+    dim: int = field(default=5, metadata={"help": "outcome dimension d"})
+    epsilon: float = field(default=0.5, metadata={"help": "REPS KL bound"})
+    repeats: int = field(default=3, metadata={"help": "repeats of the batched EPD"})
+    naive_budget: float = field(
+        default=20.0, metadata={"help": "seconds the naive loop may run before extrapolating"}
+    )
+    large_n: int = field(default=10_000, metadata={"help": "N of the large run (0: skip)"})
+    device: str = field(
+        default="cuda" if torch.cuda.is_available() else "cpu", metadata={"help": "torch device"}
+    )
+    seed: int = field(default=0, metadata={"help": "data seed"})
+
+
+def problem(n_ratings: int, n: int, d: int, seed: int, device: str):
+    """A fitted-looking model (fixed hypers) on the 1000-scale and N outcomes around it."""
+    rng = np.random.default_rng(seed)
+    x = rng.normal(0, 1, size=(n_ratings, d))
+    y = 1000 - 100 * np.linalg.norm(x - 0.3, axis=1) + rng.normal(0, 20, n_ratings)
+    model = GPRewardModel(d, device=device)
+    model.observe(x)
+    model.add(x, y, observe=False)
+    model.set_hyperparameters(lengthscale=1.5, outputscale=float(np.var(y)) + 1.0, noise=400.0)
+    cand = torch.as_tensor(rng.normal(0, 1.2, size=(n, d)), device=device)
+    return model, cand
+
+
+def time_batched(model, cand, epsilon, repeats) -> tuple[float, torch.Tensor]:
+    acq = EPD(epsilon=epsilon)
+    times, scores = [], None
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        scores = acq.score(model, cand)
+        if cand.is_cuda:
+            torch.cuda.synchronize()
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times), scores
+
+
+def time_naive(model, cand, epsilon, budget) -> tuple[float, bool, np.ndarray]:
+    n = cand.shape[0]
+    probe = min(n, 10)
+    t0 = time.perf_counter()
+    naive_epd(model, cand[:probe].cpu(), cand.cpu(), epsilon)
+    per = (time.perf_counter() - t0) / probe
+    if per * n <= budget:
+        t0 = time.perf_counter()
+        ref = naive_epd(model, cand.cpu(), cand.cpu(), epsilon)
+        return time.perf_counter() - t0, False, ref
+    return per * n, True, np.array([])
+
+
+def _large(n: int, d: int, epsilon: float, seed: int, device: str, out: mp.Queue) -> None:
+    model, cand = problem(200, n, d, seed, device)
+    base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    t0 = time.perf_counter()
+    mean, std = model.predict(cand)
+    t_pred = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    EPD(epsilon=epsilon).score(model, cand)
+    t_epd = time.perf_counter() - t0
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    gpu = torch.cuda.max_memory_allocated() / 2**20 if device.startswith("cuda") else None
+    out.put((t_pred, t_epd, base / 1024, (peak - base) / 1024, gpu))
+
+
+def main(args: Args) -> None:
+    print(
+        f"device={args.device} torch threads={torch.get_num_threads()} d={args.dim} "
+        f"epsilon={args.epsilon}"
+    )
+    print(f"{'N':>6} {'n':>5} {'batched s':>10} {'naive s':>10} {'ratio':>9} {'max rel err':>12}")
+    for n in args.n_candidates:
+        for m in args.n_ratings:
+            model, cand = problem(m, n, args.dim, args.seed, args.device)
+            t_b, scores = time_batched(model, cand, args.epsilon, args.repeats)
+            t_n, extrapolated, ref = time_naive(model, cand, args.epsilon, args.naive_budget)
+            mark = "~" if extrapolated else " "
+            if ref.size:
+                err = float(np.max(np.abs(scores.cpu().numpy() - ref) / np.maximum(ref, 1e-12)))
+                err_s = f"{err:.1e}"
+            else:
+                err_s = "-"
+            print(f"{n:>6} {m:>5} {t_b:>10.4f} {mark}{t_n:>9.2f} {t_n / t_b:>8.0f}x {err_s:>12}")
+    if args.large_n:
+        ctx = mp.get_context("spawn")
+        q: mp.Queue = ctx.Queue()
+        p = ctx.Process(
+            target=_large, args=(args.large_n, args.dim, args.epsilon, args.seed, args.device, q)
+        )
+        p.start()
+        t_pred, t_epd, base, extra, gpu = q.get()
+        p.join()
+        print(
+            f"\nN={args.large_n}, n=200: GP predict {t_pred:.3f} s, EPD {t_epd:.2f} s; "
+            f"RSS before EPD {base:.0f} MiB, peak growth during predict+EPD {extra:.0f} MiB"
+            + (f", CUDA peak {gpu:.0f} MiB" if gpu is not None else "")
+        )
+
+
+if __name__ == "__main__":
+    main(parse_args(Args))

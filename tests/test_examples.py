@@ -1,0 +1,28 @@
+"""Every example runs end to end with a tiny budget."""
+
+from __future__ import annotations
+
+import importlib.util
+import sys
+from pathlib import Path
+
+import pytest
+
+EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
+
+
+def load(name: str):
+    spec = importlib.util.spec_from_file_location(name, EXAMPLES / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module  # dataclasses look their module up
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.mark.parametrize("acquisition", ["epd", "pi"])
+def test_synthetic_2d(acquisition, capsys):
+    ex = load("synthetic_2d")
+    per_iteration = ex.main(ex.Args(acquisition=acquisition, iterations=4, samples=15))
+    out = capsys.readouterr().out
+    assert out.count("iter ") == 4 and len(per_iteration) == 4
+    assert sum(per_iteration) >= 1  # the first iteration always asks (the prior is uncertain)
