@@ -1,0 +1,200 @@
+"""MuJoCo helpers shared by the ``arl_envs`` tasks.
+
+- :func:`state_spec`, :func:`get_state`, :func:`set_state`, :func:`state_slices`: the
+  full physics state vector (``mjSTATE_FULLPHYSICS``: time, qpos, qvel, act, ...) that
+  ``mujoco.rollout`` consumes and returns, and where qpos / qvel sit in it.
+- :class:`BatchRollout`: open-loop batches through ``mujoco.rollout`` (C++, optionally
+  multi-threaded), chunked so memory stays bounded.
+- :class:`OffscreenRenderer`: a lazily created ``mujoco.Renderer`` returning
+  ``(H, W, 3)`` uint8 frames, with a clear error when no GL backend is available.
+
+Headless rendering: MuJoCo picks its GL backend from ``MUJOCO_GL`` *when ``mujoco`` is
+first imported*. On machines without a display or GPU, install ``libosmesa6`` and set
+``MUJOCO_GL=osmesa PYOPENGL_PLATFORM=osmesa`` before anything imports ``mujoco``.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import mujoco
+import numpy as np
+from mujoco import rollout as _rollout
+
+from arl_wrappers._validation import as_matrix
+from arl_wrappers.errors import ConfigurationError, DependencyNotInstalled, ShapeError
+
+__all__ = [
+    "OSMESA_HINT",
+    "BatchRollout",
+    "OffscreenRenderer",
+    "get_state",
+    "set_state",
+    "state_size",
+    "state_slices",
+    "state_spec",
+]
+
+OSMESA_HINT = (
+    "headless rendering needs the OSMesa backend: `apt-get install -y libosmesa6` and set "
+    "MUJOCO_GL=osmesa PYOPENGL_PLATFORM=osmesa in the environment before mujoco is imported"
+)
+
+
+def state_spec() -> int:
+    """The ``mjtState`` bit mask used everywhere here: ``mjSTATE_FULLPHYSICS``."""
+    return int(mujoco.mjtState.mjSTATE_FULLPHYSICS)
+
+
+def state_size(model: mujoco.MjModel) -> int:
+    """Length of the full physics state vector of ``model``."""
+    return int(mujoco.mj_stateSize(model, state_spec()))
+
+
+def state_slices(model: mujoco.MjModel) -> dict[str, slice]:
+    """Where ``time``, ``qpos`` and ``qvel`` lie in the full physics state vector."""
+    n_time = int(mujoco.mj_stateSize(model, int(mujoco.mjtState.mjSTATE_TIME)))
+    nq, nv = int(model.nq), int(model.nv)
+    return {
+        "time": slice(0, n_time),
+        "qpos": slice(n_time, n_time + nq),
+        "qvel": slice(n_time + nq, n_time + nq + nv),
+    }
+
+
+def get_state(model: mujoco.MjModel, data: mujoco.MjData) -> np.ndarray:
+    """``(state_size,)`` full physics state of ``data``."""
+    out = np.empty(state_size(model))
+    mujoco.mj_getState(model, data, out, state_spec())
+    return out
+
+
+def set_state(model: mujoco.MjModel, data: mujoco.MjData, state: np.ndarray) -> None:
+    """Write a full physics state into ``data`` and recompute the kinematics."""
+    mujoco.mj_setState(model, data, np.asarray(state, dtype=np.float64), state_spec())
+    mujoco.mj_kinematics(model, data)
+
+
+class BatchRollout:
+    """Open-loop rollouts of a batch of control sequences with ``mujoco.rollout``.
+
+    Keeps one ``mujoco.rollout.Rollout`` (and its thread pool, if any) for its lifetime
+    and calls it with ``skip_checks=True`` after validating the shapes itself.
+
+    Args:
+        model: the compiled model (its ``opt.timestep`` is the step of the controls).
+        n_threads: worker threads of ``mujoco.rollout`` (1: run in the calling thread).
+        chunk: rollouts per ``mujoco.rollout`` call (bounds the state buffer to
+            ``chunk * nstep * state_size`` float64).
+    """
+
+    def __init__(self, model: mujoco.MjModel, *, n_threads: int = 1, chunk: int = 1024) -> None:
+        if isinstance(n_threads, bool) or not isinstance(n_threads, int) or n_threads < 1:
+            raise ConfigurationError(f"n_threads: expected an int >= 1, got {n_threads!r}")
+        if isinstance(chunk, bool) or not isinstance(chunk, int) or chunk < 1:
+            raise ConfigurationError(f"chunk: expected an int >= 1, got {chunk!r}")
+        self.model = model
+        self.n_threads = n_threads
+        self.chunk = chunk
+        self._datas = [mujoco.MjData(model) for _ in range(n_threads)]
+        self._nstate = state_size(model)
+        self._pool: Any = _rollout.Rollout(nthread=0 if n_threads == 1 else n_threads)
+
+    def run(self, initial_state: Any, control: np.ndarray) -> np.ndarray:
+        """Roll out ``B`` control sequences.
+
+        Args:
+            initial_state: ``(state_size,)`` (shared) or ``(B, state_size)`` start states.
+            control: ``(B, nstep, nu)`` float64 controls, one row per physics step.
+
+        Returns:
+            ``(B, nstep, state_size)`` states *after* each physics step (the initial
+            state is not included).
+        """
+        if self._pool is None:
+            raise ConfigurationError("BatchRollout: used after close()")
+        ctrl = np.ascontiguousarray(control, dtype=np.float64)
+        if ctrl.ndim != 3 or ctrl.shape[2] != self.model.nu or ctrl.shape[1] < 1:
+            raise ShapeError(
+                f"control: expected shape (B, nstep, {self.model.nu}), got {ctrl.shape}"
+            )
+        n_b, n_step = ctrl.shape[0], ctrl.shape[1]
+        init = as_matrix(initial_state, "initial_state", dim=self._nstate)
+        if init.shape[0] not in (1, n_b):
+            raise ShapeError(f"initial_state: expected 1 or {n_b} rows, got {init.shape[0]}")
+        out = np.empty((n_b, n_step, self._nstate))
+        for start in range(0, n_b, self.chunk):
+            stop = min(n_b, start + self.chunk)
+            x0 = init if init.shape[0] == 1 else init[start:stop]
+            x0 = np.ascontiguousarray(np.broadcast_to(x0, (stop - start, self._nstate)))
+            self._pool.rollout(
+                [self.model] * (stop - start),
+                self._datas,
+                x0,
+                ctrl[start:stop],
+                nstep=n_step,
+                state=out[start:stop],
+                skip_checks=True,
+            )
+        return out
+
+    def close(self) -> None:
+        """Shut the thread pool down (idempotent)."""
+        if self._pool is not None:
+            self._pool.close()
+            self._pool = None
+
+
+class OffscreenRenderer:
+    """Lazily created offscreen ``mujoco.Renderer``.
+
+    Args:
+        model: the compiled model; its ``visual.global.offwidth/offheight`` must be at
+            least ``width`` / ``height``.
+        width, height: frame size in pixels.
+        camera: camera name (or id) in the model; ``None``: MuJoCo's free camera.
+    """
+
+    def __init__(
+        self,
+        model: mujoco.MjModel,
+        width: int = 480,
+        height: int = 480,
+        camera: str | int | None = None,
+    ) -> None:
+        for name, v in (("width", width), ("height", height)):
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ConfigurationError(f"{name}: expected an int >= 1, got {v!r}")
+        if width > model.vis.global_.offwidth or height > model.vis.global_.offheight:
+            raise ConfigurationError(
+                f"width, height: at most {model.vis.global_.offwidth} x "
+                f"{model.vis.global_.offheight} for this model, got {width} x {height}"
+            )
+        self.model = model
+        self.width = width
+        self.height = height
+        self.camera = camera
+        self._renderer: Any = None
+
+    def render(self, data: mujoco.MjData) -> np.ndarray:
+        """``(height, width, 3)`` uint8 RGB frame of ``data``'s current state."""
+        if self._renderer is None:
+            try:
+                self._renderer = mujoco.Renderer(self.model, self.height, self.width)
+            except Exception as exc:  # no GL backend: glfw without display, EGL without GPU
+                raise DependencyNotInstalled(f"render: {exc}; {OSMESA_HINT}") from exc
+        # Positions, cameras and lights of the current qpos (mj_step leaves them one step
+        # stale and mj_kinematics does not place cameras); neither call changes the dynamics.
+        mujoco.mj_kinematics(self.model, data)
+        mujoco.mj_camlight(self.model, data)
+        if self.camera is None:
+            self._renderer.update_scene(data)
+        else:
+            self._renderer.update_scene(data, camera=self.camera)
+        return np.asarray(self._renderer.render(), dtype=np.uint8)
+
+    def close(self) -> None:
+        """Free the GL context."""
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
