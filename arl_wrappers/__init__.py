@@ -30,6 +30,7 @@ _LAZY: dict[str, str] = {
     "ActiveRewardWrapper": "arl_wrappers.wrappers",
     "OutcomeWrapper": "arl_wrappers.wrappers",
     "ActiveRewardCallback": "arl_wrappers.epd_callback",
+    "WebOracle": "arl_wrappers.ui",
 }
 _SUBMODULES = {
     "acquisition",
@@ -41,6 +42,7 @@ _SUBMODULES = {
     "policy_search",
     "reward_model",
     "store",
+    "ui",
 }
 
 __all__ = sorted(set(_LAZY) | _SUBMODULES | {"__version__"})

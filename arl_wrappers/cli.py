@@ -3,6 +3,7 @@
 Subcommands:
     arl ratings list   --store ratings.db                 runs and rating counts
     arl ratings export --store ratings.db --out r.csv     one CSV row per rating
+    arl ui --store ratings.db [--run-id RUN]              browse/export on a local web page
     arl --version
 """
 
@@ -10,7 +11,9 @@ from __future__ import annotations
 
 import argparse
 import sys
+import time
 from collections.abc import Sequence
+from pathlib import Path
 
 from arl_wrappers import __version__
 from arl_wrappers.errors import ARLError
@@ -35,6 +38,44 @@ def _ratings(args: argparse.Namespace) -> int:
     return 0
 
 
+def _ui(args: argparse.Namespace) -> int:
+    from arl_wrappers.errors import StoreError
+    from arl_wrappers.store import RatingStore
+    from arl_wrappers.ui.server import RatingServer
+
+    path = Path(args.store)
+    if not path.is_file():
+        raise StoreError(f"path: no rating store at {str(path)!r}")
+    store = RatingStore(path, run_id=args.run_id or "default")
+    media = Path(args.media_dir) if args.media_dir else path.parent / f"{path.stem}-media"
+    try:
+        server = RatingServer(
+            store,
+            media_dir=media,
+            host=args.host,
+            port=args.port,
+            allow_remote=args.allow_remote,
+            title="Ratings",
+            default_run=args.run_id or "all",
+        )
+        url = server.start()
+        print(f"Ratings of {path} at {url}", flush=True)
+        if args.open:
+            import webbrowser
+
+            webbrowser.open(url)
+        try:
+            while server.running:
+                time.sleep(0.2)
+        except KeyboardInterrupt:
+            pass
+        finally:
+            server.close()
+    finally:
+        store.close()
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``arl`` (exposed for tests and docs)."""
     parser = argparse.ArgumentParser(prog="arl", description="Active reward learning tools.")
@@ -46,6 +87,25 @@ def build_parser() -> argparse.ArgumentParser:
     ratings.add_argument("--out", default="ratings.csv", help="CSV path for export")
     ratings.add_argument("--run-id", default=None, help="only this run (default: every run)")
     ratings.set_defaults(func=_ratings)
+    ui = sub.add_parser(
+        "ui",
+        help="serve a local web page to browse a rating store and export it",
+        description="Browse the ratings of a running or finished run (and their videos) "
+        "and export them to CSV. The training process's WebOracle serves the rating "
+        "page itself; this command only needs the store. Stop with Ctrl-C.",
+    )
+    ui.add_argument("--store", required=True, help="path of the SQLite rating store")
+    ui.add_argument("--run-id", default=None, help="run shown first (default: every run)")
+    ui.add_argument(
+        "--media-dir", default=None, help="folder of the videos (default: <store stem>-media)"
+    )
+    ui.add_argument("--host", default="127.0.0.1", help="address to listen on (loopback)")
+    ui.add_argument("--port", type=int, default=0, help="port (default: a free one)")
+    ui.add_argument(
+        "--allow-remote", action="store_true", help="allow a non-loopback --host address"
+    )
+    ui.add_argument("--open", action="store_true", help="open the page in a browser")
+    ui.set_defaults(func=_ui)
     return parser
 
 

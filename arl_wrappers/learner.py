@@ -183,6 +183,9 @@ class ActiveRewardLearner:
         self._past: deque[list[Episode]] = deque(maxlen=history)
         if resume or seed_ratings:
             self._load_ratings(resume, seed_ratings or [])
+        attach = getattr(oracle, "attach", None)
+        if callable(attach):  # e.g. WebOracle: share this learner's store and model
+            attach(self)
 
     # ----------------------------------------------------------------- resume
     def _load_ratings(self, resume: bool, seed_runs: list[str]) -> None:
@@ -287,7 +290,12 @@ class ActiveRewardLearner:
                 stop = "threshold"
                 break
             episode = pool[j]
-            rating = self.oracle.rate(episode)
+            if self._oracle_stores():
+                rating = self.oracle.rate(
+                    episode, metadata={"iteration": self.iteration, "score": log.max_score}
+                )
+            else:
+                rating = self.oracle.rate(episode)
             if rating is None:
                 log.skipped.append(str(episode.episode_id))
                 excluded[j] = True
@@ -311,10 +319,21 @@ class ActiveRewardLearner:
         self.iteration += 1
         return log.queries
 
+    def _oracle_stores(self) -> bool:
+        """Whether the oracle commits each rating to this learner's store itself.
+
+        An oracle with ``stores_ratings = True`` (e.g. the web page's ``WebOracle``)
+        writes the rating to its ``store`` before it returns it; when that is this
+        learner's store (or the learner has none) the learner must not write it again.
+        """
+        if not getattr(self.oracle, "stores_ratings", False):
+            return False
+        return self.store is None or getattr(self.oracle, "store", None) is self.store
+
     def _record(self, episode: Episode, rating: float, score: float) -> Query:
         """Store first (commit), then add to the GP."""
         rater = rater_name(self.oracle)
-        if self.store is not None:
+        if self.store is not None and not self._oracle_stores():
             self.store.add_episode(
                 episode,
                 rating,

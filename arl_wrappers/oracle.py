@@ -486,7 +486,9 @@ class ConsoleOracle:
         max_attempts: invalid answers allowed per episode before it is skipped;
             None asks forever.
         video_path_fn: optional ``video_path_fn(episode) -> path | None`` (e.g. a
-            renderer writing an mp4); a returned path is shown to the rater.
+            renderer writing an mp4, such as ``arl_wrappers.ui.EpisodeRenderer``,
+            which renders only the episodes asked about); a returned path is shown
+            to the rater.
         name: the ``rater`` label.
     """
 
@@ -543,9 +545,21 @@ class ConsoleOracle:
         return value, None
 
     def rate(self, episode: Episode) -> float | None:
-        """Show ``episode``, ask for its rating; None when skipped."""
-        video = self.video_path_fn(episode) if self.video_path_fn is not None else None
+        """Show ``episode``, ask for its rating; None when skipped.
+
+        A failing ``video_path_fn`` (e.g. rendering error) does not lose the query:
+        the error is shown and the episode is rated from its summary.
+        """
+        video: str | Path | None = None
+        problem = None
+        if self.video_path_fn is not None:
+            try:
+                video = self.video_path_fn(episode)
+            except Exception as exc:  # the rating can go on without a video
+                problem = f"  (no video: {type(exc).__name__}: {exc})"
         self.print_fn(describe_episode(episode, video_path=video))
+        if problem is not None:
+            self.print_fn(problem)
         prompt = f"Rating for {episode.episode_id} ({self._expected()}): "
         invalid = 0
         while True:

@@ -10,7 +10,7 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 
 extras="${ARL_EXTRAS:-all,test}"
-apt_packages=(libosmesa6)   # MuJoCo's headless renderer (MUJOCO_GL=osmesa)
+apt_packages=(libosmesa6 chromium)   # MuJoCo's headless renderer (MUJOCO_GL=osmesa); the rating-page browser test
 
 if command -v apt-get >/dev/null 2>&1 && [ "$(id -u)" = "0" ]; then
   missing=()

@@ -26,3 +26,11 @@ def test_synthetic_2d(acquisition, capsys):
     out = capsys.readouterr().out
     assert out.count("iter ") == 4 and len(per_iteration) == 4
     assert sum(per_iteration) >= 1  # the first iteration always asks (the prior is uncertain)
+
+
+def test_reps_quadratic(capsys):
+    ex = load("reps_quadratic")
+    history = ex.main(ex.Args(iterations=3, samples=10, dim=2))
+    out = capsys.readouterr().out
+    assert out.count("iter ") == 3 and len(history) == 3
+    assert 1 <= history[-1]["total_queries"] < 30  # fewer ratings than samples

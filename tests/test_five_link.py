@@ -65,7 +65,7 @@ def exploration() -> dict:
 
 # ------------------------------------------------------------------ registration / checks
 def test_registered_ids_make() -> None:
-    assert set(arl_envs.ENV_IDS) == {"arl/FiveLinkReach-v0", "arl/FiveLinkReachEpisodic-v0"}
+    assert {"arl/FiveLinkReach-v0", "arl/FiveLinkReachEpisodic-v0"} <= set(arl_envs.ENV_IDS)
     step_env = gym.make("arl/FiveLinkReach-v0")
     assert isinstance(step_env.unwrapped, FiveLinkReachEnv)
     assert step_env.spec.max_episode_steps == fl.N_STEPS

@@ -1,12 +1,31 @@
 """Episodic policy search: REPS / C-REPS sample weights, Gaussian search distributions, DMPs.
 
-Layer 1 of arl_wrappers: pure math on NumPy/SciPy/torch, importing nothing from the
-rest of the package except ``errors`` and ``_validation``. The gymnasium adapter
+Layer 1 of arl_wrappers: pure math on NumPy/SciPy/torch (REPS, C-REPS, HiREPS) and the
+episodic agents built on it (:class:`REPS`, :class:`HiREPS`), importing nothing from the
+rest of the package except ``errors``, ``episode`` and ``_validation``; the agents take
+any reward learner with the ``ActiveRewardLearner`` interface (duck typing). The gymnasium adapter
 ``policy_search.episodic`` (step env + DMP -> one-step episodic env) is not imported
 here, so importing this package never imports gymnasium.
 """
 
+from arl_wrappers.policy_search.agents import (
+    REPS,
+    HiREPS,
+    REPSUpdate,
+    linear_features,
+    quadratic_features,
+)
 from arl_wrappers.policy_search.dmp import DMP, DMPTrajectory
+from arl_wrappers.policy_search.hireps import (
+    HiREPSPolicyUpdate,
+    MixturePolicy,
+    hireps_dual,
+    hireps_dual_grad,
+    hireps_log_weights,
+    hireps_weights,
+    option_entropy,
+)
+from arl_wrappers.policy_search.logger import make_logger
 from arl_wrappers.policy_search.policies import (
     GaussianPolicy,
     LinearGaussianPolicy,
@@ -27,14 +46,27 @@ from arl_wrappers.policy_search.reps import (
 __all__ = [
     "DEFAULT_ETA_MIN",
     "DMP",
+    "REPS",
     "DMPTrajectory",
     "GaussianPolicy",
+    "HiREPS",
+    "HiREPSPolicyUpdate",
     "LinearGaussianPolicy",
+    "MixturePolicy",
+    "REPSUpdate",
     "creps_dual",
     "creps_dual_grad",
     "creps_log_weights",
     "creps_weights",
     "gaussian_kl",
+    "hireps_dual",
+    "hireps_dual_grad",
+    "hireps_log_weights",
+    "hireps_weights",
+    "linear_features",
+    "make_logger",
+    "option_entropy",
+    "quadratic_features",
     "reps_dual",
     "reps_dual_grad",
     "reps_log_weights",

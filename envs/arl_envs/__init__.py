@@ -21,6 +21,16 @@ Registered ids (importing this package registers them)::
 
     arl/FiveLinkReach-v0            step-based five-link reaching (section 6.1)
     arl/FiveLinkReachEpisodic-v0    its episodic DMP view (omega: 100 parameters)
+    arl/ViaPoint1-v0                step-based via-point task, one via point (6.1.5)
+    arl/ViaPoint1Episodic-v0        its episodic DMP view (omega: 20 parameters)
+    arl/ViaPoint2-v0                step-based via-point task, two via points (6.1.5)
+    arl/ViaPoint2Episodic-v0        its episodic DMP view (omega: 20 parameters)
+    arl/PendulumSwingUp-v0          step-based pendulum swing-up (6.2.4)
+    arl/PendulumSwingUpEpisodic-v0  its episodic DMP view (omega: 10 parameters)
+    arl/GraspBox-v0                 episodic grasping of a box (6.3; omega: 15 finger joints)
+    arl/GraspPestle-v0              episodic grasping of a pestle (6.3.2, same hand and outcome)
+    arl/GraspBoxStep-v0             step-based view of GraspBox (finger targets every 40 ms)
+    arl/GraspPestleStep-v0          step-based view of GraspPestle
 
 Gymnasium 1.x has no plugin (entry-point) discovery any more, so ``gym.make`` needs the
 package imported first -- ``import arl_envs`` -- or the module-prefixed id
@@ -47,6 +57,16 @@ __all__ = [
 ENV_IDS: dict[str, tuple[str, int | None]] = {
     "arl/FiveLinkReach-v0": ("arl_envs.five_link:FiveLinkReachEnv", 100),
     "arl/FiveLinkReachEpisodic-v0": ("arl_envs.five_link:FiveLinkReachEpisodicEnv", None),
+    "arl/ViaPoint1-v0": ("arl_envs.via_points:ViaPoint1Env", 100),
+    "arl/ViaPoint1Episodic-v0": ("arl_envs.via_points:ViaPoint1EpisodicEnv", None),
+    "arl/ViaPoint2-v0": ("arl_envs.via_points:ViaPoint2Env", 100),
+    "arl/ViaPoint2Episodic-v0": ("arl_envs.via_points:ViaPoint2EpisodicEnv", None),
+    "arl/PendulumSwingUp-v0": ("arl_envs.pendulum:PendulumSwingUpEnv", 250),
+    "arl/PendulumSwingUpEpisodic-v0": ("arl_envs.pendulum:PendulumSwingUpEpisodicEnv", None),
+    "arl/GraspBox-v0": ("arl_envs.grasping:GraspBoxEnv", None),
+    "arl/GraspPestle-v0": ("arl_envs.grasping:GraspPestleEnv", None),
+    "arl/GraspBoxStep-v0": ("arl_envs.grasping:GraspBoxStepEnv", 44),
+    "arl/GraspPestleStep-v0": ("arl_envs.grasping:GraspPestleStepEnv", 44),
 }
 
 

@@ -1,0 +1,810 @@
+"""Re-simulate a recorded episode in a fresh env and encode it as a video.
+
+An :class:`~arl_wrappers.Episode` carries a :class:`~arl_wrappers.Replay` handle
+(the reset seed, the actions, optionally the simulator state right after the reset).
+:func:`replay_episode` steps a fresh env through those actions and checks that the
+replay reproduces what was recorded; :func:`render_episode` does the same while
+rendering every frame (``render_mode="rgb_array"``) into an MP4 (H.264, playable in
+browsers) or, when ffmpeg is unavailable, a GIF. :class:`EpisodeRenderer` wraps this
+for an oracle: it renders lazily, only for the episodes that are actually queried,
+into one media folder per run, and can be passed as ``video_path_fn`` to
+:class:`~arl_wrappers.ConsoleOracle`.
+
+The replay check compares, in this order of preference, whatever is known about the
+recorded episode:
+
+1. ``outcome_fn(trajectory)`` of the replay with ``episode.outcome`` (when an
+   ``outcome_fn`` is given);
+2. ``info["outcome"]`` of the replay's last step with ``episode.outcome``;
+3. the replay's return with ``episode.true_return``;
+4. the replay's per-step rewards with ``episode.trajectory.rewards``.
+
+A mismatch (or a replay handle without a seed or an initial state, which cannot be
+deterministic) gives a :class:`ReplayWarning`: the video may then not show what the
+learner's outcome describes.
+
+Rendering without a display: MuJoCo envs render through OSMesa when
+``MUJOCO_GL=osmesa PYOPENGL_PLATFORM=osmesa`` are set (``apt-get install
+libosmesa6``). :func:`ensure_headless_gl` sets them when neither they nor a display
+are there; every replay here calls it before creating an env.
+
+Example:
+    >>> import gymnasium as gym, numpy as np
+    >>> from arl_wrappers import Episode, Replay
+    >>> env = gym.make("CartPole-v1")
+    >>> _ = env.reset(seed=0)
+    >>> actions = [0, 1, 0, 1]
+    >>> ret = sum(env.step(a)[1] for a in actions)
+    >>> ep = Episode(outcome=[ret], true_return=ret,
+    ...              replay=Replay(seed=0, actions=actions, env_id="CartPole-v1"))
+    >>> result = replay_episode(ep, lambda: gym.make("CartPole-v1"))
+    >>> result.check.matched, result.n_steps
+    (True, 4)
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import logging
+import math
+import os
+import re
+import threading
+import warnings
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from arl_wrappers.episode import Episode, Replay, Trajectory
+from arl_wrappers.errors import ConfigurationError, DependencyNotInstalled, ValueRangeError
+
+__all__ = [
+    "EpisodeRenderer",
+    "RenderedEpisode",
+    "ReplayCheck",
+    "ReplayResult",
+    "ReplayWarning",
+    "encode_video",
+    "ensure_headless_gl",
+    "render_episode",
+    "replay_episode",
+    "restore_mujoco_state",
+    "video_filename",
+]
+
+logger = logging.getLogger(__name__)
+
+#: ``env_factory() -> env``: a fresh env; for rendering with ``render_mode="rgb_array"``.
+EnvFactory = Callable[[], Any]
+#: ``outcome_fn(trajectory) -> (d,)``: the outcome features of a trajectory.
+OutcomeFn = Callable[[Trajectory], Any]
+#: ``restore_state(env, initial_state)``: writes a recorded simulator state into ``env``.
+RestoreState = Callable[[Any, Any], None]
+
+VIDEO_FORMATS = ("mp4", "gif")
+
+
+class ReplayWarning(RuntimeWarning):
+    """A replay did not (or cannot be known to) reproduce the recorded episode."""
+
+
+# ---------------------------------------------------------------- rendering setup
+def ensure_headless_gl() -> str | None:
+    """Select OSMesa for MuJoCo rendering when no GL backend and no display is set.
+
+    Sets ``MUJOCO_GL=osmesa`` and ``PYOPENGL_PLATFORM=osmesa`` only if ``MUJOCO_GL``
+    is unset and neither ``DISPLAY`` nor ``WAYLAND_DISPLAY`` is; an explicit choice
+    is always kept. It must run before the first env renders (PyOpenGL fixes its
+    platform on import).
+
+    Returns:
+        The ``MUJOCO_GL`` value in effect afterwards (None: still unset).
+    """
+    if "MUJOCO_GL" not in os.environ and not (
+        os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")
+    ):
+        os.environ["MUJOCO_GL"] = "osmesa"
+        os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
+    return os.environ.get("MUJOCO_GL")
+
+
+# ---------------------------------------------------------------------- results
+@dataclass(frozen=True)
+class ReplayCheck:
+    """Whether a replay reproduced the recorded episode.
+
+    Attributes:
+        compared: what was compared (``"outcome_fn"``, ``"info['outcome']"``,
+            ``"true_return"``, ``"trajectory rewards"``), or None when nothing
+            recorded could be compared.
+        matched: True/False, or None when nothing was compared.
+        error: largest absolute difference found (None when nothing was compared).
+        message: one human-readable line (shown to the rater on a mismatch).
+    """
+
+    compared: str | None
+    matched: bool | None
+    error: float | None
+    message: str
+
+
+@dataclass
+class ReplayResult:
+    """What a replay did.
+
+    Attributes:
+        trajectory: the re-simulated :class:`~arl_wrappers.Trajectory`.
+        episode_return: sum of the replay's rewards.
+        n_steps: actions replayed (fewer than recorded if the env ended early).
+        n_actions: actions in the replay handle.
+        terminated: the last step's ``terminated`` flag.
+        truncated: the last step's ``truncated`` flag.
+        check: the :class:`ReplayCheck` against the recorded episode.
+        n_frames: frames rendered (0 when not rendering).
+        frame_shape: ``(height, width, 3)`` of the rendered frames, or None.
+        fps: the env's ``metadata["render_fps"]`` (None when it has none).
+    """
+
+    trajectory: Trajectory
+    episode_return: float
+    n_steps: int
+    n_actions: int
+    terminated: bool
+    truncated: bool
+    check: ReplayCheck
+    n_frames: int = 0
+    frame_shape: tuple[int, ...] | None = None
+    fps: float | None = None
+
+
+@dataclass(frozen=True)
+class RenderedEpisode:
+    """The video files of one rendered episode.
+
+    Attributes:
+        episode_id: the episode's id.
+        paths: format (``"mp4"``/``"gif"``) → file written.
+        n_frames: frames encoded (``T + 1`` with ``frame_skip=1``: the reset frame and
+            one per step). A GIF may hold fewer images: identical consecutive frames
+            are merged into one longer one.
+        frame_shape: ``(height, width, 3)`` of the encoded frames (odd sizes are
+            padded by one pixel for H.264).
+        fps: playback frames per second.
+        replay: the :class:`ReplayResult` (its ``check`` says if the video shows the
+            recorded episode).
+    """
+
+    episode_id: str
+    paths: dict[str, Path]
+    n_frames: int
+    frame_shape: tuple[int, ...]
+    fps: float
+    replay: ReplayResult = field(repr=False)
+
+    @property
+    def path(self) -> Path:
+        """The preferred video file: the MP4 when there is one, else the GIF."""
+        return self.paths.get("mp4") or next(iter(self.paths.values()))
+
+    @property
+    def check(self) -> ReplayCheck:
+        """Shortcut for ``replay.check``."""
+        return self.replay.check
+
+
+# ------------------------------------------------------------------- the replay
+def _default_factory(replay: Replay, make_kwargs: Mapping[str, Any] | None) -> EnvFactory:
+    if replay.env_id is None:
+        raise ConfigurationError(
+            "env_factory: the episode's replay handle has no env_id; pass "
+            "env_factory=lambda: gym.make(..., render_mode='rgb_array')"
+        )
+
+    def make() -> Any:
+        try:
+            import gymnasium as gym
+        except ImportError as exc:  # pragma: no cover - gymnasium is in every env extra
+            raise DependencyNotInstalled(
+                "gymnasium: replaying an episode by env_id needs gymnasium "
+                "(pip install 'arl-wrappers[envs]')"
+            ) from exc
+        kwargs = {"render_mode": "rgb_array", **dict(make_kwargs or {})}
+        return gym.make(replay.env_id, **kwargs)
+
+    return make
+
+
+def restore_mujoco_state(env: Any, state: Any) -> None:
+    """Default ``restore_state``: write a recorded MuJoCo state into ``env``.
+
+    Accepts a mapping with ``"qpos"`` (and optionally ``"qvel"``, ``"time"``), a pair
+    ``(qpos, qvel)``, or a full-physics state vector (``mjSTATE_FULLPHYSICS``, as
+    ``mujoco.mj_getState`` writes it). The env (unwrapped) must expose MuJoCo's
+    ``model`` and ``data``.
+
+    Raises:
+        ConfigurationError: (naming ``initial_state``) the env is not a MuJoCo env or
+            the state has none of these forms; pass ``restore_state=`` then.
+    """
+    base = getattr(env, "unwrapped", env)
+    model, data = getattr(base, "model", None), getattr(base, "data", None)
+    if model is None or data is None or not hasattr(data, "qpos"):
+        raise ConfigurationError(
+            "initial_state: the env is not a MuJoCo env (no model/data); pass "
+            "restore_state=callable(env, state) to restore it"
+        )
+    import mujoco
+
+    qpos = qvel = None
+    stamp = None
+    if isinstance(state, Mapping):
+        if "qpos" not in state:
+            raise ConfigurationError(
+                f"initial_state: expected keys 'qpos' (and 'qvel'), got {sorted(state)}"
+            )
+        qpos, qvel, stamp = state["qpos"], state.get("qvel"), state.get("time")
+    elif isinstance(state, tuple | list) and len(state) == 2:
+        qpos, qvel = state
+    else:
+        vec = np.asarray(state, dtype=np.float64)
+        spec = int(mujoco.mjtState.mjSTATE_FULLPHYSICS)
+        size = int(mujoco.mj_stateSize(model, spec))
+        if vec.ndim != 1 or vec.shape[0] != size:
+            raise ConfigurationError(
+                f"initial_state: expected {{'qpos', 'qvel'}}, (qpos, qvel) or a full-physics "
+                f"state vector of {size} entries, got shape {vec.shape}"
+            )
+        mujoco.mj_setState(model, data, vec, spec)
+        mujoco.mj_forward(model, data)
+        return
+    qpos = np.asarray(qpos, dtype=np.float64).reshape(-1)
+    qvel = np.zeros(model.nv) if qvel is None else np.asarray(qvel, dtype=np.float64).reshape(-1)
+    if qpos.shape[0] != model.nq or qvel.shape[0] != model.nv:
+        raise ConfigurationError(
+            f"initial_state: expected qpos ({model.nq},) and qvel ({model.nv},), "
+            f"got {qpos.shape} and {qvel.shape}"
+        )
+    data.qpos[:] = qpos
+    data.qvel[:] = qvel
+    if stamp is not None:
+        data.time = float(stamp)
+    mujoco.mj_forward(model, data)
+
+
+def _as_action(action: Any, space: Any) -> Any:
+    """A stored action (list, array, number) as the env's action space expects it."""
+    dtype = getattr(space, "dtype", None)
+    shape = getattr(space, "shape", None)
+    if dtype is None or shape is None or not isinstance(action, list | tuple | np.ndarray):
+        return action
+    return np.asarray(action, dtype=dtype).reshape(shape)
+
+
+def _max_abs_diff(a: Any, b: Any) -> float:
+    x = np.asarray(a, dtype=np.float64).reshape(-1)
+    y = np.asarray(b, dtype=np.float64).reshape(-1)
+    if x.shape != y.shape:
+        return math.inf
+    return float(np.max(np.abs(x - y))) if x.size else 0.0
+
+
+_LABELS = {
+    "outcome_fn": "outcome (outcome_fn of the replay)",
+    "info['outcome']": "outcome (info['outcome'] of the replay)",
+    "true_return": "return",
+    "trajectory rewards": "rewards",
+}
+
+
+def _check(
+    episode: Episode,
+    traj: Trajectory,
+    episode_return: float,
+    outcome_fn: OutcomeFn | None,
+    atol: float,
+    rtol: float,
+) -> ReplayCheck:
+    recorded = episode.outcome
+    last_info = traj.infos[-1] if traj.infos else {}
+    candidates: list[tuple[str, Any, Any]] = []
+    if outcome_fn is not None:
+        candidates.append(("outcome_fn", outcome_fn(traj), recorded))
+    elif isinstance(last_info, Mapping) and "outcome" in last_info:
+        candidates.append(("info['outcome']", last_info["outcome"], recorded))
+    if episode.true_return is not None:
+        candidates.append(("true_return", episode_return, episode.true_return))
+    elif episode.trajectory is not None and len(episode.trajectory.rewards):
+        candidates.append(("trajectory rewards", traj.rewards, episode.trajectory.rewards))
+    if not candidates:
+        return ReplayCheck(None, None, None, "nothing recorded to compare the replay with")
+    what, replayed, expected = candidates[0]
+    label = _LABELS[what]
+    err = _max_abs_diff(replayed, expected)
+    scale = float(np.max(np.abs(np.asarray(expected, dtype=np.float64)), initial=0.0))
+    ok = err <= atol + rtol * scale
+    if ok:
+        return ReplayCheck(what, True, err, f"the replay reproduces the recorded {label}")
+    return ReplayCheck(
+        what,
+        False,
+        err,
+        f"the replay differs from the recorded {label} (largest difference {err:.3g}); "
+        "the env may not be deterministic under this replay handle",
+    )
+
+
+def replay_episode(
+    episode: Episode,
+    env_factory: EnvFactory | None = None,
+    *,
+    outcome_fn: OutcomeFn | None = None,
+    restore_state: RestoreState | None = None,
+    frame_callback: Callable[[np.ndarray], None] | None = None,
+    frame_skip: int = 1,
+    make_kwargs: Mapping[str, Any] | None = None,
+    atol: float = 1e-6,
+    rtol: float = 1e-6,
+    warn: bool = True,
+    on_env: Callable[[Any], None] | None = None,
+) -> ReplayResult:
+    """Re-simulate ``episode`` from its replay handle in a fresh env.
+
+    The env is made by ``env_factory()`` (or ``gym.make(replay.env_id,
+    render_mode="rgb_array", **make_kwargs)``), reset with the recorded seed and
+    options, the recorded initial state restored (if any), then stepped through the
+    recorded actions until they run out or the env terminates/truncates. The env is
+    closed afterwards.
+
+    Args:
+        episode: an :class:`~arl_wrappers.Episode` with a ``replay`` handle.
+        env_factory: ``env_factory() -> env``, a fresh env each call (with
+            ``render_mode="rgb_array"`` when frames are wanted). Give the plain env,
+            not one wrapped with a learner.
+        outcome_fn: ``outcome_fn(trajectory) -> (d,)``; when given, the replay's
+            outcome is compared with ``episode.outcome``.
+        restore_state: ``restore_state(env, replay.initial_state)``; default
+            :func:`restore_mujoco_state`.
+        frame_callback: called with each rendered ``(H, W, 3)`` uint8 frame; None
+            renders nothing.
+        frame_skip: render every ``frame_skip``-th step (the reset frame and the
+            last frame are always rendered).
+        make_kwargs: extra ``gym.make`` keyword arguments for the default factory
+            (e.g. ``{"width": 320, "height": 240}`` for MuJoCo envs).
+        atol, rtol: tolerance of the replay check (``|a − b| ≤ atol + rtol·max|b|``).
+        warn: issue a :class:`ReplayWarning` on a mismatch or an unseeded handle.
+        on_env: called with the env right after it is made (to read its metadata,
+            set a camera, ...).
+
+    Returns:
+        A :class:`ReplayResult`.
+
+    Raises:
+        ConfigurationError: no replay handle, no way to make the env, or an env that
+            renders nothing while frames are wanted.
+    """
+    replay = episode.replay
+    if replay is None:
+        raise ConfigurationError(
+            f"episode: episode {episode.episode_id!r} has no replay handle (episode.replay)"
+        )
+    if isinstance(frame_skip, bool) or not isinstance(frame_skip, int) or frame_skip < 1:
+        raise ValueRangeError(f"frame_skip: expected an int >= 1, got {frame_skip!r}")
+    if outcome_fn is not None and not callable(outcome_fn):
+        raise ConfigurationError(f"outcome_fn: expected a callable, got {outcome_fn!r}")
+    if warn and replay.seed is None and replay.initial_state is None:
+        warnings.warn(
+            f"episode {episode.episode_id!r}: the replay handle has neither a seed nor an "
+            "initial state, so the replay starts from an arbitrary state",
+            ReplayWarning,
+            stacklevel=2,
+        )
+    ensure_headless_gl()
+    factory = env_factory if env_factory is not None else _default_factory(replay, make_kwargs)
+    env = factory()
+    frames = 0
+    if on_env is not None:
+        on_env(env)
+    shape: tuple[int, ...] | None = None
+
+    def emit() -> None:
+        nonlocal frames, shape
+        frame = env.render()
+        if frame is None:
+            raise ConfigurationError(
+                "env_factory: the env rendered nothing; create it with render_mode='rgb_array'"
+            )
+        frame = np.asarray(frame)
+        if frame.ndim != 3 or frame.shape[2] not in (3, 4):
+            raise ConfigurationError(
+                f"env_factory: expected (H, W, 3) rgb frames, got shape {frame.shape}"
+            )
+        shape = frame.shape
+        frames += 1
+        assert frame_callback is not None
+        frame_callback(frame)
+
+    try:
+        obs, info = env.reset(seed=replay.seed, options=replay.reset_options)
+        if replay.initial_state is not None:
+            (restore_state or restore_mujoco_state)(env, replay.initial_state)
+        traj = Trajectory(observations=[obs])
+        if frame_callback is not None:
+            emit()
+        terminated = truncated = False
+        actions = list(replay.actions)
+        for t, action in enumerate(actions):
+            obs, reward, terminated, truncated, info = env.step(
+                _as_action(action, env.action_space)
+            )
+            traj.observations.append(obs)
+            traj.actions.append(action)
+            traj.rewards.append(float(reward))
+            traj.infos.append(dict(info))
+            done = terminated or truncated or t == len(actions) - 1
+            if frame_callback is not None and ((t + 1) % frame_skip == 0 or done):
+                emit()
+            if terminated or truncated:
+                break
+        fps = env.metadata.get("render_fps") if hasattr(env, "metadata") else None
+    finally:
+        env.close()
+    episode_return = float(np.sum(traj.rewards)) if traj.rewards else 0.0
+    check = _check(episode, traj, episode_return, outcome_fn, atol, rtol)
+    if len(traj.actions) < len(actions):
+        check = ReplayCheck(
+            check.compared,
+            False,
+            check.error,
+            f"the env ended after {len(traj.actions)} of {len(actions)} recorded actions; "
+            + check.message,
+        )
+    if warn and check.matched is False:
+        warnings.warn(f"episode {episode.episode_id!r}: {check.message}", ReplayWarning, 2)
+    return ReplayResult(
+        trajectory=traj,
+        episode_return=episode_return,
+        n_steps=len(traj.actions),
+        n_actions=len(actions),
+        terminated=bool(terminated),
+        truncated=bool(truncated),
+        check=check,
+        n_frames=frames,
+        frame_shape=shape,
+        fps=None if fps is None else float(fps),
+    )
+
+
+# --------------------------------------------------------------------- encoding
+def _even(frame: np.ndarray) -> np.ndarray:
+    """RGB uint8 with even height and width (H.264 4:2:0 needs both even)."""
+    frame = np.asarray(frame)
+    if frame.dtype != np.uint8:
+        frame = np.clip(frame, 0, 255).astype(np.uint8)
+    frame = frame[..., :3]
+    pad_h, pad_w = frame.shape[0] % 2, frame.shape[1] % 2
+    if pad_h or pad_w:
+        frame = np.pad(frame, ((0, pad_h), (0, pad_w), (0, 0)), mode="edge")
+    return np.ascontiguousarray(frame)
+
+
+class _Mp4Sink:
+    """Streams frames into an H.264 MP4 (yuv420p, faststart) through imageio-ffmpeg."""
+
+    def __init__(self, path: Path, fps: float) -> None:
+        try:
+            import imageio.v2 as iio
+            import imageio_ffmpeg  # noqa: F401  (fails early when the binary is missing)
+        except ImportError as exc:
+            raise DependencyNotInstalled(
+                "imageio-ffmpeg: MP4 encoding needs imageio and imageio-ffmpeg "
+                "(pip install 'arl-wrappers[ui]')"
+            ) from exc
+        self.path = path
+        self._writer = iio.get_writer(
+            str(path),
+            format="FFMPEG",
+            mode="I",
+            fps=fps,
+            codec="libx264",
+            pixelformat="yuv420p",
+            macro_block_size=2,
+            ffmpeg_log_level="error",
+            output_params=["-movflags", "+faststart"],
+        )
+
+    def append(self, frame: np.ndarray) -> None:
+        self._writer.append_data(frame)
+
+    def close(self) -> None:
+        self._writer.close()
+
+
+class _GifSink:
+    """Collects frames and writes a looping GIF (Pillow) on close."""
+
+    def __init__(self, path: Path, fps: float) -> None:
+        self.path = path
+        self.fps = fps
+        self._frames: list[np.ndarray] = []
+
+    def append(self, frame: np.ndarray) -> None:
+        self._frames.append(frame)
+
+    def close(self) -> None:
+        import imageio.v3 as iio
+
+        if self._frames:
+            iio.imwrite(
+                self.path,
+                np.stack(self._frames),
+                plugin="pillow",
+                duration=1000.0 / self.fps,
+                loop=0,
+            )
+
+
+def _open_sinks(base: Path, formats: Sequence[str], fps: float) -> list[_Mp4Sink | _GifSink]:
+    sinks: list[_Mp4Sink | _GifSink] = []
+    for fmt in formats:
+        if fmt == "mp4":
+            try:
+                sinks.append(_Mp4Sink(base.with_suffix(".mp4"), fps))
+            except Exception as exc:  # no ffmpeg: fall back to a GIF
+                logger.warning("MP4 encoding unavailable (%s); writing a GIF instead", exc)
+                if "gif" not in formats:
+                    sinks.append(_GifSink(base.with_suffix(".gif"), fps))
+        else:
+            sinks.append(_GifSink(base.with_suffix(".gif"), fps))
+    return sinks
+
+
+def _check_formats(formats: Sequence[str] | str) -> tuple[str, ...]:
+    out = (formats,) if isinstance(formats, str) else tuple(formats)
+    if not out or any(f not in VIDEO_FORMATS for f in out):
+        raise ConfigurationError(
+            f"formats: expected a non-empty subset of {VIDEO_FORMATS}, got {formats!r}"
+        )
+    return tuple(dict.fromkeys(out))
+
+
+def encode_video(
+    frames: Sequence[np.ndarray] | np.ndarray,
+    path: str | os.PathLike[str],
+    fps: float = 30.0,
+    formats: Sequence[str] | str = ("mp4",),
+) -> dict[str, Path]:
+    """Encode ``frames`` ``(T, H, W, 3)`` uint8 into video files next to ``path``.
+
+    Args:
+        frames: the frames (RGB; RGBA loses alpha; odd sizes are edge-padded by one
+            pixel).
+        path: file path; its suffix is replaced by each format's (``.mp4``/``.gif``).
+        fps: playback frames per second.
+        formats: ``"mp4"`` (H.264, yuv420p; falls back to a GIF when ffmpeg is
+            unavailable) and/or ``"gif"``.
+
+    Returns:
+        Format → path written.
+    """
+    fmts = _check_formats(formats)
+    if not fps or not math.isfinite(fps) or fps <= 0:
+        raise ValueRangeError(f"fps: expected a number > 0, got {fps!r}")
+    if len(frames) == 0:
+        raise ValueRangeError("frames: expected at least one frame")
+    base = Path(path)
+    base.parent.mkdir(parents=True, exist_ok=True)
+    sinks = _open_sinks(base, fmts, float(fps))
+    try:
+        for frame in frames:
+            even = _even(frame)
+            for sink in sinks:
+                sink.append(even)
+    finally:
+        for sink in sinks:
+            sink.close()
+    return {s.path.suffix[1:]: s.path for s in sinks}
+
+
+# -------------------------------------------------------------------- rendering
+_SAFE = re.compile(r"[^A-Za-z0-9._-]+")
+
+
+def video_filename(episode_id: str) -> str:
+    """A file-system-safe stem for an episode id (a hash suffix keeps it unique).
+
+    Ids made only of letters, digits, ``.``, ``_`` and ``-`` (and not starting with a
+    dot) are used as they are; any other id becomes its safe characters plus the
+    first 10 hex digits of its SHA-1.
+    """
+    safe = _SAFE.sub("_", episode_id).lstrip(".")
+    if safe == episode_id and safe:
+        return safe
+    digest = hashlib.sha1(episode_id.encode("utf-8")).hexdigest()[:10]
+    return f"{safe[:80] or 'episode'}-{digest}"
+
+
+def render_episode(
+    episode: Episode,
+    media_dir: str | os.PathLike[str],
+    *,
+    env_factory: EnvFactory | None = None,
+    outcome_fn: OutcomeFn | None = None,
+    restore_state: RestoreState | None = None,
+    formats: Sequence[str] | str = ("mp4",),
+    fps: float | None = None,
+    frame_skip: int = 1,
+    make_kwargs: Mapping[str, Any] | None = None,
+    filename: str | None = None,
+    atol: float = 1e-6,
+    rtol: float = 1e-6,
+    warn: bool = True,
+) -> RenderedEpisode:
+    """Replay ``episode`` in a fresh env, render it and encode the frames.
+
+    Frames stream to the encoder as they are rendered (an MP4 never holds the whole
+    episode in memory; a GIF does).
+
+    Args:
+        episode: the episode (with a ``replay`` handle).
+        media_dir: folder the video goes to (created if missing).
+        env_factory, outcome_fn, restore_state, frame_skip, make_kwargs, atol, rtol,
+            warn: as in :func:`replay_episode`.
+        formats: ``"mp4"`` and/or ``"gif"`` (MP4 falls back to GIF without ffmpeg).
+        fps: playback rate; default the env's ``metadata["render_fps"] /
+            frame_skip`` (real time), else 30.
+        filename: file stem; default :func:`video_filename` of the episode id.
+
+    Returns:
+        A :class:`RenderedEpisode` (paths, frame count and shape, replay check).
+    """
+    fmts = _check_formats(formats)
+    folder = Path(media_dir)
+    folder.mkdir(parents=True, exist_ok=True)
+    stem = filename if filename is not None else video_filename(str(episode.episode_id))
+    if not stem or Path(stem).name != stem:
+        raise ConfigurationError(f"filename: expected a plain file stem, got {filename!r}")
+    base = folder / stem
+    if fps is not None:
+        fps = float(fps)
+        if not math.isfinite(fps) or fps <= 0:
+            raise ValueRangeError(f"fps: expected a number > 0, got {fps!r}")
+    # The writers open on the first frame, once the env (and its render_fps) exists.
+    state: dict[str, Any] = {"sinks": None, "shape": None, "fps": fps}
+
+    def on_frame(frame: np.ndarray) -> None:
+        even = _even(frame)
+        if state["sinks"] is None:
+            state["shape"] = even.shape
+            state["sinks"] = _open_sinks(base, fmts, float(state["fps"]))
+        for sink in state["sinks"]:
+            sink.append(even)
+
+    def on_env(env: Any) -> None:
+        if state["fps"] is None:
+            rate = (getattr(env, "metadata", None) or {}).get("render_fps")
+            state["fps"] = float(rate) / frame_skip if rate else 30.0
+
+    try:
+        result = replay_episode(
+            episode,
+            env_factory,
+            outcome_fn=outcome_fn,
+            restore_state=restore_state,
+            frame_callback=on_frame,
+            frame_skip=frame_skip,
+            make_kwargs=make_kwargs,
+            atol=atol,
+            rtol=rtol,
+            warn=warn,
+            on_env=on_env,
+        )
+    except BaseException:
+        for sink in state["sinks"] or ():
+            with contextlib.suppress(Exception):
+                sink.close()
+            sink.path.unlink(missing_ok=True)  # no half-written video
+        raise
+    sinks = state["sinks"] or []
+    for sink in sinks:
+        sink.close()
+    return RenderedEpisode(
+        episode_id=str(episode.episode_id),
+        paths={s.path.suffix[1:]: s.path for s in sinks},
+        n_frames=result.n_frames,
+        frame_shape=tuple(state["shape"]),
+        fps=float(state["fps"]),
+        replay=result,
+    )
+
+
+class EpisodeRenderer:
+    """Renders queried episodes into one media folder, once each (lazy, cached).
+
+    An instance is a ``video_path_fn``: ``renderer(episode)`` returns the video path,
+    or None when the episode has no replay handle (or rendering failed: the error is
+    logged, the rating can still go on without a video). Use it with
+    :class:`~arl_wrappers.ConsoleOracle` (``video_path_fn=renderer``) or
+    :class:`~arl_wrappers.ui.WebOracle` (``renderer=renderer``).
+
+    Args:
+        media_dir: the run's media folder (created if missing).
+        env_factory, outcome_fn, restore_state, formats, fps, frame_skip,
+            make_kwargs, atol, rtol: as in :func:`render_episode`.
+        raise_errors: re-raise rendering errors instead of logging them.
+
+    Attributes:
+        results: episode id → :class:`RenderedEpisode` of every episode rendered.
+    """
+
+    def __init__(
+        self,
+        media_dir: str | os.PathLike[str],
+        *,
+        env_factory: EnvFactory | None = None,
+        outcome_fn: OutcomeFn | None = None,
+        restore_state: RestoreState | None = None,
+        formats: Sequence[str] | str = ("mp4",),
+        fps: float | None = None,
+        frame_skip: int = 1,
+        make_kwargs: Mapping[str, Any] | None = None,
+        atol: float = 1e-6,
+        rtol: float = 1e-6,
+        raise_errors: bool = False,
+    ) -> None:
+        if env_factory is not None and not callable(env_factory):
+            raise ConfigurationError(f"env_factory: expected a callable, got {env_factory!r}")
+        self.media_dir = Path(media_dir)
+        self.env_factory = env_factory
+        self.outcome_fn = outcome_fn
+        self.restore_state = restore_state
+        self.formats = _check_formats(formats)
+        self.fps = fps
+        self.frame_skip = frame_skip
+        self.make_kwargs = dict(make_kwargs or {})
+        self.atol = atol
+        self.rtol = rtol
+        self.raise_errors = bool(raise_errors)
+        self.results: dict[str, RenderedEpisode] = {}
+        self._lock = threading.Lock()
+
+    def render(self, episode: Episode) -> RenderedEpisode | None:
+        """Render ``episode`` (or return its earlier result); None without a replay."""
+        key = str(episode.episode_id)
+        with self._lock:
+            if key in self.results and all(p.exists() for p in self.results[key].paths.values()):
+                return self.results[key]
+            if episode.replay is None:
+                return None
+            try:
+                rendered = render_episode(
+                    episode,
+                    self.media_dir,
+                    env_factory=self.env_factory,
+                    outcome_fn=self.outcome_fn,
+                    restore_state=self.restore_state,
+                    formats=self.formats,
+                    fps=self.fps,
+                    frame_skip=self.frame_skip,
+                    make_kwargs=self.make_kwargs,
+                    atol=self.atol,
+                    rtol=self.rtol,
+                )
+            except Exception:
+                if self.raise_errors:
+                    raise
+                logger.exception("could not render episode %r", key)
+                return None
+            self.results[key] = rendered
+            return rendered
+
+    def __call__(self, episode: Episode) -> Path | None:
+        """The video path of ``episode`` (rendered now if needed), or None."""
+        rendered = self.render(episode)
+        return None if rendered is None else rendered.path
+
+    def __repr__(self) -> str:
+        return f"EpisodeRenderer(media_dir={str(self.media_dir)!r}, formats={self.formats})"

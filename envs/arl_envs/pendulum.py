@@ -1,0 +1,638 @@
+"""Pendulum swing-up (Daniel et al. sections 6.2.4, 6.2.5), step-based and episodic.
+
+A rigid pole on an actuated hinge, simulated in MuJoCo, starts hanging down at rest and
+has to be swung up to the upright position and held there. Both swing directions
+(positive and negative ``theta``) solve the task equally well, so the task is
+multi-modal (the paper solves it with HiREPS, which learns both swing-ups).
+
+Model (SI units: m, kg, s, rad, N m)
+------------------------------------
+- Pole: ``POLE_LENGTH = l = 0.5`` m, ``POLE_MASS = m = 10`` kg distributed evenly along
+  it (a thin uniform rod: centre of mass at ``l / 2``, inertia about the pivot
+  ``m l^2 / 3 = 0.833`` kg m^2, given to MuJoCo as an explicit ``inertial``; the
+  drawn capsule has no mass). Gravity 9.81 m/s^2.
+- Angle ``theta`` (rad): ``theta = 0`` hanging down, ``theta = +-pi`` upright; positive
+  ``theta`` is counter-clockwise as seen by the ``front`` camera (the renderer's view).
+  Unwrapped: a full turn adds ``2 pi``.
+- Joint friction: the paper's "friction coefficient of 0.3" is modelled as **viscous
+  damping** ``FRICTION = 0.3`` N m s/rad (MuJoCo joint ``damping``), i.e. a friction
+  torque ``-0.3 dtheta/dt``. Why viscous and not dry (``frictionloss``): a coefficient
+  without a force unit is how friction enters the usual simulated-pendulum equation
+  ``I theta'' = u - b theta' - m g (l/2) sin theta``; a dry friction of 0.3 N m would be
+  1 % of the torque limit and only make the simulation non-smooth. (Either way it is
+  small: at 10 rad/s the viscous torque is 3 N m.)
+- Actuation: the joint torque is limited to ``TORQUE_LIMIT = 30`` N m. The policy
+  commands a joint-angle *target*, tracked by a torque-limited PD servo (a MuJoCo
+  ``position`` actuator with ``forcerange = [-30, 30]``):
+  ``u = clip(KP (theta_des - theta) - KV dtheta/dt, -30, 30)``, ``KP = 150`` N m/rad,
+  ``KV = 10`` N m s/rad (``KP`` above the 24.5 N m/rad gravity stiffness at the top, so a
+  target of ``+-pi`` holds the pole upright). Targets are clamped to ``[-2 pi, 2 pi]``
+  (``TARGET_LIMIT``).
+- Time: ``N_STEPS = T = 250`` control steps (the paper's T) of ``CONTROL_DT = 0.02`` s,
+  i.e. a 5 s episode; physics step ``PHYSICS_TIMESTEP = 0.005`` s (``N_SUBSTEPS = 4``,
+  semi-implicit Euler). Why 0.02 s: 5 s leave room for a pre-swing (a natural half
+  period of the pendulum is 0.58 s), the swing-up and more than three seconds of
+  balancing, so the feature separates "reaches the top and stays" from "reaches it
+  late" or "falls over"; 50 Hz is a usual control rate for such a pendulum.
+  (``CONTROL_DT = 0.01`` s would leave a 2.5 s episode; it is not used.)
+
+**Direct swing-up finding.** The paper states that 30 N m "is insufficient to directly
+swing up the pendulum". With the stated numbers this does not hold for a pole whose mass
+is distributed evenly: the largest static gravity torque (pole horizontal) is
+``m g l / 2 = 24.5`` N m < 30 N m, and a constant torque of 30 N m takes the pole from
+hanging to upright in 0.55 s (reaching the top at 9.6 rad/s); a constant target
+``theta_des = pi`` through the PD servo swings it straight up and holds it there (see
+``tests/test_pendulum.py``). A pre-swing would only be *necessary* with at most
+``m g l / 2`` of torque, or with the mass at the tip (``m g l = 49`` N m). We keep the
+paper's numbers: no choice of horizon or time step would make a pre-swing necessary (the
+direct swing-up takes well under one second), and the task stays a swing-up task with
+two symmetric solutions. Under these numbers true-reward REPS finds a *direct*
+swing-up; the fixtures are direct swing-ups in either direction.
+
+Outcome features ``phi(tau)`` and true reward
+---------------------------------------------
+Sums over the states *after* each of the T control steps, ``t = 1 .. T`` (the start
+state ``theta_0 = 0`` is not included):
+
+- ``phi1 = -sum_t (1 - cos(theta_t + pi)) = -sum_t (1 + cos theta_t)`` (dimensionless,
+  per-step values in ``[-2, 0]``, so ``phi1`` lies in ``[-500, 0]``). ``1 - cos(theta +
+  pi) = |tip - top|^2 / (2 l^2)`` is the squared distance of the pole tip from its
+  upright position, scaled: ``phi1`` is the paper's "negative sum of the pole tip
+  position to the upright position". Our reading: ``phi1`` is maximal (0) only if the
+  pole were upright at every step; hanging still gives -500; as the pole starts
+  hanging, the best reachable value is about -40 (a fast direct swing-up). Larger is
+  better.
+- ``phi2`` (section 6.2.5, optional; ``energy="paper"``, default): the paper's formula
+  taken literally, ``phi2 = sum_t [ 1/2 m v_t^2 + m (l - cos(theta_t + pi)) ]`` with
+  ``m = 10`` kg, ``l = 0.5`` m and ``v_t = l dtheta_t/dt`` the tip speed (m/s). The
+  first term is in J; the second is not an energy (it mixes a length and a cosine; it
+  is ``m (l + cos theta)``, 15 hanging, -5 upright); we keep it as the paper writes it
+  and report ``phi2`` as a plain number. ``energy="mechanical"``: the physical
+  mechanical energy instead, ``sum_t [ 1/2 I dtheta_t^2 + m g (l/2) (1 - cos theta_t) ]``
+  in J (``I = m l^2 / 3``; zero hanging at rest, 49 J upright at rest).
+- ``features=("phi1",)`` (default): outcome ``[phi1]`` ``(1,)``; ``("phi1", "phi2")``:
+  ``[phi1, phi2]`` ``(2,)`` (the paper's real-robot feature vector).
+- True reward (the programmed expert's, :func:`true_reward`): ``phi1`` (the oracle adds
+  its noise), also for the two-feature outcome (as in the paper, the reported reward is
+  computed from ``phi1`` only).
+
+Envs
+----
+- :class:`PendulumSwingUpEnv` (``arl/PendulumSwingUp-v0``), step-based: action = the
+  joint-angle target ``Box(-2 pi, 2 pi, (1,), float32)`` rad; observation ``(5,)``
+  float64 = ``[theta (rad, unwrapped), dtheta/dt (rad/s), cos theta, sin theta, t / T]``;
+  reward at step t = ``-(1 + cos theta_t)``, so the return is ``phi1``; the step
+  ``T = 250`` has ``terminated=True`` and ``info["outcome"]``, ``info["phi1"]``,
+  ``info["phi2"]``, ``info["true_reward"]`` and ``info["final_angle"]`` (rad).
+- :class:`PendulumSwingUpEpisodicEnv` (``arl/PendulumSwingUpEpisodic-v0``), episodic:
+  action = ``omega`` ``(10,)``, the weights of a 1-DoF DMP of the joint-angle target
+  (``N_BASIS = 10``, T = 5 s, dt = 0.02 s, from 0 to goal 0, ``"sustained"`` forcing:
+  the weights are offsets of the moving attractor in rad, so the last weights set the
+  final target, e.g. ``+-pi``); ``Box(-20, 20)`` (``OMEGA_BOUND``; not clipped);
+  observation the constant context ``[0.0]``; reward ``phi1``.
+  :meth:`PendulumSwingUpEpisodicEnv.rollout_batch` runs B rollouts through
+  ``mujoco.rollout``.
+
+Both directions: the model is mirror-symmetric (``theta -> -theta``), the DMP starts and
+ends at 0, so ``-omega`` gives exactly the mirrored rollout with the same features; the
+recommended initial exploration ``omega ~ N(0, EXPLORATION_SIGMA^2 I)`` with
+``EXPLORATION_SIGMA = 2`` rad is symmetric, so both swing directions are equally
+reachable. Under it (1000 rollouts, seed 0) ``phi1`` has mean -436, std 48, maximum
+-188, and 2.6 % of the rollouts swing beyond 2.5 rad (as many to either side); the
+two known-good fixtures (:func:`known_good_omega`, ``direction=+1`` / ``-1``, found by
+two REPS runs from that same start) score -39.5 and -37.7 and stay within 0.13 rad of
+upright over the last second. For comparison, the step env with the constant target
+``pi`` (the direct swing-up above) scores -33.2; the DMP's smooth start makes its
+swing-ups slightly later.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any, Literal, SupportsFloat
+
+import gymnasium as gym
+import mujoco
+import numpy as np
+from gymnasium import spaces
+from gymnasium.error import ResetNeeded
+
+from arl_envs._mujoco import BatchRollout, OffscreenRenderer, get_state, set_state, state_slices
+from arl_wrappers._validation import as_matrix, as_vector
+from arl_wrappers.errors import ConfigurationError, ShapeError
+from arl_wrappers.policy_search.dmp import DMP
+from arl_wrappers.policy_search.episodic import EpisodicDMPEnv
+
+__all__ = [
+    "CONTROL_DT",
+    "DURATION",
+    "ENERGIES",
+    "EXPLORATION_SIGMA",
+    "FEATURES",
+    "FRICTION",
+    "GRAVITY",
+    "KP",
+    "KV",
+    "N_BASIS",
+    "N_PARAMS",
+    "N_STEPS",
+    "N_SUBSTEPS",
+    "OMEGA_BOUND",
+    "PHYSICS_TIMESTEP",
+    "POLE_INERTIA",
+    "POLE_LENGTH",
+    "POLE_MASS",
+    "TARGET_LIMIT",
+    "TORQUE_LIMIT",
+    "PendulumSwingUpEnv",
+    "PendulumSwingUpEpisodicEnv",
+    "angle_to_upright",
+    "known_good_omega",
+    "make_dmp",
+    "model_xml",
+    "phi1",
+    "phi2",
+    "true_reward",
+]
+
+POLE_LENGTH = 0.5
+POLE_MASS = 10.0
+POLE_INERTIA = POLE_MASS * POLE_LENGTH**2 / 3.0
+POLE_RADIUS = 0.02
+GRAVITY = 9.81
+FRICTION = 0.3
+TORQUE_LIMIT = 30.0
+KP = 150.0
+KV = 10.0
+TARGET_LIMIT = 2.0 * math.pi
+DURATION = 5.0
+CONTROL_DT = 0.02
+N_STEPS = 250
+PHYSICS_TIMESTEP = 0.005
+N_SUBSTEPS = 4
+N_BASIS = 10
+N_PARAMS = N_BASIS
+OMEGA_BOUND = 20.0
+EXPLORATION_SIGMA = 2.0
+
+#: Outcome feature names, in outcome order.
+FEATURES: tuple[str, ...] = ("phi1", "phi2")
+#: Variants of ``phi2``.
+ENERGIES: tuple[str, ...] = ("paper", "mechanical")
+
+Energy = Literal["paper", "mechanical"]
+
+_OBS_DIM = 5
+_FIXTURE = Path(__file__).resolve().parent / "fixtures" / "pendulum_omega.json"
+
+
+# --------------------------------------------------------------------------- features
+def phi1(theta: Any) -> Any:
+    """``-sum_t (1 - cos(theta_t + pi))`` over the last axis (dimensionless).
+
+    Args:
+        theta: ``(T,)`` or ``(B, T)`` joint angles (rad, ``0`` hanging) after each control
+            step ``t = 1 .. T``.
+
+    Returns:
+        A float for ``(T,)``, else ``(B,)`` float64; 0 is upright throughout.
+    """
+    th = np.asarray(theta, dtype=np.float64)
+    val = -np.sum(1.0 - np.cos(th + np.pi), axis=-1)
+    return float(val) if th.ndim == 1 else val
+
+
+def phi2(theta: Any, dtheta: Any, energy: Energy = "paper") -> Any:
+    """The energy feature of section 6.2.5 over the last axis.
+
+    ``energy="paper"``: ``sum_t [1/2 m (l dtheta_t)^2 + m (l - cos(theta_t + pi))]`` with
+    ``m = 10`` kg, ``l = 0.5`` m (the paper's formula literally; see the module docstring
+    for its units). ``energy="mechanical"``:
+    ``sum_t [1/2 I dtheta_t^2 + m g (l/2) (1 - cos theta_t)]`` in J.
+
+    Args:
+        theta: ``(T,)`` or ``(B, T)`` joint angles (rad).
+        dtheta: same shape, joint velocities (rad/s).
+        energy: ``"paper"`` or ``"mechanical"``.
+
+    Returns:
+        A float for ``(T,)`` inputs, else ``(B,)`` float64.
+    """
+    _check_energy(energy)
+    th = np.asarray(theta, dtype=np.float64)
+    om = np.asarray(dtheta, dtype=np.float64)
+    if th.shape != om.shape:
+        raise ShapeError(f"dtheta: expected the shape of theta {th.shape}, got {om.shape}")
+    if energy == "paper":
+        per_step = 0.5 * POLE_MASS * (POLE_LENGTH * om) ** 2 + POLE_MASS * (
+            POLE_LENGTH - np.cos(th + np.pi)
+        )
+    else:
+        per_step = 0.5 * POLE_INERTIA * om**2 + POLE_MASS * GRAVITY * 0.5 * POLE_LENGTH * (
+            1.0 - np.cos(th)
+        )
+    val = np.sum(per_step, axis=-1)
+    return float(val) if th.ndim == 1 else val
+
+
+def true_reward(outcome: Any) -> Any:
+    """The programmed expert's reward: ``phi1``, the first outcome feature.
+
+    Use it as the oracle's reward function (the oracle adds the noise).
+
+    Args:
+        outcome: ``(d,)`` or ``(N, d)`` outcome (``[phi1]`` or ``[phi1, phi2]``), or an
+            object with an ``outcome`` attribute (an :class:`arl_wrappers.Episode`).
+
+    Returns:
+        A float for one outcome, else an ``(N,)`` float64 array.
+    """
+    o = getattr(outcome, "outcome", outcome)
+    single = np.ndim(o) == 1
+    arr = as_vector(o, "outcome")[None, :] if single else as_matrix(o, "outcome")
+    if arr.shape[1] not in (1, 2):
+        raise ShapeError(f"outcome: expected 1 or 2 features ([phi1(, phi2)]), got {arr.shape}")
+    return float(arr[0, 0]) if single else arr[:, 0].copy()
+
+
+def angle_to_upright(theta: Any) -> np.ndarray:
+    """``|theta - pi|`` wrapped to ``[0, pi]`` (rad): 0 upright (either direction)."""
+    th = np.asarray(theta, dtype=np.float64)
+    return np.abs(np.angle(np.exp(1j * (th - np.pi))))
+
+
+def _check_energy(energy: Any) -> str:
+    if energy not in ENERGIES:
+        raise ConfigurationError(f"energy: expected one of {ENERGIES}, got {energy!r}")
+    return str(energy)
+
+
+def _check_features(features: Any) -> tuple[str, ...]:
+    if isinstance(features, str) or not isinstance(features, Sequence):
+        raise ConfigurationError(
+            f"features: expected ('phi1',) or ('phi1', 'phi2'), got {features!r}"
+        )
+    feats = tuple(features)
+    if feats not in (("phi1",), ("phi1", "phi2")):
+        raise ConfigurationError(
+            f"features: expected ('phi1',) or ('phi1', 'phi2'), got {features!r}"
+        )
+    return feats
+
+
+def _outcome(
+    theta: np.ndarray, dtheta: np.ndarray, features: tuple[str, ...], energy: Any
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(outcome (B, d), phi1 (B,), phi2 (B,))`` from ``(B, T)`` angles and velocities."""
+    p1 = np.asarray(phi1(theta), dtype=np.float64).reshape(-1)
+    p2 = np.asarray(phi2(theta, dtheta, energy), dtype=np.float64).reshape(-1)
+    cols = [p1] if features == ("phi1",) else [p1, p2]
+    return np.stack(cols, axis=1), p1, p2
+
+
+# --------------------------------------------------------------------------- model
+def make_dmp() -> DMP:
+    """The episodic view's DMP: 1 DoF x 10 basis functions, T = 5 s, dt = 0.02 s, 0 -> 0."""
+    return DMP(
+        n_dims=1,
+        n_basis=N_BASIS,
+        duration=DURATION,
+        dt=CONTROL_DT,
+        y0=np.zeros(1),
+        goal=np.zeros(1),
+        forcing="sustained",
+    )
+
+
+def known_good_omega(direction: int = 1) -> np.ndarray:
+    """``(10,)`` swing-up parameters found by true-reward REPS (``fixtures/``).
+
+    Args:
+        direction: ``+1`` (ends at ``theta = +pi``) or ``-1`` (ends at ``-pi``).
+    """
+    if direction not in (1, -1) or isinstance(direction, bool):
+        raise ConfigurationError(f"direction: expected +1 or -1, got {direction!r}")
+    with _FIXTURE.open() as fh:
+        data = json.load(fh)
+    return np.asarray(data["omega"]["+1" if direction == 1 else "-1"], dtype=np.float64)
+
+
+def model_xml() -> str:
+    """The MJCF of the pendulum (constants of this module)."""
+    l_half = POLE_LENGTH / 2.0
+    i_com = POLE_MASS * POLE_LENGTH**2 / 12.0
+    lim = repr(TARGET_LIMIT)
+    return f"""<mujoco model="arl_pendulum_swing_up">
+  <compiler angle="radian" autolimits="true"/>
+  <option timestep="{PHYSICS_TIMESTEP!r}" integrator="Euler" gravity="0 0 -{GRAVITY!r}"/>
+  <visual><global offwidth="1024" offheight="1024"/><quality shadowsize="0"/></visual>
+  <asset>
+    <texture name="grid" type="2d" builtin="checker" rgb1=".25 .3 .35" rgb2=".15 .2 .25"
+             width="256" height="256"/>
+    <material name="grid" texture="grid" texrepeat="4 4"/>
+  </asset>
+  <worldbody>
+    <light pos="0 -3 3" dir="0 1 -1" directional="true"/>
+    <camera name="front" pos="0 -2.4 0" xyaxes="1 0 0 0 0 1" fovy="45"/>
+    <geom name="backdrop" type="plane" size="1.2 1.2 0.1" pos="0 0.3 0" zaxis="0 -1 0"
+          material="grid" contype="0" conaffinity="0"/>
+    <geom name="mount" type="cylinder" size="0.05 0.05" pos="0 0.06 0" zaxis="0 1 0"
+          rgba=".3 .3 .3 1" contype="0" conaffinity="0"/>
+    <site name="top" type="sphere" pos="0 0 {POLE_LENGTH!r}" size="0.03" rgba=".3 1 .4 1"/>
+    <body name="pole">
+      <joint name="hinge" type="hinge" axis="0 -1 0" damping="{FRICTION!r}"/>
+      <inertial pos="0 0 -{l_half!r}" mass="{POLE_MASS!r}"
+                diaginertia="{i_com!r} {i_com!r} 1e-6"/>
+      <geom name="pole" type="capsule" fromto="0 0 0 0 0 -{POLE_LENGTH!r}"
+            size="{POLE_RADIUS!r}" mass="0" contype="0" conaffinity="0" rgba=".85 .6 .3 1"/>
+      <site name="tip" type="sphere" pos="0 0 -{POLE_LENGTH!r}" size="0.04"
+            rgba="1 .2 .2 1"/>
+    </body>
+  </worldbody>
+  <actuator>
+    <position name="servo" joint="hinge" kp="{KP!r}" kv="{KV!r}" ctrlrange="-{lim} {lim}"
+              forcerange="-{TORQUE_LIMIT!r} {TORQUE_LIMIT!r}"/>
+  </actuator>
+</mujoco>
+"""
+
+
+def _final_info(outcome: np.ndarray, p1: float, p2: float, final_angle: float) -> dict[str, Any]:
+    return {
+        "outcome": np.array(outcome, dtype=np.float64, copy=True),
+        "phi1": float(p1),
+        "phi2": float(p2),
+        "true_reward": float(p1),
+        "final_angle": float(final_angle),
+    }
+
+
+# --------------------------------------------------------------------------- step env
+class PendulumSwingUpEnv(gym.Env[np.ndarray, np.ndarray]):
+    """Pendulum swing-up, step-based: action = joint-angle target (see module doc).
+
+    Args:
+        render_mode: ``None`` or ``"rgb_array"`` (front view, ``(height, width, 3)`` uint8).
+        features: ``("phi1",)`` (default) or ``("phi1", "phi2")``: the outcome vector.
+        energy: ``"paper"`` (default) or ``"mechanical"``: the variant of ``phi2``.
+        width, height: frame size for ``rgb_array`` (at most 1024).
+
+    Observation ``(5,)`` float64: ``[theta (rad), dtheta/dt (rad/s), cos theta, sin theta,
+    t / T]``. Action ``(1,)``: target angle (rad), clamped to ``[-2 pi, 2 pi]``; the servo
+    torque is limited to 30 N m. Reward ``-(1 + cos theta_t)`` per step (return =
+    ``phi1``). Episode: ``N_STEPS = 250`` actions of ``CONTROL_DT = 0.02`` s; the last
+    has ``terminated=True`` and ``info["outcome"]``, ``"phi1"``, ``"phi2"``,
+    ``"true_reward"`` (= ``phi1``), ``"final_angle"`` (rad).
+    """
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": int(round(1.0 / CONTROL_DT))}
+
+    def __init__(
+        self,
+        render_mode: str | None = None,
+        *,
+        features: Sequence[str] = ("phi1",),
+        energy: Energy = "paper",
+        width: int = 480,
+        height: int = 480,
+    ) -> None:
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ConfigurationError(
+                f"render_mode: expected None or one of {self.metadata['render_modes']}, "
+                f"got {render_mode!r}"
+            )
+        self.render_mode = render_mode
+        self.features = _check_features(features)
+        self.energy = _check_energy(energy)
+        self.model = mujoco.MjModel.from_xml_string(model_xml())
+        self.data = mujoco.MjData(self.model)
+        self._renderer = OffscreenRenderer(self.model, width, height, camera="front")
+        lim = np.float32(TARGET_LIMIT)
+        self.action_space = spaces.Box(-lim, lim, shape=(1,), dtype=np.float32)
+        self.observation_space = spaces.Box(-np.inf, np.inf, shape=(_OBS_DIM,), dtype=np.float64)
+        self._nstate = get_state(self.model, self.data).size
+        self._theta = np.zeros(N_STEPS)
+        self._dtheta = np.zeros(N_STEPS)
+        self._t = 0
+        self._reset_physics()
+
+    @property
+    def outcome_dim(self) -> int:
+        """Length of the outcome vector (1 or 2)."""
+        return len(self.features)
+
+    # ------------------------------------------------------------------ gym API
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
+        """Hanging at rest, ``theta = 0`` (deterministic); ``seed`` seeds ``np_random``."""
+        super().reset(seed=seed)
+        self._reset_physics()
+        return self._obs(), {}
+
+    def step(self, action: Any) -> tuple[np.ndarray, SupportsFloat, bool, bool, dict[str, Any]]:
+        """Apply a target angle for one control step (``N_SUBSTEPS`` physics steps).
+
+        Raises:
+            ShapeError / ValueRangeError: ``action`` not one finite number.
+            gymnasium.error.ResetNeeded: stepping after the last step of an episode.
+        """
+        a = as_vector(action, "action", length=1)
+        if self._t >= N_STEPS:
+            raise ResetNeeded("step: the episode has ended (250 steps); call reset() first")
+        self.data.ctrl[:] = a
+        for _ in range(N_SUBSTEPS):
+            mujoco.mj_step(self.model, self.data)
+        theta, dtheta = float(self.data.qpos[0]), float(self.data.qvel[0])
+        self._theta[self._t] = theta
+        self._dtheta[self._t] = dtheta
+        self._t += 1
+        reward = -(1.0 - math.cos(theta + math.pi))
+        obs = self._obs()
+        if self._t < N_STEPS:
+            return obs, reward, False, False, {}
+        out, p1, p2 = _outcome(self._theta[None], self._dtheta[None], self.features, self.energy)
+        return obs, reward, True, False, _final_info(out[0], p1[0], p2[0], theta)
+
+    def render(self) -> np.ndarray | None:
+        """``(height, width, 3)`` uint8 front view with ``render_mode="rgb_array"``, else None."""
+        if self.render_mode != "rgb_array":
+            return None
+        return self._renderer.render(self.data)
+
+    def close(self) -> None:
+        """Free the renderer's GL context."""
+        self._renderer.close()
+
+    # ------------------------------------------------------------------ helpers
+    @property
+    def angle(self) -> float:
+        """Current joint angle (rad, unwrapped; 0 hanging)."""
+        return float(self.data.qpos[0])
+
+    def physics_state(self) -> np.ndarray:
+        """Full physics state vector (``mjSTATE_FULLPHYSICS``) of the current state."""
+        return get_state(self.model, self.data)
+
+    def set_physics_state(self, state: Any, *, episode_over: bool = True) -> None:
+        """Show a physics state (e.g. the end of a batched rollout) for rendering.
+
+        Args:
+            state: full physics state vector.
+            episode_over: mark the episode ended (``step`` then needs a ``reset``).
+        """
+        set_state(self.model, self.data, as_vector(state, "state", length=self._nstate))
+        if episode_over:
+            self._t = N_STEPS
+
+    def _reset_physics(self) -> None:
+        mujoco.mj_resetData(self.model, self.data)
+        mujoco.mj_kinematics(self.model, self.data)
+        self._theta[:] = 0.0
+        self._dtheta[:] = 0.0
+        self._t = 0
+
+    def _obs(self) -> np.ndarray:
+        th, om = float(self.data.qpos[0]), float(self.data.qvel[0])
+        return np.array([th, om, math.cos(th), math.sin(th), self._t / N_STEPS])
+
+
+# --------------------------------------------------------------------------- episodic env
+class PendulumSwingUpEpisodicEnv(EpisodicDMPEnv):
+    """Pendulum swing-up, episodic: action = DMP weights ``omega`` (10,) of the target angle.
+
+    Built from :class:`PendulumSwingUpEnv` and :func:`make_dmp` by
+    :class:`~arl_wrappers.policy_search.episodic.EpisodicDMPEnv`; with ``fast=True``
+    (default) ``step`` and :meth:`rollout_batch` simulate through ``mujoco.rollout``
+    (same model and controls as the generic step loop; the outcomes agree to rounding,
+    see ``tests/test_pendulum.py``).
+
+    Args:
+        render_mode: ``None`` or ``"rgb_array"`` (the final state of the last rollout).
+        features: ``("phi1",)`` (default) or ``("phi1", "phi2")``.
+        energy: ``"paper"`` (default) or ``"mechanical"`` (the variant of ``phi2``).
+        fast: use ``mujoco.rollout`` (default) instead of the generic step loop.
+        n_threads: threads of ``mujoco.rollout`` for large batches.
+        record_trajectory: put the inner step trajectory in ``info["trajectory"]``
+            (forces the generic path for ``step``).
+        width, height: frame size for ``rgb_array``.
+
+    The reward of ``step`` is ``phi1`` (the summed per-step rewards of the inner env).
+    """
+
+    def __init__(
+        self,
+        render_mode: str | None = None,
+        *,
+        features: Sequence[str] = ("phi1",),
+        energy: Energy = "paper",
+        fast: bool = True,
+        n_threads: int = 1,
+        record_trajectory: bool = False,
+        width: int = 480,
+        height: int = 480,
+    ) -> None:
+        inner = PendulumSwingUpEnv(
+            render_mode, features=features, energy=energy, width=width, height=height
+        )
+        super().__init__(
+            inner, make_dmp(), action_bound=OMEGA_BOUND, record_trajectory=record_trajectory
+        )
+        self.fast = bool(fast)
+        self.features = inner.features
+        self.energy = inner.energy
+        self._runner = BatchRollout(inner.model, n_threads=n_threads)
+        self._x0 = get_state(inner.model, inner.data)
+        sl = state_slices(inner.model)
+        self._qpos, self._qvel = sl["qpos"], sl["qvel"]
+        self._last_state: np.ndarray | None = None
+
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
+        """Seed ``np_random`` and reset the inner env (hanging at rest; no context)."""
+        self._last_state = None
+        return super().reset(seed=seed, options=options)
+
+    def rollout_batch(self, omegas: Any, *, return_trajectories: bool = False) -> dict[str, Any]:
+        """Roll out B parameter vectors at once.
+
+        Args:
+            omegas: ``(B, 10)`` DMP weights (a ``(10,)`` vector is read as B = 1).
+            return_trajectories: also return the angle trajectories.
+
+        Returns:
+            ``{"outcomes": (B, d), "rewards": (B,) phi1, "phi1": (B,), "phi2": (B,),
+            "final_angles": (B,) rad}``, with ``return_trajectories`` also ``"theta"``
+            and ``"dtheta"`` ``(B, N_STEPS + 1)`` (rad, rad/s; the start first) and
+            ``"targets"`` ``(B, N_STEPS + 1)`` (the DMP, rad). With ``fast=False``: the
+            generic loop of the base class, keys ``"outcomes"``, ``"rewards"`` (summed
+            inner rewards), ``"phi1"``, ``"phi2"``, ``"final_angles"``, ``"infos"``.
+
+        Raises:
+            ShapeError / ValueRangeError: ``omegas`` of the wrong shape or not finite.
+        """
+        w = as_matrix(omegas, "omegas", dim=self.n_params)
+        if not self.fast:
+            if return_trajectories:
+                raise ConfigurationError(
+                    "return_trajectories: only with fast=True (use record_trajectory=True "
+                    "and step() for the generic path)"
+                )
+            out = super().rollout_batch(w)
+            for key, src in (("phi1", "phi1"), ("phi2", "phi2"), ("final_angles", "final_angle")):
+                out[key] = np.array([i[src] for i in out["infos"]])
+            return out
+        pos, _, _ = self.dmp.rollout(w)
+        ctrl = np.repeat(pos[:, 1:], N_SUBSTEPS, axis=1)  # (B, N_STEPS * N_SUBSTEPS, 1)
+        states = self._runner.run(self._x0, ctrl)
+        at_steps = states[:, N_SUBSTEPS - 1 :: N_SUBSTEPS]  # (B, N_STEPS, nstate)
+        theta = at_steps[:, :, self._qpos][:, :, 0]
+        dtheta = at_steps[:, :, self._qvel][:, :, 0]
+        outcomes, p1, p2 = _outcome(theta, dtheta, self.features, self.energy)
+        out: dict[str, Any] = {
+            "outcomes": outcomes,
+            "rewards": p1.copy(),
+            "phi1": p1,
+            "phi2": p2,
+            "final_angles": theta[:, -1].copy(),
+        }
+        if return_trajectories:
+            zeros = np.zeros((w.shape[0], 1))
+            out["theta"] = np.concatenate([zeros + self._x0[self._qpos][0], theta], axis=1)
+            out["dtheta"] = np.concatenate([zeros + self._x0[self._qvel][0], dtheta], axis=1)
+            out["targets"] = pos[:, :, 0]
+        self._last_state = states[-1, -1].copy()
+        return out
+
+    def render(self) -> Any:
+        """Render the final state of the last rollout (hanging before any step)."""
+        if self._last_state is not None:
+            self.step_env.set_physics_state(self._last_state)
+            self._last_state = None
+        return super().render()
+
+    def close(self) -> None:
+        """Close the inner env and the rollout thread pool."""
+        self._runner.close()
+        super().close()
+
+    def _run(self, omega: np.ndarray) -> tuple[float, dict[str, Any]]:
+        if not self.fast or self.record_trajectory:
+            self._last_state = None
+            return super()._run(omega)
+        if not self._fresh:  # draw the inner seed as the generic path does
+            self._inner_seed = int(self.np_random.integers(2**31 - 1))
+        self._fresh = False
+        res = self.rollout_batch(omega[None, :])
+        info = _final_info(
+            res["outcomes"][0], res["phi1"][0], res["phi2"][0], res["final_angles"][0]
+        )
+        reward = info["phi1"]
+        info["return"] = reward
+        info["n_steps"] = N_STEPS
+        info["inner_seed"] = self._inner_seed
+        return reward, info
