@@ -34,7 +34,7 @@ import torch
 
 from arl_wrappers._validation import check_positive, check_probability
 from arl_wrappers.errors import ConfigurationError, ShapeError
-from arl_wrappers.policy_search.reps import reps_log_weights
+from arl_wrappers.policy_search.agents import REPSUpdate
 
 if TYPE_CHECKING:
     from arl_wrappers.reward_model import GPRewardModel
@@ -72,26 +72,20 @@ class PolicyUpdate(Protocol):
     def __call__(self, rewards: torch.Tensor) -> torch.Tensor: ...
 
 
-class REPSPolicyUpdate:
+class REPSPolicyUpdate(REPSUpdate):
     """Episodic REPS weighting of N samples: γ ∝ exp(R/η*) with KL(γ‖uniform) = ε.
 
-    The policy update of non-contextual REPS (paper Table 1, no baseline). The SB3
-    callback uses it as the surrogate of how the agent's update would move.
+    The policy update of non-contextual REPS (paper Table 1, no baseline), for any N:
+    :class:`arl_wrappers.policy_search.REPSUpdate` without a fixed sample count. The
+    SB3 callback uses it as the surrogate of how the agent's update would move, and EPD
+    uses it when it is given no ``policy_update``.
 
     Args:
         epsilon: the KL bound ε (nats), > 0.
     """
 
     def __init__(self, epsilon: float = 0.5) -> None:
-        self.epsilon = check_positive(epsilon, "epsilon")
-
-    def log_weights(self, rewards: torch.Tensor) -> torch.Tensor:
-        """``(B, N)`` log sample weights."""
-        return reps_log_weights(rewards, self.epsilon)  # type: ignore[return-value]
-
-    def __call__(self, rewards: torch.Tensor) -> torch.Tensor:
-        """``(B, N)`` sample weights."""
-        return self.log_weights(rewards).exp()
+        super().__init__(epsilon)
 
     def __repr__(self) -> str:
         return f"REPSPolicyUpdate(epsilon={self.epsilon})"

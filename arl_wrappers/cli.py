@@ -1,6 +1,10 @@
 """The ``arl`` command line.
 
 Subcommands:
+    arl demo [--out results/demo] [--seed 0] [--quick]    REPS + EPD on five-link reaching
+    arl reproduce NAME [--seeds K] [--quick] [--out results] [--workers 2]
+                                                          one of the paper's experiments
+    arl reproduce --list                                  the experiments
     arl ratings list   --store ratings.db                 runs and rating counts
     arl ratings export --store ratings.db --out r.csv     one CSV row per rating
     arl ui --store ratings.db [--run-id RUN]              browse/export on a local web page
@@ -76,11 +80,88 @@ def _ui(args: argparse.Namespace) -> int:
     return 0
 
 
+def _demo(args: argparse.Namespace) -> int:
+    from arl_wrappers.demo import DemoConfig, run_demo
+
+    cfg = DemoConfig(out=args.out, seed=args.seed, progress_bar=not args.no_progress)
+    if args.quick:
+        cfg.iterations, cfg.samples = 4, 20
+    if args.iterations is not None:
+        cfg.iterations = args.iterations
+    s = run_demo(cfg)
+    print(
+        f"five-link reaching, REPS + EPD: final true reward {s['final_true_reward']:.1f} "
+        f"of 1000 with {s['ratings']} ratings over {s['episodes']} episodes in "
+        f"{s['wall_s']:.0f} s; plot {s['plot']}, ratings {s['store']} (run {s['run_id']})"
+    )
+    return 0
+
+
+def _reproduce(args: argparse.Namespace) -> int:
+    from arl_wrappers.experiments import EXPERIMENTS, get_experiment, run_experiment
+
+    if args.list or not args.name:
+        for name, exp in EXPERIMENTS.items():
+            methods = ", ".join(m.label for m in exp.methods)
+            print(f"{name}\t{exp.title}\t[{methods}]")
+        return 0
+    exp = get_experiment(args.name)
+    seeds: int | list[int] = args.seeds if args.seeds is not None else exp.seeds
+    if args.seed_list:
+        seeds = [int(s) for s in args.seed_list.split(",")]
+    if args.quick and args.seeds is None and not args.seed_list:
+        seeds = 1
+    res = run_experiment(
+        exp,
+        seeds,
+        quick=args.quick,
+        out=args.out,
+        workers=args.workers,
+        progress_bar=not args.no_progress,
+    )
+    for label, s in res["summary"].items():
+        r, q = s["final_true_reward"], s["total_queries"]
+        print(
+            f"{label}: final true reward {r['mean']:.1f} +- {r['std']:.1f}, "
+            f"queries {q['mean']:.1f} +- {q['std']:.1f} (seeds {s['seeds']})"
+        )
+    print(f"wrote {res['records']} and {res['figure']} in {res['wall_s']:.0f} s")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``arl`` (exposed for tests and docs)."""
     parser = argparse.ArgumentParser(prog="arl", description="Active reward learning tools.")
     parser.add_argument("--version", action="version", version=f"arl_wrappers {__version__}")
     sub = parser.add_subparsers(dest="command", required=True)
+    demo = sub.add_parser(
+        "demo",
+        help="REPS + EPD with the paper's noisy oracle on five-link reaching",
+        description="Learn the five-link reaching task from a GP reward model and a "
+        "programmed noisy expert (sigma = 20) queried by EPD; writes the ratings store, a "
+        "plot and a per-iteration CSV.",
+    )
+    demo.add_argument("--out", default="results/demo", help="output folder")
+    demo.add_argument("--seed", type=int, default=0, help="seed")
+    demo.add_argument("--iterations", type=int, default=None, help="REPS iterations (40)")
+    demo.add_argument("--quick", action="store_true", help="a tiny budget (smoke test)")
+    demo.add_argument("--no-progress", action="store_true", help="no progress bar")
+    demo.set_defaults(func=_demo)
+    rep = sub.add_parser(
+        "reproduce",
+        help="run one of the paper's experiments (see --list)",
+        description="Run a paper experiment over seeds in parallel processes; writes "
+        "per-iteration CSVs, summary.json and the figure under OUT/NAME/.",
+    )
+    rep.add_argument("name", nargs="?", default=None, help="experiment name (see --list)")
+    rep.add_argument("--list", action="store_true", help="list the experiments and exit")
+    rep.add_argument("--seeds", type=int, default=None, help="seeds 0..K-1 (default: 10)")
+    rep.add_argument("--seed-list", default=None, help="explicit seeds, e.g. 3,4,5")
+    rep.add_argument("--quick", action="store_true", help="reduced budget (smoke test)")
+    rep.add_argument("--out", default="results", help="results root folder")
+    rep.add_argument("--workers", type=int, default=2, help="worker processes (spawn)")
+    rep.add_argument("--no-progress", action="store_true", help="no progress bar")
+    rep.set_defaults(func=_reproduce)
     ratings = sub.add_parser("ratings", help="inspect or export a rating store")
     ratings.add_argument("action", choices=["list", "export"])
     ratings.add_argument("--store", required=True, help="path of the SQLite rating store")

@@ -12,7 +12,7 @@ import math
 import numpy as np
 import pytest
 import torch
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 from scipy import stats
 
@@ -66,6 +66,10 @@ OFFSETS = {
     separate_samples=st.booleans(),
 )
 def test_batched_epd_matches_naive(seed, n, m, d, epsilon, variant, separate_samples):
+    # ε ≥ log N is the greedy limit (ALGORITHMS.md §1.1): weights become one-hot and a
+    # fantasy that flips the best sample has KL ~ 1/η_min (exact logs: 1e8; the naive
+    # reference underflows to inf). Keep the bound active, as REPS users do.
+    assume(epsilon < 0.8 * math.log(n))
     rng = np.random.default_rng(seed)
     model = make_model(rng, m=m, d=d)
     samples = torch.as_tensor(rng.uniform(-1.2, 1.2, size=(n, d)))

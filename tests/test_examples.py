@@ -34,3 +34,13 @@ def test_reps_quadratic(capsys):
     out = capsys.readouterr().out
     assert out.count("iter ") == 3 and len(history) == 3
     assert 1 <= history[-1]["total_queries"] < 30  # fewer ratings than samples
+
+
+def test_sb3_fetch_reach(capsys):
+    pytest.importorskip("gymnasium_robotics")
+    ex = load("sb3_fetch_reach")
+    args = ex.Args(total_timesteps=400, n_envs=2, n_steps=100, batch_size=100, eval_episodes=1)
+    result = ex.main(args)
+    out = capsys.readouterr().out
+    assert "initial policy: true return" in out and "queries used:" in out
+    assert result["iterations"] == 2 and result["queries"] >= 1

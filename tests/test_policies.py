@@ -309,3 +309,18 @@ def test_linear_gaussian_state_and_errors():
         pol.fit(np.zeros((4, 2)), np.zeros((4, 3)), np.ones(4), reg=-1.0)
     with pytest.raises(ConfigurationError, match="rng"):
         pol.sample(np.zeros((2, 3)), "seed")
+
+
+def test_diagonal_policy_fits_only_the_variances():
+    rng = np.random.default_rng(4)
+    x = rng.multivariate_normal([1.0, -2.0], [[2.0, 1.5], [1.5, 2.0]], size=400)
+    w = rng.uniform(0.5, 1.5, size=400)
+    full = GaussianPolicy(np.zeros(2), np.eye(2)).fit(x, w)
+    diag = GaussianPolicy(np.zeros(2), np.eye(2), diagonal=True).fit(x, w)
+    np.testing.assert_allclose(diag.mean, full.mean, rtol=1e-12)
+    np.testing.assert_allclose(diag.cov, np.diag(np.diag(full.cov)), rtol=1e-6)
+    assert abs(full.cov[0, 1]) > 1.0 and diag.cov[0, 1] == 0.0
+    back = GaussianPolicy.from_state_dict(diag.state_dict())
+    assert back.diagonal and back.copy().diagonal
+    # a full covariance handed to a diagonal policy is reduced to its diagonal
+    assert GaussianPolicy(np.zeros(2), [[2.0, 0.5], [0.5, 1.0]], diagonal=True).cov[0, 1] == 0.0

@@ -164,7 +164,8 @@ class REPSUpdate:
 
     Args:
         epsilon: the KL bound (nats).
-        n_samples: N, the number of samples the update weighs.
+        n_samples: N, the number of samples the update weighs (checked on every call);
+            None accepts any N (episodic REPS only).
         features: None for episodic REPS, else (N, m) value features ``phi(s_i)`` of
             the samples' contexts (C-REPS).
         eta_min: lower bound on ``eta`` (units of each row's reward range).
@@ -173,20 +174,22 @@ class REPSUpdate:
     def __init__(
         self,
         epsilon: float,
-        n_samples: int,
+        n_samples: int | None = None,
         features: Any | None = None,
         eta_min: float = DEFAULT_ETA_MIN,
     ) -> None:
         self.epsilon = check_positive(epsilon, "epsilon")
-        self.n_samples = int(n_samples)
         self.features = None
         if features is not None:
             F = as_matrix(features, "features")
-            if F.shape[0] != self.n_samples:
+            if n_samples is None:
+                n_samples = F.shape[0]
+            if F.shape[0] != n_samples:
                 raise ShapeError(
-                    f"features: expected {self.n_samples} rows (one per sample), got {F.shape[0]}"
+                    f"features: expected {n_samples} rows (one per sample), got {F.shape[0]}"
                 )
             self.features = torch.from_numpy(F)
+        self.n_samples = None if n_samples is None else int(n_samples)
         self.eta_min = check_positive(eta_min, "eta_min")
 
     @property
@@ -195,6 +198,8 @@ class REPSUpdate:
         return self.features is not None
 
     def _check(self, rewards: Any) -> Any:
+        if self.n_samples is None:
+            return rewards
         shape = tuple(getattr(rewards, "shape", np.shape(rewards)))
         if not shape or shape[-1] != self.n_samples:
             raise ShapeError(f"rewards: expected shape (B, {self.n_samples}), got {shape}")
@@ -962,7 +967,10 @@ class REPS(_EpisodicAgent):
             m_ml, c_ml = new.mean, new.cov
 
             def build(nu: float) -> GaussianPolicy:  # type: ignore[misc]
-                return GaussianPolicy(*_interpolate(m_ml, c_ml, old.mean, old.cov, outer, nu))
+                return GaussianPolicy(
+                    *_interpolate(m_ml, c_ml, old.mean, old.cov, outer, nu),
+                    diagonal=getattr(old, "diagonal", False),
+                )
 
             def kl_of(nu: float) -> float:
                 return build(nu).kl(old)

@@ -183,6 +183,11 @@ class GaussianPolicy:
         mean: (d,) mean.
         cov: (d, d) symmetric positive-definite covariance (stored as its Cholesky
             factor).
+        diagonal: keep the covariance diagonal: :meth:`fit` estimates only the
+            weighted variances. With few samples per iteration in many dimensions
+            (the five-link task: 50 samples of 100 parameters) the full weighted
+            covariance has rank < d and collapses within a few iterations; the
+            diagonal estimate does not.
 
     Example:
         >>> pol = GaussianPolicy(np.zeros(2), np.eye(2))
@@ -193,9 +198,13 @@ class GaussianPolicy:
         ((2,), (2, 2))
     """
 
-    def __init__(self, mean: Any, cov: Any) -> None:
+    def __init__(self, mean: Any, cov: Any, diagonal: bool = False) -> None:
         self._mean = as_vector(mean, "mean").copy()
-        self._chol = _as_cov(cov, self._mean.shape[0], "cov")
+        self.diagonal = bool(diagonal)
+        cov_m = np.asarray(cov, dtype=np.float64)
+        if self.diagonal and cov_m.ndim == 2 and cov_m.shape[0] == cov_m.shape[1]:
+            cov_m = np.diag(np.diag(cov_m))
+        self._chol = _as_cov(cov_m, self._mean.shape[0], "cov")
         self.last_fit: dict[str, Any] | None = None
 
     # ---------------------------------------------------------------- properties
@@ -289,6 +298,8 @@ class GaussianPolicy:
         chol = self._chol
         if updated:
             S = _weighted_cov(x - mean[None, :], p, unbiased)
+            if self.diagonal:
+                S = np.diag(np.diag(S))
             fallback = float(np.mean(np.diag(self.cov)))
             chol, jitter = _regularised_chol(S, ridge_f, fallback)
         self._mean, self._chol = mean, chol
@@ -297,18 +308,24 @@ class GaussianPolicy:
 
     # ---------------------------------------------------------------- state
     def state_dict(self) -> dict[str, Any]:
-        """``{"kind": "GaussianPolicy", "mean": (d,), "cov": (d, d)}`` (array copies)."""
-        return {"kind": "GaussianPolicy", "mean": self.mean, "cov": self.cov}
+        """``{"kind": "GaussianPolicy", "mean": (d,), "cov": (d, d), "diagonal": bool}``."""
+        return {
+            "kind": "GaussianPolicy",
+            "mean": self.mean,
+            "cov": self.cov,
+            "diagonal": self.diagonal,
+        }
 
     @classmethod
     def from_state_dict(cls, state: dict[str, Any]) -> GaussianPolicy:
         """Rebuild a policy from :meth:`state_dict` output (arrays or nested lists)."""
         _check_state(state, "GaussianPolicy", ("mean", "cov"))
-        return cls(state["mean"], state["cov"])
+        return cls(state["mean"], state["cov"], diagonal=bool(state.get("diagonal", False)))
 
     def copy(self) -> GaussianPolicy:
         """An independent copy."""
         new = GaussianPolicy.__new__(GaussianPolicy)
+        new.diagonal = self.diagonal
         new._mean = self._mean.copy()
         new._chol = self._chol.copy()
         new.last_fit = None if self.last_fit is None else dict(self.last_fit)

@@ -1,0 +1,220 @@
+"""Paper-style figures: mean ± std over seeds of true reward and cumulative queries.
+
+Layer 1 (matplotlib only, Agg backend). Records are the per-iteration dicts the
+bundled agents keep in ``agent.history`` (or rows of the experiment CSVs): each has
+an ``episodes`` count and the plotted keys.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+__all__ = [
+    "mean_std_curve",
+    "plot_learning_curves",
+    "plot_reward_vs_queries",
+    "plot_table_bars",
+    "resample_by_queries",
+]
+
+
+def mean_std_curve(
+    runs: Sequence[Sequence[Mapping[str, Any]]], key: str, x: str = "episodes"
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Mean and std over runs of ``key`` against ``x``, truncated to the shortest run.
+
+    Args:
+        runs: one list of per-iteration records per seed.
+
+    Returns:
+        ``(x (T,), mean (T,), std (T,))``.
+    """
+    if not runs:
+        raise ValueError("runs: expected at least one run")
+    length = min(len(r) for r in runs)
+    xs = np.array([float(rec[x]) for rec in runs[0][:length]])
+    ys = np.array([[float(rec[key]) for rec in r[:length]] for r in runs])
+    return xs, ys.mean(axis=0), ys.std(axis=0)
+
+
+def plot_learning_curves(
+    groups: Mapping[str, Sequence[Sequence[Mapping[str, Any]]]],
+    path: str | Path,
+    *,
+    reward_key: str = "true_reward",
+    queries_key: str = "total_queries",
+    title: str | None = None,
+    reward_label: str = "true reward",
+) -> Path:
+    """Two panels — reward and cumulative queries vs episodes — mean ± std per group.
+
+    Args:
+        groups: ``{label: [run records, ...]}``, one entry per method.
+        path: PNG path to write.
+
+    Returns:
+        The written path.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (ax_r, ax_q) = plt.subplots(1, 2, figsize=(10, 3.8))
+    for label, runs in groups.items():
+        xs, m, s = mean_std_curve(runs, reward_key)
+        (line,) = ax_r.plot(xs, m, label=f"{label} (n={len(runs)})")
+        ax_r.fill_between(xs, m - s, m + s, color=line.get_color(), alpha=0.2)
+        xs, m, s = mean_std_curve(runs, queries_key)
+        ax_q.plot(xs, m, color=line.get_color(), label=label)
+        ax_q.fill_between(xs, m - s, m + s, color=line.get_color(), alpha=0.2)
+    ax_r.set_xlabel("episodes")
+    ax_r.set_ylabel(reward_label)
+    ax_q.set_xlabel("episodes")
+    ax_q.set_ylabel("cumulative queries")
+    ax_r.grid(alpha=0.3)
+    ax_q.grid(alpha=0.3)
+    ax_r.legend(fontsize=8)
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    out = Path(path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=120)
+    plt.close(fig)
+    return out
+
+
+def resample_by_queries(
+    run: Sequence[Mapping[str, Any]],
+    grid: Sequence[float],
+    *,
+    reward_key: str = "true_reward",
+    queries_key: str = "total_queries",
+) -> np.ndarray:
+    """A run's reward as a step function of its cumulative queries, on ``grid``.
+
+    For each ``q`` of the grid, the reward of the last record with at most ``q``
+    queries (before the first record: the first record's reward); past the run's last
+    query count, the final reward (the run did not need more queries).
+
+    Returns:
+        ``(len(grid),)`` rewards.
+    """
+    if not run:
+        raise ValueError("run: expected at least one record")
+    qs = np.array([float(r.get(queries_key) or 0.0) for r in run])
+    ys = np.array([float(r[reward_key]) for r in run])
+    out = np.empty(len(grid))
+    for i, q in enumerate(grid):
+        idx = np.nonzero(qs <= q)[0]
+        out[i] = ys[idx[-1]] if idx.size else ys[0]
+    return out
+
+
+def plot_reward_vs_queries(
+    groups: Mapping[str, Sequence[Sequence[Mapping[str, Any]]]],
+    path: str | Path,
+    *,
+    reward_key: str = "true_reward",
+    queries_key: str = "total_queries",
+    max_queries: float | None = None,
+    title: str | None = None,
+    standard_error: bool = True,
+) -> Path:
+    """Reward vs cumulative queries, mean ± standard error (or std) per group (Fig. 8).
+
+    Args:
+        groups: ``{label: [run records, ...]}``.
+        path: PNG path to write.
+        max_queries: right end of the query axis (default: the largest count seen).
+        standard_error: shade ± std/√n (the paper's Fig. 8) instead of ± std.
+
+    Returns:
+        The written path.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    if max_queries is None:
+        max_queries = max(
+            float(r.get(queries_key) or 0.0)
+            for runs in groups.values()
+            for run in runs
+            for r in run
+        )
+    grid = np.arange(0.0, float(max_queries) + 1.0)
+    fig, ax = plt.subplots(figsize=(6, 3.8))
+    for label, runs in groups.items():
+        ys = np.stack(
+            [
+                resample_by_queries(r, grid, reward_key=reward_key, queries_key=queries_key)
+                for r in runs
+            ]
+        )
+        m, s = ys.mean(axis=0), ys.std(axis=0)
+        if standard_error:
+            s = s / np.sqrt(len(runs))
+        (line,) = ax.plot(grid, m, label=f"{label} (n={len(runs)})")
+        ax.fill_between(grid, m - s, m + s, color=line.get_color(), alpha=0.2)
+    ax.set_xlabel("expert queries")
+    ax.set_ylabel("true reward" + (" (mean ± s.e.)" if standard_error else " (mean ± std)"))
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    if title:
+        ax.set_title(title, fontsize=10)
+    fig.tight_layout()
+    out = Path(path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=120)
+    plt.close(fig)
+    return out
+
+
+def plot_table_bars(
+    groups: Mapping[str, Sequence[Sequence[Mapping[str, Any]]]],
+    path: str | Path,
+    *,
+    reward_key: str = "true_reward",
+    title: str | None = None,
+) -> Path:
+    """Final reward per group as bars with ± std error bars (a table as a figure).
+
+    Args:
+        groups: ``{label: [run records, ...]}``; the last record of each run counts.
+        path: PNG path to write.
+
+    Returns:
+        The written path.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    labels = list(groups)
+    finals = [np.array([float(run[-1][reward_key]) for run in groups[k]]) for k in labels]
+    fig, ax = plt.subplots(figsize=(max(6.0, 0.7 * len(labels)), 4.0))
+    x = np.arange(len(labels))
+    ax.bar(x, [f.mean() for f in finals], yerr=[f.std() for f in finals], capsize=3)
+    ax.set_xticks(x)
+    ax.set_xticklabels(labels, rotation=45, ha="right", fontsize=8)
+    lo = min(float(f.mean() - f.std()) for f in finals)
+    hi = max(float(f.mean() + f.std()) for f in finals)
+    ax.set_ylim(lo - 0.1 * (hi - lo + 1.0), hi + 0.1 * (hi - lo + 1.0))
+    ax.set_ylabel("final true reward (mean ± std)")
+    ax.grid(alpha=0.3, axis="y")
+    if title:
+        ax.set_title(title, fontsize=10)
+    fig.tight_layout()
+    out = Path(path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=120)
+    plt.close(fig)
+    return out
