@@ -28,6 +28,26 @@ def test_synthetic_2d(acquisition, capsys):
     assert sum(per_iteration) >= 1  # the first iteration always asks (the prior is uncertain)
 
 
+def test_sb3_ppo_reacher(capsys):
+    ex = load("sb3_ppo_reacher")
+    args = ex.Args(total_timesteps=512, n_envs=2, n_steps=128, batch_size=128, eval_episodes=1)
+    result = ex.main(args)
+    out = capsys.readouterr().out
+    assert "initial policy: true return" in out and "final policy:   true return" in out
+    assert "queries used:" in out
+    assert result["iterations"] == 2 and result["queries"] >= 1  # the prior is uncertain
+
+
+def test_sb3_sac_pendulum(capsys):
+    ex = load("sb3_sac_pendulum")
+    # two iterations of two 200-step episodes (EPD needs >= 2 samples to move an update)
+    args = ex.Args(total_timesteps=800, learning_starts=700, refit_every=2, eval_episodes=1)
+    result = ex.main(args)
+    out = capsys.readouterr().out
+    assert "initial policy: true return" in out and "queries used:" in out
+    assert result["iterations"] == 2 and result["queries"] >= 1
+
+
 def test_reps_quadratic(capsys):
     ex = load("reps_quadratic")
     history = ex.main(ex.Args(iterations=3, samples=10, dim=2))

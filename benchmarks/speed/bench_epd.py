@@ -12,11 +12,12 @@ candidates, each costing the same), which the table marks with ``~``.
 
 from __future__ import annotations
 
+import contextlib
 import multiprocessing as mp
-import resource
 import statistics
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -86,18 +87,34 @@ def time_naive(model, cand, epsilon, budget) -> tuple[float, bool, np.ndarray]:
     return per * n, True, np.array([])
 
 
+def _rss_mib(field: str) -> float:
+    """VmRSS / VmHWM of this process in MiB (Linux /proc)."""
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith(field + ":"):
+            return int(line.split()[1]) / 1024
+    return float("nan")
+
+
+def _reset_peak() -> None:
+    """Reset VmHWM (the peak RSS) to the current RSS (Linux: clear_refs 5)."""
+    with contextlib.suppress(OSError):
+        Path("/proc/self/clear_refs").write_text("5")
+
+
 def _large(n: int, d: int, epsilon: float, seed: int, device: str, out: mp.Queue) -> None:
     model, cand = problem(200, n, d, seed, device)
-    base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    model.predict(cand[:10])  # warm up (cached factors)
+    _reset_peak()
+    base = _rss_mib("VmRSS")
     t0 = time.perf_counter()
-    mean, std = model.predict(cand)
+    model.predict(cand)
     t_pred = time.perf_counter() - t0
     t0 = time.perf_counter()
     EPD(epsilon=epsilon).score(model, cand)
     t_epd = time.perf_counter() - t0
-    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    peak = _rss_mib("VmHWM")
     gpu = torch.cuda.max_memory_allocated() / 2**20 if device.startswith("cuda") else None
-    out.put((t_pred, t_epd, base / 1024, (peak - base) / 1024, gpu))
+    out.put((t_pred, t_epd, base, peak - base, gpu))
 
 
 def main(args: Args) -> None:
@@ -129,7 +146,9 @@ def main(args: Args) -> None:
         p.join()
         print(
             f"\nN={args.large_n}, n=200: GP predict {t_pred:.3f} s, EPD {t_epd:.2f} s; "
-            f"RSS before EPD {base:.0f} MiB, peak growth during predict+EPD {extra:.0f} MiB"
+            f"RSS before {base:.0f} MiB, peak RSS growth during predict + EPD {extra:.0f} MiB "
+            f"(EPD chunks of {EPD().max_elements} elements = "
+            f"{EPD().max_elements * 8 / 2**20:.0f} MiB per fantasised-means block)"
             + (f", CUDA peak {gpu:.0f} MiB" if gpu is not None else "")
         )
 

@@ -1,0 +1,457 @@
+"""Outcome functions: what low-dimensional vector o = φ(τ) an episode is rated by.
+
+The reward model never sees a whole trajectory, only an outcome vector of a few
+numbers that a rater could judge: where the arm ended, how long the episode lasted,
+how much energy it used. An *outcome function* maps one episode's record to that
+vector::
+
+    outcome_fn(traj) -> np.ndarray, shape (d,)
+
+where ``traj`` is an :class:`arl_wrappers.Trajectory` with ``.observations``
+(T+1 of them, the reset observation first), ``.actions`` (T), ``.rewards`` (T, the
+env's own rewards) and ``.infos`` (T step info dicts). Any callable with that
+signature works; it may carry a ``dim`` attribute (its output length d, or None when
+not known in advance), which the wrappers use to check the reward model's
+``outcome_dim`` before the first episode.
+
+The ready-made extractors here know their ``dim`` where they can, resolve it from an
+observation space with :meth:`Extractor.output_dim`, and read Dict observations
+(goal-conditioned envs) through a ``key``:
+
+- :class:`ObservationStatistic` / :class:`FinalObservation` — the final (or mean,
+  min, max, initial) observation, or an index/slice of it;
+- :class:`FinalGoalOffset` — ``achieved_goal − desired_goal`` at the end (Dict obs);
+- :class:`InfoStatistic` (:func:`info_sum`, :func:`info_mean`, :func:`info_final`)
+  — the sum/mean/final/min/max of a numeric ``info`` key over the episode;
+- :class:`EpisodeLength` — T;
+- :class:`OutcomeFunction` — any user callable over the trajectory, with a ``dim``;
+- :class:`Concat` — several extractors side by side.
+
+:func:`compute_outcome` evaluates an outcome function and checks its output (a finite
+float64 vector of the expected length), naming the function when it is not.
+
+Example:
+    >>> import numpy as np
+    >>> from arl_wrappers import Trajectory
+    >>> traj = Trajectory(
+    ...     observations=[np.array([0.0, 1.0, 2.0]), np.array([3.0, 4.0, 5.0])],
+    ...     actions=[np.array([0.5])], rewards=[-1.0], infos=[{"dist": 0.25}])
+    >>> fn = Concat(FinalObservation(index=slice(1, 3)), info_sum("dist"), EpisodeLength())
+    >>> fn.dim, fn(traj).tolist()
+    (4, [4.0, 5.0, 0.25, 1.0])
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from typing import Any, Protocol, runtime_checkable
+
+import numpy as np
+
+from arl_wrappers.episode import Trajectory
+from arl_wrappers.errors import ConfigurationError, ShapeError, ValueRangeError
+
+__all__ = [
+    "Concat",
+    "EpisodeLength",
+    "Extractor",
+    "FinalGoalOffset",
+    "FinalObservation",
+    "InfoStatistic",
+    "ObservationStatistic",
+    "OutcomeFn",
+    "OutcomeFunction",
+    "compute_outcome",
+    "info_final",
+    "info_mean",
+    "info_sum",
+    "outcome_dim",
+]
+
+Index = int | slice | Sequence[int] | None
+
+_STATISTICS = ("final", "initial", "sum", "mean", "min", "max")
+
+
+@runtime_checkable
+class OutcomeFn(Protocol):
+    """The protocol of an outcome function: ``(traj) -> (d,)`` numbers.
+
+    An optional ``dim`` attribute (int, or None when unknown) states d in advance.
+    """
+
+    def __call__(self, traj: Trajectory) -> Any: ...
+
+
+def _index_dim(index: Index, shape: tuple[int, ...] | None) -> int | None:
+    """Length of ``np.zeros(shape)[index].ravel()`` — from ``index`` alone when possible."""
+    if shape is not None:
+        probe = np.zeros(shape)
+        return int(probe.size if index is None else np.asarray(probe[index]).size)
+    if index is None:
+        return None
+    if isinstance(index, int | np.integer):
+        return 1
+    if isinstance(index, slice):
+        start, stop, step = index.start, index.stop, index.step
+        if stop is None or stop < 0 or (start is not None and start < 0):
+            return None  # depends on the length of the observation
+        return len(range(start or 0, stop, step or 1))
+    return len(index)
+
+
+def _check_index(index: Index, name: str) -> Index:
+    if index is None or isinstance(index, int | np.integer | slice):
+        return index
+    try:
+        values = [int(i) for i in index]
+    except (TypeError, ValueError) as exc:
+        raise ConfigurationError(
+            f"{name}: expected None, an int, a slice or a sequence of ints, got {index!r}"
+        ) from exc
+    return values
+
+
+def _subspace_shape(observation_space: Any, key: str | None) -> tuple[int, ...] | None:
+    """Shape of the (keyed) observation space, or None when it has none."""
+    if observation_space is None:
+        return None
+    space = observation_space
+    if key is not None:
+        try:
+            space = observation_space[key]
+        except (KeyError, TypeError) as exc:
+            raise ConfigurationError(
+                f"key: {key!r} is not a key of the observation space {observation_space}"
+            ) from exc
+    shape = getattr(space, "shape", None)
+    return tuple(shape) if shape is not None else None
+
+
+def _select(obs: Any, key: str | None, what: str) -> Any:
+    """The ``key`` entry of a Dict observation (or ``obs`` itself when key is None)."""
+    if key is None:
+        if isinstance(obs, dict):
+            raise ConfigurationError(
+                f"key: the {what} is a dict (keys {sorted(obs)}); pass key=... to pick one"
+            )
+        return obs
+    if not isinstance(obs, dict) or key not in obs:
+        have = sorted(obs) if isinstance(obs, dict) else type(obs).__name__
+        raise ConfigurationError(f"key: {key!r} not found in the {what} (got {have})")
+    return obs[key]
+
+
+class Extractor:
+    """Base class of the ready-made outcome functions.
+
+    Attributes:
+        dim: the output length d when it is known without the env, else None.
+    """
+
+    dim: int | None = None
+
+    def __call__(self, traj: Trajectory) -> np.ndarray:
+        """The outcome ``(d,)`` float64 of one episode."""
+        raise NotImplementedError
+
+    def output_dim(self, observation_space: Any = None) -> int | None:
+        """d, resolved with the env's observation space where ``dim`` alone is None."""
+        return self.dim
+
+
+class ObservationStatistic(Extractor):
+    """A statistic over the episode of an observation (or an index/slice of it).
+
+    Args:
+        index: which entries of each (flattened-by-indexing) observation to keep:
+            None (all), an int, a slice, or a sequence of ints; applied with NumPy
+            indexing to the observation array (e.g. ``slice(8, 10)``).
+        key: for Dict observations, the entry to read (e.g. ``"achieved_goal"``).
+        statistic: ``"final"`` (the last observation, the default), ``"initial"``
+            (the reset observation), ``"mean"``, ``"sum"``, ``"min"`` or ``"max"``
+            over the T+1 observations.
+
+    Output: ``(d,)`` with d the size of ``obs[index]``.
+    """
+
+    def __init__(self, index: Index = None, key: str | None = None, statistic: str = "final"):
+        if statistic not in _STATISTICS:
+            raise ConfigurationError(f"statistic: expected one of {_STATISTICS}, got {statistic!r}")
+        self.index = _check_index(index, "index")
+        self.key = key
+        self.statistic = statistic
+        self.dim = _index_dim(self.index, None)
+
+    def output_dim(self, observation_space: Any = None) -> int | None:
+        shape = _subspace_shape(observation_space, self.key)
+        if shape is None:
+            return self.dim
+        return _index_dim(self.index, shape)
+
+    def _take(self, obs: Any) -> np.ndarray:
+        arr = np.asarray(_select(obs, self.key, "observation"), dtype=np.float64)
+        if self.index is not None:
+            arr = np.asarray(arr[self.index])
+        return arr.reshape(-1)
+
+    def __call__(self, traj: Trajectory) -> np.ndarray:
+        observations = traj.observations
+        if len(observations) == 0:
+            raise ValueRangeError("traj: the trajectory holds no observations")
+        if self.statistic == "final":
+            return self._take(observations[-1])
+        if self.statistic == "initial":
+            return self._take(observations[0])
+        stacked = np.stack([self._take(o) for o in observations])  # (T+1, d)
+        return getattr(np, self.statistic)(stacked, axis=0)
+
+    def __repr__(self) -> str:
+        return (
+            f"{type(self).__name__}(index={self.index!r}, key={self.key!r}, "
+            f"statistic={self.statistic!r})"
+        )
+
+
+class FinalObservation(ObservationStatistic):
+    """The final observation (or an index/slice of it): ``obs_T[index]``, ``(d,)``.
+
+    Args:
+        index: as in :class:`ObservationStatistic` (e.g. ``slice(8, 10)``: Reacher's
+            fingertip-minus-target vector).
+        key: the entry of a Dict observation to read.
+
+    Example:
+        >>> import numpy as np
+        >>> from arl_wrappers import Trajectory
+        >>> traj = Trajectory(observations=[np.zeros(4), np.arange(4.0)])
+        >>> FinalObservation(index=[3, 1])(traj).tolist()
+        [3.0, 1.0]
+    """
+
+    def __init__(self, index: Index = None, key: str | None = None) -> None:
+        super().__init__(index=index, key=key, statistic="final")
+
+    def __repr__(self) -> str:
+        return f"FinalObservation(index={self.index!r}, key={self.key!r})"
+
+
+class FinalGoalOffset(Extractor):
+    """``achieved_goal − desired_goal`` of the final Dict observation, ``(d,)``.
+
+    The natural outcome of goal-conditioned envs (Gymnasium-Robotics Fetch and
+    friends): how far, and in which direction, the episode ended from its goal.
+
+    Args:
+        achieved_key: the key of the achieved goal.
+        desired_key: the key of the desired goal.
+    """
+
+    def __init__(self, achieved_key: str = "achieved_goal", desired_key: str = "desired_goal"):
+        self.achieved_key = achieved_key
+        self.desired_key = desired_key
+        self.dim = None
+
+    def output_dim(self, observation_space: Any = None) -> int | None:
+        shape = _subspace_shape(observation_space, self.achieved_key)
+        return None if shape is None else int(np.prod(shape))
+
+    def __call__(self, traj: Trajectory) -> np.ndarray:
+        final = traj.observations[-1]
+        achieved = np.asarray(_select(final, self.achieved_key, "observation"), np.float64)
+        desired = np.asarray(_select(final, self.desired_key, "observation"), np.float64)
+        return (achieved - desired).reshape(-1)
+
+    def __repr__(self) -> str:
+        return f"FinalGoalOffset({self.achieved_key!r}, {self.desired_key!r})"
+
+
+class InfoStatistic(Extractor):
+    """A statistic of a numeric ``info`` key over the episode's T step infos.
+
+    Args:
+        key: the info key (its value a number or a fixed-size array).
+        statistic: ``"sum"``, ``"mean"``, ``"final"``, ``"initial"``, ``"min"`` or
+            ``"max"`` over the T steps.
+        dim: the value's size when it is not a scalar (default 1: a number).
+
+    Output: ``(dim,)``.
+
+    Example:
+        >>> from arl_wrappers import Trajectory
+        >>> traj = Trajectory(infos=[{"cost": 1.0}, {"cost": 3.0}])
+        >>> InfoStatistic("cost", "mean")(traj).tolist()
+        [2.0]
+    """
+
+    def __init__(self, key: str, statistic: str = "sum", dim: int = 1) -> None:
+        if statistic not in _STATISTICS:
+            raise ConfigurationError(f"statistic: expected one of {_STATISTICS}, got {statistic!r}")
+        if not isinstance(dim, int) or dim < 1:
+            raise ConfigurationError(f"dim: expected an int >= 1, got {dim!r}")
+        self.key = key
+        self.statistic = statistic
+        self.dim = dim
+
+    def _values(self, infos: list[dict[str, Any]]) -> np.ndarray:
+        """``(len(infos), dim)`` values of the key."""
+        try:
+            raw = [info[self.key] for info in infos]
+        except KeyError:
+            keys = next(sorted(i) for i in infos if self.key not in i)
+            raise ConfigurationError(
+                f"key: info key {self.key!r} missing from a step info (keys {keys})"
+            ) from None
+        return np.asarray(raw, dtype=np.float64).reshape(len(infos), -1)
+
+    def __call__(self, traj: Trajectory) -> np.ndarray:
+        if not traj.infos:
+            raise ValueRangeError("traj: the trajectory holds no step infos")
+        if self.statistic == "final":
+            return self._values(traj.infos[-1:])[0]
+        if self.statistic == "initial":
+            return self._values(traj.infos[:1])[0]
+        return getattr(np, self.statistic)(self._values(traj.infos), axis=0)  # (dim,)
+
+    def __repr__(self) -> str:
+        return f"InfoStatistic({self.key!r}, statistic={self.statistic!r}, dim={self.dim})"
+
+
+def info_sum(key: str, dim: int = 1) -> InfoStatistic:
+    """Σ_t info_t[key] over the episode, ``(dim,)``."""
+    return InfoStatistic(key, "sum", dim)
+
+
+def info_mean(key: str, dim: int = 1) -> InfoStatistic:
+    """(1/T) Σ_t info_t[key], ``(dim,)``."""
+    return InfoStatistic(key, "mean", dim)
+
+
+def info_final(key: str, dim: int = 1) -> InfoStatistic:
+    """info_T[key] of the last step, ``(dim,)``."""
+    return InfoStatistic(key, "final", dim)
+
+
+class EpisodeLength(Extractor):
+    """T, the number of steps of the episode, ``(1,)``."""
+
+    dim = 1
+
+    def __call__(self, traj: Trajectory) -> np.ndarray:
+        return np.array([float(len(traj.actions))])
+
+    def __repr__(self) -> str:
+        return "EpisodeLength()"
+
+
+class OutcomeFunction(Extractor):
+    """A user callable over the episode record, with a stated output length.
+
+    Args:
+        fn: ``fn(traj) -> (d,)`` numbers (e.g. a function of ``traj.observations``,
+            ``traj.actions`` and ``traj.infos``).
+        dim: d, if known (recommended: the wrappers check it against the model).
+        name: a label for error messages (default: ``fn.__name__``).
+
+    Example:
+        >>> import numpy as np
+        >>> from arl_wrappers import Trajectory
+        >>> energy = OutcomeFunction(lambda t: [np.sum(np.square(t.actions))], dim=1)
+        >>> energy(Trajectory(actions=[np.array([1.0, 2.0])])).tolist()
+        [5.0]
+    """
+
+    def __init__(self, fn: Callable[[Trajectory], Any], dim: int | None = None, name: str = ""):
+        if not callable(fn):
+            raise ConfigurationError(f"fn: expected a callable fn(traj), got {type(fn).__name__}")
+        if dim is not None and (not isinstance(dim, int) or dim < 1):
+            raise ConfigurationError(f"dim: expected None or an int >= 1, got {dim!r}")
+        self.fn = fn
+        self.dim = dim
+        self.name = name or getattr(fn, "__name__", type(fn).__name__)
+
+    def __call__(self, traj: Trajectory) -> np.ndarray:
+        return compute_outcome(self.fn, traj, self.dim, name=self.name)
+
+    def __repr__(self) -> str:
+        return f"OutcomeFunction({self.name}, dim={self.dim})"
+
+
+class Concat(Extractor):
+    """Several outcome functions side by side: ``[f1(traj), f2(traj), ...]``.
+
+    Args:
+        *parts: outcome functions; ``dim`` is the sum of theirs when all are known.
+    """
+
+    def __init__(self, *parts: Callable[[Trajectory], Any]) -> None:
+        if not parts:
+            raise ConfigurationError("parts: expected at least one outcome function")
+        for i, part in enumerate(parts):
+            if not callable(part):
+                raise ConfigurationError(f"parts: item {i} is not callable ({part!r})")
+        self.parts = parts
+        dims = [getattr(p, "dim", None) for p in parts]
+        self.dim = None if any(d is None for d in dims) else int(sum(dims))  # type: ignore[arg-type]
+
+    def output_dim(self, observation_space: Any = None) -> int | None:
+        dims = [outcome_dim(p, observation_space) for p in self.parts]
+        return None if any(d is None for d in dims) else int(sum(dims))  # type: ignore[arg-type]
+
+    def __call__(self, traj: Trajectory) -> np.ndarray:
+        return np.concatenate([compute_outcome(p, traj) for p in self.parts])
+
+    def __repr__(self) -> str:
+        return f"Concat({', '.join(repr(p) for p in self.parts)})"
+
+
+def outcome_dim(
+    outcome_fn: Callable[[Trajectory], Any], observation_space: Any = None
+) -> int | None:
+    """d of ``outcome_fn`` if it can be known before an episode, else None.
+
+    Uses ``outcome_fn.output_dim(observation_space)`` when defined (the extractors
+    here), else its ``dim`` attribute.
+    """
+    resolve = getattr(outcome_fn, "output_dim", None)
+    if callable(resolve):
+        return resolve(observation_space)
+    dim = getattr(outcome_fn, "dim", None)
+    return int(dim) if dim is not None else None
+
+
+def compute_outcome(
+    outcome_fn: Callable[[Trajectory], Any],
+    traj: Trajectory,
+    dim: int | None = None,
+    name: str | None = None,
+) -> np.ndarray:
+    """``outcome_fn(traj)`` as a checked finite float64 vector ``(d,)``.
+
+    Args:
+        outcome_fn: the outcome function.
+        traj: the episode's record.
+        dim: the expected length d, or None to accept any length ≥ 1.
+        name: how to call the function in error messages (default its repr/name).
+
+    Raises:
+        ShapeError: the output is not a vector of length ``dim``.
+        ValueRangeError: the output holds NaN/inf or is not numeric.
+    """
+    label = name or getattr(outcome_fn, "__name__", None) or repr(outcome_fn)
+    value = outcome_fn(traj)
+    try:
+        out = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise ValueRangeError(
+            f"outcome_fn: {label} returned {type(value).__name__}, expected numbers"
+        ) from exc
+    if out.ndim == 0:
+        out = out.reshape(1)
+    if out.ndim != 1 or out.shape[0] == 0:
+        raise ShapeError(f"outcome_fn: {label} returned shape {out.shape}, expected (d,)")
+    if dim is not None and out.shape[0] != dim:
+        raise ShapeError(f"outcome_fn: {label} returned shape {out.shape}, expected ({dim},)")
+    if not np.all(np.isfinite(out)):
+        raise ValueRangeError(f"outcome_fn: {label} returned non-finite values {out}")
+    return out

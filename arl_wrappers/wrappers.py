@@ -1,0 +1,550 @@
+"""Gymnasium wrappers that turn episodes into outcome records, and rewards into μ(o).
+
+Two wrappers, one concept each:
+
+- :class:`OutcomeWrapper` (env side; safe in subprocesses: it holds no reward model)
+  records each episode's trajectory and, at the episode's last step (terminated or
+  truncated), puts an :class:`~arl_wrappers.Episode` in ``info["arl_episode"]``:
+  the outcome o = φ(τ), a unique id, the env's own return (monitoring only), the
+  trajectory, and a :class:`~arl_wrappers.Replay` handle (reset seed + actions, and
+  the MuJoCo ``qpos``/``qvel`` after the reset where there is one). The agent does not
+  see the task reward: the wrapper's reward is 0.0 (``env_reward=True`` passes the
+  env's reward through), the env's own reward stays in ``info["arl_env_reward"]``.
+  Trainer-side integrations read the records and write μ(o) into what the agent
+  trains on: :class:`~arl_wrappers.ActiveRewardCallback` (SB3 buffers) or
+  :class:`ActiveRewardVecEnvWrapper` (SB3 VecEnv rewards).
+- :class:`ActiveRewardWrapper` — the one line for a single in-process env: it emits
+  the same records as :class:`OutcomeWrapper` (they share a private base class), also
+  holds the learner, calls its query loop every ``update_every`` finished episodes,
+  and rewards the episode's last step with μ(o_episode) (0 at every other step: a
+  sparse terminal reward).
+
+:class:`ActiveRewardVecEnvWrapper` (SB3 ``VecEnvWrapper``; needs stable-baselines3,
+imported lazily through the module ``__getattr__``) does the same relabelling on the
+trainer side of a ``DummyVecEnv``/``SubprocVecEnv`` whose sub-envs are wrapped with
+:class:`OutcomeWrapper`, reading ``infos[i]["arl_episode"]``.
+
+Ordering with other wrappers: :class:`OutcomeWrapper` must see the episode end, so
+``TimeLimit`` belongs *inside* it (``gym.make`` puts it there). Keys of other wrappers
+(``episode`` of ``RecordEpisodeStatistics``/``Monitor``) are left alone; a
+``RecordEpisodeStatistics`` inside records the env's true return, one outside the
+reward the agent sees.
+"""
+
+from __future__ import annotations
+
+import itertools
+import os
+import uuid
+from collections.abc import Callable, Sequence
+from typing import TYPE_CHECKING, Any, SupportsFloat
+
+import gymnasium as gym
+import numpy as np
+
+from arl_wrappers.acquisition import PolicyUpdate, REPSPolicyUpdate
+from arl_wrappers.episode import Episode, Replay, Trajectory
+from arl_wrappers.errors import ConfigurationError, DependencyNotInstalled, ShapeError
+from arl_wrappers.outcomes import compute_outcome, outcome_dim
+
+if TYPE_CHECKING:
+    from arl_wrappers.learner import ActiveRewardLearner, Query
+
+__all__ = [
+    "ENV_REWARD_KEY",
+    "EPISODE_KEY",
+    "ActiveRewardVecEnvWrapper",  # noqa: F822 - lazy: module __getattr__ (needs SB3)
+    "ActiveRewardWrapper",
+    "OutcomeWrapper",
+    "finished_episodes",
+]
+
+#: info key of the finished episode's :class:`~arl_wrappers.Episode` record.
+EPISODE_KEY = "arl_episode"
+#: info key of the env's own reward at every step (a float).
+ENV_REWARD_KEY = "arl_env_reward"
+
+_ids = itertools.count()
+_SEED_SALT = 0x41524C  # decorrelates the per-episode seeds from the env's own stream
+
+
+def _copy_obs(obs: Any) -> Any:
+    if isinstance(obs, dict):
+        return {k: np.array(v, copy=True) for k, v in obs.items()}
+    return np.array(obs, copy=True)
+
+
+def _simulator_state(env: gym.Env) -> dict[str, np.ndarray] | None:
+    """MuJoCo ``qpos``/``qvel`` of the unwrapped env, or None for other envs."""
+    data = getattr(env.unwrapped, "data", None)
+    qpos, qvel = getattr(data, "qpos", None), getattr(data, "qvel", None)
+    if qpos is None or qvel is None:
+        return None
+    return {"qpos": np.array(qpos, copy=True), "qvel": np.array(qvel, copy=True)}
+
+
+def _new_episode_id() -> str:
+    """pid, a process-local counter and 32 random bits: unique across workers and runs."""
+    return f"{os.getpid()}-{next(_ids)}-{uuid.uuid4().hex[:8]}"
+
+
+class _SharedEpisode(Episode):
+    """An :class:`~arl_wrappers.Episode` that ``copy.deepcopy`` shares instead of copying.
+
+    The records the wrappers emit are not modified after the episode's last step, and
+    SB3's ``DummyVecEnv`` deep-copies every step's infos: copying each record's
+    trajectory would cost about 0.2 ms per episode (measured on Reacher-v5, 50 steps),
+    a few per cent of PPO's throughput. Pickling (subprocesses) is unaffected.
+    """
+
+    def __deepcopy__(self, memo: dict[int, Any]) -> _SharedEpisode:
+        return self
+
+
+class _EpisodeRecorder(gym.Wrapper):
+    """Records each episode and emits its :class:`~arl_wrappers.Episode` at the end.
+
+    The shared machinery of :class:`OutcomeWrapper` and :class:`ActiveRewardWrapper`
+    (see :class:`OutcomeWrapper` for the arguments).
+    """
+
+    def __init__(
+        self,
+        env: gym.Env,
+        outcome_fn: Callable[[Trajectory], Any],
+        *,
+        env_reward: bool = False,
+        info_key: str = EPISODE_KEY,
+        keep_trajectory: bool = True,
+        record_state: bool = True,
+        reseed: bool = True,
+    ) -> None:
+        gym.Wrapper.__init__(self, env)
+        if not callable(outcome_fn):
+            raise ConfigurationError(
+                f"outcome_fn: expected a callable outcome_fn(traj) -> (d,), got "
+                f"{type(outcome_fn).__name__}"
+            )
+        inner: Any = env
+        while isinstance(inner, gym.Wrapper):
+            if isinstance(inner, _EpisodeRecorder) and inner.info_key == info_key:
+                raise ConfigurationError(
+                    f"env: already wrapped by an OutcomeWrapper writing info[{info_key!r}]"
+                )
+            inner = inner.env
+        self.outcome_fn = outcome_fn
+        self.env_reward = bool(env_reward)
+        self.info_key = info_key
+        self.keep_trajectory = bool(keep_trajectory)
+        self.record_state = bool(record_state)
+        self.reseed = bool(reseed)
+        self.outcome_dim: int | None = outcome_dim(outcome_fn, env.observation_space)
+        self.n_episodes = 0
+        self.n_dropped = 0
+        self._seed_rng: np.random.Generator | None = None
+        self._traj: Trajectory | None = None
+        self._replay: Replay | None = None
+
+    # ------------------------------------------------------------------ gym API
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[Any, dict[str, Any]]:
+        """Reset the env (with a recorded seed) and start recording an episode."""
+        if self._traj is not None and len(self._traj) > 0:
+            self.n_dropped += 1
+        if seed is not None:
+            self._seed_rng = np.random.default_rng([int(seed), _SEED_SALT])
+            episode_seed: int | None = int(seed)
+        elif self.reseed:
+            if self._seed_rng is None:
+                self._seed_rng = np.random.default_rng()
+            episode_seed = int(self._seed_rng.integers(2**31 - 1))
+        else:
+            episode_seed = None
+        obs, info = self.env.reset(seed=episode_seed, options=options)
+        spec = self.env.spec
+        self._traj = Trajectory(observations=[_copy_obs(obs)])
+        self._replay = Replay(
+            seed=episode_seed,
+            actions=self._traj.actions,
+            initial_state=_simulator_state(self.env) if self.record_state else None,
+            env_id=spec.id if spec is not None else None,
+            reset_options=dict(options) if options else None,
+        )
+        return obs, info
+
+    def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
+        """Step the env, record the transition, emit the record at the episode end."""
+        if self._traj is None:
+            raise gym.error.ResetNeeded("OutcomeWrapper: call reset() before step()")
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        env_reward = float(reward)
+        traj = self._traj
+        traj.observations.append(_copy_obs(obs))
+        traj.actions.append(np.array(action, copy=True))
+        traj.rewards.append(env_reward)
+        traj.infos.append(dict(info))  # a copy: later keys (ours, the VecEnv's) stay out
+        info[ENV_REWARD_KEY] = env_reward
+        if terminated or truncated:
+            info[self.info_key] = self._finish(bool(terminated), bool(truncated))
+        return obs, (env_reward if self.env_reward else 0.0), terminated, truncated, info
+
+    # ---------------------------------------------------------------- internals
+    def _finish(self, terminated: bool, truncated: bool) -> Episode:
+        traj, replay = self._traj, self._replay
+        assert traj is not None and replay is not None
+        outcome = compute_outcome(self.outcome_fn, traj, self.outcome_dim)
+        if self.outcome_dim is None:
+            self.outcome_dim = int(outcome.shape[0])
+        self.n_episodes += 1
+        self._traj = self._replay = None
+        return _SharedEpisode(
+            outcome=outcome,
+            episode_id=_new_episode_id(),
+            true_return=float(np.sum(traj.rewards)),
+            trajectory=traj if self.keep_trajectory else None,
+            replay=replay,
+            info={"length": len(traj), "terminated": terminated, "truncated": truncated},
+        )
+
+
+class OutcomeWrapper(_EpisodeRecorder, gym.utils.RecordConstructorArgs):
+    """Records each episode and emits its :class:`~arl_wrappers.Episode` at the end.
+
+    At the last step of an episode (``terminated or truncated``) the step's ``info``
+    gets ``info[info_key]``: an :class:`~arl_wrappers.Episode` with
+
+    - ``outcome``: ``outcome_fn(trajectory)``, ``(d,)`` float64;
+    - ``episode_id``: ``"<pid>-<counter>-<random hex>"``, unique across subprocesses;
+    - ``true_return``: Σ of the env's own rewards (monitoring; never the model's input);
+    - ``trajectory``: the :class:`~arl_wrappers.Trajectory` (``keep_trajectory``);
+    - ``replay``: :class:`~arl_wrappers.Replay` with the reset seed, the actions, the
+      MuJoCo state after the reset (``initial_state``), the env id and reset options;
+    - ``info``: ``{"length": T, "terminated": bool, "truncated": bool}``.
+
+    Every step's info also gets ``info["arl_env_reward"]`` (the env's own reward).
+    The record is not modified after it is emitted; ``copy.deepcopy`` returns it as
+    is (SB3's ``DummyVecEnv`` deep-copies every step's infos).
+
+    Seeding: with ``reseed=True`` every ``reset()`` without a seed passes the env a
+    fresh seed drawn from a generator seeded by the last explicit seed (fresh entropy
+    if none), so each episode's :class:`~arl_wrappers.Replay` seed reproduces it and
+    seeded runs stay deterministic. ``reseed=False`` leaves resets alone (the replay
+    seed is then None except after an explicit seed).
+
+    Args:
+        env: the env to wrap (Box, Dict or Discrete spaces; ``TimeLimit`` inside).
+        outcome_fn: ``outcome_fn(traj) -> (d,)`` (see :mod:`arl_wrappers.outcomes`).
+        env_reward: pass the env's reward through as the step reward (default False:
+            the wrapper's reward is 0.0; trainer-side relabelling supplies μ(o)).
+        info_key: the info key of the episode record.
+        keep_trajectory: attach the trajectory to the record (False: only the
+            outcome and the replay handle travel back from subprocesses).
+        record_state: store the MuJoCo state after each reset in the replay handle.
+        reseed: draw a replayable seed for each unseeded reset (see above).
+
+    The (light) constructor arguments are recorded, so ``env.spec.make()`` re-creates
+    the wrapped env (``check_env`` does).
+
+    Attributes:
+        outcome_dim: d when known before the first episode (from ``outcome_fn`` and
+            the observation space), else None until the first episode ends.
+        n_episodes: episodes finished so far.
+        n_dropped: episodes abandoned by a ``reset()`` before their end.
+
+    Example:
+        >>> import gymnasium as gym
+        >>> from arl_wrappers.outcomes import FinalObservation
+        >>> env = OutcomeWrapper(gym.make("CartPole-v1"), FinalObservation(index=[0, 2]))
+        >>> _ = env.reset(seed=0)
+        >>> done = False
+        >>> while not done:
+        ...     _, reward, terminated, truncated, info = env.step(0)
+        ...     done = terminated or truncated
+        >>> episode = info["arl_episode"]
+        >>> episode.outcome.shape, reward, episode.true_return, episode.replay.seed
+        ((2,), 0.0, 11.0, 0)
+    """
+
+    def __init__(
+        self,
+        env: gym.Env,
+        outcome_fn: Callable[[Trajectory], Any],
+        *,
+        env_reward: bool = False,
+        info_key: str = EPISODE_KEY,
+        keep_trajectory: bool = True,
+        record_state: bool = True,
+        reseed: bool = True,
+    ) -> None:
+        # recorded (not copied) arguments: ``env.spec.make()`` re-creates the wrapper
+        gym.utils.RecordConstructorArgs.__init__(
+            self,
+            _disable_deepcopy=True,
+            outcome_fn=outcome_fn,
+            env_reward=env_reward,
+            info_key=info_key,
+            keep_trajectory=keep_trajectory,
+            record_state=record_state,
+            reseed=reseed,
+        )
+        super().__init__(
+            env,
+            outcome_fn,
+            env_reward=env_reward,
+            info_key=info_key,
+            keep_trajectory=keep_trajectory,
+            record_state=record_state,
+            reseed=reseed,
+        )
+
+
+class ActiveRewardWrapper(_EpisodeRecorder):
+    """The one line: outcomes, the query loop and the learned reward μ(o) in one env.
+
+    For a single in-process env (or the sub-envs of a Gymnasium ``SyncVectorEnv``:
+    they share the learner object). The step reward is
+
+    - μ(o_episode), the reward model's posterior mean at the episode's outcome, at the
+      episode's last step (terminated or truncated), and
+    - 0.0 at every other step
+
+    (a sparse terminal reward; its sum over the episode is μ(o)). With
+    ``auto_update=True``, every ``update_every`` finished episodes form an iteration:
+    ``learner.update(episodes, policy_update)`` runs the query loop (asks the oracle,
+    stores ratings, refits) *before* the reward of the episode that completed the
+    iteration is computed. ``auto_update=False`` freezes the model from the env's
+    point of view: updates are left to a callback (:class:`~arl_wrappers.
+    ActiveRewardCallback`) or to :meth:`update`. A learner that changes between two
+    seeded runs makes the env non-deterministic, so ``check_env`` needs a frozen model.
+
+    Do not use it in subprocess vector envs (``SubprocVecEnv``, ``AsyncVectorEnv``):
+    each worker would hold its own stale copy of the learner. Wrap the sub-envs with
+    :class:`OutcomeWrapper` and relabel on the trainer side instead. For the same
+    reason its arguments are not recorded in ``env.spec``: a re-created env would hold
+    a copy of the learner, so Gymnasium refuses to re-create it.
+
+    Args:
+        env: the env to wrap.
+        outcome_fn: ``outcome_fn(traj) -> (d,)``; d must equal the model's outcome_dim.
+        learner: the :class:`~arl_wrappers.ActiveRewardLearner`.
+        update_every: finished episodes per learner iteration (≥ 1).
+        policy_update: the surrogate policy update EPD scores with (rewards
+            ``(B, N)`` → weights ``(B, N)``); default episodic REPS,
+            :class:`~arl_wrappers.acquisition.REPSPolicyUpdate` (ε = 0.5).
+        auto_update: run the query loop from inside the env (see above).
+        **kwargs: :class:`OutcomeWrapper` keyword arguments (``info_key``,
+            ``keep_trajectory``, ``record_state``, ``reseed``).
+
+    Attributes:
+        pending: the finished episodes of the iteration in progress.
+        last_queries: the queries of the latest update.
+
+    Example:
+        >>> import gymnasium as gym
+        >>> import arl_wrappers as arl
+        >>> from arl_wrappers.outcomes import EpisodeLength
+        >>> oracle = arl.NoisyOracle(lambda ep: ep.true_return, noise_std=1.0, seed=0)
+        >>> learner = arl.ActiveRewardLearner(arl.GPRewardModel(1), oracle)
+        >>> env = ActiveRewardWrapper(gym.make("CartPole-v1"), EpisodeLength(), learner,
+        ...                           update_every=2)
+        >>> _ = env.reset(seed=0)
+        >>> _ = env.action_space.seed(0)
+        >>> for _ in range(100):
+        ...     _, reward, terminated, truncated, info = env.step(env.action_space.sample())
+        ...     if terminated or truncated:
+        ...         _ = env.reset()
+        >>> learner.iteration >= 1 and learner.total_queries >= 1
+        True
+    """
+
+    def __init__(
+        self,
+        env: gym.Env,
+        outcome_fn: Callable[[Trajectory], Any],
+        learner: ActiveRewardLearner,
+        *,
+        update_every: int = 10,
+        policy_update: PolicyUpdate | None = None,
+        auto_update: bool = True,
+        **kwargs: Any,
+    ) -> None:
+        super().__init__(env, outcome_fn, env_reward=False, **kwargs)
+        if not callable(getattr(learner, "update", None)) or not hasattr(learner, "model"):
+            raise ConfigurationError(
+                f"learner: expected an ActiveRewardLearner, got {type(learner).__name__}"
+            )
+        if not isinstance(update_every, int) or update_every < 1:
+            raise ConfigurationError(f"update_every: expected an int >= 1, got {update_every!r}")
+        model_dim = int(learner.model.outcome_dim)
+        if self.outcome_dim is not None and self.outcome_dim != model_dim:
+            raise ShapeError(
+                f"outcome_fn: produces outcomes of length {self.outcome_dim}, but the "
+                f"learner's model has outcome_dim={model_dim}"
+            )
+        self.outcome_dim = model_dim
+        self.learner = learner
+        self.update_every = update_every
+        self.policy_update = policy_update if policy_update is not None else REPSPolicyUpdate()
+        self.auto_update = bool(auto_update)
+        self.pending: list[Episode] = []
+        self.last_queries: list[Query] = []
+
+    def update(self) -> list[Query]:
+        """Run the learner's query loop over the pending episodes now; clears them."""
+        episodes, self.pending = self.pending, []
+        if episodes:
+            self.last_queries = self.learner.update(episodes, policy_update=self.policy_update)
+        return self.last_queries
+
+    def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
+        """Step; at an episode's end the reward is μ(o_episode), else 0.0."""
+        obs, _, terminated, truncated, info = super().step(action)
+        reward = 0.0
+        episode = info.get(self.info_key)
+        if isinstance(episode, Episode):
+            if self.auto_update:
+                self.pending.append(episode)
+                if len(self.pending) >= self.update_every:
+                    self.update()
+            reward = float(self.learner.reward(episode.outcome[None, :])[0])
+        return obs, reward, terminated, truncated, info
+
+
+def finished_episodes(infos: Any, info_key: str = EPISODE_KEY) -> list[tuple[int, Episode]]:
+    """``(env index, Episode)`` of every episode that ended in a vector-env step.
+
+    Reads both layouts: SB3 VecEnvs (a list of per-env info dicts) and Gymnasium
+    vector envs (a dict of arrays with ``_key`` masks).
+    """
+    out: list[tuple[int, Episode]] = []
+    if isinstance(infos, dict):
+        values, mask = infos.get(info_key), infos.get(f"_{info_key}")
+        if values is None:
+            return out
+        for i, ep in enumerate(values):
+            if (mask is None or mask[i]) and isinstance(ep, Episode):
+                out.append((i, ep))
+        return out
+    for i, info in enumerate(infos):
+        ep = info.get(info_key)
+        if isinstance(ep, Episode):
+            out.append((i, ep))
+    return out
+
+
+# ---------------------------------------------------------------- SB3 (lazy)
+_VEC_DOC = """Trainer-side relabelling of an SB3 VecEnv whose sub-envs carry OutcomeWrapper.
+
+    The reward the agent sees is μ(o_episode) at each episode's last step and 0.0 at
+    every other step; μ comes from the learner in the trainer process (the reward
+    model never travels to ``SubprocVecEnv`` workers). Every ``update_every``
+    episodes finished across all sub-envs form an iteration: ``learner.update(...)``
+    runs before the rewards of that step are computed. With ``auto_update=False`` the
+    model is only read (updates left to the caller or a callback).
+
+    The rewards are computed when the step happens; rewards already stored in an
+    agent's buffer are not revisited (that is what
+    :class:`~arl_wrappers.ActiveRewardCallback` does). Place it below ``VecNormalize``
+    so that normalisation sees μ(o).
+
+    Args:
+        venv: the SB3 VecEnv (its sub-envs wrapped with :class:`OutcomeWrapper`).
+        learner: the :class:`~arl_wrappers.ActiveRewardLearner`.
+        update_every: finished episodes per learner iteration (default: 10).
+        policy_update: surrogate policy update for EPD (default
+            :class:`~arl_wrappers.acquisition.REPSPolicyUpdate`).
+        auto_update: run the query loop from inside ``step_wait``.
+        info_key: the info key of the episode records.
+
+    Attributes:
+        pending: ``(env index, Episode)`` of the iteration in progress.
+        last_queries: the queries of the latest update.
+    """
+
+_VEC_CLASS: type | None = None
+
+
+def _vec_env_wrapper_class() -> type:
+    """Define the SB3 ``VecEnvWrapper`` subclass on first use (SB3 imported here)."""
+    global _VEC_CLASS
+    if _VEC_CLASS is not None:
+        return _VEC_CLASS
+    try:
+        from stable_baselines3.common.vec_env import VecEnvWrapper
+    except ImportError as exc:  # pragma: no cover - exercised in a subprocess test
+        raise DependencyNotInstalled(
+            "ActiveRewardVecEnvWrapper needs stable-baselines3: pip install 'arl-wrappers[sb3]'"
+        ) from exc
+
+    class ActiveRewardVecEnvWrapper(VecEnvWrapper):
+        __doc__ = _VEC_DOC
+
+        def __init__(
+            self,
+            venv: Any,
+            learner: ActiveRewardLearner,
+            update_every: int = 10,
+            policy_update: PolicyUpdate | None = None,
+            auto_update: bool = True,
+            info_key: str = EPISODE_KEY,
+        ) -> None:
+            super().__init__(venv)
+            if not isinstance(update_every, int) or update_every < 1:
+                raise ConfigurationError(
+                    f"update_every: expected an int >= 1, got {update_every!r}"
+                )
+            self.learner = learner
+            self.update_every = update_every
+            self.policy_update = policy_update if policy_update is not None else REPSPolicyUpdate()
+            self.auto_update = bool(auto_update)
+            self.info_key = info_key
+            self.pending: list[tuple[int, Episode]] = []
+            self.last_queries: list[Query] = []
+
+        def reset(self) -> Any:
+            return self.venv.reset()
+
+        def update(self) -> list[Query]:
+            """Run the query loop over the pending episodes now; clears them."""
+            episodes, self.pending = [ep for _, ep in self.pending], []
+            if episodes:
+                self.last_queries = self.learner.update(episodes, policy_update=self.policy_update)
+            return self.last_queries
+
+        def step_wait(self) -> Any:
+            obs, _, dones, infos = self.venv.step_wait()
+            missing = [i for i in np.flatnonzero(dones) if self.info_key not in infos[i]]
+            if missing:
+                raise ConfigurationError(
+                    f"venv: sub-env {missing[0]} finished an episode without "
+                    f"info[{self.info_key!r}]: wrap each sub-env with "
+                    "arl_wrappers.OutcomeWrapper (inside any TimeLimit-like wrapper "
+                    "that ends episodes)"
+                )
+            rewards = np.zeros(self.num_envs, dtype=np.float32)
+            finished = finished_episodes(infos, self.info_key)
+            for i, ep in finished:
+                if self.auto_update:
+                    self.pending.append((i, ep))
+                    if len(self.pending) >= self.update_every:
+                        self.update()
+            if finished:
+                idx = [i for i, _ in finished]
+                mu = self.learner.rewards_for([ep for _, ep in finished])
+                rewards[idx] = mu
+            return obs, rewards, dones, infos
+
+    ActiveRewardVecEnvWrapper.__module__ = __name__
+    _VEC_CLASS = ActiveRewardVecEnvWrapper
+    return _VEC_CLASS
+
+
+def __getattr__(name: str) -> Any:
+    if name == "ActiveRewardVecEnvWrapper":
+        return _vec_env_wrapper_class()
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def __dir__() -> Sequence[str]:
+    return sorted(set(globals()) | {"ActiveRewardVecEnvWrapper"})
