@@ -64,3 +64,12 @@ def test_sb3_fetch_reach(capsys):
     out = capsys.readouterr().out
     assert "initial policy: true return" in out and "queries used:" in out
     assert result["iterations"] == 2 and result["queries"] >= 1
+
+
+def test_torchrl_ppo(capsys):
+    pytest.importorskip("torchrl")
+    ex = load("torchrl_ppo")
+    result = ex.main(ex.Args(iterations=2, horizon=10, epochs=1))
+    out = capsys.readouterr().out
+    assert out.count("iter ") == 2 and "queries used:" in out
+    assert result["iterations"] == 2 and result["queries"] >= 1  # the prior is uncertain
