@@ -193,7 +193,7 @@ class GPRewardModel:
         scale_outcomes: bool = True,
         device: str | torch.device = "cpu",
         noise_floor: float = 1e-4,
-        n_restarts: int = 3,
+        n_restarts: int = 2,
         max_iter: int = 200,
         seed: int = 0,
         optimizer: str = "scipy",

@@ -30,7 +30,7 @@ class Args:
     )
     dim: int = field(default=5, metadata={"help": "outcome dimension d"})
     repeats: int = field(default=3, metadata={"help": "repeats per setting (median reported)"})
-    restarts: int = field(default=3, metadata={"help": "L-BFGS restarts per fit"})
+    restarts: int = field(default=2, metadata={"help": "L-BFGS restarts per fit"})
     device: str = field(
         default="cuda" if torch.cuda.is_available() else "cpu", metadata={"help": "torch device"}
     )

@@ -1,0 +1,215 @@
+"""The paper's experiments (Daniel et al., Section 6) as :class:`Experiment` configs.
+
+Shared five-link base (measured to work on these 2-core machines): 50 rollouts per
+iteration, 40 iterations, REPS ε = 0.5 with a diagonal Gaussian N(0, I) over the 100
+DMP weights, the programmed expert's noise σ = 20, history limited to the current
+iteration and sparse sampling unless the figure lifts them, PI/EI/UCB/Hedge with the
+query threshold λ = 1.1 unless the figure varies it, PI with ξ = 0.5 (:data:`PI_XI`).
+``--quick`` runs 3 iterations of 12 rollouts (seconds per run) for smoke tests.
+"""
+
+from __future__ import annotations
+
+from arl_wrappers.experiments.runner import Experiment, Method
+
+__all__ = ["EXPERIMENTS", "PI_XI", "get_experiment"]
+
+_FL = {"task": "five_link", "iterations": 40, "samples": 50}
+
+
+#: PI's exploration margin ξ (rating-std units). With Hoffman et al.'s ξ = 0.01 PI
+#: stalls on five-link: after the first fit (2 ratings, ARD lengthscales ~0.04 rad)
+#: the rated incumbent, itself a candidate, has PI ≈ 0.5 and beats every unrated
+#: outcome, so sparse sampling stops in every later iteration (measured: 2 ratings,
+#: final reward 704 +- 140, 3/3 seeds). ξ = 0.5 lowers the incumbent's score (its
+#: σ is small) and PI queries again (probe, 2 seeds: 987 +- 6 with 118 ratings).
+PI_XI = 0.5
+
+
+def _pi(label: str, lam: float, **kw: object) -> Method:
+    params = {"threshold": lam, "xi": PI_XI}
+    return Method(label, acquisition="pi", params=params, **kw)  # type: ignore[arg-type]
+
+
+def _epd(label: str, kappa: float, strategy: str = "sigma", **kw: object) -> Method:
+    return Method(
+        label,
+        acquisition="epd",
+        params={"kappa": kappa, "strategy": strategy, "n_samples": 10},
+        **kw,  # type: ignore[arg-type]
+    )
+
+
+def _table2(task: str, n_vp: int, paper: str) -> Experiment:
+    methods = []
+    for k in (5, 10, 20):
+        methods.append(_pi(f"ARL {k} UI", 1.1, max_queries=k))
+    for k in (5, 10, 20):
+        methods.append(_epd(f"ARL-EPD {k} UI", 0.02, max_queries=k))
+    for k in (5, 10, 20):
+        methods.append(Method(f"IRL {k} UI", learner="irl", acquisition="none", max_queries=k))
+    return Experiment(
+        name=f"table2_via{n_vp}",
+        title=f"Table 2: ARL (PI; EPD) vs MaxEnt IRL, {n_vp} via point(s)",
+        task=task,
+        methods=tuple(methods),
+        iterations=30,
+        samples=30,
+        quick_iterations=2,
+        quick_samples=10,
+        kind="table",
+        paper=paper,
+    )
+
+
+EXPERIMENTS: dict[str, Experiment] = {
+    e.name: e
+    for e in [
+        Experiment(
+            name="fig4_acquisition",
+            title="Fig. 4: acquisition functions vs vanilla REPS, five-link",
+            methods=(
+                _pi("PI", 1.1),
+                Method("EI", acquisition="ei", params={"threshold": 1.1}),
+                Method("GP-UCB", acquisition="ucb", params={"threshold": 1.1}),
+                Method("GP-Hedge", acquisition="hedge", params={"threshold": 1.1}),
+                Method("vanilla REPS", acquisition="none"),
+            ),
+            paper="similar asymptotic reward; GP-UCB asks many queries; PI lowest asymptote "
+            "but fewest queries; vanilla REPS rates every sample",
+            **_FL,  # type: ignore[arg-type]
+        ),
+        Experiment(
+            name="fig5_threshold",
+            title="Fig. 5: PI threshold lambda, five-link",
+            methods=tuple(_pi(f"PI lambda={lam:g}", lam) for lam in (1.1, 1.3, 1.5, 2.0, 10.0)),
+            paper="stable up to 1.3, degrades at 2, fails at 10; 1.5 halves queries vs 1.3",
+            **_FL,  # type: ignore[arg-type]
+        ),
+        Experiment(
+            name="fig6_sparse",
+            title="Fig. 6: sparse sampling on/off (PI lambda=1.1), five-link",
+            methods=(_pi("PI sparse", 1.1), _pi("PI not sparse", 1.1, sparse=False)),
+            paper="equal asymptotic reward, sparse needs considerably fewer queries",
+            **_FL,  # type: ignore[arg-type]
+        ),
+        Experiment(
+            name="fig8_bo",
+            title="Fig. 8: ARL (PI) vs direct BO over omega (PI), 50 queries, five-link",
+            methods=(
+                _pi("ARL (PI)", 1.1, max_queries=50),
+                Method("BO on omega (PI)", learner="bo", acquisition="pi", max_queries=50),
+            ),
+            kind="queries",
+            paper="BO does not converge within 50 queries; ARL significantly better "
+            "after 50 queries (p < 0.05); standard error shown",
+            **_FL,  # type: ignore[arg-type]
+        ),
+        _table2(
+            "via1",
+            1,
+            "ARL 995+-2.48 / 999+-0.25 / 999+-0.25, IRL 983+-3.31 / 977+-6.33 / 984+-3.04 "
+            "after 5 / 10 / 20 UIs",
+        ),
+        _table2(
+            "via2",
+            2,
+            "ARL 970+-13.1 / 998+-1.13 / 999+-0.17, IRL 994+-1.88 / 996+-0.476 / "
+            "996+-0.56 after 5 / 10 / 20 UIs",
+        ),
+        Experiment(
+            name="fig9_sb3",
+            title="Fig. 9: a second policy learner (SB3 PPO via the callback) vs REPS, 1 VP",
+            task="via1",
+            methods=(
+                _epd("REPS + EPD", 0.02),
+                _epd("PPO + EPD", 0.02, learner="sb3"),
+            ),
+            iterations=30,
+            samples=30,
+            quick_iterations=2,
+            quick_samples=4,
+            paper="REPS and BPG (Bayesian policy gradient) both learn the task with ARL "
+            "(read off the figure: both approach ~1000)",
+        ),
+        Experiment(
+            name="fig10_epd_vs_pi",
+            title="Fig. 10: EPD (kappa=0.02) vs PI (lambda=1.1), five-link",
+            methods=(_epd("EPD kappa=0.02", 0.02), _pi("PI lambda=1.1", 1.1)),
+            paper="similar reward, EPD fewer queries; PI keeps querying after convergence, "
+            "EPD stops (around episode 400)",
+            **_FL,  # type: ignore[arg-type]
+        ),
+        Experiment(
+            name="fig11_unconstrained",
+            title="Fig. 11: no sparse sampling, full history: EPD (0.02) vs PI (1.5)",
+            methods=(
+                _epd("EPD kappa=0.02", 0.02, history=None, sparse=False),
+                _pi("PI lambda=1.5", 1.5, history=None, sparse=False),
+            ),
+            paper="both improve; PI needs almost twice as many queries as before, EPD "
+            "mostly unaffected",
+            **_FL,  # type: ignore[arg-type]
+        ),
+        Experiment(
+            name="fig12_epd_strategies",
+            title="Fig. 12: EPD sampling strategies (kappa=0.02), five-link",
+            methods=(
+                _epd("EPD sigma", 0.02, "sigma"),
+                _epd("EPD UCB", 0.02, "ucb"),
+                _epd("EPD LCB", 0.02, "lcb"),
+                _epd("EPD MC(10)", 0.02, "mc"),
+            ),
+            paper="sigma and LCB fewest queries; UCB more; MC(10) good but expensive",
+            **_FL,  # type: ignore[arg-type]
+        ),
+        Experiment(
+            name="fig14_pendulum",
+            title="Fig. 14: pendulum swing-up, HiREPS, EPD (kappa=0.001) vs PI (lambda=1.1)",
+            task="pendulum",
+            methods=tuple(
+                Method(
+                    m.label,
+                    learner="hireps",
+                    acquisition=m.acquisition,
+                    params=m.params,
+                    options={"n_options": 100, "warmup_iterations": 3, "warmup_samples": 100},
+                )
+                for m in (_epd("EPD kappa=0.001", 0.001), _pi("PI lambda=1.1", 1.1))
+            ),
+            iterations=40,
+            samples=10,
+            quick_iterations=3,
+            quick_samples=10,
+            noise_std=10.0,
+            paper="EPD slightly better reward with less than half PI's queries",
+        ),
+        Experiment(
+            name="grasp_transfer",
+            title="Sec. 6.3: grasping the box (EPD) and reward transfer to the pestle",
+            task="grasp_box",
+            methods=(
+                _epd("EPD", 0.02, learner="transfer"),
+                Method("naive reward (box)", acquisition="naive"),
+            ),
+            iterations=20,
+            samples=30,
+            quick_iterations=2,
+            quick_samples=8,
+            paper="box learned in 3/3 real trials with 6, 12, 27 queries; naive reward "
+            "lifts but does not keep orientation; pestle learned with box ratings only",
+        ),
+    ]
+}
+
+
+def get_experiment(name: str) -> Experiment:
+    """The experiment called ``name`` (see :data:`EXPERIMENTS`)."""
+    try:
+        return EXPERIMENTS[name]
+    except KeyError:
+        from arl_wrappers.errors import ConfigurationError
+
+        raise ConfigurationError(
+            f"name: unknown experiment {name!r}; expected one of {sorted(EXPERIMENTS)}"
+        ) from None

@@ -1,0 +1,157 @@
+"""The experiment runner: the ``--quick`` path of every paper experiment, the CLI, the
+IRL and BO baselines' pieces; full-budget runs are ``@pytest.mark.slow``."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from arl_wrappers.cli import main
+from arl_wrappers.experiments import EXPERIMENTS, RECORD_KEYS, read_records, run_experiment
+from arl_wrappers.experiments.irl import MaxEntIRL, outcome_features
+from arl_wrappers.plots import resample_by_queries
+
+#: Sane ranges of the true reward of each task.
+_RANGES = {
+    "five_link": (0.0, 1000.0),
+    "via1": (0.0, 1000.0),
+    "via2": (0.0, 1000.0),
+    "pendulum": (-500.0, 0.0),
+    "grasp_box": (-1000.0, 1000.0),
+}
+
+
+def _by_run(rows: list[dict]) -> dict[tuple[str, int], list[dict]]:
+    runs: dict[tuple[str, int], list[dict]] = {}
+    for r in rows:
+        runs.setdefault((r["method"], int(r["seed"])), []).append(r)
+    return runs
+
+
+@pytest.mark.parametrize("name", sorted(EXPERIMENTS))
+def test_quick_experiment(name: str, tmp_path: Path) -> None:
+    exp = EXPERIMENTS[name]
+    res = run_experiment(exp, 1, quick=True, out=tmp_path, workers=1, progress_bar=False)
+    folder = tmp_path / name
+    assert res["figure"] == folder / f"{name}.png"
+    assert res["figure"].stat().st_size > 5_000
+    rows = read_records(folder / "records.csv")
+    with (folder / "records.csv").open() as fh:
+        header = fh.readline().strip().split(",")
+    assert header[: len(RECORD_KEYS)] == list(RECORD_KEYS)
+    runs = _by_run(rows)
+    iterations, samples = exp.budget(quick=True)
+    labels = {r["method"] for r in rows}
+    for m in exp.methods:
+        assert any(label.startswith(m.label) for label in labels), m.label
+    lo, hi = _RANGES[exp.task]
+    for (label, _), run in runs.items():
+        if "BO" not in label:
+            assert len(run) == iterations, label
+            assert [r["episodes"] for r in run] == [samples * (i + 1) for i in range(iterations)]
+        q = np.array([r["total_queries"] for r in run])
+        assert np.all(np.diff(q) >= 0), f"{label}: cumulative queries must not decrease"
+        rewards = np.array([r["true_reward"] for r in run])
+        assert np.all((rewards >= lo) & (rewards <= hi)), (label, rewards)
+    summary = json.loads((folder / "summary.json").read_text())
+    assert summary["quick"] is True and summary["seeds"] == [0]
+    per_run = list((folder / "runs").glob("*.csv"))
+    assert len(per_run) == len(exp.methods)
+
+
+def test_vanilla_rates_every_sample_and_models_record_gp(tmp_path: Path) -> None:
+    exp = EXPERIMENTS["fig4_acquisition"]
+    run_experiment(exp, 1, quick=True, out=tmp_path, workers=1, progress_bar=False)
+    runs = _by_run(read_records(tmp_path / exp.name / "records.csv"))
+    _, samples = exp.budget(quick=True)
+    vanilla = runs[("vanilla REPS", 0)]
+    assert [r["total_queries"] for r in vanilla] == [samples * (i + 1) for i in range(3)]
+    pi = runs[("PI", 0)]
+    assert pi[-1]["total_queries"] < vanilla[-1]["total_queries"]
+    rated = [r for r in pi if r["total_queries"]]
+    assert rated and all(r["noise"] > 0 and r["outputscale"] > 0 for r in rated)
+    assert all(len(r["lengthscale"].split()) == 5 for r in rated)
+
+
+def test_transfer_asks_no_pestle_queries(tmp_path: Path) -> None:
+    exp = EXPERIMENTS["grasp_transfer"]
+    run_experiment(exp, 1, quick=True, out=tmp_path, workers=1, progress_bar=False)
+    runs = _by_run(read_records(tmp_path / exp.name / "records.csv"))
+    box, pestle = runs[("EPD box", 0)], runs[("EPD pestle", 0)]
+    assert box[-1]["total_queries"] >= 1
+    assert all(r["total_queries"] == 0 for r in pestle)
+    assert all(r["transferred_ratings"] == box[-1]["total_queries"] for r in pestle)
+    assert {r["grade"] for r in box + pestle} <= {-1.0, 0.0, 1.0}
+    assert all(r["total_queries"] == 0 for r in runs[("naive reward (box)", 0)])
+
+
+def test_parallel_spawn_workers(tmp_path: Path) -> None:
+    exp = EXPERIMENTS["fig6_sparse"]
+    res = run_experiment(exp, [0, 1], quick=True, out=tmp_path, workers=2, progress_bar=False)
+    runs = _by_run(read_records(res["records"]))
+    assert set(runs) == {(m.label, s) for m in exp.methods for s in (0, 1)}
+    # seeds differ
+    a, b = runs[("PI sparse", 0)], runs[("PI sparse", 1)]
+    assert a[-1]["true_reward"] != b[-1]["true_reward"]
+    assert res["summary"]["PI sparse"]["final_true_reward"]["n"] == 2
+
+
+def test_cli_reproduce(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["reproduce", "--list"]) == 0
+    listed = capsys.readouterr().out
+    assert all(name in listed for name in EXPERIMENTS)
+    out = tmp_path / "res"
+    argv = ["reproduce", "fig5_threshold", "--quick", "--out", str(out), "--workers", "1"]
+    assert main([*argv, "--no-progress"]) == 0
+    printed = capsys.readouterr().out
+    assert "PI lambda=10: final true reward" in printed
+    assert (out / "fig5_threshold" / "fig5_threshold.png").is_file()
+    assert main(["reproduce", "no_such_experiment", "--quick"]) != 0
+
+
+def test_maxent_irl_prefers_demonstrated_outcomes() -> None:
+    from arl_wrappers.policy_search import GaussianPolicy
+
+    rng = np.random.default_rng(0)
+    base = GaussianPolicy(np.zeros(2), np.eye(2), diagonal=True)
+    omegas = rng.standard_normal((400, 2))
+    demos = 0.05 * rng.standard_normal((10, 2))
+    irl = MaxEntIRL(demos, demos, base, l2=1e-3)
+    irl.bg_omegas, irl.bg_outcomes, irl.policies = [omegas], [omegas], [base]
+    irl.fit()
+    near, far = irl.reward(np.array([[0.0, 0.0], [1.0, -1.0]]))
+    assert near > far
+    assert outcome_features(np.ones((3, 2))).shape == (3, 4)
+
+
+def test_resample_by_queries() -> None:
+    run = [
+        {"total_queries": 0, "true_reward": 1.0},
+        {"total_queries": 3, "true_reward": 2.0},
+        {"total_queries": 5, "true_reward": 4.0},
+    ]
+    np.testing.assert_allclose(resample_by_queries(run, [0, 2, 3, 4, 5, 9]), [1, 1, 2, 2, 4, 4])
+
+
+@pytest.mark.slow
+def test_full_fig10_one_seed(tmp_path: Path) -> None:
+    """Full budget (40 x 50 rollouts): EPD and PI both learn the five-link task."""
+    res = run_experiment(
+        EXPERIMENTS["fig10_epd_vs_pi"], 1, out=tmp_path, workers=2, progress_bar=False
+    )
+    for label in ("EPD kappa=0.02", "PI lambda=1.1"):
+        s = res["summary"][label]
+        assert s["final_true_reward"]["mean"] > 900.0, label
+        assert 5 <= s["total_queries"]["mean"] <= 400, label
+
+
+@pytest.mark.slow
+def test_full_table2_via1_one_seed(tmp_path: Path) -> None:
+    """Full budget Table 2 (1 via point): ARL and IRL reach high true reward."""
+    res = run_experiment(EXPERIMENTS["table2_via1"], 1, out=tmp_path, workers=2)
+    assert res["summary"]["ARL 20 UI"]["final_true_reward"]["mean"] > 950.0
+    assert res["summary"]["ARL 20 UI"]["total_queries"]["mean"] <= 20
+    assert res["summary"]["IRL 20 UI"]["final_true_reward"]["mean"] > 900.0
