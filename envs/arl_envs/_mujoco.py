@@ -17,16 +17,18 @@ from __future__ import annotations
 
 from typing import Any
 
+import gymnasium as gym
 import mujoco
 import numpy as np
 from mujoco import rollout as _rollout
 
-from arl_wrappers._validation import as_matrix
+from arl_wrappers._validation import as_matrix, as_vector
 from arl_wrappers.errors import ConfigurationError, DependencyNotInstalled, ShapeError
 
 __all__ = [
     "OSMESA_HINT",
     "BatchRollout",
+    "MujocoStepEnv",
     "OffscreenRenderer",
     "get_state",
     "set_state",
@@ -198,3 +200,50 @@ class OffscreenRenderer:
         if self._renderer is not None:
             self._renderer.close()
             self._renderer = None
+
+
+class MujocoStepEnv(gym.Env[np.ndarray, np.ndarray]):
+    """What the step-based MuJoCo tasks share: rendering, closing, physics-state I/O, reset.
+
+    A subclass sets ``model``, ``data``, ``_renderer`` (an :class:`OffscreenRenderer`),
+    ``_nstate`` (the full-physics state size) and ``_t`` (control steps taken) in its
+    constructor, and the class attribute :attr:`episode_steps`; it may extend
+    :meth:`_reset_extra` for per-episode bookkeeping of its own.
+    """
+
+    #: control steps per episode (after them ``step`` raises ``ResetNeeded``)
+    episode_steps: int = 0
+
+    def render(self) -> np.ndarray | None:
+        """``(height, width, 3)`` uint8 frame with ``render_mode="rgb_array"``, else None."""
+        if self.render_mode != "rgb_array":
+            return None
+        return self._renderer.render(self.data)
+
+    def close(self) -> None:
+        """Free the renderer's GL context."""
+        self._renderer.close()
+
+    def physics_state(self) -> np.ndarray:
+        """Full physics state vector (``mjSTATE_FULLPHYSICS``) of the current state."""
+        return get_state(self.model, self.data)
+
+    def set_physics_state(self, state: Any, *, episode_over: bool = True) -> None:
+        """Show a physics state (e.g. the end of a batched rollout) for rendering.
+
+        Args:
+            state: full physics state vector.
+            episode_over: mark the episode ended (``step`` then needs a ``reset``).
+        """
+        set_state(self.model, self.data, as_vector(state, "state", length=self._nstate))
+        if episode_over:
+            self._t = self.episode_steps
+
+    def _reset_physics(self) -> None:
+        mujoco.mj_resetData(self.model, self.data)
+        mujoco.mj_kinematics(self.model, self.data)
+        self._reset_extra()
+        self._t = 0
+
+    def _reset_extra(self) -> None:
+        """Per-episode state of the subclass, cleared at every reset (none by default)."""

@@ -66,7 +66,6 @@ import math
 from pathlib import Path
 from typing import Any, SupportsFloat
 
-import gymnasium as gym
 import mujoco
 import numpy as np
 from gymnasium import spaces
@@ -74,9 +73,9 @@ from gymnasium.error import ResetNeeded
 
 from arl_envs._mujoco import (
     BatchRollout,
+    MujocoStepEnv,
     OffscreenRenderer,
     get_state,
-    set_state,
     state_slices,
 )
 from arl_wrappers._validation import as_matrix, as_vector
@@ -262,7 +261,7 @@ def _final_info(qpos: np.ndarray, end_effector: np.ndarray, reward: float) -> di
 
 
 # --------------------------------------------------------------------------- step env
-class FiveLinkReachEnv(gym.Env[np.ndarray, np.ndarray]):
+class FiveLinkReachEnv(MujocoStepEnv):
     """Five-link reaching, step-based: action = joint position targets (see module doc).
 
     Args:
@@ -276,6 +275,8 @@ class FiveLinkReachEnv(gym.Env[np.ndarray, np.ndarray]):
     one returns the true reward, ``terminated=True`` and ``info["outcome"]`` (final
     joint angles, rad), ``info["end_effector"]``, ``info["true_reward"]``.
     """
+
+    episode_steps = N_STEPS
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": int(round(1.0 / CONTROL_DT))}
 
@@ -336,41 +337,11 @@ class FiveLinkReachEnv(gym.Env[np.ndarray, np.ndarray]):
         reward = reward_from_position(ee, self.target)
         return obs, reward, True, False, _final_info(self.data.qpos, ee, reward)
 
-    def render(self) -> np.ndarray | None:
-        """``(height, width, 3)`` uint8 top view with ``render_mode="rgb_array"``, else None."""
-        if self.render_mode != "rgb_array":
-            return None
-        return self._renderer.render(self.data)
-
-    def close(self) -> None:
-        """Free the renderer's GL context."""
-        self._renderer.close()
-
     # ------------------------------------------------------------------ helpers
     @property
     def end_effector(self) -> np.ndarray:
         """``(2,)`` tip position (units) of the current state, from MuJoCo's kinematics."""
         return self.data.site_xpos[self._site, :2].copy()
-
-    def physics_state(self) -> np.ndarray:
-        """Full physics state vector (``mjSTATE_FULLPHYSICS``) of the current state."""
-        return get_state(self.model, self.data)
-
-    def set_physics_state(self, state: Any, *, episode_over: bool = True) -> None:
-        """Show a physics state (e.g. the end of a batched rollout) for rendering.
-
-        Args:
-            state: full physics state vector.
-            episode_over: mark the episode ended (``step`` then needs a ``reset``).
-        """
-        set_state(self.model, self.data, as_vector(state, "state", length=self._nstate))
-        if episode_over:
-            self._t = N_STEPS
-
-    def _reset_physics(self) -> None:
-        mujoco.mj_resetData(self.model, self.data)
-        mujoco.mj_kinematics(self.model, self.data)
-        self._t = 0
 
     def _obs(self) -> np.ndarray:
         return np.concatenate(

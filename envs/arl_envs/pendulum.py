@@ -114,13 +114,18 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, Literal, SupportsFloat
 
-import gymnasium as gym
 import mujoco
 import numpy as np
 from gymnasium import spaces
 from gymnasium.error import ResetNeeded
 
-from arl_envs._mujoco import BatchRollout, OffscreenRenderer, get_state, set_state, state_slices
+from arl_envs._mujoco import (
+    BatchRollout,
+    MujocoStepEnv,
+    OffscreenRenderer,
+    get_state,
+    state_slices,
+)
 from arl_wrappers._validation import as_matrix, as_vector
 from arl_wrappers.errors import ConfigurationError, ShapeError
 from arl_wrappers.policy_search.dmp import DMP
@@ -371,7 +376,7 @@ def _final_info(outcome: np.ndarray, p1: float, p2: float, final_angle: float) -
 
 
 # --------------------------------------------------------------------------- step env
-class PendulumSwingUpEnv(gym.Env[np.ndarray, np.ndarray]):
+class PendulumSwingUpEnv(MujocoStepEnv):
     """Pendulum swing-up, step-based: action = joint-angle target (see module doc).
 
     Args:
@@ -387,6 +392,8 @@ class PendulumSwingUpEnv(gym.Env[np.ndarray, np.ndarray]):
     has ``terminated=True`` and ``info["outcome"]``, ``"phi1"``, ``"phi2"``,
     ``"true_reward"`` (= ``phi1``), ``"final_angle"`` (rad).
     """
+
+    episode_steps = N_STEPS
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": int(round(1.0 / CONTROL_DT))}
 
@@ -457,50 +464,24 @@ class PendulumSwingUpEnv(gym.Env[np.ndarray, np.ndarray]):
         out, p1, p2 = _outcome(self._theta[None], self._dtheta[None], self.features, self.energy)
         return obs, reward, True, False, _final_info(out[0], p1[0], p2[0], theta)
 
-    def render(self) -> np.ndarray | None:
-        """``(height, width, 3)`` uint8 front view with ``render_mode="rgb_array"``, else None."""
-        if self.render_mode != "rgb_array":
-            return None
-        return self._renderer.render(self.data)
-
-    def close(self) -> None:
-        """Free the renderer's GL context."""
-        self._renderer.close()
-
     # ------------------------------------------------------------------ helpers
     @property
     def angle(self) -> float:
         """Current joint angle (rad, unwrapped; 0 hanging)."""
         return float(self.data.qpos[0])
 
-    def physics_state(self) -> np.ndarray:
-        """Full physics state vector (``mjSTATE_FULLPHYSICS``) of the current state."""
-        return get_state(self.model, self.data)
-
-    def set_physics_state(self, state: Any, *, episode_over: bool = True) -> None:
-        """Show a physics state (e.g. the end of a batched rollout) for rendering.
-
-        Args:
-            state: full physics state vector.
-            episode_over: mark the episode ended (``step`` then needs a ``reset``).
-        """
-        set_state(self.model, self.data, as_vector(state, "state", length=self._nstate))
-        if episode_over:
-            self._t = N_STEPS
-
-    def _reset_physics(self) -> None:
-        mujoco.mj_resetData(self.model, self.data)
-        mujoco.mj_kinematics(self.model, self.data)
-        self._theta[:] = 0.0
-        self._dtheta[:] = 0.0
-        self._t = 0
-
     def _obs(self) -> np.ndarray:
         th, om = float(self.data.qpos[0]), float(self.data.qvel[0])
         return np.array([th, om, math.cos(th), math.sin(th), self._t / N_STEPS])
 
+    def _reset_extra(self) -> None:
+        self._theta[:] = 0.0
+        self._dtheta[:] = 0.0
+
 
 # --------------------------------------------------------------------------- episodic env
+
+
 class PendulumSwingUpEpisodicEnv(EpisodicDMPEnv):
     """Pendulum swing-up, episodic: action = DMP weights ``omega`` (10,) of the target angle.
 

@@ -81,13 +81,18 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, SupportsFloat
 
-import gymnasium as gym
 import mujoco
 import numpy as np
 from gymnasium import spaces
 from gymnasium.error import ResetNeeded
 
-from arl_envs._mujoco import BatchRollout, OffscreenRenderer, get_state, set_state, state_slices
+from arl_envs._mujoco import (
+    BatchRollout,
+    MujocoStepEnv,
+    OffscreenRenderer,
+    get_state,
+    state_slices,
+)
 from arl_wrappers._validation import as_matrix, as_vector, check_positive
 from arl_wrappers.errors import ConfigurationError, ShapeError, ValueRangeError
 from arl_wrappers.policy_search.dmp import DMP
@@ -317,7 +322,7 @@ def _final_info(
 
 
 # --------------------------------------------------------------------------- step env
-class ViaPointEnv(gym.Env[np.ndarray, np.ndarray]):
+class ViaPointEnv(MujocoStepEnv):
     """Via-point task, step-based: action = position targets of the point mass (module doc).
 
     Args:
@@ -335,6 +340,8 @@ class ViaPointEnv(gym.Env[np.ndarray, np.ndarray]):
     (units), ``info["via_positions"]`` ``(k, 2)``, ``info["final_position"]``,
     ``info["true_reward"]``.
     """
+
+    episode_steps = N_STEPS
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": int(round(1.0 / CONTROL_DT))}
 
@@ -401,45 +408,17 @@ class ViaPointEnv(gym.Env[np.ndarray, np.ndarray]):
         info = _final_info(self._via_pos, self.via_points, self.data.qpos)
         return obs, info["true_reward"], True, False, info
 
-    def render(self) -> np.ndarray | None:
-        """``(height, width, 3)`` uint8 top view with ``render_mode="rgb_array"``, else None."""
-        if self.render_mode != "rgb_array":
-            return None
-        return self._renderer.render(self.data)
-
-    def close(self) -> None:
-        """Free the renderer's GL context."""
-        self._renderer.close()
-
     # ------------------------------------------------------------------ helpers
     @property
     def position(self) -> np.ndarray:
         """``(2,)`` current position of the mass (units)."""
         return self.data.qpos.copy()
 
-    def physics_state(self) -> np.ndarray:
-        """Full physics state vector (``mjSTATE_FULLPHYSICS``) of the current state."""
-        return get_state(self.model, self.data)
-
-    def set_physics_state(self, state: Any, *, episode_over: bool = True) -> None:
-        """Show a physics state (e.g. the end of a batched rollout) for rendering.
-
-        Args:
-            state: full physics state vector.
-            episode_over: mark the episode ended (``step`` then needs a ``reset``).
-        """
-        set_state(self.model, self.data, as_vector(state, "state", length=self._nstate))
-        if episode_over:
-            self._t = N_STEPS
-
-    def _reset_physics(self) -> None:
-        mujoco.mj_resetData(self.model, self.data)
-        mujoco.mj_kinematics(self.model, self.data)
-        self._via_pos[:] = 0.0
-        self._t = 0
-
     def _obs(self) -> np.ndarray:
         return np.concatenate([self.data.qpos, self.data.qvel, [self._t / N_STEPS]])
+
+    def _reset_extra(self) -> None:
+        self._via_pos[:] = 0.0
 
 
 class ViaPoint1Env(ViaPointEnv):
