@@ -24,10 +24,12 @@ from mujoco import rollout as _rollout
 
 from arl_wrappers._validation import as_matrix, as_vector
 from arl_wrappers.errors import ConfigurationError, DependencyNotInstalled, ShapeError
+from arl_wrappers.policy_search.episodic import EpisodicDMPEnv
 
 __all__ = [
     "OSMESA_HINT",
     "BatchRollout",
+    "FastEpisodicEnv",
     "MujocoStepEnv",
     "OffscreenRenderer",
     "get_state",
@@ -247,3 +249,45 @@ class MujocoStepEnv(gym.Env[np.ndarray, np.ndarray]):
 
     def _reset_extra(self) -> None:
         """Per-episode state of the subclass, cleared at every reset (none by default)."""
+
+
+class FastEpisodicEnv(EpisodicDMPEnv):
+    """An :class:`EpisodicDMPEnv` whose ``step`` can run through ``mujoco.rollout``.
+
+    What the episodic tasks share: with ``fast`` set (and no trajectory recording) a
+    step is one batched rollout of one ω instead of the generic step loop; ``render``
+    shows the final state of the last rollout; ``close`` also closes the rollout pool.
+    A subclass sets ``fast``, ``_runner`` (a :class:`BatchRollout`) and
+    ``_last_state = None`` in its constructor, stores the last rollout's final physics
+    state in ``_last_state`` from its ``rollout_batch``, and implements
+    :meth:`_fast_result`.
+    """
+
+    def _fast_result(self, res: dict[str, Any]) -> tuple[float, dict[str, Any]]:
+        """``(reward, info)`` of a one-row ``rollout_batch`` result."""
+        raise NotImplementedError
+
+    def render(self) -> Any:
+        """Render the final state of the last rollout (the start state before any step)."""
+        if self._last_state is not None:
+            self.step_env.set_physics_state(self._last_state)
+            self._last_state = None
+        return super().render()
+
+    def close(self) -> None:
+        """Close the inner env and the rollout thread pool."""
+        self._runner.close()
+        super().close()
+
+    def _run(self, omega: np.ndarray) -> tuple[float, dict[str, Any]]:
+        if not self.fast or self.record_trajectory:
+            self._last_state = None
+            return super()._run(omega)
+        if not self._fresh:  # draw the inner seed as the generic path does (the start is fixed)
+            self._inner_seed = int(self.np_random.integers(2**31 - 1))
+        self._fresh = False
+        reward, info = self._fast_result(self.rollout_batch(omega[None, :]))
+        info["return"] = reward
+        info["n_steps"] = self.step_env.episode_steps
+        info["inner_seed"] = self._inner_seed
+        return reward, info

@@ -73,6 +73,7 @@ from gymnasium.error import ResetNeeded
 
 from arl_envs._mujoco import (
     BatchRollout,
+    FastEpisodicEnv,
     MujocoStepEnv,
     OffscreenRenderer,
     get_state,
@@ -81,7 +82,6 @@ from arl_envs._mujoco import (
 from arl_wrappers._validation import as_matrix, as_vector
 from arl_wrappers.errors import ConfigurationError, ShapeError
 from arl_wrappers.policy_search.dmp import DMP
-from arl_wrappers.policy_search.episodic import EpisodicDMPEnv
 
 __all__ = [
     "ARMATURE",
@@ -350,7 +350,7 @@ class FiveLinkReachEnv(MujocoStepEnv):
 
 
 # --------------------------------------------------------------------------- episodic env
-class FiveLinkReachEpisodicEnv(EpisodicDMPEnv):
+class FiveLinkReachEpisodicEnv(FastEpisodicEnv):
     """Five-link reaching, episodic: action = DMP parameters ``omega`` (100,).
 
     Built from :class:`FiveLinkReachEnv` and :func:`make_dmp` by
@@ -449,29 +449,6 @@ class FiveLinkReachEpisodicEnv(EpisodicDMPEnv):
         self._last_state = final[-1].copy()
         return out
 
-    def render(self) -> Any:
-        """Render the final pose of the last rollout (the start pose before any step)."""
-        if self._last_state is not None:
-            self.step_env.set_physics_state(self._last_state)
-            self._last_state = None
-        return super().render()
-
-    def close(self) -> None:
-        """Close the inner env and the rollout thread pool."""
-        self._runner.close()
-        super().close()
-
-    def _run(self, omega: np.ndarray) -> tuple[float, dict[str, Any]]:
-        if not self.fast or self.record_trajectory:
-            self._last_state = None
-            return super()._run(omega)
-        if not self._fresh:  # draw the inner seed as the generic path does (the start is fixed)
-            self._inner_seed = int(self.np_random.integers(2**31 - 1))
-        self._fresh = False
-        res = self.rollout_batch(omega[None, :])
+    def _fast_result(self, res: dict[str, Any]) -> tuple[float, dict[str, Any]]:
         reward = float(res["rewards"][0])
-        info = _final_info(res["outcomes"][0], res["end_effectors"][0], reward)
-        info["return"] = reward
-        info["n_steps"] = N_STEPS
-        info["inner_seed"] = self._inner_seed
-        return reward, info
+        return reward, _final_info(res["outcomes"][0], res["end_effectors"][0], reward)

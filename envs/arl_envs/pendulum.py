@@ -121,6 +121,7 @@ from gymnasium.error import ResetNeeded
 
 from arl_envs._mujoco import (
     BatchRollout,
+    FastEpisodicEnv,
     MujocoStepEnv,
     OffscreenRenderer,
     get_state,
@@ -129,7 +130,6 @@ from arl_envs._mujoco import (
 from arl_wrappers._validation import as_matrix, as_vector
 from arl_wrappers.errors import ConfigurationError, ShapeError
 from arl_wrappers.policy_search.dmp import DMP
-from arl_wrappers.policy_search.episodic import EpisodicDMPEnv
 
 __all__ = [
     "CONTROL_DT",
@@ -482,7 +482,7 @@ class PendulumSwingUpEnv(MujocoStepEnv):
 # --------------------------------------------------------------------------- episodic env
 
 
-class PendulumSwingUpEpisodicEnv(EpisodicDMPEnv):
+class PendulumSwingUpEpisodicEnv(FastEpisodicEnv):
     """Pendulum swing-up, episodic: action = DMP weights ``omega`` (10,) of the target angle.
 
     Built from :class:`PendulumSwingUpEnv` and :func:`make_dmp` by
@@ -589,31 +589,8 @@ class PendulumSwingUpEpisodicEnv(EpisodicDMPEnv):
         self._last_state = states[-1, -1].copy()
         return out
 
-    def render(self) -> Any:
-        """Render the final state of the last rollout (hanging before any step)."""
-        if self._last_state is not None:
-            self.step_env.set_physics_state(self._last_state)
-            self._last_state = None
-        return super().render()
-
-    def close(self) -> None:
-        """Close the inner env and the rollout thread pool."""
-        self._runner.close()
-        super().close()
-
-    def _run(self, omega: np.ndarray) -> tuple[float, dict[str, Any]]:
-        if not self.fast or self.record_trajectory:
-            self._last_state = None
-            return super()._run(omega)
-        if not self._fresh:  # draw the inner seed as the generic path does
-            self._inner_seed = int(self.np_random.integers(2**31 - 1))
-        self._fresh = False
-        res = self.rollout_batch(omega[None, :])
+    def _fast_result(self, res: dict[str, Any]) -> tuple[float, dict[str, Any]]:
         info = _final_info(
             res["outcomes"][0], res["phi1"][0], res["phi2"][0], res["final_angles"][0]
         )
-        reward = info["phi1"]
-        info["return"] = reward
-        info["n_steps"] = N_STEPS
-        info["inner_seed"] = self._inner_seed
-        return reward, info
+        return info["phi1"], info

@@ -88,6 +88,7 @@ from gymnasium.error import ResetNeeded
 
 from arl_envs._mujoco import (
     BatchRollout,
+    FastEpisodicEnv,
     MujocoStepEnv,
     OffscreenRenderer,
     get_state,
@@ -96,7 +97,6 @@ from arl_envs._mujoco import (
 from arl_wrappers._validation import as_matrix, as_vector, check_positive
 from arl_wrappers.errors import ConfigurationError, ShapeError, ValueRangeError
 from arl_wrappers.policy_search.dmp import DMP
-from arl_wrappers.policy_search.episodic import EpisodicDMPEnv
 
 __all__ = [
     "CONTROL_DT",
@@ -436,7 +436,7 @@ class ViaPoint2Env(ViaPointEnv):
 
 
 # --------------------------------------------------------------------------- episodic env
-class ViaPointEpisodicEnv(EpisodicDMPEnv):
+class ViaPointEpisodicEnv(FastEpisodicEnv):
     """Via-point task, episodic: action = DMP parameters ``omega`` (20,).
 
     Built from :class:`ViaPointEnv` and :func:`make_dmp` by
@@ -548,32 +548,9 @@ class ViaPointEpisodicEnv(EpisodicDMPEnv):
         self._last_state = final[-1].copy()
         return out
 
-    def render(self) -> Any:
-        """Render the final state of the last rollout (the start before any step)."""
-        if self._last_state is not None:
-            self.step_env.set_physics_state(self._last_state)
-            self._last_state = None
-        return super().render()
-
-    def close(self) -> None:
-        """Close the inner env and the rollout thread pool."""
-        self._runner.close()
-        super().close()
-
-    def _run(self, omega: np.ndarray) -> tuple[float, dict[str, Any]]:
-        if not self.fast or self.record_trajectory:
-            self._last_state = None
-            return super()._run(omega)
-        if not self._fresh:  # draw the inner seed as the generic path does
-            self._inner_seed = int(self.np_random.integers(2**31 - 1))
-        self._fresh = False
-        res = self.rollout_batch(omega[None, :])
+    def _fast_result(self, res: dict[str, Any]) -> tuple[float, dict[str, Any]]:
         info = _final_info(res["via_positions"][0], self.via_points, res["final_positions"][0])
-        reward = info["true_reward"]
-        info["return"] = reward
-        info["n_steps"] = N_STEPS
-        info["inner_seed"] = self._inner_seed
-        return reward, info
+        return info["true_reward"], info
 
 
 class ViaPoint1EpisodicEnv(ViaPointEpisodicEnv):
