@@ -34,7 +34,7 @@ import torch
 
 from arl_wrappers._validation import check_positive, check_probability
 from arl_wrappers.errors import ConfigurationError, ShapeError
-from arl_wrappers.policy_search.agents import REPSUpdate
+from arl_wrappers.policy_search.agents import REPSUpdate, rank_one_kl
 
 if TYPE_CHECKING:
     from arl_wrappers.reward_model import GPRewardModel
@@ -320,9 +320,12 @@ class EPD(Acquisition):
     all candidates at once (ALGORITHMS.md §7.5): with C the latent posterior covariance
     between samples and candidates, a fantasy R = μ_j + s changes the sample means to
     μ + s·G[:, j] with G[i, j] = C_ij / (C_jj + β) (exact rank-one update); all P·N
-    fantasised mean vectors go through one batched ``policy_update`` call per chunk of
-    candidate columns (memory bounded by ``max_elements``), and the KL is taken in
-    weight space (Eq. 6).
+    fantasised mean vectors are weighed in one batched call per chunk of candidate
+    columns (memory bounded by ``max_elements``), and the KL is taken in weight space
+    (Eq. 6). The call is ``policy_update.rank_one_kl(mean, G_chunkᵀ, steps)`` where the
+    update offers it (:class:`REPSPolicyUpdate` does: a fused, warm-started REPS solve),
+    else :func:`~arl_wrappers.policy_search.agents.rank_one_kl` through its
+    ``log_weights`` (or weights).
 
     Args:
         kappa: κ, query when EPD ≥ κ (Eq. 4).
@@ -405,18 +408,25 @@ class EPD(Acquisition):
                 default: the candidates themselves.
         """
         update = policy_update if policy_update is not None else self.default_update
-        log_fn = getattr(update, "log_weights", None)
+        divergence = getattr(update, "rank_one_kl", None)
+        if divergence is None:
+            log_fn = getattr(update, "log_weights", None)
 
-        def log_weights(rewards: torch.Tensor) -> torch.Tensor:
-            if log_fn is not None:
-                return log_fn(rewards)
-            w = update(rewards)
-            if not isinstance(w, torch.Tensor) or w.shape != rewards.shape:
-                raise ShapeError(
-                    f"policy_update: expected weights of shape {tuple(rewards.shape)}, "
-                    f"got {getattr(w, 'shape', type(w))}"
-                )
-            return torch.log(w.to(torch.float64))
+            def log_weights(rewards: torch.Tensor) -> torch.Tensor:
+                if log_fn is not None:
+                    return log_fn(rewards)
+                w = update(rewards)
+                if not isinstance(w, torch.Tensor) or w.shape != rewards.shape:
+                    raise ShapeError(
+                        f"policy_update: expected weights of shape {tuple(rewards.shape)}, "
+                        f"got {getattr(w, 'shape', type(w))}"
+                    )
+                return torch.log(w.to(torch.float64))
+
+            def divergence(
+                mean: torch.Tensor, gains: torch.Tensor, steps: torch.Tensor
+            ) -> torch.Tensor:
+                return rank_one_kl(log_weights, mean, gains, steps)
 
         n_c = candidates.shape[0]
         if samples is None:
@@ -427,7 +437,6 @@ class EPD(Acquisition):
             n_s, offset = samples.shape[0], samples.shape[0]
         mu_s = post.mean[:n_s]
         dtype, device = mu_s.dtype, mu_s.device
-        log_base = log_weights(mu_s[None, :])[0]  # (N_s,)
         spread = self._spread(post.variance[offset:], post.noise)  # (N_c,)
         units = self._unit_offsets(dtype, device)  # (P,)
         p = units.shape[0]
@@ -435,12 +444,17 @@ class EPD(Acquisition):
         scores = torch.empty(n_c, dtype=dtype, device=device)
         for start in range(0, n_c, chunk):
             cols = torch.arange(start, min(start + chunk, n_c), device=device)
-            cov = post.covariance(cols + offset)[:n_s]  # (N_s, J)
-            gain = cov / (post.variance[cols + offset] + post.noise)  # G[:, j]
+            # G[j, :] = C[j, samples] / (C_jj + β): row j is the change of the sample
+            # means per unit of a fantasised rating at candidate j.
+            gain = post.covariance(slice(0, n_s), rows=cols + offset)  # (J, N_s)
+            gain.div_((post.variance[cols + offset] + post.noise)[:, None])
             shift = units[:, None] * spread[cols][None, :]  # (P, J)
-            means = mu_s + shift[:, :, None] * gain.T[None, :, :]  # (P, J, N_s)
-            log_star = log_weights(means.reshape(-1, n_s)).reshape(p, len(cols), n_s)
-            kl = (log_star.exp() * (log_star - log_base)).sum(-1)  # (P, J)
+            kl = divergence(mu_s, gain, shift)
+            if not isinstance(kl, torch.Tensor) or tuple(kl.shape) != (p, len(cols)):
+                raise ShapeError(
+                    f"policy_update.rank_one_kl: expected shape {(p, len(cols))}, "
+                    f"got {getattr(kl, 'shape', type(kl))}"
+                )
             scores[cols] = kl.clamp_min(0.0).mean(0)
         return scores
 

@@ -141,19 +141,26 @@ class GPPosterior:
     def __len__(self) -> int:
         return int(self.outcomes.shape[0])
 
-    def covariance(self, cols: torch.Tensor | slice | None = None) -> torch.Tensor:
-        """Columns of the latent posterior covariance C, ``(N, len(cols))``, rating units².
+    def covariance(
+        self,
+        cols: torch.Tensor | slice | None = None,
+        rows: torch.Tensor | slice | None = None,
+    ) -> torch.Tensor:
+        """A block ``C[rows, cols]`` of the latent posterior covariance, rating units².
 
         Args:
-            cols: indices (or a slice) of the columns; None for the full ``(N, N)``.
+            cols: indices (or a slice) of the columns; None for all N.
+            rows: indices (or a slice) of the rows; None for all N.
+
+        Returns:
+            ``(len(rows), len(cols))``, contiguous; ``(N, N)`` with neither.
         """
-        if cols is None:
-            cols = slice(None)
-        z_cols = self._z[cols]
-        k = self._model._kernel(self._z, z_cols)
+        cols = slice(None) if cols is None else cols
+        rows = slice(None) if rows is None else rows
+        k = self._model._kernel(self._z[rows], self._z[cols])
         if self._v is not None:
-            k = k - self._v.T @ self._v[:, cols]
-        return k * self._model._y_std**2
+            k.addmm_(self._v[:, rows].T, self._v[:, cols], alpha=-1.0)
+        return k.mul_(self._model._y_std**2)
 
 
 class GPRewardModel:

@@ -136,6 +136,34 @@ def test_epd_accepts_any_policy_update_callable():
         EPD().score(model, cand, policy_update=lambda r: r[:, :2])
 
 
+def test_epd_uses_an_updates_rank_one_kl_and_checks_its_shape():
+    rng = np.random.default_rng(8)
+    model = make_model(rng)
+    cand = torch.as_tensor(rng.uniform(-1, 1, size=(9, 3)))
+    update = REPSPolicyUpdate(0.4)
+    calls = []
+
+    class Fused:
+        def __call__(self, rewards):
+            return update(rewards)
+
+        def rank_one_kl(self, mean, directions, steps):
+            calls.append((tuple(directions.shape), tuple(steps.shape)))
+            return update.rank_one_kl(mean, directions, steps)
+
+    fused = EPD(epsilon=0.4).score(model, cand, policy_update=Fused())
+    assert calls == [((9, 9), (2, 9))]
+    generic = EPD(epsilon=0.4).score(model, cand, policy_update=lambda r: update(r))
+    torch.testing.assert_close(fused, generic, rtol=1e-8, atol=1e-12)
+
+    class WrongShape(Fused):
+        def rank_one_kl(self, mean, directions, steps):
+            return torch.zeros(3)
+
+    with pytest.raises(ARLError, match="rank_one_kl"):
+        EPD().score(model, cand, policy_update=WrongShape())
+
+
 @pytest.fixture
 def fitted():
     rng = np.random.default_rng(7)

@@ -22,8 +22,10 @@ from arl_wrappers.policy_search import (
     reps_dual,
     reps_dual_grad,
     reps_log_weights,
+    reps_rank_one_kl,
     reps_weights,
 )
+from arl_wrappers.policy_search import reps as reps_module
 
 # --------------------------------------------------------------------------------------
 # references (independent NumPy/SciPy code, one row at a time)
@@ -270,6 +272,97 @@ def test_reps_large_batch_runs():
     assert w.shape == (4000, 1000)
     assert torch.allclose(w.sum(dim=1), torch.ones(4000, dtype=torch.float64), atol=1e-12)
     assert bool((w >= 0).all())
+
+
+def _kl_rows(log_w: np.ndarray, log_ref: np.ndarray) -> np.ndarray:
+    w = np.exp(log_w)
+    return np.sum(np.where(w > 0, w * (log_w - log_ref), 0.0), axis=-1)
+
+
+@settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    N=st.integers(2, 80),
+    J=st.integers(1, 12),
+    P=st.integers(1, 3),
+    eps_frac=st.floats(0.02, 0.8),
+    step_scale=st.floats(0.01, 3.0),
+    seed=st.integers(0, 2**31 - 1),
+)
+def test_reps_rank_one_kl_matches_scipy_rows(N, J, P, eps_frac, step_scale, seed):
+    """The fused divergences equal KL(w_row || w_base) of per-row SciPy REPS solves."""
+    rng = np.random.default_rng(seed)
+    eps = eps_frac * math.log(N)
+    mean = rng.normal(1000.0, 100.0, N)
+    directions = rng.uniform(0, 1, (J, N)) ** 3
+    directions[0] = 0.0  # a direction that cannot move the weights: KL = 0
+    steps = rng.normal(0, 100.0 * step_scale, (P, J))
+    old = reps_module._BLOCK_ELEMENTS
+    reps_module._BLOCK_ELEMENTS = 1  # one column per block: exercises the block loop
+    try:
+        kl = reps_rank_one_kl(mean, directions, steps, eps).numpy()
+    finally:
+        reps_module._BLOCK_ELEMENTS = old
+    w0, _ = scipy_reps(mean, eps)
+    ref = np.empty((P, J))
+    for p in range(P):
+        for j in range(J):
+            w, _ = scipy_reps(mean + steps[p, j] * directions[j], eps)
+            ref[p, j] = _kl_rows(np.log(np.maximum(w, 1e-300)), np.log(np.maximum(w0, 1e-300)))
+    np.testing.assert_allclose(kl, ref, rtol=2e-6, atol=1e-9)
+    np.testing.assert_allclose(kl[:, 0], 0.0, atol=1e-12)
+    # and the default block size gives the same numbers
+    np.testing.assert_allclose(
+        reps_rank_one_kl(mean, directions, steps, eps).numpy(), kl, rtol=1e-10, atol=1e-14
+    )
+
+
+def test_reps_rank_one_kl_greedy_constant_and_large_steps():
+    rng = np.random.default_rng(7)
+    N, J = 40, 6
+    mean = rng.normal(0.0, 1.0, N)
+    directions = rng.uniform(0, 1, (J, N))
+    steps = rng.normal(0, 5.0, (2, J))
+    log_base = reps_log_weights(mean, 0.5)
+    for eps in (math.log(N) + 0.5, 0.5):  # greedy (bound never active), active bound
+        rows = torch.as_tensor(mean + steps[:, :, None] * directions[None]).reshape(-1, N)
+        lw = reps_log_weights(rows, eps).numpy()
+        ref = _kl_rows(lw, reps_log_weights(mean, eps).numpy()).reshape(2, J)
+        kl = reps_rank_one_kl(mean, directions, steps, eps).numpy()
+        np.testing.assert_allclose(kl, ref, rtol=1e-8, atol=1e-10)
+    # steps 1000x the reward range: the first-order start is far off, the solver copes
+    big = steps * 1000.0
+    rows = torch.as_tensor(mean + big[:, :, None] * directions[None]).reshape(-1, N)
+    ref = _kl_rows(reps_log_weights(rows, 0.5).numpy(), log_base.numpy()).reshape(2, J)
+    np.testing.assert_allclose(
+        reps_rank_one_kl(mean, directions, big, 0.5).numpy(), ref, rtol=1e-8, atol=1e-10
+    )
+    # a constant base row: uniform base weights; a zero direction keeps rows constant
+    const = np.full(N, 3.0)
+    d2 = directions.copy()
+    d2[1] = 0.0
+    rows = torch.as_tensor(const + steps[:, :, None] * d2[None]).reshape(-1, N)
+    ref = _kl_rows(reps_log_weights(rows, 0.5).numpy(), np.full(N, -math.log(N))).reshape(2, J)
+    kl = reps_rank_one_kl(const, d2, steps, 0.5).numpy()
+    np.testing.assert_allclose(kl, ref, rtol=1e-8, atol=1e-12)
+    np.testing.assert_allclose(kl[:, 1], 0.0, atol=1e-12)
+
+
+def test_reps_rank_one_kl_bad_inputs_name_the_argument():
+    mean, d, s = np.zeros(4) + [0, 1, 2, 3], np.ones((2, 4)), np.ones((1, 2))
+    cases = [
+        ((mean[:, None], d, s), ShapeError, "mean"),
+        ((mean, np.ones((2, 3)), s), ShapeError, "directions"),
+        ((mean, d, np.ones((1, 3))), ShapeError, "steps"),
+        ((mean + [np.nan, 0, 0, 0], d, s), ValueRangeError, "mean"),
+        ((mean, d + [[np.inf, 0, 0, 0], [0, 0, 0, 0]], s), ValueRangeError, "directions"),
+        ((mean, d, s * np.nan), ValueRangeError, "steps"),
+    ]
+    for args, exc, name in cases:
+        with pytest.raises(exc, match=name):
+            reps_rank_one_kl(*args, 0.5)
+    with pytest.raises(ValueRangeError, match="epsilon"):
+        reps_rank_one_kl(mean, d, s, 0.0)
+    assert reps_rank_one_kl(mean, np.ones((0, 4)), np.ones((2, 0)), 0.5).shape == (2, 0)
 
 
 @pytest.mark.parametrize(

@@ -177,6 +177,9 @@ def test_posterior_covariance_columns(data):
     np.testing.assert_allclose(post.covariance().numpy(), ref, atol=1e-8)
     cols = torch.tensor([3, 0, 17])
     np.testing.assert_allclose(post.covariance(cols).numpy(), ref[:, [3, 0, 17]], atol=1e-8)
+    block = post.covariance(slice(2, 9), rows=cols)
+    assert block.is_contiguous()
+    np.testing.assert_allclose(block.numpy(), ref[[3, 0, 17], 2:9], atol=1e-8)
     np.testing.assert_allclose(post.variance.numpy(), np.diag(ref), atol=1e-8)
     assert post.noise == pytest.approx(beta)
 

@@ -40,6 +40,7 @@ from arl_wrappers.policy_search.reps import (
     reps_dual,
     reps_dual_grad,
     reps_log_weights,
+    reps_rank_one_kl,
     reps_weights,
 )
 
@@ -70,5 +71,6 @@ __all__ = [
     "reps_dual",
     "reps_dual_grad",
     "reps_log_weights",
+    "reps_rank_one_kl",
     "reps_weights",
 ]

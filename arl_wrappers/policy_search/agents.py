@@ -117,6 +117,7 @@ from arl_wrappers.policy_search.reps import (
     DEFAULT_ETA_MIN,
     creps_log_weights,
     reps_log_weights,
+    reps_rank_one_kl,
 )
 
 __all__ = [
@@ -124,6 +125,7 @@ __all__ = [
     "HiREPS",
     "REPSUpdate",
     "linear_features",
+    "rank_one_kl",
     "quadratic_features",
 ]
 
@@ -135,6 +137,41 @@ _M_STEPS = ("ml", "trust_region")
 # --------------------------------------------------------------------------------------
 # features and the REPS policy update
 # --------------------------------------------------------------------------------------
+
+
+def rank_one_kl(
+    log_weights: Callable[[torch.Tensor], torch.Tensor],
+    mean: torch.Tensor,
+    directions: torch.Tensor,
+    steps: torch.Tensor,
+) -> torch.Tensor:
+    """``KL(w(mean + steps[p, j] directions[j]) || w(mean))`` for any policy update.
+
+    The generic form of the divergences EPD takes (paper Eq. 6), for a policy update
+    given as ``log_weights(rewards (B, N)) -> (B, N)`` log sample weights: the ``P J``
+    perturbed reward rows go through one ``log_weights`` call.
+
+    Args:
+        log_weights: the update's log-weight function.
+        mean: (N,) base rewards.
+        directions: (J, N) perturbation directions.
+        steps: (P, J) step lengths.
+
+    Returns:
+        (P, J) divergences in nats, float64.
+    """
+    n = mean.shape[0]
+    p, j = steps.shape
+    log_base = log_weights(mean[None, :])[0]
+    rows = torch.addcmul(mean, steps[:, :, None], directions[None, :, :]).reshape(p * j, n)
+    log_star = log_weights(rows)
+    if not isinstance(log_star, torch.Tensor) or tuple(log_star.shape) != (p * j, n):
+        raise ShapeError(
+            f"policy_update: expected weights of shape {(p * j, n)}, "
+            f"got {getattr(log_star, 'shape', type(log_star))}"
+        )
+    log_star = log_star.reshape(p, j, n)
+    return (log_star.exp() * (log_star - log_base)).sum(-1)
 
 
 def linear_features(contexts: Any) -> np.ndarray:
@@ -223,6 +260,22 @@ class REPSUpdate:
     def __call__(self, rewards: Any) -> torch.Tensor:
         """``(B, N)`` sample weights, rows summing to 1."""
         return self.log_weights(rewards).exp()
+
+    def rank_one_kl(self, mean: Any, directions: Any, steps: Any) -> torch.Tensor:
+        """``KL(w(mean + steps[p, j] directions[j]) || w(mean))``, (P, J) nats.
+
+        The divergences EPD takes (see :func:`rank_one_kl`): for episodic REPS the
+        fused solver :func:`~arl_wrappers.policy_search.reps_rank_one_kl` (warm-started,
+        about two passes over the rows), else the generic path through
+        :meth:`log_weights`.
+
+        Args:
+            mean: (N,) base rewards; directions: (J, N); steps: (P, J).
+        """
+        if self.features is None:
+            self._check(torch.as_tensor(mean)[None, :])
+            return reps_rank_one_kl(mean, directions, steps, self.epsilon, eta_min=self.eta_min)
+        return rank_one_kl(self.log_weights, mean, directions, steps)
 
     def solve(self, rewards: Any) -> dict[str, Any]:
         """Weights and multipliers for rewards (N,) (or (B, N)).

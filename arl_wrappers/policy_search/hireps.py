@@ -318,7 +318,7 @@ def _solve_hireps(
     live = r.amin(dim=1) < 0
     if bool(live.any()):
         eps_t = torch.full((int(live.sum()),), eps, dtype=dt, device=dev)
-        u, _ = _solve_log_eta(r[live], eps_t, log_eta_min, 1e-12, 100)
+        u, _, _ = _solve_log_eta(r[live], eps_t, log_eta_min, 1e-12, 100)
         log_eta[live] = u
     xi = torch.zeros(B, dtype=dt, device=dev)
     converged = torch.zeros(B, dtype=torch.bool, device=dev)

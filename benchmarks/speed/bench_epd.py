@@ -8,6 +8,16 @@ The naive loop (``arl_wrappers._reference.naive_epd``) refits per candidate and 
 each REPS dual with SciPy; where it would take longer than ``--naive-budget`` seconds it
 is timed on a subset of candidates and extrapolated linearly (it is a loop over
 candidates, each costing the same), which the table marks with ``~``.
+
+Both arms run with the same number of torch threads (``--threads``; SciPy's root
+finder in the naive loop is single-threaded either way).
+
+The arithmetic floor (printed per N): the work no EPD implementation can skip — the
+``N x N`` posterior covariance block (``2 n N^2`` flops of its ``V^T V`` product plus the
+kernel's ``N^2`` exponentials) and one exponential per fantasised weight (``P N^2``: even
+with the optimal temperatures known, every weight must be formed once) — timed at the
+rates this machine measures in the same run for a matrix product of the same shape and
+for ``exp`` over a cache-sized block.
 """
 
 from __future__ import annotations
@@ -46,6 +56,7 @@ class Args:
     device: str = field(
         default="cuda" if torch.cuda.is_available() else "cpu", metadata={"help": "torch device"}
     )
+    threads: int = field(default=0, metadata={"help": "torch threads (0: torch's default)"})
     seed: int = field(default=0, metadata={"help": "data seed"})
 
 
@@ -87,6 +98,43 @@ def time_naive(model, cand, epsilon, budget) -> tuple[float, bool, np.ndarray]:
     return per * n, True, np.array([])
 
 
+def _median_time(fn, repeats: int, cuda: bool) -> float:
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        if cuda:
+            torch.cuda.synchronize()
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
+def floor_seconds(n: int, n_ratings: int, p: int, device: str) -> tuple[float, float, float]:
+    """The arithmetic floor of EPD at N = n: ``(floor s, gemm GFLOP/s, exp Gelem/s)``.
+
+    Rates measured now, on this device: the ``(N x n) @ (n x N)`` product of the
+    posterior covariance, and ``exp`` over a 2**17-element block (cache-resident, the
+    fastest it goes), repeated to cover ``P N^2`` elements.
+    """
+    cuda = device.startswith("cuda")
+    a = torch.randn(n_ratings, n, dtype=torch.float64, device=device)
+    out = torch.empty(n, n, dtype=torch.float64, device=device)
+    t_mm = _median_time(lambda: torch.mm(a.T, a, out=out), 5, cuda)
+    gemm = 2.0 * n_ratings * n * n / t_mm
+    block = torch.rand(2**17, dtype=torch.float64, device=device)
+    buf = torch.empty_like(block)
+    reps = max(1, (p + 1) * n * n // block.numel())
+
+    def exps() -> None:
+        for _ in range(reps):
+            torch.exp(block, out=buf)
+
+    t_exp = _median_time(exps, 3, cuda)
+    exp_rate = reps * block.numel() / t_exp
+    floor = 2.0 * n_ratings * n * n / gemm + (p + 1) * n * n / exp_rate
+    return floor, gemm / 1e9, exp_rate / 1e9
+
+
 def _rss_mib(field: str) -> float:
     """VmRSS / VmHWM of this process in MiB (Linux /proc)."""
     for line in Path("/proc/self/status").read_text().splitlines():
@@ -118,23 +166,39 @@ def _large(n: int, d: int, epsilon: float, seed: int, device: str, out: mp.Queue
 
 
 def main(args: Args) -> None:
+    if args.threads:
+        torch.set_num_threads(args.threads)
     print(
         f"device={args.device} torch threads={torch.get_num_threads()} d={args.dim} "
         f"epsilon={args.epsilon}"
     )
-    print(f"{'N':>6} {'n':>5} {'batched s':>10} {'naive s':>10} {'ratio':>9} {'max rel err':>12}")
+    print(
+        f"{'N':>6} {'n':>5} {'batched s':>10} {'naive s':>10} {'ratio':>9} {'max rel err':>12} "
+        f"{'floor s':>9} {'/floor':>7}"
+    )
+    rates = []
     for n in args.n_candidates:
         for m in args.n_ratings:
             model, cand = problem(m, n, args.dim, args.seed, args.device)
             t_b, scores = time_batched(model, cand, args.epsilon, args.repeats)
             t_n, extrapolated, ref = time_naive(model, cand, args.epsilon, args.naive_budget)
+            floor, gemm, exp_rate = floor_seconds(n, m, 2, args.device)
+            rates.append((gemm, exp_rate))
             mark = "~" if extrapolated else " "
             if ref.size:
                 err = float(np.max(np.abs(scores.cpu().numpy() - ref) / np.maximum(ref, 1e-12)))
                 err_s = f"{err:.1e}"
             else:
                 err_s = "-"
-            print(f"{n:>6} {m:>5} {t_b:>10.4f} {mark}{t_n:>9.2f} {t_n / t_b:>8.0f}x {err_s:>12}")
+            print(
+                f"{n:>6} {m:>5} {t_b:>10.4f} {mark}{t_n:>9.2f} {t_n / t_b:>8.0f}x {err_s:>12} "
+                f"{floor:>9.4f} {t_b / floor:>6.1f}x"
+            )
+    print(
+        "floor rates (median over the settings): gemm "
+        f"{statistics.median(r[0] for r in rates):.1f} GFLOP/s, exp "
+        f"{statistics.median(r[1] for r in rates):.2f} Gelem/s"
+    )
     if args.large_n:
         ctx = mp.get_context("spawn")
         q: mp.Queue = ctx.Queue()
