@@ -81,6 +81,8 @@ _TINY = 1e-300
 #: elements of one block of reward rows in :func:`reps_rank_one_kl` (1 MiB of float64:
 #: the rows and the solver's scratch buffer fit a core's L2 cache)
 _BLOCK_ELEMENTS = 2**17
+#: fewest rows per block (bounds the per-block Python overhead for large N)
+_BLOCK_MIN_ROWS = 64
 
 
 # --------------------------------------------------------------------------------------
@@ -567,7 +569,7 @@ def reps_rank_one_kl(
     kl_const = (-math.log(N) - log_ref.mean()).clamp_min(0.0)  # KL(uniform || ref)
     # Blocks of columns whose P * cols rows of N stay in cache through all solver passes
     # (measured: the passes run ~3x faster than over the whole (P J, N) array).
-    cols = max(1, max(_BLOCK_ELEMENTS // N, 64) // P)
+    cols = max(1, max(_BLOCK_ELEMENTS // N, _BLOCK_MIN_ROWS) // P)
     for j0 in range(0, J, cols):
         sl = slice(j0, min(j0 + cols, J))
         R = torch.addcmul(mu, S[:, sl, None], G[None, sl, :]).reshape(-1, N)

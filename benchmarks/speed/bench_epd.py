@@ -149,7 +149,11 @@ def _reset_peak() -> None:
         Path("/proc/self/clear_refs").write_text("5")
 
 
-def _large(n: int, d: int, epsilon: float, seed: int, device: str, out: mp.Queue) -> None:
+def _large(
+    n: int, d: int, epsilon: float, seed: int, device: str, threads: int, out: mp.Queue
+) -> None:
+    if threads:  # a spawned process starts with torch's default
+        torch.set_num_threads(threads)
     model, cand = problem(200, n, d, seed, device)
     model.predict(cand[:10])  # warm up (cached factors)
     _reset_peak()
@@ -203,7 +207,8 @@ def main(args: Args) -> None:
         ctx = mp.get_context("spawn")
         q: mp.Queue = ctx.Queue()
         p = ctx.Process(
-            target=_large, args=(args.large_n, args.dim, args.epsilon, args.seed, args.device, q)
+            target=_large,
+            args=(args.large_n, args.dim, args.epsilon, args.seed, args.device, args.threads, q),
         )
         p.start()
         t_pred, t_epd, base, extra, gpu = q.get()
