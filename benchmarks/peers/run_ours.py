@@ -1,0 +1,227 @@
+"""Our arms of the peer comparison: PPO on a GP reward learned from noisy ratings.
+
+Run from the repository root in the main environment::
+
+    python -m benchmarks.peers.run_ours --task pendulum --arm epd --seed 0
+
+Arms (``--arm``):
+
+- ``epd`` / ``pi``: the task's PPO (hyper-parameters and step budget from
+  ``tasks.py``, the same as imitation's arm) on sub-envs wrapped with
+  :class:`arl_wrappers.OutcomeWrapper` (the agent never sees the env reward) and
+  :class:`arl_wrappers.ActiveRewardCallback`: once per PPO rollout the learner scores
+  the rollout's finished episodes with EPD (``EPD(kappa=0.02, epsilon=0.5)``, the
+  examples' settings) or PI (``PI(xi=0.01, threshold=1.1)``, the paper's variance
+  threshold), asks :class:`arl_wrappers.NoisyOracle` — the episode's true return plus
+  N(0, noise_std²) noise (Pendulum σ = 20, Reacher σ = 1, return units) — about the
+  chosen ones, refits the GP, and writes μ(o) into the rollout buffer: Pendulum
+  ``reward="uniform"`` (μ(o)/T per step; its γ = 0.9 would hide a terminal reward 200
+  steps away), Reacher ``reward="sparse"`` (μ(o) at the last step, with t/T appended
+  to every arm's observation, as in ``examples/sb3_ppo_reacher.py``).
+  ``bootstrap_truncated=False``: the time limit is the true end of what is rated.
+  The number of ratings is ``learner.total_queries``.
+- ``true``: the same PPO on the env's own reward (upper reference, 0 interactions).
+- ``random``: uniformly random actions (lower reference, no training).
+
+Outcomes (low-dimensional, what a rater judges; as in ``examples/``, their
+components are the terms of the task's cost, so the rated return is a smooth function
+of them):
+
+- Pendulum-v1: o = (mean θ², mean θ̇², mean u²) over the episode (θ from the
+  observation's cos/sin, u the clipped torque); the true return is
+  −T·(o₁ + 0.1·o₂ + 0.001·o₃).
+- Reacher-v5: o = (mean ``reward_dist``, Σ ``reward_ctrl``) from Reacher's step infos
+  (``examples/sb3_ppo_reacher.py``); the true return is 50·o₁ + o₂.
+
+Every arm ends with the same true-return evaluation as ``run_imitation.py`` (the
+deterministic policy, ``EVAL_EPISODES`` episodes, env seeded ``seed + 1000``) and
+writes ``benchmarks/peers/out/ours_<task>_<arm>_s<seed>.json``.
+"""
+
+from __future__ import annotations
+
+import json
+import platform
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import stable_baselines3
+import torch
+from stable_baselines3 import PPO
+from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.evaluation import evaluate_policy
+
+import arl_wrappers as arl
+from arl_wrappers._args import parse_args
+from arl_wrappers.acquisition import EPD, PI, REPSPolicyUpdate
+from arl_wrappers.episode import Trajectory
+from arl_wrappers.outcomes import Concat, OutcomeFunction, info_mean, info_sum
+from benchmarks.peers.tasks import EVAL_EPISODES, EVAL_SEED_OFFSET, TASKS, Task
+
+OUT = Path(__file__).resolve().parent / "out"
+ARMS = ("epd", "pi", "true", "random")
+
+
+def _pendulum_outcome(traj: Trajectory) -> np.ndarray:
+    """(mean θ², mean θ̇², mean u²) of a Pendulum-v1 episode (the cost's three terms)."""
+    obs = np.asarray(traj.observations[:-1], dtype=np.float64)  # the T pre-action states
+    theta = np.arctan2(obs[:, 1], obs[:, 0])  # in [-π, π]: Pendulum's angle_normalize
+    torque = np.clip(np.asarray(traj.actions, dtype=np.float64).reshape(-1), -2.0, 2.0)
+    return np.array([np.mean(theta**2), np.mean(obs[:, 2] ** 2), np.mean(torque**2)])
+
+
+OUTCOMES = {
+    "pendulum": OutcomeFunction(_pendulum_outcome, dim=3, name="pendulum_cost_terms"),
+    "reacher": Concat(info_mean("reward_dist"), info_sum("reward_ctrl")),
+}
+
+
+@dataclass
+class Args:
+    """One run of our peer-comparison arms (EPD/PI ratings, true-reward PPO, random)."""
+
+    task: str = "pendulum"
+    """pendulum | reacher (see benchmarks/peers/tasks.py)"""
+    arm: str = "epd"
+    """epd | pi | true | random"""
+    seed: int = 0
+    """seed of the envs, PPO, the oracle and the GP"""
+    total_timesteps: int = 0
+    """PPO environment steps (0: the task's budget)"""
+    kappa: float = 0.02
+    """EPD's query threshold κ (nats)"""
+    epsilon: float = 0.5
+    """KL bound ε of the surrogate episodic-REPS update EPD scores with"""
+    pi_xi: float = 0.01
+    """PI's improvement margin ξ"""
+    pi_threshold: float = 1.1
+    """PI's query threshold λ on σ(o)/√β"""
+    noise_std: float = -1.0
+    """oracle rating noise std (negative: the task's, Pendulum 20, Reacher 1)"""
+    torch_threads: int = 1
+    """torch threads"""
+    out: str = str(OUT)
+    """folder of the JSON rows"""
+
+
+def make_env(task: Task) -> gym.Env:
+    """The task's env as every arm sees it (with t/T appended where ``time_aware``)."""
+    env = gym.make(task.env_ours)
+    if task.time_aware:
+        env = gym.wrappers.TimeAwareObservation(env, normalize_time=True)
+    return env
+
+
+def true_return(model: PPO | None, task: Task, seed: int) -> tuple[float, float]:
+    """Mean and std of the env's own return: the deterministic policy, or random actions."""
+    env = make_env(task)
+    if model is not None:
+        env.reset(seed=seed + EVAL_SEED_OFFSET)
+        mean, std = evaluate_policy(model, env, n_eval_episodes=EVAL_EPISODES, deterministic=True)
+        env.close()
+        return float(mean), float(std)
+    env.action_space.seed(seed + EVAL_SEED_OFFSET)
+    returns = []
+    for k in range(EVAL_EPISODES):
+        env.reset(seed=seed + EVAL_SEED_OFFSET + k)
+        total, done = 0.0, False
+        while not done:
+            _, r, terminated, truncated, _ = env.step(env.action_space.sample())
+            total += float(r)
+            done = terminated or truncated
+        returns.append(total)
+    env.close()
+    return float(np.mean(returns)), float(np.std(returns))
+
+
+def main(args: Args) -> dict[str, Any]:
+    """Run one arm, evaluate the true return, write the JSON row; return it."""
+    if args.task not in TASKS or args.arm not in ARMS:
+        raise SystemExit(f"--task in {sorted(TASKS)}, --arm in {ARMS}")
+    torch.set_num_threads(args.torch_threads)
+    task = TASKS[args.task]
+    total = args.total_timesteps or task.total_timesteps
+    noise_std = task.noise_std if args.noise_std < 0 else args.noise_std
+    learner = None
+    model = None
+    t0 = time.perf_counter()
+    if args.arm == "true":
+        venv = make_vec_env(lambda: make_env(task), n_envs=task.n_envs, seed=args.seed)
+        model = PPO("MlpPolicy", venv, seed=args.seed, **task.ppo)
+        model.learn(total)
+        venv.close()
+    elif args.arm in ("epd", "pi"):
+        outcome = OUTCOMES[task.name]
+        venv = make_vec_env(
+            lambda: make_env(task),
+            n_envs=task.n_envs,
+            seed=args.seed,
+            wrapper_class=arl.OutcomeWrapper,
+            wrapper_kwargs={"outcome_fn": outcome},
+        )
+        oracle = arl.NoisyOracle(lambda ep: ep.true_return, noise_std=noise_std, seed=args.seed)
+        acquisition = (
+            EPD(kappa=args.kappa, epsilon=args.epsilon)
+            if args.arm == "epd"
+            else PI(xi=args.pi_xi, threshold=args.pi_threshold)
+        )
+        learner = arl.ActiveRewardLearner(
+            arl.GPRewardModel(outcome_dim=outcome.dim, seed=args.seed), oracle, acquisition
+        )
+        callback = arl.ActiveRewardCallback(
+            learner,
+            policy_update=REPSPolicyUpdate(args.epsilon),
+            reward=task.reward,
+            bootstrap_truncated=False,
+        )
+        model = PPO("MlpPolicy", venv, seed=args.seed, **task.ppo)
+        model.learn(total, callback=callback)
+        venv.close()
+    wall = time.perf_counter() - t0
+    mean, std = true_return(model, task, args.seed)
+    interactions = int(learner.total_queries) if learner is not None else 0
+    row: dict[str, Any] = {
+        "task": task.name,
+        "arm": args.arm,
+        "method": "ours" if args.arm in ("epd", "pi") else args.arm,
+        "env": task.env_ours,
+        "seed": args.seed,
+        "interactions": interactions,
+        "interaction_unit": "rating" if learner is not None else "none",
+        "true_return": mean,
+        "true_return_episode_std": std,
+        "ppo_timesteps": int(model.num_timesteps) if model is not None else 0,
+        "env_steps": int(model.num_timesteps) if model is not None else 0,
+        "extra_env_steps": 0,
+        "reward_mode": task.reward if learner is not None else "",
+        "time_aware": task.time_aware,
+        "oracle": f"NoisyOracle(true return, noise_std={noise_std})" if learner else "",
+        "acquisition": repr(learner.acquisition) if learner is not None else "",
+        "iterations": int(learner.iteration) if learner is not None else 0,
+        "wall_s": wall,
+        "versions": {
+            "arl_wrappers": getattr(arl, "__version__", "dev"),
+            "stable_baselines3": stable_baselines3.__version__,
+            "gymnasium": gym.__version__,
+            "torch": torch.__version__,
+            "python": platform.python_version(),
+        },
+    }
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / f"ours_{task.name}_{args.arm}_s{args.seed}.json"
+    path.write_text(json.dumps(row, indent=1))
+    print(
+        f"ours {task.name} {args.arm} seed {args.seed}: true return {mean:.2f} ± {std:.2f} "
+        f"({EVAL_EPISODES} episodes), {interactions} ratings, {row['env_steps']} env steps, "
+        f"{wall:.0f} s -> {path}"
+    )
+    return row
+
+
+if __name__ == "__main__":
+    main(parse_args(Args))
