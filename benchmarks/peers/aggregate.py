@@ -33,9 +33,19 @@ from arl_wrappers._args import parse_args
 from benchmarks.peers.tasks import EVAL_EPISODES, TASKS
 
 HERE = Path(__file__).resolve().parent
-ARM_ORDER = ["random", "true", "imitation-50", "imitation-200", "imitation-1000", "epd", "pi"]
+ARM_ORDER = [
+    "random",
+    "initial",
+    "true",
+    "imitation-50",
+    "imitation-200",
+    "imitation-1000",
+    "epd",
+    "pi",
+]
 LABELS = {
     "random": "random policy (lower reference)",
+    "initial": "untrained PPO policy (every arm's start)",
     "true": "PPO on the true reward (upper reference)",
     "imitation-50": "imitation PreferenceComparisons, 50 comparisons",
     "imitation-200": "imitation PreferenceComparisons, 200 comparisons",
@@ -50,7 +60,7 @@ bash benchmarks/peers/setup_imitation.sh    # benchmarks/peers/.venv (imitation 
 benchmarks/peers/.venv/bin/python -m benchmarks.peers.run_imitation \\
     --task {pendulum,reacher} --comparisons {50,200,1000} --seed {0,1,2}
 python -m benchmarks.peers.run_ours --task {pendulum,reacher} \\
-    --arm {epd,pi,true,random} --seed {0,1,2}
+    --arm {epd,pi,true,initial,random} --seed {0,1,2}
 python -m benchmarks.peers.aggregate"""
 
 
@@ -113,19 +123,26 @@ def summarise(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
         ref = {r["arm"]: r["return_mean"] for r in out if r["task"] == task}
         for r in out:
             if r["task"] == task:
-                r["gap_closed"] = _gap(r["return_mean"], ref.get("random"), ref.get("true"))
+                r["gap_closed"] = _gap(r["return_mean"], _floor(ref), ref.get("true"))
     return out
 
 
-def _gap(value: float, random: float | None, true: float | None) -> float:
-    """Fraction of the random → true-reward-PPO gap that ``value`` closes (NaN if unknown)."""
-    if random is None or true is None or true == random:
+def _floor(ref: dict[str, float]) -> float | None:
+    """The lower reference: the better of the random and the untrained policy."""
+    vals = [ref[a] for a in ("random", "initial") if a in ref]
+    return max(vals) if vals else None
+
+
+def _gap(value: float, floor: float | None, true: float | None) -> float:
+    """Fraction of the floor → true-reward-PPO gap that ``value`` closes (NaN if unknown)."""
+    if floor is None or true is None or true == floor:
         return float("nan")
-    return (value - random) / (true - random)
+    return (value - floor) / (true - floor)
 
 
 #: our arm counts for the goal only where it learned: it closes at least this fraction
-#: of the gap between the random policy and PPO on the true reward
+#: of the gap between the better of the random and the untrained policy and PPO on the
+#: true reward
 MIN_GAP = 0.5
 
 
@@ -137,7 +154,7 @@ def goal(summary: list[dict[str, Any]]) -> tuple[list[str], bool]:
     same true return" only where its mean is ≥ ours; if no imitation budget reaches our
     return, imitation needed more than 1000 comparisons). The ratio is imitation's
     comparisons over our mean ratings; met when ≥ 10 and our arm learned (closed at
-    least ``MIN_GAP`` of the random → true-reward gap: matching imitation where neither
+    least ``MIN_GAP`` of the floor → true-reward gap: matching imitation where neither
     learned says nothing).
     """
     lines, met_any = [], False
@@ -155,7 +172,7 @@ def goal(summary: list[dict[str, Any]]) -> tuple[list[str], bool]:
                 f"- {task} / {arm.upper()}: ours {ours['return_mean']:.1f} ± "
                 f"{ours['return_std']:.1f} with {ours['interactions_mean']:.1f} ratings "
                 f"(seeds: {ours['interactions']}; {100 * ours['gap_closed']:.0f} % of the "
-                f"random → true-reward gap)"
+                f"floor → true-reward gap)"
             )
             if not learned:
                 lines.append(
@@ -207,7 +224,7 @@ def plot(summary: list[dict[str, Any]], path: Path) -> None:
     fig, axes = plt.subplots(1, len(tasks), figsize=(6.0 * len(tasks), 4.4), squeeze=False)
     for ax, task in zip(axes[0], tasks, strict=True):
         s = {r["arm"]: r for r in summary if r["task"] == task}
-        for arm, color in (("true", "tab:green"), ("random", "tab:gray")):
+        for arm, color in (("true", "tab:green"), ("initial", "tab:olive"), ("random", "tab:gray")):
             if arm in s:
                 m, sd = s[arm]["return_mean"], s[arm]["return_std"]
                 ax.axhspan(m - sd, m + sd, color=color, alpha=0.2)
@@ -321,7 +338,10 @@ def write_md(summary: list[dict[str, Any]], rows: list[dict[str, Any]], args: Ar
         )
     md += [
         "",
-        "Gap closed: (return − random) / (true-reward PPO − random), the task's means.",
+        "Gap closed: (return − floor) / (true-reward PPO − floor), the task's means, the",
+        "floor being the better of the random policy and the untrained PPO policy (on",
+        "Reacher the untrained deterministic policy barely moves the arm and scores far",
+        "above random actions, so a trained arm must beat it to count as learning).",
         "Env steps: PPO's training steps; imitation's row adds the extra transitions it",
         "samples (with the current policy, not trained on) when an iteration's fragment",
         "pairs need more than its buffer holds.",
@@ -396,7 +416,10 @@ def write_md(summary: list[dict[str, Any]], rows: list[dict[str, Any]], args: Ar
         "- Observed: PI stopped after 2 ratings in 5 of 6 runs (presumably the GP fitted",
         "  to 2 ratings puts σ(o)/√β below the threshold 1.1 everywhere, so the paper's",
         "  rule never fires again; not investigated). EPD kept asking (7–15 ratings).",
-        "- Pendulum: our arms do not learn (EPD closes 5 % of the gap). A rating of the",
+        "- Reacher's untrained deterministic policy (small actions: the arm barely moves)",
+        "  scores about −12.8, far above random actions (−42.7), and only ~4 units below",
+        "  PPO on the true reward: the learning signal on this task is those 4 units.",
+        "- Pendulum: our arms do not learn (see the gap column). A rating of the",
         "  whole 200-step episode, spread uniformly over its steps, gives PPO with",
         "  γ = 0.9 no per-step credit assignment; imitation's per-step reward net does.",
         "",

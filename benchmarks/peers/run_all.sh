@@ -39,7 +39,7 @@ for task in $TASKS; do
                 "benchmarks.peers.run_imitation --task $task --comparisons $c --seed $seed" \
                 >> "$jobs_file"
         done
-        for arm in pi epd true random; do
+        for arm in pi epd true initial random; do
             echo "ours_${task}_${arm}_s${seed}.json $PYTHON -m benchmarks.peers.run_ours" \
                 "--task $task --arm $arm --seed $seed" >> "$jobs_file"
         done

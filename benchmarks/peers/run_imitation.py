@@ -44,8 +44,6 @@ At the end the trained PPO policy's TRUE return is evaluated (deterministic,
 from __future__ import annotations
 
 import argparse
-import json
-import platform
 import time
 from pathlib import Path
 from typing import Any
@@ -63,7 +61,7 @@ from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper
 
-from benchmarks.peers.tasks import EVAL_EPISODES, EVAL_SEED_OFFSET, TASKS
+from benchmarks.peers.tasks import EVAL_EPISODES, EVAL_SEED_OFFSET, TASKS, versions, write_row
 
 OUT = Path(__file__).resolve().parent / "out"
 
@@ -223,18 +221,14 @@ def main(args: argparse.Namespace) -> dict[str, Any]:
         "gatherer": f"SyntheticGatherer(temperature={args.temperature}, sample=True)",
         "reward_accuracy": float(metrics["reward_accuracy"] or float("nan")),
         "wall_s": wall,
-        "versions": {
-            "imitation": imitation.__version__,
-            "stable_baselines3": stable_baselines3.__version__,
-            "gymnasium": gym.__version__,
-            "torch": torch.__version__,
-            "python": platform.python_version(),
-        },
+        "versions": versions(
+            imitation=imitation.__version__,
+            stable_baselines3=stable_baselines3.__version__,
+            gymnasium=gym.__version__,
+            torch=torch.__version__,
+        ),
     }
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    path = out / f"imitation_{task.name}_c{args.comparisons}_s{args.seed}.json"
-    path.write_text(json.dumps(row, indent=1))
+    path = write_row(row, args.out, f"imitation_{task.name}_c{args.comparisons}_s{args.seed}.json")
     print(
         f"imitation {task.name} comparisons {row['interactions']} seed {args.seed}: "
         f"true return {mean:.2f} ± {std:.2f} ({EVAL_EPISODES} episodes), "

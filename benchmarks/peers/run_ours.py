@@ -21,6 +21,9 @@ Arms (``--arm``):
   ``bootstrap_truncated=False``: the time limit is the true end of what is rated.
   The number of ratings is ``learner.total_queries``.
 - ``true``: the same PPO on the env's own reward (upper reference, 0 interactions).
+- ``initial``: the same PPO's policy before any training (the deterministic policy
+  every trained arm starts from; on Reacher it barely moves the arm, which already
+  beats random actions by far).
 - ``random``: uniformly random actions (lower reference, no training).
 
 Outcomes (low-dimensional, what a rater judges; as in ``examples/``, their
@@ -40,8 +43,6 @@ writes ``benchmarks/peers/out/ours_<task>_<arm>_s<seed>.json``.
 
 from __future__ import annotations
 
-import json
-import platform
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -60,10 +61,10 @@ from arl_wrappers._args import parse_args
 from arl_wrappers.acquisition import EPD, PI, REPSPolicyUpdate
 from arl_wrappers.episode import Trajectory
 from arl_wrappers.outcomes import Concat, OutcomeFunction, info_mean, info_sum
-from benchmarks.peers.tasks import EVAL_EPISODES, EVAL_SEED_OFFSET, TASKS, Task
+from benchmarks.peers.tasks import EVAL_EPISODES, EVAL_SEED_OFFSET, TASKS, Task, versions, write_row
 
 OUT = Path(__file__).resolve().parent / "out"
-ARMS = ("epd", "pi", "true", "random")
+ARMS = ("epd", "pi", "true", "initial", "random")
 
 
 def _pendulum_outcome(traj: Trajectory) -> np.ndarray:
@@ -87,7 +88,7 @@ class Args:
     task: str = "pendulum"
     """pendulum | reacher (see benchmarks/peers/tasks.py)"""
     arm: str = "epd"
-    """epd | pi | true | random"""
+    """epd | pi | true | initial (the untrained PPO policy) | random"""
     seed: int = 0
     """seed of the envs, PPO, the oracle and the GP"""
     total_timesteps: int = 0
@@ -149,10 +150,11 @@ def main(args: Args) -> dict[str, Any]:
     learner = None
     model = None
     t0 = time.perf_counter()
-    if args.arm == "true":
+    if args.arm in ("true", "initial"):
         venv = make_vec_env(lambda: make_env(task), n_envs=task.n_envs, seed=args.seed)
         model = PPO("MlpPolicy", venv, seed=args.seed, **task.ppo)
-        model.learn(total)
+        if args.arm == "true":
+            model.learn(total)
         venv.close()
     elif args.arm in ("epd", "pi"):
         outcome = OUTCOMES[task.name]
@@ -203,18 +205,14 @@ def main(args: Args) -> dict[str, Any]:
         "acquisition": repr(learner.acquisition) if learner is not None else "",
         "iterations": int(learner.iteration) if learner is not None else 0,
         "wall_s": wall,
-        "versions": {
-            "arl_wrappers": getattr(arl, "__version__", "dev"),
-            "stable_baselines3": stable_baselines3.__version__,
-            "gymnasium": gym.__version__,
-            "torch": torch.__version__,
-            "python": platform.python_version(),
-        },
+        "versions": versions(
+            arl_wrappers=getattr(arl, "__version__", "dev"),
+            stable_baselines3=stable_baselines3.__version__,
+            gymnasium=gym.__version__,
+            torch=torch.__version__,
+        ),
     }
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    path = out / f"ours_{task.name}_{args.arm}_s{args.seed}.json"
-    path.write_text(json.dumps(row, indent=1))
+    path = write_row(row, args.out, f"ours_{task.name}_{args.arm}_s{args.seed}.json")
     print(
         f"ours {task.name} {args.arm} seed {args.seed}: true return {mean:.2f} ± {std:.2f} "
         f"({EVAL_EPISODES} episodes), {interactions} ratings, {row['env_steps']} env steps, "

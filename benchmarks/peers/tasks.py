@@ -9,10 +9,13 @@ arms cannot drift apart.
 
 from __future__ import annotations
 
+import json
+import platform
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
-__all__ = ["EVAL_EPISODES", "EVAL_SEED_OFFSET", "TASKS", "Task"]
+__all__ = ["EVAL_EPISODES", "EVAL_SEED_OFFSET", "TASKS", "Task", "versions", "write_row"]
 
 #: deterministic-policy episodes of the final true-return evaluation
 EVAL_EPISODES = 20
@@ -115,3 +118,16 @@ TASKS: dict[str, Task] = {
         reward="sparse",
     ),
 }
+
+
+def versions(**packages: str) -> dict[str, str]:
+    """``packages`` (name -> version) plus the Python version, for a run's row."""
+    return {**packages, "python": platform.python_version()}
+
+
+def write_row(row: dict[str, Any], out: str | Path, name: str) -> Path:
+    """Write one run's row as JSON to ``out/name`` (creating ``out``); return the path."""
+    path = Path(out) / name
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(row, indent=1))
+    return path
