@@ -4,6 +4,7 @@ Subcommands:
     arl demo [--out results/demo] [--seed 0] [--quick]    REPS + EPD on five-link reaching
     arl reproduce NAME [--seeds K] [--quick] [--out results] [--workers 2]
                                                           one of the paper's experiments
+    arl reproduce --all [--seeds K] [--quick]             every experiment (--quick: 1 seed)
     arl reproduce --list                                  the experiments
     arl ratings list   --store ratings.db                 runs and rating counts
     arl ratings export --store ratings.db --out r.csv     one CSV row per rating
@@ -18,6 +19,7 @@ import sys
 import time
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 from arl_wrappers import __version__
 from arl_wrappers.errors import ARLError
@@ -97,35 +99,51 @@ def _demo(args: argparse.Namespace) -> int:
     return 0
 
 
-def _reproduce(args: argparse.Namespace) -> int:
-    from arl_wrappers.experiments import EXPERIMENTS, get_experiment, run_experiment
-
-    if args.list or not args.name:
-        for name, exp in EXPERIMENTS.items():
-            methods = ", ".join(m.label for m in exp.methods)
-            print(f"{name}\t{exp.title}\t[{methods}]")
-        return 0
-    exp = get_experiment(args.name)
-    seeds: int | list[int] = args.seeds if args.seeds is not None else exp.seeds
-    if args.seed_list:
-        seeds = [int(s) for s in args.seed_list.split(",")]
-    if args.quick and args.seeds is None and not args.seed_list:
-        seeds = 1
-    res = run_experiment(
-        exp,
-        seeds,
-        quick=args.quick,
-        out=args.out,
-        workers=args.workers,
-        progress_bar=not args.no_progress,
-    )
+def _print_summary(res: dict[str, Any]) -> None:
+    """Print one experiment's per-method summary lines and where its files went."""
     for label, s in res["summary"].items():
         r, q = s["final_true_reward"], s["total_queries"]
         print(
             f"{label}: final true reward {r['mean']:.1f} +- {r['std']:.1f}, "
             f"queries {q['mean']:.1f} +- {q['std']:.1f} (seeds {s['seeds']})"
         )
-    print(f"wrote {res['records']} and {res['figure']} in {res['wall_s']:.0f} s")
+    print(f"wrote {res['records']} and {res['figure']} in {res['wall_s']:.0f} s", flush=True)
+
+
+def _reproduce(args: argparse.Namespace) -> int:
+    from arl_wrappers.errors import ConfigurationError
+    from arl_wrappers.experiments import EXPERIMENTS, get_experiment, run_experiment
+
+    if args.list or not (args.name or args.all):
+        for name, exp in EXPERIMENTS.items():
+            methods = ", ".join(m.label for m in exp.methods)
+            print(f"{name}\t{exp.title}\t[{methods}]")
+        return 0
+    if args.all and args.name:
+        raise ConfigurationError(f"name: give either NAME ({args.name!r}) or --all, not both")
+    names = list(EXPERIMENTS) if args.all else [args.name]
+    exps = [get_experiment(n) for n in names]
+    t0 = time.perf_counter()
+    for exp in exps:
+        seeds: int | list[int] = args.seeds if args.seeds is not None else exp.seeds
+        if args.seed_list:
+            seeds = [int(s) for s in args.seed_list.split(",")]
+        if args.quick and args.seeds is None and not args.seed_list:
+            seeds = 1
+        if args.all:
+            print(f"== {exp.name}: {exp.title}", flush=True)
+        res = run_experiment(
+            exp,
+            seeds,
+            quick=args.quick,
+            out=args.out,
+            workers=args.workers,
+            progress_bar=not args.no_progress,
+        )
+        _print_summary(res)
+    if args.all:
+        wall = time.perf_counter() - t0
+        print(f"{len(exps)} experiments in {wall:.0f} s under {args.out}")
     return 0
 
 
@@ -150,12 +168,16 @@ def build_parser() -> argparse.ArgumentParser:
     rep = sub.add_parser(
         "reproduce",
         help="run one of the paper's experiments (see --list)",
-        description="Run a paper experiment over seeds in parallel processes; writes "
-        "per-iteration CSVs, summary.json and the figure under OUT/NAME/.",
+        description="Run a paper experiment (or --all of them) over seeds in parallel "
+        "processes; writes per-iteration CSVs, summary.json and the figure under OUT/NAME/. "
+        "--quick: a tiny budget and 1 seed unless --seeds/--seed-list say otherwise.",
     )
     rep.add_argument("name", nargs="?", default=None, help="experiment name (see --list)")
     rep.add_argument("--list", action="store_true", help="list the experiments and exit")
-    rep.add_argument("--seeds", type=int, default=None, help="seeds 0..K-1 (default: 10)")
+    rep.add_argument("--all", action="store_true", help="run every experiment, one after another")
+    rep.add_argument(
+        "--seeds", type=int, default=None, help="seeds 0..K-1 (default: the experiment's, 10)"
+    )
     rep.add_argument("--seed-list", default=None, help="explicit seeds, e.g. 3,4,5")
     rep.add_argument("--quick", action="store_true", help="reduced budget (smoke test)")
     rep.add_argument("--out", default="results", help="results root folder")

@@ -1,17 +1,38 @@
-"""The experiment runner: the ``--quick`` path of every paper experiment, the CLI, the
-IRL and BO baselines' pieces; full-budget runs are ``@pytest.mark.slow``."""
+"""The experiment runner: ``arl reproduce --all --quick`` (every paper experiment's
+quick path, run once per module and checked per experiment), the CLI, the IRL and BO
+baselines' pieces; full-budget runs are ``@pytest.mark.slow``."""
 
 from __future__ import annotations
 
+import contextlib
+import io
 import json
+import math
+import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+from arl_wrappers import Episode
 from arl_wrappers.cli import main
-from arl_wrappers.experiments import EXPERIMENTS, RECORD_KEYS, read_records, run_experiment
+from arl_wrappers.errors import ConfigurationError
+from arl_wrappers.experiments import (
+    EXPERIMENTS,
+    RECORD_KEYS,
+    Method,
+    read_records,
+    run_experiment,
+)
 from arl_wrappers.experiments.irl import MaxEntIRL, outcome_features
+from arl_wrappers.experiments.runner import code_digest, make_oracle
+from arl_wrappers.oracle import (
+    BiasedRater,
+    MistakeRater,
+    NoisyOracle,
+    QuantizedRater,
+    SkippingRater,
+)
 from arl_wrappers.plots import resample_by_queries
 
 #: Sane ranges of the true reward of each task.
@@ -31,13 +52,54 @@ def _by_run(rows: list[dict]) -> dict[tuple[str, int], list[dict]]:
     return runs
 
 
+@pytest.fixture(scope="module")
+def quick_all(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, str, float]:
+    """``arl reproduce --all --quick`` (1 seed, 1 worker) once for the module:
+    ``(results root, printed output, wall seconds)``."""
+    out = tmp_path_factory.mktemp("quick_all")
+    buf = io.StringIO()
+    t0 = time.perf_counter()
+    with contextlib.redirect_stdout(buf):
+        rc = main(
+            ["reproduce", "--all", "--quick", "--out", str(out), "--workers", "1", "--no-progress"]
+        )
+    wall = time.perf_counter() - t0
+    assert rc == 0
+    return out, buf.getvalue(), wall
+
+
+def test_reproduce_all_quick_writes_every_experiment(quick_all: tuple[Path, str, float]) -> None:
+    """Every experiment's figure, records, per-run CSVs and summary exist; the CSVs hold
+    one row per iteration of every (method, seed) with finite true rewards."""
+    out, printed, wall = quick_all
+    print(f"arl reproduce --all --quick: {wall:.0f} s")  # shown with pytest -s
+    assert f"{len(EXPERIMENTS)} experiments in" in printed
+    for name, exp in EXPERIMENTS.items():
+        folder = out / name
+        assert (folder / f"{name}.png").stat().st_size > 5_000, name
+        assert (folder / "summary.json").is_file(), name
+        rows = read_records(folder / "records.csv")
+        iterations, _ = exp.budget(quick=True)
+        for (label, _), run in _by_run(rows).items():
+            if "BO" in label:  # direct BO: a row after its 5 initial queries, then one per query
+                method = next(m for m in exp.methods if label.startswith(m.label))
+                budget = min(method.max_queries or 50, 8)  # --quick caps BO at 8 queries
+                assert [r["total_queries"] for r in run] == list(range(5, budget + 1)), label
+            else:
+                assert len(run) == iterations, (name, label)
+            assert all(math.isfinite(r["true_reward"]) for r in run), (name, label)
+        assert len(list((folder / "runs").glob("*.csv"))) == len(exp.methods), name
+        assert f"== {name}:" in printed
+
+
 @pytest.mark.parametrize("name", sorted(EXPERIMENTS))
-def test_quick_experiment(name: str, tmp_path: Path) -> None:
+def test_quick_experiment(name: str, quick_all: tuple[Path, str, float]) -> None:
+    """The ``--quick`` output of one experiment (from the ``--all`` run): header, one
+    curve per method, episode counts, monotone cumulative queries, reward ranges."""
+    out, _, _ = quick_all
     exp = EXPERIMENTS[name]
-    res = run_experiment(exp, 1, quick=True, out=tmp_path, workers=1, progress_bar=False)
-    folder = tmp_path / name
-    assert res["figure"] == folder / f"{name}.png"
-    assert res["figure"].stat().st_size > 5_000
+    folder = out / name
+    assert (folder / f"{name}.png").stat().st_size > 5_000
     rows = read_records(folder / "records.csv")
     with (folder / "records.csv").open() as fh:
         header = fh.readline().strip().split(",")
@@ -58,14 +120,18 @@ def test_quick_experiment(name: str, tmp_path: Path) -> None:
         assert np.all((rewards >= lo) & (rewards <= hi)), (label, rewards)
     summary = json.loads((folder / "summary.json").read_text())
     assert summary["quick"] is True and summary["seeds"] == [0]
+    assert summary["code_sha256"] == code_digest()
+    for s in summary["methods"].values():
+        assert s["best_true_reward"]["mean"] >= s["final_true_reward"]["mean"]
     per_run = list((folder / "runs").glob("*.csv"))
     assert len(per_run) == len(exp.methods)
 
 
-def test_vanilla_rates_every_sample_and_models_record_gp(tmp_path: Path) -> None:
+def test_vanilla_rates_every_sample_and_models_record_gp(
+    quick_all: tuple[Path, str, float],
+) -> None:
     exp = EXPERIMENTS["fig4_acquisition"]
-    run_experiment(exp, 1, quick=True, out=tmp_path, workers=1, progress_bar=False)
-    runs = _by_run(read_records(tmp_path / exp.name / "records.csv"))
+    runs = _by_run(read_records(quick_all[0] / exp.name / "records.csv"))
     _, samples = exp.budget(quick=True)
     vanilla = runs[("vanilla REPS", 0)]
     assert [r["total_queries"] for r in vanilla] == [samples * (i + 1) for i in range(3)]
@@ -76,16 +142,41 @@ def test_vanilla_rates_every_sample_and_models_record_gp(tmp_path: Path) -> None
     assert all(len(r["lengthscale"].split()) == 5 for r in rated)
 
 
-def test_transfer_asks_no_pestle_queries(tmp_path: Path) -> None:
+def test_transfer_asks_no_pestle_queries(quick_all: tuple[Path, str, float]) -> None:
     exp = EXPERIMENTS["grasp_transfer"]
-    run_experiment(exp, 1, quick=True, out=tmp_path, workers=1, progress_bar=False)
-    runs = _by_run(read_records(tmp_path / exp.name / "records.csv"))
+    runs = _by_run(read_records(quick_all[0] / exp.name / "records.csv"))
     box, pestle = runs[("EPD box", 0)], runs[("EPD pestle", 0)]
     assert box[-1]["total_queries"] >= 1
     assert all(r["total_queries"] == 0 for r in pestle)
     assert all(r["transferred_ratings"] == box[-1]["total_queries"] for r in pestle)
     assert {r["grade"] for r in box + pestle} <= {-1.0, 0.0, 1.0}
     assert all(r["total_queries"] == 0 for r in runs[("naive reward (box)", 0)])
+
+
+def test_fig7_raters_use_the_imperfect_rater_models(quick_all: tuple[Path, str, float]) -> None:
+    """The Fig. 7 substitute: one curve per rater kind; the skipping rater's skips and
+    the raters' names reach the records / the oracle objects."""
+    exp = EXPERIMENTS["fig7_raters"]
+    runs = _by_run(read_records(quick_all[0] / exp.name / "records.csv"))
+    kinds = [m.options.get("rater", {"kind": "noisy"})["kind"] for m in exp.methods]
+    assert kinds == ["noisy", "skip", "mistake", "quantised", "biased"]
+    assert all(r.get("skipped") is not None for r in runs[("EPD skip rater", 0)])
+    assert all(r.get("skipped") is None for r in runs[("EPD noisy oracle", 0)])
+    expected = {
+        "noisy": NoisyOracle,
+        "skip": SkippingRater,
+        "mistake": MistakeRater,
+        "quantised": QuantizedRater,
+        "biased": BiasedRater,
+    }
+    for m, kind in zip(exp.methods, kinds, strict=True):
+        oracle = make_oracle(m, exp, lambda ep: 500.0, seed=0)
+        assert type(oracle) is expected[kind], kind
+        assert oracle.noise_std == exp.noise_std
+    quantised = make_oracle(exp.methods[3], exp, lambda ep: 537.0, seed=0)
+    assert quantised.rate(Episode(outcome=np.zeros(5))) in {500.0, 600.0}
+    with pytest.raises(ConfigurationError, match="rater"):
+        make_oracle(Method("x", options={"rater": {"kind": "angry"}}), exp, float, seed=0)
 
 
 def test_parallel_spawn_workers(tmp_path: Path) -> None:
@@ -99,17 +190,18 @@ def test_parallel_spawn_workers(tmp_path: Path) -> None:
     assert res["summary"]["PI sparse"]["final_true_reward"]["n"] == 2
 
 
-def test_cli_reproduce(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+def test_cli_reproduce(
+    quick_all: tuple[Path, str, float], capsys: pytest.CaptureFixture[str]
+) -> None:
     assert main(["reproduce", "--list"]) == 0
     listed = capsys.readouterr().out
     assert all(name in listed for name in EXPERIMENTS)
-    out = tmp_path / "res"
-    argv = ["reproduce", "fig5_threshold", "--quick", "--out", str(out), "--workers", "1"]
-    assert main([*argv, "--no-progress"]) == 0
-    printed = capsys.readouterr().out
+    printed = quick_all[1]
     assert "PI lambda=10: final true reward" in printed
-    assert (out / "fig5_threshold" / "fig5_threshold.png").is_file()
+    assert "EPD biased rater: final true reward" in printed
     assert main(["reproduce", "no_such_experiment", "--quick"]) != 0
+    assert main(["reproduce", "fig5_threshold", "--all", "--quick"]) == 2
+    assert "not both" in capsys.readouterr().err
 
 
 def test_maxent_irl_prefers_demonstrated_outcomes() -> None:
@@ -125,6 +217,19 @@ def test_maxent_irl_prefers_demonstrated_outcomes() -> None:
     near, far = irl.reward(np.array([[0.0, 0.0], [1.0, -1.0]]))
     assert near > far
     assert outcome_features(np.ones((3, 2))).shape == (3, 4)
+
+
+def test_code_digest_tracks_the_library_sources(tmp_path: Path) -> None:
+    """The digest covers library and env sources, not the CLI; any edit changes it."""
+    for rel in ("arl_wrappers/learner.py", "arl_wrappers/cli.py", "envs/arl_envs/task.py"):
+        (tmp_path / rel).parent.mkdir(parents=True, exist_ok=True)
+        (tmp_path / rel).write_text("x = 1\n")
+    base = code_digest(tmp_path)
+    (tmp_path / "arl_wrappers/cli.py").write_text("x = 2\n")
+    assert code_digest(tmp_path) == base
+    (tmp_path / "envs/arl_envs/task.py").write_text("x = 2\n")
+    assert code_digest(tmp_path) != base
+    assert len(code_digest()) == 64
 
 
 def test_resample_by_queries() -> None:

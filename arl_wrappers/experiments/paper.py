@@ -6,13 +6,15 @@ DMP weights, the programmed expert's noise σ = 20, history limited to the curre
 iteration and sparse sampling unless the figure lifts them, PI/EI/UCB/Hedge with the
 query threshold λ = 1.1 unless the figure varies it, PI with ξ = 0.5 (:data:`PI_XI`).
 ``--quick`` runs 3 iterations of 12 rollouts (seconds per run) for smoke tests.
+Fig. 7 (programmed vs human expert) needs people; ``fig7_raters`` compares the noisy
+oracle with the simulated imperfect raters of :mod:`arl_wrappers.oracle` instead.
 """
 
 from __future__ import annotations
 
 from arl_wrappers.experiments.runner import Experiment, Method
 
-__all__ = ["EXPERIMENTS", "PI_XI", "get_experiment"]
+__all__ = ["EXPERIMENTS", "PI_XI", "RATERS", "get_experiment"]
 
 _FL = {"task": "five_link", "iterations": 40, "samples": 50}
 
@@ -62,6 +64,34 @@ def _table2(task: str, n_vp: int, paper: str) -> Experiment:
     )
 
 
+#: Fig. 7 substitute: the imperfect raters compared with the noisy oracle (each also
+#: adds the expert's N(0, 20²) noise). Five-link's true reward lies in [0, 1000]; the
+#: initial search distribution's rollouts score 242-984 (median 504, 25 % below 416).
+RATERS: dict[str, dict[str, object]] = {
+    # passes over clearly bad attempts (about a fifth of the first iteration's rollouts)
+    "skip": {"kind": "skip", "skip_below": 400.0},
+    # one rating in ten is a slip: a uniform draw from the scale, unrelated to the episode
+    "mistake": {"kind": "mistake", "mistake_prob": 0.1, "rating_range": (0.0, 1000.0)},
+    # answers on an 11-step 0-10 scale (ratings rounded to multiples of 100)
+    "quantised": {"kind": "quantised", "levels": 11, "rating_range": (0.0, 1000.0)},
+    # compresses the scale: 0.5 R + 250 (the rating noise stays 20: half the signal/noise)
+    "biased": {"kind": "biased", "scale": 0.5, "offset": 250.0},
+}
+
+
+def _fig7_raters() -> Experiment:
+    methods = [_epd("EPD noisy oracle", 0.02)]
+    methods += [_epd(f"EPD {kind} rater", 0.02, options={"rater": r}) for kind, r in RATERS.items()]
+    return Experiment(
+        name="fig7_raters",
+        title="Fig. 7 substitute: noisy oracle vs imperfect raters (EPD kappa=0.02), five-link",
+        methods=tuple(methods),
+        paper="Fig. 7 (programmed vs human expert): similar learning behaviour; needs people, "
+        "so the noisy oracle is compared with simulated imperfect raters instead",
+        **_FL,  # type: ignore[arg-type]
+    )
+
+
 EXPERIMENTS: dict[str, Experiment] = {
     e.name: e
     for e in [
@@ -93,6 +123,7 @@ EXPERIMENTS: dict[str, Experiment] = {
             paper="equal asymptotic reward, sparse needs considerably fewer queries",
             **_FL,  # type: ignore[arg-type]
         ),
+        _fig7_raters(),
         Experiment(
             name="fig8_bo",
             title="Fig. 8: ARL (PI) vs direct BO over omega (PI), 50 queries, five-link",

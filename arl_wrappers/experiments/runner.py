@@ -39,12 +39,14 @@ from typing import Any
 import numpy as np
 
 __all__ = [
+    "RATER_KINDS",
     "RECORD_KEYS",
     "TASKS",
     "Experiment",
     "Method",
     "RunResult",
     "Task",
+    "make_oracle",
     "read_records",
     "run_experiment",
     "run_method",
@@ -325,6 +327,53 @@ def make_acquisition(method: Method, epsilon: float, seed: int) -> Any:
     raise ConfigurationError(f"acquisition: unknown {name!r}")
 
 
+#: The ``Method.options["rater"]["kind"]`` values of :func:`make_oracle`.
+RATER_KINDS: tuple[str, ...] = ("noisy", "skip", "mistake", "quantised", "biased")
+
+
+def make_oracle(method: Method, exp: Experiment, rate: Callable[[Any], float], seed: int) -> Any:
+    """The programmed expert of ``method``: by default the paper's noisy oracle.
+
+    ``method.options["rater"]`` (a mapping with a ``kind`` of :data:`RATER_KINDS` and
+    that rater's arguments) picks one of the imperfect raters of
+    :mod:`arl_wrappers.oracle` instead (the Fig. 7 substitute). Every rater adds the
+    experiment's N(0, ``noise_std``²) noise, so its imperfection is the only
+    difference to the noisy oracle:
+
+    - ``skip``: :class:`~arl_wrappers.oracle.SkippingRater`, ``skip_below``;
+    - ``mistake``: :class:`~arl_wrappers.oracle.MistakeRater`, ``mistake_prob``,
+      ``rating_range``, ``mode``;
+    - ``quantised``: :class:`~arl_wrappers.oracle.QuantizedRater`, ``levels``,
+      ``rating_range``;
+    - ``biased``: :class:`~arl_wrappers.oracle.BiasedRater`, ``scale``, ``offset``.
+    """
+    from arl_wrappers import oracle as orc
+    from arl_wrappers.errors import ConfigurationError
+
+    spec = dict(method.options.get("rater", {"kind": "noisy"}))
+    kind = spec.pop("kind", "noisy")
+    common: dict[str, Any] = {"noise_std": exp.noise_std, "seed": seed, "name": f"{kind}-rater"}
+    if kind == "noisy":
+        return orc.NoisyOracle(rate, exp.noise_std, seed=seed, name="noisy-oracle")
+    if kind == "skip":
+        return orc.SkippingRater(rate, float(spec["skip_below"]), **common)
+    if kind == "mistake":
+        return orc.MistakeRater(
+            rate,
+            float(spec["mistake_prob"]),
+            tuple(spec["rating_range"]),
+            mode=str(spec.get("mode", "uniform")),
+            **common,
+        )
+    if kind == "quantised":
+        return orc.QuantizedRater(rate, int(spec["levels"]), tuple(spec["rating_range"]), **common)
+    if kind == "biased":
+        return orc.BiasedRater(
+            rate, float(spec.get("scale", 1.0)), float(spec.get("offset", 0.0)), **common
+        )
+    raise ConfigurationError(f"rater: unknown kind {kind!r}; expected one of {RATER_KINDS}")
+
+
 def make_learner(
     task: Task,
     method: Method,
@@ -336,7 +385,6 @@ def make_learner(
     max_queries: int | None = None,
 ) -> Any:
     """An :class:`~arl_wrappers.ActiveRewardLearner` for ``method`` (None: vanilla)."""
-    from arl_wrappers.oracle import NoisyOracle
     from arl_wrappers.reward_model import GPRewardModel
 
     acquisition = make_acquisition(method, exp.epsilon, seed)
@@ -352,7 +400,7 @@ def make_learner(
         def rate(ep: Any) -> float:
             return float(task.true_reward({"outcomes": np.asarray(ep.outcome)[None]})[0])
 
-    oracle = NoisyOracle(rate, exp.noise_std, seed=seed, name="noisy-oracle")
+    oracle = make_oracle(method, exp, rate, seed)
     return _DelayedRefitLearner(
         exp.refit_from,
         GPRewardModel(task.outcome_dim, seed=seed),
@@ -497,6 +545,8 @@ def train_agent(
                 true = task.true_reward({"outcomes": batch.outcomes})
                 row["sample_true_reward"] = float(np.mean(true))
         row.update(_hyper(learner))
+        if "rater" in method.options and learner is not None and learner.logs:
+            row["skipped"] = len(learner.logs[-1].skipped)  # episodes the rater passed over
         records.append(row)
 
     warm_iters = int(opts.get("warmup_iterations", 0)) if not quick else 0
@@ -690,7 +740,9 @@ def _mean_std(values: Iterable[float]) -> dict[str, float]:
 
 
 def summarize(exp: Experiment, results: Sequence[RunResult]) -> dict[str, Any]:
-    """Per curve: final true reward of the policy and total queries, mean ± std."""
+    """Per curve, mean ± std over seeds: the final true reward of the policy, the best
+    true reward its policy reached over the run (``best_true_reward``: Table 2 reports
+    "the best policy reached" after k user interactions), and total queries."""
     walls: dict[str, list[float]] = {}
     for r in results:
         walls.setdefault(r.method, []).append(r.wall_s)
@@ -700,6 +752,9 @@ def summarize(exp: Experiment, results: Sequence[RunResult]) -> dict[str, Any]:
         parent = next((m for m in walls if label.startswith(m)), label)
         out[label] = {
             "final_true_reward": _mean_std(rec["true_reward"] for rec in last),
+            "best_true_reward": _mean_std(
+                max(float(rec["true_reward"]) for rec in run) for run in runs if run
+            ),
             "total_queries": _mean_std(float(rec.get("total_queries") or 0.0) for rec in last),
             "seeds": sorted(int(rec["seed"]) for rec in last),
             "wall_s": _mean_std(walls.get(parent, [])),
@@ -807,9 +862,48 @@ def run_experiment(
         "methods": summary,
         "extra": {f"{r.method}/seed{r.seed}": r.extra for r in results if r.extra},
         "config": _config_doc(exp),
+        "code_sha256": code_digest(),
     }
     (folder / "summary.json").write_text(json.dumps(doc, indent=2, default=str))
     return {"summary": summary, "figure": figure, "records": records_path, "wall_s": wall}
+
+
+def code_digest(root: str | Path | None = None) -> str:
+    """SHA-256 over the source files that determine an experiment's numbers.
+
+    Covers every ``*.py`` of ``arl_wrappers`` (except ``cli.py`` and the ``ui``
+    rating page) and every ``*.py`` / ``*.json`` of ``arl_envs``, in path order.
+    ``summary.json`` stores it as ``code_sha256``: a result was produced by the code
+    of a checkout exactly when its digest equals ``code_digest()`` there.
+
+    Args:
+        root: a checkout (the folder holding ``arl_wrappers`` and ``envs/arl_envs``);
+            default: the packages as imported.
+    """
+    import hashlib
+
+    if root is None:
+        import arl_envs
+        import arl_wrappers
+
+        pkg = Path(arl_wrappers.__file__).resolve().parent
+        envs = Path(arl_envs.__file__).resolve().parent
+    else:
+        pkg, envs = Path(root) / "arl_wrappers", Path(root) / "envs" / "arl_envs"
+    files = [
+        (f.relative_to(pkg.parent), f)
+        for f in sorted(pkg.rglob("*.py"))
+        if f.name != "cli.py" and f.relative_to(pkg).parts[0] != "ui"
+    ]
+    files += [
+        (f.relative_to(envs.parent), f)
+        for f in sorted(envs.rglob("*"))
+        if f.suffix in (".py", ".json") and "__pycache__" not in f.parts
+    ]
+    h = hashlib.sha256()
+    for rel, f in files:
+        h.update(rel.as_posix().encode() + b"\0" + f.read_bytes() + b"\0")
+    return h.hexdigest()
 
 
 def _config_doc(exp: Experiment) -> dict[str, Any]:
