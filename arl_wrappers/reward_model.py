@@ -30,6 +30,7 @@ from __future__ import annotations
 import math
 import pickle
 import warnings
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -87,6 +88,63 @@ class _ExactGP(gpytorch.models.ExactGP, GPyTorchModel):
 
     def forward(self, x: torch.Tensor) -> gpytorch.distributions.MultivariateNormal:
         return gpytorch.distributions.MultivariateNormal(self.mean_module(x), self.covar_module(x))
+
+
+_PRIOR_NAMES = ("lengthscale", "outputscale", "noise")
+
+
+def _check_hyperpriors(
+    hyperpriors: Mapping[str, tuple[float, float]] | None,
+) -> dict[str, tuple[float, float]]:
+    if hyperpriors is None:
+        return {}
+    if not isinstance(hyperpriors, Mapping):
+        raise ConfigurationError(
+            f"hyperpriors: expected a mapping of {_PRIOR_NAMES} to (loc, scale), got "
+            f"{type(hyperpriors).__name__}"
+        )
+    out: dict[str, tuple[float, float]] = {}
+    for name, value in hyperpriors.items():
+        if name not in _PRIOR_NAMES:
+            raise ConfigurationError(f"hyperpriors: unknown key {name!r}; expected {_PRIOR_NAMES}")
+        try:
+            loc, scale = (float(v) for v in value)
+        except (TypeError, ValueError):
+            raise ConfigurationError(
+                f"hyperpriors: {name!r} expected (loc, scale) of a log-normal, got {value!r}"
+            ) from None
+        if not (math.isfinite(loc) and math.isfinite(scale) and scale > 0):
+            raise ConfigurationError(
+                f"hyperpriors: {name!r} needs a finite loc and a scale > 0, got {value!r}"
+            )
+        out[name] = (loc, scale)
+    return out
+
+
+def _register_prior(
+    gp: _ExactGP,
+    likelihood: gpytorch.likelihoods.GaussianLikelihood,
+    name: str,
+    prior: gpytorch.priors.Prior,
+) -> None:
+    """Attach a log-normal prior on an internal hyper-parameter (MAP instead of ML-II)."""
+    if name == "lengthscale":
+        k = gp.covar_module.base_kernel
+        k.register_prior(
+            "lengthscale_prior", prior, lambda m: m.lengthscale, lambda m, v: m._set_lengthscale(v)
+        )
+    elif name == "outputscale":
+        k = gp.covar_module
+        k.register_prior(
+            "outputscale_prior",
+            prior,
+            lambda m: m.outputscale,
+            lambda m, v: m._set_outputscale(v),
+        )
+    else:
+        likelihood.noise_covar.register_prior(
+            "noise_prior", prior, lambda m: m.noise, lambda m, v: m._set_noise(v)
+        )
 
 
 @dataclass
@@ -182,6 +240,13 @@ class GPRewardModel:
             (default); ``"torch"`` — ``torch.optim.LBFGS`` with a strong-Wolfe line
             search on GPyTorch's unconstrained parameters (kept as the reference
             that ``benchmarks/speed/bench_gp.py`` measures BoTorch's helper against).
+        hyperpriors: optional log-normal priors on the internal hyper-parameters,
+            ``{"lengthscale" | "outputscale" | "noise": (loc, scale)}`` of log θ
+            (lengthscales of the scaled outcomes, variances of the standardised
+            ratings); :meth:`fit` then maximises the marginal likelihood plus the
+            log priors (MAP, GPyTorch's registered priors) instead of ML-II. Default
+            None: ML-II, as in the paper. Useful with very few ratings, where ML-II
+            may explain every rating as noise or pick extreme lengthscales.
 
     Example:
         >>> import numpy as np
@@ -204,6 +269,7 @@ class GPRewardModel:
         max_iter: int = 200,
         seed: int = 0,
         optimizer: str = "scipy",
+        hyperpriors: Mapping[str, tuple[float, float]] | None = None,
     ) -> None:
         if optimizer not in ("scipy", "torch"):
             raise ConfigurationError(f"optimizer: expected 'scipy' or 'torch', got {optimizer!r}")
@@ -243,6 +309,12 @@ class GPRewardModel:
         self._gp = _ExactGP(None, None, self._likelihood, d, (1e-3, 1e3))
         self._gp.to(device=self.device, dtype=self.dtype)
         self._likelihood.to(device=self.device, dtype=self.dtype)
+        self.hyperpriors = _check_hyperpriors(hyperpriors)
+        for name, (loc, scale) in self.hyperpriors.items():
+            prior = gpytorch.priors.LogNormalPrior(
+                torch.tensor(loc, dtype=self.dtype), torch.tensor(scale, dtype=self.dtype)
+            )
+            _register_prior(self._gp, self._likelihood, name, prior)
         self._set_internal(lengthscale=np.ones(d), outputscale=1.0, noise=0.1)
         self._cache: tuple[torch.Tensor, torch.Tensor] | None = None  # (L, alpha)
 
@@ -421,7 +493,9 @@ class GPRewardModel:
 
         Returns:
             dict with the fitted hyper-parameters (user units) and ``mll`` (the
-            per-datum log marginal likelihood of the best restart, internal units).
+            per-datum log marginal likelihood of the best restart, internal units;
+            with ``hyperpriors``, plus the log prior densities divided by the number
+            of ratings).
 
         Raises:
             NotFittedError: with no ratings.
@@ -627,6 +701,7 @@ class GPRewardModel:
             max_iter=self.max_iter,
             seed=self.seed,
             optimizer=self.optimizer,
+            hyperpriors=self.hyperpriors or None,
         )
         new.load_state_dict(self.state_dict())
         return new
@@ -646,6 +721,7 @@ class GPRewardModel:
                 "max_iter": self.max_iter,
                 "seed": self.seed,
                 "optimizer": self.optimizer,
+                "hyperpriors": {k: list(v) for k, v in self.hyperpriors.items()} or None,
             },
             "train_x": self._x.cpu(),
             "train_y": self._y.cpu(),

@@ -145,12 +145,32 @@ def test_vanilla_rates_every_sample_and_models_record_gp(
 def test_transfer_asks_no_pestle_queries(quick_all: tuple[Path, str, float]) -> None:
     exp = EXPERIMENTS["grasp_transfer"]
     runs = _by_run(read_records(quick_all[0] / exp.name / "records.csv"))
-    box, pestle = runs[("EPD box", 0)], runs[("EPD pestle", 0)]
+    box = runs[("EPD box", 0)]
     assert box[-1]["total_queries"] >= 1
-    assert all(r["total_queries"] == 0 for r in pestle)
-    assert all(r["transferred_ratings"] == box[-1]["total_queries"] for r in pestle)
-    assert {r["grade"] for r in box + pestle} <= {-1.0, 0.0, 1.0}
-    assert all(r["total_queries"] == 0 for r in runs[("naive reward (box)", 0)])
+    for target in ("EPD pestle", "EPD pestle, failing start"):
+        pestle = runs[(target, 0)]
+        assert len(pestle) == exp.quick_iterations
+        assert all(r["total_queries"] == 0 for r in pestle)
+        assert all(r["transferred_ratings"] == box[-1]["total_queries"] for r in pestle)
+        assert {r["grade"] for r in box + pestle} <= {-1.0, 0.0, 1.0}
+    for naive in ("naive reward (box)", "naive reward (pestle, failing start)"):
+        assert all(r["total_queries"] == 0 for r in runs[(naive, 0)])
+
+
+def test_pestle_failing_start_is_the_failing_preshape() -> None:
+    """The transfer's hard pestle start: the search mean is the failing preshape
+    repeated per finger, with the env's exploration std, and its grasp fails."""
+    from arl_envs.grasping import EXPLORATION_SIGMA, GraspPestleEnv, grade
+    from arl_wrappers.experiments.runner import PESTLE_FAILING_PRESHAPE, TASKS
+
+    mean, std = TASKS["grasp_pestle_failing"].init(15)
+    np.testing.assert_array_equal(mean, np.tile(PESTLE_FAILING_PRESHAPE, 5))
+    assert std == EXPLORATION_SIGMA
+    standard, _ = TASKS["grasp_pestle"].init(15)
+    env = GraspPestleEnv()
+    env.reset(seed=0)
+    out = env.rollout_batch(np.stack([mean, standard]))
+    assert [grade(r) for r in out["results"]] == [-1, 1]
 
 
 def test_fig7_raters_use_the_imperfect_rater_models(quick_all: tuple[Path, str, float]) -> None:

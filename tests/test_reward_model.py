@@ -121,6 +121,81 @@ def test_fit_optimizers_agree(data):
     assert fits["scipy"]["mll"] == pytest.approx(fits["torch"]["mll"], abs=1e-4)
 
 
+_PRIORS = {"lengthscale": (0.5, 0.6), "outputscale": (0.0, 1.0), "noise": (-2.0, 0.8)}
+
+
+def _log_lognormal(theta: np.ndarray, loc: float, scale: float) -> float:
+    """Σ log density of LogNormal(loc, scale) at θ (a density in θ, not in log θ)."""
+    z = (np.log(theta) - loc) / scale
+    return float(np.sum(-np.log(theta) - np.log(scale * np.sqrt(2 * np.pi)) - 0.5 * z**2))
+
+
+def test_hyperpriors_give_the_map_estimate():
+    """With log-normal hyper-priors, ``fit`` maximises log N(y | 0, K + βI) + Σ log p(θ)
+    (the MAP): equal to a SciPy optimisation of the closed-form objective, and
+    different from the ML-II fit on 6 ratings (where the priors matter)."""
+    from scipy.optimize import minimize
+
+    rng = np.random.default_rng(4)
+    x = rng.uniform(-1, 1, size=(6, 2))
+    y = np.sin(2 * x[:, 0]) + 0.3 * x[:, 1] + 0.1 * rng.normal(size=6)
+
+    def neg_map(log_theta: np.ndarray) -> float:
+        ls, os_, beta = np.exp(log_theta[:2]), np.exp(log_theta[2]), np.exp(log_theta[3])
+        k = se_kernel(x, x, ls, os_) + beta * np.eye(6)
+        sign, logdet = np.linalg.slogdet(k)
+        loglik = -0.5 * (y @ np.linalg.solve(k, y) + logdet + 6 * np.log(2 * np.pi))
+        prior = (
+            _log_lognormal(ls, *_PRIORS["lengthscale"])
+            + _log_lognormal(np.array([os_]), *_PRIORS["outputscale"])
+            + _log_lognormal(np.array([beta]), *_PRIORS["noise"])
+        )
+        return -(loglik + prior)
+
+    starts = [np.log([0.5, 0.5, 1.0, 0.1]), np.log([2.0, 1.0, 0.5, 0.5]), np.zeros(4)]
+    ref = min(
+        (
+            minimize(
+                neg_map,
+                s0,
+                method="Nelder-Mead",
+                options={"xatol": 1e-10, "fatol": 1e-12, "maxiter": 20000},
+            )
+            for s0 in starts
+        ),
+        key=lambda r: r.fun,
+    )
+    fits = {}
+    for priors in (_PRIORS, None):
+        model = GPRewardModel(
+            2,
+            standardize=False,
+            scale_outcomes=False,
+            n_restarts=3,
+            noise_floor=1e-6,
+            hyperpriors=priors,
+        )
+        model.add(x, y)
+        fits[priors is None] = model.fit()
+    got = np.log([*fits[False]["lengthscale"], fits[False]["outputscale"], fits[False]["noise"]])
+    np.testing.assert_allclose(got, ref.x, atol=2e-3)
+    assert fits[False]["mll"] * 6 == pytest.approx(-ref.fun, abs=1e-6)
+    ml2 = np.log([*fits[True]["lengthscale"], fits[True]["outputscale"], fits[True]["noise"]])
+    assert np.max(np.abs(ml2 - got)) > 0.1
+
+
+def test_hyperpriors_survive_save_and_condition(tmp_path, data):
+    x, y, q = data
+    model = GPRewardModel(3, hyperpriors=_PRIORS)
+    model.add(x, y)
+    model.fit()
+    model.save(tmp_path / "m.pt")
+    loaded = GPRewardModel.load(tmp_path / "m.pt")
+    assert loaded.hyperpriors == _PRIORS
+    assert loaded.fit()["mll"] == pytest.approx(model.fit()["mll"], abs=1e-8)
+    assert model.condition(q[:1], np.array([0.0])).hyperpriors == _PRIORS
+
+
 def test_save_load_round_trip(tmp_path, data):
     x, y, q = data
     model = GPRewardModel(3)
@@ -235,6 +310,10 @@ def test_bad_input_names_the_argument(call, exc, argument):
         ({"outcome_dim": 2, "optimizer": "adam"}, "optimizer"),
         ({"outcome_dim": 2, "device": "nonsense"}, "device"),
         ({"outcome_dim": 2, "noise_floor": 0.0}, "noise_floor"),
+        ({"outcome_dim": 2, "hyperpriors": [(0.0, 1.0)]}, "hyperpriors"),
+        ({"outcome_dim": 2, "hyperpriors": {"period": (0.0, 1.0)}}, "hyperpriors"),
+        ({"outcome_dim": 2, "hyperpriors": {"noise": (0.0, 0.0)}}, "hyperpriors"),
+        ({"outcome_dim": 2, "hyperpriors": {"noise": 1.0}}, "hyperpriors"),
     ],
 )
 def test_bad_configuration(kwargs, argument):

@@ -12,9 +12,11 @@ oracle with the simulated imperfect raters of :mod:`arl_wrappers.oracle` instead
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 from arl_wrappers.experiments.runner import Experiment, Method
 
-__all__ = ["EXPERIMENTS", "PI_XI", "RATERS", "get_experiment"]
+__all__ = ["EXPERIMENTS", "GP_PRIORS", "PI_XI", "RATERS", "get_experiment"]
 
 _FL = {"task": "five_link", "iterations": 40, "samples": 50}
 
@@ -26,6 +28,30 @@ _FL = {"task": "five_link", "iterations": 40, "samples": 50}
 #: final reward 704 +- 140, 3/3 seeds). ξ = 0.5 lowers the incumbent's score (its
 #: σ is small) and PI queries again (probe, 2 seeds: 987 +- 6 with 118 ratings).
 PI_XI = 0.5
+
+
+#: Weak log-normal hyper-priors (``(loc, scale)`` of log θ in the GP's internal units:
+#: outcomes scaled by the std of all observed outcomes, ratings standardised) for the
+#: "with priors" curves (MAP instead of the paper's ML-II): lengthscale median e = 2.7
+#: outcome stds (95 %: 0.6-12), output variance median 1, noise variance median 0.2 of
+#: the ratings' variance (95 %: 0.03-1.4). They keep a fit to 2-5 ratings from putting
+#: everything into noise or into extreme lengthscales (PI's stall, see REPRODUCTION.md).
+#: Chosen once from a probe of five candidates on Table 2's 1-VP task (5 ratings) and
+#: not tuned per experiment.
+GP_PRIORS: dict[str, tuple[float, float]] = {
+    "lengthscale": (1.0, 0.75),
+    "outputscale": (0.0, 1.0),
+    "noise": (-1.6094379124341003, 1.0),  # log 0.2
+}
+
+
+def _priors(method: Method) -> Method:
+    """``method`` with :data:`GP_PRIORS` on its GP, labelled "(priors)"."""
+    return replace(
+        method,
+        label=f"{method.label} (priors)",
+        options={**method.options, "hyperpriors": GP_PRIORS},
+    )
 
 
 def _pi(label: str, lam: float, **kw: object) -> Method:
@@ -50,6 +76,7 @@ def _table2(task: str, n_vp: int, paper: str) -> Experiment:
         methods.append(_epd(f"ARL-EPD {k} UI", 0.02, max_queries=k))
     for k in (5, 10, 20):
         methods.append(Method(f"IRL {k} UI", learner="irl", acquisition="none", max_queries=k))
+    methods += [_priors(methods[0]), _priors(methods[3])]
     return Experiment(
         name=f"table2_via{n_vp}",
         title=f"Table 2: ARL (PI; EPD) vs MaxEnt IRL, {n_vp} via point(s)",
@@ -166,7 +193,12 @@ EXPERIMENTS: dict[str, Experiment] = {
         Experiment(
             name="fig10_epd_vs_pi",
             title="Fig. 10: EPD (kappa=0.02) vs PI (lambda=1.1), five-link",
-            methods=(_epd("EPD kappa=0.02", 0.02), _pi("PI lambda=1.1", 1.1)),
+            methods=(
+                _epd("EPD kappa=0.02", 0.02),
+                _pi("PI lambda=1.1", 1.1),
+                _priors(_epd("EPD kappa=0.02", 0.02)),
+                _priors(_pi("PI lambda=1.1", 1.1)),
+            ),
             paper="similar reward, EPD fewer queries; PI keeps querying after convergence, "
             "EPD stops (around episode 400)",
             **_FL,  # type: ignore[arg-type]
@@ -204,9 +236,19 @@ EXPERIMENTS: dict[str, Experiment] = {
                     learner="hireps",
                     acquisition=m.acquisition,
                     params=m.params,
-                    options={"n_options": 100, "warmup_iterations": 3, "warmup_samples": 100},
+                    options={
+                        **m.options,
+                        "n_options": 100,
+                        "warmup_iterations": 3,
+                        "warmup_samples": 100,
+                    },
                 )
-                for m in (_epd("EPD kappa=0.001", 0.001), _pi("PI lambda=1.1", 1.1))
+                for m in (
+                    _epd("EPD kappa=0.001", 0.001),
+                    _pi("PI lambda=1.1", 1.1),
+                    _priors(_epd("EPD kappa=0.001", 0.001)),
+                    _priors(_pi("PI lambda=1.1", 1.1)),
+                )
             ),
             iterations=40,
             samples=10,
@@ -220,15 +262,26 @@ EXPERIMENTS: dict[str, Experiment] = {
             title="Sec. 6.3: grasping the box (EPD) and reward transfer to the pestle",
             task="grasp_box",
             methods=(
-                _epd("EPD", 0.02, learner="transfer"),
+                _epd(
+                    "EPD",
+                    0.02,
+                    learner="transfer",
+                    options={"targets": ("grasp_pestle", "grasp_pestle_failing")},
+                ),
                 Method("naive reward (box)", acquisition="naive"),
+                Method(
+                    "naive reward (pestle, failing start)",
+                    acquisition="naive",
+                    task="grasp_pestle_failing",
+                ),
             ),
             iterations=20,
             samples=30,
             quick_iterations=2,
             quick_samples=8,
             paper="box learned in 3/3 real trials with 6, 12, 27 queries; naive reward "
-            "lifts but does not keep orientation; pestle learned with box ratings only",
+            "lifts but does not keep orientation; pestle learned with box ratings only "
+            "(here also from a failing start: runner.PESTLE_FAILING_PRESHAPE)",
         ),
     ]
 }

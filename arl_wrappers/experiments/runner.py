@@ -12,8 +12,9 @@ workers), with a tqdm progress bar over runs, and writes under ``OUT/NAME/``:
   episodes, true reward of the policy mean, mean true reward of the samples, mean
   learned reward μ(o), queries, cumulative queries, GP hyper-parameters, ...);
 - ``records.csv``: all of them, with ``method`` and ``seed`` columns;
-- ``summary.json``: per method the final true reward and total queries (mean ± std
-  over seeds), wall time;
+- ``summary.json``: per method the final true reward, the best true reward the
+  policy reached, total queries and (grasping) the final grade, each mean ± std over
+  seeds; the config, the wall time and ``code_sha256`` (:func:`code_digest`);
 - ``NAME.png``: the figure in the paper's style (mean ± std over seeds of true reward
   vs episodes, and cumulative queries vs episodes), or what :attr:`Experiment.kind`
   asks for.
@@ -152,10 +153,29 @@ def _zero_init(std: float) -> Callable[[int], tuple[np.ndarray, float]]:
     return lambda d: (np.zeros(d), std)
 
 
-def _grasp_init(d: int) -> tuple[np.ndarray, float]:
-    from arl_envs.grasping import EXPLORATION_SIGMA, INITIAL_MEAN
+def _grasp_init(
+    preshape: Sequence[float] | None = None,
+) -> Callable[[int], tuple[np.ndarray, float]]:
+    """The grasping search Gaussian: ``preshape`` (one finger's normalised abduction,
+    proximal, middle targets, repeated per finger; None: the env's ``INITIAL_MEAN``)
+    with the env's ``EXPLORATION_SIGMA``."""
 
-    return np.resize(np.asarray(INITIAL_MEAN, dtype=float), d), float(EXPLORATION_SIGMA)
+    def init(d: int) -> tuple[np.ndarray, float]:
+        from arl_envs.grasping import EXPLORATION_SIGMA, INITIAL_MEAN
+
+        mean = INITIAL_MEAN if preshape is None else preshape
+        return np.resize(np.asarray(mean, dtype=float), d), float(EXPLORATION_SIGMA)
+
+    return init
+
+
+#: A pestle start as hard as the box's standard start: the half-closed preshape
+#: ``INITIAL_MEAN`` = (0, 0.5, 0.7) already grasps the (thicker) pestle (its mean
+#: grade +1, expert rating 502; 40 exploration grasps 55/20/25 % graded -1/0/+1), so
+#: the pestle alone shows little learning from it. From (0, 0.3, 0.5) the mean fails
+#: (-1, rating -850) and 40 exploration grasps are 72.5/20/7.5 % -1/0/+1 -- what the
+#: box's standard start gives on the box (72.5/20/7.5 %, same probe, seed 0).
+PESTLE_FAILING_PRESHAPE = (0.0, 0.3, 0.5)
 
 
 #: The paper's tasks by name.
@@ -164,8 +184,15 @@ TASKS: dict[str, Task] = {
     "via1": Task("via1", 2, _via_env(1), _via_reward, _zero_init(0.5)),
     "via2": Task("via2", 4, _via_env(2), _via_reward, _zero_init(0.5)),
     "pendulum": Task("pendulum", 1, _pendulum_env, _pendulum_reward, _zero_init(2.0)),
-    "grasp_box": Task("grasp_box", 5, _grasp_env("box"), _grasp_reward, _grasp_init),
-    "grasp_pestle": Task("grasp_pestle", 5, _grasp_env("pestle"), _grasp_reward, _grasp_init),
+    "grasp_box": Task("grasp_box", 5, _grasp_env("box"), _grasp_reward, _grasp_init()),
+    "grasp_pestle": Task("grasp_pestle", 5, _grasp_env("pestle"), _grasp_reward, _grasp_init()),
+    "grasp_pestle_failing": Task(
+        "grasp_pestle_failing",
+        5,
+        _grasp_env("pestle"),
+        _grasp_reward,
+        _grasp_init(PESTLE_FAILING_PRESHAPE),
+    ),
 }
 
 
@@ -190,7 +217,12 @@ class Method:
         sparse: the paper's sparse sampling.
         max_queries: total rating budget (None: unlimited); for ``"irl"`` the number of
             demonstrations.
-        options: extra learner options (HiREPS ``n_options``, warm-up rollouts ...).
+        options: extra learner options (HiREPS ``n_options``, warm-up rollouts ...;
+            ``hyperpriors``: the GP's log-normal hyper-priors, see
+            :class:`~arl_wrappers.GPRewardModel`; ``"transfer"``: ``targets``, the
+            :data:`TASKS` learned with the box's ratings, default ``("grasp_pestle",)``).
+        task: a key of :data:`TASKS` that replaces the experiment's task for this
+            method (None: the experiment's).
     """
 
     label: str
@@ -201,6 +233,7 @@ class Method:
     sparse: bool = True
     max_queries: int | None = None
     options: Mapping[str, Any] = field(default_factory=dict)
+    task: str | None = None
 
 
 @dataclass(frozen=True)
@@ -403,7 +436,7 @@ def make_learner(
     oracle = make_oracle(method, exp, rate, seed)
     return _DelayedRefitLearner(
         exp.refit_from,
-        GPRewardModel(task.outcome_dim, seed=seed),
+        GPRewardModel(task.outcome_dim, seed=seed, hyperpriors=method.options.get("hyperpriors")),
         oracle,
         acquisition=acquisition,
         store=store,
@@ -646,7 +679,7 @@ def run_method(exp: Experiment, method: Method, seed: int, quick: bool, out: str
 
     torch.set_num_threads(1)
     t0 = time.perf_counter()
-    task = TASKS[exp.task]
+    task = TASKS[method.task or exp.task]
     extra: dict[str, Any] = {}
     if method.learner == "bo":
         from arl_wrappers.experiments.bo import run_bo
@@ -672,7 +705,8 @@ def run_method(exp: Experiment, method: Method, seed: int, quick: bool, out: str
 def _run_transfer(
     exp: Experiment, method: Method, seed: int, quick: bool, out: str
 ) -> tuple[list[dict[str, Any]], dict[str, Any]]:
-    """Grasping: learn the box with ARL, then the pestle from the box's ratings only."""
+    """Grasping: learn the box with ARL, then each of ``method.options["targets"]``
+    (default the pestle) from the box's stored ratings only, with no new queries."""
     from arl_wrappers.store import RatingStore
 
     folder = Path(out) / exp.name / "stores"
@@ -680,24 +714,34 @@ def _run_transfer(
     db = folder / f"{_slug(method.label)}_seed{seed}.db"
     if db.exists():
         db.unlink()
-    box_run, pestle_run = f"box-seed{seed}", f"pestle-seed{seed}"
-    box_task, pestle_task = TASKS["grasp_box"], TASKS["grasp_pestle"]
+    box_run = f"box-seed{seed}"
+    box_task = TASKS["grasp_box"]
     store = RatingStore(db, run_id=box_run, outcome_dim=box_task.outcome_dim)
     box_method = replace(method, label=f"{method.label} box")
     learner = make_learner(box_task, box_method, exp, seed, store=store)
-    box_records, _ = train_agent(box_task, exp, box_method, seed, quick, learner)
+    records, _ = train_agent(box_task, exp, box_method, seed, quick, learner)
     n_box = learner.total_queries
     store.close()
-    store = RatingStore(db, run_id=pestle_run, outcome_dim=pestle_task.outcome_dim)
-    pestle_method = replace(method, label=f"{method.label} pestle")
-    learner = make_learner(
-        pestle_task, pestle_method, exp, seed, store=store, seed_ratings=[box_run], max_queries=0
-    )
-    pestle_records, _ = train_agent(pestle_task, exp, pestle_method, seed, quick, learner)
-    store.close()
-    for r in pestle_records:
-        r["transferred_ratings"] = n_box
-    return box_records + pestle_records, {"box_ratings": n_box, "store": str(db)}
+    for name in method.options.get("targets", ("grasp_pestle",)):
+        target = TASKS[name]
+        suffix = _TRANSFER_LABELS.get(name, name)
+        store = RatingStore(
+            db, run_id=f"{_slug(suffix)}-seed{seed}", outcome_dim=target.outcome_dim
+        )
+        target_method = replace(method, label=f"{method.label} {suffix}")
+        learner = make_learner(
+            target, target_method, exp, seed, store=store, seed_ratings=[box_run], max_queries=0
+        )
+        target_records, _ = train_agent(target, exp, target_method, seed, quick, learner)
+        store.close()
+        for r in target_records:
+            r["transferred_ratings"] = n_box
+        records += target_records
+    return records, {"box_ratings": n_box, "store": str(db)}
+
+
+#: How :func:`_run_transfer` labels a target task's curve (after the method's label).
+_TRANSFER_LABELS = {"grasp_pestle": "pestle", "grasp_pestle_failing": "pestle, failing start"}
 
 
 # --------------------------------------------------------------------------- I/O
@@ -749,7 +793,7 @@ def summarize(exp: Experiment, results: Sequence[RunResult]) -> dict[str, Any]:
     out: dict[str, Any] = {}
     for label, runs in _groups(results).items():
         last = [run[-1] for run in runs if run]
-        parent = next((m for m in walls if label.startswith(m)), label)
+        parent = label if label in walls else next((m for m in walls if label.startswith(m)), label)
         out[label] = {
             "final_true_reward": _mean_std(rec["true_reward"] for rec in last),
             "best_true_reward": _mean_std(
