@@ -12,19 +12,11 @@ Numbers pinned here (seeded, deterministic; measured when the test was written):
 
 from __future__ import annotations
 
-import ctypes.util
-import json
-import os
-import subprocess
-import sys
-import textwrap
-
+import _env_checks as ec
 import gymnasium as gym
 import mujoco
 import numpy as np
 import pytest
-from gymnasium.error import ResetNeeded
-from gymnasium.utils.env_checker import check_env
 
 import arl_envs
 from arl_envs import five_link as fl
@@ -79,35 +71,20 @@ def test_registered_ids_make() -> None:
 
 def test_module_prefixed_id_makes_without_prior_import() -> None:
     """Gymnasium 1.x has no plugin discovery: ``arl_envs:`` imports the package in make."""
-    code = textwrap.dedent(
-        """
-        import gymnasium as gym
-        for env_id in ("arl/FiveLinkReach-v0", "arl/FiveLinkReachEpisodic-v0"):
-            env = gym.make("arl_envs:" + env_id)
-            env.reset(seed=0)
-            print(type(env.unwrapped).__name__)
-        """
+    ec.assert_module_prefixed_ids_make(
+        ("arl/FiveLinkReach-v0", "arl/FiveLinkReachEpisodic-v0"),
+        ["FiveLinkReachEnv", "FiveLinkReachEpisodicEnv"],
     )
-    out = subprocess.run(
-        [sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd="/"
-    )
-    assert out.returncode == 0, out.stderr
-    assert out.stdout.split() == ["FiveLinkReachEnv", "FiveLinkReachEpisodicEnv"]
 
 
-@pytest.mark.parametrize(
-    "make",
-    [
-        FiveLinkReachEnv,
-        FiveLinkReachEpisodicEnv,
-        lambda: FiveLinkReachEpisodicEnv(fast=False),
-        lambda: EpisodicDMPEnv(FiveLinkReachEnv(), make_dmp()),
-    ],
-    ids=["step", "episodic-fast", "episodic-generic", "adapter"],
+test_check_env = ec.check_env_test(
+    {
+        "step": FiveLinkReachEnv,
+        "episodic-fast": FiveLinkReachEpisodicEnv,
+        "episodic-generic": lambda: FiveLinkReachEpisodicEnv(fast=False),
+        "adapter": lambda: EpisodicDMPEnv(FiveLinkReachEnv(), make_dmp()),
+    }
 )
-def test_check_env(make) -> None:
-    env = make()
-    check_env(env.unwrapped, skip_render_check=True)
 
 
 def test_spaces() -> None:
@@ -130,21 +107,13 @@ def test_step_env_episode_reward_and_outcome() -> None:
     np.testing.assert_array_equal(obs[:10], 0.0)
     np.testing.assert_allclose(obs[10:12], [5.0, 0.0], atol=1e-12)  # straight arm along +x
     pos, _, _ = make_dmp().rollout(known_good_omega()[None])
-    rewards = []
-    for k, a in enumerate(pos[0, 1:]):
-        obs, r, terminated, truncated, info = env.step(a)
-        rewards.append(r)
-        assert terminated == (k == fl.N_STEPS - 1) and not truncated
-        assert obs[-1] == pytest.approx((k + 1) / fl.N_STEPS)
-    assert rewards[:-1] == [0.0] * (fl.N_STEPS - 1)
+    observations, rewards, info = ec.run_dmp_targets_through_step_env(env, pos[0, 1:], fl.N_STEPS)
+    obs = observations[-1]
     assert rewards[-1] >= 990
     assert rewards[-1] == pytest.approx(info["true_reward"], abs=0)
     assert info["true_reward"] == pytest.approx(true_reward(info["outcome"]), abs=1e-9)
     np.testing.assert_array_equal(info["outcome"], obs[:5])
-    with pytest.raises(ResetNeeded):
-        env.step(np.zeros(5))
-    env.reset()
-    env.step(np.zeros(5))  # fine again after reset
+    ec.assert_reset_needed_after_the_end(env, np.zeros(5))
 
 
 def test_registered_step_env_is_not_truncated_early() -> None:
@@ -161,25 +130,11 @@ def test_registered_step_env_is_not_truncated_early() -> None:
 
 def test_seeded_determinism() -> None:
     actions = np.random.default_rng(3).uniform(-1, 1, (fl.N_STEPS, 5))
-
-    def run() -> np.ndarray:
-        env = FiveLinkReachEnv()
-        obs = [env.reset(seed=42)[0]]
-        obs += [env.step(a)[0] for a in actions]
-        return np.stack(obs)
-
-    np.testing.assert_array_equal(run(), run())
+    ec.assert_step_env_deterministic(FiveLinkReachEnv, actions)
     omegas = np.random.default_rng(4).normal(0, 1, (3, fl.N_PARAMS))
-    for fast in (True, False):
-        outs = []
-        for _ in range(2):
-            env = FiveLinkReachEpisodicEnv(fast=fast)
-            env.reset(seed=5)
-            outs.append([env.step(w)[4] for w in omegas])
-        for i1, i2 in zip(*outs, strict=True):
-            np.testing.assert_array_equal(i1["outcome"], i2["outcome"])
-            assert i1["true_reward"] == i2["true_reward"]
-            assert i1["inner_seed"] == i2["inner_seed"]
+    ec.assert_episodic_deterministic(
+        lambda fast: FiveLinkReachEpisodicEnv(fast=fast), omegas, ("true_reward", "inner_seed")
+    )
 
 
 # ------------------------------------------------------------------ kinematics
@@ -220,22 +175,13 @@ def test_batched_path_equals_gym_step_path(exploration) -> None:
     omegas = np.vstack([exploration["omegas"][:15], known_good_omega()])
     fast = FiveLinkReachEpisodicEnv().rollout_batch(omegas)
     generic = FiveLinkReachEpisodicEnv(fast=False).rollout_batch(omegas)
-    np.testing.assert_allclose(fast["outcomes"], generic["outcomes"], rtol=0, atol=1e-12)
-    np.testing.assert_allclose(fast["rewards"], generic["rewards"], rtol=0, atol=1e-9)
+    ec.assert_batched_fast_equals_generic(fast, generic)
     np.testing.assert_allclose(fast["end_effectors"], generic["end_effectors"], atol=1e-9)
     # the plain adapter over the step env, one gym step per omega
     adapter = EpisodicDMPEnv(FiveLinkReachEnv(), make_dmp())
-    adapter.reset(seed=0)
-    fast_env = FiveLinkReachEpisodicEnv()
-    fast_env.reset(seed=0)
-    for i, w in enumerate(omegas):
-        _, r_a, _, _, info_a = adapter.step(w)
-        _, r_f, _, _, info_f = fast_env.step(w)
-        np.testing.assert_allclose(info_a["outcome"], fast["outcomes"][i], rtol=0, atol=1e-12)
-        np.testing.assert_allclose(info_f["outcome"], fast["outcomes"][i], rtol=0, atol=0)
-        assert r_a == pytest.approx(r_f, abs=1e-9)
-        assert set(info_a) == set(info_f)
-        assert info_a["inner_seed"] == info_f["inner_seed"]
+    ec.assert_adapter_matches_fast_env(
+        adapter, FiveLinkReachEpisodicEnv(), omegas, fast["outcomes"]
+    )
     # first batch row of the exploration fixture (computed in another batch) agrees too
     np.testing.assert_array_equal(exploration["outcomes"][:15], fast["outcomes"][:15])
 
@@ -268,14 +214,9 @@ def test_fixture_scores_high_and_random_far_below() -> None:
     omega = known_good_omega()
     assert omega.shape == (100,)
     fast = FiveLinkReachEpisodicEnv()
-    generic = FiveLinkReachEpisodicEnv(fast=False)
-    fast.reset(seed=0)
-    generic.reset(seed=0)
-    r_fast = fast.step(omega)[1]
-    r_generic = generic.step(omega)[1]
+    r_fast, r_generic = ec.first_step_rewards([fast, FiveLinkReachEpisodicEnv(fast=False)], omega)
     assert r_fast >= 990 and r_generic >= 990  # measured 999.997
-    with open(fl._FIXTURE) as fh:
-        assert json.load(fh)["true_reward"] == pytest.approx(r_fast, abs=1e-6)
+    assert ec.stored_fixture(fl._FIXTURE, "true_reward") == pytest.approx(r_fast, abs=1e-6)
     rand = np.random.default_rng(123).normal(0, fl.EXPLORATION_SIGMA, (200, fl.N_PARAMS))
     r_rand = fast.rollout_batch(rand)["rewards"]
     assert r_rand.max() < 950  # measured max 885
@@ -286,13 +227,7 @@ def test_fixture_scores_high_and_random_far_below() -> None:
 # ------------------------------------------------------------------ bad input
 def test_bad_inputs_raise_named_errors() -> None:
     env = FiveLinkReachEpisodicEnv()
-    env.reset(seed=0)
-    with pytest.raises(ShapeError, match=r"^action: expected 100 entries, got 99"):
-        env.step(np.zeros(99))
-    bad = np.zeros(100)
-    bad[0] = np.nan
-    with pytest.raises(ValueRangeError, match=r"^action: expected finite values"):
-        env.step(bad)
+    ec.assert_bad_actions_raise(env, 100)  # 99 entries; NaN in the first
     with pytest.raises(ShapeError, match=r"^omegas: expected shape \(N, 100\)"):
         env.rollout_batch(np.zeros((4, 99)))
     with pytest.raises(ValueRangeError, match=r"^omegas: expected finite"):
@@ -310,59 +245,28 @@ def test_bad_inputs_raise_named_errors() -> None:
 
 
 # ------------------------------------------------------------------ rendering
-@pytest.mark.skipif(
-    ctypes.util.find_library("OSMesa") is None,
-    reason="libosmesa6 is not installed (apt-get install -y libosmesa6; scripts/install.sh does)",
-)
+@ec.requires_osmesa
 def test_rgb_array_render_under_osmesa() -> None:
     """In a subprocess: MUJOCO_GL must be set before mujoco is first imported."""
-    code = textwrap.dedent(
+    res = ec.run_pair_render_script(
         """
-        import os
-        os.environ["MUJOCO_GL"] = "osmesa"
-        os.environ["PYOPENGL_PLATFORM"] = "osmesa"
-        import json
-        import numpy as np
         from arl_envs.five_link import (
             FiveLinkReachEnv, FiveLinkReachEpisodicEnv, known_good_omega)
-        env = FiveLinkReachEnv(render_mode="rgb_array", width=160, height=120)
-        env.reset(seed=0)
-        f0 = env.render()
-        epi = FiveLinkReachEpisodicEnv(render_mode="rgb_array", width=160, height=120)
-        epi.reset(seed=0)
-        e0 = epi.render()
-        epi.step(known_good_omega())
-        e1 = epi.render()
-        epi.step(np.zeros(100))  # omega = 0: the arm stays straight
-        e2 = epi.render()
+        env, f0, epi, e0 = opened_pair(FiveLinkReachEnv, FiveLinkReachEpisodicEnv)
+        e1 = stepped(epi, known_good_omega())
+        e2 = stepped(epi, np.zeros(100))  # omega = 0: the arm stays straight
         epi.step(known_good_omega())
         epi.reset(seed=1)
         e3 = epi.render()  # after reset: the start pose again
-        from gymnasium.utils.env_checker import check_env
-        for e in (env, epi, FiveLinkReachEpisodicEnv(render_mode="rgb_array", fast=False)):
-            check_env(e)  # with its render check
-        print(json.dumps({
-            "shape": list(f0.shape), "dtype": str(f0.dtype), "std": float(f0.std()),
-            "eshape": list(e1.shape), "edtype": str(e1.dtype),
-            "start_equal": bool(np.array_equal(f0, e0)),
-            "moved": int((np.abs(e1.astype(int) - e0.astype(int)).max(axis=-1) > 40).sum()),
-            "back": bool(np.array_equal(e2, e0)),
-            "reset": bool(np.array_equal(e3, e0)),
-            "none": FiveLinkReachEnv().render() is None,
-        }))
+        check_envs(env, epi, FiveLinkReachEpisodicEnv(render_mode="rgb_array", fast=False))
+        report_pair(
+            f0, e0, e1, FiveLinkReachEnv().render() is None,
+            back=bool(np.array_equal(e2, e0)), reset=bool(np.array_equal(e3, e0)),
+        )
         """
     )
-    env = dict(os.environ, MUJOCO_GL="osmesa", PYOPENGL_PLATFORM="osmesa")
-    out = subprocess.run(
-        [sys.executable, "-c", code], capture_output=True, text=True, timeout=120, env=env
-    )
-    assert out.returncode == 0, out.stderr[-3000:]
-    res = json.loads(out.stdout.strip().splitlines()[-1])
-    assert res["shape"] == [120, 160, 3] and res["dtype"] == "uint8"
-    assert res["eshape"] == [120, 160, 3] and res["edtype"] == "uint8"
-    assert res["std"] > 5.0  # not a blank frame
-    assert res["start_equal"]  # the episodic env shows the start pose before any step
+    # shape / dtype, not blank, no frame without a render mode, e1's shape / dtype and
+    # the start pose before any step (start_equal): asserted by run_pair_render_script
     assert res["moved"] > 30  # ... and the final pose after a step (measured 46 pixels changed)
     assert res["back"]  # the latest rollout is shown
     assert res["reset"]
-    assert res["none"]

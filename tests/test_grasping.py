@@ -14,20 +14,14 @@ Numbers pinned here (seeded, deterministic; measured when the test was written):
 
 from __future__ import annotations
 
-import ctypes.util
-import json
 import math
-import os
-import subprocess
-import sys
-import textwrap
 
+import _env_checks as ec
 import gymnasium as gym
 import mujoco
 import numpy as np
 import pytest
 from gymnasium.error import ResetNeeded
-from gymnasium.utils.env_checker import check_env
 
 import arl_envs
 from arl_envs import grasping as gr
@@ -107,36 +101,21 @@ def test_registered_ids_make_and_step() -> None:
 
 
 def test_module_prefixed_ids_make_without_prior_import() -> None:
-    code = textwrap.dedent(
-        """
-        import gymnasium as gym
-        for env_id in ("arl/GraspBox-v0", "arl/GraspPestleStep-v0"):
-            env = gym.make("arl_envs:" + env_id)
-            env.reset(seed=0)
-            print(type(env.unwrapped).__name__)
-        """
+    ec.assert_module_prefixed_ids_make(
+        ("arl/GraspBox-v0", "arl/GraspPestleStep-v0"), ["GraspBoxEnv", "GraspPestleStepEnv"]
     )
-    out = subprocess.run(
-        [sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd="/"
-    )
-    assert out.returncode == 0, out.stderr
-    assert out.stdout.split() == ["GraspBoxEnv", "GraspPestleStepEnv"]
 
 
-@pytest.mark.parametrize(
-    "make",
-    [
-        GraspBoxEnv,
-        GraspPestleEnv,
-        GraspBoxStepEnv,
-        GraspPestleStepEnv,
-        lambda: GraspEnv("box", position_noise=0.01, yaw_noise=0.2),
-        lambda: GraspStepEnv("pestle", position_noise=0.01, yaw_noise=0.2),
-    ],
-    ids=["box", "pestle", "box-step", "pestle-step", "box-noise", "pestle-step-noise"],
+test_check_env = ec.check_env_test(
+    {
+        "box": GraspBoxEnv,
+        "pestle": GraspPestleEnv,
+        "box-step": GraspBoxStepEnv,
+        "pestle-step": GraspPestleStepEnv,
+        "box-noise": lambda: GraspEnv("box", position_noise=0.01, yaw_noise=0.2),
+        "pestle-step-noise": lambda: GraspStepEnv("pestle", position_noise=0.01, yaw_noise=0.2),
+    }
 )
-def test_check_env(make) -> None:
-    check_env(make().unwrapped, skip_render_check=True)
 
 
 def test_spaces() -> None:
@@ -336,14 +315,9 @@ def test_seeded_determinism() -> None:
     np.testing.assert_array_equal(o1, o2)
     # step view with noise: the reset draws the offset
     actions = np.random.default_rng(4).uniform(-1, 1, (gr.N_CONTROL_STEPS, 15))
-
-    def run_step(seed: int) -> np.ndarray:
-        env = GraspStepEnv("box", position_noise=0.01)
-        obs = [env.reset(seed=seed)[0]]
-        obs += [env.step(a)[0] for a in actions]
-        return np.stack(obs)
-
-    np.testing.assert_array_equal(run_step(9), run_step(9))
+    ec.assert_step_env_deterministic(
+        lambda: GraspStepEnv("box", position_noise=0.01), actions, seed=9
+    )
 
 
 # ------------------------------------------------------------------ grades and ratings
@@ -435,8 +409,7 @@ def test_known_good_fixture_is_grade_plus_one(object_name, min_rating) -> None:
     g = info["grasp"]
     assert g.held and g.tilt < gr.ORIENTATION_TOLERANCE and g.held_fraction == 1.0
     assert info["outcome"].sum() > 5.0  # it is held by force, not by luck
-    with open(gr._FIXTURE) as fh:
-        stored = json.load(fh)[object_name]
+    stored = ec.stored_fixture(gr._FIXTURE, object_name)
     assert stored["expert_rating"] == pytest.approx(r, abs=1e-6)
     np.testing.assert_allclose(stored["outcome"], info["outcome"], atol=1e-6)
 
@@ -476,13 +449,7 @@ def test_expert_rating_orders_grades_and_varies_within(object_name) -> None:
 # ------------------------------------------------------------------ bad input
 def test_bad_inputs_raise_named_errors() -> None:
     env = GraspBoxEnv()
-    env.reset(seed=0)
-    with pytest.raises(ShapeError, match=r"^action: expected 15 entries, got 14"):
-        env.step(np.zeros(14))
-    bad = np.zeros(15)
-    bad[3] = np.nan
-    with pytest.raises(ValueRangeError, match=r"^action: expected finite values"):
-        env.step(bad)
+    ec.assert_bad_actions_raise(env, 15, nan_index=3)  # 14 entries; NaN in the fourth
     with pytest.raises(ShapeError, match=r"^omegas: expected shape \(N, 15\)"):
         env.rollout_batch(np.zeros((2, 14)))
     with pytest.raises(ConfigurationError, match="^object_name: expected one of"):
@@ -501,52 +468,28 @@ def test_bad_inputs_raise_named_errors() -> None:
 
 
 # ------------------------------------------------------------------ rendering
-@pytest.mark.skipif(
-    ctypes.util.find_library("OSMesa") is None,
-    reason="libosmesa6 is not installed (apt-get install -y libosmesa6; scripts/install.sh does)",
-)
+@ec.requires_osmesa
 def test_rgb_array_render_under_osmesa() -> None:
     """In a subprocess: MUJOCO_GL must be set before mujoco is first imported."""
-    code = textwrap.dedent(
+    res = ec.run_render_script(
         """
-        import os
-        os.environ["MUJOCO_GL"] = "osmesa"
-        os.environ["PYOPENGL_PLATFORM"] = "osmesa"
-        import json
-        import numpy as np
-        from gymnasium.utils.env_checker import check_env
         from arl_envs.grasping import GraspEnv, GraspStepEnv, known_good_omega
-        env = GraspEnv("box", render_mode="rgb_array", width=160, height=120)
-        env.reset(seed=0)
-        f0 = env.render()
-        env.step(known_good_omega("box"))
-        f1 = env.render()
+        env, f0 = opened(GraspEnv, "box")
+        f1 = stepped(env, known_good_omega("box"))
         env.reset(seed=1)
         f2 = env.render()
-        step = GraspStepEnv("pestle", render_mode="rgb_array", width=160, height=120)
-        step.reset(seed=0)
-        s0 = step.render()
-        for e in (GraspEnv("pestle", render_mode="rgb_array"),
-                  GraspStepEnv("box", render_mode="rgb_array")):
-            check_env(e)  # with its render check
-        print(json.dumps({
-            "shape": list(f0.shape), "dtype": str(f0.dtype), "std": float(f0.std()),
-            "sshape": list(s0.shape),
-            "moved": int((np.abs(f1.astype(int) - f0.astype(int)).max(axis=-1) > 40).sum()),
-            "reset": bool(np.array_equal(f2, f0)),
-            "none": GraspEnv().render() is None,
-        }))
+        step, s0 = opened(GraspStepEnv, "pestle")
+        check_envs(
+            GraspEnv("pestle", render_mode="rgb_array"),
+            GraspStepEnv("box", render_mode="rgb_array"),
+        )
+        report(
+            f0, GraspEnv().render() is None,
+            sshape=list(s0.shape), moved=changed(f1, f0), reset=bool(np.array_equal(f2, f0)),
+        )
         """
     )
-    env = dict(os.environ, MUJOCO_GL="osmesa", PYOPENGL_PLATFORM="osmesa")
-    out = subprocess.run(
-        [sys.executable, "-c", code], capture_output=True, text=True, timeout=120, env=env
-    )
-    assert out.returncode == 0, out.stderr[-3000:]
-    res = json.loads(out.stdout.strip().splitlines()[-1])
-    assert res["shape"] == [120, 160, 3] and res["dtype"] == "uint8"
+    # shape / dtype, not blank (std > 5) and no frame without a render mode: checked there
     assert res["sshape"] == [120, 160, 3]
-    assert res["std"] > 5.0  # not a blank frame
     assert res["moved"] > 200  # the hand closed and lifted the box
     assert res["reset"]  # back to the start pose
-    assert res["none"]

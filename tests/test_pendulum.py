@@ -17,19 +17,15 @@ Numbers pinned here (seeded, deterministic; measured when the test was written):
 
 from __future__ import annotations
 
-import ctypes.util
-import json
-import os
 import subprocess
 import sys
-import textwrap
 
+import _env_checks as ec
 import gymnasium as gym
 import mujoco
 import numpy as np
 import pytest
 from gymnasium.error import ResetNeeded
-from gymnasium.utils.env_checker import check_env
 
 import arl_envs
 from arl_envs import pendulum as pd
@@ -90,20 +86,17 @@ def test_registered_ids_make() -> None:
     assert out.returncode == 0, out.stderr
 
 
-@pytest.mark.parametrize(
-    "make",
-    [
-        PendulumSwingUpEnv,
-        lambda: PendulumSwingUpEnv(features=("phi1", "phi2"), energy="mechanical"),
-        PendulumSwingUpEpisodicEnv,
-        lambda: PendulumSwingUpEpisodicEnv(fast=False, features=("phi1", "phi2")),
-        lambda: EpisodicDMPEnv(PendulumSwingUpEnv(), make_dmp()),
-    ],
-    ids=["step", "step-phi2", "episodic", "episodic-generic", "adapter"],
+test_check_env = ec.check_env_test(
+    {
+        "step": PendulumSwingUpEnv,
+        "step-phi2": lambda: PendulumSwingUpEnv(features=("phi1", "phi2"), energy="mechanical"),
+        "episodic": PendulumSwingUpEpisodicEnv,
+        "episodic-generic": lambda: PendulumSwingUpEpisodicEnv(
+            fast=False, features=("phi1", "phi2")
+        ),
+        "adapter": lambda: EpisodicDMPEnv(PendulumSwingUpEnv(), make_dmp()),
+    }
 )
-def test_check_env(make) -> None:
-    env = make()
-    check_env(env.unwrapped, skip_render_check=True)
 
 
 def test_spaces() -> None:
@@ -216,44 +209,24 @@ def test_batched_path_equals_gym_step_path(exploration) -> None:
     kw = {"features": ("phi1", "phi2")}
     fast = PendulumSwingUpEpisodicEnv(**kw).rollout_batch(omegas)
     generic = PendulumSwingUpEpisodicEnv(fast=False, **kw).rollout_batch(omegas)
-    np.testing.assert_allclose(fast["outcomes"], generic["outcomes"], rtol=0, atol=1e-12)
-    np.testing.assert_allclose(fast["rewards"], generic["rewards"], rtol=0, atol=1e-9)
+    ec.assert_batched_fast_equals_generic(fast, generic)
     np.testing.assert_array_equal(fast["final_angles"], generic["final_angles"])
     adapter = EpisodicDMPEnv(PendulumSwingUpEnv(**kw), make_dmp())
     fast_env = PendulumSwingUpEpisodicEnv(**kw)
-    adapter.reset(seed=0)
-    fast_env.reset(seed=0)
-    for i, w in enumerate(omegas[-3:]):
-        _, r_a, _, _, info_a = adapter.step(w)
-        _, r_f, _, _, info_f = fast_env.step(w)
-        np.testing.assert_allclose(info_a["outcome"], fast["outcomes"][5 + i], atol=1e-12)
-        np.testing.assert_array_equal(info_f["outcome"], fast["outcomes"][5 + i])
-        assert r_a == pytest.approx(r_f, abs=1e-9)
-        assert set(info_a) == set(info_f)
-        assert info_a["inner_seed"] == info_f["inner_seed"]
+    # the last three omegas (rows 5, 6, 7); numpy's default rtol=1e-7 for the adapter
+    ec.assert_adapter_matches_fast_env(
+        adapter, fast_env, omegas[-3:], fast["outcomes"][5:], adapter_rtol=1e-7
+    )
     np.testing.assert_array_equal(exploration["outcomes"][:6], fast["outcomes"][:6, :1])
 
 
 def test_seeded_determinism() -> None:
     actions = np.random.default_rng(3).uniform(-3, 3, (pd.N_STEPS, 1))
-
-    def run() -> np.ndarray:
-        env = PendulumSwingUpEnv()
-        obs = [env.reset(seed=42)[0]]
-        obs += [env.step(a)[0] for a in actions]
-        return np.stack(obs)
-
-    np.testing.assert_array_equal(run(), run())
+    ec.assert_step_env_deterministic(PendulumSwingUpEnv, actions)
     omegas = np.random.default_rng(4).normal(0, 2, (2, pd.N_PARAMS))
-    for fast in (True, False):
-        outs = []
-        for _ in range(2):
-            env = PendulumSwingUpEpisodicEnv(fast=fast)
-            env.reset(seed=5)
-            outs.append([env.step(w)[4] for w in omegas])
-        for i1, i2 in zip(*outs, strict=True):
-            np.testing.assert_array_equal(i1["outcome"], i2["outcome"])
-            assert i1["inner_seed"] == i2["inner_seed"]
+    ec.assert_episodic_deterministic(
+        lambda fast: PendulumSwingUpEpisodicEnv(fast=fast), omegas, ("inner_seed",)
+    )
 
 
 # ------------------------------------------------------------------ exploration, fixtures
@@ -280,8 +253,7 @@ def test_fixtures_swing_up_both_directions(exploration, direction: int) -> None:
     assert np.sign(th[-1]) == direction
     assert abs(th[-1] - direction * np.pi) < 0.2
     assert angle_to_upright(th[-HOLD:]).max() < 0.2  # held upright for the last second
-    with open(pd._FIXTURE) as fh:
-        stored = json.load(fh)["phi1"]["+1" if direction == 1 else "-1"]
+    stored = ec.stored_fixture(pd._FIXTURE, "phi1", "+1" if direction == 1 else "-1")
     assert stored == pytest.approx(res["rewards"][0], abs=1e-9)
     assert res["rewards"][0] - exploration["rewards"].max() > 120  # -39.5 vs -188
     assert res["rewards"][0] - exploration["rewards"].mean() > 350  # vs -436
@@ -329,53 +301,21 @@ def test_bad_inputs_raise_named_errors() -> None:
 
 
 # ------------------------------------------------------------------ rendering
-@pytest.mark.skipif(
-    ctypes.util.find_library("OSMesa") is None,
-    reason="libosmesa6 is not installed (apt-get install -y libosmesa6; scripts/install.sh does)",
-)
+@ec.requires_osmesa
 def test_rgb_array_render_under_osmesa() -> None:
-    code = textwrap.dedent(
+    res = ec.run_pair_render_script(
         """
-        import os
-        os.environ["MUJOCO_GL"] = "osmesa"
-        os.environ["PYOPENGL_PLATFORM"] = "osmesa"
-        import json
-        import numpy as np
         from arl_envs.pendulum import (
             PendulumSwingUpEnv, PendulumSwingUpEpisodicEnv, known_good_omega)
-        env = PendulumSwingUpEnv(render_mode="rgb_array", width=160, height=120)
-        env.reset(seed=0)
-        f0 = env.render()
-        epi = PendulumSwingUpEpisodicEnv(render_mode="rgb_array", width=160, height=120)
-        epi.reset(seed=0)
-        e0 = epi.render()
-        epi.step(known_good_omega(1))
-        e1 = epi.render()  # upright
-        epi.step(-known_good_omega(1))
-        e2 = epi.render()  # upright the other way round: the same picture, nearly
-        from gymnasium.utils.env_checker import check_env
-        for e in (env, epi, PendulumSwingUpEpisodicEnv(render_mode="rgb_array", fast=False)):
-            check_env(e)
-        diff = lambda a, b: int((np.abs(a.astype(int) - b.astype(int)).max(axis=-1) > 40).sum())
-        print(json.dumps({
-            "shape": list(f0.shape), "dtype": str(f0.dtype), "std": float(f0.std()),
-            "eshape": list(e1.shape), "edtype": str(e1.dtype),
-            "start_equal": bool(np.array_equal(f0, e0)),
-            "moved": diff(e1, e0), "mirror": diff(e1, e2),
-            "none": PendulumSwingUpEnv().render() is None,
-        }))
+        env, f0, epi, e0 = opened_pair(PendulumSwingUpEnv, PendulumSwingUpEpisodicEnv)
+        e1 = stepped(epi, known_good_omega(1))  # upright
+        # upright the other way round: the same picture, nearly
+        e2 = stepped(epi, -known_good_omega(1))
+        check_envs(env, epi, PendulumSwingUpEpisodicEnv(render_mode="rgb_array", fast=False))
+        report_pair(f0, e0, e1, PendulumSwingUpEnv().render() is None, mirror=changed(e1, e2))
         """
     )
-    env = dict(os.environ, MUJOCO_GL="osmesa", PYOPENGL_PLATFORM="osmesa")
-    out = subprocess.run(
-        [sys.executable, "-c", code], capture_output=True, text=True, timeout=120, env=env
-    )
-    assert out.returncode == 0, out.stderr[-3000:]
-    res = json.loads(out.stdout.strip().splitlines()[-1])
-    assert res["shape"] == [120, 160, 3] and res["dtype"] == "uint8"
-    assert res["eshape"] == [120, 160, 3] and res["edtype"] == "uint8"
-    assert res["std"] > 5.0
-    assert res["start_equal"]
+    # shape / dtype, not blank, no frame without a render mode, e1's shape / dtype and
+    # the start pose before any step (start_equal): asserted by run_pair_render_script
     assert res["moved"] > 30  # hanging vs upright
     assert res["mirror"] < res["moved"]
-    assert res["none"]

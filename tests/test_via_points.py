@@ -12,18 +12,10 @@ Numbers pinned here (seeded, deterministic; measured when the test was written):
 
 from __future__ import annotations
 
-import ctypes.util
-import json
-import os
-import subprocess
-import sys
-import textwrap
-
+import _env_checks as ec
 import gymnasium as gym
 import numpy as np
 import pytest
-from gymnasium.error import ResetNeeded
-from gymnasium.utils.env_checker import check_env
 
 import arl_envs
 from arl_envs import via_points as vp
@@ -84,37 +76,21 @@ def test_registered_ids_make() -> None:
 
 
 def test_module_prefixed_ids_make_without_prior_import() -> None:
-    code = textwrap.dedent(
-        """
-        import gymnasium as gym
-        for env_id in ("arl/ViaPoint1-v0", "arl/ViaPoint2Episodic-v0"):
-            env = gym.make("arl_envs:" + env_id)
-            env.reset(seed=0)
-            print(type(env.unwrapped).__name__)
-        """
+    ec.assert_module_prefixed_ids_make(
+        ("arl/ViaPoint1-v0", "arl/ViaPoint2Episodic-v0"), ["ViaPoint1Env", "ViaPoint2EpisodicEnv"]
     )
-    out = subprocess.run(
-        [sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd="/"
-    )
-    assert out.returncode == 0, out.stderr
-    assert out.stdout.split() == ["ViaPoint1Env", "ViaPoint2EpisodicEnv"]
 
 
-@pytest.mark.parametrize(
-    "make",
-    [
-        ViaPoint1Env,
-        ViaPoint2Env,
-        ViaPoint1EpisodicEnv,
-        ViaPoint2EpisodicEnv,
-        lambda: ViaPoint2EpisodicEnv(fast=False),
-        lambda: EpisodicDMPEnv(ViaPoint2Env(), make_dmp()),
-    ],
-    ids=["step1", "step2", "episodic1", "episodic2", "episodic2-generic", "adapter2"],
+test_check_env = ec.check_env_test(
+    {
+        "step1": ViaPoint1Env,
+        "step2": ViaPoint2Env,
+        "episodic1": ViaPoint1EpisodicEnv,
+        "episodic2": ViaPoint2EpisodicEnv,
+        "episodic2-generic": lambda: ViaPoint2EpisodicEnv(fast=False),
+        "adapter2": lambda: EpisodicDMPEnv(ViaPoint2Env(), make_dmp()),
+    }
 )
-def test_check_env(make) -> None:
-    env = make()
-    check_env(env.unwrapped, skip_render_check=True)
 
 
 def test_spaces_and_layout() -> None:
@@ -140,15 +116,8 @@ def test_step_env_episode_reward_and_outcome(k: int) -> None:
     obs, _ = env.reset(seed=0)
     np.testing.assert_array_equal(obs, 0.0)  # at rest at START = (0, 0), t = 0
     pos, _, _ = make_dmp().rollout(known_good_omega(k)[None])
-    rewards, positions = [], [obs[:2]]
-    for step, a in enumerate(pos[0, 1:]):
-        obs, r, terminated, truncated, info = env.step(a)
-        rewards.append(r)
-        positions.append(obs[:2])
-        assert terminated == (step == vp.N_STEPS - 1) and not truncated
-        assert obs[-1] == pytest.approx((step + 1) / vp.N_STEPS)
-    positions = np.array(positions)
-    assert rewards[:-1] == [0.0] * (vp.N_STEPS - 1)
+    observations, rewards, info = ec.run_dmp_targets_through_step_env(env, pos[0, 1:], vp.N_STEPS)
+    positions = np.array([obs[:2]] + [o[:2] for o in observations])
     # outcome = position at the via time (read from the observation at that step) - p_v
     steps = [round(t / vp.CONTROL_DT) for t in vp.VIA_TIMES[k]]
     expected = np.concatenate(
@@ -159,10 +128,7 @@ def test_step_env_episode_reward_and_outcome(k: int) -> None:
     np.testing.assert_array_equal(info["final_position"], positions[-1])
     assert rewards[-1] == info["true_reward"] == true_reward(expected)
     assert rewards[-1] >= 995
-    with pytest.raises(ResetNeeded):
-        env.step(np.zeros(2))
-    env.reset()
-    env.step(np.zeros(2))
+    ec.assert_reset_needed_after_the_end(env, np.zeros(2))
 
 
 def test_servo_tracks_the_dmp(exploration) -> None:
@@ -179,25 +145,11 @@ def test_servo_tracks_the_dmp(exploration) -> None:
 
 def test_seeded_determinism() -> None:
     actions = np.random.default_rng(3).uniform(-1, 1, (vp.N_STEPS, 2))
-
-    def run() -> np.ndarray:
-        env = ViaPoint2Env()
-        obs = [env.reset(seed=42)[0]]
-        obs += [env.step(a)[0] for a in actions]
-        return np.stack(obs)
-
-    np.testing.assert_array_equal(run(), run())
+    ec.assert_step_env_deterministic(ViaPoint2Env, actions)
     omegas = np.random.default_rng(4).normal(0, 0.5, (3, vp.N_PARAMS))
-    for fast in (True, False):
-        outs = []
-        for _ in range(2):
-            env = ViaPoint2EpisodicEnv(fast=fast)
-            env.reset(seed=5)
-            outs.append([env.step(w)[4] for w in omegas])
-        for i1, i2 in zip(*outs, strict=True):
-            np.testing.assert_array_equal(i1["outcome"], i2["outcome"])
-            assert i1["true_reward"] == i2["true_reward"]
-            assert i1["inner_seed"] == i2["inner_seed"]
+    ec.assert_episodic_deterministic(
+        lambda fast: ViaPoint2EpisodicEnv(fast=fast), omegas, ("true_reward", "inner_seed")
+    )
 
 
 # ------------------------------------------------------------------ reward
@@ -218,21 +170,10 @@ def test_batched_path_equals_gym_step_path(exploration, k: int) -> None:
     omegas = np.vstack([exploration[k]["omegas"][:10], known_good_omega(k)])
     fast = ViaPointEpisodicEnv(k).rollout_batch(omegas)
     generic = ViaPointEpisodicEnv(k, fast=False).rollout_batch(omegas)
-    np.testing.assert_allclose(fast["outcomes"], generic["outcomes"], rtol=0, atol=1e-12)
-    np.testing.assert_allclose(fast["rewards"], generic["rewards"], rtol=0, atol=1e-9)
+    ec.assert_batched_fast_equals_generic(fast, generic)
     np.testing.assert_allclose(fast["final_positions"], generic["final_positions"], atol=1e-12)
     adapter = EpisodicDMPEnv(ViaPointEnv(k), make_dmp())
-    adapter.reset(seed=0)
-    fast_env = ViaPointEpisodicEnv(k)
-    fast_env.reset(seed=0)
-    for i, w in enumerate(omegas):
-        _, r_a, _, _, info_a = adapter.step(w)
-        _, r_f, _, _, info_f = fast_env.step(w)
-        np.testing.assert_allclose(info_a["outcome"], fast["outcomes"][i], rtol=0, atol=1e-12)
-        np.testing.assert_array_equal(info_f["outcome"], fast["outcomes"][i])
-        assert r_a == pytest.approx(r_f, abs=1e-9)
-        assert set(info_a) == set(info_f)
-        assert info_a["inner_seed"] == info_f["inner_seed"]
+    ec.assert_adapter_matches_fast_env(adapter, ViaPointEpisodicEnv(k), omegas, fast["outcomes"])
     np.testing.assert_array_equal(exploration[k]["outcomes"][:10], fast["outcomes"][:10])
 
 
@@ -251,15 +192,11 @@ def test_initial_exploration_spreads_and_scores_far_below_optimum(exploration) -
 def test_fixture_scores_near_optimum(exploration, k: int) -> None:
     omega = known_good_omega(k)
     assert omega.shape == (20,)
-    fast = ViaPointEpisodicEnv(k)
-    generic = ViaPointEpisodicEnv(k, fast=False)
-    fast.reset(seed=0)
-    generic.reset(seed=0)
-    r_fast = fast.step(omega)[1]
-    r_generic = generic.step(omega)[1]
+    envs = [ViaPointEpisodicEnv(k), ViaPointEpisodicEnv(k, fast=False)]
+    r_fast, r_generic = ec.first_step_rewards(envs, omega)
     assert r_fast >= 999 and r_generic >= 999  # measured 999.9999 / 1000.0000
-    with open(vp._FIXTURES / f"via_point{k}_omega.json") as fh:
-        assert json.load(fh)["true_reward"] == pytest.approx(r_fast, abs=1e-6)
+    stored = ec.stored_fixture(vp._FIXTURES / f"via_point{k}_omega.json", "true_reward")
+    assert stored == pytest.approx(r_fast, abs=1e-6)
     assert r_fast - exploration[k]["rewards"].max() > 10
     assert r_fast - exploration[k]["rewards"].mean() > 80
 
@@ -335,49 +272,18 @@ def test_custom_via_points_and_validation() -> None:
 
 
 # ------------------------------------------------------------------ rendering
-@pytest.mark.skipif(
-    ctypes.util.find_library("OSMesa") is None,
-    reason="libosmesa6 is not installed (apt-get install -y libosmesa6; scripts/install.sh does)",
-)
+@ec.requires_osmesa
 def test_rgb_array_render_under_osmesa() -> None:
     """In a subprocess: MUJOCO_GL must be set before mujoco is first imported."""
-    code = textwrap.dedent(
+    res = ec.run_pair_render_script(
         """
-        import os
-        os.environ["MUJOCO_GL"] = "osmesa"
-        os.environ["PYOPENGL_PLATFORM"] = "osmesa"
-        import json
-        import numpy as np
         from arl_envs.via_points import ViaPoint2Env, ViaPoint2EpisodicEnv, known_good_omega
-        env = ViaPoint2Env(render_mode="rgb_array", width=160, height=120)
-        env.reset(seed=0)
-        f0 = env.render()
-        epi = ViaPoint2EpisodicEnv(render_mode="rgb_array", width=160, height=120)
-        epi.reset(seed=0)
-        e0 = epi.render()
-        epi.step(known_good_omega(2))
-        e1 = epi.render()
-        from gymnasium.utils.env_checker import check_env
-        for e in (env, epi, ViaPoint2EpisodicEnv(render_mode="rgb_array", fast=False)):
-            check_env(e)  # with its render check
-        print(json.dumps({
-            "shape": list(f0.shape), "dtype": str(f0.dtype), "std": float(f0.std()),
-            "eshape": list(e1.shape), "edtype": str(e1.dtype),
-            "start_equal": bool(np.array_equal(f0, e0)),
-            "moved": int((np.abs(e1.astype(int) - e0.astype(int)).max(axis=-1) > 40).sum()),
-            "none": ViaPoint2Env().render() is None,
-        }))
+        env, f0, epi, e0 = opened_pair(ViaPoint2Env, ViaPoint2EpisodicEnv)
+        e1 = stepped(epi, known_good_omega(2))
+        check_envs(env, epi, ViaPoint2EpisodicEnv(render_mode="rgb_array", fast=False))
+        report_pair(f0, e0, e1, ViaPoint2Env().render() is None)
         """
     )
-    env = dict(os.environ, MUJOCO_GL="osmesa", PYOPENGL_PLATFORM="osmesa")
-    out = subprocess.run(
-        [sys.executable, "-c", code], capture_output=True, text=True, timeout=120, env=env
-    )
-    assert out.returncode == 0, out.stderr[-3000:]
-    res = json.loads(out.stdout.strip().splitlines()[-1])
-    assert res["shape"] == [120, 160, 3] and res["dtype"] == "uint8"
-    assert res["eshape"] == [120, 160, 3] and res["edtype"] == "uint8"
-    assert res["std"] > 5.0
-    assert res["start_equal"]
+    # shape / dtype, not blank, no frame without a render mode, e1's shape / dtype and
+    # the start pose before any step (start_equal): asserted by run_pair_render_script
     assert res["moved"] > 5  # the mass is drawn elsewhere after the rollout
-    assert res["none"]

@@ -20,6 +20,8 @@ from typing import Any
 import gymnasium as gym
 import mujoco
 import numpy as np
+from gymnasium import spaces
+from gymnasium.error import ResetNeeded
 from mujoco import rollout as _rollout
 
 from arl_wrappers._validation import as_matrix, as_vector
@@ -30,9 +32,11 @@ __all__ = [
     "OSMESA_HINT",
     "BatchRollout",
     "FastEpisodicEnv",
+    "MujocoEnv",
     "MujocoStepEnv",
     "OffscreenRenderer",
     "get_state",
+    "mjcf_preamble",
     "set_state",
     "state_size",
     "state_slices",
@@ -43,6 +47,24 @@ OSMESA_HINT = (
     "headless rendering needs the OSMesa backend: `apt-get install -y libosmesa6` and set "
     "MUJOCO_GL=osmesa PYOPENGL_PLATFORM=osmesa in the environment before mujoco is imported"
 )
+
+
+def mjcf_preamble(
+    name: str, *, timestep: float, integrator: str, gravity: str, texrepeat: int
+) -> str:
+    """The opening of a task's MJCF: ``<mujoco>``, compiler (radians), the physics
+    option, the off-screen buffer, and the checker texture ``grid`` (repeated
+    ``texrepeat`` times) that the tasks' floors and backdrops use."""
+    return f"""<mujoco model="{name}">
+  <compiler angle="radian" autolimits="true"/>
+  <option timestep="{timestep!r}" integrator="{integrator}" gravity="{gravity}"/>
+  <visual><global offwidth="1024" offheight="1024"/><quality shadowsize="0"/></visual>
+  <asset>
+    <texture name="grid" type="2d" builtin="checker" rgb1=".25 .3 .35" rgb2=".15 .2 .25"
+             width="256" height="256"/>
+    <material name="grid" texture="grid" texrepeat="{texrepeat} {texrepeat}"/>
+  </asset>
+"""
 
 
 def state_spec() -> int:
@@ -204,17 +226,18 @@ class OffscreenRenderer:
             self._renderer = None
 
 
-class MujocoStepEnv(gym.Env[np.ndarray, np.ndarray]):
-    """What the step-based MuJoCo tasks share: rendering, closing, physics-state I/O, reset.
+class MujocoEnv(gym.Env[np.ndarray, np.ndarray]):
+    """What every MuJoCo task env shares: the render-mode check, rendering, closing,
+    reading the physics state. A subclass sets ``model``, ``data`` and ``_renderer``
+    (an :class:`OffscreenRenderer`)."""
 
-    A subclass sets ``model``, ``data``, ``_renderer`` (an :class:`OffscreenRenderer`),
-    ``_nstate`` (the full-physics state size) and ``_t`` (control steps taken) in its
-    constructor, and the class attribute :attr:`episode_steps`; it may extend
-    :meth:`_reset_extra` for per-episode bookkeeping of its own.
-    """
-
-    #: control steps per episode (after them ``step`` raises ``ResetNeeded``)
-    episode_steps: int = 0
+    def _set_render_mode(self, render_mode: str | None) -> None:
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ConfigurationError(
+                f"render_mode: expected None or one of {self.metadata['render_modes']}, "
+                f"got {render_mode!r}"
+            )
+        self.render_mode = render_mode
 
     def render(self) -> np.ndarray | None:
         """``(height, width, 3)`` uint8 frame with ``render_mode="rgb_array"``, else None."""
@@ -229,6 +252,77 @@ class MujocoStepEnv(gym.Env[np.ndarray, np.ndarray]):
     def physics_state(self) -> np.ndarray:
         """Full physics state vector (``mjSTATE_FULLPHYSICS``) of the current state."""
         return get_state(self.model, self.data)
+
+
+class MujocoStepEnv(MujocoEnv):
+    """What the step-based MuJoCo tasks share besides :class:`MujocoEnv`: reset, the
+    control step's physics, setting the physics state.
+
+    A subclass sets ``model``, ``data``, ``_renderer`` (an :class:`OffscreenRenderer`),
+    ``action_space``, ``_nstate`` (the full-physics state size) and ``_t`` (control
+    steps taken) in its constructor, and the class attributes :attr:`episode_steps`
+    and :attr:`substeps`; it implements :meth:`_obs` and ``step`` (which starts with
+    :meth:`_advance`), and may extend :meth:`_reset_extra` for per-episode bookkeeping
+    of its own.
+    """
+
+    #: control steps per episode (after them ``step`` raises ``ResetNeeded``)
+    episode_steps: int = 0
+    #: physics steps per control step
+    substeps: int = 1
+
+    def _init_physics(
+        self,
+        xml: str,
+        *,
+        action_dim: int,
+        action_limit: float,
+        obs_dim: int,
+        width: int,
+        height: int,
+        camera: str,
+    ) -> None:
+        """Build ``model`` / ``data`` from ``xml``, the renderer (``camera``), the action
+        space ``Box(±action_limit, (action_dim,), float32)``, the observation space
+        ``Box(±inf, (obs_dim,), float64)``; ``_nstate``; ``_t = 0``."""
+        self.model = mujoco.MjModel.from_xml_string(xml)
+        self.data = mujoco.MjData(self.model)
+        self._renderer = OffscreenRenderer(self.model, width, height, camera=camera)
+        lim = np.float32(action_limit)
+        self.action_space = spaces.Box(-lim, lim, shape=(action_dim,), dtype=np.float32)
+        self.observation_space = spaces.Box(-np.inf, np.inf, shape=(obs_dim,), dtype=np.float64)
+        self._nstate = get_state(self.model, self.data).size
+        self._t = 0
+
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
+        """The task's start state at rest (deterministic, see the class doc); ``seed``
+        seeds ``np_random``."""
+        super().reset(seed=seed)
+        self._reset_physics()
+        return self._obs(), {}
+
+    def _obs(self) -> np.ndarray:
+        """The observation of the current state."""
+        raise NotImplementedError
+
+    def _advance(self, action: Any) -> None:
+        """Hold ``action`` as the actuator controls for :attr:`substeps` physics steps.
+
+        Raises:
+            ShapeError / ValueRangeError: ``action`` not ``action_space.shape[0]``
+                finite numbers.
+            gymnasium.error.ResetNeeded: the episode's :attr:`episode_steps` are done.
+        """
+        a = as_vector(action, "action", length=int(self.action_space.shape[0]))
+        if self._t >= self.episode_steps:
+            raise ResetNeeded(
+                f"step: the episode has ended ({self.episode_steps} steps); call reset() first"
+            )
+        self.data.ctrl[:] = a
+        for _ in range(self.substeps):
+            mujoco.mj_step(self.model, self.data)
 
     def set_physics_state(self, state: Any, *, episode_over: bool = True) -> None:
         """Show a physics state (e.g. the end of a batched rollout) for rendering.
@@ -257,11 +351,49 @@ class FastEpisodicEnv(EpisodicDMPEnv):
     What the episodic tasks share: with ``fast`` set (and no trajectory recording) a
     step is one batched rollout of one ω instead of the generic step loop; ``render``
     shows the final state of the last rollout; ``close`` also closes the rollout pool.
-    A subclass sets ``fast``, ``_runner`` (a :class:`BatchRollout`) and
-    ``_last_state = None`` in its constructor, stores the last rollout's final physics
-    state in ``_last_state`` from its ``rollout_batch``, and implements
+    A subclass calls :meth:`_init_fast` in its constructor, stores the last rollout's
+    final physics state in ``_last_state`` from its ``rollout_batch``, and implements
     :meth:`_fast_result`.
     """
+
+    def _init_fast(self, inner: MujocoStepEnv, fast: bool, n_threads: int) -> None:
+        """Set ``fast``, the rollout pool ``_runner`` on ``inner``'s model, the start
+        state ``_x0`` and its ``_qpos`` / ``_qvel`` slices, and ``_last_state``."""
+        self.fast = bool(fast)
+        self._runner = BatchRollout(inner.model, n_threads=n_threads)
+        self._x0 = get_state(inner.model, inner.data)  # the start at rest, t = 0
+        sl = state_slices(inner.model)
+        self._qpos, self._qvel = sl["qpos"], sl["qvel"]
+        self._last_state: np.ndarray | None = None  # final state of the last fast rollout
+
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
+        """Seed ``np_random`` and reset the inner env (its fixed start; no context)."""
+        self._last_state = None
+        return super().reset(seed=seed, options=options)
+
+    def _generic_batch(self, w: np.ndarray, return_trajectories: bool) -> dict[str, Any]:
+        """The base class's step loop over the ``(B, n_params)`` rows ``w`` (the
+        ``fast=False`` path of ``rollout_batch``, which returns no trajectories)."""
+        if return_trajectories:
+            raise ConfigurationError(
+                "return_trajectories: only with fast=True (use record_trajectory=True "
+                "and step() for the generic path)"
+            )
+        return super().rollout_batch(w)
+
+    def _simulate(self, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The ``(B, n_params)`` rows ``w`` through ``mujoco.rollout`` from the start.
+
+        Returns:
+            ``(targets, states)``: the DMP's targets ``(B, T + 1, n_dims)`` (the start
+            first) and the physics states ``(B, T * substeps, nstate)`` after each
+            physics step, each target held for the inner env's ``substeps``.
+        """
+        targets, _, _ = self.dmp.rollout(w)
+        k = self.step_env.substeps
+        return targets, self._runner.run(self._x0, np.repeat(targets[:, 1:], k, axis=1))
 
     def _fast_result(self, res: dict[str, Any]) -> tuple[float, dict[str, Any]]:
         """``(reward, info)`` of a one-row ``rollout_batch`` result."""

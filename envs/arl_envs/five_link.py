@@ -68,19 +68,14 @@ from typing import Any, SupportsFloat
 
 import mujoco
 import numpy as np
-from gymnasium import spaces
-from gymnasium.error import ResetNeeded
 
 from arl_envs._mujoco import (
-    BatchRollout,
     FastEpisodicEnv,
     MujocoStepEnv,
-    OffscreenRenderer,
-    get_state,
-    state_slices,
+    mjcf_preamble,
 )
 from arl_wrappers._validation import as_matrix, as_vector
-from arl_wrappers.errors import ConfigurationError, ShapeError
+from arl_wrappers.errors import ShapeError
 from arl_wrappers.policy_search.dmp import DMP
 
 __all__ = [
@@ -224,16 +219,16 @@ def model_xml(target: Any = TARGET) -> str:
         closing.append("</body>")
     tip = f'<site name="end_effector" pos="{LINK_LENGTHS[-1]!r} 0 0" size="0.1" rgba="0 .8 .2 1"/>'
     actuators = "".join(f'<position name="act{i}" joint="joint{i}"/>' for i in range(N_JOINTS))
-    return f"""<mujoco model="arl_five_link_reach">
-  <compiler angle="radian" autolimits="true"/>
-  <option timestep="{PHYSICS_TIMESTEP!r}" integrator="implicitfast" gravity="0 0 0"/>
-  <visual><global offwidth="1024" offheight="1024"/><quality shadowsize="0"/></visual>
-  <asset>
-    <texture name="grid" type="2d" builtin="checker" rgb1=".25 .3 .35" rgb2=".15 .2 .25"
-             width="256" height="256"/>
-    <material name="grid" texture="grid" texrepeat="6 6"/>
-  </asset>
-  <default>
+    head = mjcf_preamble(
+        "arl_five_link_reach",
+        timestep=PHYSICS_TIMESTEP,
+        integrator="implicitfast",
+        gravity="0 0 0",
+        texrepeat=6,
+    )
+    return (
+        head
+        + f"""  <default>
     <joint type="hinge" axis="0 0 1" armature="{ARMATURE!r}"/>
     <geom type="capsule" size="{LINK_RADIUS!r}" contype="0" conaffinity="0" rgba=".85 .6 .3 1"/>
     <position kp="{KP!r}" kv="{KV!r}" ctrlrange="-{lim} {lim}"/>
@@ -250,6 +245,7 @@ def model_xml(target: Any = TARGET) -> str:
   <actuator>{actuators}</actuator>
 </mujoco>
 """
+    )
 
 
 def _final_info(qpos: np.ndarray, end_effector: np.ndarray, reward: float) -> dict[str, Any]:
@@ -277,6 +273,7 @@ class FiveLinkReachEnv(MujocoStepEnv):
     """
 
     episode_steps = N_STEPS
+    substeps = N_SUBSTEPS
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": int(round(1.0 / CONTROL_DT))}
 
@@ -288,33 +285,21 @@ class FiveLinkReachEnv(MujocoStepEnv):
         width: int = 480,
         height: int = 480,
     ) -> None:
-        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ConfigurationError(
-                f"render_mode: expected None or one of {self.metadata['render_modes']}, "
-                f"got {render_mode!r}"
-            )
-        self.render_mode = render_mode
+        self._set_render_mode(render_mode)
         self.target = as_vector(target, "target", length=2).copy()
-        self.model = mujoco.MjModel.from_xml_string(model_xml(self.target))
-        self.data = mujoco.MjData(self.model)
+        self._init_physics(
+            model_xml(self.target),
+            action_dim=N_JOINTS,
+            action_limit=JOINT_TARGET_LIMIT,
+            obs_dim=_OBS_DIM,
+            width=width,
+            height=height,
+            camera="top",
+        )
         self._site = int(mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_SITE, "end_effector"))
-        self._renderer = OffscreenRenderer(self.model, width, height, camera="top")
-        lim = np.float32(JOINT_TARGET_LIMIT)
-        self.action_space = spaces.Box(-lim, lim, shape=(N_JOINTS,), dtype=np.float32)
-        self.observation_space = spaces.Box(-np.inf, np.inf, shape=(_OBS_DIM,), dtype=np.float64)
-        self._nstate = get_state(self.model, self.data).size
-        self._t = 0
         self._reset_physics()
 
     # ------------------------------------------------------------------ gym API
-    def reset(
-        self, *, seed: int | None = None, options: dict[str, Any] | None = None
-    ) -> tuple[np.ndarray, dict[str, Any]]:
-        """Start pose ``q = 0`` at rest (deterministic); ``seed`` seeds ``np_random``."""
-        super().reset(seed=seed)
-        self._reset_physics()
-        return self._obs(), {}
-
     def step(self, action: Any) -> tuple[np.ndarray, SupportsFloat, bool, bool, dict[str, Any]]:
         """Apply position targets for one control step (``N_SUBSTEPS`` physics steps).
 
@@ -322,12 +307,7 @@ class FiveLinkReachEnv(MujocoStepEnv):
             ShapeError / ValueRangeError: ``action`` not 5 finite numbers.
             gymnasium.error.ResetNeeded: stepping after the last step of an episode.
         """
-        a = as_vector(action, "action", length=N_JOINTS)
-        if self._t >= N_STEPS:
-            raise ResetNeeded("step: the episode has ended (100 steps); call reset() first")
-        self.data.ctrl[:] = a
-        for _ in range(N_SUBSTEPS):
-            mujoco.mj_step(self.model, self.data)
+        self._advance(action)
         mujoco.mj_kinematics(self.model, self.data)  # site positions of the new state
         self._t += 1
         obs = self._obs()
@@ -387,20 +367,8 @@ class FiveLinkReachEpisodicEnv(FastEpisodicEnv):
             action_bound=OMEGA_BOUND,
             record_trajectory=record_trajectory,
         )
-        self.fast = bool(fast)
+        self._init_fast(inner, fast, n_threads)
         self.target = inner.target
-        self._runner = BatchRollout(inner.model, n_threads=n_threads)
-        self._x0 = get_state(inner.model, inner.data)  # start pose at rest, t = 0
-        sl = state_slices(inner.model)
-        self._qpos, self._qvel = sl["qpos"], sl["qvel"]
-        self._last_state: np.ndarray | None = None  # final state of the last fast rollout
-
-    def reset(
-        self, *, seed: int | None = None, options: dict[str, Any] | None = None
-    ) -> tuple[np.ndarray, dict[str, Any]]:
-        """Seed ``np_random`` and reset the inner env (the start pose; no context)."""
-        self._last_state = None
-        return super().reset(seed=seed, options=options)
 
     def rollout_batch(self, omegas: Any, *, return_trajectories: bool = False) -> dict[str, Any]:
         """Roll out B parameter vectors at once.
@@ -422,17 +390,10 @@ class FiveLinkReachEpisodicEnv(FastEpisodicEnv):
         """
         w = as_matrix(omegas, "omegas", dim=self.n_params)
         if not self.fast:
-            if return_trajectories:
-                raise ConfigurationError(
-                    "return_trajectories: only with fast=True (use record_trajectory=True "
-                    "and step() for the generic path)"
-                )
-            out = super().rollout_batch(w)
+            out = self._generic_batch(w, return_trajectories)
             out["end_effectors"] = np.stack([i["end_effector"] for i in out["infos"]])
             return out
-        pos, _, _ = self.dmp.rollout(w)
-        ctrl = np.repeat(pos[:, 1:], N_SUBSTEPS, axis=1)  # (B, N_STEPS * N_SUBSTEPS, 5)
-        states = self._runner.run(self._x0, ctrl)
+        _, states = self._simulate(w)
         final = states[:, -1]
         q = final[:, self._qpos].copy()
         ee = forward_kinematics(q)

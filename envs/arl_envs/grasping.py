@@ -130,13 +130,12 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, SupportsFloat
 
-import gymnasium as gym
 import mujoco
 import numpy as np
 from gymnasium import spaces
 from gymnasium.error import ResetNeeded
 
-from arl_envs._mujoco import OffscreenRenderer, get_state, set_state
+from arl_envs._mujoco import MujocoEnv, OffscreenRenderer, get_state, set_state
 from arl_wrappers._validation import as_matrix, as_vector, check_positive
 from arl_wrappers.errors import ConfigurationError, ShapeError
 
@@ -906,12 +905,7 @@ def _final_info(result: GraspResult) -> dict[str, Any]:
     }
 
 
-def _check_render_mode(mode: str | None, modes: list[str]) -> None:
-    if mode is not None and mode not in modes:
-        raise ConfigurationError(f"render_mode: expected None or one of {modes}, got {mode!r}")
-
-
-class _GraspBase(gym.Env[np.ndarray, np.ndarray]):
+class _GraspBase(MujocoEnv):
     metadata = {"render_modes": ["rgb_array"], "render_fps": int(round(1.0 / CONTROL_DT))}
 
     def __init__(
@@ -923,8 +917,7 @@ class _GraspBase(gym.Env[np.ndarray, np.ndarray]):
         width: int,
         height: int,
     ) -> None:
-        _check_render_mode(render_mode, self.metadata["render_modes"])
-        self.render_mode = render_mode
+        self._set_render_mode(render_mode)
         self.object_name = _check_object(object_name)
         self.position_noise = check_positive(position_noise, "position_noise", strict=False)
         self.yaw_noise = check_positive(yaw_noise, "yaw_noise", strict=False)
@@ -939,20 +932,6 @@ class _GraspBase(gym.Env[np.ndarray, np.ndarray]):
             return np.zeros(3)
         u = self.np_random.uniform(-1.0, 1.0, 3)
         return u * np.array([self.position_noise, self.position_noise, self.yaw_noise])
-
-    def render(self) -> np.ndarray | None:
-        """``(height, width, 3)`` uint8 side view with ``render_mode="rgb_array"``, else None."""
-        if self.render_mode != "rgb_array":
-            return None
-        return self._renderer.render(self.data)
-
-    def close(self) -> None:
-        """Free the renderer's GL context."""
-        self._renderer.close()
-
-    def physics_state(self) -> np.ndarray:
-        """Full physics state vector (``mjSTATE_FULLPHYSICS``) of the current state."""
-        return get_state(self.model, self.data)
 
     def set_physics_state(self, state: Any) -> None:
         """Show a physics state (for rendering); the current episode is marked ended."""

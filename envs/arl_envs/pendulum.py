@@ -114,18 +114,12 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, Literal, SupportsFloat
 
-import mujoco
 import numpy as np
-from gymnasium import spaces
-from gymnasium.error import ResetNeeded
 
 from arl_envs._mujoco import (
-    BatchRollout,
     FastEpisodicEnv,
     MujocoStepEnv,
-    OffscreenRenderer,
-    get_state,
-    state_slices,
+    mjcf_preamble,
 )
 from arl_wrappers._validation import as_matrix, as_vector
 from arl_wrappers.errors import ConfigurationError, ShapeError
@@ -330,16 +324,16 @@ def model_xml() -> str:
     l_half = POLE_LENGTH / 2.0
     i_com = POLE_MASS * POLE_LENGTH**2 / 12.0
     lim = repr(TARGET_LIMIT)
-    return f"""<mujoco model="arl_pendulum_swing_up">
-  <compiler angle="radian" autolimits="true"/>
-  <option timestep="{PHYSICS_TIMESTEP!r}" integrator="Euler" gravity="0 0 -{GRAVITY!r}"/>
-  <visual><global offwidth="1024" offheight="1024"/><quality shadowsize="0"/></visual>
-  <asset>
-    <texture name="grid" type="2d" builtin="checker" rgb1=".25 .3 .35" rgb2=".15 .2 .25"
-             width="256" height="256"/>
-    <material name="grid" texture="grid" texrepeat="4 4"/>
-  </asset>
-  <worldbody>
+    head = mjcf_preamble(
+        "arl_pendulum_swing_up",
+        timestep=PHYSICS_TIMESTEP,
+        integrator="Euler",
+        gravity=f"0 0 -{GRAVITY!r}",
+        texrepeat=4,
+    )
+    return (
+        head
+        + f"""  <worldbody>
     <light pos="0 -3 3" dir="0 1 -1" directional="true"/>
     <camera name="front" pos="0 -2.4 0" xyaxes="1 0 0 0 0 1" fovy="45"/>
     <geom name="backdrop" type="plane" size="1.2 1.2 0.1" pos="0 0.3 0" zaxis="0 -1 0"
@@ -363,6 +357,7 @@ def model_xml() -> str:
   </actuator>
 </mujoco>
 """
+    )
 
 
 def _final_info(outcome: np.ndarray, p1: float, p2: float, final_angle: float) -> dict[str, Any]:
@@ -394,6 +389,7 @@ class PendulumSwingUpEnv(MujocoStepEnv):
     """
 
     episode_steps = N_STEPS
+    substeps = N_SUBSTEPS
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": int(round(1.0 / CONTROL_DT))}
 
@@ -406,24 +402,20 @@ class PendulumSwingUpEnv(MujocoStepEnv):
         width: int = 480,
         height: int = 480,
     ) -> None:
-        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ConfigurationError(
-                f"render_mode: expected None or one of {self.metadata['render_modes']}, "
-                f"got {render_mode!r}"
-            )
-        self.render_mode = render_mode
+        self._set_render_mode(render_mode)
         self.features = _check_features(features)
         self.energy = _check_energy(energy)
-        self.model = mujoco.MjModel.from_xml_string(model_xml())
-        self.data = mujoco.MjData(self.model)
-        self._renderer = OffscreenRenderer(self.model, width, height, camera="front")
-        lim = np.float32(TARGET_LIMIT)
-        self.action_space = spaces.Box(-lim, lim, shape=(1,), dtype=np.float32)
-        self.observation_space = spaces.Box(-np.inf, np.inf, shape=(_OBS_DIM,), dtype=np.float64)
-        self._nstate = get_state(self.model, self.data).size
+        self._init_physics(
+            model_xml(),
+            action_dim=1,
+            action_limit=TARGET_LIMIT,
+            obs_dim=_OBS_DIM,
+            width=width,
+            height=height,
+            camera="front",
+        )
         self._theta = np.zeros(N_STEPS)
         self._dtheta = np.zeros(N_STEPS)
-        self._t = 0
         self._reset_physics()
 
     @property
@@ -432,14 +424,6 @@ class PendulumSwingUpEnv(MujocoStepEnv):
         return len(self.features)
 
     # ------------------------------------------------------------------ gym API
-    def reset(
-        self, *, seed: int | None = None, options: dict[str, Any] | None = None
-    ) -> tuple[np.ndarray, dict[str, Any]]:
-        """Hanging at rest, ``theta = 0`` (deterministic); ``seed`` seeds ``np_random``."""
-        super().reset(seed=seed)
-        self._reset_physics()
-        return self._obs(), {}
-
     def step(self, action: Any) -> tuple[np.ndarray, SupportsFloat, bool, bool, dict[str, Any]]:
         """Apply a target angle for one control step (``N_SUBSTEPS`` physics steps).
 
@@ -447,12 +431,7 @@ class PendulumSwingUpEnv(MujocoStepEnv):
             ShapeError / ValueRangeError: ``action`` not one finite number.
             gymnasium.error.ResetNeeded: stepping after the last step of an episode.
         """
-        a = as_vector(action, "action", length=1)
-        if self._t >= N_STEPS:
-            raise ResetNeeded("step: the episode has ended (250 steps); call reset() first")
-        self.data.ctrl[:] = a
-        for _ in range(N_SUBSTEPS):
-            mujoco.mj_step(self.model, self.data)
+        self._advance(action)
         theta, dtheta = float(self.data.qpos[0]), float(self.data.qvel[0])
         self._theta[self._t] = theta
         self._dtheta[self._t] = dtheta
@@ -522,21 +501,9 @@ class PendulumSwingUpEpisodicEnv(FastEpisodicEnv):
         super().__init__(
             inner, make_dmp(), action_bound=OMEGA_BOUND, record_trajectory=record_trajectory
         )
-        self.fast = bool(fast)
+        self._init_fast(inner, fast, n_threads)
         self.features = inner.features
         self.energy = inner.energy
-        self._runner = BatchRollout(inner.model, n_threads=n_threads)
-        self._x0 = get_state(inner.model, inner.data)
-        sl = state_slices(inner.model)
-        self._qpos, self._qvel = sl["qpos"], sl["qvel"]
-        self._last_state: np.ndarray | None = None
-
-    def reset(
-        self, *, seed: int | None = None, options: dict[str, Any] | None = None
-    ) -> tuple[np.ndarray, dict[str, Any]]:
-        """Seed ``np_random`` and reset the inner env (hanging at rest; no context)."""
-        self._last_state = None
-        return super().reset(seed=seed, options=options)
 
     def rollout_batch(self, omegas: Any, *, return_trajectories: bool = False) -> dict[str, Any]:
         """Roll out B parameter vectors at once.
@@ -558,18 +525,11 @@ class PendulumSwingUpEpisodicEnv(FastEpisodicEnv):
         """
         w = as_matrix(omegas, "omegas", dim=self.n_params)
         if not self.fast:
-            if return_trajectories:
-                raise ConfigurationError(
-                    "return_trajectories: only with fast=True (use record_trajectory=True "
-                    "and step() for the generic path)"
-                )
-            out = super().rollout_batch(w)
+            out = self._generic_batch(w, return_trajectories)
             for key, src in (("phi1", "phi1"), ("phi2", "phi2"), ("final_angles", "final_angle")):
                 out[key] = np.array([i[src] for i in out["infos"]])
             return out
-        pos, _, _ = self.dmp.rollout(w)
-        ctrl = np.repeat(pos[:, 1:], N_SUBSTEPS, axis=1)  # (B, N_STEPS * N_SUBSTEPS, 1)
-        states = self._runner.run(self._x0, ctrl)
+        pos, states = self._simulate(w)
         at_steps = states[:, N_SUBSTEPS - 1 :: N_SUBSTEPS]  # (B, N_STEPS, nstate)
         theta = at_steps[:, :, self._qpos][:, :, 0]
         dtheta = at_steps[:, :, self._qvel][:, :, 0]

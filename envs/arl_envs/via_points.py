@@ -81,18 +81,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, SupportsFloat
 
-import mujoco
 import numpy as np
-from gymnasium import spaces
-from gymnasium.error import ResetNeeded
 
 from arl_envs._mujoco import (
-    BatchRollout,
     FastEpisodicEnv,
     MujocoStepEnv,
-    OffscreenRenderer,
-    get_state,
-    state_slices,
+    mjcf_preamble,
 )
 from arl_wrappers._validation import as_matrix, as_vector, check_positive
 from arl_wrappers.errors import ConfigurationError, ShapeError, ValueRangeError
@@ -272,16 +266,16 @@ def model_xml(via_points: Any = VIA_POINTS[1]) -> str:
         f' rgba="1 .2 .2 1"/>'
         for i, p in enumerate(pts.tolist())
     )
-    return f"""<mujoco model="arl_via_points">
-  <compiler angle="radian" autolimits="true"/>
-  <option timestep="{PHYSICS_TIMESTEP!r}" integrator="implicitfast" gravity="0 0 0"/>
-  <visual><global offwidth="1024" offheight="1024"/><quality shadowsize="0"/></visual>
-  <asset>
-    <texture name="grid" type="2d" builtin="checker" rgb1=".25 .3 .35" rgb2=".15 .2 .25"
-             width="256" height="256"/>
-    <material name="grid" texture="grid" texrepeat="4 4"/>
-  </asset>
-  <default>
+    head = mjcf_preamble(
+        "arl_via_points",
+        timestep=PHYSICS_TIMESTEP,
+        integrator="implicitfast",
+        gravity="0 0 0",
+        texrepeat=4,
+    )
+    return (
+        head
+        + f"""  <default>
     <position kp="{KP!r}" kv="{KV!r}" ctrlrange="-{lim} {lim}"/>
   </default>
   <worldbody>
@@ -307,6 +301,7 @@ def model_xml(via_points: Any = VIA_POINTS[1]) -> str:
   </actuator>
 </mujoco>
 """
+    )
 
 
 def _final_info(
@@ -342,6 +337,7 @@ class ViaPointEnv(MujocoStepEnv):
     """
 
     episode_steps = N_STEPS
+    substeps = N_SUBSTEPS
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": int(round(1.0 / CONTROL_DT))}
 
@@ -355,36 +351,24 @@ class ViaPointEnv(MujocoStepEnv):
         width: int = 480,
         height: int = 480,
     ) -> None:
-        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ConfigurationError(
-                f"render_mode: expected None or one of {self.metadata['render_modes']}, "
-                f"got {render_mode!r}"
-            )
-        self.render_mode = render_mode
+        self._set_render_mode(render_mode)
         self.via_points, self.via_times, self._via_steps = _via_config(
             n_via_points, via_points, via_times
         )
         self.n_via_points = int(self.via_points.shape[0])
-        self.model = mujoco.MjModel.from_xml_string(model_xml(self.via_points))
-        self.data = mujoco.MjData(self.model)
-        self._renderer = OffscreenRenderer(self.model, width, height, camera="top")
-        lim = np.float32(TARGET_LIMIT)
-        self.action_space = spaces.Box(-lim, lim, shape=(N_DIMS,), dtype=np.float32)
-        self.observation_space = spaces.Box(-np.inf, np.inf, shape=(_OBS_DIM,), dtype=np.float64)
-        self._nstate = get_state(self.model, self.data).size
+        self._init_physics(
+            model_xml(self.via_points),
+            action_dim=N_DIMS,
+            action_limit=TARGET_LIMIT,
+            obs_dim=_OBS_DIM,
+            width=width,
+            height=height,
+            camera="top",
+        )
         self._via_pos = np.zeros((self.n_via_points, 2))
-        self._t = 0
         self._reset_physics()
 
     # ------------------------------------------------------------------ gym API
-    def reset(
-        self, *, seed: int | None = None, options: dict[str, Any] | None = None
-    ) -> tuple[np.ndarray, dict[str, Any]]:
-        """Start at ``START`` at rest (deterministic); ``seed`` seeds ``np_random``."""
-        super().reset(seed=seed)
-        self._reset_physics()
-        return self._obs(), {}
-
     def step(self, action: Any) -> tuple[np.ndarray, SupportsFloat, bool, bool, dict[str, Any]]:
         """Apply position targets for one control step (``N_SUBSTEPS`` physics steps).
 
@@ -392,12 +376,7 @@ class ViaPointEnv(MujocoStepEnv):
             ShapeError / ValueRangeError: ``action`` not 2 finite numbers.
             gymnasium.error.ResetNeeded: stepping after the last step of an episode.
         """
-        a = as_vector(action, "action", length=N_DIMS)
-        if self._t >= N_STEPS:
-            raise ResetNeeded("step: the episode has ended (100 steps); call reset() first")
-        self.data.ctrl[:] = a
-        for _ in range(N_SUBSTEPS):
-            mujoco.mj_step(self.model, self.data)
+        self._advance(action)
         self._t += 1
         hit = self._via_steps == self._t
         if np.any(hit):
@@ -480,23 +459,11 @@ class ViaPointEpisodicEnv(FastEpisodicEnv):
         super().__init__(
             inner, make_dmp(), action_bound=OMEGA_BOUND, record_trajectory=record_trajectory
         )
-        self.fast = bool(fast)
+        self._init_fast(inner, fast, n_threads)
         self.via_points = inner.via_points
         self.via_times = inner.via_times
         self.n_via_points = inner.n_via_points
         self._via_idx = N_SUBSTEPS * inner._via_steps - 1  # physics-step rows of the via times
-        self._runner = BatchRollout(inner.model, n_threads=n_threads)
-        self._x0 = get_state(inner.model, inner.data)
-        sl = state_slices(inner.model)
-        self._qpos, self._qvel = sl["qpos"], sl["qvel"]
-        self._last_state: np.ndarray | None = None
-
-    def reset(
-        self, *, seed: int | None = None, options: dict[str, Any] | None = None
-    ) -> tuple[np.ndarray, dict[str, Any]]:
-        """Seed ``np_random`` and reset the inner env (the start; no context)."""
-        self._last_state = None
-        return super().reset(seed=seed, options=options)
 
     def rollout_batch(self, omegas: Any, *, return_trajectories: bool = False) -> dict[str, Any]:
         """Roll out B parameter vectors at once.
@@ -519,18 +486,11 @@ class ViaPointEpisodicEnv(FastEpisodicEnv):
         """
         w = as_matrix(omegas, "omegas", dim=self.n_params)
         if not self.fast:
-            if return_trajectories:
-                raise ConfigurationError(
-                    "return_trajectories: only with fast=True (use record_trajectory=True "
-                    "and step() for the generic path)"
-                )
-            out = super().rollout_batch(w)
+            out = self._generic_batch(w, return_trajectories)
             out["via_positions"] = np.stack([i["via_positions"] for i in out["infos"]])
             out["final_positions"] = np.stack([i["final_position"] for i in out["infos"]])
             return out
-        pos, _, _ = self.dmp.rollout(w)
-        ctrl = np.repeat(pos[:, 1:], N_SUBSTEPS, axis=1)  # (B, N_STEPS * N_SUBSTEPS, 2)
-        states = self._runner.run(self._x0, ctrl)
+        pos, states = self._simulate(w)
         via = states[:, self._via_idx][:, :, self._qpos]  # (B, k, 2)
         offsets = (via - self.via_points[None]).reshape(w.shape[0], -1)
         final = states[:, -1]
