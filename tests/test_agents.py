@@ -26,25 +26,7 @@ from arl_wrappers.policy_search import (
     reps_weights,
 )
 
-
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """Run the tiny linear algebra single-threaded.
-
-    On a loaded 2-core machine, multi-threaded OpenBLAS/torch kernels on 2x2..10x10
-    problems spin-wait for each other: a 2 x 1024 triangular solve measured 21 ms with
-    2 threads and 22 us with 1.
-    """
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        from threadpoolctl import threadpool_limits
-    except ImportError:  # pragma: no cover
-        yield
-    else:
-        with threadpool_limits(1):
-            yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 # --------------------------------------------------------------------------------------

@@ -13,6 +13,7 @@ import torch
 
 pytest.importorskip("torchrl")
 
+from _learners import frozen_learner, live_learner  # noqa: E402
 from torchrl.collectors import Collector, MultiSyncCollector  # noqa: E402
 from torchrl.data import Unbounded  # noqa: E402
 from torchrl.envs import GymEnv, ParallelEnv, SerialEnv, TransformedEnv  # noqa: E402
@@ -29,22 +30,6 @@ from arl_wrappers.torchrl import (  # noqa: E402
 )
 
 HORIZON = 5
-
-
-def frozen_learner(dim: int, seed: int = 0) -> arl.ActiveRewardLearner:
-    """A learner whose μ never changes: fixed ratings, fixed hypers, no queries, no refit."""
-    rng = np.random.default_rng(seed)
-    model = arl.GPRewardModel(dim, standardize=False, scale_outcomes=False)
-    x = rng.normal(size=(6, dim))
-    model.add(x, -np.sum(x**2, axis=1))
-    model.set_hyperparameters(lengthscale=1.0, outputscale=1.0, noise=0.01)
-    oracle = arl.NoisyOracle(lambda ep: 0.0, noise_std=0.0, seed=0)
-    return arl.ActiveRewardLearner(model, oracle, max_queries=0, refit=False)
-
-
-def live_learner(dim: int, seed: int = 0) -> arl.ActiveRewardLearner:
-    oracle = arl.NoisyOracle(lambda ep: ep.true_return, noise_std=1.0, seed=seed)
-    return arl.ActiveRewardLearner(arl.GPRewardModel(dim, n_restarts=1, max_iter=50), oracle)
 
 
 def base_env() -> GymEnv:

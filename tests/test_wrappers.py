@@ -12,9 +12,9 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
+from _learners import frozen_learner, live_learner
 from gymnasium.utils.env_checker import check_env
 
-import arl_wrappers as arl
 from arl_wrappers import ActiveRewardWrapper, Episode, OutcomeWrapper
 from arl_wrappers.errors import ConfigurationError, ShapeError
 from arl_wrappers.outcomes import EpisodeLength, FinalGoalOffset, FinalObservation
@@ -64,22 +64,6 @@ class GoalEnv(gym.Env):
         self.t += 1
         reward = -float(np.linalg.norm(self.pos - self.goal))
         return self._obs(), reward, False, self.t >= self.horizon, {"dist": -reward}
-
-
-def frozen_learner(dim: int, seed: int = 0) -> arl.ActiveRewardLearner:
-    """A learner whose μ never changes: fixed ratings, fixed hypers, no queries, no refit."""
-    rng = np.random.default_rng(seed)
-    model = arl.GPRewardModel(dim, standardize=False, scale_outcomes=False)
-    x = rng.normal(size=(6, dim))
-    model.add(x, -np.sum(x**2, axis=1))
-    model.set_hyperparameters(lengthscale=1.0, outputscale=1.0, noise=0.01)
-    oracle = arl.NoisyOracle(lambda ep: 0.0, noise_std=0.0, seed=0)
-    return arl.ActiveRewardLearner(model, oracle, max_queries=0, refit=False)
-
-
-def live_learner(dim: int, seed: int = 0) -> arl.ActiveRewardLearner:
-    oracle = arl.NoisyOracle(lambda ep: ep.true_return, noise_std=1.0, seed=seed)
-    return arl.ActiveRewardLearner(arl.GPRewardModel(dim, n_restarts=1, max_iter=50), oracle)
 
 
 def run_episode(env: gym.Env, seed: int | None = None, policy=None):

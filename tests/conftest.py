@@ -1,0 +1,29 @@
+"""Fixtures shared by several test modules."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+
+import pytest
+import torch
+
+
+@pytest.fixture(scope="module")
+def one_thread() -> Iterator[None]:
+    """Run a module's tiny linear algebra single-threaded (``pytestmark =
+    pytest.mark.usefixtures("one_thread")``).
+
+    On a loaded 2-core machine, multi-threaded OpenBLAS/torch kernels on 2x2..10x10
+    problems spin-wait for each other: a 2 x 1024 triangular solve measured 21 ms with
+    2 threads and 22 us with 1.
+    """
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:  # pragma: no cover
+        yield
+    else:
+        with threadpool_limits(1):
+            yield
+    torch.set_num_threads(threads)
