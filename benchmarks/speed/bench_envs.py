@@ -125,12 +125,11 @@ def print_rows(rows: list[tuple[str, float, str]]) -> None:
         print(f"{name:<{width}}  {rate:>10.0f} {unit}")
 
 
-def bench_other(name: str, args: Args) -> None:
-    """Time one of :data:`OTHER_TASKS` (the rows of the five-link table)."""
-    title, make_epi, make_step, n_params, sigma, n_steps, scale = OTHER_TASKS[name]
-    rng = np.random.default_rng(args.seed)
-    omegas = rng.normal(0.0, sigma, (max(args.rollouts, max(args.batch_sizes)), n_params))
-    print(f"\n{title}")
+def _episodic_rows(
+    make_epi: Any, omegas: np.ndarray, args: Args
+) -> list[tuple[str, float, str]]:
+    """Rows ``(label, rate, unit)`` of an episodic env: ``step`` one rollout at a time
+    on the fast and the generic path, then ``rollout_batch`` at each batch size."""
     rows: list[tuple[str, float, str]] = []
     for fast in (True, False):
         env = make_epi(fast=fast)
@@ -149,6 +148,16 @@ def bench_other(name: str, args: Args) -> None:
         t = median_seconds(lambda b=b: env.rollout_batch(omegas[:b]), args.repeats)
         rows.append((f"rollout_batch(B={b}, threads={args.threads})", b / t, "rollouts/s"))
     env.close()
+    return rows
+
+
+def bench_other(name: str, args: Args) -> None:
+    """Time one of :data:`OTHER_TASKS` (the rows of the five-link table)."""
+    title, make_epi, make_step, n_params, sigma, n_steps, scale = OTHER_TASKS[name]
+    rng = np.random.default_rng(args.seed)
+    omegas = rng.normal(0.0, sigma, (max(args.rollouts, max(args.batch_sizes)), n_params))
+    print(f"\n{title}")
+    rows = _episodic_rows(make_epi, omegas, args)
     step_env = make_step()
     dim = step_env.action_space.shape[0]
     actions = rng.uniform(-scale, scale, (n_steps, dim)).astype(np.float32)
@@ -207,9 +216,10 @@ def bench_grasping(name: str, args: Args) -> None:
 
 def main(argv: list[str] | None = None) -> None:
     args = parse_args(Args, argv)
-    unknown = sorted(set(args.tasks) - {"five_link", *OTHER_TASKS, *GRASP_TASKS})
+    choices = ["five_link", *OTHER_TASKS, *GRASP_TASKS]
+    unknown = sorted(set(args.tasks) - set(choices))
     if unknown:
-        raise SystemExit(f"--tasks: unknown {unknown}; choose from five_link, {list(OTHER_TASKS)}")
+        raise SystemExit(f"--tasks: unknown {unknown}; choose from {choices}")
     if "five_link" in args.tasks:
         bench_five_link(args)
     for name in OTHER_TASKS:
@@ -227,26 +237,7 @@ def bench_five_link(args: Args) -> None:
 
     print("five-link reaching: 100 control steps (200 MuJoCo steps) per rollout")
     print(f"median of {args.repeats} repeats\n")
-    rows: list[tuple[str, float, str]] = []
-
-    for fast in (True, False):
-        env = FiveLinkReachEpisodicEnv(fast=fast)
-        env.reset(seed=args.seed)
-        n = args.rollouts if fast else max(20, args.rollouts // 4)
-
-        def loop(env: FiveLinkReachEpisodicEnv = env, n: int = n) -> None:
-            for w in omegas[:n]:
-                env.step(w)
-
-        t = median_seconds(loop, args.repeats)
-        rows.append((f"episodic step ({'fast' if fast else 'generic'})", n / t, "rollouts/s"))
-        env.close()
-
-    env = FiveLinkReachEpisodicEnv(n_threads=args.threads)
-    for b in args.batch_sizes:
-        t = median_seconds(lambda b=b: env.rollout_batch(omegas[:b]), args.repeats)
-        rows.append((f"rollout_batch(B={b}, threads={args.threads})", b / t, "rollouts/s"))
-    env.close()
+    rows = _episodic_rows(FiveLinkReachEpisodicEnv, omegas, args)
 
     step_env = FiveLinkReachEnv()
     actions = rng.uniform(-1.0, 1.0, (N_STEPS, 5)).astype(np.float32)
