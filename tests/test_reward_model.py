@@ -143,7 +143,7 @@ def test_hyperpriors_give_the_map_estimate():
     def neg_map(log_theta: np.ndarray) -> float:
         ls, os_, beta = np.exp(log_theta[:2]), np.exp(log_theta[2]), np.exp(log_theta[3])
         k = se_kernel(x, x, ls, os_) + beta * np.eye(6)
-        sign, logdet = np.linalg.slogdet(k)
+        _, logdet = np.linalg.slogdet(k)
         loglik = -0.5 * (y @ np.linalg.solve(k, y) + logdet + 6 * np.log(2 * np.pi))
         prior = (
             _log_lognormal(ls, *_PRIORS["lengthscale"])
