@@ -15,19 +15,65 @@ __all__ = [
     "as_matrix",
     "as_vector",
     "check_finite_scalar",
+    "check_max_abs",
     "check_positive",
     "check_probability",
 ]
 
 
+_NUMERIC_KINDS = frozenset("biuf")  # bool, signed/unsigned int, float
+
+
+def _check_kind(value: Any, name: str) -> None:
+    """Refuse inputs that NumPy would silently turn into numbers (or garbage).
+
+    Strings (``"1.5"`` would parse), complex numbers (the imaginary part would be
+    dropped), datetimes and ``None`` (which would become NaN) are not numbers here.
+    """
+    if value is None:
+        raise ValueRangeError(f"{name}: expected numbers, got None")
+    if isinstance(value, str | bytes):
+        raise ValueRangeError(f"{name}: expected numbers, got {type(value).__name__}")
+    if isinstance(value, np.ndarray):
+        arr = value
+    else:
+        try:
+            arr = np.asarray(value)
+        except Exception:  # ragged/odd input: the float64 conversion reports it
+            return
+    kind = arr.dtype.kind
+    if kind in _NUMERIC_KINDS:
+        return
+    if kind == "O":
+        for item in arr.flat:
+            if item is None or isinstance(item, str | bytes | complex | np.complexfloating):
+                raise ValueRangeError(
+                    f"{name}: expected numbers, got an entry of type {type(item).__name__}"
+                )
+        return
+    raise ValueRangeError(f"{name}: expected numbers, got an array of dtype {arr.dtype}")
+
+
 def _to_numpy(value: Any, name: str) -> np.ndarray:
     if isinstance(value, torch.Tensor):
+        if value.is_complex():
+            raise ValueRangeError(f"{name}: expected real numbers, got a {value.dtype} tensor")
         value = value.detach().cpu().numpy()
+    _check_kind(value, name)
     try:
         arr = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError) as exc:
+    except (TypeError, ValueError, OverflowError) as exc:
         raise ValueRangeError(f"{name}: expected numbers, got {type(value).__name__}") from exc
     return arr
+
+
+def check_max_abs(arr: np.ndarray, name: str, max_abs: float | None) -> None:
+    """Refuse finite entries with ``|value| > max_abs`` (no check when None)."""
+    if max_abs is None or arr.size == 0:
+        return
+    largest = float(np.max(np.abs(arr)))
+    if largest > max_abs:
+        raise ValueRangeError(f"{name}: expected |values| <= {max_abs:.3g}, got {largest:.3g}")
 
 
 def _check_finite(arr: np.ndarray, name: str) -> None:
@@ -41,11 +87,13 @@ def as_matrix(
     name: str,
     dim: int | None = None,
     allow_empty: bool = False,
+    max_abs: float | None = None,
 ) -> np.ndarray:
     """Return ``value`` as a float64 array of shape (n, dim).
 
     A 1-D input of length ``dim`` is read as one row when ``dim`` > 1, and a 1-D
-    input is read as n rows of one column when ``dim`` == 1.
+    input is read as n rows of one column when ``dim`` == 1. With ``max_abs``,
+    entries must also satisfy ``|value| <= max_abs``.
     """
     arr = _to_numpy(value, name)
     if arr.ndim == 1:
@@ -61,6 +109,7 @@ def as_matrix(
     if arr.shape[0] == 0 and not allow_empty:
         raise ValueRangeError(f"{name}: expected at least one row, got an empty array")
     _check_finite(arr, name)
+    check_max_abs(arr, name, max_abs)
     return arr
 
 
@@ -69,8 +118,12 @@ def as_vector(
     name: str,
     length: int | None = None,
     allow_empty: bool = False,
+    max_abs: float | None = None,
 ) -> np.ndarray:
-    """Return ``value`` as a finite float64 vector, of ``length`` entries if given."""
+    """Return ``value`` as a finite float64 vector, of ``length`` entries if given.
+
+    With ``max_abs``, entries must also satisfy ``|value| <= max_abs``.
+    """
     arr = _to_numpy(value, name)
     if arr.ndim == 0:
         arr = arr[None]
@@ -81,6 +134,7 @@ def as_vector(
     if arr.shape[0] == 0 and not allow_empty:
         raise ValueRangeError(f"{name}: expected at least one entry, got an empty array")
     _check_finite(arr, name)
+    check_max_abs(arr, name, max_abs)
     return arr
 
 
@@ -88,7 +142,7 @@ def check_finite_scalar(value: Any, name: str) -> float:
     """Return ``value`` as a finite float."""
     try:
         out = float(value)
-    except (TypeError, ValueError) as exc:
+    except (TypeError, ValueError, OverflowError) as exc:
         raise ValueRangeError(f"{name}: expected a number, got {value!r}") from exc
     if not math.isfinite(out):
         raise ValueRangeError(f"{name}: expected a finite number, got {out}")

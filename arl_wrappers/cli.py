@@ -10,33 +10,158 @@ Subcommands:
     arl ratings export --store ratings.db --out r.csv     one CSV row per rating
     arl ui --store ratings.db [--run-id RUN]              browse/export on a local web page
     arl --version
+
+Bad arguments are refused before anything is run, created or overwritten: argparse
+errors (``arl reproduce: error: argument --seeds: ...``) and library errors
+(``arl: error: --store: ...``) both exit with status 2.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
 from arl_wrappers import __version__
-from arl_wrappers.errors import ARLError
+from arl_wrappers.errors import ARLError, ConfigurationError, StoreError
+from arl_wrappers.experiments.runner import MAX_SEED, MAX_SEEDS
 
-__all__ = ["main"]
+__all__ = ["build_parser", "main"]
 
 
-def _ratings(args: argparse.Namespace) -> int:
+# ------------------------------------------------------------------ argument types
+def _int_type(low: int, high: int | None = None) -> Callable[[str], int]:
+    """An argparse ``type``: an integer in ``[low, high]`` (``high`` None: no bound)."""
+    expected = f"an integer >= {low}" if high is None else f"an integer in [{low}, {high}]"
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected {expected}, got {text!r}") from None
+        if value < low or (high is not None and value > high):
+            raise argparse.ArgumentTypeError(f"expected {expected}, got {value}")
+        return value
+
+    return parse
+
+
+def _seed_list(text: str) -> list[int]:
+    """An argparse ``type``: comma-separated distinct seeds, e.g. ``3,4,5``."""
+    parts = text.split(",")
+    if len(parts) > MAX_SEEDS:
+        raise argparse.ArgumentTypeError(f"expected at most {MAX_SEEDS} seeds, got {len(parts)}")
+    seeds: list[int] = []
+    for part in parts:
+        try:
+            seed = int(part)
+        except ValueError:
+            raise argparse.ArgumentTypeError(
+                f"expected comma-separated integers in [0, {MAX_SEED}] such as 3,4,5, got {text!r}"
+            ) from None
+        if not 0 <= seed <= MAX_SEED:
+            raise argparse.ArgumentTypeError(f"expected seeds in [0, {MAX_SEED}], got {seed}")
+        if seed in seeds:
+            raise argparse.ArgumentTypeError(f"seed {seed} is given twice in {text!r}")
+        seeds.append(seed)
+    return seeds
+
+
+def _text(text: str) -> str:
+    """An argparse ``type``: a non-empty string (run ids, paths, host names)."""
+    if not text.strip():
+        raise argparse.ArgumentTypeError(f"expected a non-empty value, got {text!r}")
+    return text
+
+
+# ------------------------------------------------------------------ path checks
+def _check_out_folder(out: str, flag: str) -> None:
+    """Refuse (naming ``flag``) an output folder that is a file, lies under a file, or
+    whose nearest existing ancestor is not writable. Creates nothing."""
+    probe = Path(out)
+    while not os.path.lexists(probe) and probe != probe.parent:
+        probe = probe.parent
+    if probe.is_symlink() and not probe.exists():
+        raise ConfigurationError(f"{flag}: {str(probe)!r} is a broken symbolic link")
+    if not probe.is_dir():
+        raise ConfigurationError(f"{flag}: {str(probe)!r} is a file, expected a folder")
+    if not os.access(probe, os.W_OK | os.X_OK):
+        raise ConfigurationError(f"{flag}: folder {str(probe)!r} is not writable")
+
+
+def _check_store_file(store: str) -> Path:
+    """``--store`` must name an existing file: a typo must not create an empty store."""
+    path = Path(store)
+    if path.is_dir():
+        raise StoreError(f"--store: {store!r} is a folder, expected a rating store file")
+    if not path.is_file():
+        raise StoreError(f"--store: no rating store at {store!r}")
+    return path
+
+
+def _open_store(path: Path, run_id: str = "default") -> Any:
+    """The :class:`~arl_wrappers.store.RatingStore` at ``path``; its errors name ``--store``."""
     from arl_wrappers.store import RatingStore
 
-    store = RatingStore(args.store, run_id=args.run_id or "default")
+    try:
+        return RatingStore(path, run_id=run_id)
+    except StoreError as exc:
+        raise StoreError(f"--store: {exc}") from exc
+
+
+def _same_file(a: Path, b: Path) -> bool:
+    """``a`` and ``b`` name the same file (by path, or as links to one file)."""
+    if os.path.realpath(a) == os.path.realpath(b):
+        return True
+    try:
+        return os.path.samefile(a, b)
+    except OSError:
+        return False
+
+
+def _check_csv_out(out: str, store: Path) -> None:
+    """``ratings export --out``: a file path in an existing folder, not the store."""
+    path = Path(out)
+    if path.is_dir():
+        raise ConfigurationError(f"--out: {out!r} is a folder, expected a CSV file path")
+    if path.parent.exists() and not path.parent.is_dir():
+        raise ConfigurationError(f"--out: {str(path.parent)!r} is a file, not a folder")
+    if not path.parent.is_dir():
+        raise ConfigurationError(f"--out: folder {str(path.parent)!r} does not exist")
+    companions = [store] + [store.with_name(store.name + s) for s in ("-wal", "-shm", "-journal")]
+    if any(_same_file(path, c) for c in companions):
+        raise ConfigurationError(
+            f"--out: {out!r} is the rating store (--store) or one of its SQLite files"
+        )
+
+
+def _runs_or_error(store: Any, run_id: str) -> None:
+    """Refuse (naming ``--run-id``) a run that is not in ``store``."""
+    runs = store.runs()
+    if run_id not in runs:
+        raise StoreError(f"--run-id: no run {run_id!r} in {str(store.path)!r}; the runs are {runs}")
+
+
+# ------------------------------------------------------------------ subcommands
+def _ratings(args: argparse.Namespace) -> int:
+    path = _check_store_file(args.store)
+    if args.action == "export":
+        _check_csv_out(args.out, path)
+    store = _open_store(path)
     try:
         if args.action == "list":
-            for run in store.runs():
+            if args.run_id is not None:
+                _runs_or_error(store, args.run_id)
+            for run in store.runs() if args.run_id is None else [args.run_id]:
                 print(f"{run}\t{len(store.records(run))} ratings")
         else:
-            run = args.run_id if args.run_id else "all"
+            run = "all" if args.run_id is None else args.run_id
+            if run != "all":
+                _runs_or_error(store, run)
             n = store.export_csv(args.out, run_id=run)
             print(f"wrote {n} ratings to {args.out}")
     finally:
@@ -45,15 +170,15 @@ def _ratings(args: argparse.Namespace) -> int:
 
 
 def _ui(args: argparse.Namespace) -> int:
-    from arl_wrappers.errors import StoreError
-    from arl_wrappers.store import RatingStore
     from arl_wrappers.ui.server import RatingServer
 
-    path = Path(args.store)
-    if not path.is_file():
-        raise StoreError(f"path: no rating store at {str(path)!r}")
-    store = RatingStore(path, run_id=args.run_id or "default")
-    media = Path(args.media_dir) if args.media_dir else path.parent / f"{path.stem}-media"
+    path = _check_store_file(args.store)
+    media_arg = Path(args.media_dir) if args.media_dir is not None else None
+    if media_arg is not None and media_arg.exists() and not media_arg.is_dir():
+        raise ConfigurationError(f"--media-dir: {args.media_dir!r} is a file, expected a folder")
+    run_id = "default" if args.run_id in (None, "all") else args.run_id
+    store = _open_store(path, run_id)
+    media = media_arg if media_arg is not None else path.parent / f"{path.stem}-media"
     try:
         server = RatingServer(
             store,
@@ -85,6 +210,7 @@ def _ui(args: argparse.Namespace) -> int:
 def _demo(args: argparse.Namespace) -> int:
     from arl_wrappers.demo import DemoConfig, run_demo
 
+    _check_out_folder(args.out, "--out")
     cfg = DemoConfig(out=args.out, seed=args.seed, progress_bar=not args.no_progress)
     if args.quick:
         cfg.iterations, cfg.samples = 4, 20
@@ -111,7 +237,6 @@ def _print_summary(res: dict[str, Any]) -> None:
 
 
 def _reproduce(args: argparse.Namespace) -> int:
-    from arl_wrappers.errors import ConfigurationError
     from arl_wrappers.experiments import EXPERIMENTS, get_experiment, run_experiment
 
     if args.list or not (args.name or args.all):
@@ -123,12 +248,13 @@ def _reproduce(args: argparse.Namespace) -> int:
         raise ConfigurationError(f"name: give either NAME ({args.name!r}) or --all, not both")
     names = list(EXPERIMENTS) if args.all else [args.name]
     exps = [get_experiment(n) for n in names]
+    _check_out_folder(args.out, "--out")
     t0 = time.perf_counter()
     for exp in exps:
         seeds: int | list[int] = args.seeds if args.seeds is not None else exp.seeds
-        if args.seed_list:
-            seeds = [int(s) for s in args.seed_list.split(",")]
-        if args.quick and args.seeds is None and not args.seed_list:
+        if args.seed_list is not None:
+            seeds = args.seed_list
+        if args.quick and args.seeds is None and args.seed_list is None:
             seeds = 1
         if args.all:
             print(f"== {exp.name}: {exp.title}", flush=True)
@@ -159,9 +285,13 @@ def build_parser() -> argparse.ArgumentParser:
         "programmed noisy expert (sigma = 20) queried by EPD; writes the ratings store, a "
         "plot and a per-iteration CSV.",
     )
-    demo.add_argument("--out", default="results/demo", help="output folder")
-    demo.add_argument("--seed", type=int, default=0, help="seed")
-    demo.add_argument("--iterations", type=int, default=None, help="REPS iterations (40)")
+    demo.add_argument("--out", type=_text, default="results/demo", help="output folder")
+    demo.add_argument(
+        "--seed", type=_int_type(0, MAX_SEED), default=0, help=f"seed in [0, {MAX_SEED}]"
+    )
+    demo.add_argument(
+        "--iterations", type=_int_type(1), default=None, help="REPS iterations, >= 1 (40)"
+    )
     demo.add_argument("--quick", action="store_true", help="a tiny budget (smoke test)")
     demo.add_argument("--no-progress", action="store_true", help="no progress bar")
     demo.set_defaults(func=_demo)
@@ -175,20 +305,34 @@ def build_parser() -> argparse.ArgumentParser:
     rep.add_argument("name", nargs="?", default=None, help="experiment name (see --list)")
     rep.add_argument("--list", action="store_true", help="list the experiments and exit")
     rep.add_argument("--all", action="store_true", help="run every experiment, one after another")
-    rep.add_argument(
-        "--seeds", type=int, default=None, help="seeds 0..K-1 (default: the experiment's, 10)"
+    seeds = rep.add_mutually_exclusive_group()
+    seeds.add_argument(
+        "--seeds",
+        type=_int_type(1, MAX_SEEDS),
+        default=None,
+        help=f"seeds 0..K-1, 1 <= K <= {MAX_SEEDS} (default: the experiment's, 10)",
     )
-    rep.add_argument("--seed-list", default=None, help="explicit seeds, e.g. 3,4,5")
+    seeds.add_argument(
+        "--seed-list", type=_seed_list, default=None, help="explicit distinct seeds, e.g. 3,4,5"
+    )
     rep.add_argument("--quick", action="store_true", help="reduced budget (smoke test)")
-    rep.add_argument("--out", default="results", help="results root folder")
-    rep.add_argument("--workers", type=int, default=2, help="worker processes (spawn)")
+    rep.add_argument("--out", type=_text, default="results", help="results root folder")
+    rep.add_argument(
+        "--workers", type=_int_type(1), default=2, help="worker processes (spawn), >= 1"
+    )
     rep.add_argument("--no-progress", action="store_true", help="no progress bar")
     rep.set_defaults(func=_reproduce)
     ratings = sub.add_parser("ratings", help="inspect or export a rating store")
     ratings.add_argument("action", choices=["list", "export"])
-    ratings.add_argument("--store", required=True, help="path of the SQLite rating store")
-    ratings.add_argument("--out", default="ratings.csv", help="CSV path for export")
-    ratings.add_argument("--run-id", default=None, help="only this run (default: every run)")
+    ratings.add_argument(
+        "--store", type=_text, required=True, help="path of an existing SQLite rating store"
+    )
+    ratings.add_argument(
+        "--out", type=_text, default="ratings.csv", help="CSV path for export (overwritten)"
+    )
+    ratings.add_argument(
+        "--run-id", type=_text, default=None, help="only this run (default: every run)"
+    )
     ratings.set_defaults(func=_ratings)
     ui = sub.add_parser(
         "ui",
@@ -197,13 +341,24 @@ def build_parser() -> argparse.ArgumentParser:
         "and export them to CSV. The training process's WebOracle serves the rating "
         "page itself; this command only needs the store. Stop with Ctrl-C.",
     )
-    ui.add_argument("--store", required=True, help="path of the SQLite rating store")
-    ui.add_argument("--run-id", default=None, help="run shown first (default: every run)")
     ui.add_argument(
-        "--media-dir", default=None, help="folder of the videos (default: <store stem>-media)"
+        "--store", type=_text, required=True, help="path of an existing SQLite rating store"
     )
-    ui.add_argument("--host", default="127.0.0.1", help="address to listen on (loopback)")
-    ui.add_argument("--port", type=int, default=0, help="port (default: a free one)")
+    ui.add_argument(
+        "--run-id", type=_text, default=None, help="run shown first (default: every run)"
+    )
+    ui.add_argument(
+        "--media-dir",
+        type=_text,
+        default=None,
+        help="folder of the videos (default: <store stem>-media)",
+    )
+    ui.add_argument(
+        "--host", type=_text, default="127.0.0.1", help="address to listen on (loopback)"
+    )
+    ui.add_argument(
+        "--port", type=_int_type(0, 65535), default=0, help="port in [0, 65535] (0: a free one)"
+    )
     ui.add_argument(
         "--allow-remote", action="store_true", help="allow a non-loopback --host address"
     )
@@ -213,7 +368,12 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point of the ``arl`` console script; returns the exit status."""
+    """Entry point of the ``arl`` console script; returns the exit status.
+
+    Returns 0 on success and 2 when the library refuses an argument (an
+    :class:`~arl_wrappers.errors.ARLError`, printed as ``arl: error: MESSAGE``), 130
+    on Ctrl-C; argparse's own usage errors exit (``SystemExit``) with status 2.
+    """
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
@@ -221,6 +381,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except ARLError as exc:
         print(f"arl: error: {exc}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print("arl: interrupted", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -19,12 +19,20 @@ iteration, 40 iterations, REPS ε = 0.5 with a *diagonal* Gaussian over the 100 
 weights (σ₀ = 1 rad; the full weighted covariance of 50 samples in 100-D has rank
 ≤ 49 and collapses), EPD κ = 0.02 with sigma points, GP re-fitted after each
 iteration's queries.
+
+A seed gives the same numbers on one machine whatever its core count (the run uses
+``threads`` = 1 torch / BLAS threads); the BLAS kernels picked for the CPU and the
+library versions still change them (the summary's ``environment`` lists both).
 """
 
 from __future__ import annotations
 
+import contextlib
 import csv
+import os
+import platform
 import time
+from collections.abc import Iterator
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -32,6 +40,8 @@ from typing import Any
 import numpy as np
 
 __all__ = ["DemoConfig", "run_demo"]
+
+_MAX_THREADS = 1024
 
 
 @dataclass
@@ -54,12 +64,82 @@ class DemoConfig:
     """the programmed expert's rating noise (the paper: 20)"""
     progress_bar: bool = True
     """show a progress bar"""
+    threads: int = 1
+    """torch and BLAS threads during the run (the numbers depend on it; 1: as documented)"""
+
+
+@contextlib.contextmanager
+def _pinned_threads(n: int) -> Iterator[None]:
+    """Run the block with ``n`` torch intra-op threads and ``n`` BLAS / OpenMP threads
+    (numpy's OpenBLAS, torch's MKL, through threadpoolctl when installed); the previous
+    counts are restored afterwards.
+
+    Why: the GP reward model's predictions (MKL matrix products in torch) differ in the
+    last bits between 1 and 2 threads, and 40 REPS iterations amplify such bits into
+    other policies and rating counts; torch's default is one thread per core.
+    """
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(n)
+    try:
+        try:
+            from threadpoolctl import threadpool_limits
+        except ImportError:  # pragma: no cover - botorch depends on threadpoolctl
+            yield
+        else:
+            with threadpool_limits(limits=n):
+                yield
+    finally:
+        torch.set_num_threads(before)
+
+
+def _environment() -> dict[str, Any]:
+    """What the demo's numbers depend on besides its config: the library versions,
+    torch's thread count, the BLAS libraries loaded (kernel architecture, threads) and
+    the variables that choose BLAS kernels."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    import torch
+
+    versions: dict[str, str | None] = {}
+    for dist in ("numpy", "scipy", "torch", "gpytorch", "botorch", "mujoco"):
+        try:
+            versions[dist] = version(dist)
+        except PackageNotFoundError:  # pragma: no cover - all are dependencies
+            versions[dist] = None
+    try:
+        from threadpoolctl import threadpool_info
+    except ImportError:  # pragma: no cover
+        blas: list[dict[str, Any]] = []
+    else:
+        keep = ("internal_api", "version", "architecture", "num_threads")
+        blas = [{k: lib.get(k) for k in keep} for lib in threadpool_info()]
+    return {
+        "python": platform.python_version(),
+        "machine": platform.machine(),
+        "versions": versions,
+        "torch_threads": torch.get_num_threads(),
+        "blas": blas,
+        "env": {k: os.environ.get(k) for k in ("OPENBLAS_CORETYPE", "MKL_CBWR")},
+    }
 
 
 def run_demo(cfg: DemoConfig) -> dict[str, Any]:
-    """Run the demo; returns the summary (also printed by the CLI)."""
+    """Run the demo; returns the summary (also printed by the CLI).
+
+    Raises:
+        ConfigurationError: ``threads`` not an int in [1, 1024] (before anything is
+            written).
+    """
+    from arl_wrappers.errors import ConfigurationError
+
+    n = cfg.threads
+    if isinstance(n, bool) or not isinstance(n, int) or not 1 <= n <= _MAX_THREADS:
+        raise ConfigurationError(f"threads: expected an int in [1, {_MAX_THREADS}], got {n!r}")
     import arl_envs  # noqa: F401  (registers the ids)
     from arl_envs.five_link import FiveLinkReachEpisodicEnv, true_reward
+    from arl_wrappers._atomic import atomic_open
     from arl_wrappers.acquisition import EPD
     from arl_wrappers.learner import ActiveRewardLearner
     from arl_wrappers.oracle import NoisyOracle
@@ -92,6 +172,7 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
         policy=policy,
         reward_learner=learner,
         seed=cfg.seed,
+        m_step="ml",  # the paper's weighted-ML update, explicit: not whatever REPS defaults to
     )
 
     def mean_reward(local: dict[str, Any]) -> None:
@@ -99,7 +180,11 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
         rec["mean_true_reward"] = float(env.rollout_batch(agent.policy.mean[None])["rewards"][0])
 
     t0 = time.perf_counter()
-    agent.learn(cfg.iterations * cfg.samples, callback=mean_reward, progress_bar=cfg.progress_bar)
+    with _pinned_threads(cfg.threads):
+        agent.learn(
+            cfg.iterations * cfg.samples, callback=mean_reward, progress_bar=cfg.progress_bar
+        )
+        environment = _environment()
     wall = time.perf_counter() - t0
     store.close()
     history = agent.history
@@ -113,7 +198,7 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
         "total_queries",
         "kl",
     ]
-    with (out / "history.csv").open("w", newline="") as fh:
+    with atomic_open(out / "history.csv", "w", name="out", newline="") as fh:
         writer = csv.DictWriter(fh, fieldnames=keys, extrasaction="ignore")
         writer.writeheader()
         writer.writerows(history)
@@ -132,5 +217,6 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
         "run_id": run_id,
         "plot": str(out / "demo.png"),
         "config": asdict(cfg),
+        "environment": environment,
     }
     return summary

@@ -56,20 +56,17 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from arl_wrappers._optional import optional_imports
 from arl_wrappers.acquisition import PolicyUpdate, REPSPolicyUpdate
 from arl_wrappers.episode import Episode
-from arl_wrappers.errors import ConfigurationError, DependencyNotInstalled
+from arl_wrappers.errors import ConfigurationError
 
-try:
+with optional_imports("sb3", feature="ActiveRewardCallback"):
     import torch as th
     from stable_baselines3.common.buffers import ReplayBuffer, RolloutBuffer
     from stable_baselines3.common.callbacks import BaseCallback
     from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
     from stable_baselines3.common.on_policy_algorithm import OnPolicyAlgorithm
-except ImportError as exc:  # pragma: no cover - the sb3 extra is missing
-    raise DependencyNotInstalled(
-        "ActiveRewardCallback needs stable-baselines3: pip install 'arl-wrappers[sb3]'"
-    ) from exc
 
 if TYPE_CHECKING:
     from arl_wrappers.learner import ActiveRewardLearner, Query

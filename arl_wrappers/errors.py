@@ -49,4 +49,22 @@ class StoreError(ARLError, RuntimeError):
 
 
 class DependencyNotInstalled(ARLError, ImportError):
-    """An optional dependency (an extra such as ``sb3`` or ``ui``) is missing."""
+    """An optional dependency (an extra such as ``sb3`` or ``ui``) is missing.
+
+    Attributes:
+        module: the module that could not be imported (also ``name``), or None.
+        extras: the extras of ``arl-wrappers`` that install it (the first is the one
+            the message suggests), or ``()``.
+    """
+
+    def __init__(
+        self, *args: object, module: str | None = None, extras: tuple[str, ...] = ()
+    ) -> None:
+        super().__init__(*args, name=module)
+        self.module = module
+        self.extras = tuple(extras)
+
+    @property
+    def extra(self) -> str | None:
+        """The extra the message suggests (``pip install 'arl-wrappers[extra]'``)."""
+        return self.extras[0] if self.extras else None

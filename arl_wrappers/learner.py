@@ -24,6 +24,7 @@ from __future__ import annotations
 import logging
 import time
 from collections import deque
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -31,13 +32,13 @@ from typing import Any
 import numpy as np
 import torch
 
-from arl_wrappers._validation import as_matrix
+from arl_wrappers._validation import as_matrix, as_vector, check_finite_scalar
 from arl_wrappers.acquisition import EPD, Acquisition, PolicyUpdate, make_acquisition
 from arl_wrappers.episode import Episode
-from arl_wrappers.errors import ConfigurationError, ShapeError, ValueRangeError
+from arl_wrappers.errors import ConfigurationError, ShapeError, StoreError, ValueRangeError
 from arl_wrappers.oracle import rater_name
 from arl_wrappers.reward_model import GPRewardModel
-from arl_wrappers.store import RatingStore
+from arl_wrappers.store import RatingRecord, RatingStore
 
 __all__ = ["ActiveRewardLearner", "IterationLog", "Query"]
 
@@ -131,8 +132,26 @@ class ActiveRewardLearner:
         max_queries: total query budget over the run, resumed ratings included.
         refit: re-fit the GP hyper-parameters after an iteration with new ratings.
         run_id: run id in the store; ratings of this run are what ``resume`` reloads.
-        resume: load this run's ratings from the store into the model at start.
-        seed_ratings: also load ratings of these other runs (reward transfer).
+            None (default): the run of a given :class:`RatingStore` object, else
+            ``"default"``. With a store *object* it must equal ``store.run_id`` (a
+            store writes to one run, so a different ``run_id`` is refused rather
+            than ignored); with a store *path* the store is opened on this run.
+        resume: load this run's ratings from the store into the model at start (an
+            empty or new run loads nothing).
+        seed_ratings: also load ratings of these other runs (reward transfer); each
+            must be a run present in the store, of the model's outcome_dim.
+
+    Raises:
+        ConfigurationError: bad or inconsistent arguments, each naming the argument:
+            ``run_id`` differing from the store object's run; a ``store`` holding
+            outcomes of another length than ``model.outcome_dim``; ``seed_ratings``
+            naming runs that are not in the store (the message lists those that
+            are); ``resume``/``seed_ratings`` asking to load ratings that ``model``
+            already holds — e.g. a second learner resumed on the same model — which
+            are refused, not skipped, so no rating is counted twice.
+        StoreError: (naming ``store``) the store is closed or cannot be written
+            (read-only file or connection); checked here, before any oracle
+            question, so no rating is asked for that could not be stored.
     """
 
     def __init__(
@@ -146,7 +165,7 @@ class ActiveRewardLearner:
         max_queries_per_iteration: int | None = None,
         max_queries: int | None = None,
         refit: bool = True,
-        run_id: str = "default",
+        run_id: str | None = None,
         resume: bool = False,
         seed_ratings: list[str] | None = None,
     ) -> None:
@@ -161,15 +180,42 @@ class ActiveRewardLearner:
         ):
             if value is not None and (not isinstance(value, int) or value < 0):
                 raise ConfigurationError(f"{name}: expected None or an int >= 0, got {value!r}")
+        if run_id is not None and (not isinstance(run_id, str) or not run_id or run_id == "all"):
+            raise ConfigurationError(
+                f"run_id: expected None or a non-empty string other than 'all', got {run_id!r}"
+            )
+        seed_runs = self._check_seed_ratings(seed_ratings)
+        if store is not None and not isinstance(store, RatingStore | str | Path):
+            raise ConfigurationError(f"store: expected a RatingStore or a path, got {store!r}")
+        if isinstance(store, RatingStore) and run_id is not None and run_id != store.run_id:
+            raise ConfigurationError(
+                f"run_id: {run_id!r} differs from the run_id {store.run_id!r} of the given "
+                "RatingStore; open the store with RatingStore(path, run_id=...) for that "
+                "run, or leave run_id out to use the store's run"
+            )
         self.model = model
         self.oracle = oracle
         self.acquisition = make_acquisition(acquisition if acquisition is not None else EPD())
+        opened = isinstance(store, str | Path)
         if isinstance(store, str | Path):
-            store = RatingStore(store, run_id=run_id, outcome_dim=model.outcome_dim)
-        if store is not None and not isinstance(store, RatingStore):
-            raise ConfigurationError(f"store: expected a RatingStore or a path, got {store!r}")
+            try:
+                store = RatingStore(
+                    store, run_id=run_id or "default", outcome_dim=model.outcome_dim
+                )
+            except ShapeError as exc:  # the run holds outcomes of another d
+                raise ConfigurationError(
+                    f"store: the stored ratings do not fit the model's outcome_dim "
+                    f"{model.outcome_dim}: {exc}"
+                ) from exc
         self.store = store
-        self.run_id = store.run_id if store is not None else run_id
+        self.run_id = store.run_id if store is not None else (run_id or "default")
+        if store is not None:
+            try:
+                self._check_store(store, "store")
+            except BaseException:
+                if opened:
+                    store.close()
+                raise
         self.history = history
         self.sparse = bool(sparse)
         self.max_queries_per_iteration = max_queries_per_iteration
@@ -178,23 +224,159 @@ class ActiveRewardLearner:
         self.iteration = 0
         self.total_queries = 0
         self.logs: list[IterationLog] = []
-        self._rated_ids: set[str] = set()
+        # rated episode ids -> the outcomes they were rated with (exact float tuples)
+        self._rated_ids: dict[str, set[tuple[float, ...]]] = {}
         # earlier iterations' episodes, newest first; maxlen None keeps all, 0 none
         self._past: deque[list[Episode]] = deque(maxlen=history)
-        if resume or seed_ratings:
-            self._load_ratings(resume, seed_ratings or [])
+        if resume or seed_runs:
+            try:
+                self._load_ratings(bool(resume), seed_runs)
+            except BaseException:
+                if opened and store is not None:
+                    store.close()
+                raise
         attach = getattr(oracle, "attach", None)
         if callable(attach):  # e.g. WebOracle: share this learner's store and model
             attach(self)
+        oracle_store = getattr(oracle, "store", None)
+        if (
+            getattr(oracle, "stores_ratings", False)
+            and isinstance(oracle_store, RatingStore)
+            and oracle_store is not store
+        ):
+            self._check_store(oracle_store, "oracle")
+
+    # ------------------------------------------------------------ validation
+    @staticmethod
+    def _check_seed_ratings(seed_ratings: Any) -> list[str]:
+        """``seed_ratings`` as a list of run-id strings (None: empty)."""
+        if seed_ratings is None:
+            return []
+        if not isinstance(seed_ratings, list | tuple):  # ordered: it fixes the load order
+            raise ConfigurationError(
+                f"seed_ratings: expected a list of run ids, got {seed_ratings!r}"
+            )
+        runs = list(seed_ratings)
+        for run in runs:
+            if not isinstance(run, str) or not run:
+                raise ConfigurationError(
+                    f"seed_ratings: expected non-empty run-id strings, got {run!r}"
+                )
+        return runs
+
+    def _check_store(self, store: RatingStore, name: str) -> None:
+        """Refuse a store this learner could not write its ratings to.
+
+        Runs at construction, before any oracle question: a rating asked for and then
+        refused by the store would be a person's effort lost.
+        """
+        if store.closed:
+            raise StoreError(f"{name}: the rating store {str(store.path)!r} is closed")
+        dim = store.outcome_dim
+        if dim is not None and dim != self.model.outcome_dim:
+            raise ConfigurationError(
+                f"{name}: run {store.run_id!r} of the rating store {str(store.path)!r} holds "
+                f"outcomes of {dim} entries, but the model's outcome_dim is "
+                f"{self.model.outcome_dim}"
+            )
+        try:
+            store.check_writable()
+        except StoreError as exc:
+            raise StoreError(f"{name}: {exc}") from exc
+
+    def _episodes(self, episodes: Any) -> list[Episode]:
+        """Validate an update's input: a list of well-formed, non-conflicting Episodes."""
+        if isinstance(episodes, Episode):
+            episodes = [episodes]
+        if isinstance(episodes, str | bytes | Mapping) or not isinstance(episodes, Iterable):
+            raise ConfigurationError(
+                f"episodes: expected an Episode or a list of Episodes, got "
+                f"{type(episodes).__name__}"
+            )
+        episodes = list(episodes)
+        d = self.model.outcome_dim
+        for i, ep in enumerate(episodes):
+            if not isinstance(ep, Episode):
+                raise ConfigurationError(
+                    f"episodes: item {i} is a {type(ep).__name__}, expected an Episode"
+                )
+            if not isinstance(ep.episode_id, str) or not ep.episode_id:
+                raise ValueRangeError(
+                    f"episodes: item {i} has episode_id {ep.episode_id!r}, expected a "
+                    "non-empty string"
+                )
+            try:
+                vec = as_vector(ep.outcome, f"episodes: item {i} outcome")
+            except ShapeError as exc:
+                raise ShapeError(f"{exc} (expected {d} entries)") from exc
+            except OverflowError as exc:  # ints too large for a float
+                raise ValueRangeError(f"episodes: item {i} outcome: {exc}") from exc
+            if vec.shape[0] != d:
+                raise ShapeError(
+                    f"episodes: item {i} has outcome of length {vec.shape[0]}, expected {d}"
+                )
+            if ep.true_return is not None:
+                try:
+                    check_finite_scalar(ep.true_return, f"episodes: item {i} true_return")
+                except OverflowError as exc:
+                    raise ValueRangeError(f"episodes: item {i} true_return: {exc}") from exc
+            known = self._rated_ids.get(ep.episode_id)
+            if known is not None and tuple(vec.tolist()) not in known:
+                raise ValueRangeError(
+                    f"episodes: item {i} has episode_id {ep.episode_id!r}, already rated "
+                    f"with another outcome {list(next(iter(known)))}, now "
+                    f"{vec.tolist()}; give new episodes new ids"
+                )
+        ids = [ep.episode_id for ep in episodes]
+        if len(set(ids)) != len(ids):
+            raise ValueRangeError("episodes: episode_id values must be unique within an update")
+        return episodes
 
     # ----------------------------------------------------------------- resume
     def _load_ratings(self, resume: bool, seed_runs: list[str]) -> None:
+        """Load this run's ratings (``resume``) and ``seed_runs``' into the model.
+
+        Everything is checked before the model changes: unknown runs, another d,
+        and ratings the model already holds (a second resume into the same model)
+        raise :class:`ConfigurationError` and leave the model as it was.
+        """
         if self.store is None:
             raise ConfigurationError("store: resume/seed_ratings need a RatingStore")
-        runs = ([self.run_id] if resume else []) + list(seed_runs)
-        loaded = 0
+        present = self.store.runs()
+        unknown = [run for run in seed_runs if run not in present]
+        if unknown:
+            raise ConfigurationError(
+                f"seed_ratings: no run {', '.join(map(repr, unknown))} in the rating store "
+                f"{str(self.store.path)!r}; runs there: {present}"
+            )
+        runs: list[str] = []
+        for run in ([self.run_id] if resume else []) + seed_runs:
+            if run not in runs:  # the same run named twice is loaded once
+                runs.append(run)
+        batches: list[tuple[str, list[RatingRecord]]] = []
         for run in runs:
             records = self.store.records(run)
+            name = "resume" if run == self.run_id and resume else "seed_ratings"
+            bad = [r for r in records if r.outcome_dim != self.model.outcome_dim]
+            if bad:
+                raise ConfigurationError(
+                    f"{name}: run {run!r} holds outcomes of {bad[0].outcome_dim} entries "
+                    f"(episode_id {bad[0].episode_id!r}), but the model's outcome_dim is "
+                    f"{self.model.outcome_dim}"
+                )
+            held = self._held_ratings()
+            dup = [r for r in records if (tuple(r.outcome.tolist()), r.rating) in held]
+            if dup:
+                raise ConfigurationError(
+                    f"{name}: the model already holds {len(dup)} of the {len(records)} "
+                    f"ratings of run {run!r} (e.g. episode_id {dup[0].episode_id!r}); "
+                    "loading them again would count them twice. Build the learner on a "
+                    "fresh GPRewardModel (or pass resume=False / drop the run from "
+                    "seed_ratings)"
+                )
+            batches.append((run, records))
+        loaded = 0
+        for run, records in batches:
             if not records:
                 continue
             x = np.stack([r.outcome for r in records])
@@ -202,32 +384,20 @@ class ActiveRewardLearner:
             self.model.add(x, y)
             loaded += len(records)
             if run == self.run_id:
-                self._rated_ids.update(r.episode_id for r in records)
+                for r in records:
+                    self._rated_ids.setdefault(r.episode_id, set()).add(tuple(r.outcome.tolist()))
                 self.total_queries += len(records)
         if loaded:
             self.model.fit()
             logger.info("loaded %d ratings from %s (runs %s)", loaded, self.store.path, runs)
 
-    # ------------------------------------------------------------- the loop
-    def _episodes(self, episodes: Any) -> list[Episode]:
-        if isinstance(episodes, Episode):
-            episodes = [episodes]
-        episodes = list(episodes)
-        for i, ep in enumerate(episodes):
-            if not isinstance(ep, Episode):
-                raise ConfigurationError(
-                    f"episodes: item {i} is a {type(ep).__name__}, expected an Episode"
-                )
-            if ep.outcome_dim != self.model.outcome_dim:
-                raise ShapeError(
-                    f"episodes: item {i} has outcome of length {ep.outcome_dim}, "
-                    f"expected {self.model.outcome_dim}"
-                )
-        ids = [ep.episode_id for ep in episodes]
-        if len(set(ids)) != len(ids):
-            raise ValueRangeError("episodes: episode_id values must be unique within an update")
-        return episodes
+    def _held_ratings(self) -> set[tuple[tuple[float, ...], float]]:
+        """``(outcome, rating)`` pairs of the model's training set, exact floats."""
+        x = self.model.train_outcomes.detach().cpu().numpy().tolist()
+        y = self.model.train_ratings.detach().cpu().numpy().tolist()
+        return {(tuple(xi), yi) for xi, yi in zip(x, y, strict=True)}
 
+    # ------------------------------------------------------------- the loop
     def _budget_left(self, made: int) -> bool:
         if self.max_queries_per_iteration is not None and made >= self.max_queries_per_iteration:
             return False
@@ -244,6 +414,17 @@ class ActiveRewardLearner:
 
         Returns:
             The queries made (also in ``self.logs[-1]``).
+
+        Raises:
+            ConfigurationError, ShapeError, ValueRangeError: (naming ``episodes``,
+                before the model or the oracle sees anything) ``episodes`` is not an
+                Episode or an iterable of Episodes; an item's outcome is not a finite
+                ``(d,)`` vector, its ``episode_id`` is not a non-empty string, or its
+                ``true_return`` is not None/finite; ids repeat within the update; or an
+                ``episode_id`` already rated (this run, resumed ratings included) comes
+                back with another outcome.
+            ValueRangeError: (naming ``rating``) the oracle's answer is not a finite
+                number or None; nothing is stored or added to the model for it.
         """
         t0 = time.perf_counter()
         current = self._episodes(episodes)
@@ -300,7 +481,7 @@ class ActiveRewardLearner:
                 log.skipped.append(str(episode.episode_id))
                 excluded[j] = True
                 continue
-            query = self._record(episode, float(rating), log.max_score)
+            query = self._record(episode, self._rating(rating), log.max_score)
             log.queries.append(query)
             rated[j] = True
             self.acquisition.after_query(self.model)
@@ -330,6 +511,15 @@ class ActiveRewardLearner:
             return False
         return self.store is None or getattr(self.oracle, "store", None) is self.store
 
+    def _rating(self, rating: Any) -> float:
+        """The oracle's answer as a float; a non-number raises naming ``rating``."""
+        try:
+            return float(rating)
+        except (TypeError, ValueError, OverflowError) as exc:
+            raise ValueRangeError(
+                f"rating: the oracle returned {rating!r}, expected a number or None"
+            ) from exc
+
     def _record(self, episode: Episode, rating: float, score: float) -> Query:
         """Store first (commit), then add to the GP."""
         rater = rater_name(self.oracle)
@@ -343,7 +533,9 @@ class ActiveRewardLearner:
         elif not np.isfinite(rating):
             raise ValueRangeError(f"rating: the oracle returned a non-finite rating {rating}")
         self.model.add(episode.outcome[None, :], np.array([rating]), observe=False)
-        self._rated_ids.add(str(episode.episode_id))
+        self._rated_ids.setdefault(str(episode.episode_id), set()).add(
+            tuple(np.asarray(episode.outcome, dtype=np.float64).tolist())
+        )
         self.total_queries += 1
         return Query(
             episode_id=str(episode.episode_id),

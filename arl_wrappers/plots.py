@@ -2,7 +2,7 @@
 
 Layer 1 (matplotlib only, Agg backend). Records are the per-iteration dicts the
 bundled agents keep in ``agent.history`` (or rows of the experiment CSVs): each has
-an ``episodes`` count and the plotted keys.
+an ``episodes`` count and the plotted keys. Figures are written atomically.
 """
 
 from __future__ import annotations
@@ -13,6 +13,9 @@ from typing import Any
 
 import numpy as np
 
+from arl_wrappers._atomic import atomic_write
+from arl_wrappers.errors import StoreError, ValueRangeError
+
 __all__ = [
     "mean_std_curve",
     "plot_learning_curves",
@@ -20,6 +23,46 @@ __all__ = [
     "plot_table_bars",
     "resample_by_queries",
 ]
+
+
+def _figure_path(path: str | Path) -> tuple[Path, str]:
+    """``(path, format)``: the format is the file suffix (``.png`` if none)."""
+    import matplotlib.figure
+
+    out = Path(path)
+    fmt = out.suffix[1:].lower() or "png"
+    supported = matplotlib.figure.Figure().canvas.get_supported_filetypes()
+    if fmt not in supported:
+        raise ValueRangeError(
+            f"path: unsupported figure format {fmt!r} ({str(out)!r}); expected one of "
+            f"{sorted(supported)}"
+        )
+    return out, fmt
+
+
+def _check_groups(groups: Mapping[str, Sequence[Sequence[Mapping[str, Any]]]]) -> None:
+    if not isinstance(groups, Mapping) or not groups:
+        raise ValueRangeError(
+            f"groups: expected a non-empty mapping of label to runs, got {groups!r}"
+        )
+    for label, runs in groups.items():
+        if not runs:
+            raise ValueRangeError(f"groups: {label!r} has no runs")
+
+
+def _save(fig: Any, out: Path, fmt: str) -> Path:
+    """Write ``fig`` to ``out`` atomically (creating its folder) and close it."""
+    import matplotlib.pyplot as plt
+
+    try:
+        try:
+            out.parent.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise StoreError(f"path: cannot create folder {str(out.parent)!r}: {exc}") from exc
+        atomic_write(out, lambda fh: fig.savefig(fh, format=fmt, dpi=120), binary=True)
+    finally:
+        plt.close(fig)
+    return out
 
 
 def mean_std_curve(
@@ -34,7 +77,7 @@ def mean_std_curve(
         ``(x (T,), mean (T,), std (T,))``.
     """
     if not runs:
-        raise ValueError("runs: expected at least one run")
+        raise ValueRangeError("runs: expected at least one run")
     length = min(len(r) for r in runs)
     xs = np.array([float(rec[x]) for rec in runs[0][:length]])
     ys = np.array([[float(rec[key]) for rec in r[:length]] for r in runs])
@@ -64,6 +107,8 @@ def plot_learning_curves(
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    out, fmt = _figure_path(path)
+    _check_groups(groups)
     fig, (ax_r, ax_q) = plt.subplots(1, 2, figsize=(10, 3.8))
     for label, runs in groups.items():
         xs, m, s = mean_std_curve(runs, reward_key)
@@ -82,11 +127,7 @@ def plot_learning_curves(
     if title:
         fig.suptitle(title)
     fig.tight_layout()
-    out = Path(path)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=120)
-    plt.close(fig)
-    return out
+    return _save(fig, out, fmt)
 
 
 def resample_by_queries(
@@ -106,7 +147,7 @@ def resample_by_queries(
         ``(len(grid),)`` rewards.
     """
     if not run:
-        raise ValueError("run: expected at least one record")
+        raise ValueRangeError("run: expected at least one record")
     qs = np.array([float(r.get(queries_key) or 0.0) for r in run])
     ys = np.array([float(r[reward_key]) for r in run])
     out = np.empty(len(grid))
@@ -142,6 +183,8 @@ def plot_reward_vs_queries(
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    out, fmt = _figure_path(path)
+    _check_groups(groups)
     if max_queries is None:
         max_queries = max(
             float(r.get(queries_key) or 0.0)
@@ -170,11 +213,7 @@ def plot_reward_vs_queries(
     if title:
         ax.set_title(title, fontsize=10)
     fig.tight_layout()
-    out = Path(path)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=120)
-    plt.close(fig)
-    return out
+    return _save(fig, out, fmt)
 
 
 def plot_table_bars(
@@ -198,6 +237,8 @@ def plot_table_bars(
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    out, fmt = _figure_path(path)
+    _check_groups(groups)
     labels = list(groups)
     finals = [np.array([float(run[-1][reward_key]) for run in groups[k]]) for k in labels]
     fig, ax = plt.subplots(figsize=(max(6.0, 0.7 * len(labels)), 4.0))
@@ -213,8 +254,4 @@ def plot_table_bars(
     if title:
         ax.set_title(title, fontsize=10)
     fig.tight_layout()
-    out = Path(path)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=120)
-    plt.close(fig)
-    return out
+    return _save(fig, out, fmt)

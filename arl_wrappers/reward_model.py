@@ -18,6 +18,13 @@ actually produces. The transforms are refreshed by :meth:`fit` (and by :meth:`ad
 while the model has never been fitted) and stay frozen otherwise, so fantasies
 (:meth:`condition`) and the rank-one EPD updates see fixed hyper-parameters.
 
+Value range. Outcomes and ratings must satisfy ``|value| <= 1e100`` (``MAX_ABS``):
+squares are then <= 1e200 and sums of squares over up to 1e100 rows, times the
+hyper-parameter factors the GP multiplies in (outputscale <= 1e6, 1/noise floor),
+stay far below float64's 1.8e308, so the scaling statistics, the standardisation
+and the kernel matrix stay finite. Larger values are refused with a
+:class:`~arl_wrappers.errors.ValueRangeError` before anything is stored.
+
 Prediction is written out by hand on top of the cached Cholesky factor (mean
 O(N·m·d), variance O(N·m²), chunked over N) instead of GPyTorch's lazy posterior:
 the EPD needs the same factors (``posterior``: columns of the N×N latent
@@ -28,7 +35,7 @@ textbook formula of Section 2.1.
 from __future__ import annotations
 
 import math
-import pickle
+import os
 import warnings
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -40,8 +47,16 @@ import numpy as np
 import torch
 from botorch.models.gpytorch import GPyTorchModel
 
-from arl_wrappers._validation import as_matrix, as_vector, check_positive
+from arl_wrappers._atomic import atomic_write
+from arl_wrappers._validation import (
+    as_matrix,
+    as_vector,
+    check_finite_scalar,
+    check_max_abs,
+    check_positive,
+)
 from arl_wrappers.errors import (
+    ARLError,
     ConfigurationError,
     NotFittedError,
     ShapeError,
@@ -49,14 +64,51 @@ from arl_wrappers.errors import (
     ValueRangeError,
 )
 
-__all__ = ["GPPosterior", "GPRewardModel", "NumericalWarning"]
+__all__ = [
+    "MAX_ABS",
+    "DegenerateRatingsWarning",
+    "GPPosterior",
+    "GPRewardModel",
+    "NumericalWarning",
+]
 
 _FORMAT_VERSION = 1
 _PREDICT_CHUNK = 8192
 
+#: Largest |outcome| and |rating| accepted (see the module docstring): squares stay
+#: <= 1e200, so sums of squares over many rows and their products with the
+#: hyper-parameters stay finite in float64.
+MAX_ABS = 1e100
+#: Largest variance hyper-parameter (outputscale θ0², noise β) in rating units²:
+#: ratings within ±MAX_ABS have variances <= 2e200; 1e250 leaves room while
+#: β / y_std² (y_std >= 1e-12) and kernel diagonals K + βI stay finite.
+_MAX_VARIANCE = 1e250
+#: Largest ``noise_floor`` (internal units). The internal outputscale is bounded by
+#: 1e6, so a floor of 1e12 already makes every rating noise 1e6 times the largest
+#: signal; far larger floors (>= ~3e38, float32's range) break the optimiser's bounds.
+_MAX_NOISE_FLOOR = 1e12
+#: Bounds of a hyperprior's log-normal (loc, scale): exp(loc) and ((log θ − loc)/scale)²
+#: stay finite for every θ the constraints allow.
+_MAX_PRIOR_LOC = 100.0
+_PRIOR_SCALE_RANGE = (1e-6, 1e6)
+#: Ratings count as all equal when max − min <= _EQUAL_RTOL · max(1, max |rating|).
+_EQUAL_RTOL = 1e-12
+#: The standardisation falls back to y_std = 1 below this rating std (as always).
+_MIN_STD = 1e-12
+
 
 class NumericalWarning(RuntimeWarning):
     """A kernel matrix needed added jitter to be positive definite."""
+
+
+class DegenerateRatingsWarning(NumericalWarning):
+    """:meth:`GPRewardModel.fit` saw two or more ratings that are all equal.
+
+    ML-II would then drive the signal variance to its lower bound (the ratings show
+    no variation to explain), making the model claim certainty everywhere; the fit
+    keeps default hyper-parameters instead. Filter with
+    ``warnings.filterwarnings("ignore", category=DegenerateRatingsWarning)``.
+    """
 
 
 class _ExactGP(gpytorch.models.ExactGP, GPyTorchModel):
@@ -107,15 +159,30 @@ def _check_hyperpriors(
     for name, value in hyperpriors.items():
         if name not in _PRIOR_NAMES:
             raise ConfigurationError(f"hyperpriors: unknown key {name!r}; expected {_PRIOR_NAMES}")
+        bad = ConfigurationError(
+            f"hyperpriors: {name!r} expected (loc, scale) of a log-normal, got {value!r}"
+        )
+        if isinstance(value, str | bytes | Mapping):
+            raise bad
         try:
-            loc, scale = (float(v) for v in value)
+            pair = list(value)
+        except TypeError:
+            raise bad from None
+        if len(pair) != 2 or any(isinstance(v, str | bytes) for v in pair):
+            raise bad
+        try:
+            loc, scale = float(pair[0]), float(pair[1])
         except (TypeError, ValueError):
-            raise ConfigurationError(
-                f"hyperpriors: {name!r} expected (loc, scale) of a log-normal, got {value!r}"
-            ) from None
+            raise bad from None
         if not (math.isfinite(loc) and math.isfinite(scale) and scale > 0):
             raise ConfigurationError(
                 f"hyperpriors: {name!r} needs a finite loc and a scale > 0, got {value!r}"
+            )
+        lo, hi = _PRIOR_SCALE_RANGE
+        if abs(loc) > _MAX_PRIOR_LOC or not lo <= scale <= hi:
+            raise ConfigurationError(
+                f"hyperpriors: {name!r} needs |loc| <= {_MAX_PRIOR_LOC:g} and a scale in "
+                f"[{lo:g}, {hi:g}], got {value!r}"
             )
         out[name] = (loc, scale)
     return out
@@ -145,6 +212,42 @@ def _register_prior(
         likelihood.noise_covar.register_prior(
             "noise_prior", prior, lambda m: m.noise, lambda m, v: m._set_noise(v)
         )
+
+
+def _is_int(value: Any) -> bool:
+    return isinstance(value, int | np.integer) and not isinstance(value, bool | np.bool_)
+
+
+def _check_flag(value: Any, name: str) -> bool:
+    """A bool (or 0/1); anything else (e.g. the string ``"False"``) is refused."""
+    if isinstance(value, bool | np.bool_) or (_is_int(value) and int(value) in (0, 1)):
+        return bool(value)
+    raise ConfigurationError(f"{name}: expected True or False, got {value!r}")
+
+
+def _check_device(device: Any) -> torch.device:
+    """A torch device on which tensors can actually be created."""
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, TypeError, ValueError) as exc:
+        raise ConfigurationError(f"device: expected a torch device, got {device!r}") from exc
+    if dev.type == "meta":
+        raise ConfigurationError("device: 'meta' tensors hold no values; use 'cpu' or 'cuda'")
+    try:
+        torch.zeros(1, dtype=torch.float64, device=dev)
+    except (RuntimeError, AssertionError, ValueError) as exc:
+        raise ConfigurationError(f"device: {device!r} is not usable here: {exc}") from exc
+    return dev
+
+
+def _check_variance(value: Any, name: str) -> float:
+    """A variance hyper-parameter in rating units², in (0, _MAX_VARIANCE]."""
+    if isinstance(value, str | bytes):
+        raise ValueRangeError(f"{name}: expected a number, got {value!r}")
+    out = check_positive(value, name)
+    if out > _MAX_VARIANCE:
+        raise ValueRangeError(f"{name}: expected a number <= {_MAX_VARIANCE:g}, got {out:g}")
+    return out
 
 
 @dataclass
@@ -231,7 +334,7 @@ class GPRewardModel:
         scale_outcomes: scale outcomes by the mean/std of all observed outcomes.
         device: torch device of all tensors (``"cpu"``, ``"cuda"``).
         noise_floor: lower bound of β in the internal units (standardised ratings
-            when ``standardize``, else rating units²).
+            when ``standardize``, else rating units²), in (0, 1e12].
         n_restarts: L-BFGS restarts of :meth:`fit` (the first starts from the
             current/heuristic hyper-parameters, the others from random ones).
         max_iter: L-BFGS iterations per restart.
@@ -271,23 +374,32 @@ class GPRewardModel:
         optimizer: str = "scipy",
         hyperpriors: Mapping[str, tuple[float, float]] | None = None,
     ) -> None:
-        if optimizer not in ("scipy", "torch"):
+        if not isinstance(optimizer, str) or optimizer not in ("scipy", "torch"):
             raise ConfigurationError(f"optimizer: expected 'scipy' or 'torch', got {optimizer!r}")
-        self.optimizer = optimizer
         if not isinstance(outcome_dim, int | np.integer) or outcome_dim < 1:
             raise ConfigurationError(f"outcome_dim: expected an int >= 1, got {outcome_dim!r}")
         if not isinstance(n_restarts, int | np.integer) or n_restarts < 1:
             raise ConfigurationError(f"n_restarts: expected an int >= 1, got {n_restarts!r}")
         if not isinstance(max_iter, int | np.integer) or max_iter < 1:
             raise ConfigurationError(f"max_iter: expected an int >= 1, got {max_iter!r}")
+        if not _is_int(seed) or seed < 0:
+            raise ConfigurationError(f"seed: expected an int >= 0, got {seed!r}")
+        standardize = _check_flag(standardize, "standardize")
+        scale_outcomes = _check_flag(scale_outcomes, "scale_outcomes")
+        if isinstance(noise_floor, str | bytes):
+            raise ValueRangeError(f"noise_floor: expected a number, got {noise_floor!r}")
+        noise_floor = check_positive(noise_floor, "noise_floor")
+        if noise_floor > _MAX_NOISE_FLOOR:
+            raise ValueRangeError(
+                f"noise_floor: expected a number <= {_MAX_NOISE_FLOOR:g}, got {noise_floor:g}"
+            )
+        self.device = _check_device(device)
+        hyperpriors = _check_hyperpriors(hyperpriors)
+        self.optimizer = optimizer
         self.outcome_dim = int(outcome_dim)
-        self.standardize = bool(standardize)
-        self.scale_outcomes = bool(scale_outcomes)
-        try:
-            self.device = torch.device(device)
-        except (RuntimeError, TypeError) as exc:
-            raise ConfigurationError(f"device: expected a torch device, got {device!r}") from exc
-        self.noise_floor = check_positive(noise_floor, "noise_floor")
+        self.standardize = standardize
+        self.scale_outcomes = scale_outcomes
+        self.noise_floor = noise_floor
         self.n_restarts = int(n_restarts)
         self.max_iter = int(max_iter)
         self.seed = int(seed)
@@ -309,7 +421,7 @@ class GPRewardModel:
         self._gp = _ExactGP(None, None, self._likelihood, d, (1e-3, 1e3))
         self._gp.to(device=self.device, dtype=self.dtype)
         self._likelihood.to(device=self.device, dtype=self.dtype)
-        self.hyperpriors = _check_hyperpriors(hyperpriors)
+        self.hyperpriors = hyperpriors
         for name, (loc, scale) in self.hyperpriors.items():
             prior = gpytorch.priors.LogNormalPrior(
                 torch.tensor(loc, dtype=self.dtype), torch.tensor(scale, dtype=self.dtype)
@@ -340,25 +452,39 @@ class GPRewardModel:
         return self._stats.count
 
     def _as_outcomes(self, outcomes: Any, name: str = "outcomes") -> torch.Tensor:
-        if isinstance(outcomes, torch.Tensor) and outcomes.ndim == 2:
+        """``(N, d)`` finite float64 outcomes with ``|value| <= MAX_ABS`` on the device."""
+        if isinstance(outcomes, torch.Tensor) and outcomes.ndim == 2 and not outcomes.is_complex():
             if outcomes.shape[1] != self.outcome_dim:
                 raise ShapeError(
                     f"{name}: expected shape (N, {self.outcome_dim}), got {tuple(outcomes.shape)}"
                 )
             if outcomes.shape[0] == 0:
                 raise ValueRangeError(f"{name}: expected at least one row, got an empty array")
-            out = outcomes.to(device=self.device, dtype=self.dtype)
+            out = outcomes.detach().to(device=self.device, dtype=self.dtype)
             if not bool(torch.isfinite(out).all()):
                 raise ValueRangeError(f"{name}: expected finite values, got NaN/inf entries")
+            largest = float(out.abs().max())
+            if largest > MAX_ABS:
+                raise ValueRangeError(
+                    f"{name}: expected |values| <= {MAX_ABS:.3g}, got {largest:.3g}"
+                )
             return out
-        arr = as_matrix(outcomes, name, dim=self.outcome_dim)
+        arr = as_matrix(outcomes, name, dim=self.outcome_dim, max_abs=MAX_ABS)
+        return torch.as_tensor(arr, dtype=self.dtype, device=self.device)
+
+    def _as_ratings(self, ratings: Any, n: int) -> torch.Tensor:
+        """``(n,)`` finite float64 ratings with ``|value| <= MAX_ABS`` on the device."""
+        arr = as_vector(ratings, "ratings", length=n, max_abs=MAX_ABS)
         return torch.as_tensor(arr, dtype=self.dtype, device=self.device)
 
     def observe(self, outcomes: Any) -> None:
         """Feed outcomes (rated or not) into the outcome-scaling statistics.
 
         Args:
-            outcomes: ``(n, d)`` outcomes in raw units.
+            outcomes: ``(n, d)`` outcomes in raw units, finite, ``|value| <= MAX_ABS``.
+
+        Raises:
+            ShapeError, ValueRangeError: naming ``outcomes``; nothing is merged then.
         """
         x = self._as_outcomes(outcomes)
         self._stats.merge(x.detach().cpu().numpy())
@@ -371,11 +497,15 @@ class GPRewardModel:
             ratings: ``(m,)`` ratings in rating units.
             observe: also feed the outcomes to the scaling statistics; pass False for
                 outcomes already given to :meth:`observe`.
+
+        Both must be finite with ``|value| <= MAX_ABS`` (1e100, see the module docstring).
+
+        Raises:
+            ShapeError, ValueRangeError: naming ``outcomes`` or ``ratings``, before
+                anything (data, statistics, transforms) is changed.
         """
         x = self._as_outcomes(outcomes)
-        y = torch.as_tensor(
-            as_vector(ratings, "ratings", length=x.shape[0]), dtype=self.dtype, device=self.device
-        )
+        y = self._as_ratings(ratings, x.shape[0])
         if observe:
             self._stats.merge(x.detach().cpu().numpy())
         self._x = torch.cat([self._x, x])
@@ -401,8 +531,31 @@ class GPRewardModel:
         if self.standardize and self.n_ratings > 0:
             self._y_mean = float(self._y.mean())
             std = float(self._y.std()) if self.n_ratings > 1 else 0.0
-            self._y_std = std if std > 1e-12 else 1.0
+            # equal ratings leave a rounding residue as their std (e.g. 3e-7 for five
+            # copies of 1.6e9): that is no scale to standardise by
+            self._y_std = std if std > _MIN_STD and not self._equal_ratings() else 1.0
         self._set_raw(**raw)
+
+    def _equal_ratings(self) -> bool:
+        """Two or more ratings, all equal up to float rounding (``_EQUAL_RTOL``)."""
+        if self.n_ratings < 2:
+            return False
+        y = self._y
+        spread = float(y.max() - y.min())
+        return spread <= _EQUAL_RTOL * max(1.0, float(y.abs().max()))
+
+    def _degenerate(self) -> bool:
+        """The internal targets carry no signal: ML-II would collapse the outputscale.
+
+        Standardised: two or more ratings, all equal. Raw (``standardize=False``): two or
+        more ratings, all (near) zero, the GP's prior mean. One rating is left to ML-II
+        as it always was (the paper's runs fit after the first rating).
+        """
+        if self.n_ratings < 2:
+            return False
+        if self.standardize:
+            return self._equal_ratings()
+        return float(self._y.abs().max()) <= _EQUAL_RTOL
 
     def _scale_x(self, x: torch.Tensor) -> torch.Tensor:
         return (x - self._x_shift) / self._x_scale
@@ -463,13 +616,16 @@ class GPRewardModel:
         """Set hyper-parameters in user units (see the class attributes); None keeps one.
 
         Args:
-            lengthscale: a scalar or ``(d,)`` lengthscales in outcome units.
-            outputscale: θ0², rating units².
-            noise: β, rating units² (raised to the noise floor if below it).
+            lengthscale: a scalar or ``(d,)`` lengthscales in outcome units, > 0.
+            outputscale: θ0², rating units², in (0, 1e250].
+            noise: β, rating units², in (0, 1e250] (raised to the noise floor if below it).
+
+        Raises:
+            ShapeError, ValueRangeError: naming the argument; nothing is set then.
         """
         raw = self._raw_hyperparameters()
         if lengthscale is not None:
-            ls = as_vector(np.atleast_1d(np.asarray(lengthscale, dtype=float)), "lengthscale")
+            ls = as_vector(lengthscale, "lengthscale")
             if ls.shape[0] not in (1, self.outcome_dim):
                 raise ShapeError(
                     f"lengthscale: expected a scalar or {self.outcome_dim} entries, "
@@ -479,9 +635,9 @@ class GPRewardModel:
                 raise ValueRangeError(f"lengthscale: expected positive values, got {ls}")
             raw["lengthscale"] = np.broadcast_to(ls, (self.outcome_dim,)).copy()
         if outputscale is not None:
-            raw["outputscale"] = check_positive(outputscale, "outputscale")
+            raw["outputscale"] = _check_variance(outputscale, "outputscale")
         if noise is not None:
-            raw["noise"] = check_positive(noise, "noise")
+            raw["noise"] = _check_variance(noise, "noise")
         self._set_raw(**raw)
 
     # ------------------------------------------------------------------- fit
@@ -497,6 +653,11 @@ class GPRewardModel:
             with ``hyperpriors``, plus the log prior densities divided by the number
             of ratings).
 
+        With two or more ratings that are all equal (and, for ``standardize=False``,
+        zero) the ratings show no variation to fit: the hyper-parameters are then held
+        at defaults (see :meth:`_fit_degenerate`) and a :class:`DegenerateRatingsWarning`
+        is issued, so the posterior keeps honest uncertainty away from the data.
+
         Raises:
             NotFittedError: with no ratings.
         """
@@ -508,6 +669,8 @@ class GPRewardModel:
         x, y = self._scale_x(self._x), self._scaled_y()
         self._gp.set_train_data(x, y, strict=False)
         mll = gpytorch.mlls.ExactMarginalLogLikelihood(self._likelihood, self._gp)
+        if self._degenerate():
+            return self._fit_degenerate(mll, x, y)
         d = self.outcome_dim
         rng = np.random.default_rng(self.seed + self.n_ratings)
         current = self._internal()
@@ -551,6 +714,49 @@ class GPRewardModel:
         self._cache = None
         out = {k: v for k, v in self._raw_hyperparameters().items()}
         out["mll"] = best[0]
+        return out
+
+    def _fit_degenerate(
+        self, mll: gpytorch.mlls.ExactMarginalLogLikelihood, x: torch.Tensor, y: torch.Tensor
+    ) -> dict[str, Any]:
+        """Hold default hyper-parameters when all ratings are equal, and warn.
+
+        With constant targets ML-II explains the ratings by no signal at all (the
+        outputscale goes to its lower bound, the noise to its floor), so the model
+        would predict the mean ± ~0 everywhere and PI's rule σ(o)/√β > λ would never
+        ask again. Instead the internal hyper-parameters are the start point of a
+        first fit: lengthscales √d/2 of the scaled outcomes, outputscale 1, noise 0.1
+        (standardised-rating units, i.e. rating units as the rating std falls back to
+        1), or the medians exp(loc) of the ``hyperpriors`` given. Far from the rated
+        outcomes σ(o)/√β is then √(1 + 1/0.1) ≈ 3.3, near them it shrinks.
+        """
+        d = self.outcome_dim
+        start: dict[str, Any] = {
+            "lengthscale": np.full(d, math.sqrt(d) * 0.5),
+            "outputscale": 1.0,
+            "noise": 0.1,
+        }
+        for name, (loc, _) in self.hyperpriors.items():
+            start[name] = np.full(d, math.exp(loc)) if name == "lengthscale" else math.exp(loc)
+        self._set_internal(start["lengthscale"], start["outputscale"], start["noise"])
+        self._gp.train()
+        self._likelihood.train()
+        with torch.no_grad(), gpytorch.settings.max_cholesky_size(10**6):
+            value = float(mll(self._gp(x), y))
+        self._gp.eval()
+        self._likelihood.eval()
+        self._fitted = True
+        self._cache = None
+        value_txt = f"{float(self._y[0]):.6g}"
+        warnings.warn(
+            f"fit: all {self.n_ratings} ratings are equal ({value_txt}); ML-II would claim "
+            "certainty everywhere, so default hyper-parameters are kept "
+            f"(outputscale {self.outputscale:.3g}, noise {self.noise:.3g} rating units²)",
+            DegenerateRatingsWarning,
+            stacklevel=3,
+        )
+        out = {k: v for k, v in self._raw_hyperparameters().items()}
+        out["mll"] = value
         return out
 
     def _fit_torch_lbfgs(
@@ -680,9 +886,7 @@ class GPRewardModel:
             The fantasised model; ``self`` is unchanged.
         """
         x = self._as_outcomes(outcomes)
-        y = torch.as_tensor(
-            as_vector(ratings, "ratings", length=x.shape[0]), dtype=self.dtype, device=self.device
-        )
+        y = self._as_ratings(ratings, x.shape[0])
         new = self._copy()
         new._x = torch.cat([self._x, x])
         new._y = torch.cat([self._y, y])
@@ -703,7 +907,7 @@ class GPRewardModel:
             optimizer=self.optimizer,
             hyperpriors=self.hyperpriors or None,
         )
-        new.load_state_dict(self.state_dict())
+        new._restore(self.state_dict())
         return new
 
     # ------------------------------------------------------------ save/load
@@ -738,47 +942,87 @@ class GPRewardModel:
             "noise": noise,
         }
 
-    def load_state_dict(self, state: dict[str, Any]) -> None:
-        """Restore from :meth:`state_dict` (config must match ``outcome_dim``)."""
-        if state.get("format_version") != _FORMAT_VERSION:
-            raise StoreError(
-                f"state: unsupported format_version {state.get('format_version')!r}, "
-                f"expected {_FORMAT_VERSION}"
-            )
-        if int(state["config"]["outcome_dim"]) != self.outcome_dim:
-            raise ShapeError(
-                f"state: outcome_dim {state['config']['outcome_dim']} does not match "
-                f"{self.outcome_dim}"
-            )
+    def load_state_dict(self, state: Mapping[str, Any]) -> None:
+        """Restore from :meth:`state_dict` (its ``config`` must match ``outcome_dim``).
+
+        The whole state is checked before anything is replaced: format version, keys,
+        shapes against ``outcome_dim``, finite values within ``MAX_ABS``, positive
+        scales and hyper-parameters, a non-negative count.
+
+        Raises:
+            StoreError: not a state of this format (type, version, keys).
+            ShapeError: arrays whose shapes do not fit ``outcome_dim``.
+            ValueRangeError: NaN/inf, out-of-range or non-positive values.
+
+        Every message starts with ``state``; the model is unchanged then.
+        """
+        self._restore(_validate_state(state, self.outcome_dim))
+
+    def _restore(self, state: Mapping[str, Any]) -> None:
+        """Apply a state (from :meth:`state_dict` or checked by ``_validate_state``)."""
         kw = {"dtype": self.dtype, "device": self.device}
-        self._x = state["train_x"].to(**kw)
-        self._y = state["train_y"].to(**kw)
+        self._x = torch.as_tensor(state["train_x"]).to(**kw)
+        self._y = torch.as_tensor(state["train_y"]).to(**kw)
         self._stats = _Stats(
             int(state["stats_count"]),
-            state["stats_mean"].numpy().astype(np.float64),
-            state["stats_m2"].numpy().astype(np.float64),
+            torch.as_tensor(state["stats_mean"]).numpy().astype(np.float64),
+            torch.as_tensor(state["stats_m2"]).numpy().astype(np.float64),
         )
-        self._x_shift = state["x_shift"].to(**kw)
-        self._x_scale = state["x_scale"].to(**kw)
+        self._x_shift = torch.as_tensor(state["x_shift"]).to(**kw)
+        self._x_scale = torch.as_tensor(state["x_scale"]).to(**kw)
         self._y_mean = float(state["y_mean"])
         self._y_std = float(state["y_std"])
         self._fitted = bool(state["fitted"])
-        self._set_internal(state["lengthscale"].to(**kw), state["outputscale"], state["noise"])
+        self._set_internal(
+            torch.as_tensor(state["lengthscale"]).to(**kw),
+            float(state["outputscale"]),
+            float(state["noise"]),
+        )
 
-    def save(self, path: str | Path) -> None:
-        """Write the model (data, scaling statistics, hyper-parameters) to ``path``."""
-        torch.save(self.state_dict(), Path(path))
+    def save(self, path: str | os.PathLike[str]) -> None:
+        """Write the model (data, scaling statistics, hyper-parameters) to ``path``.
+
+        The file is written atomically (a temp file in the same folder, then renamed
+        over ``path``): a save that fails midway leaves the previous file as it was.
+
+        Raises:
+            StoreError: naming ``path``: not a path, a missing or unwritable folder,
+                a folder as ``path``, or a failed write (disk full, file-size limit).
+        """
+        if not isinstance(path, str | os.PathLike):
+            raise StoreError(f"path: expected a file path, got {type(path).__name__}")
+        state = self.state_dict()
+        try:
+            atomic_write(path, lambda fh: torch.save(state, fh), binary=True, name="path")
+        except StoreError:
+            raise
+        except (OSError, RuntimeError, ValueError) as exc:  # torch's writer wraps OSError
+            raise StoreError(f"path: cannot write {str(path)!r}: {exc}") from exc
 
     @classmethod
-    def load(cls, path: str | Path, device: str | torch.device = "cpu") -> GPRewardModel:
-        """Read a model written by :meth:`save`."""
+    def load(
+        cls, path: str | os.PathLike[str], device: str | torch.device = "cpu"
+    ) -> GPRewardModel:
+        """Read a model written by :meth:`save`.
+
+        Raises:
+            StoreError: naming ``path``: a missing/unreadable file, not a model file,
+                or one whose contents fail the checks of :meth:`load_state_dict`.
+            ConfigurationError: naming ``device``.
+        """
+        if not isinstance(path, str | os.PathLike):
+            raise StoreError(f"path: expected a file path, got {type(path).__name__}")
+        dev = _check_device(device)
         try:
             state = torch.load(Path(path), map_location="cpu", weights_only=True)
-        except (OSError, RuntimeError, EOFError, pickle.UnpicklingError) as exc:
+        except Exception as exc:  # any parse failure of an untrusted file
             raise StoreError(f"path: cannot read a GPRewardModel from {path!s}: {exc}") from exc
-        cfg = dict(state["config"])
-        model = cls(device=device, **cfg)
-        model.load_state_dict(state)
+        try:
+            clean = _validate_state(state, None)
+            model = cls(device=dev, **dict(clean["config"]))
+            model._restore(clean)
+        except ARLError as exc:
+            raise StoreError(f"path: {path!s} is not a valid GPRewardModel file: {exc}") from exc
         return model
 
     def __repr__(self) -> str:
@@ -810,3 +1054,165 @@ def _robust_cholesky(k: torch.Tensor, max_tries: int = 8) -> torch.Tensor:
     raise ValueRangeError(  # pragma: no cover - only for pathological inputs
         "kernel matrix: not positive definite even with jitter; check the outcomes"
     )
+
+
+_STATE_KEYS = frozenset(
+    {
+        "format_version",
+        "config",
+        "train_x",
+        "train_y",
+        "stats_count",
+        "stats_mean",
+        "stats_m2",
+        "x_shift",
+        "x_scale",
+        "y_mean",
+        "y_std",
+        "fitted",
+        "lengthscale",
+        "outputscale",
+        "noise",
+    }
+)
+_CONFIG_KEYS = frozenset(
+    {
+        "outcome_dim",
+        "standardize",
+        "scale_outcomes",
+        "noise_floor",
+        "n_restarts",
+        "max_iter",
+        "seed",
+        "optimizer",
+        "hyperpriors",
+    }
+)
+
+
+_INT_DTYPES = (torch.int8, torch.int16, torch.int32, torch.int64, torch.uint8)
+
+
+def _state_array(
+    state: Mapping[str, Any],
+    key: str,
+    shape: tuple[int, ...],
+    max_abs: float | None = None,
+    low: float | None = None,
+    low_strict: bool = False,
+) -> torch.Tensor:
+    """``state[key]`` as a float64 CPU tensor of ``shape`` with checked values."""
+    value = state[key]
+    if not isinstance(value, torch.Tensor | np.ndarray):
+        raise StoreError(f"state: {key} expected a tensor, got {type(value).__name__}")
+    try:
+        t = torch.as_tensor(value)
+    except (TypeError, ValueError, RuntimeError) as exc:
+        raise StoreError(f"state: {key} expected a numeric tensor: {exc}") from exc
+    if t.is_complex() or not (t.is_floating_point() or t.dtype in _INT_DTYPES):
+        raise StoreError(f"state: {key} expected a real-valued tensor, got dtype {t.dtype}")
+    if tuple(t.shape) != shape:
+        raise ShapeError(f"state: {key} expected shape {shape}, got {tuple(t.shape)}")
+    t = t.detach().to(device="cpu", dtype=torch.float64)
+    if not bool(torch.isfinite(t).all()):
+        raise ValueRangeError(f"state: {key} expected finite values, got NaN/inf entries")
+    if max_abs is not None:
+        check_max_abs(t.numpy(), f"state: {key}", max_abs)
+    if low is not None and t.numel() > 0:
+        smallest = float(t.min())
+        if smallest < low or (low_strict and smallest == low):
+            rel = ">" if low_strict else ">="
+            raise ValueRangeError(f"state: {key} expected values {rel} {low:g}, got {smallest:g}")
+    return t
+
+
+def _state_number(state: Mapping[str, Any], key: str) -> float:
+    """``state[key]`` as a finite float (a real number or a one-element tensor)."""
+    value = state[key]
+    if isinstance(value, torch.Tensor):
+        if value.numel() != 1 or value.is_complex() or value.dtype == torch.bool:
+            raise StoreError(f"state: {key} expected a number, got a {value.dtype} tensor")
+        value = value.item()
+    elif isinstance(value, np.ndarray):
+        if value.size != 1 or value.dtype.kind not in "iuf":
+            raise StoreError(f"state: {key} expected a number, got a {value.dtype} array")
+        value = value.item()
+    if isinstance(value, bool | np.bool_) or not isinstance(
+        value, int | float | np.integer | np.floating
+    ):
+        raise StoreError(f"state: {key} expected a number, got {type(value).__name__}")
+    return check_finite_scalar(value, f"state: {key}")
+
+
+def _validate_state(state: Any, outcome_dim: int | None) -> dict[str, Any]:
+    """Check a :meth:`GPRewardModel.state_dict` completely; return it with clean values.
+
+    ``outcome_dim`` None takes it from ``state["config"]``. Raises StoreError (format,
+    keys, types), ShapeError (shapes against ``outcome_dim``) or ValueRangeError
+    (NaN/inf, ranges), each message starting with ``state``.
+    """
+    if not isinstance(state, Mapping):
+        raise StoreError(
+            f"state: expected a mapping from GPRewardModel.state_dict(), got {type(state).__name__}"
+        )
+    version = state.get("format_version")
+    if not _is_int(version) or version != _FORMAT_VERSION:
+        raise StoreError(
+            f"state: unsupported format_version {version!r}, expected {_FORMAT_VERSION}"
+        )
+    keys = set(state.keys())
+    if keys != _STATE_KEYS:
+        missing = sorted(_STATE_KEYS - keys)
+        unknown = sorted(map(str, keys - _STATE_KEYS))
+        raise StoreError(f"state: missing keys {missing}, unknown keys {unknown}")
+    cfg = state["config"]
+    if not isinstance(cfg, Mapping) or set(cfg.keys()) != _CONFIG_KEYS:
+        got = sorted(map(str, cfg.keys())) if isinstance(cfg, Mapping) else type(cfg).__name__
+        raise StoreError(f"state: config expected the keys {sorted(_CONFIG_KEYS)}, got {got}")
+    dim = cfg["outcome_dim"]
+    if not _is_int(dim) or dim < 1:
+        raise StoreError(f"state: config outcome_dim expected an int >= 1, got {dim!r}")
+    if outcome_dim is not None and int(dim) != outcome_dim:
+        raise ShapeError(f"state: outcome_dim {dim} does not match {outcome_dim}")
+    d = int(dim)
+    x = state["train_x"]
+    m = int(x.shape[0]) if isinstance(x, torch.Tensor | np.ndarray) and x.ndim == 2 else -1
+    if m < 0:
+        shape = tuple(x.shape) if isinstance(x, torch.Tensor | np.ndarray) else None
+        raise ShapeError(f"state: train_x expected shape (m, {d}), got {shape}")
+    out: dict[str, Any] = {"format_version": _FORMAT_VERSION, "config": dict(cfg)}
+    out["train_x"] = _state_array(state, "train_x", (m, d), max_abs=MAX_ABS)
+    out["train_y"] = _state_array(state, "train_y", (m,), max_abs=MAX_ABS)
+    count = state["stats_count"]
+    if isinstance(count, torch.Tensor) and count.numel() == 1 and not count.is_floating_point():
+        count = int(count.item())
+    if not _is_int(count) or count < 0:
+        raise ValueRangeError(f"state: stats_count expected an int >= 0, got {count!r}")
+    out["stats_count"] = int(count)
+    out["stats_mean"] = _state_array(state, "stats_mean", (d,), max_abs=MAX_ABS)
+    out["stats_m2"] = _state_array(state, "stats_m2", (d,), low=0.0)
+    out["x_shift"] = _state_array(state, "x_shift", (d,), max_abs=MAX_ABS)
+    out["x_scale"] = _state_array(
+        state, "x_scale", (d,), max_abs=2 * MAX_ABS, low=_MIN_STD, low_strict=True
+    )
+    for key, low, high in (("y_mean", None, MAX_ABS), ("y_std", _MIN_STD, 2 * MAX_ABS)):
+        v = _state_number(state, key)
+        if (low is not None and v <= low) or abs(v) > high:
+            lo_txt = f"> {low:g} and " if low is not None else ""
+            raise ValueRangeError(f"state: {key} expected {lo_txt}|value| <= {high:g}, got {v:g}")
+        out[key] = v
+    fitted = state["fitted"]
+    if not isinstance(fitted, bool | np.bool_):
+        raise StoreError(f"state: fitted expected True or False, got {fitted!r}")
+    out["fitted"] = bool(fitted)
+    out["lengthscale"] = _state_array(state, "lengthscale", (d,), low=0.0, low_strict=True)
+    y_var = out["y_std"] ** 2
+    for key in ("outputscale", "noise"):
+        v = _state_number(state, key)
+        if v <= 0 or v * y_var > _MAX_VARIANCE:
+            raise ValueRangeError(
+                f"state: {key} expected > 0 and <= {_MAX_VARIANCE:g} in rating units², got "
+                f"{v:g} (internal units, rating std {out['y_std']:g})"
+            )
+        out[key] = v
+    return out

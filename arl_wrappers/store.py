@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import csv
 import json
+import math
 import os
 import sqlite3
 import threading
@@ -49,6 +50,7 @@ from typing import Any
 
 import numpy as np
 
+from arl_wrappers._atomic import atomic_open
 from arl_wrappers._validation import as_vector, check_finite_scalar, check_range
 from arl_wrappers.episode import Episode
 from arl_wrappers.errors import (
@@ -88,6 +90,21 @@ CREATE INDEX ratings_run ON ratings (run_id, id);
 """
 
 
+#: ``(name, declared type, NOT NULL, primary-key position)`` of each column of the
+#: ``ratings`` table at :data:`SCHEMA_VERSION`, as ``PRAGMA table_info`` reports them.
+_COLUMNS_V1 = (
+    ("id", "INTEGER", 0, 1),
+    ("run_id", "TEXT", 1, 0),
+    ("episode_id", "TEXT", 1, 0),
+    ("outcome", "TEXT", 1, 0),
+    ("outcome_dim", "INTEGER", 1, 0),
+    ("rating", "REAL", 1, 0),
+    ("rater", "TEXT", 1, 0),
+    ("time", "REAL", 1, 0),
+    ("metadata", "TEXT", 1, 0),
+)
+
+
 def _create_v1(conn: sqlite3.Connection) -> None:
     for statement in _SCHEMA_V1.split(";"):
         if statement.strip():
@@ -97,6 +114,10 @@ def _create_v1(conn: sqlite3.Connection) -> None:
 # MIGRATIONS[v] upgrades a database at schema version v to v + 1. Version 0 is an
 # empty file. A future schema adds its step here; files are upgraded on open.
 _MIGRATIONS: dict[int, Callable[[sqlite3.Connection], None]] = {0: _create_v1}
+
+
+#: SQLite's files beside a database file
+_SIDE_FILES = ("-wal", "-shm", "-journal")
 
 
 @dataclass(frozen=True, eq=False)
@@ -158,7 +179,84 @@ def _json_default(value: Any) -> Any:
 def _check_text(value: Any, name: str) -> str:
     if not isinstance(value, str) or not value:
         raise ValueRangeError(f"{name}: expected a non-empty string, got {value!r}")
+    try:
+        value.encode("utf-8")
+    except UnicodeEncodeError as exc:  # lone surrogates cannot be stored as TEXT
+        raise ValueRangeError(f"{name}: expected valid unicode text, got {value!r}") from exc
     return value
+
+
+def _finite(value: Any, name: str) -> float:
+    """``value`` as a finite float; an int too large for a float is refused too."""
+    try:
+        return check_finite_scalar(value, name)
+    except OverflowError as exc:
+        raise ValueRangeError(f"{name}: expected a finite number, got {value!r}") from exc
+
+
+def _vector(value: Any, name: str) -> np.ndarray:
+    """``value`` as a finite float64 vector; ints too large for a float are refused."""
+    try:
+        return as_vector(value, name)
+    except OverflowError as exc:
+        raise ValueRangeError(f"{name}: expected finite values, got {exc}") from exc
+
+
+class _CorruptRow(Exception):
+    """A stored value that does not parse; :meth:`RatingStore._corrupt` names the row."""
+
+
+def _parse_outcome(text: Any, dim: Any) -> np.ndarray:
+    """The stored outcome JSON ``text`` as a finite ``(dim,)`` float64 vector."""
+    if isinstance(dim, bool) or not isinstance(dim, int) or dim < 1:
+        raise _CorruptRow(f"outcome_dim is {dim!r}, expected an int >= 1")
+    if not isinstance(text, str):
+        raise _CorruptRow(f"outcome is a {type(text).__name__}, expected JSON text")
+    try:
+        values = json.loads(text)
+    except ValueError as exc:
+        raise _CorruptRow(f"outcome is not valid JSON ({exc})") from None
+    if not isinstance(values, list) or not all(
+        isinstance(v, int | float) and not isinstance(v, bool) for v in values
+    ):
+        raise _CorruptRow(f"outcome is {text[:80]!r}, expected a JSON list of numbers")
+    if len(values) != dim:
+        raise _CorruptRow(f"outcome has {len(values)} entries but outcome_dim is {dim}")
+    try:
+        vec = np.array(values, dtype=np.float64)
+    except OverflowError:
+        raise _CorruptRow("outcome has entries too large for a float") from None
+    if not np.all(np.isfinite(vec)):
+        raise _CorruptRow(f"outcome {text[:80]!r} has NaN/inf entries")
+    return vec
+
+
+def _parse_number(value: Any, what: str) -> float:
+    """A stored REAL column (``rating``, ``time``) as a finite float."""
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise _CorruptRow(f"{what} is {value!r}, expected a number")
+    out = float(value)
+    if not math.isfinite(out):
+        raise _CorruptRow(f"{what} is {out}, expected a finite number")
+    return out
+
+
+def _parse_text(value: Any, what: str) -> str:
+    if not isinstance(value, str) or not value:
+        raise _CorruptRow(f"{what} is {value!r}, expected a non-empty string")
+    return value
+
+
+def _parse_metadata(text: Any) -> dict[str, Any]:
+    if not isinstance(text, str):
+        raise _CorruptRow(f"metadata is a {type(text).__name__}, expected JSON text")
+    try:
+        meta = json.loads(text)
+    except ValueError as exc:
+        raise _CorruptRow(f"metadata is not valid JSON ({exc})") from None
+    if not isinstance(meta, dict):
+        raise _CorruptRow(f"metadata is {text[:80]!r}, expected a JSON object")
+    return meta
 
 
 class RatingStore:
@@ -179,7 +277,13 @@ class RatingStore:
     Raises:
         StoreError: (naming ``path``) the path is not a str/PathLike, cannot be
             opened, is not an SQLite file, is an SQLite file of another application,
-            or has a schema version newer than :data:`SCHEMA_VERSION`.
+            has a schema version newer than :data:`SCHEMA_VERSION`, or is tagged as a
+            rating store but its ``ratings`` table lacks or changes columns.
+        ShapeError: (naming ``outcome_dim``) the declared ``outcome_dim`` differs
+            from the d of the ratings already stored in the run.
+
+    Opening does not check that the file is writable (a read-only file can still be
+    read and exported); :meth:`check_writable` does, and the learner calls it.
 
     Thread safety: the store holds **one** connection opened with
     ``check_same_thread=False``; every public method holds a ``threading.RLock`` for
@@ -226,10 +330,11 @@ class RatingStore:
                 check_same_thread=False,
             )
             self._setup(self._conn)
+            self._check_declared_dim()
         except sqlite3.Error as exc:
             self._abandon()
             raise StoreError(f"path: cannot open rating store {str(self.path)!r}: {exc}") from exc
-        except StoreError:
+        except (StoreError, ShapeError):
             self._abandon()
             raise
 
@@ -282,6 +387,44 @@ class RatingStore:
             except BaseException:
                 conn.execute("ROLLBACK")
                 raise
+        self._check_schema(conn)
+
+    def _check_schema(self, conn: sqlite3.Connection) -> None:
+        """Refuse a file tagged as a rating store whose ``ratings`` table is not the
+        schema of :data:`SCHEMA_VERSION` (a hand-edited or foreign file)."""
+        found = tuple(
+            (str(name), str(kind).upper(), int(notnull), int(pk))
+            for _, name, kind, notnull, _, pk in conn.execute("PRAGMA table_info(ratings)")
+        )
+        if found == _COLUMNS_V1:
+            return
+        where = f"{str(self.path)!r}"
+        if not found:
+            raise StoreError(
+                f"path: {where} is tagged as a rating store (schema version "
+                f"{SCHEMA_VERSION}) but has no 'ratings' table"
+            )
+        want = {c[0]: c for c in _COLUMNS_V1}
+        have = {c[0]: c for c in found}
+        missing = [n for n in want if n not in have]
+        extra = [n for n in have if n not in want]
+        changed = [n for n in want if n in have and have[n] != want[n]]
+        raise StoreError(
+            f"path: {where} is tagged as a rating store but its 'ratings' table does not "
+            f"match schema version {SCHEMA_VERSION}: missing columns {missing}, unexpected "
+            f"columns {extra}, columns of another type/constraint {changed}"
+        )
+
+    def _check_declared_dim(self) -> None:
+        """A declared ``outcome_dim`` must agree with the ratings already in the run."""
+        if self._declared_dim is None:
+            return
+        stored = self._stored_dim()
+        if stored is not None and stored != self._declared_dim:
+            raise ShapeError(
+                f"outcome_dim: declared {self._declared_dim}, but run {self.run_id!r} in "
+                f"{str(self.path)!r} already holds outcomes of {stored} entries"
+            )
 
     # ------------------------------------------------------------------ plumbing
 
@@ -350,11 +493,51 @@ class RatingStore:
         else None (empty run)."""
         if self._declared_dim is not None:
             return self._declared_dim
-        rows = self._query(
-            "SELECT outcome_dim FROM ratings WHERE run_id = ? ORDER BY id LIMIT 1",
-            (self.run_id,),
+        return self._stored_dim()
+
+    def _stored_dim(self, conn: sqlite3.Connection | None = None) -> int | None:
+        """d of the first stored rating of this run (None: empty run)."""
+        sql = "SELECT id, episode_id, outcome_dim FROM ratings WHERE run_id = ? ORDER BY id LIMIT 1"
+        if conn is None:
+            rows = self._query(sql, (self.run_id,))
+        else:
+            rows = conn.execute(sql, (self.run_id,)).fetchall()
+        if not rows:
+            return None
+        row_id, episode_id, dim = rows[0]
+        if isinstance(dim, bool) or not isinstance(dim, int) or dim < 1:
+            raise self._corrupt(
+                row_id, self.run_id, episode_id, f"outcome_dim is {dim!r}, expected an int >= 1"
+            )
+        return dim
+
+    def _corrupt(self, row_id: Any, run_id: Any, episode_id: Any, why: str) -> StoreError:
+        return StoreError(
+            f"path: {str(self.path)!r} holds a corrupt rating: row id {row_id!r} "
+            f"(episode_id {episode_id!r}, run_id {run_id!r}): {why}"
         )
-        return int(rows[0][0]) if rows else None
+
+    def check_writable(self) -> None:
+        """Raise :class:`StoreError` (naming ``path``) unless a rating can be written now.
+
+        Opens a write transaction, touches the ``ratings`` table without changing it,
+        and rolls back: a closed store, a read-only file or connection (e.g. a file
+        without write permission, opened read-only by SQLite) or a locked database
+        fails here instead of at the first :meth:`add`. Nothing is written.
+        """
+        with self._lock:
+            conn = self._connection()
+            try:
+                conn.execute("BEGIN IMMEDIATE")
+                try:
+                    conn.execute("DELETE FROM ratings WHERE 0")
+                finally:
+                    if conn.in_transaction:
+                        conn.execute("ROLLBACK")
+            except sqlite3.Error as exc:
+                raise StoreError(
+                    f"path: the rating store {str(self.path)!r} cannot be written: {exc}"
+                ) from exc
 
     # ------------------------------------------------------------------ writing
 
@@ -393,21 +576,21 @@ class RatingStore:
             ShapeError: ``outcome`` not 1-D or of another d than the run's.
             StoreError: the database cannot be written.
         """
-        vec = as_vector(outcome, "outcome")
-        value = check_finite_scalar(rating, "rating")
+        vec = _vector(outcome, "outcome")
+        value = _finite(rating, "rating")
         if self.rating_range is not None:
             low, high = self.rating_range
             if not low <= value <= high:
                 raise RatingRangeError(f"rating: expected a value in [{low}, {high}], got {value}")
         episode_id = _check_text(episode_id, "episode_id")
         rater = _check_text(rater, "rater")
-        stamp = _time.time() if time is None else check_finite_scalar(time, "time")
+        stamp = _time.time() if time is None else _finite(time, "time")
         meta = {} if metadata is None else metadata
         if not isinstance(meta, Mapping):
             raise ValueRangeError(f"metadata: expected a dict or None, got {type(meta).__name__}")
         try:
             meta_json = json.dumps(dict(meta), default=_json_default, allow_nan=False)
-        except (TypeError, ValueError) as exc:
+        except (TypeError, ValueError, RecursionError) as exc:
             raise ValueRangeError(f"metadata: expected JSON-serialisable values: {exc}") from exc
         dim = int(vec.shape[0])
         if self._declared_dim is not None and dim != self._declared_dim:
@@ -421,13 +604,10 @@ class RatingStore:
             try:
                 conn.execute("BEGIN IMMEDIATE")
                 try:
-                    row = conn.execute(
-                        "SELECT outcome_dim FROM ratings WHERE run_id = ? ORDER BY id LIMIT 1",
-                        (self.run_id,),
-                    ).fetchone()
-                    if row is not None and int(row[0]) != dim:
+                    stored = self._stored_dim(conn)
+                    if stored is not None and stored != dim:
                         raise ShapeError(
-                            f"outcome: expected {row[0]} entries (the outcome_dim of run "
+                            f"outcome: expected {stored} entries (the outcome_dim of run "
                             f"{self.run_id!r}), got {dim}"
                         )
                     cur = conn.execute(
@@ -485,13 +665,18 @@ class RatingStore:
             raise ConfigurationError(
                 f"episode: expected an arl_wrappers.Episode, got {type(episode).__name__}"
             )
+        if metadata is not None and not isinstance(metadata, Mapping):
+            raise ValueRangeError(
+                f"metadata: expected a dict or None, got {type(metadata).__name__}"
+            )
+        episode_id = _check_text(episode.episode_id, "episode: episode_id")
         meta = dict(metadata) if metadata is not None else {}
         if episode.true_return is not None:
-            meta.setdefault("true_return", float(episode.true_return))
+            meta.setdefault("true_return", _finite(episode.true_return, "episode: true_return"))
         return self.add(
             episode.outcome,
             rating,
-            episode_id=str(episode.episode_id),
+            episode_id=episode_id,
             rater=rater,
             metadata=meta,
             time=time,
@@ -502,36 +687,43 @@ class RatingStore:
     def _iter_rows(self, run_id: str | None) -> Iterator[tuple[Any, ...]]:
         where, params = self._run_filter(run_id)
         yield from self._query(
-            "SELECT id, run_id, episode_id, outcome, rating, rater, time, metadata "
-            f"FROM ratings {where} ORDER BY id",
+            "SELECT id, run_id, episode_id, outcome, outcome_dim, rating, rater, time, "
+            f"metadata FROM ratings {where} ORDER BY id",
             params,
         )
+
+    def _record(self, row: tuple[Any, ...]) -> RatingRecord:
+        """Parse one stored row; a tampered value raises :class:`StoreError`."""
+        row_id, run, ep_id, outcome_json, dim, rating, rater, stamp, meta_json = row
+        try:
+            vec = _parse_outcome(outcome_json, dim)
+            record = RatingRecord(
+                id=int(row_id),
+                run_id=_parse_text(run, "run_id"),
+                episode_id=_parse_text(ep_id, "episode_id"),
+                outcome=vec,
+                rating=_parse_number(rating, "rating"),
+                rater=_parse_text(rater, "rater"),
+                time=_parse_number(stamp, "time"),
+                metadata=_parse_metadata(meta_json),
+            )
+        except _CorruptRow as exc:
+            raise self._corrupt(row_id, run, ep_id, str(exc)) from None
+        vec.setflags(write=False)
+        return record
 
     def records(self, run_id: str | None = None) -> list[RatingRecord]:
         """All stored ratings of a run, in insertion order.
 
         Args:
             run_id: None for this store's run, a run id, or ``"all"`` for every run.
+
+        Raises:
+            StoreError: (naming ``path`` and the row's id, episode_id and run_id) a
+                stored row does not parse: broken JSON, an outcome whose length is
+                not its ``outcome_dim``, NaN/inf values, non-numeric ratings/times.
         """
-        out = []
-        for row_id, run, ep_id, outcome_json, rating, rater, stamp, meta_json in self._iter_rows(
-            run_id
-        ):
-            vec = np.asarray(json.loads(outcome_json), dtype=np.float64)
-            vec.setflags(write=False)
-            out.append(
-                RatingRecord(
-                    id=int(row_id),
-                    run_id=run,
-                    episode_id=ep_id,
-                    outcome=vec,
-                    rating=float(rating),
-                    rater=rater,
-                    time=float(stamp),
-                    metadata=json.loads(meta_json),
-                )
-            )
-        return out
+        return [self._record(row) for row in self._iter_rows(run_id)]
 
     def load(self, run_id: str | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Outcomes and ratings of a run, ready for ``GPRewardModel.add``.
@@ -547,22 +739,33 @@ class RatingStore:
 
         Raises:
             ShapeError: ``run_id="all"`` over runs of different d.
+            StoreError: a stored row does not parse (see :meth:`records`).
         """
         where, params = self._run_filter(run_id)
         rows = self._query(
-            f"SELECT outcome, outcome_dim, rating FROM ratings {where} ORDER BY id", params
+            "SELECT id, run_id, episode_id, outcome, outcome_dim, rating "
+            f"FROM ratings {where} ORDER BY id",
+            params,
         )
         if not rows:
             dim = self._declared_dim if run_id in (None, self.run_id) else None
             return np.zeros((0, dim or 0)), np.zeros(0)
-        dims = {int(r[1]) for r in rows}
+        vectors = []
+        values = []
+        for row_id, run, ep_id, outcome_json, dim, rating in rows:
+            try:
+                vectors.append(_parse_outcome(outcome_json, dim))
+                values.append(_parse_number(rating, "rating"))
+            except _CorruptRow as exc:
+                raise self._corrupt(row_id, run, ep_id, str(exc)) from None
+        dims = {v.shape[0] for v in vectors}
         if len(dims) > 1:
             raise ShapeError(
                 f"run_id: the selected runs have different outcome dims {sorted(dims)}; "
                 "load one run at a time"
             )
-        outcomes = np.array([json.loads(r[0]) for r in rows], dtype=np.float64)
-        ratings = np.array([r[2] for r in rows], dtype=np.float64)
+        outcomes = np.array(vectors, dtype=np.float64)
+        ratings = np.array(values, dtype=np.float64)
         return outcomes.reshape(len(rows), dims.pop()), ratings
 
     def episode_ids(self, run_id: str | None = None) -> set[str]:
@@ -596,39 +799,59 @@ class RatingStore:
         over runs of different d there are ``max d`` outcome columns and shorter
         outcomes leave the extra cells empty.
 
+        The file is written atomically (a temp file beside it, fsync'ed, then renamed
+        over ``path``): a failed export leaves an earlier file at ``path`` as it was.
+
         Args:
             path: CSV file to write.
-            run_id: None for this store's run, a run id, or ``"all"``.
+            run_id: None for this store's run (an empty run gives a header-only
+                file), a run id present in the store, or ``"all"``.
 
         Returns:
             The number of ratings written.
 
         Raises:
-            StoreError: (naming ``path``) the file cannot be written.
+            StoreError: (naming ``path``) the file cannot be written or is the
+                store's own file (or its ``-wal``/``-shm``/``-journal``); (naming
+                ``run_id``) ``run_id`` names a run that is not in the store (the
+                message lists the runs there); a stored row does not parse.
         """
         if not isinstance(path, str | os.PathLike):
             raise StoreError(f"path: expected a str or os.PathLike, got {type(path).__name__}")
+        if not self._in_memory:
+            own = Path(os.path.realpath(self.path))
+            target = Path(os.path.realpath(path))
+            if target in (own, *(own.with_name(own.name + s) for s in _SIDE_FILES)):
+                raise StoreError(
+                    f"path: {str(path)!r} is this rating store's own file; exporting there "
+                    "would replace the ratings with CSV"
+                )
+        self._run_filter(run_id)  # validates run_id
+        if run_id is not None and run_id not in (_ALL_RUNS, self.run_id):
+            runs = self.runs()
+            if run_id not in runs:
+                raise StoreError(
+                    f"run_id: no run {run_id!r} in {str(self.path)!r}; runs there: {runs} "
+                    f"(or {_ALL_RUNS!r} for every run)"
+                )
         records = self.records(run_id)
         dim = max((r.outcome_dim for r in records), default=self.outcome_dim or 0)
         header = ["id", "run_id", "episode_id", "rating", "rater", "time"]
         header += [f"o_{i}" for i in range(dim)] + ["metadata"]
-        try:
-            with open(path, "w", newline="", encoding="utf-8") as fh:
-                writer = csv.writer(fh)
-                writer.writerow(header)
-                for r in records:
-                    cells: list[Any] = [
-                        r.id,
-                        r.run_id,
-                        r.episode_id,
-                        repr(r.rating),
-                        r.rater,
-                        repr(r.time),
-                    ]
-                    cells += [repr(float(x)) for x in r.outcome]
-                    cells += [""] * (dim - r.outcome_dim)
-                    cells.append(json.dumps(r.metadata))
-                    writer.writerow(cells)
-        except OSError as exc:
-            raise StoreError(f"path: cannot write CSV file {os.fspath(path)!r}: {exc}") from exc
+        with atomic_open(path, "w", name="path", newline="", encoding="utf-8") as fh:
+            writer = csv.writer(fh)
+            writer.writerow(header)
+            for r in records:
+                cells: list[Any] = [
+                    r.id,
+                    r.run_id,
+                    r.episode_id,
+                    repr(r.rating),
+                    r.rater,
+                    repr(r.time),
+                ]
+                cells += [repr(float(x)) for x in r.outcome]
+                cells += [""] * (dim - r.outcome_dim)
+                cells.append(json.dumps(r.metadata))
+                writer.writerow(cells)
         return len(records)

@@ -54,9 +54,13 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
-from tensordict import TensorDictBase
-from torchrl.data import Composite, Unbounded
-from torchrl.envs.transforms import Transform
+
+from arl_wrappers._optional import optional_imports
+
+with optional_imports("torchrl", feature="arl_wrappers.torchrl"):
+    from tensordict import TensorDictBase
+    from torchrl.data import Composite, Unbounded
+    from torchrl.envs.transforms import Transform
 
 from arl_wrappers.episode import Episode, Trajectory
 from arl_wrappers.errors import ConfigurationError, ShapeError

@@ -34,17 +34,22 @@ reward the agent sees.
 from __future__ import annotations
 
 import itertools
+import numbers
 import os
 import uuid
 from collections.abc import Callable, Sequence
 from typing import TYPE_CHECKING, Any, SupportsFloat
 
-import gymnasium as gym
 import numpy as np
+
+from arl_wrappers._optional import GYM_EXTRAS, optional_imports, require
+
+with optional_imports(GYM_EXTRAS, feature="arl_wrappers.wrappers (the Gymnasium wrappers)"):
+    import gymnasium as gym
 
 from arl_wrappers.acquisition import PolicyUpdate, REPSPolicyUpdate
 from arl_wrappers.episode import Episode, Replay, Trajectory
-from arl_wrappers.errors import ConfigurationError, DependencyNotInstalled, ShapeError
+from arl_wrappers.errors import ConfigurationError, ShapeError
 from arl_wrappers.outcomes import compute_outcome, outcome_dim
 
 if TYPE_CHECKING:
@@ -63,6 +68,9 @@ __all__ = [
 EPISODE_KEY = "arl_episode"
 #: info key of the env's own reward at every step (a float).
 ENV_REWARD_KEY = "arl_env_reward"
+
+#: the keyword arguments ActiveRewardWrapper passes on to the recorder
+_RECORDER_KWARGS = frozenset({"info_key", "keep_trajectory", "record_state", "reseed"})
 
 _ids = itertools.count()
 _SEED_SALT = 0x41524C  # decorrelates the per-episode seeds from the env's own stream
@@ -83,6 +91,26 @@ def _simulator_state(env: gym.Env) -> dict[str, np.ndarray] | None:
     return {"qpos": np.array(qpos, copy=True), "qvel": np.array(qvel, copy=True)}
 
 
+def _flag(value: Any, name: str) -> bool:
+    """``value`` as a bool; anything but True/False (or a NumPy bool) is refused."""
+    if isinstance(value, bool | np.bool_):
+        return bool(value)
+    raise ConfigurationError(f"{name}: expected True or False, got {value!r}")
+
+
+class _SharedArgs(dict):  # type: ignore[type-arg]
+    """Recorded constructor arguments that a copy of the env spec shares, not copies.
+
+    Gymnasium deep-copies the spec of the wrapped env whenever an outer wrapper builds
+    its own spec; the learner and the outcome function must stay the caller's objects
+    (a copied learner would be a stale second learner), so ``deepcopy`` copies only
+    this dict. Pickling (other processes) still copies the values.
+    """
+
+    def __deepcopy__(self, memo: dict[int, Any]) -> _SharedArgs:
+        return _SharedArgs(self)
+
+
 def _new_episode_id() -> str:
     """pid, a process-local counter and 32 random bits: unique across workers and runs."""
     return f"{os.getpid()}-{next(_ids)}-{uuid.uuid4().hex[:8]}"
@@ -101,12 +129,23 @@ class _SharedEpisode(Episode):
         return self
 
 
-class _EpisodeRecorder(gym.Wrapper):
+class _EpisodeRecorder(gym.Wrapper, gym.utils.RecordConstructorArgs):
     """Records each episode and emits its :class:`~arl_wrappers.Episode` at the end.
 
     The shared machinery of :class:`OutcomeWrapper` and :class:`ActiveRewardWrapper`
-    (see :class:`OutcomeWrapper` for the arguments).
+    (see :class:`OutcomeWrapper` for the arguments). Both record their constructor
+    arguments (by reference, see :meth:`_record_arguments`), so ``env.spec.make()`` /
+    ``gym.make(env.spec)`` re-create the wrapped env.
     """
+
+    def _record_arguments(self, **kwargs: Any) -> None:
+        """What ``env.spec`` re-creates the wrapper with (the first call wins).
+
+        The values are kept as given, not copied, also in the deep copies of the
+        spec that outer wrappers make (:class:`_SharedArgs`).
+        """
+        if not hasattr(self, "_saved_kwargs"):
+            self._saved_kwargs: dict[str, Any] = _SharedArgs(kwargs)
 
     def __init__(
         self,
@@ -119,12 +158,20 @@ class _EpisodeRecorder(gym.Wrapper):
         record_state: bool = True,
         reseed: bool = True,
     ) -> None:
-        gym.Wrapper.__init__(self, env)
+        if not isinstance(env, gym.Env):
+            raise ConfigurationError(f"env: expected a gymnasium.Env, got {type(env).__name__}")
         if not callable(outcome_fn):
             raise ConfigurationError(
                 f"outcome_fn: expected a callable outcome_fn(traj) -> (d,), got "
                 f"{type(outcome_fn).__name__}"
             )
+        if not isinstance(info_key, str) or not info_key:
+            raise ConfigurationError(f"info_key: expected a non-empty string, got {info_key!r}")
+        env_reward = _flag(env_reward, "env_reward")
+        keep_trajectory = _flag(keep_trajectory, "keep_trajectory")
+        record_state = _flag(record_state, "record_state")
+        reseed = _flag(reseed, "reseed")
+        gym.Wrapper.__init__(self, env)
         inner: Any = env
         while isinstance(inner, gym.Wrapper):
             if isinstance(inner, _EpisodeRecorder) and inner.info_key == info_key:
@@ -208,7 +255,7 @@ class _EpisodeRecorder(gym.Wrapper):
         )
 
 
-class OutcomeWrapper(_EpisodeRecorder, gym.utils.RecordConstructorArgs):
+class OutcomeWrapper(_EpisodeRecorder):
     """Records each episode and emits its :class:`~arl_wrappers.Episode` at the end.
 
     At the last step of an episode (``terminated or truncated``) the step's ``info``
@@ -243,8 +290,8 @@ class OutcomeWrapper(_EpisodeRecorder, gym.utils.RecordConstructorArgs):
         record_state: store the MuJoCo state after each reset in the replay handle.
         reseed: draw a replayable seed for each unseeded reset (see above).
 
-    The (light) constructor arguments are recorded, so ``env.spec.make()`` re-creates
-    the wrapped env (``check_env`` does).
+    The constructor arguments are recorded (the outcome function by reference, not
+    copied), so ``env.spec.make()`` re-creates the wrapped env (``check_env`` does).
 
     Attributes:
         outcome_dim: d when known before the first episode (from ``outcome_fn`` and
@@ -278,9 +325,7 @@ class OutcomeWrapper(_EpisodeRecorder, gym.utils.RecordConstructorArgs):
         reseed: bool = True,
     ) -> None:
         # recorded (not copied) arguments: ``env.spec.make()`` re-creates the wrapper
-        gym.utils.RecordConstructorArgs.__init__(
-            self,
-            _disable_deepcopy=True,
+        self._record_arguments(
             outcome_fn=outcome_fn,
             env_reward=env_reward,
             info_key=info_key,
@@ -316,13 +361,20 @@ class ActiveRewardWrapper(_EpisodeRecorder):
     iteration is computed. ``auto_update=False`` freezes the model from the env's
     point of view: updates are left to a callback (:class:`~arl_wrappers.
     ActiveRewardCallback`) or to :meth:`update`. A learner that changes between two
-    seeded runs makes the env non-deterministic, so ``check_env`` needs a frozen model.
+    seeded runs makes the env non-deterministic, so Gymnasium's and SB3's
+    ``check_env`` need a frozen model (``auto_update=False`` and a learner that is not
+    updated meanwhile).
+
+    Re-creating: the constructor arguments are recorded in ``env.spec`` by reference,
+    so ``env.spec.make()`` (``gym.make(env.spec)``, what ``check_env`` does) wraps a
+    fresh inner env around *the same* learner and policy update (the reward μ(o) is
+    the learner's: a re-created env must not hold a stale copy of it). The re-created
+    env has its own :attr:`pending` episodes. The spec cannot be written to JSON
+    (``env.spec.to_json()``): the learner is a live object, not a setting.
 
     Do not use it in subprocess vector envs (``SubprocVecEnv``, ``AsyncVectorEnv``):
     each worker would hold its own stale copy of the learner. Wrap the sub-envs with
-    :class:`OutcomeWrapper` and relabel on the trainer side instead. For the same
-    reason its arguments are not recorded in ``env.spec``: a re-created env would hold
-    a copy of the learner, so Gymnasium refuses to re-create it.
+    :class:`OutcomeWrapper` and relabel on the trainer side instead.
 
     Args:
         env: the env to wrap.
@@ -334,7 +386,15 @@ class ActiveRewardWrapper(_EpisodeRecorder):
             :class:`~arl_wrappers.acquisition.REPSPolicyUpdate` (ε = 0.5).
         auto_update: run the query loop from inside the env (see above).
         **kwargs: :class:`OutcomeWrapper` keyword arguments (``info_key``,
-            ``keep_trajectory``, ``record_state``, ``reseed``).
+            ``keep_trajectory``, ``record_state``, ``reseed``; not ``env_reward``).
+
+    Raises:
+        ConfigurationError: (naming the argument) an env that is not a Gymnasium env,
+            a learner without ``update``/``reward``/``model.outcome_dim``, an
+            ``update_every`` that is not an int >= 1, a ``policy_update`` that is not
+            callable, a flag that is not a bool, an unknown keyword argument.
+        ShapeError: ``outcome_fn`` produces outcomes of another length than the
+            learner's model expects.
 
     Attributes:
         pending: the finished episodes of the iteration in progress.
@@ -369,14 +429,46 @@ class ActiveRewardWrapper(_EpisodeRecorder):
         auto_update: bool = True,
         **kwargs: Any,
     ) -> None:
-        super().__init__(env, outcome_fn, env_reward=False, **kwargs)
-        if not callable(getattr(learner, "update", None)) or not hasattr(learner, "model"):
+        unknown = sorted(set(kwargs) - _RECORDER_KWARGS)
+        if unknown:
+            raise ConfigurationError(
+                f"{unknown[0]}: not an ActiveRewardWrapper argument (its keyword "
+                f"arguments: update_every, policy_update, auto_update, "
+                f"{', '.join(sorted(_RECORDER_KWARGS))}; the reward is always μ(o))"
+            )
+        model_dim = getattr(getattr(learner, "model", None), "outcome_dim", None)
+        if (
+            not callable(getattr(learner, "update", None))
+            or not callable(getattr(learner, "reward", None))
+            or isinstance(model_dim, bool)
+            or not isinstance(model_dim, numbers.Integral)
+        ):
             raise ConfigurationError(
                 f"learner: expected an ActiveRewardLearner, got {type(learner).__name__}"
             )
-        if not isinstance(update_every, int) or update_every < 1:
+        if (
+            isinstance(update_every, bool)
+            or not isinstance(update_every, numbers.Integral)
+            or update_every < 1
+        ):
             raise ConfigurationError(f"update_every: expected an int >= 1, got {update_every!r}")
-        model_dim = int(learner.model.outcome_dim)
+        if policy_update is not None and not callable(policy_update):
+            raise ConfigurationError(
+                f"policy_update: expected a callable rewards (B, N) -> weights (B, N) or "
+                f"None, got {type(policy_update).__name__}"
+            )
+        auto_update = _flag(auto_update, "auto_update")
+        # recorded by reference: ``env.spec.make()`` wraps a fresh env around this learner
+        self._record_arguments(
+            outcome_fn=outcome_fn,
+            learner=learner,
+            update_every=update_every,
+            policy_update=policy_update,
+            auto_update=auto_update,
+            **kwargs,
+        )
+        super().__init__(env, outcome_fn, env_reward=False, **kwargs)
+        model_dim = int(model_dim)
         if self.outcome_dim is not None and self.outcome_dim != model_dim:
             raise ShapeError(
                 f"outcome_fn: produces outcomes of length {self.outcome_dim}, but the "
@@ -384,9 +476,9 @@ class ActiveRewardWrapper(_EpisodeRecorder):
             )
         self.outcome_dim = model_dim
         self.learner = learner
-        self.update_every = update_every
+        self.update_every = int(update_every)
         self.policy_update = policy_update if policy_update is not None else REPSPolicyUpdate()
-        self.auto_update = bool(auto_update)
+        self.auto_update = auto_update
         self.pending: list[Episode] = []
         self.last_queries: list[Query] = []
 
@@ -470,12 +562,10 @@ def _vec_env_wrapper_class() -> type:
     global _VEC_CLASS
     if _VEC_CLASS is not None:
         return _VEC_CLASS
-    try:
-        from stable_baselines3.common.vec_env import VecEnvWrapper
-    except ImportError as exc:  # pragma: no cover - exercised in a subprocess test
-        raise DependencyNotInstalled(
-            "ActiveRewardVecEnvWrapper needs stable-baselines3: pip install 'arl-wrappers[sb3]'"
-        ) from exc
+    vec_env = require(
+        "stable_baselines3.common.vec_env", "sb3", feature="ActiveRewardVecEnvWrapper"
+    )
+    VecEnvWrapper = vec_env.VecEnvWrapper
 
     class ActiveRewardVecEnvWrapper(VecEnvWrapper):
         __doc__ = _VEC_DOC

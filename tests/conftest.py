@@ -2,10 +2,27 @@
 
 from __future__ import annotations
 
+import gc
+import sys
 from collections.abc import Iterator
 
 import pytest
 import torch
+
+
+def pytest_sessionfinish(session: pytest.Session, exitstatus: int) -> None:
+    """Free what the tests left for interpreter teardown while every module still lives.
+
+    A test that renders a MuJoCo env first imports PyOpenGL inside ``render()``; PyOpenGL
+    keeps that stack (and the env) alive (``release_gl_import_frames``), and a GL context
+    collected only at teardown prints ``Exception ignored in ... 'NoneType' object has
+    no attribute 'OSMesaDestroyContext'``. Release those frames, then collect cycles.
+    """
+    if "OpenGL._dispatch" in sys.modules:
+        from arl_wrappers.ui.replay import release_gl_import_frames
+
+        release_gl_import_frames()
+    gc.collect()
 
 
 @pytest.fixture(scope="module")

@@ -151,7 +151,7 @@ def test_reps_reaches_the_optimum_of_a_10d_quadratic_and_bounds_the_kl():
     iteration (measured: KL at most 0.85 = eps + 0.35, n_eff >= 85).
     """
     env = QuadraticBandit(TARGET_10D)
-    agent = REPS(env, epsilon=0.5, n_samples=200, seed=0)
+    agent = REPS(env, epsilon=0.5, n_samples=200, m_step="ml", seed=0)  # the analysis is ML's
     agent.learn(200 * 30)
     assert agent.contextual is False  # constant observation: no context
     assert np.linalg.norm(agent.predict() - TARGET_10D) < 1e-3
@@ -195,7 +195,7 @@ def test_contextual_reps_learns_a_linear_optimum():
 
 def test_policy_update_is_what_the_agent_applies():
     env = QuadraticBandit(np.ones(3))
-    agent = REPS(env, epsilon=0.7, n_samples=30, seed=2)
+    agent = REPS(env, epsilon=0.7, n_samples=30, m_step="ml", seed=2)  # compared to the ML refit
     seen = {}
 
     def callback(loc):
@@ -224,7 +224,9 @@ def test_stub_learner_gets_each_iteration_and_drives_the_policy():
     assert len(stub.calls) == 15
     for k, call in enumerate(stub.calls):
         eps = call["episodes"]
-        assert [ep.episode_id for ep in eps] == [f"it{k}-{i}" for i in range(20)]
+        assert [ep.episode_id for ep in eps] == [
+            f"{agent.episode_prefix}it{k}-{i}" for i in range(20)
+        ]
         assert all(ep.true_return == pytest.approx(-np.sum(ep.outcome**2)) for ep in eps)
         assert all(np.array_equal(ep.replay.actions[0], ep.outcome) for ep in eps)
         assert len({ep.replay.seed for ep in eps}) == 20

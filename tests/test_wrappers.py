@@ -205,8 +205,8 @@ def test_check_env_with_a_frozen_model(make):
     fn = FinalGoalOffset() if isinstance(env, GoalEnv) else FinalObservation(index=[0, 1])
     check_env(OutcomeWrapper(env, fn), skip_render_check=True)
     wrapped = ActiveRewardWrapper(make(), fn, frozen_learner(2), auto_update=False)
-    # not re-creatable from its spec (it holds the learner): skip the close check's make()
-    check_env(wrapped, skip_render_check=True, skip_close_check=True)
+    # re-created from its spec around the same learner (the close check calls make())
+    check_env(wrapped, skip_render_check=True)
     sb3_check_env(wrapped, warn=False, skip_render_check=True)
 
 

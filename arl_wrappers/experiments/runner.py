@@ -39,7 +39,12 @@ from typing import Any
 
 import numpy as np
 
+from arl_wrappers._atomic import atomic_open
+from arl_wrappers.errors import StoreError
+
 __all__ = [
+    "MAX_SEED",
+    "MAX_SEEDS",
     "RATER_KINDS",
     "RECORD_KEYS",
     "TASKS",
@@ -51,8 +56,16 @@ __all__ = [
     "read_records",
     "run_experiment",
     "run_method",
+    "seed_list",
     "summarize",
 ]
+
+#: The largest seed value (every seeded component, SB3's ``np.random.seed`` included,
+#: accepts 0 .. 2**32 - 1).
+MAX_SEED: int = 2**32 - 1
+
+#: The most seeds one :func:`run_experiment` call runs (the paper uses 10).
+MAX_SEEDS: int = 10_000
 
 #: Columns of the per-iteration CSVs (missing values are written empty).
 RECORD_KEYS: tuple[str, ...] = (
@@ -542,6 +555,7 @@ def train_agent(
             n_samples=samples,
             policy=policy,
             reward_learner=learner,
+            m_step="ml",  # the paper's weighted-ML update, whatever REPS defaults to
             seed=seed,
         )
     if hook is not None:
@@ -604,9 +618,12 @@ def train_sb3(
     iteration); after each, the deterministic policy is rolled out once on the true
     reward (the task is deterministic). Only the via-point tasks have this wiring.
     """
-    import gymnasium as gym
-    from stable_baselines3 import PPO
-    from stable_baselines3.common.env_util import make_vec_env
+    from arl_wrappers._optional import optional_imports
+
+    with optional_imports("sb3", feature="the SB3 PPO runs"):
+        import gymnasium as gym
+        from stable_baselines3 import PPO
+        from stable_baselines3.common.env_util import make_vec_env
 
     from arl_wrappers.acquisition import REPSPolicyUpdate
     from arl_wrappers.epd_callback import ActiveRewardCallback
@@ -746,16 +763,94 @@ _TRANSFER_LABELS = {"grasp_pestle": "pestle", "grasp_pestle_failing": "pestle, f
 
 # --------------------------------------------------------------------------- I/O
 def _write_csv(path: Path, records: Sequence[Mapping[str, Any]]) -> Path:
-    path.parent.mkdir(parents=True, exist_ok=True)
+    """Write ``records`` to ``path`` atomically (the previous file survives a failure)."""
+    _make_folder(path.parent)
     keys = list(RECORD_KEYS)
     for r in records:
         keys += [k for k in r if k not in keys]
-    with path.open("w", newline="") as fh:
+    with atomic_open(path, "w", name="out", newline="") as fh:
         writer = csv.DictWriter(fh, fieldnames=keys, extrasaction="ignore")
         writer.writeheader()
         for r in records:
             writer.writerow({k: ("" if r.get(k) is None else r.get(k)) for k in keys})
     return path
+
+
+def _make_folder(folder: Path) -> None:
+    """``mkdir -p folder``; an OSError becomes a :class:`StoreError` naming ``out``."""
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise StoreError(f"out: cannot create folder {str(folder)!r}: {exc}") from exc
+
+
+def _check_out(out: str | Path) -> Path:
+    """``out`` as a Path, refused (naming ``out``) unless it is or can become a folder.
+
+    Creates nothing: a missing ``out`` passes when its nearest existing ancestor is a
+    writable folder.
+    """
+    if not isinstance(out, str | os.PathLike):
+        raise StoreError(f"out: expected a str or os.PathLike, got {type(out).__name__}")
+    folder = Path(out)
+    if not os.fspath(folder).strip():
+        raise StoreError(f"out: expected a folder path, got {os.fspath(out)!r}")
+    probe = folder
+    while not probe.exists() and probe != probe.parent:
+        if probe.is_symlink():  # a dangling link cannot become a folder
+            raise StoreError(f"out: {str(probe)!r} is a broken symbolic link")
+        probe = probe.parent
+    if probe.exists() and not probe.is_dir():
+        raise StoreError(f"out: {str(probe)!r} is a file, expected a folder")
+    if probe.exists() and not os.access(probe, os.W_OK | os.X_OK):
+        raise StoreError(f"out: folder {str(probe)!r} is not writable")
+    return folder
+
+
+def seed_list(seeds: Any, name: str = "seeds") -> list[int]:
+    """The seeds of a run: a count K (seeds ``0..K-1``) or explicit seeds.
+
+    Args:
+        seeds: an int K in ``[1, MAX_SEEDS]`` or a non-empty sequence (iterable) of
+            at most :data:`MAX_SEEDS` distinct ints in ``[0, MAX_SEED]``.
+        name: the argument name used in error messages.
+
+    Returns:
+        The seeds, in the given order.
+
+    Raises:
+        ValueRangeError: (naming ``name``) anything else -- a count < 1 would run
+            nothing and overwrite the results with empty ones.
+    """
+    from arl_wrappers.errors import ValueRangeError
+
+    def is_int(v: Any) -> bool:
+        return isinstance(v, int | np.integer) and not isinstance(v, bool | np.bool_)
+
+    if is_int(seeds):
+        count = int(seeds)
+        if not 1 <= count <= MAX_SEEDS:
+            raise ValueRangeError(f"{name}: expected a seed count in [1, {MAX_SEEDS}], got {count}")
+        return list(range(count))
+    if isinstance(seeds, str | bytes | Mapping) or not isinstance(seeds, Iterable):
+        raise ValueRangeError(
+            f"{name}: expected a seed count or a sequence of seeds, got {type(seeds).__name__}"
+        )
+    values = list(seeds)
+    if not values:
+        raise ValueRangeError(f"{name}: expected at least one seed, got none")
+    if len(values) > MAX_SEEDS:
+        raise ValueRangeError(f"{name}: expected at most {MAX_SEEDS} seeds, got {len(values)}")
+    out: list[int] = []
+    for v in values:
+        if not is_int(v):
+            raise ValueRangeError(f"{name}: expected integer seeds, got {v!r}")
+        if not 0 <= int(v) <= MAX_SEED:
+            raise ValueRangeError(f"{name}: expected seeds in [0, {MAX_SEED}], got {int(v)}")
+        if int(v) in out:
+            raise ValueRangeError(f"{name}: seed {int(v)} is given twice")
+        out.append(int(v))
+    return out
 
 
 def read_records(path: str | Path) -> list[dict[str, Any]]:
@@ -853,14 +948,41 @@ def run_experiment(
 
     Returns:
         ``{"summary": ..., "figure": path, "records": path, "wall_s": ...}``.
+
+    Raises:
+        ValueRangeError: ``seeds`` (see :func:`seed_list`) or ``workers`` (an int
+            >= 1) is out of range.
+        ConfigurationError: ``exp`` is not an :class:`Experiment`, or ``methods``
+            names no method of it.
+        StoreError: ``out`` is a file or cannot be created or written.
+
+    Every argument is checked before anything runs or is written. The per-run CSVs
+    are written as their runs finish; ``records.csv``, the figure and
+    ``summary.json`` only once every run has finished, each atomically (a failure
+    leaves the previous file as it was).
     """
-    if seeds is None:
-        seeds = exp.seeds
-    seed_list = list(range(seeds)) if isinstance(seeds, int) else [int(s) for s in seeds]
+    from arl_wrappers.errors import ConfigurationError, ValueRangeError
+
+    if not isinstance(exp, Experiment):
+        raise ConfigurationError(f"exp: expected an Experiment, got {type(exp).__name__}")
+    seeds_ = seed_list(exp.seeds if seeds is None else seeds)
+    if isinstance(workers, bool) or not isinstance(workers, int | np.integer) or workers < 1:
+        raise ValueRangeError(f"workers: expected an int >= 1, got {workers!r}")
+    labels = [m.label for m in exp.methods]
+    if methods is not None:
+        if isinstance(methods, str) or not all(isinstance(m, str) for m in methods):
+            raise ConfigurationError(f"methods: expected a sequence of labels, got {methods!r}")
+        unknown = [m for m in methods if m not in labels]
+        if not methods:
+            raise ConfigurationError(f"methods: expected at least one of {labels}, got none")
+        if unknown:
+            raise ConfigurationError(
+                f"methods: no method {unknown[0]!r} in {exp.name!r}; expected labels of {labels}"
+            )
+    folder = _check_out(out) / exp.name
     chosen = [m for m in exp.methods if methods is None or m.label in methods]
-    jobs = [(m, s) for m in chosen for s in seed_list]
-    folder = Path(out) / exp.name
-    folder.mkdir(parents=True, exist_ok=True)
+    jobs = [(m, s) for m in chosen for s in seeds_]
+    _make_folder(folder)
     t0 = time.perf_counter()
     results: list[RunResult] = []
     bar = None
@@ -893,14 +1015,15 @@ def run_experiment(
             bar.close()
     wall = time.perf_counter() - t0
     all_records = [rec for r in results for rec in r.records]
-    records_path = _write_csv(folder / "records.csv", all_records)
-    figure = plot_experiment(exp, results, folder / f"{exp.name}.png")
+    # summary and figure first: a failure there leaves records.csv as it was
     summary = summarize(exp, results)
+    figure = plot_experiment(exp, results, folder / f"{exp.name}.png")
+    records_path = _write_csv(folder / "records.csv", all_records)
     doc = {
         "experiment": exp.name,
         "title": exp.title,
         "quick": quick,
-        "seeds": seed_list,
+        "seeds": seeds_,
         "budget": dict(zip(("iterations", "samples"), exp.budget(quick), strict=True)),
         "wall_s": wall,
         "methods": summary,
@@ -908,7 +1031,8 @@ def run_experiment(
         "config": _config_doc(exp),
         "code_sha256": code_digest(),
     }
-    (folder / "summary.json").write_text(json.dumps(doc, indent=2, default=str))
+    with atomic_open(folder / "summary.json", "w", name="out") as fh:
+        json.dump(doc, fh, indent=2, default=str)
     return {"summary": summary, "figure": figure, "records": records_path, "wall_s": wall}
 
 

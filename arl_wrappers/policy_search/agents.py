@@ -8,7 +8,8 @@ weighted maximum likelihood. With a ``reward_learner`` (an
 are the learned rewards ``mu(o)`` of the episodes' outcomes instead of the env's reward:
 
 1. the iteration's episodes become :class:`~arl_wrappers.episode.Episode` records
-   (``outcome = info["outcome"]``, ``episode_id = f"it{k}-{i}"``, ``true_return`` = the
+   (``outcome = info["outcome"]``, ``episode_id = f"{prefix}it{k}-{i}"`` with a random
+   per-agent ``prefix``, kept by save/load, ``true_return`` = the
    env's reward, for monitoring only, and a ``Replay`` handle: the reset seed -- None
    on the ``rollout_batch`` path -- and the one action ``omega``);
 2. ``reward_learner.update(episodes, policy_update=agent.policy_update)`` decides which
@@ -60,15 +61,37 @@ The M-step and the KL bound
 ---------------------------
 REPS bounds the *sample* KL, ``KL(w || uniform) = epsilon``; the Gaussian fitted to the
 weighted samples can differ from the old one by more (estimation noise of the
-covariance, about ``d (d + 3) / (4 n_eff)`` nats for ``n_eff`` effective samples).
-``m_step="ml"`` (default, the paper's update) is plain weighted ML; ``m_step=
-"trust_region"`` (``ALGORITHMS.md`` section 1.4, MushroomRL's ``con_wmle`` without the
-entropy bound) interpolates between the ML fit and the old distribution,
-``mu = (mu_ML + nu mu_old) / (1 + nu)``, ``Sigma = (Sigma_ML + nu Sigma_old + nu /
-(1 + nu) D D^T) / (1 + nu)`` (``D = mu_ML - mu_old``; for the linear-Gaussian policy
-the same on ``[a, A]`` with ``D D^T`` averaged over the sampled contexts), with the
-smallest ``nu >= 0`` for which the closed-form KL (expected over the sampled contexts)
-is at most ``epsilon``. The weights, and hence ``policy_update``, are the same in both.
+covariance, about ``d (d + 3) / (4 n_eff)`` nats for ``n_eff`` effective samples), and
+plain weighted ML shrinks the covariance so fast that the search stalls when the
+optimum lies several standard deviations from the start (8-D quadratic, optimum 4.6
+away: 4,000 episodes end a median 0.97 away; ``benchmarks/reps_exploration.py``). Options
+(``m_step``):
+
+- ``"ml"``: plain weighted ML (the paper's update; the default before).
+- ``"trust_region"`` (``ALGORITHMS.md`` section 1.4, MushroomRL's ``con_wmle`` without
+  the entropy bound): interpolates between the ML fit and the old distribution,
+  ``mu = (mu_ML + nu mu_old) / (1 + nu)``, ``Sigma = (Sigma_ML + nu Sigma_old + nu /
+  (1 + nu) D D^T) / (1 + nu)`` (``D = mu_ML - mu_old``; for the linear-Gaussian policy
+  the same on ``[a, A]`` with ``D D^T`` averaged over the sampled contexts), with the
+  smallest ``nu >= 0`` for which the closed-form KL (expected over the sampled
+  contexts) is at most ``epsilon``.
+- ``"decoupled"``: the ML mean (or, with ``mean_epsilon``, the step towards it cut to
+  that mean KL) and the covariance ``(1 - s) Sigma_old + s Sigma_ML`` with the largest
+  ``s <= 1`` for which ``KL(N(mu, Sigma) || N(mu, Sigma_old)) <= cov_epsilon`` (the
+  KL of a Gaussian step is the sum of this covariance part and the mean part).
+- ``"adaptive"`` (default): ``"decoupled"``, but the covariance bound applies only
+  while the mean keeps moving or the covariance estimate is noisy; otherwise plain ML,
+  which converges fastest near an optimum. "Moving" is cumulative step-size control's
+  test (CMA-ES): the evolution path ``p <- (1 - c) p + sqrt(c (2 - c) n_eff) L^-1
+  (mu_new - mu_old)`` (``c = 0.3``, ``L`` the old Cholesky factor; for C-REPS the step
+  at the mean context) has ``E ||p||^2 = d`` when the weights ignore ``omega``; the
+  bound applies while ``||p||^2 > d``, and always while ``n_eff < 2 d`` (a rank-poor
+  covariance estimate). ``p`` is saved with the agent.
+
+Independently of ``m_step``, ``entropy_rate`` (MORE-style) scales the covariance up so
+that the entropy falls by at most ``entropy_rate * d`` nats per iteration (the
+I-projection of the fit onto that bound), and ``min_std`` floors the principal standard
+deviations. The weights, and hence ``policy_update``, are the same for every option.
 
 Logging
 -------
@@ -81,7 +104,11 @@ Per iteration the agent records (SB3 ``Logger`` interface, see
 C-REPS averaged over the sampled contexts; for HiREPS a Monte Carlo estimate with 1024
 samples), ``train/sample_kl`` (``KL(w || uniform)``), ``train/n_eff``, ``train/eta``,
 ``train/episodes``, ``train/iteration``, ``time/iteration_seconds``; REPS with the
-trust-region M-step also ``train/m_step_nu``; HiREPS also ``train/xi``, ``train/kappa``,
+trust-region M-step also ``train/m_step_nu``, with the decoupled/adaptive ones
+``train/mean_step`` and ``train/cov_step`` (the fractions ``t``, ``s`` of the ML step
+taken), adaptive also ``train/path_ratio`` (``||p||^2 / d``) and ``train/cov_bounded``;
+with ``entropy_rate`` ``train/entropy_scale`` (the covariance factor, 1: inactive), with
+``min_std`` ``train/std_floored``; HiREPS also ``train/xi``, ``train/kappa``,
 ``train/n_options``.
 """
 
@@ -89,15 +116,20 @@ from __future__ import annotations
 
 import json
 import math
+import numbers
 import os
 import time
+import uuid
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 import torch
+from scipy.linalg import solve_triangular
+from scipy.optimize import brentq
 
+from arl_wrappers._atomic import atomic_open
 from arl_wrappers._validation import as_matrix, as_vector, check_positive, check_probability
 from arl_wrappers.episode import Episode, Replay
 from arl_wrappers.errors import ConfigurationError, ShapeError, ValueRangeError
@@ -131,7 +163,14 @@ __all__ = [
 
 _FORMAT = "arl_wrappers.policy_search.agents"
 _VERSION = 1
-_M_STEPS = ("ml", "trust_region")
+_M_STEPS = ("ml", "trust_region", "decoupled", "adaptive")
+#: ``m_step="adaptive"``: decay rate of the evolution path of the mean steps
+_PATH_RATE = 0.3
+#: ``m_step="adaptive"``: the covariance estimate counts as noisy below this many
+#: effective samples per dimension (then the covariance bound always applies)
+_NOISY_NEFF_PER_DIM = 2.0
+#: largest ``min_std`` (its square, the variance floor, must stay far from overflow)
+_MAX_MIN_STD = 1e100
 
 
 # --------------------------------------------------------------------------------------
@@ -320,6 +359,17 @@ def _check_int(value: Any, name: str, minimum: int) -> int:
     return int(value)
 
 
+def _positive_number(value: Any, name: str, optional: bool = True) -> float | None:
+    """``value`` as a finite float > 0 (None passes when ``optional``); strings, bools
+    and arrays are refused (ValueRangeError naming ``name``)."""
+    if value is None and optional:
+        return None
+    if isinstance(value, bool) or not isinstance(value, numbers.Real):
+        rel = "> 0 or None" if optional else "> 0"
+        raise ValueRangeError(f"{name}: expected a number {rel}, got {value!r}")
+    return check_positive(value, name)
+
+
 def _action_dim(env: Any) -> int:
     for attr in ("reset", "step"):
         if not callable(getattr(env, attr, None)):
@@ -422,6 +472,48 @@ def _interpolate(
     return mean, 0.5 * (cov + cov.T)
 
 
+def _cov_step(cov_ml: np.ndarray, chol_old: np.ndarray, bound: float) -> tuple[float, float]:
+    """Covariance step of the decoupled M-step: the largest ``s`` in [0, 1] with
+    ``KL(N(0, Sigma_s) || N(0, Sigma_old)) <= bound``, ``Sigma_s = (1 - s) Sigma_old + s
+    Sigma_ML``.
+
+    With ``lambda_j`` the eigenvalues of ``L^-1 Sigma_ML L^-T - I`` (``L`` the Cholesky
+    factor of ``Sigma_old``) the KL is ``0.5 sum_j (s lambda_j - log(1 + s lambda_j))``:
+    0 at ``s = 0``, convex and increasing in ``s``. The root is found by Brent's method.
+
+    Args:
+        cov_ml: (d, d) ML covariance; chol_old: (d, d) lower Cholesky factor of the old.
+        bound: the covariance KL bound (nats), > 0.
+
+    Returns:
+        ``(s, kl)``: the step and ``KL(N(0, Sigma_s) || N(0, Sigma_old))`` (nats).
+    """
+    M = solve_triangular(chol_old, cov_ml, lower=True, check_finite=False)
+    M = solve_triangular(chol_old, M.T, lower=True, check_finite=False)
+    lam = np.linalg.eigvalsh(0.5 * (M + M.T)) - 1.0
+    lam = np.maximum(lam, -1.0 + 1e-12)  # Sigma_ML numerically singular: KL(1) finite
+
+    def kl(s: float) -> float:
+        return 0.5 * float(np.sum(s * lam - np.log1p(s * lam)))
+
+    kl1 = kl(1.0)
+    if kl1 <= bound:
+        return 1.0, kl1
+    s = float(brentq(lambda t: kl(t) - bound, 0.0, 1.0, xtol=1e-15, rtol=1e-15, maxiter=200))
+    return s, kl(s)
+
+
+def _rebuild(policy: Any, mean: np.ndarray, cov: np.ndarray) -> Any:
+    """A policy of ``policy``'s kind with ``mean`` ((d,), or (d, 1+k) ``W = [a, A]``)."""
+    cov = 0.5 * (cov + cov.T)
+    if isinstance(policy, LinearGaussianPolicy):
+        new: Any = LinearGaussianPolicy(mean[:, 0], mean[:, 1:], cov)
+    else:
+        new = GaussianPolicy(mean, cov, diagonal=policy.diagonal)
+    new.last_fit = policy.last_fit
+    return new
+
+
 def _bisect_nu(kl_of: Callable[[float], float], epsilon: float) -> float:
     """A ``nu`` with ``kl_of(nu) <= epsilon``, the smallest up to ``1e-6 (1 + nu)`` or
     a KL within ``1e-4 epsilon`` of the bound (``kl_of`` decreasing in ``nu``)."""
@@ -478,6 +570,9 @@ class _EpisodicAgent:
         self.init_std = check_positive(init_std, "init_std")
         self.init_mean = None if init_mean is None else as_vector(init_mean, "init_mean")
         self.rng = np.random.default_rng(seed)
+        # episode ids are unique across agents (a fresh agent on a resumed run asks
+        # about its own episodes, not about ids an earlier agent already had rated)
+        self.episode_prefix = f"{uuid.uuid4().hex[:8]}-"
         self.iteration = 0
         self.num_episodes = 0
         self.total_queries = 0
@@ -607,7 +702,7 @@ class _EpisodicAgent:
             episodes = [
                 Episode(
                     outcome=batch.outcomes[i],
-                    episode_id=f"it{k}-{i}",
+                    episode_id=f"{self.episode_prefix}it{k}-{i}",
                     true_return=float(batch.rewards[i]),
                     replay=Replay(
                         seed=None if batch.seeds is None else batch.seeds[i],
@@ -670,6 +765,12 @@ class _EpisodicAgent:
             "kappa": "train/kappa",
             "n_options": "train/n_options",
             "m_step_nu": "train/m_step_nu",
+            "mean_step": "train/mean_step",
+            "cov_step": "train/cov_step",
+            "path_ratio": "train/path_ratio",
+            "cov_bounded": "train/cov_bounded",
+            "entropy_scale": "train/entropy_scale",
+            "std_floored": "train/std_floored",
             "episodes": "train/episodes",
             "iteration": "train/iteration",
             "seconds": "time/iteration_seconds",
@@ -756,12 +857,13 @@ class _EpisodicAgent:
                 "iteration": self.iteration,
                 "num_episodes": self.num_episodes,
                 "total_queries": self.total_queries,
+                "episode_prefix": self.episode_prefix,
             },
             "rng": self.rng.bit_generator.state,
             "extra": self._extra_state(),
             "history": self.history,
         }
-        with open(os.fspath(path), "w") as fh:
+        with atomic_open(path, "w", name="path") as fh:
             json.dump(_jsonable(doc), fh)
 
     @classmethod
@@ -803,6 +905,7 @@ class _EpisodicAgent:
         agent.iteration = int(counters["iteration"])
         agent.num_episodes = int(counters["num_episodes"])
         agent.total_queries = int(counters["total_queries"])
+        agent.episode_prefix = str(counters.get("episode_prefix", ""))  # "": older files
         agent.rng.bit_generator.state = doc["rng"]
         agent.history = list(doc.get("history", []))
         agent._set_extra_state(doc.get("extra", {}))
@@ -840,7 +943,24 @@ class REPS(_EpisodicAgent):
         contextual: True (C-REPS), False (REPS), None (decide; module docstring).
         value_features: C-REPS baseline features: ``"quadratic"``, ``"linear"`` or a
             callable ``(N, k) -> (N, m)``.
-        m_step: ``"ml"`` (weighted ML) or ``"trust_region"`` (KL-bounded M-step).
+        m_step: ``"adaptive"`` (default: weighted ML whose covariance step is KL-bounded
+            by ``cov_epsilon`` while the mean keeps moving or the estimate is noisy),
+            ``"decoupled"`` (the same bound at every iteration), ``"ml"`` (plain
+            weighted ML, the paper's update and the default before) or
+            ``"trust_region"`` (joint KL bound ``epsilon``); see the module docstring.
+        cov_epsilon: ``m_step="adaptive"/"decoupled"``: bound (nats, > 0) on the
+            covariance part of the step, ``KL(N(mu, Sigma_new) || N(mu, Sigma_old))``.
+            The default 0.1 keeps REPS exploring when the optimum lies many standard
+            deviations from the initial mean (``benchmarks/reps_exploration.py``).
+        mean_epsilon: ``m_step="adaptive"/"decoupled"``: bound (nats, > 0) on the mean
+            part, ``0.5 (mu_new - mu_old)^T Sigma_old^-1 (mu_new - mu_old)`` (for C-REPS
+            averaged over the sampled contexts); None (default): the ML mean.
+        entropy_rate: any ``m_step``: the entropy may fall by at most ``entropy_rate *
+            d`` nats per iteration (MORE's entropy bound in per-dimension units: the
+            geometric-mean std shrinks by at most ``exp(-entropy_rate)``), enforced by
+            scaling the covariance; None (default): off.
+        min_std: any ``m_step``: floor on the standard deviation along every principal
+            axis of the covariance (units of ``omega``, > 0); None (default): off.
         init_mean: (d,) mean of the default initial policy (zeros if None).
         init_std: std of the default initial policy.
         seed: seed of the agent's generator (samples and reset seeds).
@@ -870,7 +990,11 @@ class REPS(_EpisodicAgent):
         *,
         contextual: bool | None = None,
         value_features: str | Callable[[Any], Any] = "quadratic",
-        m_step: str = "ml",
+        m_step: str = "adaptive",
+        cov_epsilon: float = 0.1,
+        mean_epsilon: float | None = None,
+        entropy_rate: float | None = None,
+        min_std: float | None = None,
         init_mean: Any = None,
         init_std: float = 1.0,
         seed: int | None = None,
@@ -905,6 +1029,15 @@ class REPS(_EpisodicAgent):
         if m_step not in _M_STEPS:
             raise ConfigurationError(f"m_step: expected one of {_M_STEPS}, got {m_step!r}")
         self.m_step = m_step
+        cov_eps = _positive_number(cov_epsilon, "cov_epsilon", optional=False)
+        assert cov_eps is not None
+        self.cov_epsilon: float = cov_eps
+        self.mean_epsilon = _positive_number(mean_epsilon, "mean_epsilon")
+        self.entropy_rate = _positive_number(entropy_rate, "entropy_rate")
+        self.min_std = _positive_number(min_std, "min_std")
+        if self.min_std is not None and self.min_std > _MAX_MIN_STD:
+            raise ValueRangeError(f"min_std: expected a number <= {_MAX_MIN_STD:g}, got {min_std}")
+        self._path: np.ndarray | None = None  # m_step="adaptive": evolution path (d,)
         if policy is None:
             if self._dim is None:
                 raise ConfigurationError("env: needed when no policy is given")
@@ -991,9 +1124,103 @@ class REPS(_EpisodicAgent):
             self.policy.fit(batch.omegas, batch.contexts, w)
         else:
             self.policy.fit(batch.omegas, w)
-        nu = self._trust_region(old, batch) if self.m_step == "trust_region" else None
         eta = float(sol["eta"])
-        return {"eta": eta if math.isfinite(eta) else None, "m_step_nu": nu}
+        stats: dict[str, Any] = {"eta": eta if math.isfinite(eta) else None, "m_step_nu": None}
+        if self.m_step == "trust_region":
+            stats["m_step_nu"] = self._trust_region(old, batch)
+        elif self.m_step in ("decoupled", "adaptive"):
+            stats.update(self._decoupled(old, batch, w))
+        if self.entropy_rate is not None:
+            stats["entropy_scale"] = self._entropy_bound(old)
+        if self.min_std is not None:
+            stats["std_floored"] = self._std_floor()
+        return stats
+
+    def _mean_params(self, policy: Any) -> np.ndarray:
+        return policy.W if isinstance(policy, LinearGaussianPolicy) else policy.mean
+
+    def _decoupled(self, old: Any, batch: _Batch, w: np.ndarray) -> dict[str, Any]:
+        """Bound the mean and covariance parts of the ML step separately, in place.
+
+        ``mu = mu_old + t (mu_ML - mu_old)`` with the largest ``t <= 1`` keeping the mean
+        KL (with ``Sigma_old``) at most ``mean_epsilon`` (closed form), and ``Sigma =
+        (1 - s) Sigma_old + s Sigma_ML`` with the largest ``s <= 1`` keeping
+        ``KL(N(0, Sigma) || N(0, Sigma_old))`` at most ``cov_epsilon``: always
+        (``"decoupled"``), or (``"adaptive"``) only while the search is moving or the
+        covariance estimate is noisy (module docstring). The two parts add up:
+        ``KL(new || old) = mean KL + covariance KL``. Returns ``{"mean_step": t,
+        "cov_step": s}``, plus ``"path_ratio"`` and ``"cov_bounded"`` when adaptive.
+        """
+        new = self.policy
+        m_ml, m_old = self._mean_params(new), self._mean_params(old)
+        psi = None
+        if isinstance(new, LinearGaussianPolicy):
+            S = batch.contexts
+            assert S is not None
+            psi = np.concatenate([np.ones((S.shape[0], 1)), S], axis=1)  # (N, 1+k)
+        t = 1.0
+        if self.mean_epsilon is not None:
+            dW = m_ml - m_old
+            dm = dW[None, :] if psi is None else psi @ dW.T  # (N or 1, d)
+            z = solve_triangular(old.chol, dm.T, lower=True, check_finite=False)
+            kl_mean = 0.5 * float(np.mean(np.sum(z * z, axis=0)))
+            if kl_mean > self.mean_epsilon:
+                t = math.sqrt(self.mean_epsilon / kl_mean)
+        mean = m_ml if t == 1.0 else m_old + t * (m_ml - m_old)
+        out: dict[str, Any] = {"mean_step": t}
+        bounded = True
+        if self.m_step == "adaptive":
+            # The mean step taken (at the mean context), whitened by the old covariance and
+            # scaled by sqrt(n_eff): ~ N(0, I) when the weights do not depend on omega.
+            step = mean - m_old if psi is None else (mean - m_old) @ psi.mean(axis=0)
+            n_eff = 1.0 / float(np.sum(w * w))
+            z = solve_triangular(old.chol, step, lower=True, check_finite=False)
+            c = _PATH_RATE
+            path = np.zeros(new.dim) if self._path is None else self._path
+            self._path = (1.0 - c) * path + math.sqrt(c * (2.0 - c) * n_eff) * z
+            ratio = float(self._path @ self._path) / new.dim
+            bounded = ratio > 1.0 or n_eff < _NOISY_NEFF_PER_DIM * new.dim
+            out.update(path_ratio=ratio, cov_bounded=bounded)
+        s = _cov_step(new.cov, old.chol, self.cov_epsilon)[0] if bounded else 1.0
+        if t < 1.0 or s < 1.0:
+            cov = new.cov if s == 1.0 else (1.0 - s) * old.cov + s * new.cov
+            self.policy = _rebuild(new, mean, cov)
+        out["cov_step"] = s
+        return out
+
+    def _entropy_bound(self, old: Any) -> float:
+        """Scale the covariance so that ``H(new) >= H(old) - entropy_rate * d``; return
+        the factor ``c >= 1`` (1: inactive). ``c Sigma`` is the I-projection of the fit
+        onto the bound (the Gaussian of that entropy closest in KL to the fit)."""
+        new = self.policy
+        d = new.dim
+        assert self.entropy_rate is not None
+        h_min = old.entropy() - self.entropy_rate * d
+        h = new.entropy()
+        if h >= h_min:
+            return 1.0
+        c = math.exp(2.0 * (h_min - h) / d)
+        self.policy = _rebuild(new, self._mean_params(new), c * new.cov)
+        return c
+
+    def _std_floor(self) -> bool:
+        """Raise every principal variance below ``min_std^2`` to it; True if any was."""
+        new = self.policy
+        assert self.min_std is not None
+        floor = self.min_std**2
+        cov = new.cov
+        if getattr(new, "diagonal", False):
+            var = np.diag(cov)
+            if not np.any(var < floor):
+                return False
+            cov = np.diag(np.maximum(var, floor))
+        else:
+            vals, vecs = np.linalg.eigh(0.5 * (cov + cov.T))
+            if not np.any(vals < floor):
+                return False
+            cov = (vecs * np.maximum(vals, floor)) @ vecs.T
+        self.policy = _rebuild(new, self._mean_params(new), cov)
+        return True
 
     def _trust_region(self, old: Any, batch: _Batch) -> float:
         """Pull the ML fit towards ``old`` until the KL is at most epsilon; return nu."""
@@ -1070,8 +1297,21 @@ class REPS(_EpisodicAgent):
             contextual=self.contextual,
             value_features=vf if isinstance(vf, str) else None,
             m_step=self.m_step,
+            cov_epsilon=self.cov_epsilon,
+            mean_epsilon=self.mean_epsilon,
+            entropy_rate=self.entropy_rate,
+            min_std=self.min_std,
         )
         return cfg
+
+    def _extra_state(self) -> dict[str, Any]:
+        return {"path": None if self._path is None else self._path.copy()}
+
+    def _set_extra_state(self, state: dict[str, Any]) -> None:
+        path = state.get("path")
+        if path is not None:
+            path = as_vector(path, "state['extra']['path']", length=self._dim)
+        self._path = path
 
     @classmethod
     def _policy_from_state(cls, state: dict[str, Any]) -> Any:

@@ -49,9 +49,13 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import Any, SupportsFloat
 
-import gymnasium as gym
 import numpy as np
-from gymnasium import spaces
+
+from arl_wrappers._optional import GYM_EXTRAS, optional_imports
+
+with optional_imports(GYM_EXTRAS, feature="arl_wrappers.policy_search.episodic"):
+    import gymnasium as gym
+    from gymnasium import spaces
 
 from arl_wrappers._validation import as_matrix, as_vector, check_positive
 from arl_wrappers.episode import Trajectory

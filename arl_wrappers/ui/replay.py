@@ -59,8 +59,9 @@ from typing import Any
 
 import numpy as np
 
+from arl_wrappers._optional import require
 from arl_wrappers.episode import Episode, Replay, Trajectory
-from arl_wrappers.errors import ConfigurationError, DependencyNotInstalled, ValueRangeError
+from arl_wrappers.errors import ConfigurationError, ValueRangeError
 
 __all__ = [
     "EpisodeRenderer",
@@ -70,6 +71,7 @@ __all__ = [
     "ReplayWarning",
     "encode_video",
     "ensure_headless_gl",
+    "release_gl_import_frames",
     "render_episode",
     "replay_episode",
     "restore_mujoco_state",
@@ -110,6 +112,31 @@ def ensure_headless_gl() -> str | None:
         os.environ["MUJOCO_GL"] = "osmesa"
         os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
     return os.environ.get("MUJOCO_GL")
+
+
+def release_gl_import_frames() -> bool:
+    """Free the call stack that PyOpenGL's first import pinned (idempotent, cheap).
+
+    PyOpenGL (4.x, without ``OpenGL_accelerate``) keeps the ``ImportError`` of its
+    optional accelerator in ``OpenGL._dispatch._IMPORT_ERROR``. The error's traceback
+    holds every frame that was on the stack when OpenGL was first imported, with their
+    local variables, for the life of the process: when that import happens inside an
+    env's first ``render()`` (MuJoCo and gymnasium import their GL backend lazily), the
+    env stays alive until interpreter teardown, and its GL context's ``__del__`` then
+    runs after ``mujoco.osmesa``'s globals are gone (``Exception ignored in ...
+    'NoneType' object has no attribute 'OSMesaDestroyContext'``). Dropping the
+    traceback (the exception and its message stay) releases those frames.
+
+    Returns:
+        True if a pinned traceback was dropped.
+    """
+    import sys
+
+    err = getattr(sys.modules.get("OpenGL._dispatch"), "_IMPORT_ERROR", None)
+    if isinstance(err, BaseException) and err.__traceback__ is not None:
+        err.__traceback__ = None
+        return True
+    return False
 
 
 # ---------------------------------------------------------------------- results
@@ -205,13 +232,7 @@ def _default_factory(replay: Replay, make_kwargs: Mapping[str, Any] | None) -> E
         )
 
     def make() -> Any:
-        try:
-            import gymnasium as gym
-        except ImportError as exc:  # pragma: no cover - gymnasium is in every env extra
-            raise DependencyNotInstalled(
-                "gymnasium: replaying an episode by env_id needs gymnasium "
-                "(pip install 'arl-wrappers[envs]')"
-            ) from exc
+        gym = require("gymnasium", ("envs", "sb3", "torchrl"), feature="replaying by env_id")
         kwargs = {"render_mode": "rgb_array", **dict(make_kwargs or {})}
         return gym.make(replay.env_id, **kwargs)
 
@@ -237,7 +258,7 @@ def restore_mujoco_state(env: Any, state: Any) -> None:
             "initial_state: the env is not a MuJoCo env (no model/data); pass "
             "restore_state=callable(env, state) to restore it"
         )
-    import mujoco
+    mujoco = require("mujoco", "envs", feature="restoring a MuJoCo state")
 
     qpos = qvel = None
     stamp = None
@@ -452,6 +473,7 @@ def replay_episode(
         fps = env.metadata.get("render_fps") if hasattr(env, "metadata") else None
     finally:
         env.close()
+        release_gl_import_frames()  # the first render may have imported OpenGL
     episode_return = float(np.sum(traj.rewards)) if traj.rewards else 0.0
     check = _check(episode, traj, episode_return, outcome_fn, atol, rtol)
     if len(traj.actions) < len(actions):
@@ -495,14 +517,8 @@ class _Mp4Sink:
     """Streams frames into an H.264 MP4 (yuv420p, faststart) through imageio-ffmpeg."""
 
     def __init__(self, path: Path, fps: float) -> None:
-        try:
-            import imageio.v2 as iio
-            import imageio_ffmpeg  # noqa: F401  (fails early when the binary is missing)
-        except ImportError as exc:
-            raise DependencyNotInstalled(
-                "imageio-ffmpeg: MP4 encoding needs imageio and imageio-ffmpeg "
-                "(pip install 'arl-wrappers[ui]')"
-            ) from exc
+        iio = require("imageio.v2", "ui", feature="MP4 encoding")
+        require("imageio_ffmpeg", "ui", feature="MP4 encoding")  # the ffmpeg binary
         self.path = path
         self._writer = iio.get_writer(
             str(path),
@@ -527,6 +543,7 @@ class _GifSink:
     """Collects frames and writes a looping GIF (Pillow) on close."""
 
     def __init__(self, path: Path, fps: float) -> None:
+        self._iio = require("imageio.v3", "ui", feature="GIF encoding")  # fail before rendering
         self.path = path
         self.fps = fps
         self._frames: list[np.ndarray] = []
@@ -535,10 +552,8 @@ class _GifSink:
         self._frames.append(frame)
 
     def close(self) -> None:
-        import imageio.v3 as iio
-
         if self._frames:
-            iio.imwrite(
+            self._iio.imwrite(
                 self.path,
                 np.stack(self._frames),
                 plugin="pillow",

@@ -17,8 +17,9 @@ the returned rating a second time.
 Security: the server binds to 127.0.0.1 unless told otherwise (``allow_remote``),
 every request must carry the per-run token (``?token=``, an ``X-ARL-Token`` header or
 ``Authorization: Bearer``), the ``Host`` header of a loopback server must name a
-loopback host, ratings are validated server-side, and only files inside the run's
-media folder can be served.
+loopback host, request bodies over ``max_body_bytes`` (64 KiB) are refused with 413
+before they are read, ratings are validated server-side, and only files inside the
+run's media folder can be served.
 
 The web app is FastAPI on uvicorn, running in a daemon thread of the training
 process; the pages are Jinja2 templates with a small hand-written script and style
@@ -37,6 +38,7 @@ from __future__ import annotations
 
 import contextlib
 import ipaddress
+import json
 import logging
 import math
 import os
@@ -55,28 +57,23 @@ from urllib.parse import quote, urlencode
 
 import numpy as np
 
+from arl_wrappers._optional import optional_imports
 from arl_wrappers._validation import check_range
 from arl_wrappers.episode import Episode
 from arl_wrappers.errors import (
     ARLError,
     ConfigurationError,
-    DependencyNotInstalled,
     RatingRangeError,
     StoreError,
 )
 from arl_wrappers.store import RatingRecord, RatingStore
 from arl_wrappers.ui.replay import EnvFactory, EpisodeRenderer, OutcomeFn, RenderedEpisode
 
-try:
+with optional_imports("ui", feature="the rating page (arl_wrappers.ui.server)"):
     import jinja2
     import uvicorn
     from fastapi import Body, FastAPI, Request
     from fastapi.responses import FileResponse, HTMLResponse, JSONResponse, Response
-except ImportError as exc:  # pragma: no cover - exercised only without the extra
-    raise DependencyNotInstalled(
-        "fastapi/uvicorn/jinja2: the rating page needs the ui extra "
-        "(pip install 'arl-wrappers[ui]')"
-    ) from exc
 
 __all__ = ["RatingServer", "WebOracle", "default_media_dir", "is_loopback_host"]
 
@@ -96,6 +93,10 @@ MEDIA_TYPES = {
     ".jpg": "image/jpeg",
 }
 _LOOPBACK_NAMES = {"localhost", "localhost.localdomain", "ip6-localhost"}
+#: default limit of a request body (bytes); a rating or skip needs a few hundred
+MAX_BODY_BYTES = 64 * 1024
+#: the smallest limit :class:`RatingServer` accepts (bytes)
+MIN_BODY_BYTES = 1024
 _HEADERS = {
     "Cache-Control": "no-store",
     "X-Content-Type-Options": "nosniff",
@@ -162,6 +163,13 @@ def _resolve_media(root: Path, name: str) -> Path | None:
     return target
 
 
+def _same_id(expected: str, given: str) -> bool:
+    """Constant-time comparison of query ids (any text: compared as UTF-8 bytes)."""
+    return secrets.compare_digest(
+        expected.encode("utf-8"), given.encode("utf-8", errors="surrogatepass")
+    )
+
+
 def _as_store(
     store: RatingStore | str | os.PathLike[str] | None, run_id: str
 ) -> RatingStore | None:
@@ -170,6 +178,78 @@ def _as_store(
     if isinstance(store, str | os.PathLike):
         return RatingStore(store, run_id=run_id)
     raise ConfigurationError(f"store: expected a RatingStore, a path or None, got {store!r}")
+
+
+class _BodyLimit:
+    """ASGI middleware: an HTTP request body over ``limit()`` bytes is answered 413.
+
+    The body is read here, before any route sees it, and counted as it arrives: a
+    declared ``Content-Length`` over the limit is refused before a byte of the body
+    is read, a streamed (chunked) body as soon as its running total passes the limit.
+    The 413 closes the connection (the rest of the body is never read). A body within
+    the limit is handed on to the app as one message.
+    """
+
+    def __init__(self, app: Any, limit: Callable[[], int]) -> None:
+        self.app = app
+        self.limit = limit
+
+    async def __call__(self, scope: Any, receive: Any, send: Any) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        limit = self.limit()
+        for name, value in scope.get("headers", []):
+            if name.lower() == b"content-length":
+                try:
+                    declared = int(value)
+                except ValueError:
+                    declared = 0  # h11 refuses malformed lengths before the app
+                if declared > limit:
+                    await self._refuse(send, limit)
+                    return
+        chunks: list[bytes] = []
+        total = 0
+        more = True
+        while more:
+            message = await receive()
+            if message["type"] == "http.disconnect":
+                return  # the client went away: nothing to answer
+            chunk = message.get("body", b"")
+            total += len(chunk)
+            if total > limit:
+                await self._refuse(send, limit)
+                return
+            chunks.append(chunk)
+            more = bool(message.get("more_body", False))
+        body = b"".join(chunks)
+        delivered = False
+
+        async def replay() -> Any:
+            nonlocal delivered
+            if not delivered:
+                delivered = True
+                return {"type": "http.request", "body": body, "more_body": False}
+            return await receive()
+
+        await self.app(scope, replay, send)
+
+    @staticmethod
+    async def _refuse(send: Any, limit: int) -> None:
+        detail = f"request body too large: at most {limit} bytes (max_body_bytes)"
+        body = json.dumps({"detail": detail}).encode()
+        await send(
+            {
+                "type": "http.response.start",
+                "status": 413,
+                "headers": [
+                    (b"content-type", b"application/json"),
+                    (b"content-length", str(len(body)).encode()),
+                    (b"connection", b"close"),
+                ],
+            }
+        )
+        await send({"type": "http.response.body", "body": body, "more_body": False})
 
 
 class _Session(Protocol):
@@ -211,10 +291,14 @@ class RatingServer:
         default_run: run the ratings page shows without ``?run=`` (browse mode;
             ``"all"``: every run). With a session: the store's run.
         session: internal (the :class:`WebOracle` serving queries).
+        max_body_bytes: the largest request body accepted (bytes, >= 1024; default
+            64 KiB); a larger one is answered ``413`` before it is read (declared
+            ``Content-Length``) or as soon as it passes the limit (chunked), and
+            nothing is stored.
 
     Raises:
         ConfigurationError: a non-loopback ``host`` without ``allow_remote``, a bad
-            port, or a token shorter than 16 characters.
+            port, a token shorter than 16 characters, or a bad ``max_body_bytes``.
     """
 
     def __init__(
@@ -229,7 +313,17 @@ class RatingServer:
         title: str = "Rate episodes",
         default_run: str = "all",
         session: _Session | None = None,
+        max_body_bytes: int = MAX_BODY_BYTES,
     ) -> None:
+        if (
+            isinstance(max_body_bytes, bool)
+            or not isinstance(max_body_bytes, int)
+            or max_body_bytes < MIN_BODY_BYTES
+        ):
+            raise ConfigurationError(
+                f"max_body_bytes: expected an int >= {MIN_BODY_BYTES} (bytes), got "
+                f"{max_body_bytes!r}"
+            )
         if not isinstance(host, str) or not host:
             raise ConfigurationError(f"host: expected a host name or address, got {host!r}")
         self.loopback = is_loopback_host(host)
@@ -252,6 +346,7 @@ class RatingServer:
         self.token = token
         self.title = title
         self.session = session
+        self.max_body_bytes = max_body_bytes
         self._templates = jinja2.Environment(
             loader=jinja2.FileSystemLoader(str(_HERE / "templates")),
             autoescape=jinja2.select_autoescape(["html"]),
@@ -406,6 +501,9 @@ class RatingServer:
             title="arl_wrappers rating page", docs_url=None, redoc_url=None, openapi_url=None
         )
         server = self
+        # inside the guard (added first = innermost): the token is checked first, then
+        # the body is read, at most max_body_bytes of it
+        app.add_middleware(_BodyLimit, limit=lambda: server.max_body_bytes)
 
         @app.middleware("http")
         async def guard(request: Request, call_next: Callable[..., Any]) -> Response:
@@ -573,7 +671,8 @@ class WebOracle:
         timeout: seconds :meth:`rate` waits for an answer before skipping (logged);
             None waits until an answer or :meth:`close`.
         run_id: run id when ``store`` is a path.
-        host, port, token, allow_remote, title: as in :class:`RatingServer`.
+        host, port, token, allow_remote, title, max_body_bytes: as in
+            :class:`RatingServer`.
         name: the ``rater`` label stored with the ratings.
         print_fn: called with a line giving the URL when the server starts, and one
             per queued episode (None: silent).
@@ -611,6 +710,7 @@ class WebOracle:
         name: str = "web",
         print_fn: Callable[[str], Any] | None = print,
         open_browser: bool = False,
+        max_body_bytes: int = MAX_BODY_BYTES,
     ) -> None:
         checked = check_range(rating_range, "rating_range")
         if checked is None:
@@ -656,6 +756,7 @@ class WebOracle:
             allow_remote=allow_remote,
             title=title,
             session=self,
+            max_body_bytes=max_body_bytes,
         )
         self.media_dir = self.server.media_dir
         if renderer is None:
@@ -894,7 +995,13 @@ class WebOracle:
             except ValueError:
                 return None, f"rating: expected {expected}, got {raw!r} (not a number)"
         elif isinstance(raw, int | float):
-            value = float(raw)
+            try:
+                value = float(raw)
+            except OverflowError:  # an integer beyond the float range
+                return (
+                    None,
+                    f"rating: expected {expected}, got an integer outside the float range",
+                )
         else:
             return None, f"rating: expected {expected}, got a {type(raw).__name__}"
         if not math.isfinite(value):
@@ -980,11 +1087,7 @@ class WebOracle:
         assert value is not None
         with self._lock:
             pending = self._pending
-            if (
-                pending is None
-                or pending.done
-                or not secrets.compare_digest(pending.query_id, query_id)
-            ):
+            if pending is None or pending.done or not _same_id(pending.query_id, query_id):
                 return 409, {
                     "detail": "this episode is no longer waiting for a rating "
                     "(answered, skipped or timed out); the page shows the next one"
@@ -1029,11 +1132,7 @@ class WebOracle:
         """The human skipped the waiting episode: ``rate`` returns None."""
         with self._lock:
             pending = self._pending
-            if (
-                pending is None
-                or pending.done
-                or not secrets.compare_digest(pending.query_id, query_id)
-            ):
+            if pending is None or pending.done or not _same_id(pending.query_id, query_id):
                 return 409, {"detail": "this episode is no longer waiting for a rating"}
             pending.done = True
             pending.reason = "skipped"

@@ -42,7 +42,11 @@ Rendering (``render_mode="rgb_array"``) without a display: install ``libosmesa6`
 
 from __future__ import annotations
 
-import gymnasium as gym
+from arl_wrappers._optional import optional_imports
+
+with optional_imports("envs", feature="arl_envs (the paper's MuJoCo tasks)"):
+    import gymnasium as gym
+    import mujoco  # noqa: F401  (every task needs it: fail here, with the install hint)
 
 from arl_envs.five_link import FiveLinkReachEnv, FiveLinkReachEpisodicEnv
 

@@ -6,7 +6,9 @@
 - :class:`BatchRollout`: open-loop batches through ``mujoco.rollout`` (C++, optionally
   multi-threaded), chunked so memory stays bounded.
 - :class:`OffscreenRenderer`: a lazily created ``mujoco.Renderer`` returning
-  ``(H, W, 3)`` uint8 frames, with a clear error when no GL backend is available.
+  ``(H, W, 3)`` uint8 frames, with a clear error when no GL backend is available; its
+  GL context is freed by ``close()``, when it is garbage-collected, or at interpreter
+  exit (before module teardown), whichever comes first.
 
 Headless rendering: MuJoCo picks its GL backend from ``MUJOCO_GL`` *when ``mujoco`` is
 first imported*. On machines without a display or GPU, install ``libosmesa6`` and set
@@ -15,18 +17,24 @@ first imported*. On machines without a display or GPU, install ``libosmesa6`` an
 
 from __future__ import annotations
 
+import weakref
 from typing import Any
 
-import gymnasium as gym
-import mujoco
 import numpy as np
-from gymnasium import spaces
-from gymnasium.error import ResetNeeded
-from mujoco import rollout as _rollout
+
+from arl_wrappers._optional import optional_imports
+
+with optional_imports("envs", feature="arl_envs (the paper's MuJoCo tasks)"):
+    import gymnasium as gym
+    import mujoco
+    from gymnasium import spaces
+    from gymnasium.error import ResetNeeded
+    from mujoco import rollout as _rollout
 
 from arl_wrappers._validation import as_matrix, as_vector
 from arl_wrappers.errors import ConfigurationError, DependencyNotInstalled, ShapeError
 from arl_wrappers.policy_search.episodic import EpisodicDMPEnv
+from arl_wrappers.ui.replay import release_gl_import_frames
 
 __all__ = [
     "OSMESA_HINT",
@@ -171,8 +179,29 @@ class BatchRollout:
             self._pool = None
 
 
+# ``import mujoco`` imports its GL backend (PyOpenGL for MUJOCO_GL=osmesa / egl), which
+# pins the importer's frames; see release_gl_import_frames.
+release_gl_import_frames()
+
+
+def _free_renderer(renderer: Any) -> None:
+    """Free a ``mujoco.Renderer``'s GL context and MuJoCo render context (idempotent).
+
+    Called by :meth:`OffscreenRenderer.close`, or by the renderer's ``weakref.finalize``
+    when the :class:`OffscreenRenderer` is collected or the interpreter exits.
+    """
+    renderer.close()
+
+
 class OffscreenRenderer:
     """Lazily created offscreen ``mujoco.Renderer``.
+
+    The GL context (OSMesa, EGL or GLFW) is freed deterministically by :meth:`close`
+    (``env.close()``). A renderer that is never closed is freed when this object is
+    garbage-collected or, at the latest, by ``weakref.finalize``'s exit hook, which runs
+    before the interpreter tears modules down: ``mujoco.Renderer.__del__`` running after
+    that point (``mujoco.osmesa``'s globals already ``None``) is what printed
+    ``Exception ignored in ... 'NoneType' object has no attribute 'OSMesa...'``.
 
     Args:
         model: the compiled model; its ``visual.global.offwidth/offheight`` must be at
@@ -201,14 +230,19 @@ class OffscreenRenderer:
         self.height = height
         self.camera = camera
         self._renderer: Any = None
+        self._finalizer: weakref.finalize | None = None
 
     def render(self, data: mujoco.MjData) -> np.ndarray:
         """``(height, width, 3)`` uint8 RGB frame of ``data``'s current state."""
         if self._renderer is None:
             try:
-                self._renderer = mujoco.Renderer(self.model, self.height, self.width)
+                renderer = mujoco.Renderer(self.model, self.height, self.width)
             except Exception as exc:  # no GL backend: glfw without display, EGL without GPU
                 raise DependencyNotInstalled(f"render: {exc}; {OSMESA_HINT}") from exc
+            # Holds the renderer, not self: runs at collection of self or at exit.
+            self._finalizer = weakref.finalize(self, _free_renderer, renderer)
+            self._renderer = renderer
+            release_gl_import_frames()
         # Positions, cameras and lights of the current qpos (mj_step leaves them one step
         # stale and mj_kinematics does not place cameras); neither call changes the dynamics.
         mujoco.mj_kinematics(self.model, data)
@@ -219,11 +253,16 @@ class OffscreenRenderer:
             self._renderer.update_scene(data, camera=self.camera)
         return np.asarray(self._renderer.render(), dtype=np.uint8)
 
+    @property
+    def is_open(self) -> bool:
+        """Whether a GL context is held (a frame was rendered since the last close)."""
+        return self._renderer is not None
+
     def close(self) -> None:
-        """Free the GL context."""
-        if self._renderer is not None:
-            self._renderer.close()
-            self._renderer = None
+        """Free the GL context now (idempotent; a later :meth:`render` opens a new one)."""
+        finalizer, self._finalizer, self._renderer = self._finalizer, None, None
+        if finalizer is not None:
+            finalizer()  # runs _free_renderer once and detaches it from the exit hook
 
 
 class MujocoEnv(gym.Env[np.ndarray, np.ndarray]):

@@ -1,0 +1,95 @@
+"""Atomic file writes: a temp file in the target's folder, fsync, then rename over it.
+
+A write that fails midway (disk full, a file-size limit, an exception in the caller)
+leaves the previous file untouched and no temp file behind.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import tempfile
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import IO, Any
+
+from arl_wrappers.errors import StoreError
+
+__all__ = ["atomic_open", "atomic_write"]
+
+
+def _check_folder(path: Path, name: str) -> None:
+    folder = path.parent
+    if not folder.is_dir():
+        raise StoreError(f"{name}: folder {str(folder)!r} does not exist")
+    if path.is_dir():
+        raise StoreError(f"{name}: {str(path)!r} is a folder, expected a file path")
+    if not os.access(folder, os.W_OK | os.X_OK):
+        raise StoreError(f"{name}: folder {str(folder)!r} is not writable")
+
+
+@contextlib.contextmanager
+def atomic_open(
+    path: str | os.PathLike[str],
+    mode: str = "w",
+    name: str = "path",
+    **kwargs: Any,
+) -> Iterator[IO[Any]]:
+    """Open a temp file beside ``path`` for writing; on success it replaces ``path``.
+
+    Args:
+        path: the file to (over)write.
+        mode: ``"w"`` (text) or ``"wb"`` (binary).
+        name: the argument name used in error messages.
+        **kwargs: passed to :func:`open` (``newline``, ``encoding``).
+
+    Raises:
+        StoreError: the folder is missing or not writable, or the write failed
+            (the previous file, if any, is left as it was).
+    """
+    if mode not in ("w", "wb"):
+        raise ValueError(f"mode: expected 'w' or 'wb', got {mode!r}")
+    target = Path(path)
+    _check_folder(target, name)
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
+    except OSError as exc:
+        raise StoreError(f"{name}: cannot write {str(target)!r}: {exc}") from exc
+    try:
+        with os.fdopen(fd, mode, **kwargs) as fh:
+            yield fh
+            fh.flush()
+            os.fsync(fh.fileno())
+        # mkstemp creates 0600; give the file the permissions a plain open() would
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)
+        os.replace(tmp, target)
+    except BaseException as exc:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        if isinstance(exc, OSError):
+            raise StoreError(f"{name}: cannot write {str(target)!r}: {exc}") from exc
+        raise
+    with contextlib.suppress(OSError):  # make the rename itself durable
+        dfd = os.open(target.parent, os.O_RDONLY)
+        try:
+            os.fsync(dfd)
+        finally:
+            os.close(dfd)
+
+
+def atomic_write(
+    path: str | os.PathLike[str],
+    writer: Callable[[IO[Any]], Any],
+    binary: bool = False,
+    name: str = "path",
+    **kwargs: Any,
+) -> None:
+    """Call ``writer(fh)`` on a temp file and atomically move it to ``path``.
+
+    ``writer`` may be e.g. ``lambda fh: torch.save(state, fh)`` or
+    ``lambda fh: fig.savefig(fh, format="png")``.
+    """
+    with atomic_open(path, "wb" if binary else "w", name=name, **kwargs) as fh:
+        writer(fh)
