@@ -543,6 +543,8 @@ def test_arl_ui_serves_a_store(tmp_path: Path) -> None:
         assert b"ep-b0" in page and b"ep-a0" not in page
         status, text, _ = request(port, f"/ratings.csv?run=a&token={token}")
         assert status == 200 and b"ep-a0" in text and b"ep-b0" not in text
+        status, text, _ = request(port, f"/ratings.csv?run=nosuch&token={token}")
+        assert status == 404 and b"no run 'nosuch'" in text  # was a 500
         assert request(port, "/ratings")[0] == 401
         _, state = api(port, "/api/state", token)
         assert state["status"] == "browse"

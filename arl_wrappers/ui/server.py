@@ -587,8 +587,9 @@ class RatingServer:
                 out = Path(tmp) / "ratings.csv"
                 try:
                     server.store.export_csv(out, run_id=selected)
-                except ARLError as exc:
-                    return JSONResponse({"detail": str(exc)}, 500)
+                except ARLError as exc:  # an unknown run is the caller's 404, not ours
+                    unknown = selected not in ("all", server.store.run_id, *server.store.runs())
+                    return JSONResponse({"detail": str(exc)}, 404 if unknown else 500)
                 text = out.read_text(encoding="utf-8")
             safe = "".join(c if c.isalnum() or c in "-_." else "_" for c in selected)
             return Response(
