@@ -309,17 +309,12 @@ class ActiveRewardLearner:
                 vec = as_vector(ep.outcome, f"episodes: item {i} outcome")
             except ShapeError as exc:
                 raise ShapeError(f"{exc} (expected {d} entries)") from exc
-            except OverflowError as exc:  # ints too large for a float
-                raise ValueRangeError(f"episodes: item {i} outcome: {exc}") from exc
             if vec.shape[0] != d:
                 raise ShapeError(
                     f"episodes: item {i} has outcome of length {vec.shape[0]}, expected {d}"
                 )
             if ep.true_return is not None:
-                try:
-                    check_finite_scalar(ep.true_return, f"episodes: item {i} true_return")
-                except OverflowError as exc:
-                    raise ValueRangeError(f"episodes: item {i} true_return: {exc}") from exc
+                check_finite_scalar(ep.true_return, f"episodes: item {i} true_return")
             known = self._rated_ids.get(ep.episode_id)
             if known is not None and tuple(vec.tolist()) not in known:
                 raise ValueRangeError(

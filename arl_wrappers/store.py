@@ -186,22 +186,6 @@ def _check_text(value: Any, name: str) -> str:
     return value
 
 
-def _finite(value: Any, name: str) -> float:
-    """``value`` as a finite float; an int too large for a float is refused too."""
-    try:
-        return check_finite_scalar(value, name)
-    except OverflowError as exc:
-        raise ValueRangeError(f"{name}: expected a finite number, got {value!r}") from exc
-
-
-def _vector(value: Any, name: str) -> np.ndarray:
-    """``value`` as a finite float64 vector; ints too large for a float are refused."""
-    try:
-        return as_vector(value, name)
-    except OverflowError as exc:
-        raise ValueRangeError(f"{name}: expected finite values, got {exc}") from exc
-
-
 class _CorruptRow(Exception):
     """A stored value that does not parse; :meth:`RatingStore._corrupt` names the row."""
 
@@ -576,15 +560,15 @@ class RatingStore:
             ShapeError: ``outcome`` not 1-D or of another d than the run's.
             StoreError: the database cannot be written.
         """
-        vec = _vector(outcome, "outcome")
-        value = _finite(rating, "rating")
+        vec = as_vector(outcome, "outcome")
+        value = check_finite_scalar(rating, "rating")
         if self.rating_range is not None:
             low, high = self.rating_range
             if not low <= value <= high:
                 raise RatingRangeError(f"rating: expected a value in [{low}, {high}], got {value}")
         episode_id = _check_text(episode_id, "episode_id")
         rater = _check_text(rater, "rater")
-        stamp = _time.time() if time is None else _finite(time, "time")
+        stamp = _time.time() if time is None else check_finite_scalar(time, "time")
         meta = {} if metadata is None else metadata
         if not isinstance(meta, Mapping):
             raise ValueRangeError(f"metadata: expected a dict or None, got {type(meta).__name__}")
@@ -672,7 +656,9 @@ class RatingStore:
         episode_id = _check_text(episode.episode_id, "episode: episode_id")
         meta = dict(metadata) if metadata is not None else {}
         if episode.true_return is not None:
-            meta.setdefault("true_return", _finite(episode.true_return, "episode: true_return"))
+            meta.setdefault(
+                "true_return", check_finite_scalar(episode.true_return, "episode: true_return")
+            )
         return self.add(
             episode.outcome,
             rating,
