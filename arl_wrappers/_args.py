@@ -2,7 +2,7 @@
 
 Each field's help text is its attribute docstring (the string literal right below the
 field) or, failing that, ``field(metadata={"help": ...})``. Used by ``examples/``,
-``benchmarks/`` and the experiment runner.
+``benchmarks/`` and ``scripts/``.
 """
 
 from __future__ import annotations

@@ -341,7 +341,7 @@ class EPD(Acquisition):
     EPD(o_j) = E_{R ~ p(R|o_j, D)} KL(γ*(j, R) ‖ γ̃): γ̃ are the policy-update weights
     of the N policy samples under the current posterior mean, γ*(j, R) the weights
     after a fantasised rating R at candidate j (hyper-parameters fixed). Computed for
-    all candidates at once (ALGORITHMS.md §7.5): with C the latent posterior covariance
+    all candidates at once (docs/algorithms.md §9.4): with C the latent posterior covariance
     between samples and candidates, a fantasy R = μ_j + s changes the sample means to
     μ + s·G[:, j] with G[i, j] = C_ij / (C_jj + β) (exact rank-one update); all P·N
     fantasised mean vectors are weighed in one batched call per chunk of candidate

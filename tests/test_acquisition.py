@@ -66,7 +66,7 @@ OFFSETS = {
     separate_samples=st.booleans(),
 )
 def test_batched_epd_matches_naive(seed, n, m, d, epsilon, variant, separate_samples):
-    # ε ≥ log N is the greedy limit (ALGORITHMS.md §1.1): weights become one-hot and a
+    # ε ≥ log N is the greedy limit (docs/algorithms.md §5.2): weights become one-hot and a
     # fantasy that flips the best sample has KL ~ 1/η_min (exact logs: 1e8; the naive
     # reference underflows to inf). Keep the bound active, as REPS users do.
     assume(epsilon < 0.8 * math.log(n))

@@ -2,7 +2,7 @@
 
 Layer 1 of arl_wrappers: pure math on NumPy/SciPy/torch (REPS, C-REPS, HiREPS) and the
 episodic agents built on it (:class:`REPS`, :class:`HiREPS`), importing nothing from the
-rest of the package except ``errors``, ``episode`` and ``_validation``; the agents take
+rest of the package except ``errors``, ``episode`` and the private helpers; the agents take
 any reward learner with the ``ActiveRewardLearner`` interface (duck typing). The gymnasium adapter
 ``policy_search.episodic`` (step env + DMP -> one-step episodic env) is not imported
 here, so importing this package never imports gymnasium.

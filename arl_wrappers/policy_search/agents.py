@@ -68,7 +68,7 @@ away: 4,000 episodes end a median 0.97 away; ``benchmarks/reps_exploration.py``)
 (``m_step``):
 
 - ``"ml"``: plain weighted ML (the paper's update; the default before).
-- ``"trust_region"`` (``ALGORITHMS.md`` section 1.4, MushroomRL's ``con_wmle`` without
+- ``"trust_region"`` (``docs/algorithms.md`` §8.3, MushroomRL's ``con_wmle`` without
   the entropy bound): interpolates between the ML fit and the old distribution,
   ``mu = (mu_ML + nu mu_old) / (1 + nu)``, ``Sigma = (Sigma_ML + nu Sigma_old + nu /
   (1 + nu) D D^T) / (1 + nu)`` (``D = mu_ML - mu_old``; for the linear-Gaussian policy

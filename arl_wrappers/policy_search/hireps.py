@@ -5,7 +5,7 @@ The upper-level policy is a mixture of Gaussian options (non-contextual)::
     pi(omega) = sum_o pi(o) N(omega | mu_o, Sigma_o)          (:class:`MixturePolicy`)
 
 and one HiREPS update turns the returns ``R_i`` of ``N`` samples ``omega_i ~ pi`` into
-per-sample, per-option weights ``d_io`` (``ALGORITHMS.md`` section 2)::
+per-sample, per-option weights ``d_io`` (``docs/algorithms.md`` §7)::
 
     log d_io = (1 + xi / eta) l_io + R_i / eta - const,   l_io = log p~(o | omega_i),
 
@@ -122,7 +122,7 @@ def option_entropy(log_resp: Any) -> float:
     """Mean entropy of the option posterior, ``H_q = -(1/N) sum_io p~_io l_io`` (nats).
 
     The reference value of the relative overlap bound, ``kappa = kappa_rel * H_q``
-    (``ALGORITHMS.md`` section 2.6).
+    (``docs/algorithms.md`` §7.4).
 
     Args:
         log_resp: (N, O) log-responsibilities ``log p~(o | omega_i)``.
@@ -684,7 +684,7 @@ class MixturePolicy:
         rng: np.random.Generator,
         option_cov_scale: float = 0.25,
     ) -> MixturePolicy:
-        """Options spread over a broad prior ``N(mean, cov)`` (``ALGORITHMS.md`` 2.7).
+        """Options spread over a broad prior ``N(mean, cov)`` (``docs/algorithms.md`` §7.7).
 
         Means are drawn from the prior, every option gets ``option_cov_scale * cov``
         (``< 1`` so that the options tile the prior), the gating is uniform.

@@ -7,7 +7,7 @@
 - :func:`gaussian_kl`: closed-form ``KL(N0 || N1)``, for monitoring.
 
 Both policies store the covariance through its Cholesky factor, and are fitted by the
-weighted maximum-likelihood update of REPS (``ALGORITHMS.md`` sections 1.1 and 1.3) from
+weighted maximum-likelihood update of REPS (``docs/algorithms.md`` §5.1 and §8.1) from
 sample weights such as :func:`arl_wrappers.policy_search.reps_weights`. These objects are
 small (``d`` is tens to hundreds), so they use NumPy float64 rather than torch.
 
@@ -470,7 +470,7 @@ class LinearGaussianPolicy:
         ridge: float = 1e-8,
         min_ess: float = 2.0,
     ) -> LinearGaussianPolicy:
-        """Weighted ridge-regression ML update, in place (``ALGORITHMS.md`` section 1.3).
+        """Weighted ridge-regression ML update, in place (``docs/algorithms.md`` §8.2).
 
         ``W = argmin sum_i p_i ||omega_i - W [1, psi_i]||^2 + reg ||A||_F^2`` with the
         weights normalised to ``p = w / sum(w)`` (so ``reg`` is relative to a unit total

@@ -12,11 +12,11 @@ where the temperature ``eta* > 0`` minimises the dual
 At the optimum the sample KL divergence ``KL(gamma || uniform)`` equals ``epsilon``
 whenever the bound is active. Contextual REPS adds a value baseline ``V(s) = theta^T phi(s)``
 and the weights become ``exp((R_i - theta^T phi(s_i)) / eta)`` (see :func:`creps_weights`).
-``ALGORITHMS.md`` section 1 has the derivations.
+``docs/algorithms.md`` §5 and §6 have the derivations.
 
 Why this is hand-written
 ------------------------
-The EPD acquisition function (``ALGORITHMS.md`` section 7.5) needs the REPS weights of
+The EPD acquisition function (``docs/algorithms.md`` §9.4) needs the REPS weights of
 *thousands* of reward vectors at once: one per fantasised rating, typically ``B = 2 N``
 rows of ``N`` samples, every time the learner considers a query. Existing REPS code
 (MushroomRL, bolero, PyCREPS) solves one dual at a time with ``scipy.optimize`` on

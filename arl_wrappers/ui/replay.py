@@ -59,6 +59,7 @@ from typing import Any
 
 import numpy as np
 
+from arl_wrappers._gl import release_gl_import_frames
 from arl_wrappers._optional import require
 from arl_wrappers.episode import Episode, Replay, Trajectory
 from arl_wrappers.errors import ConfigurationError, ValueRangeError
@@ -112,31 +113,6 @@ def ensure_headless_gl() -> str | None:
         os.environ["MUJOCO_GL"] = "osmesa"
         os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
     return os.environ.get("MUJOCO_GL")
-
-
-def release_gl_import_frames() -> bool:
-    """Free the call stack that PyOpenGL's first import pinned (idempotent, cheap).
-
-    PyOpenGL (4.x, without ``OpenGL_accelerate``) keeps the ``ImportError`` of its
-    optional accelerator in ``OpenGL._dispatch._IMPORT_ERROR``. The error's traceback
-    holds every frame that was on the stack when OpenGL was first imported, with their
-    local variables, for the life of the process: when that import happens inside an
-    env's first ``render()`` (MuJoCo and gymnasium import their GL backend lazily), the
-    env stays alive until interpreter teardown, and its GL context's ``__del__`` then
-    runs after ``mujoco.osmesa``'s globals are gone (``Exception ignored in ...
-    'NoneType' object has no attribute 'OSMesaDestroyContext'``). Dropping the
-    traceback (the exception and its message stay) releases those frames.
-
-    Returns:
-        True if a pinned traceback was dropped.
-    """
-    import sys
-
-    err = getattr(sys.modules.get("OpenGL._dispatch"), "_IMPORT_ERROR", None)
-    if isinstance(err, BaseException) and err.__traceback__ is not None:
-        err.__traceback__ = None
-        return True
-    return False
 
 
 # ---------------------------------------------------------------------- results

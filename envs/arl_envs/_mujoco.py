@@ -31,10 +31,10 @@ with optional_imports("envs", feature="arl_envs (the paper's MuJoCo tasks)"):
     from gymnasium.error import ResetNeeded
     from mujoco import rollout as _rollout
 
+from arl_wrappers._gl import release_gl_import_frames
 from arl_wrappers._validation import as_matrix, as_vector
 from arl_wrappers.errors import ConfigurationError, DependencyNotInstalled, ShapeError
 from arl_wrappers.policy_search.episodic import EpisodicDMPEnv
-from arl_wrappers.ui.replay import release_gl_import_frames
 
 __all__ = [
     "OSMESA_HINT",
