@@ -32,7 +32,7 @@ from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
 import numpy as np
 import torch
 
-from arl_wrappers._validation import as_matrix, check_positive, check_probability
+from arl_wrappers._validation import check_positive, check_probability
 from arl_wrappers.errors import ConfigurationError, ShapeError
 from arl_wrappers.policy_search.agents import REPSUpdate, rank_one_kl
 
@@ -58,28 +58,6 @@ _INV_SQRT_2PI = 1.0 / math.sqrt(2.0 * math.pi)
 
 def _normal_pdf(z: torch.Tensor) -> torch.Tensor:
     return torch.exp(-0.5 * z * z) * _INV_SQRT_2PI
-
-
-def _as_candidates(model: GPRewardModel, value: Any, name: str = "candidates") -> torch.Tensor:
-    """``value`` as a finite ``(N, d)`` float64 tensor on the model's device, |entries| ≤ 1e100.
-
-    Raises:
-        ShapeError, ValueRangeError: naming ``name``.
-    """
-    from arl_wrappers.reward_model import MAX_ABS
-
-    d = model.outcome_dim
-    if (
-        isinstance(value, torch.Tensor)
-        and value.ndim == 2
-        and value.shape[1] == d
-        and value.shape[0] > 0
-        and value.dtype == torch.float64
-        and bool(value.abs().max() <= MAX_ABS)  # False for NaN
-    ):
-        return value.to(model.device)
-    arr = as_matrix(value, name, dim=d, max_abs=MAX_ABS)
-    return torch.as_tensor(arr, device=model.device)
 
 
 @runtime_checkable
@@ -182,7 +160,7 @@ class PI(_NoiseThresholded):
         self.xi = check_positive(xi, "xi", strict=False)
 
     def _z(self, model: GPRewardModel, candidates: torch.Tensor) -> tuple[torch.Tensor, ...]:
-        mean, std = model.predict(_as_candidates(model, candidates))
+        mean, std = model.predict(model.as_outcomes(candidates, "candidates"))
         improvement = mean - _incumbent(model) - self.xi * _rating_scale(model)
         std = std.clamp_min(1e-12)
         return improvement, std, improvement / std
@@ -241,7 +219,7 @@ class UCB(_NoiseThresholded):
         return math.sqrt(self.v * gp_ucb_beta(model.n_ratings + 1, model.outcome_dim, self.delta))
 
     def score(self, model, candidates, policy_update=None, samples=None) -> torch.Tensor:
-        mean, std = model.predict(_as_candidates(model, candidates))
+        mean, std = model.predict(model.as_outcomes(candidates, "candidates"))
         return mean + self.sign * self.kappa(model) * std
 
     def __repr__(self) -> str:
@@ -267,7 +245,7 @@ class Random(_NoiseThresholded):
         self._gen = torch.Generator().manual_seed(0 if seed is None else int(seed))
 
     def score(self, model, candidates, policy_update=None, samples=None) -> torch.Tensor:
-        n = _as_candidates(model, candidates).shape[0]
+        n = model.as_outcomes(candidates, "candidates").shape[0]
         return torch.rand(n, generator=self._gen, dtype=torch.float64)
 
     def __repr__(self) -> str:
@@ -316,7 +294,7 @@ class Hedge(_NoiseThresholded):
         return p / p.sum()
 
     def score(self, model, candidates, policy_update=None, samples=None) -> torch.Tensor:
-        candidates = _as_candidates(model, candidates)
+        candidates = model.as_outcomes(candidates, "candidates")
         all_scores = [m.score(model, candidates) for m in self.portfolio]
         self._nominees = torch.stack([candidates[int(s.argmax())] for s in all_scores])
         self.last_choice = int(self._rng.choice(len(self.portfolio), p=self.probabilities()))
@@ -431,9 +409,9 @@ class EPD(Acquisition):
             samples: ``(N_s, d)`` outcomes of the policy samples the update weighs;
                 default: the candidates themselves.
         """
-        candidates = _as_candidates(model, candidates)
+        candidates = model.as_outcomes(candidates, "candidates")
         if samples is not None:
-            samples = _as_candidates(model, samples, "samples")
+            samples = model.as_outcomes(samples, "samples")
         update = policy_update if policy_update is not None else self.default_update
         divergence = getattr(update, "rank_one_kl", None)
         if divergence is None:

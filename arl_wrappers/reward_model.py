@@ -451,8 +451,19 @@ class GPRewardModel:
         """How many outcomes fed the scaling statistics."""
         return self._stats.count
 
-    def _as_outcomes(self, outcomes: Any, name: str = "outcomes") -> torch.Tensor:
-        """``(N, d)`` finite float64 outcomes with ``|value| <= MAX_ABS`` on the device."""
+    def as_outcomes(self, outcomes: Any, name: str = "outcomes") -> torch.Tensor:
+        """Check ``outcomes`` as this model's inputs (what every method taking outcomes does).
+
+        Args:
+            outcomes: ``(N, d)`` array-like or tensor (a ``(d,)`` vector is one row).
+            name: the argument name used in error messages.
+
+        Returns:
+            ``(N, d)`` finite float64 tensor on the model's device, ``|values| <= MAX_ABS``.
+
+        Raises:
+            ShapeError, ValueRangeError: naming ``name``.
+        """
         if isinstance(outcomes, torch.Tensor) and outcomes.ndim == 2 and not outcomes.is_complex():
             if outcomes.shape[1] != self.outcome_dim:
                 raise ShapeError(
@@ -486,7 +497,7 @@ class GPRewardModel:
         Raises:
             ShapeError, ValueRangeError: naming ``outcomes``; nothing is merged then.
         """
-        x = self._as_outcomes(outcomes)
+        x = self.as_outcomes(outcomes)
         self._stats.merge(x.detach().cpu().numpy())
 
     def add(self, outcomes: Any, ratings: Any, observe: bool = True) -> None:
@@ -504,7 +515,7 @@ class GPRewardModel:
             ShapeError, ValueRangeError: naming ``outcomes`` or ``ratings``, before
                 anything (data, statistics, transforms) is changed.
         """
-        x = self._as_outcomes(outcomes)
+        x = self.as_outcomes(outcomes)
         y = self._as_ratings(ratings, x.shape[0])
         if observe:
             self._stats.merge(x.detach().cpu().numpy())
@@ -858,7 +869,7 @@ class GPRewardModel:
         Returns:
             ``(mean, std)``, two ``(N,)`` float64 tensors in rating units.
         """
-        z = self._scale_x(self._as_outcomes(outcomes))
+        z = self._scale_x(self.as_outcomes(outcomes))
         mean, var, _ = self._latent_moments(z)
         assert var is not None
         if observation_noise:
@@ -867,12 +878,12 @@ class GPRewardModel:
 
     def mean(self, outcomes: Any) -> torch.Tensor:
         """Posterior mean μ(o) only (the reward given to the agent), ``(N,)`` rating units."""
-        z = self._scale_x(self._as_outcomes(outcomes))
+        z = self._scale_x(self.as_outcomes(outcomes))
         return self._latent_moments(z, with_var=False)[0]
 
     def posterior(self, outcomes: Any) -> GPPosterior:
         """Latent posterior at ``outcomes`` ``(N, d)`` with on-demand covariance columns."""
-        return GPPosterior(self, self._as_outcomes(outcomes))
+        return GPPosterior(self, self.as_outcomes(outcomes))
 
     # ------------------------------------------------------------- fantasies
     def condition(self, outcomes: Any, ratings: Any) -> GPRewardModel:
@@ -885,7 +896,7 @@ class GPRewardModel:
         Returns:
             The fantasised model; ``self`` is unchanged.
         """
-        x = self._as_outcomes(outcomes)
+        x = self.as_outcomes(outcomes)
         y = self._as_ratings(ratings, x.shape[0])
         new = self._copy()
         new._x = torch.cat([self._x, x])
