@@ -58,7 +58,7 @@ import numpy as np
 
 from arl_wrappers._optional import optional_imports
 from arl_wrappers.acquisition import PolicyUpdate, REPSPolicyUpdate
-from arl_wrappers.episode import Episode
+from arl_wrappers.episode import EPISODE_KEY, Episode
 from arl_wrappers.errors import ConfigurationError
 
 with optional_imports("sb3", feature="ActiveRewardCallback"):
@@ -74,9 +74,6 @@ if TYPE_CHECKING:
 __all__ = ["ActiveRewardCallback", "EpisodeEnd"]
 
 _REWARD_MODES = ("sparse", "uniform")
-#: the info key OutcomeWrapper writes (``arl_wrappers.wrappers.EPISODE_KEY``; repeated
-#: here because adapters do not import each other — a test checks they agree)
-EPISODE_KEY = "arl_episode"
 
 
 @dataclass

@@ -19,7 +19,11 @@ import numpy as np
 from arl_wrappers._validation import as_vector, check_finite_scalar
 from arl_wrappers.errors import ValueRangeError
 
-__all__ = ["Episode", "Replay", "Trajectory"]
+__all__ = ["EPISODE_KEY", "Episode", "Replay", "Trajectory"]
+
+#: the ``info`` key under which a finished episode's :class:`Episode` record travels
+#: from the env (``OutcomeWrapper``) to the integrations (SB3 callback, TorchRL).
+EPISODE_KEY = "arl_episode"
 
 _counter = itertools.count()
 

@@ -309,6 +309,7 @@ class ActiveRewardLearner:
                 vec = as_vector(ep.outcome, f"episodes: item {i} outcome")
             except ShapeError as exc:
                 raise ShapeError(f"{exc} (expected {d} entries)") from exc
+            ep.outcome = vec  # as Episode() stores it, also if it was changed since
             if vec.shape[0] != d:
                 raise ShapeError(
                     f"episodes: item {i} has outcome of length {vec.shape[0]}, expected {d}"

@@ -48,7 +48,7 @@ with optional_imports(GYM_EXTRAS, feature="arl_wrappers.wrappers (the Gymnasium 
     import gymnasium as gym
 
 from arl_wrappers.acquisition import PolicyUpdate, REPSPolicyUpdate
-from arl_wrappers.episode import Episode, Replay, Trajectory
+from arl_wrappers.episode import EPISODE_KEY, Episode, Replay, Trajectory
 from arl_wrappers.errors import ConfigurationError, ShapeError
 from arl_wrappers.outcomes import compute_outcome, outcome_dim
 
@@ -64,8 +64,6 @@ __all__ = [
     "finished_episodes",
 ]
 
-#: info key of the finished episode's :class:`~arl_wrappers.Episode` record.
-EPISODE_KEY = "arl_episode"
 #: info key of the env's own reward at every step (a float).
 ENV_REWARD_KEY = "arl_env_reward"
 

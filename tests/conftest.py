@@ -44,3 +44,17 @@ def one_thread() -> Iterator[None]:
         with threadpool_limits(1):
             yield
     torch.set_num_threads(threads)
+
+
+# Property tests draw new examples on every run; CI runs one fixed, reproducible set
+# (`derandomize`), so a red CI always reproduces with the same command.
+try:
+    from hypothesis import settings as _hypothesis_settings
+except ImportError:  # pragma: no cover - hypothesis is in the test extra
+    pass
+else:
+    import os as _os
+
+    _hypothesis_settings.register_profile("ci", derandomize=True, print_blob=True)
+    if _os.environ.get("CI"):
+        _hypothesis_settings.load_profile("ci")
