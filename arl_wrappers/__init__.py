@@ -22,6 +22,9 @@ _LAZY: dict[str, str] = {
     "Replay": "arl_wrappers.episode",
     "Trajectory": "arl_wrappers.episode",
     "GPRewardModel": "arl_wrappers.reward_model",
+    "StepRewardModel": "arl_wrappers.step_model",
+    "StepBatch": "arl_wrappers.step_model",
+    "FlatStepFeatures": "arl_wrappers.step_features",
     "RatingStore": "arl_wrappers.store",
     "Oracle": "arl_wrappers.oracle",
     "NoisyOracle": "arl_wrappers.oracle",
@@ -41,6 +44,8 @@ _SUBMODULES = {
     "outcomes",
     "policy_search",
     "reward_model",
+    "step_features",
+    "step_model",
     "store",
     "ui",
 }

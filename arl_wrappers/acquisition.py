@@ -125,7 +125,7 @@ class _NoiseThresholded(Acquisition):
 
     def noise_ratio(self, model: GPRewardModel, outcome: torch.Tensor) -> float:
         """σ(o)/√β with σ the predictive std of a rating (β included), ≥ 1."""
-        _, std = model.predict(outcome.reshape(1, -1), observation_noise=True)
+        _, std = model.predict(model.as_outcomes(outcome, "outcome"), observation_noise=True)
         return float(std[0]) / math.sqrt(model.noise)
 
     def wants_query(self, score: float, model: GPRewardModel, outcome: torch.Tensor) -> bool:
@@ -137,13 +137,8 @@ class _NoiseThresholded(Acquisition):
 def _incumbent(model: GPRewardModel) -> float:
     """f(o*): the best posterior mean over rated outcomes (prior mean with none)."""
     if model.n_ratings == 0:
-        return float(model.mean(torch.zeros(1, model.outcome_dim, dtype=torch.float64))[0])
+        return model.prior_mean
     return float(model.mean(model.train_outcomes).max())
-
-
-def _rating_scale(model: GPRewardModel) -> float:
-    """Std of the ratings the model standardised with (1 without standardising)."""
-    return float(getattr(model, "_y_std", 1.0))
 
 
 class PI(_NoiseThresholded):
@@ -161,7 +156,7 @@ class PI(_NoiseThresholded):
 
     def _z(self, model: GPRewardModel, candidates: torch.Tensor) -> tuple[torch.Tensor, ...]:
         mean, std = model.predict(model.as_outcomes(candidates, "candidates"))
-        improvement = mean - _incumbent(model) - self.xi * _rating_scale(model)
+        improvement = mean - _incumbent(model) - self.xi * model.rating_scale
         std = std.clamp_min(1e-12)
         return improvement, std, improvement / std
 
@@ -245,7 +240,7 @@ class Random(_NoiseThresholded):
         self._gen = torch.Generator().manual_seed(0 if seed is None else int(seed))
 
     def score(self, model, candidates, policy_update=None, samples=None) -> torch.Tensor:
-        n = model.as_outcomes(candidates, "candidates").shape[0]
+        n = len(model.as_outcomes(candidates, "candidates"))
         return torch.rand(n, generator=self._gen, dtype=torch.float64)
 
     def __repr__(self) -> str:
@@ -296,14 +291,15 @@ class Hedge(_NoiseThresholded):
     def score(self, model, candidates, policy_update=None, samples=None) -> torch.Tensor:
         candidates = model.as_outcomes(candidates, "candidates")
         all_scores = [m.score(model, candidates) for m in self.portfolio]
-        self._nominees = torch.stack([candidates[int(s.argmax())] for s in all_scores])
+        best = torch.tensor([int(s.argmax()) for s in all_scores])
+        self._nominees = candidates[best]
         self.last_choice = int(self._rng.choice(len(self.portfolio), p=self.probabilities()))
         return all_scores[self.last_choice]
 
     def after_query(self, model: GPRewardModel) -> None:
         if self._nominees is None:
             return
-        self.gains = self.gains + (model.mean(self._nominees) / _rating_scale(model)).numpy()
+        self.gains = self.gains + (model.mean(self._nominees) / model.rating_scale).numpy()
         self._nominees = None
 
     def __repr__(self) -> str:
@@ -433,13 +429,13 @@ class EPD(Acquisition):
             ) -> torch.Tensor:
                 return rank_one_kl(log_weights, mean, gains, steps)
 
-        n_c = candidates.shape[0]
+        n_c = len(candidates)
         if samples is None:
             post = model.posterior(candidates)
             n_s, offset = n_c, 0
         else:
-            post = model.posterior(torch.cat([samples, candidates]))
-            n_s, offset = samples.shape[0], samples.shape[0]
+            post = model.posterior(model.concat_inputs(samples, candidates))
+            n_s, offset = len(samples), len(samples)
         mu_s = post.mean[:n_s]
         dtype, device = mu_s.dtype, mu_s.device
         spread = self._spread(post.variance[offset:], post.noise)  # (N_c,)

@@ -73,7 +73,9 @@ if TYPE_CHECKING:
 
 __all__ = ["ActiveRewardCallback", "EpisodeEnd"]
 
-_REWARD_MODES = ("sparse", "uniform")
+_REWARD_MODES = ("sparse", "uniform", "dense")
+#: info key of the per-step features (written by OutcomeWrapper(step_features=...))
+_STEP_KEY = "arl_step"
 
 
 @dataclass
@@ -155,8 +157,13 @@ class ActiveRewardCallback(BaseCallback):
         policy_update: surrogate policy update for EPD, rewards ``(B, N)`` → weights
             ``(B, N)`` over the iteration's episodes; default
             :class:`~arl_wrappers.acquisition.REPSPolicyUpdate` (ε = 0.5).
-        reward: ``"sparse"`` — μ(o) at the episode's last step, 0 elsewhere (default);
-            ``"uniform"`` — μ(o)/T at each of its steps still in the buffer.
+        reward: ``"sparse"`` — μ(o) at the episode's last step, 0 elsewhere;
+            ``"uniform"`` — μ(o)/T at each of its steps still in the buffer;
+            ``"dense"`` — with a :class:`~arl_wrappers.StepRewardModel`: μ_f(ψ_t) at
+            every step from the step features in ``info["arl_step"]`` (the env wrapped
+            with ``OutcomeWrapper(step_features=...)``), the model's ``episode_offset``
+            added at each episode's last step; every stored transition is relabelled
+            after each refit. Default: ``"dense"`` for a step model, else ``"sparse"``.
         refit_every: off-policy only: finished episodes per learner iteration (query
             loop + GP refit + relabelling of the whole replay buffer). On-policy
             algorithms run one iteration per rollout.
@@ -190,7 +197,7 @@ class ActiveRewardCallback(BaseCallback):
         self,
         learner: ActiveRewardLearner,
         policy_update: PolicyUpdate | None = None,
-        reward: str = "sparse",
+        reward: str | None = None,
         refit_every: int = 10,
         bootstrap_truncated: bool = True,
         info_key: str = EPISODE_KEY,
@@ -201,8 +208,17 @@ class ActiveRewardCallback(BaseCallback):
             raise ConfigurationError(
                 f"learner: expected an ActiveRewardLearner, got {type(learner).__name__}"
             )
+        per_step = bool(getattr(learner, "per_step", False))
+        if reward is None:
+            reward = "dense" if per_step else "sparse"
         if reward not in _REWARD_MODES:
             raise ConfigurationError(f"reward: expected one of {_REWARD_MODES}, got {reward!r}")
+        if (reward == "dense") != per_step:
+            raise ConfigurationError(
+                "reward: 'dense' needs a learner on a StepRewardModel, and a StepRewardModel "
+                f"rewards per step ('dense'); got {reward!r} with "
+                f"{type(learner.model).__name__}"
+            )
         if not isinstance(refit_every, int) or refit_every < 1:
             raise ConfigurationError(f"refit_every: expected an int >= 1, got {refit_every!r}")
         self.learner = learner
@@ -220,6 +236,9 @@ class ActiveRewardCallback(BaseCallback):
         self._iteration: list[EpisodeEnd] = []  # off-policy: the iteration in progress
         self._stored: list[EpisodeEnd] = []  # off-policy: ends still in the replay buffer
         self._truncated: list[tuple[int, int, Any]] = []  # on-policy: (pos, env, obs)
+        self._psi: np.ndarray | None = None  # dense: (buffer rows, n_envs, p) step features
+        self._filled = 0  # dense off-policy: rows of the replay buffer written so far
+        self._written = 0  # dense off-policy: self._n_steps at the last reward write
 
     # -------------------------------------------------------------- SB3 hooks
     def _init_callback(self) -> None:
@@ -255,6 +274,8 @@ class ActiveRewardCallback(BaseCallback):
             self._rollout_start = self._n_steps
 
     def _on_step(self) -> bool:
+        if self.reward_mode == "dense":
+            self._record_steps()
         dones = self.locals["dones"]
         if np.any(dones):
             infos = self.locals["infos"]
@@ -285,6 +306,25 @@ class ActiveRewardCallback(BaseCallback):
         self._n_steps += 1
         return True
 
+    def _record_steps(self) -> None:
+        """Keep this step's ψ of every env at the buffer row being written."""
+        infos = self.locals["infos"]
+        buffer = self.model.rollout_buffer if self._on_policy else self.model.replay_buffer
+        rows = []
+        for i, info in enumerate(infos):
+            psi = info.get(_STEP_KEY)
+            if psi is None:
+                raise ConfigurationError(
+                    f"env: sub-env {i} gave no info[{_STEP_KEY!r}]: reward='dense' needs the "
+                    "training env wrapped with arl_wrappers.OutcomeWrapper(step_features=...)"
+                    " (e.g. step_features='flat')"
+                )
+            rows.append(np.asarray(psi, dtype=np.float64))
+        step = np.stack(rows)
+        if self._psi is None:
+            self._psi = np.zeros((buffer.buffer_size, len(infos), step.shape[1]))
+        self._psi[int(buffer.pos)] = step
+
     def _on_rollout_end(self) -> None:
         if self._on_policy:
             self._relabel_rollout()
@@ -297,7 +337,9 @@ class ActiveRewardCallback(BaseCallback):
         ends, self._new = self._new, []
         self._update([e.episode for e in ends])
         rewards = np.zeros_like(buffer.rewards, dtype=np.float64)  # (n_steps, n_envs)
-        if ends:
+        if self.reward_mode == "dense":
+            rewards = self._dense_rewards(ends, buffer.buffer_size)
+        elif ends:
             mu = self.learner.rewards_for([e.episode for e in ends])
             rows, cols, which, share = _targets(
                 ends, self._rollout_start, buffer.buffer_size, self.reward_mode == "uniform"
@@ -313,6 +355,17 @@ class ActiveRewardCallback(BaseCallback):
             last_values=self.locals["values"], dones=self.locals["dones"]
         )
 
+    def _dense_rewards(self, ends: list[EpisodeEnd], rows: int) -> np.ndarray:
+        """μ_f(ψ) of every buffer cell ``(rows, n_envs)``, the offset at episode ends."""
+        assert self._psi is not None
+        psi = self._psi[:rows]
+        r = self.learner.step_reward(psi.reshape(-1, psi.shape[-1])).reshape(psi.shape[:2])
+        offset = self.learner.model.episode_offset
+        for e in ends:
+            if e.pos < rows:
+                r[e.pos, e.env] += offset
+        return r
+
     def _values(self, truncated: list[tuple[int, int, Any]]) -> np.ndarray:
         """V(terminal_obs) of the truncated episodes, ``(k,)``, as SB3 computes it."""
         policy = self.model.policy
@@ -323,6 +376,9 @@ class ActiveRewardCallback(BaseCallback):
 
     # ------------------------------------------------------------ off-policy
     def _relabel_replay(self) -> None:
+        if self.reward_mode == "dense":
+            self._relabel_replay_dense()
+            return
         new, self._new = self._new, []
         if not new:
             return
@@ -337,6 +393,36 @@ class ActiveRewardCallback(BaseCallback):
             self._write_replay(self._stored, oldest)
         else:
             self._write_replay(new, oldest)
+
+    def _relabel_replay_dense(self) -> None:
+        """Write μ_f(ψ) into the new replay rows; after a refit, into every stored row."""
+        buffer = self.model.replay_buffer
+        new, self._new = self._new, []
+        self._iteration.extend(new)
+        oldest = self._n_steps - buffer.buffer_size
+        self._stored.extend(replace(e, episode=_light(e.episode)) for e in new)
+        self._stored = [e for e in self._stored if e.step >= oldest]
+        size = buffer.buffer_size
+        filled = min(self._n_steps, size)
+        if len(self._iteration) >= self.refit_every:
+            iteration, self._iteration = self._iteration, []
+            self._update([e.episode for e in iteration])
+            rows = np.arange(filled)
+        else:  # the rows written since the last call (a ring buffer)
+            count = min(self._n_steps - self._written, size)
+            rows = (np.arange(self._n_steps - count, self._n_steps)) % size
+        self._written = self._n_steps
+        if rows.size == 0 or self._psi is None:
+            return
+        psi = self._psi[rows]
+        r = self.learner.step_reward(psi.reshape(-1, psi.shape[-1])).reshape(psi.shape[:2])
+        where = {int(row): k for k, row in enumerate(rows)}
+        offset = self.learner.model.episode_offset
+        for e in self._stored:
+            k = where.get(int(e.pos))
+            if k is not None:
+                r[k, e.env] += offset
+        buffer.rewards[rows] = r.astype(buffer.rewards.dtype)
 
     def _write_replay(self, ends: list[EpisodeEnd], oldest: int) -> None:
         buffer = self.model.replay_buffer

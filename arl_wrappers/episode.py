@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 
 from arl_wrappers._validation import as_vector, check_finite_scalar
-from arl_wrappers.errors import ValueRangeError
+from arl_wrappers.errors import ShapeError, ValueRangeError
 
 __all__ = ["EPISODE_KEY", "Episode", "Replay", "Trajectory"]
 
@@ -68,6 +68,19 @@ class Replay:
     reset_options: dict[str, Any] | None = None
 
 
+def as_steps(steps: Any, name: str) -> np.ndarray:
+    """``steps`` as a finite float64 ``(T >= 1, p >= 1)`` array; errors name ``name``."""
+    try:
+        arr = np.array(steps, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise ValueRangeError(f"{name}: expected a (T, p) array of numbers: {exc}") from exc
+    if arr.ndim != 2 or arr.shape[0] < 1 or arr.shape[1] < 1:
+        raise ShapeError(f"{name}: expected shape (T >= 1, p >= 1), got {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise ValueRangeError(f"{name}: expected finite values, got NaN/inf entries")
+    return arr
+
+
 @dataclass
 class Episode:
     """One finished episode as the reward learner sees it.
@@ -79,6 +92,8 @@ class Episode:
         trajectory: the recorded :class:`Trajectory`, or None.
         replay: a :class:`Replay` handle, or None.
         info: free-form metadata (iteration, env index, ...).
+        steps: ``(T, p)`` float64 per-step features ψ_t (what a
+            :class:`~arl_wrappers.StepRewardModel` is rated on), or None.
     """
 
     outcome: np.ndarray
@@ -87,9 +102,12 @@ class Episode:
     trajectory: Trajectory | None = None
     replay: Replay | None = None
     info: dict[str, Any] = field(default_factory=dict)
+    steps: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         self.outcome = as_vector(self.outcome, "outcome")
+        if self.steps is not None:
+            self.steps = as_steps(self.steps, "steps")
         if self.episode_id is None:
             self.episode_id = f"ep-{next(_counter)}"
         elif not isinstance(self.episode_id, str) or not self.episode_id:

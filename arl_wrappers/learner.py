@@ -21,6 +21,7 @@ sample-based, sparse, thresholded query loop over a policy learner's own outcome
 
 from __future__ import annotations
 
+import hashlib
 import logging
 import time
 from collections import deque
@@ -34,10 +35,11 @@ import torch
 
 from arl_wrappers._validation import as_matrix, as_vector, check_finite_scalar
 from arl_wrappers.acquisition import EPD, Acquisition, PolicyUpdate, make_acquisition
-from arl_wrappers.episode import Episode
+from arl_wrappers.episode import Episode, as_steps
 from arl_wrappers.errors import ConfigurationError, ShapeError, StoreError, ValueRangeError
 from arl_wrappers.oracle import rater_name
-from arl_wrappers.reward_model import GPRewardModel
+from arl_wrappers.reward_model import MAX_ABS, GPRewardModel
+from arl_wrappers.step_model import StepRewardModel
 from arl_wrappers.store import RatingRecord, RatingStore
 
 __all__ = ["ActiveRewardLearner", "IterationLog", "Query"]
@@ -194,13 +196,17 @@ class ActiveRewardLearner:
                 "run, or leave run_id out to use the store's run"
             )
         self.model = model
+        #: the model is rated on episodes' step features (Episode.steps), not outcomes
+        self.per_step = isinstance(model, StepRewardModel)
         self.oracle = oracle
         self.acquisition = make_acquisition(acquisition if acquisition is not None else EPD())
         opened = isinstance(store, str | Path)
         if isinstance(store, str | Path):
             try:
                 store = RatingStore(
-                    store, run_id=run_id or "default", outcome_dim=model.outcome_dim
+                    store,
+                    run_id=run_id or "default",
+                    outcome_dim=None if isinstance(model, StepRewardModel) else model.outcome_dim,
                 )
             except ShapeError as exc:  # the run holds outcomes of another d
                 raise ConfigurationError(
@@ -273,7 +279,14 @@ class ActiveRewardLearner:
         if store.closed:
             raise StoreError(f"{name}: the rating store {str(store.path)!r} is closed")
         dim = store.outcome_dim
-        if dim is not None and dim != self.model.outcome_dim:
+        step_dim = store.step_dim if self.per_step else None
+        if step_dim is not None and self.model.outcome_dim not in (None, step_dim):
+            raise ConfigurationError(
+                f"{name}: run {store.run_id!r} of the rating store {str(store.path)!r} holds "
+                f"step features of {step_dim} entries, but the model's step_dim is "
+                f"{self.model.outcome_dim}"
+            )
+        if dim is not None and not self.per_step and dim != self.model.outcome_dim:
             raise ConfigurationError(
                 f"{name}: run {store.run_id!r} of the rating store {str(store.path)!r} holds "
                 f"outcomes of {dim} entries, but the model's outcome_dim is "
@@ -294,7 +307,7 @@ class ActiveRewardLearner:
                 f"{type(episodes).__name__}"
             )
         episodes = list(episodes)
-        d = self.model.outcome_dim
+        d = None if self.per_step else self.model.outcome_dim
         for i, ep in enumerate(episodes):
             if not isinstance(ep, Episode):
                 raise ConfigurationError(
@@ -305,11 +318,15 @@ class ActiveRewardLearner:
                     f"episodes: item {i} has episode_id {ep.episode_id!r}, expected a "
                     "non-empty string"
                 )
+            if self.per_step:
+                self._check_steps(ep, i)
             try:
                 vec = as_vector(ep.outcome, f"episodes: item {i} outcome")
             except ShapeError as exc:
                 raise ShapeError(f"{exc} (expected {d} entries)") from exc
             ep.outcome = vec  # as Episode() stores it, also if it was changed since
+            if self.per_step:  # the summary outcome goes to the store: one length per run
+                d = self._summary_dim(vec.shape[0]) if d is None else d
             if vec.shape[0] != d:
                 raise ShapeError(
                     f"episodes: item {i} has outcome of length {vec.shape[0]}, expected {d}"
@@ -317,16 +334,51 @@ class ActiveRewardLearner:
             if ep.true_return is not None:
                 check_finite_scalar(ep.true_return, f"episodes: item {i} true_return")
             known = self._rated_ids.get(ep.episode_id)
-            if known is not None and tuple(vec.tolist()) not in known:
+            if known is not None and self._key(ep) not in known:
+                what = "step features" if self.per_step else "outcome"
                 raise ValueRangeError(
                     f"episodes: item {i} has episode_id {ep.episode_id!r}, already rated "
-                    f"with another outcome {list(next(iter(known)))}, now "
-                    f"{vec.tolist()}; give new episodes new ids"
+                    f"with another {what}; give new episodes new ids"
                 )
         ids = [ep.episode_id for ep in episodes]
         if len(set(ids)) != len(ids):
             raise ValueRangeError("episodes: episode_id values must be unique within an update")
         return episodes
+
+    def _check_steps(self, ep: Episode, i: int) -> None:
+        """A step model's episode must carry ``(T, p)`` step features."""
+        if ep.steps is None:
+            raise ConfigurationError(
+                f"episodes: item {i} has no step features (Episode.steps is None); the "
+                "StepRewardModel is rated on them: record episodes with "
+                "ActiveRewardWrapper/OutcomeWrapper(step_features=...) or set Episode.steps"
+            )
+        ep.steps = as_steps(ep.steps, f"episodes: item {i} steps")
+        p = self.model.outcome_dim
+        if p is None and self.store is not None:
+            p = self.store.step_dim
+        if p is not None and ep.steps.shape[1] != p:
+            raise ShapeError(
+                f"episodes: item {i} has step features of {ep.steps.shape[1]} entries, expected {p}"
+            )
+
+    def _summary_dim(self, first: int) -> int:
+        """The outcome length a step model's episodes must have (the store's, if any)."""
+        if self.store is not None and self.store.outcome_dim is not None:
+            return int(self.store.outcome_dim)
+        return first
+
+    def _key(self, ep: Episode | RatingRecord) -> tuple[float, ...] | str:
+        """What identifies a rated episode's model input: its outcome, or a step digest."""
+        if self.per_step:
+            return _digest(ep.steps)
+        return tuple(np.asarray(ep.outcome, dtype=np.float64).tolist())
+
+    def _inputs(self, episodes: list[Episode]) -> Any:
+        """The model's inputs for ``episodes``: stacked outcomes, or their steps."""
+        if self.per_step:
+            return self.model.as_outcomes([ep.steps for ep in episodes], "episodes")
+        return np.stack([ep.outcome for ep in episodes])
 
     # ----------------------------------------------------------------- resume
     def _load_ratings(self, resume: bool, seed_runs: list[str]) -> None:
@@ -353,7 +405,13 @@ class ActiveRewardLearner:
         for run in runs:
             records = self.store.records(run)
             name = "resume" if run == self.run_id and resume else "seed_ratings"
-            bad = [r for r in records if r.outcome_dim != self.model.outcome_dim]
+            if self.per_step:
+                self._check_record_steps(records, name, run)
+            bad = (
+                []
+                if self.per_step
+                else [r for r in records if r.outcome_dim != self.model.outcome_dim]
+            )
             if bad:
                 raise ConfigurationError(
                     f"{name}: run {run!r} holds outcomes of {bad[0].outcome_dim} entries "
@@ -361,7 +419,7 @@ class ActiveRewardLearner:
                     f"{self.model.outcome_dim}"
                 )
             held = self._held_ratings()
-            dup = [r for r in records if (tuple(r.outcome.tolist()), r.rating) in held]
+            dup = [r for r in records if (self._key(r), r.rating) in held]
             if dup:
                 raise ConfigurationError(
                     f"{name}: the model already holds {len(dup)} of the {len(records)} "
@@ -375,22 +433,43 @@ class ActiveRewardLearner:
         for run, records in batches:
             if not records:
                 continue
-            x = np.stack([r.outcome for r in records])
+            if self.per_step:
+                x: Any = [r.steps for r in records]
+            else:
+                x = np.stack([r.outcome for r in records])
             y = np.array([r.rating for r in records])
             self.model.add(x, y)
             loaded += len(records)
             if run == self.run_id:
                 for r in records:
-                    self._rated_ids.setdefault(r.episode_id, set()).add(tuple(r.outcome.tolist()))
+                    self._rated_ids.setdefault(r.episode_id, set()).add(self._key(r))
                 self.total_queries += len(records)
         if loaded:
             self.model.fit()
             logger.info("loaded %d ratings from %s (runs %s)", loaded, self.store.path, runs)
 
-    def _held_ratings(self) -> set[tuple[tuple[float, ...], float]]:
-        """``(outcome, rating)`` pairs of the model's training set, exact floats."""
-        x = self.model.train_outcomes.detach().cpu().numpy().tolist()
+    def _check_record_steps(self, records: list[RatingRecord], name: str, run: str) -> None:
+        p = self.model.outcome_dim
+        for r in records:
+            steps = r.steps
+            if steps is None:
+                raise ConfigurationError(
+                    f"{name}: run {run!r} holds a rating without step features (episode_id "
+                    f"{r.episode_id!r}); a StepRewardModel cannot be rebuilt from outcomes"
+                )
+            if p is not None and steps.shape[1] != p:
+                raise ConfigurationError(
+                    f"{name}: run {run!r} holds step features of {steps.shape[1]} entries "
+                    f"(episode_id {r.episode_id!r}), but the model's step_dim is {p}"
+                )
+
+    def _held_ratings(self) -> set[tuple[Any, float]]:
+        """``(input key, rating)`` pairs of the model's training set, exact floats."""
         y = self.model.train_ratings.detach().cpu().numpy().tolist()
+        if self.per_step:
+            eps = self.model.train_outcomes.split()
+            return {(_digest(e.cpu().numpy()), yi) for e, yi in zip(eps, y, strict=True)}
+        x = self.model.train_outcomes.detach().cpu().numpy().tolist()
         return {(tuple(xi), yi) for xi, yi in zip(x, y, strict=True)}
 
     # ------------------------------------------------------------- the loop
@@ -426,16 +505,14 @@ class ActiveRewardLearner:
         current = self._episodes(episodes)
         log = IterationLog(self.iteration, len(current), 0)
         if current:
-            self.model.observe(np.stack([ep.outcome for ep in current]))
+            self.model.observe(self._inputs(current))
         pool: list[Episode] = list(current)
         seen = {ep.episode_id for ep in pool}
         for past in self._past:
             pool.extend(ep for ep in past if ep.episode_id not in seen)
         n_pool = len(pool)
-        rated_x = self.model.train_outcomes
-        pool_x = np.stack([ep.outcome for ep in pool]) if pool else np.empty((0, rated_x.shape[1]))
-        candidates = torch.cat([torch.as_tensor(pool_x).to(rated_x), rated_x])
-        rated = torch.zeros(candidates.shape[0], dtype=torch.bool)
+        candidates = self._candidates(pool)
+        rated = torch.zeros(len(candidates), dtype=torch.bool)
         rated[n_pool:] = True
         for i, ep in enumerate(pool):
             rated[i] = ep.episode_id in self._rated_ids
@@ -443,9 +520,9 @@ class ActiveRewardLearner:
         samples = (
             candidates[: len(current)] if self.acquisition.uses_policy_update and current else None
         )
-        log.n_candidates = int(candidates.shape[0])
+        log.n_candidates = len(candidates)
         stop = "no candidates"
-        while candidates.shape[0] > 0 and bool((~excluded).any()):
+        while len(candidates) > 0 and bool((~excluded).any()):
             if not self._budget_left(len(log.queries)):
                 stop = "budget"
                 break
@@ -496,6 +573,19 @@ class ActiveRewardLearner:
         self.iteration += 1
         return log.queries
 
+    def _candidates(self, pool: list[Episode]) -> Any:
+        """The pool's model inputs followed by the rated ones (``(N, d)`` or a StepBatch)."""
+        rated_x = self.model.train_outcomes
+        if self.per_step:
+            parts = ([self._inputs(pool)] if pool else []) + (
+                [rated_x] if self.model.n_ratings else []
+            )
+            if not parts:
+                return torch.empty(0, 0, dtype=torch.float64)
+            return self.model.concat_inputs(*parts)
+        pool_x = np.stack([ep.outcome for ep in pool]) if pool else np.empty((0, rated_x.shape[1]))
+        return torch.cat([torch.as_tensor(pool_x).to(rated_x), rated_x])
+
     def _oracle_stores(self) -> bool:
         """Whether the oracle commits each rating to this learner's store itself.
 
@@ -510,11 +600,16 @@ class ActiveRewardLearner:
     def _rating(self, rating: Any) -> float:
         """The oracle's answer as a float; a non-number raises naming ``rating``."""
         try:
-            return float(rating)
+            value = float(rating)
         except (TypeError, ValueError, OverflowError) as exc:
             raise ValueRangeError(
                 f"rating: the oracle returned {rating!r}, expected a number or None"
             ) from exc
+        if abs(value) > MAX_ABS:  # the model would refuse it after the store kept it
+            raise ValueRangeError(
+                f"rating: the oracle returned {value:.6g}, expected |rating| <= {MAX_ABS:.3g}"
+            )
+        return value
 
     def _record(self, episode: Episode, rating: float, score: float) -> Query:
         """Store first (commit), then add to the GP."""
@@ -528,10 +623,9 @@ class ActiveRewardLearner:
             )
         elif not np.isfinite(rating):
             raise ValueRangeError(f"rating: the oracle returned a non-finite rating {rating}")
-        self.model.add(episode.outcome[None, :], np.array([rating]), observe=False)
-        self._rated_ids.setdefault(str(episode.episode_id), set()).add(
-            tuple(np.asarray(episode.outcome, dtype=np.float64).tolist())
-        )
+        x = [episode.steps] if self.per_step else episode.outcome[None, :]
+        self.model.add(x, np.array([rating]), observe=False)
+        self._rated_ids.setdefault(str(episode.episode_id), set()).add(self._key(episode))
         self.total_queries += 1
         return Query(
             episode_id=str(episode.episode_id),
@@ -544,17 +638,53 @@ class ActiveRewardLearner:
 
     # --------------------------------------------------------------- rewards
     def reward(self, outcomes: Any) -> torch.Tensor:
-        """μ(o), the posterior mean reward, ``(N,)`` rating units, for ``(N, d)`` outcomes."""
+        """μ(o), the posterior mean reward, ``(N,)`` rating units, for ``(N, d)`` outcomes.
+
+        With a :class:`~arl_wrappers.StepRewardModel`: the predicted rating of episodes
+        (Episodes, or anything its ``as_outcomes`` takes).
+        """
         if isinstance(outcomes, list) and outcomes and isinstance(outcomes[0], Episode):
+            if self.per_step:
+                return self.model.mean(self._inputs(self._episodes_with_steps(outcomes)))
             outcomes = np.stack([ep.outcome for ep in outcomes])
+        if self.per_step:
+            return self.model.mean(outcomes)
         x = as_matrix(outcomes, "outcomes", dim=self.model.outcome_dim)
         return self.model.mean(x)
 
     def rewards_for(self, episodes: list[Episode]) -> np.ndarray:
-        """μ(o) of each episode's outcome as a float64 numpy array ``(N,)``."""
+        """μ(o) of each episode (its predicted rating) as a float64 numpy array ``(N,)``."""
         if not episodes:
             return np.empty(0)
+        if self.per_step:
+            return self.reward(list(episodes)).cpu().numpy()
         return self.reward(np.stack([ep.outcome for ep in episodes])).cpu().numpy()
+
+    def _episodes_with_steps(self, episodes: list[Episode]) -> list[Episode]:
+        for i, ep in enumerate(episodes):
+            self._check_steps(ep, i)
+        return episodes
+
+    def step_reward(self, features: Any) -> np.ndarray:
+        """μ_f(ψ) per step, ``(S,)`` float64, for ``(S, p)`` step features (step model).
+
+        The episode's constant :attr:`StepRewardModel.episode_offset` is not included
+        (the integrations add it at each episode's last step).
+        """
+        if not self.per_step:
+            raise ConfigurationError(
+                "model: step_reward needs a StepRewardModel (a GPRewardModel rewards "
+                "whole episodes: use reward(outcomes))"
+            )
+        return self.model.step_mean(features).cpu().numpy()
+
+    def step_rewards(self, episodes: list[Episode]) -> list[np.ndarray]:
+        """Per-step rewards ``(T_i,)`` of each episode (offset at the last step)."""
+        if not self.per_step:
+            raise ConfigurationError("model: step_rewards needs a StepRewardModel")
+        if not episodes:
+            return []
+        return self.model.step_rewards([ep.steps for ep in self._episodes_with_steps(episodes)])
 
     @property
     def last_log(self) -> IterationLog | None:
@@ -566,3 +696,9 @@ class ActiveRewardLearner:
             f"ActiveRewardLearner(acquisition={self.acquisition!r}, history={self.history}, "
             f"sparse={self.sparse}, total_queries={self.total_queries})"
         )
+
+
+def _digest(steps: Any) -> str:
+    """A key of an episode's exact step features (shape and float64 bytes)."""
+    arr = np.ascontiguousarray(np.asarray(steps, dtype=np.float64))
+    return f"{arr.shape}:" + hashlib.sha1(arr.tobytes()).hexdigest()

@@ -296,7 +296,9 @@ class GPPosterior:
         self._model = model
         self.outcomes = outcomes
         self._z = model._scale_x(outcomes)
-        self.mean, self.variance, self._v = model._latent_moments(self._z, keep_factor=True)
+        self.mean, self.variance, self._v = model._latent_moments(
+            self._z, keep_factor=True, offset=model._offset(outcomes)
+        )
         self.noise = model.noise
 
     def __len__(self) -> int:
@@ -418,7 +420,7 @@ class GPRewardModel:
         self._likelihood = gpytorch.likelihoods.GaussianLikelihood(
             noise_constraint=gpytorch.constraints.GreaterThan(self.noise_floor)
         )
-        self._gp = _ExactGP(None, None, self._likelihood, d, (1e-3, 1e3))
+        self._gp = self._make_gp(d)
         self._gp.to(device=self.device, dtype=self.dtype)
         self._likelihood.to(device=self.device, dtype=self.dtype)
         self.hyperpriors = hyperpriors
@@ -429,6 +431,10 @@ class GPRewardModel:
             _register_prior(self._gp, self._likelihood, name, prior)
         self._set_internal(lengthscale=np.ones(d), outputscale=1.0, noise=0.1)
         self._cache: tuple[torch.Tensor, torch.Tensor] | None = None  # (L, alpha)
+
+    def _make_gp(self, d: int) -> _ExactGP:
+        """The GPyTorch model that :meth:`fit` optimises (a subclass may change the kernel)."""
+        return _ExactGP(None, None, self._likelihood, d, (1e-3, 1e3))
 
     # ------------------------------------------------------------------ data
     @property
@@ -498,7 +504,25 @@ class GPRewardModel:
             ShapeError, ValueRangeError: naming ``outcomes``; nothing is merged then.
         """
         x = self.as_outcomes(outcomes)
-        self._stats.merge(x.detach().cpu().numpy())
+        self._stats.merge(self._rows(x))
+
+    def _rows(self, x: Any) -> np.ndarray:
+        """The rows of checked inputs that feed the scaling statistics, ``(n, d)`` numpy."""
+        return x.detach().cpu().numpy()
+
+    def concat_inputs(self, *inputs: Any) -> Any:
+        """Checked inputs (from :meth:`as_outcomes`) joined in order (``torch.cat`` here)."""
+        return torch.cat(list(inputs))
+
+    @property
+    def prior_mean(self) -> float:
+        """The prior mean of a rating (the rating mean the model standardises with)."""
+        return float(self._y_mean)
+
+    @property
+    def rating_scale(self) -> float:
+        """The rating std the model standardises with (1.0 without standardising)."""
+        return float(self._y_std)
 
     def add(self, outcomes: Any, ratings: Any, observe: bool = True) -> None:
         """Add rated outcomes to the training set (no re-fit).
@@ -518,8 +542,8 @@ class GPRewardModel:
         x = self.as_outcomes(outcomes)
         y = self._as_ratings(ratings, x.shape[0])
         if observe:
-            self._stats.merge(x.detach().cpu().numpy())
-        self._x = torch.cat([self._x, x])
+            self._stats.merge(self._rows(x))
+        self._x = self.concat_inputs(self._x, x)
         self._y = torch.cat([self._y, y])
         if not self._fitted:
             self._refresh_transforms()
@@ -534,7 +558,7 @@ class GPRewardModel:
             stats = self._stats
             if stats.count == 0 and self.n_ratings > 0:
                 stats = _Stats(0, np.zeros(d), np.zeros(d))
-                stats.merge(self._x.detach().cpu().numpy())
+                stats.merge(self._rows(self._x))
             std = stats.std
             std = np.where(std > 1e-12, std, 1.0)
             self._x_shift = torch.as_tensor(stats.mean, dtype=self.dtype, device=self.device)
@@ -677,7 +701,7 @@ class GPRewardModel:
         if self.n_ratings == 0:
             raise NotFittedError("fit: the model has no ratings; add(outcomes, ratings) first")
         self._refresh_transforms()
-        x, y = self._scale_x(self._x), self._scaled_y()
+        x, y = self._fit_inputs(), self._scaled_y()
         self._gp.set_train_data(x, y, strict=False)
         mll = gpytorch.mlls.ExactMarginalLogLikelihood(self._likelihood, self._gp)
         if self._degenerate():
@@ -726,6 +750,10 @@ class GPRewardModel:
         out = {k: v for k, v in self._raw_hyperparameters().items()}
         out["mll"] = best[0]
         return out
+
+    def _fit_inputs(self) -> torch.Tensor:
+        """The training inputs of the GPyTorch model (the scaled rated outcomes)."""
+        return self._scale_x(self._x)
 
     def _fit_degenerate(
         self, mll: gpytorch.mlls.ExactMarginalLogLikelihood, x: torch.Tensor, y: torch.Tensor
@@ -805,13 +833,21 @@ class GPRewardModel:
     # ------------------------------------------------------------ prediction
     def _kernel(self, z1: torch.Tensor, z2: torch.Tensor) -> torch.Tensor:
         """Prior covariance in internal units between scaled outcomes, ``(n1, n2)``."""
-        ls, os_, _ = self._internal()
+        return self._unit_kernel(z1, z2).mul_(self._internal()[1])
+
+    def _unit_kernel(self, z1: torch.Tensor, z2: torch.Tensor) -> torch.Tensor:
+        """exp(−½‖(z1 − z2)/ℓ‖²) between scaled outcomes, ``(n1, n2)`` (outputscale 1)."""
+        ls = self._internal()[0]
         a = z1 / ls
         b = z2 / ls
-        # in place: ‖a‖² + ‖b‖² − 2abᵀ, then os·exp(−½·); one (n1, n2) buffer
+        # in place: ‖a‖² + ‖b‖² − 2abᵀ, then exp(−½·); one (n1, n2) buffer
         out = torch.addmm((b * b).sum(-1)[None, :], a, b.T, beta=1.0, alpha=-2.0)
-        out.add_((a * a).sum(-1)[:, None]).clamp_(min=0.0).mul_(-0.5).exp_()
-        return out.mul_(os_)
+        return out.add_((a * a).sum(-1)[:, None]).clamp_(min=0.0).mul_(-0.5).exp_()
+
+    def _prior_variance(self, z: Any) -> torch.Tensor:
+        """k(z, z), the prior variance at each scaled input, internal units, ``(n,)``."""
+        os_ = self._internal()[1]
+        return torch.full((len(z),), os_, dtype=self.dtype, device=self.device)
 
     def _factor(self) -> tuple[torch.Tensor, torch.Tensor] | None:
         """Cached (L, α) with L Lᵀ = K + βI and α = (K + βI)⁻¹ y (internal units)."""
@@ -828,30 +864,42 @@ class GPRewardModel:
             self._cache = (chol, alpha)
         return self._cache
 
+    def _offset(self, x: Any) -> float | torch.Tensor:
+        """The prior mean of a rating of each checked input ``x`` (ȳ for every outcome)."""
+        return self._y_mean
+
     def _latent_moments(
-        self, z: torch.Tensor, keep_factor: bool = False, with_var: bool = True
+        self,
+        z: torch.Tensor,
+        keep_factor: bool = False,
+        with_var: bool = True,
+        offset: float | torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
-        """Latent mean/variance at scaled outcomes ``z`` (N, d), in rating units."""
-        _, os_, _ = self._internal()
+        """Latent mean/variance at scaled outcomes ``z`` (N, d), in rating units.
+
+        ``offset``: the prior mean of each input's rating (default ȳ).
+        """
+        offset = self._y_mean if offset is None else offset
         factor = self._factor()
-        n = z.shape[0]
+        n = len(z)
         if factor is None:
-            mean = torch.full((n,), self._y_mean, dtype=self.dtype, device=self.device)
-            var = torch.full((n,), os_ * self._y_std**2, dtype=self.dtype, device=self.device)
-            return mean, (var if with_var else None), None
+            mean = torch.zeros(n, dtype=self.dtype, device=self.device) + offset
+            var = self._prior_variance(z) * self._y_std**2 if with_var else None
+            return mean, var, None
         chol, alpha = factor
         zx = self._scale_x(self._x)
         means, variances, factors = [], [], []
         for start in range(0, n, _PREDICT_CHUNK):
-            kxo = self._kernel(zx, z[start : start + _PREDICT_CHUNK])  # (m, chunk)
+            zc = z[start : start + _PREDICT_CHUNK]
+            kxo = self._kernel(zx, zc)  # (m, chunk)
             means.append(kxo.T @ alpha)
             if with_var or keep_factor:
                 v = torch.linalg.solve_triangular(chol, kxo, upper=False)
                 if with_var:
-                    variances.append((os_ - (v * v).sum(0)).clamp_min(0.0))
+                    variances.append((self._prior_variance(zc) - (v * v).sum(0)).clamp_min(0.0))
                 if keep_factor:
                     factors.append(v)
-        mean = torch.cat(means) * self._y_std + self._y_mean
+        mean = torch.cat(means) * self._y_std + offset
         var = torch.cat(variances) * self._y_std**2 if with_var else None
         v_all = torch.cat(factors, dim=1) if keep_factor else None
         return mean, var, v_all
@@ -869,8 +917,8 @@ class GPRewardModel:
         Returns:
             ``(mean, std)``, two ``(N,)`` float64 tensors in rating units.
         """
-        z = self._scale_x(self.as_outcomes(outcomes))
-        mean, var, _ = self._latent_moments(z)
+        x = self.as_outcomes(outcomes)
+        mean, var, _ = self._latent_moments(self._scale_x(x), offset=self._offset(x))
         assert var is not None
         if observation_noise:
             var = var + self.noise
@@ -878,8 +926,8 @@ class GPRewardModel:
 
     def mean(self, outcomes: Any) -> torch.Tensor:
         """Posterior mean μ(o) only (the reward given to the agent), ``(N,)`` rating units."""
-        z = self._scale_x(self.as_outcomes(outcomes))
-        return self._latent_moments(z, with_var=False)[0]
+        x = self.as_outcomes(outcomes)
+        return self._latent_moments(self._scale_x(x), with_var=False, offset=self._offset(x))[0]
 
     def posterior(self, outcomes: Any) -> GPPosterior:
         """Latent posterior at ``outcomes`` ``(N, d)`` with on-demand covariance columns."""
@@ -899,27 +947,27 @@ class GPRewardModel:
         x = self.as_outcomes(outcomes)
         y = self._as_ratings(ratings, x.shape[0])
         new = self._copy()
-        new._x = torch.cat([self._x, x])
+        new._x = self.concat_inputs(self._x, x)
         new._y = torch.cat([self._y, y])
         new._fitted = True  # freeze the transforms: a fantasy never refreshes them
         new._cache = None
         return new
 
     def _copy(self) -> GPRewardModel:
-        new = GPRewardModel(
-            self.outcome_dim,
-            standardize=self.standardize,
-            scale_outcomes=self.scale_outcomes,
-            device=self.device,
-            noise_floor=self.noise_floor,
-            n_restarts=self.n_restarts,
-            max_iter=self.max_iter,
-            seed=self.seed,
-            optimizer=self.optimizer,
-            hyperpriors=self.hyperpriors or None,
-        )
-        new._restore(self.state_dict())
+        state = self.state_dict()
+        new = type(self)._from_state(state, self.device)
+        new._restore(state)
         return new
+
+    @classmethod
+    def _from_state(cls, state: Mapping[str, Any], device: torch.device) -> GPRewardModel:
+        """A model built with the configuration of a (checked) state, not yet restored."""
+        return cls(device=device, **dict(state["config"]))
+
+    @classmethod
+    def _check_state(cls, state: Any) -> dict[str, Any]:
+        """A state read from a file, checked completely (see :meth:`load_state_dict`)."""
+        return _validate_state(state, None)
 
     # ------------------------------------------------------------ save/load
     def state_dict(self) -> dict[str, Any]:
@@ -938,7 +986,7 @@ class GPRewardModel:
                 "optimizer": self.optimizer,
                 "hyperpriors": {k: list(v) for k, v in self.hyperpriors.items()} or None,
             },
-            "train_x": self._x.cpu(),
+            "train_x": self._train_x_state(),
             "train_y": self._y.cpu(),
             "stats_count": self._stats.count,
             "stats_mean": torch.as_tensor(self._stats.mean),
@@ -952,6 +1000,10 @@ class GPRewardModel:
             "outputscale": os_,
             "noise": noise,
         }
+
+    def _train_x_state(self) -> torch.Tensor:
+        """The rated inputs as one CPU tensor of the state (the outcomes here)."""
+        return self._x.cpu()
 
     def load_state_dict(self, state: Mapping[str, Any]) -> None:
         """Restore from :meth:`state_dict` (its ``config`` must match ``outcome_dim``).
@@ -1027,13 +1079,13 @@ class GPRewardModel:
         try:
             state = torch.load(Path(path), map_location="cpu", weights_only=True)
         except Exception as exc:  # any parse failure of an untrusted file
-            raise StoreError(f"path: cannot read a GPRewardModel from {path!s}: {exc}") from exc
+            raise StoreError(f"path: cannot read a {cls.__name__} from {path!s}: {exc}") from exc
         try:
-            clean = _validate_state(state, None)
-            model = cls(device=dev, **dict(clean["config"]))
+            clean = cls._check_state(state)
+            model = cls._from_state(clean, dev)
             model._restore(clean)
         except ARLError as exc:
-            raise StoreError(f"path: {path!s} is not a valid GPRewardModel file: {exc}") from exc
+            raise StoreError(f"path: {path!s} is not a valid {cls.__name__} file: {exc}") from exc
         return model
 
     def __repr__(self) -> str:

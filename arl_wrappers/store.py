@@ -22,6 +22,20 @@ Schema (version 1, kept in ``PRAGMA user_version``; the file is tagged with
             rater       TEXT    NOT NULL,
             time        REAL    NOT NULL,   -- unix seconds
             metadata    TEXT    NOT NULL)   -- JSON object
+    steps(rating_id INTEGER PRIMARY KEY REFERENCES ratings (id),
+          n_steps   INTEGER NOT NULL,       -- T
+          dim       INTEGER NOT NULL,       -- p
+          data      BLOB    NOT NULL)       -- T * p float64, little-endian, row-major
+
+``steps`` holds the ``(T, p)`` per-step features of a rated episode
+(:attr:`arl_wrappers.Episode.steps`, what a :class:`~arl_wrappers.StepRewardModel`
+is rated on), at most one row per rating, written in the rating's own transaction;
+a rating without step features has no row there. The table is additive: files
+written before it existed (version 1 too) gain it, empty, when opened, and the
+version was not bumped for it, so older arl_wrappers, which check only the
+``ratings`` table, keep reading and writing newer files (their ratings have no
+steps). A read-only older file opens without the table: its records have no steps
+and :meth:`RatingStore.add` with ``steps`` is refused.
 
 Example:
     >>> from arl_wrappers.store import RatingStore
@@ -52,7 +66,7 @@ import numpy as np
 
 from arl_wrappers._atomic import atomic_open
 from arl_wrappers._validation import as_vector, check_finite_scalar, check_range
-from arl_wrappers.episode import Episode
+from arl_wrappers.episode import Episode, as_steps
 from arl_wrappers.errors import (
     ConfigurationError,
     RatingRangeError,
@@ -89,6 +103,15 @@ CREATE TABLE ratings (
 CREATE INDEX ratings_run ON ratings (run_id, id);
 """
 
+_SCHEMA_STEPS = """
+CREATE TABLE steps (
+    rating_id INTEGER PRIMARY KEY REFERENCES ratings (id),
+    n_steps   INTEGER NOT NULL,
+    dim       INTEGER NOT NULL,
+    data      BLOB    NOT NULL
+)
+"""
+
 
 #: ``(name, declared type, NOT NULL, primary-key position)`` of each column of the
 #: ``ratings`` table at :data:`SCHEMA_VERSION`, as ``PRAGMA table_info`` reports them.
@@ -104,11 +127,35 @@ _COLUMNS_V1 = (
     ("metadata", "TEXT", 1, 0),
 )
 
+#: the same for the ``steps`` table (added to version 1 files on open, see above).
+_STEPS_COLUMNS = (
+    ("rating_id", "INTEGER", 0, 1),
+    ("n_steps", "INTEGER", 1, 0),
+    ("dim", "INTEGER", 1, 0),
+    ("data", "BLOB", 1, 0),
+)
+
+#: byte order and width of the stored step features
+_STEPS_DTYPE = np.dtype("<f8")
+
 
 def _create_v1(conn: sqlite3.Connection) -> None:
     for statement in _SCHEMA_V1.split(";"):
         if statement.strip():
             conn.execute(statement)
+    conn.execute(_SCHEMA_STEPS)
+
+
+def _has_table(conn: sqlite3.Connection, name: str) -> bool:
+    row = conn.execute(
+        "SELECT count(*) FROM sqlite_master WHERE type = 'table' AND name = ?", (name,)
+    ).fetchone()
+    return bool(row[0])
+
+
+def _is_read_only(exc: sqlite3.Error) -> bool:
+    name = str(getattr(exc, "sqlite_errorname", ""))
+    return name.startswith("SQLITE_READONLY") or "readonly" in str(exc)
 
 
 # MIGRATIONS[v] upgrades a database at schema version v to v + 1. Version 0 is an
@@ -134,6 +181,8 @@ class RatingRecord:
         time: when it was stored, unix seconds.
         metadata: free-form JSON-compatible dict (a copy; editing it changes nothing
             on disk).
+        steps: ``(T, p)`` float64 per-step features of the episode (read-only), or
+            None when the rating was stored without them.
     """
 
     id: int
@@ -144,6 +193,7 @@ class RatingRecord:
     rater: str
     time: float
     metadata: dict[str, Any] = field(default_factory=dict)
+    steps: np.ndarray | None = None
 
     @property
     def outcome_dim(self) -> int:
@@ -162,6 +212,11 @@ class RatingRecord:
             and self.rater == other.rater
             and self.time == other.time
             and self.metadata == other.metadata
+            and (
+                self.steps is None
+                if other.steps is None
+                else self.steps is not None and np.array_equal(self.steps, other.steps)
+            )
         )
 
     __hash__ = None  # type: ignore[assignment]  # mutable metadata: not hashable
@@ -215,6 +270,27 @@ def _parse_outcome(text: Any, dim: Any) -> np.ndarray:
     return vec
 
 
+def _parse_steps(rating_id: Any, n_steps: Any, dim: Any, data: Any) -> np.ndarray | None:
+    """A stored ``steps`` row as a finite ``(n_steps, dim)`` float64 array (None: no row)."""
+    if rating_id is None:  # LEFT JOIN without a steps row: the rating has no steps
+        return None
+    for what, value in (("n_steps", n_steps), ("dim", dim)):
+        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+            raise _CorruptRow(f"steps {what} is {value!r}, expected an int >= 1")
+    if not isinstance(data, bytes):
+        raise _CorruptRow(f"steps data is a {type(data).__name__}, expected a BLOB")
+    want = n_steps * dim * _STEPS_DTYPE.itemsize
+    if len(data) != want:
+        raise _CorruptRow(
+            f"steps data has {len(data)} bytes, expected {want} for n_steps {n_steps} x "
+            f"dim {dim} float64 values"
+        )
+    arr = np.frombuffer(data, dtype=_STEPS_DTYPE).astype(np.float64).reshape(n_steps, dim)
+    if not np.all(np.isfinite(arr)):
+        raise _CorruptRow("steps data has NaN/inf entries")
+    return arr
+
+
 def _parse_number(value: Any, what: str) -> float:
     """A stored REAL column (``rating``, ``time``) as a finite float."""
     if isinstance(value, bool) or not isinstance(value, int | float):
@@ -262,7 +338,9 @@ class RatingStore:
         StoreError: (naming ``path``) the path is not a str/PathLike, cannot be
             opened, is not an SQLite file, is an SQLite file of another application,
             has a schema version newer than :data:`SCHEMA_VERSION`, or is tagged as a
-            rating store but its ``ratings`` table lacks or changes columns.
+            rating store but its ``ratings`` (or ``steps``) table lacks or changes
+            columns. A file without the ``steps`` table gains it (see the module
+            docstring).
         ShapeError: (naming ``outcome_dim``) the declared ``outcome_dim`` differs
             from the d of the ratings already stored in the run.
 
@@ -306,6 +384,8 @@ class RatingStore:
         self.path: Path | str = ":memory:" if self._in_memory else Path(path)
         self._lock = threading.RLock()
         self._conn: sqlite3.Connection | None = None
+        #: whether the file has the ``steps`` table (False: a read-only older file)
+        self._has_steps = False
         try:
             self._conn = sqlite3.connect(
                 str(self.path),
@@ -371,30 +451,64 @@ class RatingStore:
             except BaseException:
                 conn.execute("ROLLBACK")
                 raise
-        self._check_schema(conn)
+        self._check_schema(conn, "ratings", _COLUMNS_V1)
+        self._has_steps = self._ensure_steps_table(conn)
+        if self._has_steps:
+            self._check_schema(conn, "steps", _STEPS_COLUMNS)
 
-    def _check_schema(self, conn: sqlite3.Connection) -> None:
-        """Refuse a file tagged as a rating store whose ``ratings`` table is not the
-        schema of :data:`SCHEMA_VERSION` (a hand-edited or foreign file)."""
+    def _ensure_steps_table(self, conn: sqlite3.Connection) -> bool:
+        """Create the ``steps`` table in a file written before it existed.
+
+        Returns False (and leaves the file as it is) when the file lacks the table and
+        cannot be written: such a read-only older store still reads, without steps.
+        """
+        if _has_table(conn, "steps"):
+            return True
+        conn.execute("BEGIN IMMEDIATE")
+        try:
+            # Re-check under the write lock: another process may have added it.
+            if not _has_table(conn, "steps"):
+                conn.execute(_SCHEMA_STEPS)
+            conn.execute("COMMIT")
+        except sqlite3.Error as exc:
+            if conn.in_transaction:
+                conn.execute("ROLLBACK")
+            if _is_read_only(exc):
+                return False
+            raise
+        except BaseException:
+            if conn.in_transaction:
+                conn.execute("ROLLBACK")
+            raise
+        return True
+
+    def _check_schema(
+        self,
+        conn: sqlite3.Connection,
+        table: str,
+        columns: tuple[tuple[str, str, int, int], ...],
+    ) -> None:
+        """Refuse a file tagged as a rating store whose ``table`` (``ratings``, ``steps``)
+        is not the schema of :data:`SCHEMA_VERSION` (a hand-edited or foreign file)."""
         found = tuple(
             (str(name), str(kind).upper(), int(notnull), int(pk))
-            for _, name, kind, notnull, _, pk in conn.execute("PRAGMA table_info(ratings)")
+            for _, name, kind, notnull, _, pk in conn.execute(f"PRAGMA table_info({table})")
         )
-        if found == _COLUMNS_V1:
+        if found == columns:
             return
         where = f"{str(self.path)!r}"
         if not found:
             raise StoreError(
                 f"path: {where} is tagged as a rating store (schema version "
-                f"{SCHEMA_VERSION}) but has no 'ratings' table"
+                f"{SCHEMA_VERSION}) but has no {table!r} table"
             )
-        want = {c[0]: c for c in _COLUMNS_V1}
+        want = {c[0]: c for c in columns}
         have = {c[0]: c for c in found}
         missing = [n for n in want if n not in have]
         extra = [n for n in have if n not in want]
         changed = [n for n in want if n in have and have[n] != want[n]]
         raise StoreError(
-            f"path: {where} is tagged as a rating store but its 'ratings' table does not "
+            f"path: {where} is tagged as a rating store but its {table!r} table does not "
             f"match schema version {SCHEMA_VERSION}: missing columns {missing}, unexpected "
             f"columns {extra}, columns of another type/constraint {changed}"
         )
@@ -424,14 +538,16 @@ class RatingStore:
             except sqlite3.Error as exc:
                 raise StoreError(f"path: cannot read {str(self.path)!r}: {exc}") from exc
 
-    def _run_filter(self, run_id: str | None) -> tuple[str, tuple[Any, ...]]:
+    def _run_filter(
+        self, run_id: str | None, column: str = "run_id"
+    ) -> tuple[str, tuple[Any, ...]]:
         """SQL WHERE clause and parameters selecting ``run_id`` (None: this run)."""
         if run_id is None:
-            return "WHERE run_id = ?", (self.run_id,)
+            return f"WHERE {column} = ?", (self.run_id,)
         _check_text(run_id, "run_id")
         if run_id == _ALL_RUNS:
             return "", ()
-        return "WHERE run_id = ?", (run_id,)
+        return f"WHERE {column} = ?", (run_id,)
 
     def close(self) -> None:
         """Close the connection (idempotent). Later calls raise :class:`StoreError`."""
@@ -495,6 +611,35 @@ class RatingStore:
             )
         return dim
 
+    @property
+    def step_dim(self) -> int | None:
+        """p of this run's stored step features (that of its first rating with steps;
+        :meth:`add` refuses others), else None (no rating of the run has steps)."""
+        with self._lock:
+            conn = self._connection()
+            if not self._has_steps:
+                return None
+            try:
+                return self._stored_step_dim(conn)
+            except sqlite3.Error as exc:
+                raise StoreError(f"path: cannot read {str(self.path)!r}: {exc}") from exc
+
+    def _stored_step_dim(self, conn: sqlite3.Connection) -> int | None:
+        """p of the first stored step features of this run (None: none yet)."""
+        rows = conn.execute(
+            "SELECT r.id, r.episode_id, s.dim FROM ratings r JOIN steps s "
+            "ON s.rating_id = r.id WHERE r.run_id = ? ORDER BY r.id LIMIT 1",
+            (self.run_id,),
+        ).fetchall()
+        if not rows:
+            return None
+        row_id, episode_id, dim = rows[0]
+        if isinstance(dim, bool) or not isinstance(dim, int) or dim < 1:
+            raise self._corrupt(
+                row_id, self.run_id, episode_id, f"steps dim is {dim!r}, expected an int >= 1"
+            )
+        return dim
+
     def _corrupt(self, row_id: Any, run_id: Any, episode_id: Any, why: str) -> StoreError:
         return StoreError(
             f"path: {str(self.path)!r} holds a corrupt rating: row id {row_id!r} "
@@ -515,6 +660,8 @@ class RatingStore:
                 conn.execute("BEGIN IMMEDIATE")
                 try:
                     conn.execute("DELETE FROM ratings WHERE 0")
+                    if self._has_steps:
+                        conn.execute("DELETE FROM steps WHERE 0")
                 finally:
                     if conn.in_transaction:
                         conn.execute("ROLLBACK")
@@ -534,11 +681,13 @@ class RatingStore:
         rater: str = "unknown",
         metadata: Mapping[str, Any] | None = None,
         time: float | None = None,
+        steps: Any = None,
     ) -> RatingRecord:
         """Validate one rating, store it durably, and return the stored record.
 
-        The row is INSERTed and COMMITted (fsync'ed) before this returns, so a
-        returned rating survives a crash of the process.
+        The row (and its step features) is INSERTed and COMMITted (fsync'ed) in one
+        transaction before this returns, so a returned rating survives a crash of the
+        process, and no crash leaves a rating without its steps or steps without it.
 
         Args:
             outcome: ``(d,)`` finite outcome vector of the rated episode; d must
@@ -549,16 +698,24 @@ class RatingStore:
             metadata: optional JSON-serialisable mapping (numpy scalars/arrays are
                 converted to Python numbers/lists; NaN/inf are rejected).
             time: unix seconds; defaults to now.
+            steps: optional ``(T, p)`` finite per-step features of the episode (what a
+                :class:`~arl_wrappers.StepRewardModel` is rated on), stored bit-exact
+                as float64; p must match the run's earlier step features. The
+                outcome is still stored (a step model's episodes carry a summary
+                vector of one length throughout the run).
 
         Returns:
             The :class:`RatingRecord` as stored, with its row ``id``.
 
         Raises:
             ValueRangeError: non-finite/empty ``outcome``, non-finite ``rating`` or
-                ``time``, empty ``episode_id``/``rater``, bad ``metadata``.
+                ``time``, empty ``episode_id``/``rater``, bad ``metadata``,
+                non-numeric or non-finite ``steps``.
             RatingRangeError: ``rating`` outside ``rating_range``.
-            ShapeError: ``outcome`` not 1-D or of another d than the run's.
-            StoreError: the database cannot be written.
+            ShapeError: ``outcome`` not 1-D or of another d than the run's; ``steps``
+                not ``(T >= 1, p >= 1)`` or of another p than the run's.
+            StoreError: the database cannot be written (or, with ``steps``, is a
+                read-only file without the ``steps`` table).
         """
         vec = as_vector(outcome, "outcome")
         value = check_finite_scalar(rating, "rating")
@@ -583,8 +740,15 @@ class RatingStore:
                 f"got {dim}"
             )
         outcome_json = json.dumps(vec.tolist())
+        arr = None if steps is None else as_steps(steps, "steps")
+        blob = None if arr is None else arr.astype(_STEPS_DTYPE).tobytes()
         with self._lock:
             conn = self._connection()
+            if arr is not None and not self._has_steps:
+                raise StoreError(
+                    f"path: cannot write step features to {str(self.path)!r}: the file "
+                    "predates the 'steps' table and could not be upgraded (read-only)"
+                )
             try:
                 conn.execute("BEGIN IMMEDIATE")
                 try:
@@ -594,6 +758,13 @@ class RatingStore:
                             f"outcome: expected {stored} entries (the outcome_dim of run "
                             f"{self.run_id!r}), got {dim}"
                         )
+                    if arr is not None:
+                        step_dim = self._stored_step_dim(conn)
+                        if step_dim is not None and step_dim != arr.shape[1]:
+                            raise ShapeError(
+                                f"steps: expected step features of {step_dim} entries (those "
+                                f"of run {self.run_id!r}), got {arr.shape[1]}"
+                            )
                     cur = conn.execute(
                         "INSERT INTO ratings (run_id, episode_id, outcome, outcome_dim, "
                         "rating, rater, time, metadata) VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
@@ -609,6 +780,11 @@ class RatingStore:
                         ),
                     )
                     row_id = cur.lastrowid
+                    if arr is not None:
+                        conn.execute(
+                            "INSERT INTO steps (rating_id, n_steps, dim, data) VALUES (?, ?, ?, ?)",
+                            (row_id, int(arr.shape[0]), int(arr.shape[1]), blob),
+                        )
                     conn.execute("COMMIT")
                 except BaseException:
                     if conn.in_transaction:
@@ -618,6 +794,8 @@ class RatingStore:
                 raise StoreError(f"path: cannot write to {str(self.path)!r}: {exc}") from exc
         out = vec.copy()
         out.setflags(write=False)
+        if arr is not None:
+            arr.setflags(write=False)  # as_steps made it: a copy of the caller's array
         return RatingRecord(
             id=int(row_id),  # type: ignore[arg-type]
             run_id=self.run_id,
@@ -627,6 +805,7 @@ class RatingStore:
             rater=rater,
             time=stamp,
             metadata=json.loads(meta_json),
+            steps=arr,
         )
 
     def add_episode(
@@ -640,10 +819,11 @@ class RatingStore:
     ) -> RatingRecord:
         """Store a rating of an :class:`~arl_wrappers.Episode` (see :meth:`add`).
 
-        Its ``outcome`` and ``episode_id`` are used; when the episode's
-        ``true_return`` is known it is added to the metadata as ``"true_return"``
-        (unless ``metadata`` already has that key), for later analysis of the
-        ratings against the env's own return.
+        Its ``outcome``, ``episode_id`` and ``steps`` (when not None: stored with the
+        rating, in its transaction) are used; when the episode's ``true_return`` is
+        known it is added to the metadata as ``"true_return"`` (unless ``metadata``
+        already has that key), for later analysis of the ratings against the env's
+        own return.
         """
         if not isinstance(episode, Episode):
             raise ConfigurationError(
@@ -666,23 +846,32 @@ class RatingStore:
             rater=rater,
             metadata=meta,
             time=time,
+            steps=episode.steps,
         )
 
     # ------------------------------------------------------------------ reading
 
     def _iter_rows(self, run_id: str | None) -> Iterator[tuple[Any, ...]]:
-        where, params = self._run_filter(run_id)
+        """Rows of ``ratings`` with their ``steps`` row (NULLs: none), one query."""
+        where, params = self._run_filter(run_id, "r.run_id")
+        if self._has_steps:
+            steps_cols = "s.rating_id, s.n_steps, s.dim, s.data"
+            join = "LEFT JOIN steps s ON s.rating_id = r.id"
+        else:  # a read-only file from before the steps table
+            steps_cols, join = "NULL, NULL, NULL, NULL", ""
         yield from self._query(
-            "SELECT id, run_id, episode_id, outcome, outcome_dim, rating, rater, time, "
-            f"metadata FROM ratings {where} ORDER BY id",
+            "SELECT r.id, r.run_id, r.episode_id, r.outcome, r.outcome_dim, r.rating, "
+            f"r.rater, r.time, r.metadata, {steps_cols} FROM ratings r {join} {where} "
+            "ORDER BY r.id",
             params,
         )
 
     def _record(self, row: tuple[Any, ...]) -> RatingRecord:
         """Parse one stored row; a tampered value raises :class:`StoreError`."""
-        row_id, run, ep_id, outcome_json, dim, rating, rater, stamp, meta_json = row
+        row_id, run, ep_id, outcome_json, dim, rating, rater, stamp, meta_json = row[:9]
         try:
             vec = _parse_outcome(outcome_json, dim)
+            steps = _parse_steps(*row[9:])
             record = RatingRecord(
                 id=int(row_id),
                 run_id=_parse_text(run, "run_id"),
@@ -692,10 +881,13 @@ class RatingStore:
                 rater=_parse_text(rater, "rater"),
                 time=_parse_number(stamp, "time"),
                 metadata=_parse_metadata(meta_json),
+                steps=steps,
             )
         except _CorruptRow as exc:
             raise self._corrupt(row_id, run, ep_id, str(exc)) from None
         vec.setflags(write=False)
+        if steps is not None:
+            steps.setflags(write=False)
         return record
 
     def records(self, run_id: str | None = None) -> list[RatingRecord]:
@@ -707,7 +899,9 @@ class RatingStore:
         Raises:
             StoreError: (naming ``path`` and the row's id, episode_id and run_id) a
                 stored row does not parse: broken JSON, an outcome whose length is
-                not its ``outcome_dim``, NaN/inf values, non-numeric ratings/times.
+                not its ``outcome_dim``, NaN/inf values, non-numeric ratings/times,
+                step features whose byte length is not ``n_steps * dim * 8`` or
+                whose ``n_steps``/``dim`` are not ints >= 1.
         """
         return [self._record(row) for row in self._iter_rows(run_id)]
 
@@ -783,7 +977,8 @@ class RatingStore:
         metadata`` (``time`` in unix seconds, ``metadata`` as a JSON object). Floats
         are written with ``repr`` so they read back exactly. With ``run_id="all"``
         over runs of different d there are ``max d`` outcome columns and shorter
-        outcomes leave the extra cells empty.
+        outcomes leave the extra cells empty. Step features
+        (:attr:`RatingRecord.steps`) are not exported: they stay in the store only.
 
         The file is written atomically (a temp file beside it, fsync'ed, then renamed
         over ``path``): a failed export leaves an earlier file at ``path`` as it was.

@@ -37,6 +37,21 @@ Outcome functions, two modes:
   o = ``next[observation_keys[0]].flatten()[index]`` at the last step — no
   trajectory is stored.
 
+Per-step rewards (a :class:`~arl_wrappers.StepRewardModel` learner, or
+``step_features=`` given): the transform also computes the step features
+ψ_t = ψ(s_t, a_t, s_{t+1}) at every step and writes them under ``("next",``
+:data:`STEP_KEY` ``)`` ``(*batch, p)`` float64, with the step's number within its
+episode under :data:`STEP_COUNT_KEY` ``(*batch, 1)`` int64; the Episode built at the
+episode end carries the episode's ``(T, p)`` steps. The default features are
+:class:`~arl_wrappers.step_features.FlatStepFeatures` of the env's Gymnasium spaces
+when the transform's parent is a ``GymEnv`` whose entries it reads unchanged, else a
+flattening of the TorchRL specs of ``observation_keys`` and ``action_key``
+(Categorical one-hot); pass ``step_features=`` when neither fits. With a step-model
+learner the reward at each step is μ_f(ψ_t) (plus ``model.episode_offset`` at the
+episode's last step, so an episode's rewards add up to its predicted rating); in the
+outcome-only mode it is 0 and :func:`relabel` rewrites every step. Without an outcome
+function (``outcome_fn=None``) an episode's outcome is the mean of its steps.
+
 Batched envs: the transform works on any batch size (its state is one record per
 env of the batch, flattened row-major), so it can sit outside a ``SerialEnv`` /
 ``ParallelEnv`` (in the main process, with a learner) or inside each worker's
@@ -48,6 +63,7 @@ from __future__ import annotations
 
 import math
 import uuid
+from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
@@ -59,13 +75,23 @@ from arl_wrappers._optional import optional_imports
 
 with optional_imports("torchrl", feature="arl_wrappers.torchrl"):
     from tensordict import TensorDictBase
-    from torchrl.data import Composite, Unbounded
+    from torchrl.data import (
+        Composite,
+        Unbounded,
+    )
     from torchrl.envs.transforms import Transform
 
 from arl_wrappers.episode import Episode, Trajectory
 from arl_wrappers.errors import ConfigurationError, ShapeError
 from arl_wrappers.outcomes import compute_outcome
 from arl_wrappers.outcomes import outcome_dim as _outcome_fn_dim
+from arl_wrappers.step_features import FlatStepFeatures, StepFeatures, compute_step
+from arl_wrappers.torchrl_features import (
+    _STEP_FEATURES_HINT,
+    GymStepFeatures,
+    SpecStepFeatures,
+    _GymValue,
+)
 
 if TYPE_CHECKING:
     from arl_wrappers.acquisition import PolicyUpdate
@@ -74,6 +100,8 @@ if TYPE_CHECKING:
 __all__ = [
     "OUTCOME_KEY",
     "RETURN_KEY",
+    "STEP_COUNT_KEY",
+    "STEP_KEY",
     "ActiveRewardTransform",
     "RelabelResult",
     "relabel",
@@ -83,12 +111,19 @@ OUTCOME_KEY = "arl_outcome"
 """Observation entry with the episode's outcome ``(*batch, d)`` float64 (0 off episode ends)."""
 RETURN_KEY = "arl_env_return"
 """Observation entry with the env's own return ``(*batch, 1)`` float64 (0 off episode ends)."""
+STEP_KEY = "arl_step"
+"""Observation entry with the step features ψ_t ``(*batch, p)`` float64 (0 after a reset)."""
+STEP_COUNT_KEY = "arl_step_count"
+"""Observation entry ``(*batch, 1)`` int64: the step's number within its episode (1 … T; 0
+after a reset); :func:`relabel` finds where an episode began with it."""
 
 Index = int | slice | Sequence[int]
 NestedKey = str | tuple[str, ...]
 
 
 def _is_index(value: Any) -> bool:
+    if isinstance(value, bool):
+        return False
     if isinstance(value, int | np.integer | slice):
         return True
     return (
@@ -112,40 +147,59 @@ class _Record:
 
     traj: Trajectory = field(default_factory=Trajectory)
     ret: float = 0.0
+    steps: list[np.ndarray] = field(default_factory=list)
+    prev_obs: Any = None
 
 
 class ActiveRewardTransform(Transform):
-    """Adds the episode outcome and replaces the reward by a sparse terminal μ(o).
+    """Adds the episode outcome and replaces the reward by a sparse terminal μ(o)
+    (or, with a step model, a per-step μ_f(ψ_t)).
 
     Args:
         outcome_fn: ``fn(traj) -> (d,)`` over the accumulated
-            :class:`~arl_wrappers.Trajectory`, or an index (int / slice / ints) into
-            the flattened final observation of ``observation_keys[0]``.
+            :class:`~arl_wrappers.Trajectory`, an index (int / slice / ints) into
+            the flattened final observation of ``observation_keys[0]``, or None (only
+            when step features are recorded): the outcome is the mean of the episode's
+            step features (d = p).
         learner: an :class:`~arl_wrappers.ActiveRewardLearner` (frozen or updated by
-            the trainer) whose μ(o) rewards each episode's last step; None for the
-            outcome-only mode (reward 0 everywhere; :func:`relabel` writes μ(o)).
-        outcome_dim: d; default the learner's ``model.outcome_dim``, else what the
-            outcome function states, else resolved from the observation spec.
+            the trainer) whose μ(o) rewards each episode's last step — with a
+            :class:`~arl_wrappers.StepRewardModel`, whose ``step_reward(ψ_t)`` rewards
+            every step (plus ``model.episode_offset`` at the last) —; None for the
+            outcome-only mode (reward 0 everywhere; :func:`relabel` writes the rewards).
+        outcome_dim: d; default the learner's ``model.outcome_dim`` (outcome models),
+            else what the outcome function states, else resolved from the observation spec.
         observation_keys: tensordict entries recorded as observations.
         action_key: the action entry recorded as the trajectory's actions.
         info_keys: ``"next"`` entries recorded into each step's info dict.
         reward_key: the reward entry replaced (``in_keys``).
         done_key: the entry marking an episode's last step.
+        step_features: record ψ_t = ψ(s_t, a_t, s_{t+1}) at each step: a
+            :class:`~arl_wrappers.step_features.StepFeatures` / callable
+            ``fn(obs, action, next_obs) -> (p,)`` (``obs`` as recorded: one observation
+            key -> its array, several -> a dict; ``action`` the tensordict's action as
+            an array), True for the default features (see the module docs), or None:
+            the default features when the learner's model is a StepRewardModel, no step
+            features otherwise. Needed (True is enough) on outcome-only workers whose
+            batches a step-model learner relabels.
+        keep_episodes: how many of the latest finished episodes :meth:`pop_episodes`
+            keeps (older ones are dropped).
 
     The learner is used in place (never copied; :meth:`clone` shares it): updates the
-    trainer makes to it apply from the next episode end on. Inside a
-    ``SerialEnv``/``ParallelEnv`` worker a transform holding a learner is refused
-    (:class:`~arl_wrappers.errors.ConfigurationError`): use the outcome-only mode
-    there and :func:`relabel` in the trainer.
+    trainer makes to it apply from the next episode end (step model: the next step)
+    on. Inside a ``SerialEnv``/``ParallelEnv`` worker a transform holding a learner is
+    refused (:class:`~arl_wrappers.errors.ConfigurationError`): use the outcome-only
+    mode there and :func:`relabel` in the trainer.
 
     Writes into each step's ``"next"`` data: ``reward_key`` ``(*batch, 1)``,
     :data:`OUTCOME_KEY` ``(*batch, d)`` float64 and :data:`RETURN_KEY`
-    ``(*batch, 1)`` float64 (the env's own return, monitoring only).
+    ``(*batch, 1)`` float64 (the env's own return, monitoring only); with step
+    features also :data:`STEP_KEY` ``(*batch, p)`` float64 and :data:`STEP_COUNT_KEY`
+    ``(*batch, 1)`` int64.
     """
 
     def __init__(
         self,
-        outcome_fn: Callable[[Trajectory], Any] | Index,
+        outcome_fn: Callable[[Trajectory], Any] | Index | None = None,
         learner: ActiveRewardLearner | None = None,
         *,
         outcome_dim: int | None = None,
@@ -154,6 +208,8 @@ class ActiveRewardTransform(Transform):
         info_keys: Sequence[NestedKey] = (),
         reward_key: NestedKey = "reward",
         done_key: NestedKey = "done",
+        step_features: StepFeatures | Callable[[Any, Any, Any], Any] | bool | None = None,
+        keep_episodes: int = 1024,
     ) -> None:
         super().__init__(in_keys=[reward_key], out_keys=[reward_key])
         if isinstance(observation_keys, str):
@@ -165,9 +221,57 @@ class ActiveRewardTransform(Transform):
         self.info_keys = list(info_keys)
         self.reward_key = reward_key
         self.done_key = done_key
+        if learner is not None and not callable(getattr(learner, "reward", None)):
+            raise ConfigurationError("learner: expected an ActiveRewardLearner (or None)")
+        self.learner = learner
+        #: the reward at each step is the learner's μ_f(ψ_t) (a StepRewardModel learner)
+        self.step_reward = learner is not None and bool(getattr(learner, "per_step", False))
+        if self.step_reward and not callable(getattr(learner, "step_reward", None)):
+            raise ConfigurationError(
+                "learner: a per-step learner must provide step_reward(features)"
+            )
+        self._step_fn: Callable[[Any, Any, Any], Any] | None = None
+        self._step_dim: int | None = None
+        if step_features is None:
+            self.records_steps = self.step_reward
+        elif step_features is True:
+            self.records_steps = True
+        elif callable(step_features) and not isinstance(step_features, bool):
+            self.records_steps = True
+            self._step_fn = step_features
+            dim = getattr(step_features, "dim", None)
+            if dim is not None and (
+                isinstance(dim, bool) or not isinstance(dim, int | np.integer) or dim < 1
+            ):
+                raise ConfigurationError(
+                    f"step_features: its dim must be None or an int >= 1, got {dim!r}"
+                )
+            self._step_dim = None if dim is None else int(dim)
+        else:
+            raise ConfigurationError(
+                "step_features: expected a StepFeatures / callable fn(obs, action, next_obs) "
+                f"-> (p,), True (the default features) or None, got {step_features!r}"
+            )
+        if self.step_reward:
+            model_p = getattr(learner.model, "outcome_dim", None)  # type: ignore[union-attr]
+            if model_p is not None:
+                self._set_step_dim(int(model_p), "the learner's model step_dim")
+        if (
+            isinstance(keep_episodes, bool)
+            or not isinstance(keep_episodes, int)
+            or keep_episodes < 0
+        ):
+            raise ConfigurationError(f"keep_episodes: expected an int >= 0, got {keep_episodes!r}")
+        self.keep_episodes = keep_episodes
         self.final_index: Index | None = None
         self.outcome_fn: Callable[[Trajectory], Any] | None = None
-        if _is_index(outcome_fn):
+        if outcome_fn is None:
+            if not self.records_steps:
+                raise ConfigurationError(
+                    "outcome_fn: required unless step features are recorded (a "
+                    "StepRewardModel learner, or step_features=...); got None"
+                )
+        elif _is_index(outcome_fn):
             self.final_index = outcome_fn  # type: ignore[assignment]
         elif callable(outcome_fn):
             self.outcome_fn = outcome_fn
@@ -175,16 +279,20 @@ class ActiveRewardTransform(Transform):
             raise ConfigurationError(
                 f"outcome_fn: expected a callable or an index, got {outcome_fn!r}"
             )
-        if learner is not None and not callable(getattr(learner, "reward", None)):
-            raise ConfigurationError("learner: expected an ActiveRewardLearner (or None)")
-        self.learner = learner
+        #: the outcome is the mean of the episode's step features
+        self.outcome_from_steps = outcome_fn is None
         dims = {
             "outcome_dim": outcome_dim,
             "learner.model.outcome_dim": (
-                int(learner.model.outcome_dim) if learner is not None else None
+                int(learner.model.outcome_dim)
+                if learner is not None and not self.step_reward
+                else None
             ),
             "outcome_fn.dim": (
                 _outcome_fn_dim(self.outcome_fn) if self.outcome_fn is not None else None
+            ),
+            "the step features' p (the outcome is their mean)": (
+                self._step_dim if self.outcome_from_steps else None
             ),
         }
         known = {k: v for k, v in dims.items() if v is not None}
@@ -192,6 +300,20 @@ class ActiveRewardTransform(Transform):
             raise ShapeError(f"outcome_dim: inconsistent outcome lengths {known}")
         self._dim: int | None = next(iter(known.values()), None)
         self._records: list[_Record] | None = None
+        self._new_episodes()
+
+    def _new_episodes(self) -> None:
+        self._episodes: deque[Episode] = deque(maxlen=self.keep_episodes)
+        self._id_prefix = f"trl-{uuid.uuid4().hex[:8]}"
+        self._n_episodes = 0
+
+    def _set_step_dim(self, p: int, source: str) -> None:
+        if self._step_dim is not None and p != self._step_dim:
+            raise ShapeError(
+                f"step_features: the step features have {self._step_dim} entries, but "
+                f"{source} is {p}"
+            )
+        self._step_dim = p
 
     # ------------------------------------------------------------------ specs
     @property
@@ -199,7 +321,120 @@ class ActiveRewardTransform(Transform):
         """d, or None until the observation spec resolves it."""
         return self._dim
 
+    @property
+    def step_dim(self) -> int | None:
+        """p, the step-feature length (None without step features or until resolved)."""
+        return self._step_dim
+
+    @property
+    def step_features(self) -> Callable[[Any, Any, Any], Any] | None:
+        """The step-feature function in use (None until resolved or without steps)."""
+        return self._step_fn
+
+    def _action_spec(self) -> Composite:
+        if self.parent is None:
+            raise ConfigurationError(
+                "step_features: the default features need the env's action spec, but the "
+                f"transform has no parent env; {_STEP_FEATURES_HINT}"
+            )
+        return self.parent.full_action_spec
+
+    def _gym_step_features(self, observation_spec: Composite) -> GymStepFeatures | None:
+        """FlatStepFeatures of the parent GymEnv's spaces, when its entries match them."""
+        parent = self.parent
+        if parent is None:
+            return None
+        from torchrl.envs import GymWrapper, TransformedEnv
+
+        base = parent.base_env if isinstance(parent, TransformedEnv) else parent
+        if not isinstance(base, GymWrapper):  # batched envs forward attributes: not asked
+            return None
+        gym_env = base.__dict__.get("_env")
+        obs_space = getattr(gym_env, "observation_space", None)
+        act_space = getattr(gym_env, "action_space", None)
+        try:
+            from gymnasium import spaces
+        except ImportError:  # pragma: no cover - torchrl's extra installs gymnasium
+            return None
+        if not isinstance(obs_space, spaces.Space) or not isinstance(act_space, spaces.Space):
+            return None
+        action_spec = self._action_spec()
+        if self.action_key != "action" or "action" not in action_spec:
+            return None
+        action = _GymValue(act_space, action_spec["action"], len(action_spec.shape))
+        batch_dims = len(observation_spec.shape)
+        if isinstance(obs_space, spaces.Dict):
+            if (
+                not all(isinstance(k, str) for k in self.observation_keys)
+                or set(self.observation_keys) != set(obs_space.spaces)
+                or len(self.observation_keys) < 2
+            ):
+                return None
+            if not all(k in observation_spec for k in self.observation_keys):
+                return None
+            obs: Any = {
+                k: _GymValue(obs_space[k], observation_spec[k], batch_dims)
+                for k in obs_space.spaces
+            }
+            kinds = [v.kind for v in obs.values()]
+        else:
+            if self.observation_keys != ["observation"]:
+                return None
+            if "observation" not in observation_spec:
+                return None
+            obs = _GymValue(obs_space, observation_spec["observation"], batch_dims)
+            kinds = [obs.kind]
+        if action.kind is None or any(k is None for k in kinds):
+            return None
+        try:
+            flat = FlatStepFeatures(obs_space, act_space)
+        except ConfigurationError:
+            return None
+        return GymStepFeatures(flat, obs, action)
+
+    def _zeros(self, spec: Any, batch_dims: int) -> np.ndarray:
+        """One env's zero value of a spec entry (the batch dimensions dropped)."""
+        return _numpy(spec.zero().reshape(-1, *spec.shape[batch_dims:])[0])
+
+    def _probe_step_dim(self, observation_spec: Composite) -> int:
+        """p of a user function that does not state it: ψ of the specs' zero values."""
+        try:
+            batch_dims = len(observation_spec.shape)
+            if len(self.observation_keys) == 1:
+                obs: Any = self._zeros(observation_spec[self.observation_keys[0]], batch_dims)
+            else:
+                obs = {
+                    k: self._zeros(observation_spec[k], batch_dims) for k in self.observation_keys
+                }
+            action_spec = self._action_spec()
+            action = self._zeros(action_spec[self.action_key], len(action_spec.shape))
+            psi = compute_step(self._step_fn, obs, action, obs, None)  # type: ignore[arg-type]
+        except ConfigurationError:
+            raise
+        except Exception as exc:
+            raise ConfigurationError(
+                f"step_features: cannot tell the length p of {self._step_fn!r} (calling it on "
+                f"the specs' zero values failed: {exc}); pass StepFunction(fn, dim=p)"
+            ) from exc
+        return int(psi.shape[0])
+
+    def _resolve_steps(self, observation_spec: Composite) -> None:
+        """Picks the default step features (when needed) and p."""
+        if not self.records_steps:
+            return
+        if self._step_fn is None:
+            fn: StepFeatures | None = self._gym_step_features(observation_spec)
+            if fn is None:
+                fn = SpecStepFeatures(
+                    observation_spec, self._action_spec(), self.observation_keys, self.action_key
+                )
+            self._set_step_dim(int(fn.dim), f"the default features' {fn!r} length")  # type: ignore[arg-type]
+            self._step_fn = fn
+        elif self._step_dim is None:
+            self._step_dim = self._probe_step_dim(observation_spec)
+
     def _resolve_dim(self, observation_spec: Composite) -> int:
+        self._resolve_steps(observation_spec)
         batch = observation_spec.shape
         shapes = {}
         for key in self.observation_keys:
@@ -211,6 +446,8 @@ class ActiveRewardTransform(Transform):
             shapes[key] = tuple(observation_spec[key].shape[len(batch) :])
         if self.final_index is not None:
             dim = _index_len(self.final_index, math.prod(shapes[self.observation_keys[0]]))
+        elif self.outcome_from_steps:
+            dim = self._step_dim
         else:
 
             class _Space:
@@ -228,9 +465,13 @@ class ActiveRewardTransform(Transform):
                 dim = None
         if self._dim is not None:
             if dim is not None and dim != self._dim:
+                what = (
+                    "the step features give"
+                    if self.outcome_from_steps
+                    else "the outcome function gives"
+                )
                 raise ShapeError(
-                    f"outcome_dim: {self._dim} but the outcome function gives {dim} "
-                    "on this observation spec"
+                    f"outcome_dim: {self._dim} but {what} {dim} on this observation spec"
                 )
             return self._dim
         if dim is None:
@@ -241,7 +482,9 @@ class ActiveRewardTransform(Transform):
         return self._dim
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
-        """Adds :data:`OUTCOME_KEY` ``(*batch, d)`` and :data:`RETURN_KEY` ``(*batch, 1)``."""
+        """Adds :data:`OUTCOME_KEY` ``(*batch, d)`` and :data:`RETURN_KEY` ``(*batch, 1)``
+        (with step features also :data:`STEP_KEY` ``(*batch, p)`` and
+        :data:`STEP_COUNT_KEY` ``(*batch, 1)``)."""
         dim = self._resolve_dim(observation_spec)
         batch = tuple(observation_spec.shape)
         device = observation_spec.device
@@ -251,6 +494,13 @@ class ActiveRewardTransform(Transform):
         observation_spec[RETURN_KEY] = Unbounded(
             shape=(*batch, 1), dtype=torch.float64, device=device
         )
+        if self.records_steps:
+            observation_spec[STEP_KEY] = Unbounded(
+                shape=(*batch, self._step_dim), dtype=torch.float64, device=device
+            )
+            observation_spec[STEP_COUNT_KEY] = Unbounded(
+                shape=(*batch, 1), dtype=torch.int64, device=device
+            )
         return observation_spec
 
     def transform_reward_spec(self, reward_spec: Composite) -> Composite:
@@ -275,11 +525,24 @@ class ActiveRewardTransform(Transform):
         """A copy sharing the learner, with fresh per-episode state."""
         out = super().clone()
         out._records = None
+        out._new_episodes()
+        return out
+
+    def pop_episodes(self) -> list[Episode]:
+        """The episodes finished since the last call (at most ``keep_episodes``), oldest first.
+
+        Each :class:`~arl_wrappers.Episode` holds the outcome, the env's return as
+        ``true_return``, ``info={"env": flat env index}`` and — with step features —
+        its ``(T, p)`` ``steps``. For a transform inside a batched env's workers these
+        stay in the workers: use :func:`relabel`, which rebuilds them from the batch.
+        """
+        out = list(self._episodes)
+        self._episodes.clear()
         return out
 
     def _current_dim(self) -> int:
-        """d, resolving it from the parent's observation spec on first use."""
-        if self._dim is None:
+        """d, resolving it (and p) from the parent's observation spec on first use."""
+        if self._dim is None or (self.records_steps and self._step_dim is None):
             if self.parent is None:
                 raise ConfigurationError("outcome_dim: unknown outside an env; pass outcome_dim=d")
             self._resolve_dim(self.parent.observation_spec)
@@ -303,7 +566,7 @@ class ActiveRewardTransform(Transform):
     def _reset(
         self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase
     ) -> TensorDictBase:
-        """Starts a new record for each reset env; outcome/return entries are 0."""
+        """Starts a new record for each reset env; outcome/return (/step) entries are 0."""
         batch = tensordict_reset.batch_size
         n = math.prod(batch)
         records = self._ensure_records(n)
@@ -313,11 +576,14 @@ class ActiveRewardTransform(Transform):
             flat = torch.ones(n, dtype=torch.bool)
         else:
             flat = mask.reshape(n, -1).any(-1).cpu()
+        dim = self._current_dim()
         for i in torch.nonzero(flat).flatten().tolist():
             records[i] = _Record()
-            if self.final_index is None:
-                records[i].traj.observations.append(self._observation(tensordict_reset, n, i))
-        dim = self._current_dim()
+            if self.outcome_fn is not None or self.records_steps:
+                obs = self._observation(tensordict_reset, n, i)
+                if self.outcome_fn is not None:
+                    records[i].traj.observations.append(obs)
+                records[i].prev_obs = obs
         device = tensordict_reset.device
         tensordict_reset.set(
             OUTCOME_KEY, torch.zeros((*batch, dim), dtype=torch.float64, device=device)
@@ -325,6 +591,14 @@ class ActiveRewardTransform(Transform):
         tensordict_reset.set(
             RETURN_KEY, torch.zeros((*batch, 1), dtype=torch.float64, device=device)
         )
+        if self.records_steps:
+            tensordict_reset.set(
+                STEP_KEY,
+                torch.zeros((*batch, self._step_dim), dtype=torch.float64, device=device),
+            )
+            tensordict_reset.set(
+                STEP_COUNT_KEY, torch.zeros((*batch, 1), dtype=torch.int64, device=device)
+            )
         return tensordict_reset
 
     def _reset_on_native_autoreset(
@@ -341,13 +615,27 @@ class ActiveRewardTransform(Transform):
             if self._dim is not None and out.shape[0] != self._dim:
                 raise ShapeError(f"outcome: got length {out.shape[0]}, expected {self._dim}")
             return out
-        return compute_outcome(self.outcome_fn, record.traj, dim=self._dim)  # type: ignore[arg-type]
+        if self.outcome_fn is None:  # the mean of the episode's step features
+            return np.mean(np.stack(record.steps), axis=0)
+        return compute_outcome(self.outcome_fn, record.traj, dim=self._dim)
+
+    def _step_features(self, record: _Record, action: np.ndarray, next_obs: Any) -> np.ndarray:
+        if record.prev_obs is None:
+            raise ConfigurationError(
+                "ActiveRewardTransform: a step without a preceding reset (the step features "
+                "need s_t); reset the env first"
+            )
+        psi = compute_step(self._step_fn, record.prev_obs, action, next_obs, self._step_dim)  # type: ignore[arg-type]
+        record.steps.append(psi)
+        record.prev_obs = next_obs
+        return psi
 
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
         """Records the step; at episode ends writes the outcome, return and μ(o).
 
         ``tensordict`` holds the action at t, ``next_tensordict`` the data at t+1
-        (batch ``(*batch,)``; reward and done ``(*batch, 1)``).
+        (batch ``(*batch,)``; reward and done ``(*batch, 1)``). With step features it
+        also writes ψ_t (and, with a step-model learner, μ_f(ψ_t) as the reward).
         """
         batch = next_tensordict.batch_size
         n = math.prod(batch)
@@ -356,29 +644,57 @@ class ActiveRewardTransform(Transform):
         env_reward = reward.reshape(n, -1).sum(-1).detach().cpu().double()
         done = next_tensordict.get(self.done_key).reshape(n, -1).any(-1).cpu()
         action = tensordict.get(self.action_key, None)
+        if action is None and self.records_steps:
+            raise ConfigurationError(
+                f"action_key: {self.action_key!r} is not in the step's tensordict (the step "
+                "features need the action)"
+            )
         dim = self._current_dim()
         outcomes = torch.zeros((n, dim), dtype=torch.float64)
         returns = torch.zeros((n, 1), dtype=torch.float64)
+        p = self._step_dim if self.records_steps else 0
+        psi = np.zeros((n, p), dtype=np.float64)
+        counts = torch.zeros((n, 1), dtype=torch.int64)
         for i in range(n):
             record = records[i]
             record.ret += float(env_reward[i])
-            if self.final_index is None:
+            act_i = (
+                _numpy(action.reshape(n, *action.shape[len(batch) :])[i])
+                if action is not None
+                else None
+            )
+            next_obs = None
+            if self.outcome_fn is not None:
                 traj = record.traj
-                traj.observations.append(self._observation(next_tensordict, n, i))
-                if action is not None:
-                    traj.actions.append(_numpy(action.reshape(n, *action.shape[len(batch) :])[i]))
+                next_obs = self._observation(next_tensordict, n, i)
+                traj.observations.append(next_obs)
+                if act_i is not None:
+                    traj.actions.append(act_i)
                 traj.rewards.append(float(env_reward[i]))
                 info = {}
                 for key in self.info_keys:
                     value = next_tensordict.get(key)
                     info[key] = _numpy(value.reshape(n, *value.shape[len(batch) :])[i])
                 traj.infos.append(info)
+            if self.records_steps:
+                if next_obs is None:
+                    next_obs = self._observation(next_tensordict, n, i)
+                psi[i] = self._step_features(record, act_i, next_obs)  # type: ignore[arg-type]
+                counts[i, 0] = len(record.steps)
             if bool(done[i]):
-                outcomes[i] = torch.from_numpy(self._outcome(record, next_tensordict, n, i))
+                outcome = self._outcome(record, next_tensordict, n, i)
+                outcomes[i] = torch.from_numpy(outcome)
                 returns[i, 0] = record.ret
+                self._finish(record, outcome, i)
                 records[i] = _Record()  # the reset adds the next episode's first observation
         new_reward = torch.zeros_like(reward)
-        if self.learner is not None and bool(done.any()):
+        if self.step_reward:
+            r = np.asarray(self.learner.step_reward(psi), dtype=np.float64).reshape(n)  # type: ignore[union-attr]
+            r = r + np.where(done.numpy(), float(self.learner.model.episode_offset), 0.0)  # type: ignore[union-attr]
+            flat = new_reward.reshape(n, -1)
+            flat[:] = torch.from_numpy(r).to(flat).unsqueeze(-1).expand(-1, flat.shape[-1])
+            new_reward = flat.reshape(reward.shape)
+        elif self.learner is not None and bool(done.any()):
             mu = self.learner.reward(outcomes[done].numpy()).detach()
             flat = new_reward.reshape(n, -1)
             flat[done.to(flat.device)] = mu.to(flat).unsqueeze(-1).expand(-1, flat.shape[-1])
@@ -387,10 +703,29 @@ class ActiveRewardTransform(Transform):
         next_tensordict.set(self.reward_key, new_reward)
         next_tensordict.set(OUTCOME_KEY, outcomes.reshape(*batch, dim).to(device))
         next_tensordict.set(RETURN_KEY, returns.reshape(*batch, 1).to(device))
+        if self.records_steps:
+            next_tensordict.set(STEP_KEY, torch.from_numpy(psi).reshape(*batch, p).to(device))
+            next_tensordict.set(STEP_COUNT_KEY, counts.reshape(*batch, 1).to(device))
         return next_tensordict
 
+    def _finish(self, record: _Record, outcome: np.ndarray, i: int) -> None:
+        """Keeps the finished episode's record for :meth:`pop_episodes`."""
+        if self.keep_episodes == 0:
+            return
+        self._episodes.append(
+            Episode(
+                outcome=outcome,
+                episode_id=f"{self._id_prefix}-{self._n_episodes}",
+                true_return=record.ret if math.isfinite(record.ret) else None,
+                info={"env": i},
+                steps=np.stack(record.steps) if record.steps else None,
+            )
+        )
+        self._n_episodes += 1
+
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        """Batch / replay-buffer use: rewrite ``("next", reward)`` from stored outcomes.
+        """Batch / replay-buffer use: rewrite ``("next", reward)`` from stored outcomes
+        (with a step model: from the stored step features).
 
         Needs a learner; does not update it (see :func:`relabel` for that).
         """
@@ -406,9 +741,17 @@ class ActiveRewardTransform(Transform):
         return tensordict
 
     def __repr__(self) -> str:
-        fn = self.outcome_fn if self.final_index is None else f"final[{self.final_index}]"
+        if self.final_index is not None:
+            fn: Any = f"final[{self.final_index}]"
+        elif self.outcome_fn is None:
+            fn = "mean of the steps"
+        else:
+            fn = self.outcome_fn
         mode = "outcome-only" if self.learner is None else "learner"
-        return f"{type(self).__name__}(outcome={fn}, d={self._dim}, mode={mode})"
+        if self.step_reward:
+            mode = "learner, per-step reward"
+        steps = f", steps p={self._step_dim}" if self.records_steps else ""
+        return f"{type(self).__name__}(outcome={fn}, d={self._dim}{steps}, mode={mode})"
 
 
 @dataclass
@@ -417,14 +760,23 @@ class RelabelResult:
 
     Attributes:
         episodes: one :class:`~arl_wrappers.Episode` per finished episode in the
-            batch, in row-major order of the batch's done steps.
+            batch, in row-major order of the batch's done steps (with a step model:
+            only the episodes wholly inside the batch, each with its ``steps``).
         queries: the learner's queries (empty when ``update=False``).
-        rewards: ``(M,)`` float64 μ(o) written at the M done steps.
+        rewards: ``(M,)`` float64 μ(o) written at the M done steps; with a step
+            model, each of ``episodes``' predicted rating (the sum of the rewards
+            written over its steps, offset included).
+        step_rewards: with a step model, the ``batch.batch_size`` float64 rewards
+            written at every step (before the cast to the reward's dtype); else None.
+        partial: with a step model, the episodes ending in the batch that began
+            before it (rewarded per step, but not handed to the learner); else 0.
     """
 
     episodes: list[Episode]
     queries: list[Query]
     rewards: torch.Tensor
+    step_rewards: torch.Tensor | None = None
+    partial: int = 0
 
 
 def _key(key: NestedKey) -> tuple[str, ...]:
@@ -442,6 +794,8 @@ def relabel(
     outcome_key: NestedKey = ("next", OUTCOME_KEY),
     return_key: NestedKey | None = ("next", RETURN_KEY),
     id_prefix: str | None = None,
+    step_key: NestedKey = ("next", STEP_KEY),
+    step_count_key: NestedKey | None = ("next", STEP_COUNT_KEY),
 ) -> RelabelResult:
     """Trainer-side relabelling of a collected batch (in place).
 
@@ -459,10 +813,34 @@ def relabel(
         outcome_key: where the outcomes are.
         return_key: where the env's own returns are (``Episode.true_return``), or None.
         id_prefix: episode id prefix (default a random one per call).
+        step_key: with a step-model learner (``learner.per_step``), where the step
+            features ψ ``(*B, T, p)`` are (the transform needs step features).
+        step_count_key: with a step model, the steps' numbers within their episodes
+            (where each finished episode began); None or absent: an episode begins
+            after the previous done step of its row, or at the batch's first step.
 
     Episodes that have not ended inside the batch get no reward here (their steps
     are 0); their end, and μ, falls into a later batch.
+
+    With a step model every step's reward is rewritten — μ_f(ψ_t), all steps in one
+    batched ``learner.step_reward`` call, plus ``learner.model.episode_offset`` at done
+    steps — and the learner is updated with the episodes wholly inside the batch
+    (those that began in an earlier batch are counted in ``partial``).
     """
+    if getattr(learner, "per_step", False):
+        return _relabel_steps(
+            batch,
+            learner,
+            update=update,
+            policy_update=policy_update,
+            reward_key=reward_key,
+            done_key=done_key,
+            outcome_key=outcome_key,
+            return_key=return_key,
+            id_prefix=id_prefix,
+            step_key=step_key,
+            step_count_key=step_count_key,
+        )
     done = batch.get(_key(done_key))
     mask = done.reshape(*batch.batch_size, -1).any(-1)
     outcomes = batch.get(_key(outcome_key))[mask].detach().cpu().double()
@@ -495,3 +873,92 @@ def relabel(
         new[mask] = rewards.to(new).reshape(-1, *([1] * (target.ndim - 1))).expand_as(target)
     batch.set(_key(reward_key), new)
     return RelabelResult(episodes=episodes, queries=queries, rewards=rewards)
+
+
+def _relabel_steps(
+    batch: TensorDictBase,
+    learner: ActiveRewardLearner,
+    *,
+    update: bool,
+    policy_update: PolicyUpdate | None,
+    reward_key: NestedKey,
+    done_key: NestedKey,
+    outcome_key: NestedKey,
+    return_key: NestedKey | None,
+    id_prefix: str | None,
+    step_key: NestedKey,
+    step_count_key: NestedKey | None,
+) -> RelabelResult:
+    """:func:`relabel` for a step-model learner: a reward at every step."""
+    keys = batch.keys(True, True)
+    if _key(step_key) not in keys:
+        raise ConfigurationError(
+            f"step_key: {step_key!r} is not in the batch; a StepRewardModel learner rewards "
+            "each step from the step features an ActiveRewardTransform records (give the "
+            "workers' transforms step_features=True)"
+        )
+    shape = tuple(batch.batch_size)
+    if not shape:
+        raise ShapeError("batch: expected a batch with a time dimension, got batch_size ()")
+    rows, horizon = math.prod(shape[:-1]), shape[-1]
+    feats = batch.get(_key(step_key)).detach().cpu().double()
+    p = int(feats.shape[-1])
+    feats = feats.reshape(rows, horizon, p)
+    mask = batch.get(_key(done_key)).reshape(*shape, -1).any(-1).cpu()
+    done = mask.reshape(rows, horizon)
+    outcomes = batch.get(_key(outcome_key)).detach().cpu().double()
+    outcomes = outcomes.reshape(rows, horizon, -1)
+    returns = None
+    if return_key is not None and _key(return_key) in keys:
+        returns = batch.get(_key(return_key)).detach().cpu().double().reshape(rows, horizon)
+    counts = None
+    if step_count_key is not None and _key(step_count_key) in keys:
+        counts = batch.get(_key(step_count_key)).detach().cpu().reshape(rows, horizon)
+    prefix = id_prefix if id_prefix is not None else f"trl-{uuid.uuid4().hex[:8]}"
+    positions = torch.nonzero(mask).tolist()  # row-major, as (row, t) below
+    episodes: list[Episode] = []
+    spans: list[tuple[int, int, int]] = []
+    partial = 0
+    k = 0
+    for r in range(rows):
+        begin = 0
+        for t in torch.nonzero(done[r]).flatten().tolist():
+            start = t - int(counts[r, t]) + 1 if counts is not None else begin
+            begin = t + 1
+            if start < 0 or start > t:
+                partial += 1
+                k += 1
+                continue
+            episodes.append(
+                Episode(
+                    outcome=outcomes[r, t].numpy(),
+                    episode_id=f"{prefix}-{k}",
+                    true_return=float(returns[r, t]) if returns is not None else None,
+                    info={"index": tuple(positions[k])},
+                    steps=feats[r, start : t + 1].numpy(),
+                )
+            )
+            spans.append((r, start, t))
+            k += 1
+    queries: list[Query] = []
+    if update and episodes:
+        queries = learner.update(episodes, policy_update=policy_update)
+    flat = feats.reshape(rows * horizon, p)
+    step_r = torch.as_tensor(
+        np.asarray(learner.step_reward(flat.numpy()), dtype=np.float64)
+    ).reshape(rows, horizon)
+    step_r[done] += float(learner.model.episode_offset)
+    rewards = torch.tensor(
+        [float(step_r[r, s : t + 1].sum()) for r, s, t in spans], dtype=torch.float64
+    )
+    old = batch.get(_key(reward_key))
+    written = step_r.reshape(shape)
+    new = written.to(old).reshape(*shape, *([1] * (old.ndim - len(shape)))).expand_as(old)
+    batch.set(_key(reward_key), new.clone())
+    return RelabelResult(
+        episodes=episodes,
+        queries=queries,
+        rewards=rewards,
+        step_rewards=written,
+        partial=partial,
+    )

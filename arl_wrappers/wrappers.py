@@ -51,6 +51,7 @@ from arl_wrappers.acquisition import PolicyUpdate, REPSPolicyUpdate
 from arl_wrappers.episode import EPISODE_KEY, Episode, Replay, Trajectory
 from arl_wrappers.errors import ConfigurationError, ShapeError
 from arl_wrappers.outcomes import compute_outcome, outcome_dim
+from arl_wrappers.step_features import FlatStepFeatures, compute_step
 
 if TYPE_CHECKING:
     from arl_wrappers.learner import ActiveRewardLearner, Query
@@ -58,6 +59,7 @@ if TYPE_CHECKING:
 __all__ = [
     "ENV_REWARD_KEY",
     "EPISODE_KEY",
+    "STEP_KEY",
     "ActiveRewardVecEnvWrapper",  # noqa: F822 - lazy: module __getattr__ (needs SB3)
     "ActiveRewardWrapper",
     "OutcomeWrapper",
@@ -66,9 +68,13 @@ __all__ = [
 
 #: info key of the env's own reward at every step (a float).
 ENV_REWARD_KEY = "arl_env_reward"
+#: info key of the step features ψ_t at every step (a ``(p,)`` float64 array), when recorded.
+STEP_KEY = "arl_step"
 
 #: the keyword arguments ActiveRewardWrapper passes on to the recorder
-_RECORDER_KWARGS = frozenset({"info_key", "keep_trajectory", "record_state", "reseed"})
+_RECORDER_KWARGS = frozenset(
+    {"info_key", "keep_trajectory", "record_state", "reseed", "step_features"}
+)
 
 _ids = itertools.count()
 _SEED_SALT = 0x41524C  # decorrelates the per-episode seeds from the env's own stream
@@ -148,20 +154,31 @@ class _EpisodeRecorder(gym.Wrapper, gym.utils.RecordConstructorArgs):
     def __init__(
         self,
         env: gym.Env,
-        outcome_fn: Callable[[Trajectory], Any],
+        outcome_fn: Callable[[Trajectory], Any] | None,
         *,
         env_reward: bool = False,
         info_key: str = EPISODE_KEY,
         keep_trajectory: bool = True,
         record_state: bool = True,
         reseed: bool = True,
+        step_features: Callable[[Any, Any, Any], Any] | None = None,
     ) -> None:
         if not isinstance(env, gym.Env):
             raise ConfigurationError(f"env: expected a gymnasium.Env, got {type(env).__name__}")
-        if not callable(outcome_fn):
+        if outcome_fn is None and step_features is None:
+            raise ConfigurationError(
+                "outcome_fn: expected a callable outcome_fn(traj) -> (d,) (or step_features "
+                "for a per-step reward model), got None"
+            )
+        if outcome_fn is not None and not callable(outcome_fn):
             raise ConfigurationError(
                 f"outcome_fn: expected a callable outcome_fn(traj) -> (d,), got "
                 f"{type(outcome_fn).__name__}"
+            )
+        if step_features is not None and not callable(step_features):
+            raise ConfigurationError(
+                f"step_features: expected a callable features(obs, action, next_obs) -> (p,), "
+                f"got {type(step_features).__name__}"
             )
         if not isinstance(info_key, str) or not info_key:
             raise ConfigurationError(f"info_key: expected a non-empty string, got {info_key!r}")
@@ -178,17 +195,24 @@ class _EpisodeRecorder(gym.Wrapper, gym.utils.RecordConstructorArgs):
                 )
             inner = inner.env
         self.outcome_fn = outcome_fn
+        self.step_features = step_features
+        self.step_dim: int | None = getattr(step_features, "dim", None)
         self.env_reward = bool(env_reward)
         self.info_key = info_key
         self.keep_trajectory = bool(keep_trajectory)
         self.record_state = bool(record_state)
         self.reseed = bool(reseed)
-        self.outcome_dim: int | None = outcome_dim(outcome_fn, env.observation_space)
+        self.outcome_dim: int | None = (
+            outcome_dim(outcome_fn, env.observation_space)
+            if outcome_fn is not None
+            else self.step_dim
+        )
         self.n_episodes = 0
         self.n_dropped = 0
         self._seed_rng: np.random.Generator | None = None
         self._traj: Trajectory | None = None
         self._replay: Replay | None = None
+        self._steps: list[np.ndarray] = []
 
     # ------------------------------------------------------------------ gym API
     def reset(
@@ -209,6 +233,7 @@ class _EpisodeRecorder(gym.Wrapper, gym.utils.RecordConstructorArgs):
         obs, info = self.env.reset(seed=episode_seed, options=options)
         spec = self.env.spec
         self._traj = Trajectory(observations=[_copy_obs(obs)])
+        self._steps = []
         self._replay = Replay(
             seed=episode_seed,
             actions=self._traj.actions,
@@ -230,6 +255,16 @@ class _EpisodeRecorder(gym.Wrapper, gym.utils.RecordConstructorArgs):
         traj.rewards.append(env_reward)
         traj.infos.append(dict(info))  # a copy: later keys (ours, the VecEnv's) stay out
         info[ENV_REWARD_KEY] = env_reward
+        if self.step_features is not None:
+            # a copy: fn may return (a view of) the env's obs or the caller's action
+            # array, which envs/loops reuse in place; ψ must keep this step's values
+            psi = compute_step(
+                self.step_features, traj.observations[-2], action, obs, self.step_dim
+            ).copy()
+            if self.step_dim is None:
+                self.step_dim = int(psi.shape[0])
+            self._steps.append(psi)
+            info[STEP_KEY] = psi
         if terminated or truncated:
             info[self.info_key] = self._finish(bool(terminated), bool(truncated))
         return obs, (env_reward if self.env_reward else 0.0), terminated, truncated, info
@@ -238,7 +273,12 @@ class _EpisodeRecorder(gym.Wrapper, gym.utils.RecordConstructorArgs):
     def _finish(self, terminated: bool, truncated: bool) -> Episode:
         traj, replay = self._traj, self._replay
         assert traj is not None and replay is not None
-        outcome = compute_outcome(self.outcome_fn, traj, self.outcome_dim)
+        steps = np.stack(self._steps) if self._steps else None
+        if self.outcome_fn is not None:
+            outcome = compute_outcome(self.outcome_fn, traj, self.outcome_dim)
+        else:  # per-step model: the outcome is a summary, the mean step features
+            assert steps is not None
+            outcome = steps.mean(axis=0)
         if self.outcome_dim is None:
             self.outcome_dim = int(outcome.shape[0])
         self.n_episodes += 1
@@ -250,6 +290,7 @@ class _EpisodeRecorder(gym.Wrapper, gym.utils.RecordConstructorArgs):
             trajectory=traj if self.keep_trajectory else None,
             replay=replay,
             info={"length": len(traj), "terminated": terminated, "truncated": truncated},
+            steps=steps,
         )
 
 
@@ -287,6 +328,12 @@ class OutcomeWrapper(_EpisodeRecorder):
             outcome and the replay handle travel back from subprocesses).
         record_state: store the MuJoCo state after each reset in the replay handle.
         reseed: draw a replayable seed for each unseeded reset (see above).
+        step_features: record per-step features ψ_t for a
+            :class:`~arl_wrappers.StepRewardModel`: a callable ``(obs, action,
+            next_obs) -> (p,)`` or ``"flat"`` (:class:`~arl_wrappers.step_features.
+            FlatStepFeatures` of the env's spaces). Every step's info then gets
+            ``info["arl_step"]`` and the record ``steps`` ``(T, p)``; ``outcome_fn`` may
+            be None (the outcome is then the mean step features).
 
     The constructor arguments are recorded (the outcome function by reference, not
     copied), so ``env.spec.make()`` re-creates the wrapped env (``check_env`` does).
@@ -314,13 +361,14 @@ class OutcomeWrapper(_EpisodeRecorder):
     def __init__(
         self,
         env: gym.Env,
-        outcome_fn: Callable[[Trajectory], Any],
+        outcome_fn: Callable[[Trajectory], Any] | None = None,
         *,
         env_reward: bool = False,
         info_key: str = EPISODE_KEY,
         keep_trajectory: bool = True,
         record_state: bool = True,
         reseed: bool = True,
+        step_features: Callable[[Any, Any, Any], Any] | str | None = None,
     ) -> None:
         # recorded (not copied) arguments: ``env.spec.make()`` re-creates the wrapper
         self._record_arguments(
@@ -330,6 +378,7 @@ class OutcomeWrapper(_EpisodeRecorder):
             keep_trajectory=keep_trajectory,
             record_state=record_state,
             reseed=reseed,
+            step_features=step_features,
         )
         super().__init__(
             env,
@@ -339,6 +388,7 @@ class OutcomeWrapper(_EpisodeRecorder):
             keep_trajectory=keep_trajectory,
             record_state=record_state,
             reseed=reseed,
+            step_features=_step_features(step_features, env),
         )
 
 
@@ -352,7 +402,12 @@ class ActiveRewardWrapper(_EpisodeRecorder):
       episode's last step (terminated or truncated), and
     - 0.0 at every other step
 
-    (a sparse terminal reward; its sum over the episode is μ(o)). With
+    (a sparse terminal reward; its sum over the episode is μ(o)). With a learner on a
+    :class:`~arl_wrappers.StepRewardModel` the reward is dense instead: μ_f(ψ_t), the
+    posterior mean of the latent per-step reward at the step's features ψ_t
+    (``step_features``, default :class:`~arl_wrappers.step_features.FlatStepFeatures`:
+    the flattened observation and action), plus the model's ``episode_offset`` at the
+    last step; ``outcome_fn`` is then optional. With
     ``auto_update=True``, every ``update_every`` finished episodes form an iteration:
     ``learner.update(episodes, policy_update)`` runs the query loop (asks the oracle,
     stores ratings, refits) *before* the reward of the episode that completed the
@@ -376,15 +431,17 @@ class ActiveRewardWrapper(_EpisodeRecorder):
 
     Args:
         env: the env to wrap.
-        outcome_fn: ``outcome_fn(traj) -> (d,)``; d must equal the model's outcome_dim.
-        learner: the :class:`~arl_wrappers.ActiveRewardLearner`.
+        outcome_fn: ``outcome_fn(traj) -> (d,)``; d must equal the model's outcome_dim
+            (optional with a StepRewardModel: the outcome is then the mean step features).
+        learner: the :class:`~arl_wrappers.ActiveRewardLearner` (required).
         update_every: finished episodes per learner iteration (≥ 1).
         policy_update: the surrogate policy update EPD scores with (rewards
             ``(B, N)`` → weights ``(B, N)``); default episodic REPS,
             :class:`~arl_wrappers.acquisition.REPSPolicyUpdate` (ε = 0.5).
         auto_update: run the query loop from inside the env (see above).
         **kwargs: :class:`OutcomeWrapper` keyword arguments (``info_key``,
-            ``keep_trajectory``, ``record_state``, ``reseed``; not ``env_reward``).
+            ``keep_trajectory``, ``record_state``, ``reseed``, ``step_features`` — a
+            callable ``(obs, action, next_obs) -> (p,)`` or ``"flat"``; not ``env_reward``).
 
     Raises:
         ConfigurationError: (naming the argument) an env that is not a Gymnasium env,
@@ -419,8 +476,8 @@ class ActiveRewardWrapper(_EpisodeRecorder):
     def __init__(
         self,
         env: gym.Env,
-        outcome_fn: Callable[[Trajectory], Any],
-        learner: ActiveRewardLearner,
+        outcome_fn: Callable[[Trajectory], Any] | None = None,
+        learner: ActiveRewardLearner | None = None,
         *,
         update_every: int = 10,
         policy_update: PolicyUpdate | None = None,
@@ -435,11 +492,12 @@ class ActiveRewardWrapper(_EpisodeRecorder):
                 f"{', '.join(sorted(_RECORDER_KWARGS))}; the reward is always μ(o))"
             )
         model_dim = getattr(getattr(learner, "model", None), "outcome_dim", None)
+        per_step = bool(getattr(learner, "per_step", False))
         if (
             not callable(getattr(learner, "update", None))
             or not callable(getattr(learner, "reward", None))
             or isinstance(model_dim, bool)
-            or not isinstance(model_dim, numbers.Integral)
+            or not (isinstance(model_dim, numbers.Integral) or (per_step and model_dim is None))
         ):
             raise ConfigurationError(
                 f"learner: expected an ActiveRewardLearner, got {type(learner).__name__}"
@@ -456,6 +514,16 @@ class ActiveRewardWrapper(_EpisodeRecorder):
                 f"None, got {type(policy_update).__name__}"
             )
         auto_update = _flag(auto_update, "auto_update")
+        if not per_step and outcome_fn is None:
+            raise ConfigurationError(
+                "outcome_fn: the learner's GPRewardModel rates outcomes: pass "
+                "outcome_fn(traj) -> (d,), or build the learner on a StepRewardModel for a "
+                "per-step reward from the observations and actions"
+            )
+        if not per_step and kwargs.get("step_features") is not None:
+            raise ConfigurationError(
+                "step_features: only a learner on a StepRewardModel uses step features"
+            )
         # recorded by reference: ``env.spec.make()`` wraps a fresh env around this learner
         self._record_arguments(
             outcome_fn=outcome_fn,
@@ -465,14 +533,25 @@ class ActiveRewardWrapper(_EpisodeRecorder):
             auto_update=auto_update,
             **kwargs,
         )
+        if per_step:
+            step_fn = _step_features(kwargs.pop("step_features", None) or "flat", env)
+            step_dim = getattr(step_fn, "dim", None)
+            if model_dim is not None and step_dim is not None and step_dim != model_dim:
+                raise ShapeError(
+                    f"step_features: produces {step_dim} entries per step, but the learner's "
+                    f"StepRewardModel has step_dim={model_dim}"
+                )
+            kwargs["step_features"] = step_fn
         super().__init__(env, outcome_fn, env_reward=False, **kwargs)
-        model_dim = int(model_dim)
-        if self.outcome_dim is not None and self.outcome_dim != model_dim:
-            raise ShapeError(
-                f"outcome_fn: produces outcomes of length {self.outcome_dim}, but the "
-                f"learner's model has outcome_dim={model_dim}"
-            )
-        self.outcome_dim = model_dim
+        if not per_step:
+            model_dim = int(model_dim)
+            if self.outcome_dim is not None and self.outcome_dim != model_dim:
+                raise ShapeError(
+                    f"outcome_fn: produces outcomes of length {self.outcome_dim}, but the "
+                    f"learner's model has outcome_dim={model_dim}"
+                )
+            self.outcome_dim = model_dim
+        self.per_step = per_step
         self.learner = learner
         self.update_every = int(update_every)
         self.policy_update = policy_update if policy_update is not None else REPSPolicyUpdate()
@@ -497,8 +576,24 @@ class ActiveRewardWrapper(_EpisodeRecorder):
                 self.pending.append(episode)
                 if len(self.pending) >= self.update_every:
                     self.update()
-            reward = float(self.learner.reward(episode.outcome[None, :])[0])
+            if not self.per_step:
+                reward = float(self.learner.reward(episode.outcome[None, :])[0])
+        if self.per_step:
+            reward = float(self.learner.step_reward(info[STEP_KEY][None, :])[0])
+            if isinstance(episode, Episode):
+                reward += self.learner.model.episode_offset
         return obs, reward, terminated, truncated, info
+
+
+def _step_features(step_features: Any, env: Any) -> Any:
+    """``"flat"`` → the env's default :class:`FlatStepFeatures`; anything else as given."""
+    if isinstance(step_features, str):
+        if step_features != "flat":
+            raise ConfigurationError(
+                f"step_features: expected a callable, 'flat' or None, got {step_features!r}"
+            )
+        return FlatStepFeatures.for_env(env)
+    return step_features
 
 
 def finished_episodes(infos: Any, info_key: str = EPISODE_KEY) -> list[tuple[int, Episode]]:
@@ -527,7 +622,8 @@ def finished_episodes(infos: Any, info_key: str = EPISODE_KEY) -> list[tuple[int
 _VEC_DOC = """Trainer-side relabelling of an SB3 VecEnv whose sub-envs carry OutcomeWrapper.
 
     The reward the agent sees is μ(o_episode) at each episode's last step and 0.0 at
-    every other step; μ comes from the learner in the trainer process (the reward
+    every other step (with a StepRewardModel learner: μ_f(ψ_t) at every step, from the
+    sub-envs' ``info["arl_step"]``); μ comes from the learner in the trainer process (the reward
     model never travels to ``SubprocVecEnv`` workers). Every ``update_every``
     episodes finished across all sub-envs form an iteration: ``learner.update(...)``
     runs before the rewards of that step are computed. With ``auto_update=False`` the
@@ -617,6 +713,18 @@ def _vec_env_wrapper_class() -> type:
                     self.pending.append((i, ep))
                     if len(self.pending) >= self.update_every:
                         self.update()
+            if getattr(self.learner, "per_step", False):  # dense: μ_f(ψ_t) in every env
+                missing = [i for i, info in enumerate(infos) if STEP_KEY not in info]
+                if missing:
+                    raise ConfigurationError(
+                        f"venv: sub-env {missing[0]} gave no info[{STEP_KEY!r}]: a "
+                        "StepRewardModel learner needs OutcomeWrapper(step_features=...)"
+                    )
+                psi = np.stack([np.asarray(info[STEP_KEY]) for info in infos])
+                rewards[:] = self.learner.step_reward(psi)
+                for i, _ in finished:
+                    rewards[i] += self.learner.model.episode_offset
+                return obs, rewards, dones, infos
             if finished:
                 idx = [i for i, _ in finished]
                 mu = self.learner.rewards_for([ep for _, ep in finished])

@@ -24,6 +24,7 @@ import time
 from dataclasses import dataclass
 
 import gymnasium as gym
+import numpy as np
 import torch
 from stable_baselines3 import SAC
 from stable_baselines3.common.env_util import make_vec_env
@@ -63,6 +64,10 @@ class Args:
     """torch threads"""
     seed: int = 0
     """seed of the env, SAC, the oracle and the GP restarts"""
+    step_model: bool = False
+    """rate the same episodes but learn a per-step reward: a StepRewardModel over the
+    step features (θ², θ̇², u²) (the dense reward of every stored transition, relabelled
+    after each refit) instead of the outcome GP"""
 
 
 def true_return(model: SAC, episodes: int, seed: int) -> float:
@@ -74,25 +79,36 @@ def true_return(model: SAC, episodes: int, seed: int) -> float:
     return float(mean)
 
 
+def cost_terms(obs: np.ndarray, action: np.ndarray, next_obs: np.ndarray) -> np.ndarray:
+    """(θ², θ̇², u²) of one Pendulum-v1 step: the step features of ``--step-model``."""
+    theta = float(np.arctan2(obs[1], obs[0]))
+    u = float(np.clip(np.asarray(action, dtype=np.float64).reshape(-1)[0], -2.0, 2.0))
+    return np.array([theta**2, float(obs[2]) ** 2, u**2])
+
+
 def main(args: Args) -> dict[str, float]:
     torch.set_num_threads(args.torch_threads)
+    if args.step_model:
+        wrapper_kwargs: dict = {"step_features": arl.step_features.StepFunction(cost_terms, 3)}
+        model: arl.GPRewardModel = arl.StepRewardModel(seed=args.seed)
+    else:
+        wrapper_kwargs = {"outcome_fn": OUTCOME}
+        model = arl.GPRewardModel(outcome_dim=3, seed=args.seed)
     venv = make_vec_env(
         "Pendulum-v1",
         n_envs=1,
         seed=args.seed,
         wrapper_class=arl.OutcomeWrapper,
-        wrapper_kwargs={"outcome_fn": OUTCOME},
+        wrapper_kwargs=wrapper_kwargs,
     )
     oracle = arl.NoisyOracle(lambda ep: ep.true_return, noise_std=args.noise_std, seed=args.seed)
     learner = arl.ActiveRewardLearner(
-        arl.GPRewardModel(outcome_dim=3, seed=args.seed),
-        oracle,
-        acquisition=EPD(kappa=args.kappa, epsilon=args.epsilon),
+        model, oracle, acquisition=EPD(kappa=args.kappa, epsilon=args.epsilon)
     )
     callback = arl.ActiveRewardCallback(
         learner,
         policy_update=REPSPolicyUpdate(args.epsilon),
-        reward=args.reward,
+        reward="dense" if args.step_model else args.reward,
         refit_every=args.refit_every,
     )
     model = SAC("MlpPolicy", venv, learning_starts=args.learning_starts, seed=args.seed)

@@ -73,3 +73,23 @@ def test_torchrl_ppo(capsys):
     out = capsys.readouterr().out
     assert out.count("iter ") == 2 and "queries used:" in out
     assert result["iterations"] == 2 and result["queries"] >= 1  # the prior is uncertain
+
+
+def test_sb3_sac_pendulum_step_model(capsys):
+    ex = load("sb3_sac_pendulum")
+    args = ex.Args(
+        total_timesteps=800, learning_starts=700, refit_every=2, eval_episodes=1, step_model=True
+    )
+    result = ex.main(args)
+    out = capsys.readouterr().out
+    assert "queries used:" in out
+    assert result["iterations"] == 2 and result["queries"] >= 1
+
+
+def test_sb3_ppo_pendulum_steps(capsys):
+    ex = load("sb3_ppo_pendulum_steps")
+    args = ex.Args(total_timesteps=800, n_steps=400, update_every=2, eval_episodes=1)
+    result = ex.main(args)
+    out = capsys.readouterr().out
+    assert "final policy: true return" in out and "queries used:" in out
+    assert result["iterations"] == 2 and result["queries"] >= 1  # the prior is uncertain

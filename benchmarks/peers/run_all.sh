@@ -13,7 +13,9 @@
 # 3. aggregates: benchmarks/peers/results.csv, RESULTS.md, peers.png.
 #
 # Environment: SEEDS (default "0 1 2"), TASKS (default "pendulum reacher"),
-# JOBS (default 2), PYTHON (main interpreter, default python).
+# JOBS (default 2), PYTHON (main interpreter, default python), ARMS (our arms, default
+# "step-user step-flat sac-step-user pi epd true initial random"; see run_ours.py),
+# IMITATION (default 1; 0 skips imitation's arms).
 set -euo pipefail
 
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/../.." && pwd)"
@@ -23,6 +25,7 @@ OUT="$PEERS/out"
 SEEDS="${SEEDS:-0 1 2}"
 TASKS="${TASKS:-pendulum reacher}"
 JOBS="${JOBS:-2}"
+ARMS="${ARMS:-step-user step-flat sac-step-user pi epd true initial random}"
 PYTHON="${PYTHON:-python}"
 export OMP_NUM_THREADS=1 MKL_NUM_THREADS=1
 
@@ -34,12 +37,15 @@ jobs_file="$OUT/logs/jobs.txt"
 : > "$jobs_file"
 for task in $TASKS; do
     for seed in $SEEDS; do
-        for c in 1000 200 50; do
+        for c in $([ "${IMITATION:-1}" = 1 ] && echo 1000 200 50); do
             echo "imitation_${task}_c${c}_s${seed}.json $PEERS/.venv/bin/python -m" \
                 "benchmarks.peers.run_imitation --task $task --comparisons $c --seed $seed" \
                 >> "$jobs_file"
         done
-        for arm in pi epd true initial random; do
+        for arm in $ARMS; do
+            case "$task/$arm" in  # the SAC arms and the default-feature arm: Pendulum only
+                reacher/sac-*|reacher/step-flat) continue ;;
+            esac
             echo "ours_${task}_${arm}_s${seed}.json $PYTHON -m benchmarks.peers.run_ours" \
                 "--task $task --arm $arm --seed $seed" >> "$jobs_file"
         done

@@ -20,6 +20,14 @@ Arms (``--arm``):
   to every arm's observation, as in ``examples/sb3_ppo_reacher.py``).
   ``bootstrap_truncated=False``: the time limit is the true end of what is rated.
   The number of ratings is ``learner.total_queries``.
+- ``step-user`` / ``step-flat``: the same PPO and oracle, but a
+  :class:`arl_wrappers.StepRewardModel` learns a per-step reward from the episode
+  ratings (``OutcomeWrapper(step_features=...)``, the callback's ``reward="dense"``,
+  EPD as above, ``max_queries`` from ``tasks.STEP_BUDGETS``): step features the user
+  picks (Pendulum (θ², θ̇², u²); Reacher (fingertip distance after the step, ‖a‖²)) or
+  the default flattened observation + action (``step-flat``, Pendulum).
+- ``sac-step-user``: SB3's default SAC for ``tasks.SAC_STEPS`` steps with the
+  ``step-user`` reward (Pendulum); the replay buffer is relabelled after each refit.
 - ``true``: the same PPO on the env's own reward (upper reference, 0 interactions).
 - ``initial``: the same PPO's policy before any training (the deterministic policy
   every trained arm starts from; on Reacher it barely moves the arm, which already
@@ -52,7 +60,7 @@ import gymnasium as gym
 import numpy as np
 import stable_baselines3
 import torch
-from stable_baselines3 import PPO
+from stable_baselines3 import PPO, SAC
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.evaluation import evaluate_policy
 
@@ -60,11 +68,32 @@ import arl_wrappers as arl
 from arl_wrappers._args import parse_args
 from arl_wrappers.acquisition import EPD, PI, REPSPolicyUpdate
 from arl_wrappers.episode import Trajectory
+from arl_wrappers.experiments.paper import GP_PRIORS
 from arl_wrappers.outcomes import Concat, OutcomeFunction, info_mean, info_sum
-from benchmarks.peers.tasks import EVAL_EPISODES, EVAL_SEED_OFFSET, TASKS, Task, versions, write_row
+from benchmarks.peers.tasks import (
+    EVAL_EPISODES,
+    EVAL_SEED_OFFSET,
+    SAC_STEPS,
+    STEP_BUDGETS,
+    STEP_PRIORS,
+    TASKS,
+    Task,
+    versions,
+    write_row,
+)
 
 OUT = Path(__file__).resolve().parent / "out"
-ARMS = ("epd", "pi", "true", "initial", "random")
+ARMS = (
+    "epd",
+    "pi",
+    "step-user",
+    "step-flat",
+    "true",
+    "initial",
+    "random",
+    "sac-step-user",
+    "sac-true",
+)
 
 
 def _pendulum_outcome(traj: Trajectory) -> np.ndarray:
@@ -74,6 +103,24 @@ def _pendulum_outcome(traj: Trajectory) -> np.ndarray:
     torque = np.clip(np.asarray(traj.actions, dtype=np.float64).reshape(-1), -2.0, 2.0)
     return np.array([np.mean(theta**2), np.mean(obs[:, 2] ** 2), np.mean(torque**2)])
 
+
+def _pendulum_step(obs: np.ndarray, action: np.ndarray, next_obs: np.ndarray) -> np.ndarray:
+    """(θ², θ̇², u²) of one Pendulum-v1 step (what the user picks: the cost's terms)."""
+    theta = float(np.arctan2(obs[1], obs[0]))
+    u = float(np.clip(np.asarray(action, dtype=np.float64).reshape(-1)[0], -2.0, 2.0))
+    return np.array([theta**2, float(obs[2]) ** 2, u**2])
+
+
+def _reacher_step(obs: np.ndarray, action: np.ndarray, next_obs: np.ndarray) -> np.ndarray:
+    """(‖fingertip − target‖ after the step, ‖a‖²) of one Reacher-v5 step."""
+    a = np.asarray(action, dtype=np.float64).reshape(-1)
+    return np.array([float(np.linalg.norm(np.asarray(next_obs)[8:10])), float(a @ a)])
+
+
+STEP_FEATURES = {
+    "pendulum": arl.step_features.StepFunction(_pendulum_step, dim=3, name="pendulum_cost_terms"),
+    "reacher": arl.step_features.StepFunction(_reacher_step, dim=2, name="reacher_dist_ctrl"),
+}
 
 OUTCOMES = {
     "pendulum": OutcomeFunction(_pendulum_outcome, dim=3, name="pendulum_cost_terms"),
@@ -88,7 +135,8 @@ class Args:
     task: str = "pendulum"
     """pendulum | reacher (see benchmarks/peers/tasks.py)"""
     arm: str = "epd"
-    """epd | pi | true | initial (the untrained PPO policy) | random"""
+    """epd | pi (outcome GP) | step-user | step-flat (StepRewardModel, PPO) | sac-step-user
+    (StepRewardModel, SAC) | true | initial (the untrained PPO policy) | random"""
     seed: int = 0
     """seed of the envs, PPO, the oracle and the GP"""
     total_timesteps: int = 0
@@ -139,6 +187,28 @@ def true_return(model: PPO | None, task: Task, seed: int) -> tuple[float, float]
     return float(np.mean(returns)), float(np.std(returns))
 
 
+def _step_arm(
+    task: Task, args: Args, noise_std: float, features: Any, n_envs: int
+) -> tuple[Any, arl.ActiveRewardLearner]:
+    """The sub-envs (recording step features) and the StepRewardModel learner of a step arm."""
+    venv = make_vec_env(
+        lambda: make_env(task),
+        n_envs=n_envs,
+        seed=args.seed,
+        wrapper_class=arl.OutcomeWrapper,
+        wrapper_kwargs={"step_features": features},
+    )
+    oracle = arl.NoisyOracle(lambda ep: ep.true_return, noise_std=noise_std, seed=args.seed)
+    priors = GP_PRIORS if (task.name, args.arm) in STEP_PRIORS else None
+    learner = arl.ActiveRewardLearner(
+        arl.StepRewardModel(seed=args.seed, hyperpriors=priors),
+        oracle,
+        EPD(kappa=args.kappa, epsilon=args.epsilon),
+        max_queries=STEP_BUDGETS[(task.name, args.arm)],
+    )
+    return venv, learner
+
+
 def main(args: Args) -> dict[str, Any]:
     """Run one arm, evaluate the true return, write the JSON row; return it."""
     if args.task not in TASKS or args.arm not in ARMS:
@@ -155,6 +225,29 @@ def main(args: Args) -> dict[str, Any]:
         model = PPO("MlpPolicy", venv, seed=args.seed, **task.ppo)
         if args.arm == "true":
             model.learn(total)
+        venv.close()
+    elif args.arm in ("sac-step-user", "sac-true"):
+        total = args.total_timesteps or SAC_STEPS
+        if args.arm == "sac-true":
+            venv = make_vec_env(lambda: make_env(task), n_envs=1, seed=args.seed)
+            model = SAC("MlpPolicy", venv, seed=args.seed)
+            model.learn(total)
+        else:
+            venv, learner = _step_arm(task, args, noise_std, STEP_FEATURES[task.name], 1)
+            callback = arl.ActiveRewardCallback(
+                learner, policy_update=REPSPolicyUpdate(args.epsilon), refit_every=5
+            )
+            model = SAC("MlpPolicy", venv, seed=args.seed)
+            model.learn(total, callback=callback)
+        venv.close()
+    elif args.arm in ("step-user", "step-flat"):
+        features = STEP_FEATURES[task.name] if args.arm == "step-user" else "flat"
+        venv, learner = _step_arm(task, args, noise_std, features, task.n_envs)
+        callback = arl.ActiveRewardCallback(
+            learner, policy_update=REPSPolicyUpdate(args.epsilon), bootstrap_truncated=False
+        )
+        model = PPO("MlpPolicy", venv, seed=args.seed, **task.ppo)
+        model.learn(total, callback=callback)
         venv.close()
     elif args.arm in ("epd", "pi"):
         outcome = OUTCOMES[task.name]
@@ -189,7 +282,7 @@ def main(args: Args) -> dict[str, Any]:
     row: dict[str, Any] = {
         "task": task.name,
         "arm": args.arm,
-        "method": "ours" if args.arm in ("epd", "pi") else args.arm,
+        "method": "ours" if learner is not None else args.arm,
         "env": task.env_ours,
         "seed": args.seed,
         "interactions": interactions,
@@ -199,7 +292,9 @@ def main(args: Args) -> dict[str, Any]:
         "ppo_timesteps": int(model.num_timesteps) if model is not None else 0,
         "env_steps": int(model.num_timesteps) if model is not None else 0,
         "extra_env_steps": 0,
-        "reward_mode": task.reward if learner is not None else "",
+        "reward_mode": (
+            ("dense" if learner.per_step else task.reward) if learner is not None else ""
+        ),
         "time_aware": task.time_aware,
         "oracle": f"NoisyOracle(true return, noise_std={noise_std})" if learner else "",
         "acquisition": repr(learner.acquisition) if learner is not None else "",

@@ -15,12 +15,38 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-__all__ = ["EVAL_EPISODES", "EVAL_SEED_OFFSET", "TASKS", "Task", "versions", "write_row"]
+__all__ = [
+    "EVAL_EPISODES",
+    "EVAL_SEED_OFFSET",
+    "SAC_STEPS",
+    "STEP_BUDGETS",
+    "STEP_PRIORS",
+    "TASKS",
+    "Task",
+    "versions",
+    "write_row",
+]
 
 #: deterministic-policy episodes of the final true-return evaluation
 EVAL_EPISODES = 20
 #: the evaluation env is reset with seed ``seed + EVAL_SEED_OFFSET``
 EVAL_SEED_OFFSET = 1000
+#: the rating budgets (``max_queries``) of the step-model arms, (task, arm) → ratings:
+#: issue 14's bounds (user features: ≤ 30 on Pendulum, ≤ 20 on Reacher; the default
+#: flat features ≤ 100; SAC as the user-feature PPO arm)
+STEP_BUDGETS = {
+    ("pendulum", "step-user"): 30,
+    ("pendulum", "step-flat"): 100,
+    ("pendulum", "sac-step-user"): 30,
+    ("reacher", "step-user"): 20,
+}
+#: step arms whose StepRewardModel fits with the library's log-normal hyper-priors
+#: (``arl_wrappers.experiments.paper.GP_PRIORS``, MAP instead of ML-II): Reacher's
+#: ``step-user``, where with ML-II seed 0 stopped after 4 ratings with lengthscales
+#: collapsed to 0.02 (true return −34.5; row ``step-user-ml`` in RESULTS.md)
+STEP_PRIORS = {("reacher", "step-user")}
+#: environment steps of the SAC arms (SB3's default SAC; issue 14: ≤ 20k)
+SAC_STEPS = 20_000
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,860 @@
+"""A reward model rated per episode that rewards per step (docs/algorithms.md §11).
+
+A latent GP f over per-step features ψ_t; a rating of episode i observes the aggregate
+y_i = Σ_t w_it f(ψ_it) + ε (``aggregate="sum"``: w = 1; ``"mean"``: w = 1/T_i). The
+ratings are jointly Gaussian with the episode kernel K_ij = Σ_t Σ_t' w_it w_jt' k(ψ_it,
+ψ_jt'), so everything :class:`~arl_wrappers.GPRewardModel` does at episode level runs
+on it unchanged; the per-step reward is the posterior mean of f at ψ_t.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import gpytorch
+import numpy as np
+import torch
+
+from arl_wrappers._validation import check_max_abs
+from arl_wrappers.errors import (
+    ConfigurationError,
+    NotFittedError,
+    ShapeError,
+    StoreError,
+    ValueRangeError,
+)
+from arl_wrappers.reward_model import (
+    MAX_ABS,
+    GPRewardModel,
+    _ExactGP,
+    _state_array,
+    _validate_state,
+)
+
+__all__ = ["StepBatch", "StepRewardModel"]
+
+_AGGREGATES = ("sum", "mean")
+_METHODS = ("auto", "exact", "inducing")
+#: kernel entries per block when the exact episode kernel is summed blockwise
+_BLOCK = 2**22
+#: relative jitter on K_ZZ of the inducing construction
+_JITTER = 1e-6
+#: capacity of the reservoir of observed steps the inducing points are chosen from
+_RESERVOIR = 4096
+
+
+class StepBatch:
+    """N episodes' per-step features as one ragged batch (a step model's input).
+
+    Attributes:
+        features: ``(S, p)`` float64 step features ψ of all episodes, episode after episode.
+        lengths: ``(N,)`` int64 T_i ≥ 1, the steps of each episode.
+        weights: ``(S,)`` float64 aggregation weight of each step (1, or 1/T_i).
+
+    Indexing (an int, a slice, an index tensor/list/array or a bool mask) selects
+    episodes and returns a :class:`StepBatch`; ``len`` is N and ``shape`` is ``(N, p)``.
+    """
+
+    def __init__(
+        self,
+        features: torch.Tensor,
+        lengths: torch.Tensor,
+        weights: torch.Tensor | None = None,
+    ) -> None:
+        self.features = features
+        self.lengths = lengths
+        self.weights = weights if weights is not None else torch.ones_like(features[:, 0])
+        self._offsets: torch.Tensor | None = None
+        self._index: torch.Tensor | None = None
+
+    @classmethod
+    def from_episodes(
+        cls, episodes: Sequence[Any], dtype: torch.dtype = torch.float64
+    ) -> StepBatch:
+        """A batch from ``(T_i, p)`` arrays (unchecked; the model's ``as_outcomes`` checks)."""
+        parts = [torch.as_tensor(np.asarray(e, dtype=np.float64), dtype=dtype) for e in episodes]
+        lengths = torch.tensor([p.shape[0] for p in parts], dtype=torch.long)
+        return cls(torch.cat(parts), lengths)
+
+    def __len__(self) -> int:
+        return int(self.lengths.shape[0])
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        """``(N, p)``: episodes and the step-feature dimension."""
+        return (len(self), int(self.features.shape[1]))
+
+    @property
+    def n_steps(self) -> int:
+        """S, the steps of all episodes."""
+        return int(self.features.shape[0])
+
+    @property
+    def offsets(self) -> torch.Tensor:
+        """``(N + 1,)`` the first step of each episode (and S at the end)."""
+        if self._offsets is None:
+            self._offsets = torch.cat(
+                [self.lengths.new_zeros(1), torch.cumsum(self.lengths, 0)]
+            ).to(self.features.device)
+        return self._offsets
+
+    @property
+    def episode_index(self) -> torch.Tensor:
+        """``(S,)`` the episode of each step."""
+        if self._index is None:
+            n = torch.arange(len(self), device=self.features.device)
+            self._index = torch.repeat_interleave(n, self.lengths.to(self.features.device))
+        return self._index
+
+    def _step_index(self, episodes: torch.Tensor) -> torch.Tensor:
+        """The step rows of ``episodes`` (an index tensor), in order."""
+        lengths = self.lengths.to(episodes.device)[episodes]
+        starts = self.offsets.to(episodes.device)[episodes]
+        total = int(lengths.sum())
+        first = torch.cumsum(lengths, 0) - lengths
+        within = torch.arange(total, device=episodes.device) - torch.repeat_interleave(
+            first, lengths
+        )
+        return torch.repeat_interleave(starts, lengths) + within
+
+    def __getitem__(self, idx: Any) -> StepBatch:
+        n = len(self)
+        if isinstance(idx, int | np.integer):
+            i = int(idx)
+            if not -n <= i < n:
+                raise IndexError(f"episode index {i} out of range for {n} episodes")
+            i %= n
+            lo, hi = int(self.offsets[i]), int(self.offsets[i + 1])
+            return StepBatch(self.features[lo:hi], self.lengths[i : i + 1], self.weights[lo:hi])
+        if isinstance(idx, slice):
+            start, stop, step = idx.indices(n)
+            if step == 1:
+                stop = max(start, stop)
+                lo, hi = int(self.offsets[start]), int(self.offsets[stop])
+                return StepBatch(
+                    self.features[lo:hi], self.lengths[start:stop], self.weights[lo:hi]
+                )
+            idx = torch.arange(start, stop, step)
+        index = torch.as_tensor(idx)
+        if index.dtype == torch.bool:
+            if index.shape != (n,):
+                raise IndexError(f"episode mask of shape {tuple(index.shape)} for {n} episodes")
+            index = torch.nonzero(index, as_tuple=False).reshape(-1)
+        index = index.to(torch.long).reshape(-1)
+        if index.numel() and not (-n <= int(index.min()) and int(index.max()) < n):
+            raise IndexError(f"episode index out of range for {n} episodes")
+        index = index % max(n, 1)
+        rows = self._step_index(index.to(self.features.device))
+        return StepBatch(
+            self.features[rows], self.lengths[index.to(self.lengths.device)], self.weights[rows]
+        )
+
+    @staticmethod
+    def cat(batches: Sequence[StepBatch]) -> StepBatch:
+        """The episodes of ``batches`` in order, as one batch."""
+        return StepBatch(
+            torch.cat([b.features for b in batches]),
+            torch.cat([b.lengths for b in batches]),
+            torch.cat([b.weights for b in batches]),
+        )
+
+    def clone(self) -> StepBatch:
+        return StepBatch(self.features.clone(), self.lengths.clone(), self.weights.clone())
+
+    def with_features(self, features: torch.Tensor) -> StepBatch:
+        """The same episodes and weights with other step features ``(S, p')``."""
+        return StepBatch(features, self.lengths, self.weights)
+
+    def split(self) -> list[torch.Tensor]:
+        """The episodes' ``(T_i, p)`` feature blocks."""
+        return list(torch.split(self.features, self.lengths.tolist()))
+
+    def segment_sum(self, values: torch.Tensor) -> torch.Tensor:
+        """Σ over each episode's steps of ``values`` ``(S, ...)`` → ``(N, ...)``."""
+        out = values.new_zeros((len(self), *values.shape[1:]))
+        return out.index_add_(0, self.episode_index, values)
+
+    def __repr__(self) -> str:
+        return f"StepBatch(episodes={len(self)}, steps={self.n_steps}, dim={self.shape[1]})"
+
+
+def _thin(batch: StepBatch, budget: int) -> StepBatch:
+    """At most ~``budget`` steps: every k-th step of each episode, weights × T_i / kept_i.
+
+    A quadrature of each episode's sum (Σ of the kept steps' weights equals the
+    episode's), used only to fit hyper-parameters when the rated steps exceed
+    ``fit_steps``; k = ⌈S / budget⌉, the kept steps sit mid-stride.
+    """
+    k = -(-batch.n_steps // budget)
+    if k <= 1:
+        return batch
+    within = torch.arange(batch.n_steps, device=batch.features.device) - torch.repeat_interleave(
+        batch.offsets[:-1], batch.lengths.to(batch.features.device)
+    )
+    lengths = batch.lengths.to(batch.features.device)
+    t = lengths[batch.episode_index]
+    keep = (within % k) == (k - 1) // 2
+    keep |= (t <= (k - 1) // 2) & (within == t // 2)  # short episodes keep their middle
+    kept = torch.zeros_like(lengths).index_add_(0, batch.episode_index, keep.long())
+    total_w = batch.segment_sum(batch.weights)
+    w = batch.weights[keep]
+    idx = batch.episode_index[keep]
+    kept_w = torch.zeros_like(total_w).index_add_(0, idx, w)
+    w = w * (total_w / kept_w)[idx]
+    return StepBatch(batch.features[keep], kept, w)
+
+
+def _chunks(batch: StepBatch, per: int) -> list[tuple[int, int]]:
+    """Consecutive episode ranges of about ``per`` steps each (at least one episode)."""
+    offsets = batch.offsets.cpu().numpy()
+    out, start, n = [], 0, len(batch)
+    while start < n:
+        stop = int(np.searchsorted(offsets, offsets[start] + per, side="right")) - 1
+        stop = min(max(stop, start + 1), n)
+        out.append((start, stop))
+        start = stop
+    return out
+
+
+class _EpisodeKernel(gpytorch.kernels.RBFKernel):
+    """RBF over steps, summed over the episodes its inputs index (fit only).
+
+    The inputs are ``(n, 1)`` episode indices into :attr:`data` (the scaled training
+    steps); with :attr:`inducing` set, k is replaced by its Nyström form on those
+    points, k(ψ, Z) K_ZZ⁻¹ k(Z, ψ'). The outputscale comes from the enclosing
+    ``ScaleKernel``, as in GPRewardModel's kernel.
+    """
+
+    data: StepBatch | None = None
+    inducing: torch.Tensor | None = None
+
+    def forward(
+        self, x1: torch.Tensor, x2: torch.Tensor, diag: bool = False, **params: Any
+    ) -> torch.Tensor:
+        assert self.data is not None, "the training steps are set by StepRewardModel.fit"
+        b1 = self.data[x1[..., 0].round().long()]
+        b2 = self.data[x2[..., 0].round().long()]
+        if self.inducing is None:
+            k = super().forward(b1.features, b2.features)
+            k = k * b1.weights[:, None] * b2.weights[None, :]
+            k = b1.segment_sum(k)
+            k = b2.segment_sum(k.T).T
+        else:
+            z = self.inducing / self.lengthscale
+            kzz = _se(z, z)
+            kzz = kzz + _JITTER * torch.eye(z.shape[0], dtype=z.dtype, device=z.device)
+            chol = torch.linalg.cholesky(kzz)
+            e1 = self._embed(b1, z, chol)
+            e2 = e1 if x1 is x2 or torch.equal(x1, x2) else self._embed(b2, z, chol)
+            k = e1 @ e2.T
+        return k.diagonal() if diag else k
+
+    def _embed(self, batch: StepBatch, z: torch.Tensor, chol: torch.Tensor) -> torch.Tensor:
+        kzs = _se(batch.features / self.lengthscale, z) * batch.weights[:, None]  # (S, M)
+        summed = batch.segment_sum(kzs)  # (N, M)
+        return torch.linalg.solve_triangular(chol, summed.T, upper=False).T
+
+
+def _se(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """exp(−½‖a − b‖²) for rows already divided by the lengthscales (differentiable)."""
+    sq = (a * a).sum(-1)[:, None] + (b * b).sum(-1)[None, :] - 2.0 * (a @ b.T)
+    return torch.exp(-0.5 * sq.clamp_min(0.0))
+
+
+class _StepGP(_ExactGP):
+    """GPRewardModel's GP with the episode kernel (inputs: episode indices)."""
+
+    def __init__(
+        self,
+        likelihood: gpytorch.likelihoods.GaussianLikelihood,
+        dim: int,
+        lengthscale_bounds: tuple[float, float],
+    ) -> None:
+        super().__init__(None, None, likelihood, dim, lengthscale_bounds)
+        self.covar_module = gpytorch.kernels.ScaleKernel(
+            _EpisodeKernel(
+                ard_num_dims=dim,
+                lengthscale_constraint=gpytorch.constraints.Interval(*lengthscale_bounds),
+            ),
+            outputscale_constraint=gpytorch.constraints.Interval(1e-6, 1e6),
+        )
+
+
+class StepRewardModel(GPRewardModel):
+    """GP reward model over per-step features, rated per episode (aggregate observations).
+
+    Args:
+        step_dim: p, the length of a step feature vector ψ_t; None: taken from the
+            first episodes the model sees.
+        aggregate: ``"sum"`` — a rating is Σ_t f(ψ_t) (+ noise); ``"mean"`` — (1/T) Σ_t.
+        method: ``"exact"`` — the episode kernel as the double sum over steps;
+            ``"inducing"`` — k replaced by its Nyström form on ``n_inducing`` points
+            chosen among the rated and observed steps (k-means++ seeding) at each
+            :meth:`fit`; ``"auto"`` (default) — exact while the rated episodes hold at
+            most ``n_inducing`` steps, inducing beyond.
+        n_inducing: M, the inducing points of the scalable construction.
+        fit_steps: with the inducing construction, the hyper-parameters are fitted on
+            at most about this many rated steps (every k-th step of each episode, its
+            weight times k: a quadrature of the episode sum); the posterior always
+            uses every step.
+        **kwargs: as :class:`~arl_wrappers.GPRewardModel` (``standardize``,
+            ``scale_outcomes`` — here the step features —, ``device``, ``noise_floor``,
+            ``n_restarts``, ``max_iter``, ``seed``, ``optimizer``, ``hyperpriors``).
+
+    Inputs at episode level (``add``, ``predict``, ``mean``, ``posterior``,
+    ``condition``, acquisition candidates) are episodes of step features: a
+    :class:`StepBatch`, a list of ``(T_i, p)`` arrays, one ``(T, p)`` array (one
+    episode) or a ``(N, T, p)`` array. :meth:`step_mean` and :meth:`step_rewards` give
+    the per-step reward. With one step per episode the model is GPRewardModel.
+
+    Example:
+        >>> import numpy as np
+        >>> model = StepRewardModel(step_dim=1, standardize=False, scale_outcomes=False)
+        >>> model.add([np.zeros((3, 1)), np.ones((2, 1))], np.array([3.0, -2.0]))
+        >>> model.set_hyperparameters(lengthscale=0.3, outputscale=1.0, noise=1e-4)
+        >>> np.round(model.step_mean(np.array([[0.0], [1.0]])).numpy(), 2)
+        array([ 1., -1.])
+    """
+
+    def __init__(
+        self,
+        step_dim: int | None = None,
+        aggregate: str = "sum",
+        method: str = "auto",
+        n_inducing: int = 256,
+        fit_steps: int = 4096,
+        **kwargs: Any,
+    ) -> None:
+        if not isinstance(aggregate, str) or aggregate not in _AGGREGATES:
+            raise ConfigurationError(f"aggregate: expected one of {_AGGREGATES}, got {aggregate!r}")
+        if not isinstance(method, str) or method not in _METHODS:
+            raise ConfigurationError(f"method: expected one of {_METHODS}, got {method!r}")
+        if isinstance(n_inducing, bool) or not isinstance(n_inducing, int) or n_inducing < 1:
+            raise ConfigurationError(f"n_inducing: expected an int >= 1, got {n_inducing!r}")
+        if "outcome_dim" in kwargs:
+            raise ConfigurationError("outcome_dim: a StepRewardModel takes step_dim")
+        if step_dim is not None and (
+            isinstance(step_dim, bool) or not isinstance(step_dim, int | np.integer) or step_dim < 1
+        ):
+            raise ConfigurationError(f"step_dim: expected None or an int >= 1, got {step_dim!r}")
+        self.aggregate = aggregate
+        self.method = method
+        self.n_inducing = int(n_inducing)
+        if isinstance(fit_steps, bool) or not isinstance(fit_steps, int) or fit_steps < 1:
+            raise ConfigurationError(f"fit_steps: expected an int >= 1, got {fit_steps!r}")
+        self.fit_steps = int(fit_steps)
+        self._kwargs = dict(kwargs)
+        self._inducing: torch.Tensor | None = None  # (M, p) scaled, frozen between fits
+        self._reservoir: np.ndarray | None = None  # (≤ _RESERVOIR, p) raw observed steps
+        self._reservoir_seen = 0
+        self._step_cache: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None
+        self.outcome_dim = None  # type: ignore[assignment]
+        if step_dim is not None:
+            self._build(int(step_dim))
+        else:  # the dimension comes with the first episodes (see _build)
+            GPRewardModel.__init__(self, 1, **kwargs)  # checks the keyword arguments
+            self.outcome_dim = None  # type: ignore[assignment]
+            self._x = StepBatch(
+                torch.empty(0, 1, dtype=self.dtype), torch.empty(0, dtype=torch.long)
+            )
+
+    def _build(self, p: int) -> None:
+        GPRewardModel.__init__(self, p, **self._kwargs)
+        self._x = StepBatch(
+            torch.empty(0, p, dtype=self.dtype, device=self.device),
+            torch.empty(0, dtype=torch.long, device=self.device),
+        )
+        self._inducing = None
+        self._reservoir = np.empty((0, p))
+        self._reservoir_seen = 0
+
+    @property
+    def step_dim(self) -> int | None:
+        """p, the step-feature dimension (None until known)."""
+        return self.outcome_dim
+
+    def set_hyperparameters(
+        self,
+        lengthscale: Any | None = None,
+        outputscale: float | None = None,
+        noise: float | None = None,
+    ) -> None:
+        """As :meth:`GPRewardModel.set_hyperparameters`; needs the step dimension p."""
+        if self.outcome_dim is None:  # _build at the first episodes would discard them
+            raise NotFittedError(
+                "set_hyperparameters: the step dimension is not known yet; pass step_dim "
+                "or add episodes first"
+            )
+        super().set_hyperparameters(lengthscale, outputscale, noise)
+
+    def _make_gp(self, d: int) -> _ExactGP:
+        return _StepGP(self._likelihood, d, (1e-3, 1e3))
+
+    # ------------------------------------------------------------------ inputs
+    def as_outcomes(self, outcomes: Any, name: str = "outcomes") -> StepBatch:  # type: ignore[override]
+        """Check ``outcomes`` as episodes of step features; return a :class:`StepBatch`.
+
+        Accepts a :class:`StepBatch`, a list of ``(T_i, p)`` arrays, one ``(T, p)`` array
+        (one episode) or a ``(N, T, p)`` array. Builds the model on the first input
+        when ``step_dim`` was None.
+
+        Raises:
+            ShapeError, ValueRangeError: naming ``name``.
+        """
+        if isinstance(outcomes, StepBatch):
+            batch = outcomes
+            if batch.features.ndim != 2 or len(batch) == 0:
+                raise ValueRangeError(f"{name}: expected at least one episode")
+            feats = batch.features.detach().to(device=self.device, dtype=self.dtype)
+            self._check_features(feats, name)
+            lengths = batch.lengths.to(device=self.device, dtype=torch.long)
+            if bool((lengths < 1).any()) or int(lengths.sum()) != feats.shape[0]:
+                raise ShapeError(
+                    f"{name}: lengths do not add up to the steps, or an episode is empty"
+                )
+            return self._weighted(StepBatch(feats, lengths))
+        if isinstance(outcomes, torch.Tensor | np.ndarray) and outcomes.ndim in (2, 3):
+            arr = (
+                outcomes.detach().cpu().numpy() if isinstance(outcomes, torch.Tensor) else outcomes
+            )
+            episodes = [arr] if arr.ndim == 2 else list(arr)
+        elif isinstance(outcomes, list | tuple):
+            episodes = list(outcomes)
+        else:
+            raise ShapeError(
+                f"{name}: expected episodes of step features (a StepBatch, a list of (T, p) "
+                f"arrays, a (T, p) or (N, T, p) array), got {type(outcomes).__name__}"
+            )
+        if not episodes:
+            raise ValueRangeError(f"{name}: expected at least one episode, got none")
+        parts = []
+        for i, ep in enumerate(episodes):
+            if isinstance(ep, torch.Tensor):
+                ep = ep.detach().cpu().numpy()
+            try:
+                a = np.asarray(ep, dtype=np.float64)
+            except (TypeError, ValueError) as exc:
+                raise ValueRangeError(f"{name}: episode {i} is not numeric: {exc}") from exc
+            if a.ndim != 2 or a.shape[0] < 1:
+                raise ShapeError(f"{name}: episode {i} expected shape (T >= 1, p), got {a.shape}")
+            parts.append(a)
+        dims = {a.shape[1] for a in parts}
+        if len(dims) != 1:
+            raise ShapeError(f"{name}: episodes have different step dimensions {sorted(dims)}")
+        feats = torch.as_tensor(np.concatenate(parts), dtype=self.dtype, device=self.device)
+        self._check_features(feats, name)
+        lengths = torch.tensor([a.shape[0] for a in parts], dtype=torch.long, device=self.device)
+        return self._weighted(StepBatch(feats, lengths))
+
+    def _check_features(self, feats: torch.Tensor, name: str) -> None:
+        p = int(feats.shape[1])
+        if self.outcome_dim is None:
+            if p < 1:
+                raise ShapeError(f"{name}: expected step features of at least one entry")
+            self._build(p)
+        if p != self.outcome_dim:
+            raise ShapeError(
+                f"{name}: expected step features of {self.outcome_dim} entries, got {p}"
+            )
+        if not bool(torch.isfinite(feats).all()):
+            raise ValueRangeError(f"{name}: expected finite values, got NaN/inf entries")
+        if feats.numel():
+            check_max_abs(feats.cpu().numpy(), name, MAX_ABS)
+
+    def _weighted(self, batch: StepBatch) -> StepBatch:
+        """The batch with this model's aggregation weights (1, or 1/T_i)."""
+        if self.aggregate == "sum":
+            w = torch.ones(batch.n_steps, dtype=self.dtype, device=self.device)
+        else:
+            w = (1.0 / batch.lengths.to(self.dtype))[batch.episode_index]
+        return StepBatch(batch.features, batch.lengths, w)
+
+    def _steps(self, features: Any, name: str = "features") -> StepBatch:
+        """``(S, p)`` steps as S one-step episodes of weight 1 (f itself)."""
+        if isinstance(features, StepBatch):
+            features = features.features
+        if isinstance(features, torch.Tensor):
+            features = features.detach().cpu().numpy()
+        try:
+            arr = torch.as_tensor(np.asarray(features, dtype=np.float64), dtype=self.dtype)
+        except (TypeError, ValueError) as exc:
+            raise ValueRangeError(f"{name}: expected numeric step features: {exc}") from exc
+        if arr.ndim == 1:
+            arr = arr[None, :]
+        if arr.ndim != 2 or arr.shape[0] == 0:
+            raise ShapeError(
+                f"{name}: expected an (S, p) array of step features, got {tuple(arr.shape)}"
+            )
+        arr = arr.to(self.device)
+        self._check_features(arr, name)
+        n = arr.shape[0]
+        return StepBatch(arr, torch.ones(n, dtype=torch.long, device=self.device))
+
+    def _train_x_state(self) -> torch.Tensor:
+        return self._x.features.cpu()
+
+    def _rows(self, x: Any) -> np.ndarray:
+        feats = x.features.detach().cpu().numpy()
+        if self._reservoir is not None and x is not self._x:
+            self._sample_reservoir(feats)
+        return feats
+
+    def _sample_reservoir(self, feats: np.ndarray) -> None:
+        """Keep a uniform sample of every observed step (inducing-point candidates)."""
+        rng = np.random.default_rng([self.seed, self._reservoir_seen])
+        res = self._reservoir
+        assert res is not None
+        room = _RESERVOIR - res.shape[0]
+        take = feats[:room]
+        res = np.concatenate([res, take]) if take.shape[0] else res.copy()
+        seen = self._reservoir_seen + take.shape[0]
+        rest = feats[take.shape[0] :]
+        if rest.shape[0]:  # Algorithm R, vectorised: row k replaces slot j_k < capacity
+            j = rng.integers(seen + 1 + np.arange(rest.shape[0]))
+            keep = j < _RESERVOIR
+            res[j[keep]] = rest[keep]
+            seen += rest.shape[0]
+        self._reservoir, self._reservoir_seen = res, seen
+
+    def concat_inputs(self, *inputs: Any) -> StepBatch:
+        return StepBatch.cat(list(inputs))
+
+    @property
+    def train_outcomes(self) -> StepBatch:  # type: ignore[override]
+        """The rated episodes' step features (a copy)."""
+        return self._x.clone()
+
+    @property
+    def n_steps(self) -> int:
+        """Steps of all rated episodes."""
+        return self._x.n_steps
+
+    # ------------------------------------------------------- the prior mean
+    def _refresh_transforms(self) -> None:
+        """As GPRewardModel's, with ȳ as a constant per unit of step weight.
+
+        The prior mean of a rating is c · W_i, W_i = Σ_t w_it (T_i for ``"sum"``, 1 for
+        ``"mean"``) and c = mean(y) / mean(W): a constant per-step reward c, so that
+        step rewards carry all of an episode's predicted rating (with equal lengths,
+        c · W_i is the rating mean as in GPRewardModel).
+        """
+        super()._refresh_transforms()
+        if self.standardize and self.n_ratings > 0:
+            weight = float(self._x.segment_sum(self._x.weights).mean())
+            self._y_mean = self._y_mean / weight
+
+    def _offset(self, x: Any) -> torch.Tensor:
+        return x.segment_sum(x.weights) * self._y_mean
+
+    def _scaled_y(self) -> torch.Tensor:
+        return (self._y - self._offset(self._x)) / self._y_std
+
+    # ------------------------------------------------------------ the kernel
+    @property
+    def uses_inducing(self) -> bool:
+        """Whether the current posterior uses the inducing (Nyström) construction."""
+        return self._inducing is not None
+
+    def _scale_x(self, x: Any) -> Any:
+        scaled = x.with_features((x.features - self._x_shift) / self._x_scale)
+        if self._inducing is None:
+            return scaled
+        return self._embed(scaled)
+
+    def _inducing_factor(self) -> torch.Tensor:
+        z = self._inducing
+        assert z is not None
+        kzz = self._unit_kernel(z, z)
+        kzz.diagonal().add_(_JITTER)
+        return torch.linalg.cholesky(kzz)
+
+    def _embed(self, scaled: StepBatch) -> torch.Tensor:
+        """Φ̃ = L_ZZ⁻¹ Σ_t w_t k̃(Z, ψ_t) per episode, ``(N, M)`` (outputscale 1)."""
+        z = self._inducing
+        assert z is not None
+        chol = self._inducing_factor()
+        out = torch.zeros(len(scaled), z.shape[0], dtype=self.dtype, device=self.device)
+        for start, stop in _chunks(scaled, max(1, _BLOCK // z.shape[0])):
+            part = scaled[start:stop]
+            k = self._unit_kernel(part.features, z).mul_(part.weights[:, None])
+            out[start:stop] = part.segment_sum(k)
+        return torch.linalg.solve_triangular(chol, out.T, upper=False).T
+
+    def _kernel(self, z1: Any, z2: Any) -> torch.Tensor:
+        os_ = self._internal()[1]
+        if isinstance(z1, torch.Tensor):  # embeddings (inducing)
+            return (z1 @ z2.T).mul_(os_)
+        out = torch.zeros(len(z1), len(z2), dtype=self.dtype, device=self.device)
+        side = max(1, math.isqrt(_BLOCK))  # blocks of about side × side steps
+        for lo2, hi2 in _chunks(z2, side):
+            b = z2[lo2:hi2]
+            for lo1, hi1 in _chunks(z1, max(1, _BLOCK // max(1, b.n_steps))):
+                a = z1[lo1:hi1]
+                k = self._unit_kernel(a.features, b.features)
+                k.mul_(a.weights[:, None]).mul_(b.weights[None, :])
+                out[lo1:hi1, lo2:hi2] = b.segment_sum(a.segment_sum(k).T).T
+        return out.mul_(os_)
+
+    def _prior_variance(self, z: Any) -> torch.Tensor:
+        os_ = self._internal()[1]
+        if isinstance(z, torch.Tensor):
+            return (z * z).sum(-1).mul_(os_)
+        out = torch.empty(len(z), dtype=self.dtype, device=self.device)
+        for i in range(len(z)):
+            ep = z[i]
+            k = self._unit_kernel(ep.features, ep.features)
+            out[i] = ep.weights @ k @ ep.weights
+        return out.mul_(os_)
+
+    # ------------------------------------------------------------------- fit
+    def _use_inducing(self) -> bool:
+        if self.method == "exact":
+            return False
+        if self.method == "inducing":
+            return True
+        return self._x.n_steps > self.n_inducing
+
+    def _choose_inducing(self) -> torch.Tensor:
+        """M scaled points by k-means++ seeding over the rated and observed steps."""
+        pool = [self._x.features.detach().cpu().numpy()]
+        if self._reservoir is not None and self._reservoir.shape[0]:
+            pool.append(self._reservoir)
+        raw = np.unique(np.concatenate(pool), axis=0)
+        x = (raw - self._x_shift.cpu().numpy()) / self._x_scale.cpu().numpy()
+        m = min(self.n_inducing, x.shape[0])
+        rng = np.random.default_rng([self.seed, self.n_ratings, 7])
+        chosen = [int(rng.integers(x.shape[0]))]
+        d2 = ((x - x[chosen[0]]) ** 2).sum(1)
+        for _ in range(m - 1):
+            total = d2.sum()
+            if total <= 0:
+                break
+            j = int(rng.choice(x.shape[0], p=d2 / total))
+            chosen.append(j)
+            d2 = np.minimum(d2, ((x - x[j]) ** 2).sum(1))
+        return torch.as_tensor(x[chosen], dtype=self.dtype, device=self.device)
+
+    def fit(self) -> dict[str, Any]:
+        """Maximise the log marginal likelihood of the ratings (as GPRewardModel.fit).
+
+        Chooses the construction first (exact, or new inducing points when the rated
+        steps exceed ``n_inducing`` with ``method="auto"``); both stay frozen until the
+        next fit, as the transforms do.
+        """
+        if self.n_ratings == 0:
+            raise NotFittedError("fit: the model has no ratings; add(outcomes, ratings) first")
+        self._refresh_transforms()
+        self._inducing = self._choose_inducing() if self._use_inducing() else None
+        return super().fit()
+
+    def _fit_inputs(self) -> torch.Tensor:
+        kern = self._gp.covar_module.base_kernel
+        data = self._x.with_features((self._x.features - self._x_shift) / self._x_scale)
+        kern.data = _thin(data, self.fit_steps) if self._inducing is not None else data
+        kern.inducing = self._inducing
+        return torch.arange(len(self._x), dtype=self.dtype, device=self.device)[:, None]
+
+    # ------------------------------------------------------------ per step
+    def step_mean(self, features: Any) -> torch.Tensor:
+        """μ_f(ψ), the posterior mean of the latent per-step reward, ``(S,)`` rating units.
+
+        Args:
+            features: ``(S, p)`` step features (raw units), or a :class:`StepBatch`.
+
+        It includes the prior's constant per-step reward c (see
+        :meth:`_refresh_transforms`): with ``aggregate="sum"`` an episode's step means add
+        up to its predicted rating :meth:`mean`, with ``"mean"`` they average to it.
+        """
+        steps = self._steps(features)
+        out = torch.full((len(steps),), self._y_mean, dtype=self.dtype, device=self.device)
+        if self.n_ratings == 0:
+            return out
+        psi = (steps.features - self._x_shift) / self._x_scale
+        points, coef = self._step_weights()
+        per = max(1, _BLOCK // points.shape[0])
+        for start in range(0, psi.shape[0], per):
+            k = self._unit_kernel(psi[start : start + per], points)
+            out[start : start + per] += (k @ coef) * self._y_std
+        return out
+
+    def _step_weights(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """(points, c) with μ_f(ψ) = ȳ-offset + y_std · Σ_j c_j k̃(ψ, point_j), cached.
+
+        Exact: the rated steps, c = os · w_t α_episode. Inducing: Z, c = os · L_ZZ⁻ᵀ Φ̃ᵀ α.
+        """
+        factor = self._factor()
+        assert factor is not None
+        if self._step_cache is not None and self._step_cache[0] is factor[1]:
+            return self._step_cache[1], self._step_cache[2]
+        alpha = factor[1]
+        os_ = self._internal()[1]
+        if self._inducing is None:
+            scaled = self._scale_x(self._x)
+            points = scaled.features
+            coef = scaled.weights * alpha[scaled.episode_index] * os_
+        else:
+            emb = self._scale_x(self._x)  # (m, M)
+            chol = self._inducing_factor()
+            coef = torch.linalg.solve_triangular(chol.T, (emb.T @ alpha)[:, None], upper=True)
+            points, coef = self._inducing, coef[:, 0] * os_
+        self._step_cache = (alpha, points, coef)
+        return points, coef
+
+    @property
+    def episode_offset(self) -> float:
+        """The part of an episode's predicted rating that no step carries: 0.0 here.
+
+        The prior mean is a per-step constant (see :meth:`step_mean`), so nothing is
+        left for the episode's last step; integrations add this value there so that a
+        model with an episode-level constant fits the same interface.
+        """
+        return 0.0
+
+    def step_rewards(self, episodes: Any) -> list[np.ndarray]:
+        """Per-step rewards of whole episodes: μ_f(ψ_t), plus :attr:`episode_offset` at the end.
+
+        Args:
+            episodes: episodes of step features (anything :meth:`as_outcomes` takes).
+
+        Returns:
+            One ``(T_i,)`` float64 array per episode. With ``aggregate="sum"`` each adds
+            up to the episode's predicted rating :meth:`mean`; with ``"mean"`` their
+            average is.
+        """
+        batch = self.as_outcomes(episodes, "episodes")
+        r = self.step_mean(batch.features).cpu().numpy()
+        out = [part.copy() for part in np.split(r, np.cumsum(batch.lengths.tolist())[:-1])]
+        for part in out:
+            part[-1] += self.episode_offset
+        return out
+
+    # ------------------------------------------------------------ copy/save
+    @classmethod
+    def _from_state(cls, state: Mapping[str, Any], device: torch.device) -> StepRewardModel:
+        cfg = dict(state["config"])
+        step = state["step"]
+        return cls(
+            int(cfg.pop("outcome_dim")),
+            aggregate=step["aggregate"],
+            method=step["method"],
+            n_inducing=int(step["n_inducing"]),
+            fit_steps=int(step["fit_steps"]),
+            device=device,
+            **cfg,
+        )
+
+    @classmethod
+    def _check_state(cls, state: Any) -> dict[str, Any]:
+        return _validate_step_state(state, None)
+
+    def state_dict(self) -> dict[str, Any]:
+        """Everything needed to rebuild the model (tensors on CPU, plain types)."""
+        if self.outcome_dim is None:
+            raise NotFittedError("state_dict: the model has seen no episodes yet")
+        state = super().state_dict()
+        state["step"] = {
+            "aggregate": self.aggregate,
+            "method": self.method,
+            "n_inducing": self.n_inducing,
+            "fit_steps": self.fit_steps,
+            "lengths": self._x.lengths.cpu(),
+            "inducing": None if self._inducing is None else self._inducing.cpu(),
+            "reservoir": torch.as_tensor(self._reservoir),
+            "reservoir_seen": self._reservoir_seen,
+        }
+        return state
+
+    def load_state_dict(self, state: Mapping[str, Any]) -> None:
+        self._restore(_validate_step_state(state, self.outcome_dim))
+
+    def _restore(self, state: Mapping[str, Any]) -> None:
+        step = state["step"]
+        kw = {"dtype": self.dtype, "device": self.device}
+        if self.outcome_dim is None:
+            self._build(int(state["config"]["outcome_dim"]))
+        base = dict(state)
+        feats = torch.as_tensor(state["train_x"]).to(**kw)
+        lengths = torch.as_tensor(step["lengths"]).to(device=self.device, dtype=torch.long)
+        base["train_x"] = feats
+        super()._restore(base)
+        self.aggregate = step["aggregate"]  # before _weighted: the weights follow it
+        self._x = self._weighted(StepBatch(feats, lengths))
+        self._inducing = (
+            None if step["inducing"] is None else torch.as_tensor(step["inducing"]).to(**kw)
+        )
+        self._reservoir = torch.as_tensor(step["reservoir"]).numpy().astype(np.float64).copy()
+        self._reservoir_seen = int(step["reservoir_seen"])
+        self._cache = None
+
+    def __repr__(self) -> str:
+        if self.outcome_dim is None:
+            return f"StepRewardModel(step_dim=None, aggregate={self.aggregate!r})"
+        ls = ", ".join(f"{v:.3g}" for v in self.lengthscale.tolist())
+        mode = "inducing" if self.uses_inducing else "exact"
+        return (
+            f"StepRewardModel(step_dim={self.outcome_dim}, aggregate={self.aggregate!r}, "
+            f"n_ratings={self.n_ratings}, n_steps={self.n_steps}, {mode}, "
+            f"lengthscale=[{ls}], outputscale={self.outputscale:.4g}, noise={self.noise:.4g})"
+        )
+
+
+def _validate_step_state(state: Any, step_dim: int | None) -> dict[str, Any]:
+    """Check a :meth:`StepRewardModel.state_dict`; return it with clean values."""
+    if not isinstance(state, Mapping) or not isinstance(state.get("step"), Mapping):
+        raise StoreError("state: expected a mapping from StepRewardModel.state_dict()")
+    step = dict(state["step"])
+    keys = {
+        "aggregate",
+        "method",
+        "n_inducing",
+        "fit_steps",
+        "lengths",
+        "inducing",
+        "reservoir",
+        "reservoir_seen",
+    }
+    if set(step) != keys:
+        raise StoreError(
+            f"state: step expected the keys {sorted(keys)}, got {sorted(map(str, step))}"
+        )
+    if step["aggregate"] not in _AGGREGATES or step["method"] not in _METHODS:
+        raise StoreError("state: step aggregate/method not recognised")
+    for key in ("n_inducing", "fit_steps"):
+        n_ind = step[key]
+        if isinstance(n_ind, bool) or not isinstance(n_ind, int) or n_ind < 1:
+            raise StoreError(f"state: step {key} expected an int >= 1, got {n_ind!r}")
+    lengths = step["lengths"]
+    if not isinstance(lengths, torch.Tensor) or lengths.ndim != 1 or lengths.is_floating_point():
+        raise StoreError("state: step lengths expected a 1-D integer tensor")
+    if bool((lengths < 1).any()):
+        raise ValueRangeError("state: step lengths expected values >= 1")
+    rest = {k: v for k, v in state.items() if k != "step"}
+    x = rest.get("train_x")
+    y = rest.get("train_y")
+    if not isinstance(x, torch.Tensor) or x.ndim != 2 or int(lengths.sum()) != x.shape[0]:
+        raise ShapeError("state: train_x expected (S, p) rows matching the step lengths")
+    if not isinstance(y, torch.Tensor) or y.shape != lengths.shape:
+        raise ShapeError("state: train_y expected one rating per episode")
+    # the base checks see one row per rating: the episodes' first steps
+    probe = dict(rest)
+    probe["train_x"] = x[:0] if x.shape[0] == 0 else x[torch.cumsum(lengths, 0) - lengths]
+    clean = _validate_state(probe, step_dim)
+    d = int(clean["config"]["outcome_dim"])
+    clean["train_x"] = _state_array(rest, "train_x", (int(x.shape[0]), d), max_abs=MAX_ABS)
+    for key in ("inducing",):
+        if step[key] is not None:
+            z = step[key]
+            if not isinstance(z, torch.Tensor) or z.ndim != 2 or z.shape[1] != d:
+                raise ShapeError(f"state: step {key} expected (M, {d})")
+            step[key] = _state_array(step, key, tuple(z.shape))
+    res = step["reservoir"]
+    if not isinstance(res, torch.Tensor) or res.ndim != 2 or res.shape[1] != d:
+        raise ShapeError(f"state: step reservoir expected (n, {d})")
+    step["reservoir"] = _state_array(step, "reservoir", tuple(res.shape), max_abs=MAX_ABS)
+    seen = step["reservoir_seen"]
+    if isinstance(seen, bool) or not isinstance(seen, int) or seen < 0:
+        raise StoreError(f"state: step reservoir_seen expected an int >= 0, got {seen!r}")
+    clean["step"] = step
+    return clean
