@@ -8,6 +8,10 @@ PPO the posterior mean of the latent per-step reward μ_f(ψ_t) at every step. T
 oracle is :class:`arl_wrappers.NoisyOracle` on Pendulum's true return (σ = 20); PPO
 uses RL-Zoo's Pendulum settings.
 
+Not measured at its full budget here; the peer benchmark's ``step-flat`` arm (the same
+model and default features, 4 sub-envs through the SB3 callback, 98k steps) reached
+−218.7 ± 28.8 over 3 seeds with 11.7 ratings.
+
 Run: ``python examples/sb3_ppo_pendulum_steps.py [--total-timesteps 100000]``.
 """
 

@@ -12,6 +12,11 @@ return went from -1235 to -1119 with 6 ratings (uniform); with ``--reward sparse
 and 15k steps it stayed at -1247 (27 ratings). Sparse episodic rewards make SAC slow
 on Pendulum: this example shows the off-policy relabelling, not a tuned agent.
 
+``--step-model true`` rates the same episodes but learns a per-step reward (a
+:class:`arl_wrappers.StepRewardModel` over (θ², θ̇², u²)); every stored transition is
+relabelled after each refit. The peer benchmark's SAC arm (SB3's default SAC, 20k
+steps, ``benchmarks/peers``) reached −145.4 ± 6.8 over 3 seeds with 7.7 ratings that way.
+
 Outcome: (mean cos θ over the episode, final cos θ, final angular velocity) — how
 upright the pole was on average and at the end, and whether it ended still.
 

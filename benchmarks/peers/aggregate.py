@@ -47,6 +47,8 @@ HERE = Path(__file__).resolve().parent
 REFERENCES = ("random", "initial", "true", "sac-true")
 #: our arms (a reward learned from ratings), in table order
 OURS = ("epd", "pi", "step-user", "step-user-ml", "step-flat", "sac-step-user")
+#: rows of an earlier configuration of an arm, renamed (no run_ours.py arm of that name)
+RENAMED = ("step-user-ml",)
 #: our arms on SAC (their gap is measured against ``sac-true`` where that was run)
 SAC_ARMS = ("sac-step-user",)
 #: our outcome-GP arms (one number per episode) and their acquisition's name
@@ -505,7 +507,7 @@ def commands(rows: list[dict[str, Any]]) -> str:
     for task in TASKS:
         g = [r for r in ours if r["task"] == task]
         if g:
-            arms = tuple(sorted({r["arm"] for r in g}, key=arm_key))
+            arms = tuple(sorted({r["arm"] for r in g} - set(RENAMED), key=arm_key))
             seeds_t = tuple(sorted({r["seed"] for r in g}))
             by_arms.setdefault((arms, seeds_t), []).append(task)
     for (arms, seeds_t), tasks in by_arms.items():
