@@ -83,7 +83,7 @@ from typing import Any
 
 import numpy as np
 
-from arl_wrappers._args import parse_args
+from arl_wrappers.args import parse_args
 from arl_wrappers.policy_search import REPS, GaussianPolicy
 
 

@@ -22,8 +22,8 @@ import numpy as np
 from gymnasium import spaces
 
 import arl_wrappers as arl
-from arl_wrappers._args import parse_args
 from arl_wrappers.acquisition import EPD
+from arl_wrappers.args import parse_args
 from arl_wrappers.policy_search import REPS
 
 

@@ -34,8 +34,8 @@ from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.evaluation import evaluate_policy
 
 import arl_wrappers as arl
-from arl_wrappers._args import parse_args
 from arl_wrappers.acquisition import EPD, REPSPolicyUpdate
+from arl_wrappers.args import parse_args
 from arl_wrappers.outcomes import FinalGoalOffset
 
 gym.register_envs(gymnasium_robotics)

@@ -25,7 +25,7 @@ from stable_baselines3 import PPO
 from stable_baselines3.common.evaluation import evaluate_policy
 
 import arl_wrappers as arl
-from arl_wrappers._args import parse_args
+from arl_wrappers.args import parse_args
 
 
 @dataclass

@@ -36,8 +36,8 @@ from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.evaluation import evaluate_policy
 
 import arl_wrappers as arl
-from arl_wrappers._args import parse_args
 from arl_wrappers.acquisition import EPD, REPSPolicyUpdate
+from arl_wrappers.args import parse_args
 from arl_wrappers.outcomes import Concat, FinalObservation, ObservationStatistic
 
 #: o = (mean cos θ, final cos θ, final θ̇) of a Pendulum-v1 episode (200 steps).

@@ -15,8 +15,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 import arl_wrappers as arl
-from arl_wrappers._args import parse_args
 from arl_wrappers.acquisition import EPD, PI, REPSPolicyUpdate
+from arl_wrappers.args import parse_args
 from arl_wrappers.policy_search import GaussianPolicy, reps_weights
 
 GOAL = np.array([1.5, -0.5])

@@ -60,8 +60,8 @@ from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
 
 import arl_wrappers as arl
-from arl_wrappers._args import parse_args
 from arl_wrappers.acquisition import EPD, REPSPolicyUpdate
+from arl_wrappers.args import parse_args
 from arl_wrappers.step_model import StepRewardModel
 from arl_wrappers.torchrl import ActiveRewardTransform, relabel
 

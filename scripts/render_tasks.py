@@ -23,7 +23,7 @@ from pathlib import Path  # noqa: E402
 import imageio.v2 as imageio  # noqa: E402
 import numpy as np  # noqa: E402
 
-from arl_wrappers._args import parse_args  # noqa: E402
+from arl_wrappers.args import parse_args  # noqa: E402
 
 
 @dataclass

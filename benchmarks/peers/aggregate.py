@@ -39,7 +39,7 @@ from typing import Any
 
 import numpy as np
 
-from arl_wrappers._args import parse_args
+from arl_wrappers.args import parse_args
 from benchmarks.peers.tasks import EVAL_EPISODES, SAC_STEPS, STEP_BUDGETS, TASKS
 
 HERE = Path(__file__).resolve().parent

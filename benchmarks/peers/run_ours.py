@@ -65,8 +65,8 @@ from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.evaluation import evaluate_policy
 
 import arl_wrappers as arl
-from arl_wrappers._args import parse_args
 from arl_wrappers.acquisition import EPD, PI, REPSPolicyUpdate
+from arl_wrappers.args import parse_args
 from arl_wrappers.episode import Trajectory
 from arl_wrappers.experiments.paper import GP_PRIORS
 from arl_wrappers.outcomes import Concat, OutcomeFunction, info_mean, info_sum

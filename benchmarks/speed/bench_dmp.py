@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from arl_wrappers._args import parse_args
+from arl_wrappers.args import parse_args
 from arl_wrappers.policy_search.dmp import DMP
 
 

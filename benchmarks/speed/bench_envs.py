@@ -39,7 +39,7 @@ from arl_envs import grasping as _grasping
 from arl_envs import pendulum as _pendulum
 from arl_envs import via_points as _via_points
 from arl_envs.five_link import N_PARAMS, N_STEPS, FiveLinkReachEnv, FiveLinkReachEpisodicEnv
-from arl_wrappers._args import parse_args
+from arl_wrappers.args import parse_args
 
 
 @dataclass
@@ -125,9 +125,7 @@ def print_rows(rows: list[tuple[str, float, str]]) -> None:
         print(f"{name:<{width}}  {rate:>10.0f} {unit}")
 
 
-def _episodic_rows(
-    make_epi: Any, omegas: np.ndarray, args: Args
-) -> list[tuple[str, float, str]]:
+def _episodic_rows(make_epi: Any, omegas: np.ndarray, args: Args) -> list[tuple[str, float, str]]:
     """Rows ``(label, rate, unit)`` of an episodic env: ``step`` one rollout at a time
     on the fast and the generic path, then ``rollout_batch`` at each batch size."""
     rows: list[tuple[str, float, str]] = []

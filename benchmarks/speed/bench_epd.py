@@ -33,9 +33,9 @@ import numpy as np
 import torch
 
 from arl_wrappers import GPRewardModel
-from arl_wrappers._args import parse_args
 from arl_wrappers._reference import naive_epd
 from arl_wrappers.acquisition import EPD
+from arl_wrappers.args import parse_args
 
 
 @dataclass

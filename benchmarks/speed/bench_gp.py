@@ -15,7 +15,7 @@ import numpy as np
 import torch
 
 from arl_wrappers import GPRewardModel
-from arl_wrappers._args import parse_args
+from arl_wrappers.args import parse_args
 
 
 @dataclass

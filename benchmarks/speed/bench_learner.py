@@ -26,8 +26,8 @@ import numpy as np
 import torch
 
 import arl_wrappers as arl
-from arl_wrappers._args import parse_args
 from arl_wrappers.acquisition import EPD, PI, REPSPolicyUpdate
+from arl_wrappers.args import parse_args
 from arl_wrappers.policy_search import GaussianPolicy, reps_weights
 
 GOAL = np.array([0.8, -0.4, 0.3, 0.0, -0.6])

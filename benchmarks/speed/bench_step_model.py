@@ -46,8 +46,8 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from arl_wrappers._args import parse_args
 from arl_wrappers.acquisition import EPD
+from arl_wrappers.args import parse_args
 from arl_wrappers.step_model import StepRewardModel
 
 TARGETS = {"fit": 10.0, "step": 0.5, "epd": 2.0}

@@ -34,7 +34,7 @@ from stable_baselines3 import PPO
 from stable_baselines3.common.env_util import make_vec_env
 
 import arl_wrappers as arl
-from arl_wrappers._args import parse_args
+from arl_wrappers.args import parse_args
 from arl_wrappers.outcomes import Concat, info_mean, info_sum
 
 #: the outcome of examples/sb3_ppo_reacher.py

@@ -1,4 +1,4 @@
-"""A small CleanRL-style argument parser: a dataclass of arguments, one flag per field.
+"""The examples' and scripts' argument parser: a dataclass of arguments, one flag per field.
 
 Each field's help text is its attribute docstring (the string literal right below the
 field) or, failing that, ``field(metadata={"help": ...})``. Used by ``examples/``,
