@@ -15,6 +15,7 @@ __all__ = [
     "as_matrix",
     "as_vector",
     "check_finite_scalar",
+    "check_labels",
     "check_max_abs",
     "check_positive",
     "check_probability",
@@ -179,3 +180,35 @@ def check_range(rating_range: Sequence[float] | None, name: str) -> tuple[float,
     if not low < high:
         raise ValueRangeError(f"{name}: expected low < high, got ({low}, {high})")
     return low, high
+
+
+#: the answers a comparison may carry: b preferred, equal, a preferred
+LABELS = (0.0, 0.5, 1.0)
+
+
+def check_labels(value: Any, name: str = "labels", length: int | None = None) -> np.ndarray:
+    """Comparison labels as a float64 vector with entries in {0.0, 0.5, 1.0}.
+
+    1.0: the first episode (a) is preferred, 0.0: the second (b), 0.5: equal. Numbers
+    only: bools, strings and None (a skipped comparison is not a label) are refused,
+    as are other values, naming ``name``.
+    """
+    if isinstance(value, bool | np.bool_) or (
+        isinstance(value, np.ndarray | torch.Tensor)
+        and (
+            value.dtype == torch.bool
+            if isinstance(value, torch.Tensor)
+            else value.dtype.kind == "b"
+        )
+    ):
+        raise ValueRangeError(f"{name}: expected labels 0.0, 0.5 or 1.0, got booleans")
+    if isinstance(value, list | tuple) and any(isinstance(v, bool | np.bool_) for v in value):
+        raise ValueRangeError(f"{name}: expected labels 0.0, 0.5 or 1.0, got a boolean entry")
+    arr = as_vector(value, name, length=length)
+    bad = ~np.isin(arr, LABELS)
+    if bad.any():
+        raise ValueRangeError(
+            f"{name}: expected labels 0.0 (b preferred), 0.5 (equal) or 1.0 (a preferred), "
+            f"got {float(arr[bad][0])!r}"
+        )
+    return arr

@@ -409,25 +409,7 @@ class EPD(Acquisition):
         if samples is not None:
             samples = model.as_outcomes(samples, "samples")
         update = policy_update if policy_update is not None else self.default_update
-        divergence = getattr(update, "rank_one_kl", None)
-        if divergence is None:
-            log_fn = getattr(update, "log_weights", None)
-
-            def log_weights(rewards: torch.Tensor) -> torch.Tensor:
-                if log_fn is not None:
-                    return log_fn(rewards)
-                w = update(rewards)
-                if not isinstance(w, torch.Tensor) or w.shape != rewards.shape:
-                    raise ShapeError(
-                        f"policy_update: expected weights of shape {tuple(rewards.shape)}, "
-                        f"got {getattr(w, 'shape', type(w))}"
-                    )
-                return torch.log(w.to(torch.float64))
-
-            def divergence(
-                mean: torch.Tensor, gains: torch.Tensor, steps: torch.Tensor
-            ) -> torch.Tensor:
-                return rank_one_kl(log_weights, mean, gains, steps)
+        divergence = policy_divergence(update)
 
         n_c = len(candidates)
         if samples is None:
@@ -470,12 +452,55 @@ class EPD(Acquisition):
         )
 
 
+def policy_divergence(
+    update: Any,
+) -> Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]:
+    """``divergence(mean (N,), directions (J, N), steps (P, J)) -> (P, J)`` KL in nats.
+
+    The update's own ``rank_one_kl`` (a fused solver) where it has one, else the
+    generic :func:`~arl_wrappers.policy_search.agents.rank_one_kl` through its
+    ``log_weights`` (or its weights).
+    """
+    fused = getattr(update, "rank_one_kl", None)
+    if fused is not None:
+        return fused
+    log_fn = getattr(update, "log_weights", None)
+
+    def log_weights(rewards: torch.Tensor) -> torch.Tensor:
+        if log_fn is not None:
+            return log_fn(rewards)
+        w = update(rewards)
+        if not isinstance(w, torch.Tensor) or w.shape != rewards.shape:
+            raise ShapeError(
+                f"policy_update: expected weights of shape {tuple(rewards.shape)}, "
+                f"got {getattr(w, 'shape', type(w))}"
+            )
+        return torch.log(w.to(torch.float64))
+
+    def divergence(mean: torch.Tensor, gains: torch.Tensor, steps: torch.Tensor) -> torch.Tensor:
+        return rank_one_kl(log_weights, mean, gains, steps)
+
+    return divergence
+
+
+def build_named(spec: Any, table: dict[str, type], base: type, name: str, **kwargs: Any) -> Any:
+    """``spec`` itself if it is a ``base``, else ``table[spec](**kwargs)``; an unknown
+    name raises a ConfigurationError naming ``name`` and listing the table."""
+    if isinstance(spec, base):
+        return spec
+    try:
+        cls = table[str(spec).lower()]
+    except KeyError:
+        raise ConfigurationError(
+            f"{name}: expected one of {sorted(table)} or an {base.__name__}, got {spec!r}"
+        ) from None
+    return cls(**kwargs)
+
+
 def make_acquisition(spec: str | Acquisition, **kwargs: Any) -> Acquisition:
     """An acquisition from a name (``"epd"``, ``"pi"``, ``"ei"``, ``"ucb"``, ``"lcb"``,
     ``"hedge"``, ``"random"``) and its keyword arguments, or ``spec`` itself."""
-    if isinstance(spec, Acquisition):
-        return spec
-    table: dict[str, type[Acquisition]] = {
+    table: dict[str, type] = {
         "epd": EPD,
         "pi": PI,
         "ei": EI,
@@ -484,10 +509,4 @@ def make_acquisition(spec: str | Acquisition, **kwargs: Any) -> Acquisition:
         "hedge": Hedge,
         "random": Random,
     }
-    try:
-        cls = table[str(spec).lower()]
-    except KeyError:
-        raise ConfigurationError(
-            f"acquisition: expected one of {sorted(table)} or an Acquisition, got {spec!r}"
-        ) from None
-    return cls(**kwargs)
+    return build_named(spec, table, Acquisition, "acquisition", **kwargs)

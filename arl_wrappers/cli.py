@@ -2,6 +2,8 @@
 
 Subcommands:
     arl demo [--out results/demo] [--seed 0] [--quick]    REPS + EPD on five-link reaching
+    arl demo --oracle web [--query comparison] [--raters ann,bo]
+                                                          ... with people on a web page
     arl reproduce NAME [--seeds K] [--quick] [--out results] [--workers 2]
                                                           one of the paper's experiments
     arl reproduce --all [--seeds K] [--quick]             every experiment (--quick: 1 seed)
@@ -207,19 +209,102 @@ def _ui(args: argparse.Namespace) -> int:
     return 0
 
 
+def _rater_list(text: str) -> list[str]:
+    """An argparse ``type``: comma-separated distinct rater names, e.g. ``ann,bo``."""
+    names = [part.strip() for part in text.split(",")]
+    if not all(names):
+        raise argparse.ArgumentTypeError(
+            f"expected comma-separated non-empty names such as ann,bo, got {text!r}"
+        )
+    for name in names:
+        if names.count(name) > 1:
+            raise argparse.ArgumentTypeError(f"rater {name!r} is given twice in {text!r}")
+    return names
+
+
+def _seconds(text: str) -> float:
+    """An argparse ``type``: a finite number of seconds > 0."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected seconds > 0, got {text!r}") from None
+    if not 0 < value < float("inf"):
+        raise argparse.ArgumentTypeError(f"expected seconds > 0, got {text!r}")
+    return value
+
+
+#: ``arl demo`` flags that only the rating page uses (default None: not given)
+_WEB_FLAGS = ("raters", "host", "port", "allow_remote", "timeout", "video_size", "frame_skip")
+#: DemoConfig fields that are ``arl demo`` flags (run_demo's errors name the field)
+_DEMO_FLAGS = {"out", "seed", "iterations", "samples", "max_queries", "oracle", "query"}
+_DEMO_FLAGS |= set(_WEB_FLAGS)
+
+
+def _count(n: int, noun: str) -> str:
+    """``"1 rating"``, ``"2 ratings"``."""
+    return f"{n} {noun}" if n == 1 else f"{n} {noun}s"
+
+
+def _given(value: Any) -> bool:
+    """A flag with default None (or a ``store_true`` one) was given."""
+    return value is not None and value is not False
+
+
 def _demo(args: argparse.Namespace) -> int:
     from arl_wrappers.demo import DemoConfig, run_demo
 
+    if args.oracle != "web":
+        for name in _WEB_FLAGS:
+            if _given(getattr(args, name)):
+                flag = "--" + name.replace("_", "-")
+                raise ConfigurationError(f"{flag}: only with --oracle web (the rating page)")
     _check_out_folder(args.out, "--out")
-    cfg = DemoConfig(out=args.out, seed=args.seed, progress_bar=not args.no_progress)
+    cfg = DemoConfig(
+        out=args.out,
+        seed=args.seed,
+        progress_bar=not args.no_progress,
+        oracle=args.oracle,
+        query=args.query,
+    )
     if args.quick:
         cfg.iterations, cfg.samples = 4, 20
     if args.iterations is not None:
         cfg.iterations = args.iterations
-    s = run_demo(cfg)
+    if args.samples is not None:
+        cfg.samples = args.samples
+    cfg.max_queries = args.max_queries
+    for name in _WEB_FLAGS:
+        value = getattr(args, name)
+        if _given(value):
+            setattr(cfg, name, value)
+    try:
+        s = run_demo(cfg)
+    except ConfigurationError as exc:  # "samples: ..." -> "--samples: ..." (its flag)
+        field, sep, rest = str(exc).partition(":")
+        if sep and field in _DEMO_FLAGS:
+            raise ConfigurationError(f"--{field.replace('_', '-')}:{rest}") from exc
+        raise
+    except KeyboardInterrupt:
+        if cfg.oracle == "web":
+            print(
+                f"arl demo: stopped; every confirmed answer is in {cfg.out}/ratings.db: run "
+                "the same command again to go on from the last finished iteration",
+                file=sys.stderr,
+            )
+        raise
+    answers = f"{s['ratings']} ratings"
+    if cfg.query != "rating" or cfg.oracle == "web":
+        n, n_c = s.get("answers", s["ratings"]), s.get("comparisons", 0)
+        kinds = f"{_count(s['ratings'], 'rating')}, {_count(n_c, 'comparison')}"
+        answers = f"{_count(n, 'answer')} ({kinds}"
+        if cfg.oracle == "web":
+            answers += f", {s.get('from_store', 0)} of them from the store"
+        answers += ")"
+    final = s["final_true_reward"]
+    reward = "n/a" if final is None else f"{final:.1f}"
     print(
-        f"five-link reaching, REPS + EPD: final true reward {s['final_true_reward']:.1f} "
-        f"of 1000 with {s['ratings']} ratings over {s['episodes']} episodes in "
+        f"five-link reaching, REPS + EPD: final true reward {reward} "
+        f"of 1000 with {answers} over {s['episodes']} episodes in "
         f"{s['wall_s']:.0f} s; plot {s['plot']}, ratings {s['store']} (run {s['run_id']})"
     )
     return 0
@@ -280,10 +365,12 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
     demo = sub.add_parser(
         "demo",
-        help="REPS + EPD with the paper's noisy oracle on five-link reaching",
+        help="REPS + EPD on five-link reaching, with the paper's noisy oracle or a person",
         description="Learn the five-link reaching task from a GP reward model and a "
         "programmed noisy expert (sigma = 20) queried by EPD; writes the ratings store, a "
-        "plot and a per-iteration CSV.",
+        "plot and a per-iteration CSV. --oracle web: people answer on a local web page "
+        "instead (its URL, one per rater with their token, is printed first); the run "
+        "is resumable: run the same command again after a crash or Ctrl-C.",
     )
     demo.add_argument("--out", type=_text, default="results/demo", help="output folder")
     demo.add_argument(
@@ -292,8 +379,65 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument(
         "--iterations", type=_int_type(1), default=None, help="REPS iterations, >= 1 (40)"
     )
+    demo.add_argument(
+        "--samples", type=_int_type(2), default=None, help="rollouts per iteration, >= 2 (50)"
+    )
+    demo.add_argument(
+        "--max-queries",
+        type=_int_type(1),
+        default=None,
+        help="answers to ask for over the run, stored ones included (default: no limit)",
+    )
     demo.add_argument("--quick", action="store_true", help="a tiny budget (smoke test)")
     demo.add_argument("--no-progress", action="store_true", help="no progress bar")
+    demo.add_argument(
+        "--oracle",
+        choices=["noisy", "web"],
+        default="noisy",
+        help="who answers: the programmed noisy expert, or people on a web page",
+    )
+    demo.add_argument(
+        "--query",
+        choices=["rating", "comparison", "mixed"],
+        default="rating",
+        help="what to ask: ratings, comparisons of two episodes, or either",
+    )
+    demo.add_argument(
+        "--raters",
+        type=_rater_list,
+        default=None,
+        help="web: several raters, e.g. ann,bo (a URL with a token each)",
+    )
+    demo.add_argument(
+        "--host", type=_text, default=None, help="web: address to listen on (127.0.0.1)"
+    )
+    demo.add_argument(
+        "--port",
+        type=_int_type(0, 65535),
+        default=None,
+        help="web: port in [0, 65535] (0: a free one, the default)",
+    )
+    demo.add_argument(
+        "--allow-remote", action="store_true", help="web: allow a non-loopback --host address"
+    )
+    demo.add_argument(
+        "--timeout",
+        type=_seconds,
+        default=None,
+        help="web: seconds to wait for each answer before skipping it (default: wait)",
+    )
+    demo.add_argument(
+        "--video-size",
+        type=_int_type(16, 1024),
+        default=None,
+        help="web: video width and height in pixels (320)",
+    )
+    demo.add_argument(
+        "--frame-skip",
+        type=_int_type(1, 100),
+        default=None,
+        help="web: render every k-th of the 100 control steps (2)",
+    )
     demo.set_defaults(func=_demo)
     rep = sub.add_parser(
         "reproduce",

@@ -33,11 +33,17 @@ from typing import Any
 import numpy as np
 import torch
 
-from arl_wrappers._validation import as_matrix, as_vector, check_finite_scalar
+from arl_wrappers._validation import as_matrix, as_vector, check_finite_scalar, check_labels
 from arl_wrappers.acquisition import EPD, Acquisition, PolicyUpdate, make_acquisition
 from arl_wrappers.episode import Episode, as_steps
 from arl_wrappers.errors import ConfigurationError, ShapeError, StoreError, ValueRangeError
 from arl_wrappers.oracle import rater_name
+from arl_wrappers.pair_acquisition import (
+    PairAcquisition,
+    PairEPD,
+    candidate_pairs,
+    make_pair_acquisition,
+)
 from arl_wrappers.reward_model import MAX_ABS, GPRewardModel
 from arl_wrappers.step_model import StepRewardModel
 from arl_wrappers.store import RatingRecord, RatingStore
@@ -45,6 +51,25 @@ from arl_wrappers.store import RatingRecord, RatingStore
 __all__ = ["ActiveRewardLearner", "IterationLog", "Query"]
 
 logger = logging.getLogger(__name__)
+
+_QUERIES = ("rating", "comparison", "mixed")
+
+
+def _check_effort(effort: Any) -> dict[str, float]:
+    """``effort`` as ``{"rating": c_r, "comparison": c_c}``, both finite and > 0."""
+    out = {"rating": 1.0, "comparison": 1.0}
+    if effort is None:
+        return out
+    if not isinstance(effort, Mapping) or not set(effort) <= set(out):
+        raise ConfigurationError(
+            f"effort: expected a mapping with keys 'rating' and/or 'comparison', got {effort!r}"
+        )
+    for key, value in effort.items():
+        v = check_finite_scalar(value, f"effort[{key!r}]")
+        if v <= 0:
+            raise ConfigurationError(f"effort[{key!r}]: expected a number > 0, got {v}")
+        out[key] = v
+    return out
 
 
 @dataclass(frozen=True)
@@ -66,6 +91,12 @@ class Query:
     score: float
     iteration: int
     rater: str
+    #: "rating", or "comparison": then ``episode_b``/``label`` hold the other episode's
+    #: id and the answer (1.0: this episode preferred, 0.0: the other, 0.5: equal) and
+    #: ``rating`` is NaN
+    kind: str = "rating"
+    episode_b: str | None = None
+    label: float | None = None
 
 
 @dataclass
@@ -93,6 +124,8 @@ class IterationLog:
     total_queries: int = 0
     stop_reason: str = ""
     max_score: float | None = None
+    #: the last comparison nominee's score (None if no pair was scored)
+    pair_score: float | None = None
     hyperparameters: dict[str, Any] = field(default_factory=dict)
     seconds: float = 0.0
 
@@ -120,7 +153,9 @@ class ActiveRewardLearner:
 
     Args:
         model: the reward model (its ``outcome_dim`` fixes d).
-        oracle: anything with ``rate(episode) -> float | None`` (None = skipped).
+        oracle: anything with ``rate(episode) -> float | None`` (None = skipped); for
+            comparison queries also ``compare(episode_a, episode_b) -> 1.0 | 0.0 |
+            0.5 | None``.
         acquisition: an :class:`~arl_wrappers.acquisition.Acquisition`, or a name
             (``"epd"``, ``"pi"``, ...) built with default parameters; default EPD().
         store: a :class:`RatingStore`, a path to one, or None (ratings kept in memory
@@ -142,6 +177,17 @@ class ActiveRewardLearner:
             empty or new run loads nothing).
         seed_ratings: also load ratings of these other runs (reward transfer); each
             must be a run present in the store, of the model's outcome_dim.
+        query: what to ask — ``"rating"`` (default), ``"comparison"`` (two episodes,
+            chosen by ``pair_acquisition``) or ``"mixed"``: each time the one whose
+            best score per unit of ``effort`` is higher (among those that pass their
+            query rule).
+        pair_acquisition: a :class:`~arl_wrappers.pair_acquisition.PairAcquisition`
+            or a name (``"epd"``, ``"variance"``, ``"infogain"``, ``"random"``);
+            default pair-EPD.
+        effort: ``{"rating": 1.0, "comparison": 1.0}``, the cost of one answer of
+            each kind (mixed queries divide scores by it).
+        max_pairs: candidate pairs scored per query (all pairs up to this many, else
+            a seeded random sample).
 
     Raises:
         ConfigurationError: bad or inconsistent arguments, each naming the argument:
@@ -170,11 +216,24 @@ class ActiveRewardLearner:
         run_id: str | None = None,
         resume: bool = False,
         seed_ratings: list[str] | None = None,
+        query: str = "rating",
+        pair_acquisition: PairAcquisition | str | None = None,
+        effort: Mapping[str, float] | None = None,
+        max_pairs: int = 2000,
     ) -> None:
         if not isinstance(model, GPRewardModel):
             raise ConfigurationError(f"model: expected a GPRewardModel, got {type(model).__name__}")
-        if not callable(getattr(oracle, "rate", None)):
+        if not isinstance(query, str) or query not in _QUERIES:
+            raise ConfigurationError(f"query: expected one of {_QUERIES}, got {query!r}")
+        if query != "comparison" and not callable(getattr(oracle, "rate", None)):
             raise ConfigurationError("oracle: expected an object with rate(episode) -> float")
+        if query != "rating" and not callable(getattr(oracle, "compare", None)):
+            raise ConfigurationError(
+                f"oracle: query={query!r} needs an object with compare(episode_a, episode_b)"
+            )
+        self.effort = _check_effort(effort)
+        if isinstance(max_pairs, bool) or not isinstance(max_pairs, int) or max_pairs < 1:
+            raise ConfigurationError(f"max_pairs: expected an int >= 1, got {max_pairs!r}")
         for name, value in (
             ("history", history),
             ("max_queries_per_iteration", max_queries_per_iteration),
@@ -200,6 +259,11 @@ class ActiveRewardLearner:
         self.per_step = isinstance(model, StepRewardModel)
         self.oracle = oracle
         self.acquisition = make_acquisition(acquisition if acquisition is not None else EPD())
+        self.query = query
+        self.pair_acquisition = make_pair_acquisition(
+            pair_acquisition if pair_acquisition is not None else PairEPD()
+        )
+        self.max_pairs = max_pairs
         opened = isinstance(store, str | Path)
         if isinstance(store, str | Path):
             try:
@@ -429,7 +493,7 @@ class ActiveRewardLearner:
                     "seed_ratings)"
                 )
             batches.append((run, records))
-        loaded = 0
+        loaded = self._load_comparisons(runs)
         for run, records in batches:
             if not records:
                 continue
@@ -438,7 +502,7 @@ class ActiveRewardLearner:
             else:
                 x = np.stack([r.outcome for r in records])
             y = np.array([r.rating for r in records])
-            self.model.add(x, y)
+            self.model.add(x, y, raters=[r.rater for r in records])
             loaded += len(records)
             if run == self.run_id:
                 for r in records:
@@ -447,6 +511,35 @@ class ActiveRewardLearner:
         if loaded:
             self.model.fit()
             logger.info("loaded %d ratings from %s (runs %s)", loaded, self.store.path, runs)
+
+    def _load_comparisons(self, runs: list[str]) -> int:
+        """Add the stored comparisons of ``runs`` to the model; how many."""
+        store = self.store
+        assert store is not None
+        if not hasattr(store, "comparisons"):
+            return 0
+        n = 0
+        for run in runs:
+            recs = store.comparisons(run)
+            if not recs:
+                continue
+            if self.per_step:
+                xa: Any = [r.steps_a for r in recs]
+                xb: Any = [r.steps_b for r in recs]
+                if any(v is None for v in xa + xb):
+                    raise ConfigurationError(
+                        f"resume: run {run!r} holds a comparison without step features; a "
+                        "StepRewardModel cannot be rebuilt from outcomes"
+                    )
+            else:
+                xa = np.stack([r.outcome_a for r in recs])
+                xb = np.stack([r.outcome_b for r in recs])
+            labels = np.array([r.label for r in recs])
+            self.model.add_comparisons(xa, xb, labels, raters=[r.rater for r in recs])
+            if run == self.run_id:
+                self.total_queries += len(recs)
+            n += len(recs)
+        return n
 
     def _check_record_steps(self, records: list[RatingRecord], name: str, run: str) -> None:
         p = self.model.outcome_dim
@@ -522,42 +615,63 @@ class ActiveRewardLearner:
         )
         log.n_candidates = len(candidates)
         stop = "no candidates"
-        while len(candidates) > 0 and bool((~excluded).any()):
+        want_rating = self.query != "comparison"
+        want_pairs = self.query != "rating"
+        n_pairs = n_pool if want_pairs else 0
+        pairs = candidate_pairs(n_pairs, self.max_pairs, seed=self.iteration)
+        asked = torch.zeros(len(pairs), dtype=torch.bool)  # pairs answered/skipped now
+        reasons: dict[str, str] = {}
+        while True:
+            no_ratings = len(candidates) == 0 or not bool((~excluded).any())
+            if no_ratings and not want_pairs:
+                reasons.setdefault("rating", "no candidates")
+                break
             if not self._budget_left(len(log.queries)):
-                stop = "budget"
+                reasons = {"rating": "budget"}
                 break
-            scores = self.acquisition.score(
-                self.model, candidates, policy_update=policy_update, samples=samples
-            ).to("cpu")
-            scores = scores.masked_fill(excluded, -torch.inf)
-            if not self.sparse:
-                scores = scores.masked_fill(rated, -torch.inf)
-            j = int(scores.argmax())
-            if not torch.isfinite(scores[j]):
-                stop = "rated"
+            pick: tuple[str, int, float] | None = None
+            if want_rating:
+                got = self._nominate(candidates, rated, excluded, policy_update, samples, log)
+                if isinstance(got, str):
+                    reasons["rating"], want_rating = got, False
+                else:
+                    pick = ("rating", got[0], got[1] / self.effort["rating"])
+            if want_pairs:
+                got = self._nominate_pair(candidates, pairs, asked, policy_update, samples, log)
+                if isinstance(got, str):
+                    reasons["comparison"], want_pairs = got, False
+                elif pick is None or got[1] / self.effort["comparison"] > pick[2]:
+                    pick = ("comparison", got[0], got[1] / self.effort["comparison"])
+            if pick is None:
                 break
-            log.max_score = float(scores[j])
-            if bool(rated[j]):
-                stop = "rated"
-                break
-            if not self.acquisition.wants_query(log.max_score, self.model, candidates[j]):
-                stop = "threshold"
-                break
-            episode = pool[j]
-            if self._oracle_stores():
-                rating = self.oracle.rate(
-                    episode, metadata={"iteration": self.iteration, "score": log.max_score}
-                )
-            else:
-                rating = self.oracle.rate(episode)
-            if rating is None:
-                log.skipped.append(str(episode.episode_id))
-                excluded[j] = True
+            kind, j, _ = pick
+            score = float(log.max_score) if kind == "rating" else float(log.pair_score)
+            if kind == "rating":
+                episode = pool[j]
+                if self._oracle_stores():
+                    rating = self.oracle.rate(
+                        episode, metadata={"iteration": self.iteration, "score": score}
+                    )
+                else:
+                    rating = self.oracle.rate(episode)
+                if rating is None:
+                    log.skipped.append(str(episode.episode_id))
+                    excluded[j] = True
+                    continue
+                query = self._record(episode, self._rating(rating), score)
+                log.queries.append(query)
+                rated[j] = True
+                self.acquisition.after_query(self.model)
                 continue
-            query = self._record(episode, self._rating(rating), log.max_score)
-            log.queries.append(query)
-            rated[j] = True
-            self.acquisition.after_query(self.model)
+            asked[j] = True
+            ep_a, ep_b = pool[int(pairs[j, 0])], pool[int(pairs[j, 1])]
+            label = self._compare(ep_a, ep_b, score)
+            if label is None:
+                log.skipped.append(f"{ep_a.episode_id}|{ep_b.episode_id}")
+                continue
+            log.queries.append(self._record_comparison(ep_a, ep_b, label, score))
+            self.pair_acquisition.after_query(self.model)
+        stop = reasons.get("rating", reasons.get("comparison", stop))
         log.stop_reason = stop
         if log.queries and self.refit:
             self.model.fit()
@@ -573,6 +687,112 @@ class ActiveRewardLearner:
         self.iteration += 1
         return log.queries
 
+    def _nominate(
+        self,
+        candidates: Any,
+        rated: torch.Tensor,
+        excluded: torch.Tensor,
+        policy_update: PolicyUpdate | None,
+        samples: Any,
+        log: IterationLog,
+    ) -> tuple[int, float] | str:
+        """The rating nominee ``(index, score)``, or why there is none (a stop reason)."""
+        if len(candidates) == 0 or not bool((~excluded).any()):
+            return "no candidates"
+        scores = self.acquisition.score(
+            self.model, candidates, policy_update=policy_update, samples=samples
+        ).to("cpu")
+        scores = scores.masked_fill(excluded, -torch.inf)
+        if not self.sparse:
+            scores = scores.masked_fill(rated, -torch.inf)
+        j = int(scores.argmax())
+        if not torch.isfinite(scores[j]):
+            return "rated"
+        log.max_score = float(scores[j])
+        if bool(rated[j]):
+            return "rated"
+        if not self.acquisition.wants_query(log.max_score, self.model, candidates[j]):
+            return "threshold"
+        return j, log.max_score
+
+    def _nominate_pair(
+        self,
+        candidates: Any,
+        pairs: torch.Tensor,
+        asked: torch.Tensor,
+        policy_update: PolicyUpdate | None,
+        samples: Any,
+        log: IterationLog,
+    ) -> tuple[int, float] | str:
+        """The comparison nominee ``(pair index, score)``, or a stop reason."""
+        if len(pairs) == 0 or bool(asked.all()):
+            return "no candidates"
+        acq = self.pair_acquisition
+        kwargs: dict[str, Any] = {}
+        if acq.uses_policy_update:
+            kwargs = {"policy_update": policy_update, "samples": samples}
+        scores = acq.score(self.model, candidates, pairs, **kwargs).to("cpu")
+        scores = scores.masked_fill(asked, -torch.inf)
+        j = int(scores.argmax())
+        if not torch.isfinite(scores[j]):
+            return "no candidates"
+        score = float(scores[j])
+        log.pair_score = score
+        a, b = int(pairs[j, 0]), int(pairs[j, 1])
+        if not acq.wants_query(score, self.model, candidates[a : a + 1], candidates[b : b + 1]):
+            return "threshold"
+        return j, score
+
+    def _compare(self, ep_a: Episode, ep_b: Episode, score: float) -> float | None:
+        """The oracle's comparison, checked (a bad answer raises naming ``label``)."""
+        if self._oracle_stores("comparisons"):
+            label = self.oracle.compare(
+                ep_a, ep_b, metadata={"iteration": self.iteration, "score": score}
+            )
+        else:
+            label = self.oracle.compare(ep_a, ep_b)
+        if label is None:
+            return None
+        return float(check_labels([label], "label")[0])
+
+    def _record_comparison(
+        self, ep_a: Episode, ep_b: Episode, label: float, score: float
+    ) -> Query:
+        """Store first (commit), then add the comparison to the GP."""
+        rater = self._rater()
+        if self.store is not None and not self._oracle_stores("comparisons"):
+            self.store.add_comparison_episodes(
+                ep_a,
+                ep_b,
+                label,
+                rater=rater,
+                metadata={"iteration": self.iteration, "score": score},
+            )
+        if self.per_step:
+            xa: Any = [ep_a.steps]
+            xb: Any = [ep_b.steps]
+        else:
+            xa, xb = ep_a.outcome[None, :], ep_b.outcome[None, :]
+        self.model.add_comparisons(xa, xb, [label], raters=rater, observe=False)
+        self.total_queries += 1
+        return Query(
+            episode_id=str(ep_a.episode_id),
+            outcome=ep_a.outcome.copy(),
+            rating=float("nan"),
+            score=score,
+            iteration=self.iteration,
+            rater=rater,
+            kind="comparison",
+            episode_b=str(ep_b.episode_id),
+            label=label,
+        )
+
+    def _rater(self) -> str:
+        """Who gave the last answer: the oracle's ``last_rater`` (a page with several
+        raters) or its name."""
+        last = getattr(self.oracle, "last_rater", None)
+        return last if isinstance(last, str) and last else rater_name(self.oracle)
+
     def _candidates(self, pool: list[Episode]) -> Any:
         """The pool's model inputs followed by the rated ones (``(N, d)`` or a StepBatch)."""
         rated_x = self.model.train_outcomes
@@ -586,14 +806,15 @@ class ActiveRewardLearner:
         pool_x = np.stack([ep.outcome for ep in pool]) if pool else np.empty((0, rated_x.shape[1]))
         return torch.cat([torch.as_tensor(pool_x).to(rated_x), rated_x])
 
-    def _oracle_stores(self) -> bool:
-        """Whether the oracle commits each rating to this learner's store itself.
+    def _oracle_stores(self, what: str = "ratings") -> bool:
+        """Whether the oracle commits each rating (comparison) to this learner's store.
 
-        An oracle with ``stores_ratings = True`` (e.g. the web page's ``WebOracle``)
-        writes the rating to its ``store`` before it returns it; when that is this
-        learner's store (or the learner has none) the learner must not write it again.
+        An oracle with ``stores_ratings = True`` (``stores_comparisons``; e.g. the web
+        page's ``WebOracle``) writes the answer to its ``store`` before it returns it;
+        when that is this learner's store (or the learner has none) the learner must
+        not write it again.
         """
-        if not getattr(self.oracle, "stores_ratings", False):
+        if not getattr(self.oracle, f"stores_{what}", False):
             return False
         return self.store is None or getattr(self.oracle, "store", None) is self.store
 
@@ -613,7 +834,7 @@ class ActiveRewardLearner:
 
     def _record(self, episode: Episode, rating: float, score: float) -> Query:
         """Store first (commit), then add to the GP."""
-        rater = rater_name(self.oracle)
+        rater = self._rater()
         if self.store is not None and not self._oracle_stores():
             self.store.add_episode(
                 episode,
@@ -624,7 +845,7 @@ class ActiveRewardLearner:
         elif not np.isfinite(rating):
             raise ValueRangeError(f"rating: the oracle returned a non-finite rating {rating}")
         x = [episode.steps] if self.per_step else episode.outcome[None, :]
-        self.model.add(x, np.array([rating]), observe=False)
+        self.model.add(x, np.array([rating]), observe=False, raters=rater)
         self._rated_ids.setdefault(str(episode.episode_id), set()).add(self._key(episode))
         self.total_queries += 1
         return Query(

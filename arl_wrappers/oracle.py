@@ -3,7 +3,9 @@
 An oracle is any object with ``rate(episode) -> float | None``: it looks at one
 finished :class:`~arl_wrappers.Episode` and returns a numeric rating, or None when
 the rater skips the episode. An optional ``name: str`` attribute names the rater in
-the rating store's ``rater`` column (:func:`rater_name`).
+the rating store's ``rater`` column (:func:`rater_name`). An oracle that also answers
+comparisons has ``compare(episode_a, episode_b) -> 1.0 | 0.0 | 0.5 | None``
+(:class:`ComparisonOracle`, :func:`can_compare`); every :class:`SimulatedRater` does.
 
 Provided here:
 
@@ -46,6 +48,7 @@ from arl_wrappers.errors import ConfigurationError, ValueRangeError
 
 __all__ = [
     "BiasedRater",
+    "ComparisonOracle",
     "ConsoleOracle",
     "GaussianRater",
     "MistakeRater",
@@ -54,7 +57,9 @@ __all__ = [
     "Oracle",
     "QuantizedRater",
     "SimulatedRater",
+    "RaterPanel",
     "SkippingRater",
+    "can_compare",
     "describe_episode",
     "rater_name",
 ]
@@ -77,6 +82,35 @@ class Oracle(Protocol):
     def rate(self, episode: Episode) -> float | None:
         """Rate one episode; None means skipped."""
         ...
+
+
+@runtime_checkable
+class ComparisonOracle(Protocol):
+    """Anything that compares two episodes.
+
+    ``compare(episode_a, episode_b)`` returns 1.0 when a is preferred, 0.0 when b
+    is, 0.5 when they are equal, or None when the comparison is skipped. Test for it
+    with :func:`can_compare`. ``name`` is optional, as for :class:`Oracle`.
+    """
+
+    def compare(self, episode_a: Episode, episode_b: Episode) -> float | None:
+        """Compare two episodes: 1.0 (a preferred), 0.0 (b), 0.5 (equal), None (skipped)."""
+        ...
+
+
+def can_compare(oracle: Any) -> bool:
+    """Whether ``oracle`` answers comparisons: it has a callable ``compare``."""
+    return callable(getattr(oracle, "compare", None))
+
+
+def _label_of(value_a: float, value_b: float) -> float:
+    """The label of two perceived values: 1.0 if ``value_a`` is larger, 0.0 if
+    smaller, 0.5 if exactly equal."""
+    if value_a > value_b:
+        return 1.0
+    if value_a < value_b:
+        return 0.0
+    return 0.5
 
 
 def rater_name(oracle: Any) -> str:
@@ -106,6 +140,46 @@ def describe_episode(episode: Episode, video_path: str | Path | None = None) -> 
     return "\n".join(lines)
 
 
+def _check_reward(value: Any) -> float:
+    """A value returned by ``reward_fn(episode)`` as a finite float (errors name it)."""
+    try:
+        arr = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise ValueRangeError(
+            f"reward_fn: expected a finite number from reward_fn(episode), got {value!r}"
+        ) from exc
+    if arr.size != 1 or not np.isfinite(arr).all():
+        raise ValueRangeError(
+            f"reward_fn: expected a finite number from reward_fn(episode), got {value!r}"
+        )
+    return float(arr.reshape(()))
+
+
+def _step_rewards(
+    episode: Episode, step_reward_fn: Callable[[Episode], Any] | None, owner: str
+) -> np.ndarray:
+    """Per-step rewards ``(T >= 1,)`` of ``episode``: ``step_reward_fn(episode)``, or
+    ``episode.trajectory.rewards`` when it is None; ``owner`` names the caller."""
+    if step_reward_fn is not None:
+        raw = step_reward_fn(episode)
+    else:
+        if episode.trajectory is None:
+            raise ValueRangeError(
+                f"episode: {owner} needs episode.trajectory (per-step rewards) or a "
+                f"step_reward_fn; episode {episode.episode_id!r} has no trajectory"
+            )
+        raw = episode.trajectory.rewards
+    rewards = as_vector(raw, "step rewards", allow_empty=True)
+    if rewards.shape[0] == 0:
+        raise ValueRangeError(f"episode: episode {episode.episode_id!r} has no steps to rate")
+    return rewards
+
+
+def _myopic_weights(n_steps: int, gamma: float) -> np.ndarray:
+    """Step weights ``w_t = γ^(T−1−t)``, shape ``(T,)``: the last step weighs 1."""
+    return gamma ** np.arange(n_steps - 1, -1, -1, dtype=np.float64)
+
+
 def _make_rng(seed: SeedLike) -> np.random.Generator:
     if isinstance(seed, np.random.Generator):
         return seed
@@ -125,7 +199,8 @@ class SimulatedRater:
     ``rate(episode)`` computes :meth:`perceive` (the noiseless value the rater sees;
     by default ``reward_fn(episode)``), then :meth:`_respond`, which by default adds
     N(0, ``noise_std``²) noise and, with ``clip``, clips into ``rating_range``.
-    Subclasses change one of these two steps.
+    Subclasses change one of these two steps. ``compare(a, b)`` compares the two
+    ratings the rater gives (see :meth:`compare`).
 
     Args:
         reward_fn: ``reward_fn(episode) -> float``, the rater's notion of the true
@@ -176,22 +251,27 @@ class SimulatedRater:
 
     def perceive(self, episode: Episode) -> float:
         """The noiseless value the rater assigns to ``episode`` (``reward_fn``'s)."""
-        value = self.reward_fn(episode)
-        try:
-            arr = np.asarray(value, dtype=np.float64)
-        except (TypeError, ValueError) as exc:
-            raise ValueRangeError(
-                f"reward_fn: expected a finite number from reward_fn(episode), got {value!r}"
-            ) from exc
-        if arr.size != 1 or not np.isfinite(arr).all():
-            raise ValueRangeError(
-                f"reward_fn: expected a finite number from reward_fn(episode), got {value!r}"
-            )
-        return float(arr.reshape(()))
+        return _check_reward(self.reward_fn(episode))
 
     def rate(self, episode: Episode) -> float | None:
         """Rate one episode (None: skipped)."""
         return self._respond(self.perceive(episode))
+
+    def compare(self, episode_a: Episode, episode_b: Episode) -> float | None:
+        """Compare two episodes through their ratings: 1.0, 0.0, 0.5 or None.
+
+        Rates ``episode_a`` then ``episode_b`` with :meth:`rate` (same random
+        stream, one noise draw each), and answers 1.0 when a's rating is higher,
+        0.0 when lower, 0.5 only when the two are exactly equal, None when either
+        is skipped. For :class:`NoisyOracle` (noise σ > 0, no clipping) this is
+        Thurstone's model, P(a ≻ b) = Φ((r_a − r_b) / (√2 σ)); clipped or
+        quantized ratings can tie, and then answer 0.5.
+        """
+        rating_a = self.rate(episode_a)
+        rating_b = self.rate(episode_b)
+        if rating_a is None or rating_b is None:
+            return None
+        return _label_of(rating_a, rating_b)
 
     def _noisy(self, value: float) -> float:
         """``value`` plus one N(0, noise_std²) draw (no draw when noise_std is 0)."""
@@ -289,23 +369,11 @@ class MyopicRater(SimulatedRater):
 
     def step_rewards(self, episode: Episode) -> np.ndarray:
         """The episode's per-step rewards, ``(T,)`` float64."""
-        if self.step_reward_fn is not None:
-            raw = self.step_reward_fn(episode)
-        else:
-            if episode.trajectory is None:
-                raise ValueRangeError(
-                    f"episode: MyopicRater needs episode.trajectory (per-step rewards) or a "
-                    f"step_reward_fn; episode {episode.episode_id!r} has no trajectory"
-                )
-            raw = episode.trajectory.rewards
-        rewards = as_vector(raw, "step rewards", allow_empty=True)
-        if rewards.shape[0] == 0:
-            raise ValueRangeError(f"episode: episode {episode.episode_id!r} has no steps to rate")
-        return rewards
+        return _step_rewards(episode, self.step_reward_fn, "MyopicRater")
 
     def weights(self, n_steps: int) -> np.ndarray:
         """Step weights ``w_t = γ^(T−1−t)``, shape ``(T,)`` for ``T = n_steps``."""
-        return self.gamma ** np.arange(n_steps - 1, -1, -1, dtype=np.float64)
+        return _myopic_weights(n_steps, self.gamma)
 
     def _discounted_return(self, episode: Episode) -> float:
         rewards = self.step_rewards(episode)
@@ -466,6 +534,69 @@ class BiasedRater(SimulatedRater):
 
     def perceive(self, episode: Episode) -> float:
         return self.scale * super().perceive(episode) + self.offset
+
+
+class RaterPanel:
+    """Several raters answering in turn, as a team sharing one rating queue.
+
+    Each question (a rating or a comparison) goes to the next rater (round robin, or
+    a seeded random one with ``order="random"``); :attr:`last_rater` names who
+    answered, so the learner stores and models the answer under that rater.
+
+    Args:
+        raters: the raters, each with ``rate`` (and ``compare`` for comparisons) and
+            a distinct ``name``.
+        order: ``"round"`` (default) or ``"random"``.
+        seed: seed of the random order.
+
+    Example:
+        >>> panel = RaterPanel([NoisyOracle(lambda e: 1.0, 5.0, seed=0, name="a"),
+        ...                     NoisyOracle(lambda e: 1.0, 60.0, seed=1, name="b")])
+        >>> panel.name, [r.name for r in panel.raters]
+        ('panel', ['a', 'b'])
+    """
+
+    def __init__(self, raters: Any, order: str = "round", seed: SeedLike = None) -> None:
+        members = list(raters) if not isinstance(raters, str | bytes) else []
+        if len(members) < 1:
+            raise ConfigurationError("raters: expected a non-empty list of raters")
+        names = [rater_name(r) for r in members]
+        if len(set(names)) != len(names):
+            raise ConfigurationError(f"raters: expected distinct names, got {names}")
+        for r in members:
+            if not callable(getattr(r, "rate", None)):
+                raise ConfigurationError(f"raters: {r!r} has no rate(episode)")
+        if order not in ("round", "random"):
+            raise ConfigurationError(f"order: expected 'round' or 'random', got {order!r}")
+        self.raters = members
+        self.order = order
+        self.name = "panel"
+        self.last_rater: str | None = None
+        self._rng = _make_rng(seed)
+        self._turn = 0
+
+    def _next(self) -> Any:
+        if self.order == "random":
+            member = self.raters[int(self._rng.integers(len(self.raters)))]
+        else:
+            member = self.raters[self._turn % len(self.raters)]
+            self._turn += 1
+        self.last_rater = rater_name(member)
+        return member
+
+    def rate(self, episode: Episode) -> float | None:
+        """The next rater's rating of ``episode`` (None: skipped)."""
+        return self._next().rate(episode)
+
+    def compare(self, episode_a: Episode, episode_b: Episode) -> float | None:
+        """The next rater's comparison (that rater must be able to compare)."""
+        member = self._next()
+        if not can_compare(member):
+            raise ConfigurationError(f"raters: {self.last_rater!r} cannot compare episodes")
+        return member.compare(episode_a, episode_b)
+
+    def __repr__(self) -> str:
+        return f"RaterPanel({[rater_name(r) for r in self.raters]}, order={self.order!r})"
 
 
 class ConsoleOracle:

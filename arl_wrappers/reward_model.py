@@ -55,6 +55,7 @@ from arl_wrappers._validation import (
     check_max_abs,
     check_positive,
 )
+from arl_wrappers.answers import Answers, _rater_names, check_answers_state
 from arl_wrappers.errors import (
     ARLError,
     ConfigurationError,
@@ -325,9 +326,21 @@ class GPPosterior:
             k.addmm_(self._v[:, rows].T, self._v[:, cols], alpha=-1.0)
         return k.mul_(self._model._y_std**2)
 
+    def covariance_pairs(self, rows: torch.Tensor, cols: torch.Tensor) -> torch.Tensor:
+        """The entries ``C[rows[k], cols[k]]`` ``(K,)`` of the latent covariance (rating units²)."""
+        out = torch.empty(len(rows), dtype=self.mean.dtype, device=self.mean.device)
+        step = 1024
+        for lo in range(0, len(rows), step):
+            r, c = rows[lo : lo + step], cols[lo : lo + step]
+            k = self._model._pair_kernel(self._z[r], self._z[c])
+            if self._v is not None:
+                k = k - (self._v[:, r] * self._v[:, c]).sum(0)
+            out[lo : lo + step] = k
+        return out * self._model._y_std**2
 
-class GPRewardModel:
-    """Exact GP reward model p(R | o, D) over d-dimensional outcomes.
+
+class GPRewardModel(Answers):
+    """GP reward model p(R | o, D) over d-dimensional outcomes, from ratings and comparisons.
 
     Args:
         outcome_dim: d, the length of an outcome vector.
@@ -352,6 +365,13 @@ class GPRewardModel:
             log priors (MAP, GPyTorch's registered priors) instead of ML-II. Default
             None: ML-II, as in the paper. Useful with very few ratings, where ML-II
             may explain every rating as noise or pick extreme lengthscales.
+        rater_model: ratings of several raters — ``"affine"``: each rater's own noise,
+            offset and scale (the first rater is the reference); ``"noise"``: own noise
+            only; ``"pooled"``: one noise for all (one rater: all three are the same).
+        comparison_noise: β_c, a comparison's noise (P(a ≻ b) = Φ(Δf/√(2β_c)), internal
+            units); held fixed when there are no ratings (only its ratio to the
+            outputscale is identifiable then; 1.0 is BoTorch PairwiseGP's convention),
+            fitted per rater otherwise.
 
     Example:
         >>> import numpy as np
@@ -375,6 +395,8 @@ class GPRewardModel:
         seed: int = 0,
         optimizer: str = "scipy",
         hyperpriors: Mapping[str, tuple[float, float]] | None = None,
+        rater_model: str = "affine",
+        comparison_noise: float = 1.0,
     ) -> None:
         if not isinstance(optimizer, str) or optimizer not in ("scipy", "torch"):
             raise ConfigurationError(f"optimizer: expected 'scipy' or 'torch', got {optimizer!r}")
@@ -431,6 +453,7 @@ class GPRewardModel:
             _register_prior(self._gp, self._likelihood, name, prior)
         self._set_internal(lengthscale=np.ones(d), outputscale=1.0, noise=0.1)
         self._cache: tuple[torch.Tensor, torch.Tensor] | None = None  # (L, alpha)
+        self._init_answers(rater_model, comparison_noise)
 
     def _make_gp(self, d: int) -> _ExactGP:
         """The GPyTorch model that :meth:`fit` optimises (a subclass may change the kernel)."""
@@ -524,7 +547,7 @@ class GPRewardModel:
         """The rating std the model standardises with (1.0 without standardising)."""
         return float(self._y_std)
 
-    def add(self, outcomes: Any, ratings: Any, observe: bool = True) -> None:
+    def add(self, outcomes: Any, ratings: Any, observe: bool = True, raters: Any = None) -> None:
         """Add rated outcomes to the training set (no re-fit).
 
         Args:
@@ -532,6 +555,7 @@ class GPRewardModel:
             ratings: ``(m,)`` ratings in rating units.
             observe: also feed the outcomes to the scaling statistics; pass False for
                 outcomes already given to :meth:`observe`.
+            raters: None (the default rater), one name, or m names.
 
         Both must be finite with ``|value| <= MAX_ABS`` (1e100, see the module docstring).
 
@@ -541,8 +565,10 @@ class GPRewardModel:
         """
         x = self.as_outcomes(outcomes)
         y = self._as_ratings(ratings, x.shape[0])
+        names = _rater_names(raters, len(y), "raters")
         if observe:
             self._stats.merge(self._rows(x))
+        self._r = torch.cat([self._r, self._register_raters(names)])
         self._x = self.concat_inputs(self._x, x)
         self._y = torch.cat([self._y, y])
         if not self._fitted:
@@ -698,6 +724,8 @@ class GPRewardModel:
         """
         from botorch.optim.fit import fit_gpytorch_mll_scipy
 
+        if self._general():
+            return self._fit_general()
         if self.n_ratings == 0:
             raise NotFittedError("fit: the model has no ratings; add(outcomes, ratings) first")
         self._refresh_transforms()
@@ -844,6 +872,10 @@ class GPRewardModel:
         out = torch.addmm((b * b).sum(-1)[None, :], a, b.T, beta=1.0, alpha=-2.0)
         return out.add_((a * a).sum(-1)[:, None]).clamp_(min=0.0).mul_(-0.5).exp_()
 
+    def _pair_kernel(self, z1: Any, z2: Any) -> torch.Tensor:
+        """k(z1[i], z2[i]) of paired scaled inputs, internal units, ``(n,)``."""
+        return self._kernel(z1, z2).diagonal()
+
     def _prior_variance(self, z: Any) -> torch.Tensor:
         """k(z, z), the prior variance at each scaled input, internal units, ``(n,)``."""
         os_ = self._internal()[1]
@@ -851,8 +883,10 @@ class GPRewardModel:
 
     def _factor(self) -> tuple[torch.Tensor, torch.Tensor] | None:
         """Cached (L, α) with L Lᵀ = K + βI and α = (K + βI)⁻¹ y (internal units)."""
-        if self.n_ratings == 0:
+        if self.n_ratings == 0 and self.n_comparisons == 0:
             return None
+        if self._cache is None and self._general():
+            self._cache = self._general_factor()
         if self._cache is None:
             z = self._scale_x(self._x)
             _, _, noise = self._internal()
@@ -887,11 +921,12 @@ class GPRewardModel:
             var = self._prior_variance(z) * self._y_std**2 if with_var else None
             return mean, var, None
         chol, alpha = factor
-        zx = self._scale_x(self._x)
+        general = self._general()
+        zx = None if general else self._scale_x(self._x)
         means, variances, factors = [], [], []
         for start in range(0, n, _PREDICT_CHUNK):
             zc = z[start : start + _PREDICT_CHUNK]
-            kxo = self._kernel(zx, zc)  # (m, chunk)
+            kxo = self._general_cross(zc) if general else self._kernel(zx, zc)  # (m, chunk)
             means.append(kxo.T @ alpha)
             if with_var or keep_factor:
                 v = torch.linalg.solve_triangular(chol, kxo, upper=False)
@@ -946,9 +981,18 @@ class GPRewardModel:
         """
         x = self.as_outcomes(outcomes)
         y = self._as_ratings(ratings, x.shape[0])
+        frozen = None
+        if self.n_comparisons:  # the comparisons keep their current sites
+            targets, noises = self._pseudo_sites()
+            frozen = (targets[self.n_ratings :], noises[self.n_ratings :])
+        ref = self._reference()
         new = self._copy()
         new._x = self.concat_inputs(self._x, x)
         new._y = torch.cat([self._y, y])
+        new._r = torch.cat([self._r, self._r.new_full((len(y),), 0 if ref is None else ref)])
+        if not new._rater_list:
+            new._register_raters([""])
+        new._frozen = frozen
         new._fitted = True  # freeze the transforms: a fantasy never refreshes them
         new._cache = None
         return new
@@ -973,7 +1017,7 @@ class GPRewardModel:
     def state_dict(self) -> dict[str, Any]:
         """Everything needed to rebuild the model (tensors on CPU, plain types)."""
         ls, os_, noise = self._internal()
-        return {
+        state: dict[str, Any] = {
             "format_version": _FORMAT_VERSION,
             "config": {
                 "outcome_dim": self.outcome_dim,
@@ -1000,6 +1044,14 @@ class GPRewardModel:
             "outputscale": os_,
             "noise": noise,
         }
+        if self.rater_model != "affine":
+            state["config"]["rater_model"] = self.rater_model
+        if self.comparison_noise_init != 1.0:
+            state["config"]["comparison_noise"] = self.comparison_noise_init
+        answers = self._answers_state()
+        if answers is not None:
+            state["answers"] = answers
+        return state
 
     def _train_x_state(self) -> torch.Tensor:
         """The rated inputs as one CPU tensor of the state (the outcomes here)."""
@@ -1041,6 +1093,7 @@ class GPRewardModel:
             float(state["outputscale"]),
             float(state["noise"]),
         )
+        self._restore_answers(state.get("answers"))
 
     def save(self, path: str | os.PathLike[str]) -> None:
         """Write the model (data, scaling statistics, hyper-parameters) to ``path``.
@@ -1153,6 +1206,9 @@ _CONFIG_KEYS = frozenset(
 )
 
 
+#: configuration written only when it differs from the default
+_OPTIONAL_CONFIG_KEYS = frozenset({"rater_model", "comparison_noise"})
+
 _INT_DTYPES = (torch.int8, torch.int16, torch.int32, torch.int64, torch.uint8)
 
 
@@ -1223,13 +1279,15 @@ def _validate_state(state: Any, outcome_dim: int | None) -> dict[str, Any]:
         raise StoreError(
             f"state: unsupported format_version {version!r}, expected {_FORMAT_VERSION}"
         )
-    keys = set(state.keys())
+    keys = set(state.keys()) - {"answers"}
     if keys != _STATE_KEYS:
         missing = sorted(_STATE_KEYS - keys)
         unknown = sorted(map(str, keys - _STATE_KEYS))
         raise StoreError(f"state: missing keys {missing}, unknown keys {unknown}")
     cfg = state["config"]
-    if not isinstance(cfg, Mapping) or set(cfg.keys()) != _CONFIG_KEYS:
+    if not isinstance(cfg, Mapping) or not (
+        _CONFIG_KEYS <= set(cfg.keys()) <= _CONFIG_KEYS | _OPTIONAL_CONFIG_KEYS
+    ):
         got = sorted(map(str, cfg.keys())) if isinstance(cfg, Mapping) else type(cfg).__name__
         raise StoreError(f"state: config expected the keys {sorted(_CONFIG_KEYS)}, got {got}")
     dim = cfg["outcome_dim"]
@@ -1278,4 +1336,8 @@ def _validate_state(state: Any, outcome_dim: int | None) -> dict[str, Any]:
                 f"{v:g} (internal units, rating std {out['y_std']:g})"
             )
         out[key] = v
+    m_ratings = int(out["train_y"].shape[0])
+    answers = check_answers_state(state.get("answers"), m_ratings, d)
+    if answers is not None:
+        out["answers"] = answers
     return out

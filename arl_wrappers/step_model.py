@@ -10,7 +10,7 @@ on it unchanged; the per-step reward is the posterior mean of f at ψ_t.
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 from typing import Any
 
 import gpytorch
@@ -32,6 +32,7 @@ from arl_wrappers.reward_model import (
     _state_array,
     _validate_state,
 )
+from arl_wrappers.step_batch import StepBatch
 
 __all__ = ["StepBatch", "StepRewardModel"]
 
@@ -43,141 +44,6 @@ _BLOCK = 2**22
 _JITTER = 1e-6
 #: capacity of the reservoir of observed steps the inducing points are chosen from
 _RESERVOIR = 4096
-
-
-class StepBatch:
-    """N episodes' per-step features as one ragged batch (a step model's input).
-
-    Attributes:
-        features: ``(S, p)`` float64 step features ψ of all episodes, episode after episode.
-        lengths: ``(N,)`` int64 T_i ≥ 1, the steps of each episode.
-        weights: ``(S,)`` float64 aggregation weight of each step (1, or 1/T_i).
-
-    Indexing (an int, a slice, an index tensor/list/array or a bool mask) selects
-    episodes and returns a :class:`StepBatch`; ``len`` is N and ``shape`` is ``(N, p)``.
-    """
-
-    def __init__(
-        self,
-        features: torch.Tensor,
-        lengths: torch.Tensor,
-        weights: torch.Tensor | None = None,
-    ) -> None:
-        self.features = features
-        self.lengths = lengths
-        self.weights = weights if weights is not None else torch.ones_like(features[:, 0])
-        self._offsets: torch.Tensor | None = None
-        self._index: torch.Tensor | None = None
-
-    @classmethod
-    def from_episodes(
-        cls, episodes: Sequence[Any], dtype: torch.dtype = torch.float64
-    ) -> StepBatch:
-        """A batch from ``(T_i, p)`` arrays (unchecked; the model's ``as_outcomes`` checks)."""
-        parts = [torch.as_tensor(np.asarray(e, dtype=np.float64), dtype=dtype) for e in episodes]
-        lengths = torch.tensor([p.shape[0] for p in parts], dtype=torch.long)
-        return cls(torch.cat(parts), lengths)
-
-    def __len__(self) -> int:
-        return int(self.lengths.shape[0])
-
-    @property
-    def shape(self) -> tuple[int, int]:
-        """``(N, p)``: episodes and the step-feature dimension."""
-        return (len(self), int(self.features.shape[1]))
-
-    @property
-    def n_steps(self) -> int:
-        """S, the steps of all episodes."""
-        return int(self.features.shape[0])
-
-    @property
-    def offsets(self) -> torch.Tensor:
-        """``(N + 1,)`` the first step of each episode (and S at the end)."""
-        if self._offsets is None:
-            self._offsets = torch.cat(
-                [self.lengths.new_zeros(1), torch.cumsum(self.lengths, 0)]
-            ).to(self.features.device)
-        return self._offsets
-
-    @property
-    def episode_index(self) -> torch.Tensor:
-        """``(S,)`` the episode of each step."""
-        if self._index is None:
-            n = torch.arange(len(self), device=self.features.device)
-            self._index = torch.repeat_interleave(n, self.lengths.to(self.features.device))
-        return self._index
-
-    def _step_index(self, episodes: torch.Tensor) -> torch.Tensor:
-        """The step rows of ``episodes`` (an index tensor), in order."""
-        lengths = self.lengths.to(episodes.device)[episodes]
-        starts = self.offsets.to(episodes.device)[episodes]
-        total = int(lengths.sum())
-        first = torch.cumsum(lengths, 0) - lengths
-        within = torch.arange(total, device=episodes.device) - torch.repeat_interleave(
-            first, lengths
-        )
-        return torch.repeat_interleave(starts, lengths) + within
-
-    def __getitem__(self, idx: Any) -> StepBatch:
-        n = len(self)
-        if isinstance(idx, int | np.integer):
-            i = int(idx)
-            if not -n <= i < n:
-                raise IndexError(f"episode index {i} out of range for {n} episodes")
-            i %= n
-            lo, hi = int(self.offsets[i]), int(self.offsets[i + 1])
-            return StepBatch(self.features[lo:hi], self.lengths[i : i + 1], self.weights[lo:hi])
-        if isinstance(idx, slice):
-            start, stop, step = idx.indices(n)
-            if step == 1:
-                stop = max(start, stop)
-                lo, hi = int(self.offsets[start]), int(self.offsets[stop])
-                return StepBatch(
-                    self.features[lo:hi], self.lengths[start:stop], self.weights[lo:hi]
-                )
-            idx = torch.arange(start, stop, step)
-        index = torch.as_tensor(idx)
-        if index.dtype == torch.bool:
-            if index.shape != (n,):
-                raise IndexError(f"episode mask of shape {tuple(index.shape)} for {n} episodes")
-            index = torch.nonzero(index, as_tuple=False).reshape(-1)
-        index = index.to(torch.long).reshape(-1)
-        if index.numel() and not (-n <= int(index.min()) and int(index.max()) < n):
-            raise IndexError(f"episode index out of range for {n} episodes")
-        index = index % max(n, 1)
-        rows = self._step_index(index.to(self.features.device))
-        return StepBatch(
-            self.features[rows], self.lengths[index.to(self.lengths.device)], self.weights[rows]
-        )
-
-    @staticmethod
-    def cat(batches: Sequence[StepBatch]) -> StepBatch:
-        """The episodes of ``batches`` in order, as one batch."""
-        return StepBatch(
-            torch.cat([b.features for b in batches]),
-            torch.cat([b.lengths for b in batches]),
-            torch.cat([b.weights for b in batches]),
-        )
-
-    def clone(self) -> StepBatch:
-        return StepBatch(self.features.clone(), self.lengths.clone(), self.weights.clone())
-
-    def with_features(self, features: torch.Tensor) -> StepBatch:
-        """The same episodes and weights with other step features ``(S, p')``."""
-        return StepBatch(features, self.lengths, self.weights)
-
-    def split(self) -> list[torch.Tensor]:
-        """The episodes' ``(T_i, p)`` feature blocks."""
-        return list(torch.split(self.features, self.lengths.tolist()))
-
-    def segment_sum(self, values: torch.Tensor) -> torch.Tensor:
-        """Σ over each episode's steps of ``values`` ``(S, ...)`` → ``(N, ...)``."""
-        out = values.new_zeros((len(self), *values.shape[1:]))
-        return out.index_add_(0, self.episode_index, values)
-
-    def __repr__(self) -> str:
-        return f"StepBatch(episodes={len(self)}, steps={self.n_steps}, dim={self.shape[1]})"
 
 
 def _thin(batch: StepBatch, budget: int) -> StepBatch:
@@ -204,6 +70,19 @@ def _thin(batch: StepBatch, budget: int) -> StepBatch:
     kept_w = torch.zeros_like(total_w).index_add_(0, idx, w)
     w = w * (total_w / kept_w)[idx]
     return StepBatch(batch.features[keep], kept, w)
+
+
+def _padded(batch: StepBatch) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(N, T_max, p)`` features and ``(N, T_max)`` weights, zero weight past T_i."""
+    n, t_max = len(batch), int(batch.lengths.max()) if len(batch) else 0
+    feats = batch.features.new_zeros((n, t_max, batch.features.shape[1]))
+    weights = batch.weights.new_zeros((n, t_max))
+    within = torch.arange(batch.n_steps, device=batch.features.device) - batch.offsets[
+        batch.episode_index
+    ]
+    feats[batch.episode_index, within] = batch.features
+    weights[batch.episode_index, within] = batch.weights
+    return feats, weights
 
 
 def _chunks(batch: StepBatch, per: int) -> list[tuple[int, int]]:
@@ -495,6 +374,54 @@ class StepRewardModel(GPRewardModel):
     def _train_x_state(self) -> torch.Tensor:
         return self._x.features.cpu()
 
+    # ------------------------------------------------ comparisons (Answers)
+    def _empty_inputs(self) -> StepBatch:
+        p = self.outcome_dim or 1
+        return StepBatch(
+            torch.empty(0, p, dtype=self.dtype, device=self.device),
+            torch.empty(0, dtype=torch.long, device=self.device),
+        )
+
+    def _observations(self, budget: int | None = None) -> StepBatch:
+        """Rated episodes, then each comparison as one signed episode (a's steps, then
+        b's with negated weights); ``budget``: thinned to about that many steps."""
+        parts = [self._x] if self._ca is None else [self._x, self._ca, self._cb]
+        if budget is not None:
+            total = max(1, sum(b.n_steps for b in parts))
+            parts = [_thin(b, max(1, budget * b.n_steps // total)) for b in parts]
+        if len(parts) == 1:
+            return parts[0]
+        x, a, b = parts
+        c = len(a)
+        both = StepBatch.cat([a, StepBatch(b.features, b.lengths, -b.weights)])
+        order = torch.stack([torch.arange(c), torch.arange(c) + c], 1).reshape(-1)
+        inter = both[order]
+        pairs = StepBatch(inter.features, a.lengths + b.lengths, inter.weights)
+        return StepBatch.cat([x, pairs])
+
+    def _obs_kernel(
+        self, obs: StepBatch, z: Any = None, other: StepBatch | None = None
+    ) -> torch.Tensor:
+        return self._kernel(self._scale_x(obs), z if other is None else self._scale_x(other))
+
+    def _fit_gram(self, obs: StepBatch) -> torch.Tensor:
+        kern = self._gp.covar_module.base_kernel
+        if self._inducing is not None:
+            obs = self._observations(self.fit_steps)
+        kern.data = obs.with_features((obs.features - self._x_shift) / self._x_scale)
+        kern.inducing = self._inducing
+        idx = torch.arange(len(obs), dtype=self.dtype, device=self.device)[:, None]
+        return self._gp.covar_module(idx, idx).to_dense()
+
+    def _pack(self, x: StepBatch) -> dict[str, Any]:
+        return {"features": x.features.cpu(), "lengths": x.lengths.cpu()}
+
+    def _unpack(self, packed: Mapping[str, Any]) -> StepBatch:
+        kw = {"dtype": self.dtype, "device": self.device}
+        feats = torch.as_tensor(packed["features"]).to(**kw)
+        lengths = torch.as_tensor(packed["lengths"]).to(device=self.device, dtype=torch.long)
+        return self._weighted(StepBatch(feats, lengths))
+
     def _rows(self, x: Any) -> np.ndarray:
         feats = x.features.detach().cpu().numpy()
         if self._reservoir is not None and x is not self._x:
@@ -597,6 +524,29 @@ class StepRewardModel(GPRewardModel):
                 out[lo1:hi1, lo2:hi2] = b.segment_sum(a.segment_sum(k).T).T
         return out.mul_(os_)
 
+    def _pair_kernel(self, z1: Any, z2: Any) -> torch.Tensor:
+        """Σ_t Σ_t' w w k(ψ_1it, ψ_2it') of each pair i, ``(n,)``, without the n × n
+        episode kernel: the pairs' step blocks, padded to the longest episode."""
+        os_ = self._internal()[1]
+        if isinstance(z1, torch.Tensor):  # embeddings (inducing)
+            return (z1 * z2).sum(-1).mul_(os_)
+        out = torch.empty(len(z1), dtype=self.dtype, device=self.device)
+        a_all, b_all = _padded(z1), _padded(z2)
+        t = a_all[0].shape[1] * b_all[0].shape[1]
+        per = max(1, _BLOCK // max(1, t))
+        ls = self._internal()[0]
+        for lo in range(0, len(z1), per):
+            fa, wa = a_all[0][lo : lo + per] / ls, a_all[1][lo : lo + per]
+            fb, wb = b_all[0][lo : lo + per] / ls, b_all[1][lo : lo + per]
+            sq = (
+                (fa * fa).sum(-1)[:, :, None]
+                + (fb * fb).sum(-1)[:, None, :]
+                - 2.0 * fa @ fb.transpose(1, 2)
+            )
+            k = sq.clamp_(min=0.0).mul_(-0.5).exp_()
+            out[lo : lo + per] = torch.einsum("nt,nts,ns->n", wa, k, wb)
+        return out.mul_(os_)
+
     def _prior_variance(self, z: Any) -> torch.Tensor:
         os_ = self._internal()[1]
         if isinstance(z, torch.Tensor):
@@ -614,11 +564,18 @@ class StepRewardModel(GPRewardModel):
             return False
         if self.method == "inducing":
             return True
-        return self._x.n_steps > self.n_inducing
+        return self._all_steps() > self.n_inducing
+
+    def _all_steps(self) -> int:
+        """Steps of every rated and compared episode."""
+        extra = 0 if self._ca is None else self._ca.n_steps + self._cb.n_steps
+        return self._x.n_steps + extra
 
     def _choose_inducing(self) -> torch.Tensor:
         """M scaled points by k-means++ seeding over the rated and observed steps."""
         pool = [self._x.features.detach().cpu().numpy()]
+        if self._ca is not None:
+            pool += [b.features.detach().cpu().numpy() for b in (self._ca, self._cb)]
         if self._reservoir is not None and self._reservoir.shape[0]:
             pool.append(self._reservoir)
         raw = np.unique(np.concatenate(pool), axis=0)
@@ -643,7 +600,7 @@ class StepRewardModel(GPRewardModel):
         steps exceed ``n_inducing`` with ``method="auto"``); both stay frozen until the
         next fit, as the transforms do.
         """
-        if self.n_ratings == 0:
+        if self.n_ratings == 0 and self.n_comparisons == 0:
             raise NotFittedError("fit: the model has no ratings; add(outcomes, ratings) first")
         self._refresh_transforms()
         self._inducing = self._choose_inducing() if self._use_inducing() else None
@@ -690,12 +647,15 @@ class StepRewardModel(GPRewardModel):
             return self._step_cache[1], self._step_cache[2]
         alpha = factor[1]
         os_ = self._internal()[1]
+        obs = self._x
+        if self._general():  # the functionals' coefficients: rater scales, signs
+            obs, alpha = self._observations(), alpha * self._row_scale()
         if self._inducing is None:
-            scaled = self._scale_x(self._x)
+            scaled = self._scale_x(obs)
             points = scaled.features
             coef = scaled.weights * alpha[scaled.episode_index] * os_
         else:
-            emb = self._scale_x(self._x)  # (m, M)
+            emb = self._scale_x(obs)  # (n_obs, M)
             chol = self._inducing_factor()
             coef = torch.linalg.solve_triangular(chol.T, (emb.T @ alpha)[:, None], upper=True)
             points, coef = self._inducing, coef[:, 0] * os_

@@ -1,8 +1,9 @@
-"""Durable storage of ratings: one SQLite row per rating, committed before use.
+"""Durable storage of ratings and comparisons: one SQLite row each, committed before use.
 
 Ratings are precious human effort, so :meth:`RatingStore.add` validates a rating,
 INSERTs it and COMMITs the transaction before it returns; only then may the caller
-feed the rating to the reward model. The database runs in WAL journal mode with
+feed the rating to the reward model (:meth:`RatingStore.add_comparison` does the same
+for a comparison of two episodes). The database runs in WAL journal mode with
 ``synchronous=FULL``, so every commit is fsync'ed to the write-ahead log: a rating
 whose ``add`` returned survives the writing process being killed (``SIGKILL``) and,
 on ordinary local disks, a power cut.
@@ -11,7 +12,7 @@ One file can hold several *runs* (a ``run_id`` column), so ratings gathered on o
 task can be reloaded to resume a run or reused to warm-start another.
 
 Schema (version 1, kept in ``PRAGMA user_version``; the file is tagged with
-``PRAGMA application_id``)::
+``PRAGMA application_id``; DDL in :mod:`arl_wrappers.store_records`)::
 
     ratings(id          INTEGER PRIMARY KEY AUTOINCREMENT,
             run_id      TEXT    NOT NULL,
@@ -26,16 +27,30 @@ Schema (version 1, kept in ``PRAGMA user_version``; the file is tagged with
           n_steps   INTEGER NOT NULL,       -- T
           dim       INTEGER NOT NULL,       -- p
           data      BLOB    NOT NULL)       -- T * p float64, little-endian, row-major
+    comparisons(id, run_id, episode_a, episode_b, outcome_a, outcome_b, outcome_dim,
+                label REAL,                 -- 1.0: a preferred, 0.0: b, 0.5: equal
+                rater, time, metadata)      -- types as in ratings, all NOT NULL
+    comparison_steps(comparison_id INTEGER REFERENCES comparisons (id),
+                     side TEXT CHECK (side IN ('a', 'b')),
+                     n_steps, dim, data,    -- as in steps
+                     PRIMARY KEY (comparison_id, side))
+    raters(name TEXT PRIMARY KEY, token TEXT UNIQUE, time REAL, metadata TEXT)
 
 ``steps`` holds the ``(T, p)`` per-step features of a rated episode
 (:attr:`arl_wrappers.Episode.steps`, what a :class:`~arl_wrappers.StepRewardModel`
 is rated on), at most one row per rating, written in the rating's own transaction;
-a rating without step features has no row there. The table is additive: files
-written before it existed (version 1 too) gain it, empty, when opened, and the
-version was not bumped for it, so older arl_wrappers, which check only the
-``ratings`` table, keep reading and writing newer files (their ratings have no
-steps). A read-only older file opens without the table: its records have no steps
-and :meth:`RatingStore.add` with ``steps`` is refused.
+a rating without step features has no row there. ``comparisons`` holds the answers
+about two episodes (a skipped comparison is not stored), ``comparison_steps`` the
+step features of both sides (both rows or none), written in the comparison's
+transaction; a run's ratings and comparisons share one d and one p. ``raters`` maps
+each rater's name to the token of their rating page; answers are not tied to it.
+
+All but ``ratings`` are additive: files written before a table existed (version 1
+too) gain it, empty, when opened, and the version was not bumped for them, so older
+arl_wrappers, which check only the tables they know, keep reading and writing newer
+files. A read-only older file opens without the missing tables: its records have no
+steps, it has no comparisons or raters, and writing to a missing table is refused
+(:class:`~arl_wrappers.errors.StoreError`).
 
 Example:
     >>> from arl_wrappers.store import RatingStore
@@ -50,14 +65,13 @@ from __future__ import annotations
 
 import csv
 import json
-import math
 import os
+import secrets
 import sqlite3
 import threading
 import time as _time
 import warnings
 from collections.abc import Callable, Iterator, Mapping, Sequence
-from dataclasses import dataclass, field
 from pathlib import Path
 from types import TracebackType
 from typing import Any
@@ -74,89 +88,42 @@ from arl_wrappers.errors import (
     StoreError,
     ValueRangeError,
 )
+from arl_wrappers.store_comparisons import ComparisonsMixin
+from arl_wrappers.store_records import (
+    _ADDITIVE_TABLES,
+    _COLUMNS_V1,
+    _STEPS_DTYPE,
+    APPLICATION_ID,
+    SCHEMA_VERSION,
+    ComparisonRecord,
+    RatingRecord,
+    _check_rater_name,
+    _check_text,
+    _CorruptRow,
+    _create_table,
+    _create_v1,
+    _has_table,
+    _is_read_only,
+    _metadata_json,
+    _parse_metadata,
+    _parse_number,
+    _parse_outcome,
+    _parse_steps,
+    _parse_text,
+)
 
-__all__ = ["SCHEMA_VERSION", "RatingRecord", "RatingStore"]
-
-#: Version of the on-disk schema this module writes (``PRAGMA user_version``).
-SCHEMA_VERSION = 1
-
-#: ``PRAGMA application_id`` of a rating store: the bytes ``b"ARLs"``.
-APPLICATION_ID = 0x41524C73
+__all__ = [
+    "APPLICATION_ID",
+    "SCHEMA_VERSION",
+    "ComparisonRecord",
+    "RatingRecord",
+    "RatingStore",
+]
 
 #: Seconds a writer waits for another connection's lock before failing.
 BUSY_TIMEOUT_S = 30.0
 
 _ALL_RUNS = "all"
-
-_SCHEMA_V1 = """
-CREATE TABLE ratings (
-    id          INTEGER PRIMARY KEY AUTOINCREMENT,
-    run_id      TEXT    NOT NULL,
-    episode_id  TEXT    NOT NULL,
-    outcome     TEXT    NOT NULL,
-    outcome_dim INTEGER NOT NULL,
-    rating      REAL    NOT NULL,
-    rater       TEXT    NOT NULL,
-    time        REAL    NOT NULL,
-    metadata    TEXT    NOT NULL
-);
-CREATE INDEX ratings_run ON ratings (run_id, id);
-"""
-
-_SCHEMA_STEPS = """
-CREATE TABLE steps (
-    rating_id INTEGER PRIMARY KEY REFERENCES ratings (id),
-    n_steps   INTEGER NOT NULL,
-    dim       INTEGER NOT NULL,
-    data      BLOB    NOT NULL
-)
-"""
-
-
-#: ``(name, declared type, NOT NULL, primary-key position)`` of each column of the
-#: ``ratings`` table at :data:`SCHEMA_VERSION`, as ``PRAGMA table_info`` reports them.
-_COLUMNS_V1 = (
-    ("id", "INTEGER", 0, 1),
-    ("run_id", "TEXT", 1, 0),
-    ("episode_id", "TEXT", 1, 0),
-    ("outcome", "TEXT", 1, 0),
-    ("outcome_dim", "INTEGER", 1, 0),
-    ("rating", "REAL", 1, 0),
-    ("rater", "TEXT", 1, 0),
-    ("time", "REAL", 1, 0),
-    ("metadata", "TEXT", 1, 0),
-)
-
-#: the same for the ``steps`` table (added to version 1 files on open, see above).
-_STEPS_COLUMNS = (
-    ("rating_id", "INTEGER", 0, 1),
-    ("n_steps", "INTEGER", 1, 0),
-    ("dim", "INTEGER", 1, 0),
-    ("data", "BLOB", 1, 0),
-)
-
-#: byte order and width of the stored step features
-_STEPS_DTYPE = np.dtype("<f8")
-
-
-def _create_v1(conn: sqlite3.Connection) -> None:
-    for statement in _SCHEMA_V1.split(";"):
-        if statement.strip():
-            conn.execute(statement)
-    conn.execute(_SCHEMA_STEPS)
-
-
-def _has_table(conn: sqlite3.Connection, name: str) -> bool:
-    row = conn.execute(
-        "SELECT count(*) FROM sqlite_master WHERE type = 'table' AND name = ?", (name,)
-    ).fetchone()
-    return bool(row[0])
-
-
-def _is_read_only(exc: sqlite3.Error) -> bool:
-    name = str(getattr(exc, "sqlite_errorname", ""))
-    return name.startswith("SQLITE_READONLY") or "readonly" in str(exc)
-
 
 # MIGRATIONS[v] upgrades a database at schema version v to v + 1. Version 0 is an
 # empty file. A future schema adds its step here; files are upgraded on open.
@@ -167,160 +134,9 @@ _MIGRATIONS: dict[int, Callable[[sqlite3.Connection], None]] = {0: _create_v1}
 _SIDE_FILES = ("-wal", "-shm", "-journal")
 
 
-@dataclass(frozen=True, eq=False)
-class RatingRecord:
-    """One stored rating.
-
-    Attributes:
-        id: row id, increasing in insertion order within the file.
-        run_id: the run the rating belongs to.
-        episode_id: id of the rated episode.
-        outcome: ``(d,)`` float64 outcome vector of the episode (read-only).
-        rating: the rating (finite float, in the rater's units).
-        rater: who gave it (oracle name, user name, ...).
-        time: when it was stored, unix seconds.
-        metadata: free-form JSON-compatible dict (a copy; editing it changes nothing
-            on disk).
-        steps: ``(T, p)`` float64 per-step features of the episode (read-only), or
-            None when the rating was stored without them.
-    """
-
-    id: int
-    run_id: str
-    episode_id: str
-    outcome: np.ndarray
-    rating: float
-    rater: str
-    time: float
-    metadata: dict[str, Any] = field(default_factory=dict)
-    steps: np.ndarray | None = None
-
-    @property
-    def outcome_dim(self) -> int:
-        """Length d of the outcome vector."""
-        return int(self.outcome.shape[0])
-
-    def __eq__(self, other: object) -> bool:
-        if not isinstance(other, RatingRecord):
-            return NotImplemented
-        return (
-            self.id == other.id
-            and self.run_id == other.run_id
-            and self.episode_id == other.episode_id
-            and np.array_equal(self.outcome, other.outcome)
-            and self.rating == other.rating
-            and self.rater == other.rater
-            and self.time == other.time
-            and self.metadata == other.metadata
-            and (
-                self.steps is None
-                if other.steps is None
-                else self.steps is not None and np.array_equal(self.steps, other.steps)
-            )
-        )
-
-    __hash__ = None  # type: ignore[assignment]  # mutable metadata: not hashable
-
-
-def _json_default(value: Any) -> Any:
-    """Let numpy scalars and arrays through ``json.dumps`` (as Python numbers/lists)."""
-    if isinstance(value, np.ndarray):
-        return value.tolist()
-    if isinstance(value, np.generic):
-        return value.item()
-    raise TypeError(f"object of type {type(value).__name__} is not JSON serialisable")
-
-
-def _check_text(value: Any, name: str) -> str:
-    if not isinstance(value, str) or not value:
-        raise ValueRangeError(f"{name}: expected a non-empty string, got {value!r}")
-    try:
-        value.encode("utf-8")
-    except UnicodeEncodeError as exc:  # lone surrogates cannot be stored as TEXT
-        raise ValueRangeError(f"{name}: expected valid unicode text, got {value!r}") from exc
-    return value
-
-
-class _CorruptRow(Exception):
-    """A stored value that does not parse; :meth:`RatingStore._corrupt` names the row."""
-
-
-def _parse_outcome(text: Any, dim: Any) -> np.ndarray:
-    """The stored outcome JSON ``text`` as a finite ``(dim,)`` float64 vector."""
-    if isinstance(dim, bool) or not isinstance(dim, int) or dim < 1:
-        raise _CorruptRow(f"outcome_dim is {dim!r}, expected an int >= 1")
-    if not isinstance(text, str):
-        raise _CorruptRow(f"outcome is a {type(text).__name__}, expected JSON text")
-    try:
-        values = json.loads(text)
-    except ValueError as exc:
-        raise _CorruptRow(f"outcome is not valid JSON ({exc})") from None
-    if not isinstance(values, list) or not all(
-        isinstance(v, int | float) and not isinstance(v, bool) for v in values
-    ):
-        raise _CorruptRow(f"outcome is {text[:80]!r}, expected a JSON list of numbers")
-    if len(values) != dim:
-        raise _CorruptRow(f"outcome has {len(values)} entries but outcome_dim is {dim}")
-    try:
-        vec = np.array(values, dtype=np.float64)
-    except OverflowError:
-        raise _CorruptRow("outcome has entries too large for a float") from None
-    if not np.all(np.isfinite(vec)):
-        raise _CorruptRow(f"outcome {text[:80]!r} has NaN/inf entries")
-    return vec
-
-
-def _parse_steps(rating_id: Any, n_steps: Any, dim: Any, data: Any) -> np.ndarray | None:
-    """A stored ``steps`` row as a finite ``(n_steps, dim)`` float64 array (None: no row)."""
-    if rating_id is None:  # LEFT JOIN without a steps row: the rating has no steps
-        return None
-    for what, value in (("n_steps", n_steps), ("dim", dim)):
-        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-            raise _CorruptRow(f"steps {what} is {value!r}, expected an int >= 1")
-    if not isinstance(data, bytes):
-        raise _CorruptRow(f"steps data is a {type(data).__name__}, expected a BLOB")
-    want = n_steps * dim * _STEPS_DTYPE.itemsize
-    if len(data) != want:
-        raise _CorruptRow(
-            f"steps data has {len(data)} bytes, expected {want} for n_steps {n_steps} x "
-            f"dim {dim} float64 values"
-        )
-    arr = np.frombuffer(data, dtype=_STEPS_DTYPE).astype(np.float64).reshape(n_steps, dim)
-    if not np.all(np.isfinite(arr)):
-        raise _CorruptRow("steps data has NaN/inf entries")
-    return arr
-
-
-def _parse_number(value: Any, what: str) -> float:
-    """A stored REAL column (``rating``, ``time``) as a finite float."""
-    if isinstance(value, bool) or not isinstance(value, int | float):
-        raise _CorruptRow(f"{what} is {value!r}, expected a number")
-    out = float(value)
-    if not math.isfinite(out):
-        raise _CorruptRow(f"{what} is {out}, expected a finite number")
-    return out
-
-
-def _parse_text(value: Any, what: str) -> str:
-    if not isinstance(value, str) or not value:
-        raise _CorruptRow(f"{what} is {value!r}, expected a non-empty string")
-    return value
-
-
-def _parse_metadata(text: Any) -> dict[str, Any]:
-    if not isinstance(text, str):
-        raise _CorruptRow(f"metadata is a {type(text).__name__}, expected JSON text")
-    try:
-        meta = json.loads(text)
-    except ValueError as exc:
-        raise _CorruptRow(f"metadata is not valid JSON ({exc})") from None
-    if not isinstance(meta, dict):
-        raise _CorruptRow(f"metadata is {text[:80]!r}, expected a JSON object")
-    return meta
-
-
-class RatingStore:
-    """An SQLite file of ratings, written durably before any rating is used.
+class RatingStore(ComparisonsMixin):
+    """An SQLite file of ratings (and comparisons, raters), written durably before
+    any answer is used.
 
     Args:
         path: database file (``str`` or ``os.PathLike``), created if missing, or
@@ -331,18 +147,18 @@ class RatingStore:
         rating_range: optional ``(low, high)``; :meth:`add` rejects ratings outside
             ``[low, high]`` with :class:`~arl_wrappers.errors.RatingRangeError`.
         outcome_dim: optional d declared up front. Without it, d is fixed by the
-            first rating of the run; with it, mismatching outcomes are rejected even
+            first rating or comparison of the run; with it, mismatching outcomes are rejected even
             in an empty run and :meth:`load` of an empty run gives shape ``(0, d)``.
 
     Raises:
         StoreError: (naming ``path``) the path is not a str/PathLike, cannot be
             opened, is not an SQLite file, is an SQLite file of another application,
             has a schema version newer than :data:`SCHEMA_VERSION`, or is tagged as a
-            rating store but its ``ratings`` (or ``steps``) table lacks or changes
-            columns. A file without the ``steps`` table gains it (see the module
-            docstring).
+            rating store but one of its tables (``ratings``, ``steps``, ...) lacks or
+            changes columns. A file without an additive table gains it (see the
+            module docstring).
         ShapeError: (naming ``outcome_dim``) the declared ``outcome_dim`` differs
-            from the d of the ratings already stored in the run.
+            from the d of the ratings (or comparisons) already stored in the run.
 
     Opening does not check that the file is writable (a read-only file can still be
     read and exported); :meth:`check_writable` does, and the learner calls it.
@@ -352,8 +168,9 @@ class RatingStore:
     its whole duration, so a store may be shared between threads (a web UI server
     thread and the trainer). Several processes may open the same file: SQLite's file
     locks serialise them, writers wait up to :data:`BUSY_TIMEOUT_S` seconds, and each
-    :meth:`add` runs in a ``BEGIN IMMEDIATE`` transaction so its dimension check and
-    INSERT are atomic. WAL needs a local file system (not NFS/SMB).
+    :meth:`add` (:meth:`add_comparison`, :meth:`add_rater`) runs in a ``BEGIN
+    IMMEDIATE`` transaction so its dimension check and INSERT are atomic. WAL needs a
+    local file system (not NFS/SMB).
 
     A rating is stored once per :meth:`add`; the same episode may be rated more than
     once (by several raters, or again later), so ``episode_id`` is not unique.
@@ -384,8 +201,8 @@ class RatingStore:
         self.path: Path | str = ":memory:" if self._in_memory else Path(path)
         self._lock = threading.RLock()
         self._conn: sqlite3.Connection | None = None
-        #: whether the file has the ``steps`` table (False: a read-only older file)
-        self._has_steps = False
+        #: the additive tables the file has (fewer: a read-only older file)
+        self._tables: frozenset[str] = frozenset()
         try:
             self._conn = sqlite3.connect(
                 str(self.path),
@@ -452,35 +269,39 @@ class RatingStore:
                 conn.execute("ROLLBACK")
                 raise
         self._check_schema(conn, "ratings", _COLUMNS_V1)
-        self._has_steps = self._ensure_steps_table(conn)
-        if self._has_steps:
-            self._check_schema(conn, "steps", _STEPS_COLUMNS)
+        self._tables = self._ensure_tables(conn)
+        for name, _, columns in _ADDITIVE_TABLES:
+            if name in self._tables:
+                self._check_schema(conn, name, columns)
 
-    def _ensure_steps_table(self, conn: sqlite3.Connection) -> bool:
-        """Create the ``steps`` table in a file written before it existed.
+    def _ensure_tables(self, conn: sqlite3.Connection) -> frozenset[str]:
+        """Create the additive tables (``steps``, ``comparisons``, ...) that a file
+        written before them lacks, in one transaction; return the tables it has.
 
-        Returns False (and leaves the file as it is) when the file lacks the table and
-        cannot be written: such a read-only older store still reads, without steps.
+        A file that lacks some and cannot be written is left as it is: such a
+        read-only older store still reads, without what those tables would hold.
         """
-        if _has_table(conn, "steps"):
-            return True
-        conn.execute("BEGIN IMMEDIATE")
+        names = [name for name, _, _ in _ADDITIVE_TABLES]
+        if all(_has_table(conn, name) for name in names):
+            return frozenset(names)
         try:
-            # Re-check under the write lock: another process may have added it.
-            if not _has_table(conn, "steps"):
-                conn.execute(_SCHEMA_STEPS)
+            conn.execute("BEGIN IMMEDIATE")
+            # Re-check under the write lock: another process may have added them.
+            for name in names:
+                if not _has_table(conn, name):
+                    _create_table(conn, name)
             conn.execute("COMMIT")
         except sqlite3.Error as exc:
             if conn.in_transaction:
                 conn.execute("ROLLBACK")
             if _is_read_only(exc):
-                return False
+                return frozenset(name for name in names if _has_table(conn, name))
             raise
         except BaseException:
             if conn.in_transaction:
                 conn.execute("ROLLBACK")
             raise
-        return True
+        return frozenset(names)
 
     def _check_schema(
         self,
@@ -514,7 +335,7 @@ class RatingStore:
         )
 
     def _check_declared_dim(self) -> None:
-        """A declared ``outcome_dim`` must agree with the ratings already in the run."""
+        """A declared ``outcome_dim`` must agree with the answers already in the run."""
         if self._declared_dim is None:
             return
         stored = self._stored_dim()
@@ -590,54 +411,81 @@ class RatingStore:
     @property
     def outcome_dim(self) -> int | None:
         """d of this run: the declared ``outcome_dim``, else that of its first rating,
-        else None (empty run)."""
+        else that of its first comparison, else None (empty run)."""
         if self._declared_dim is not None:
             return self._declared_dim
         return self._stored_dim()
 
-    def _stored_dim(self, conn: sqlite3.Connection | None = None) -> int | None:
-        """d of the first stored rating of this run (None: empty run)."""
-        sql = "SELECT id, episode_id, outcome_dim FROM ratings WHERE run_id = ? ORDER BY id LIMIT 1"
+    def _first_row(self, conn: sqlite3.Connection | None, sql: str) -> tuple[Any, ...] | None:
+        """The first row of ``sql`` (one ``?``: this run id) on ``conn`` or via ``_query``."""
         if conn is None:
             rows = self._query(sql, (self.run_id,))
         else:
             rows = conn.execute(sql, (self.run_id,)).fetchall()
-        if not rows:
-            return None
-        row_id, episode_id, dim = rows[0]
-        if isinstance(dim, bool) or not isinstance(dim, int) or dim < 1:
-            raise self._corrupt(
-                row_id, self.run_id, episode_id, f"outcome_dim is {dim!r}, expected an int >= 1"
+        return rows[0] if rows else None
+
+    def _stored_dim(self, conn: sqlite3.Connection | None = None) -> int | None:
+        """d of this run's first rating, else of its first comparison (None: neither).
+
+        :meth:`add` and :meth:`add_comparison` keep the two equal.
+        """
+        row = self._first_row(
+            conn,
+            "SELECT id, episode_id, outcome_dim FROM ratings WHERE run_id = ? ORDER BY id LIMIT 1",
+        )
+        if row is None and "comparisons" in self._tables:
+            row = self._first_row(
+                conn,
+                "SELECT id, episode_a, outcome_dim, episode_b FROM comparisons WHERE run_id = ? "
+                "ORDER BY id LIMIT 1",
             )
+        if row is None:
+            return None
+        dim = row[2]
+        if isinstance(dim, bool) or not isinstance(dim, int) or dim < 1:
+            why = f"outcome_dim is {dim!r}, expected an int >= 1"
+            if len(row) == 4:
+                raise self._corrupt_comparison(row[0], self.run_id, row[1], row[3], why)
+            raise self._corrupt(row[0], self.run_id, row[1], why)
         return dim
 
     @property
     def step_dim(self) -> int | None:
-        """p of this run's stored step features (that of its first rating with steps;
-        :meth:`add` refuses others), else None (no rating of the run has steps)."""
+        """p of this run's stored step features (that of its first rating with steps,
+        else of its first comparison with steps; :meth:`add` and :meth:`add_comparison`
+        refuse others), else None (no answer of the run has steps)."""
         with self._lock:
             conn = self._connection()
-            if not self._has_steps:
-                return None
             try:
                 return self._stored_step_dim(conn)
             except sqlite3.Error as exc:
                 raise StoreError(f"path: cannot read {str(self.path)!r}: {exc}") from exc
 
     def _stored_step_dim(self, conn: sqlite3.Connection) -> int | None:
-        """p of the first stored step features of this run (None: none yet)."""
-        rows = conn.execute(
-            "SELECT r.id, r.episode_id, s.dim FROM ratings r JOIN steps s "
-            "ON s.rating_id = r.id WHERE r.run_id = ? ORDER BY r.id LIMIT 1",
-            (self.run_id,),
-        ).fetchall()
-        if not rows:
-            return None
-        row_id, episode_id, dim = rows[0]
-        if isinstance(dim, bool) or not isinstance(dim, int) or dim < 1:
-            raise self._corrupt(
-                row_id, self.run_id, episode_id, f"steps dim is {dim!r}, expected an int >= 1"
+        """p of the first stored step features of this run's ratings, else of its
+        comparisons (None: none yet)."""
+        row = None
+        if "steps" in self._tables:
+            row = self._first_row(
+                conn,
+                "SELECT r.id, r.episode_id, s.dim FROM ratings r JOIN steps s "
+                "ON s.rating_id = r.id WHERE r.run_id = ? ORDER BY r.id LIMIT 1",
             )
+        if row is None and {"comparisons", "comparison_steps"} <= self._tables:
+            row = self._first_row(
+                conn,
+                "SELECT c.id, c.episode_a, s.dim, c.episode_b FROM comparisons c JOIN "
+                "comparison_steps s ON s.comparison_id = c.id WHERE c.run_id = ? "
+                "ORDER BY c.id, s.side LIMIT 1",
+            )
+        if row is None:
+            return None
+        dim = row[2]
+        if isinstance(dim, bool) or not isinstance(dim, int) or dim < 1:
+            why = f"steps dim is {dim!r}, expected an int >= 1"
+            if len(row) == 4:
+                raise self._corrupt_comparison(row[0], self.run_id, row[1], row[3], why)
+            raise self._corrupt(row[0], self.run_id, row[1], why)
         return dim
 
     def _corrupt(self, row_id: Any, run_id: Any, episode_id: Any, why: str) -> StoreError:
@@ -649,19 +497,19 @@ class RatingStore:
     def check_writable(self) -> None:
         """Raise :class:`StoreError` (naming ``path``) unless a rating can be written now.
 
-        Opens a write transaction, touches the ``ratings`` table without changing it,
-        and rolls back: a closed store, a read-only file or connection (e.g. a file
-        without write permission, opened read-only by SQLite) or a locked database
-        fails here instead of at the first :meth:`add`. Nothing is written.
+        Opens a write transaction, touches the ``ratings`` table (and the others the
+        file has) without changing them, and rolls back: a closed store, a read-only
+        file or connection (e.g. a file without write permission, opened read-only by
+        SQLite) or a locked database fails here instead of at the first :meth:`add`.
+        Nothing is written.
         """
         with self._lock:
             conn = self._connection()
             try:
                 conn.execute("BEGIN IMMEDIATE")
                 try:
-                    conn.execute("DELETE FROM ratings WHERE 0")
-                    if self._has_steps:
-                        conn.execute("DELETE FROM steps WHERE 0")
+                    for table in ("ratings", *sorted(self._tables)):
+                        conn.execute(f"DELETE FROM {table} WHERE 0")
                 finally:
                     if conn.in_transaction:
                         conn.execute("ROLLBACK")
@@ -726,13 +574,7 @@ class RatingStore:
         episode_id = _check_text(episode_id, "episode_id")
         rater = _check_text(rater, "rater")
         stamp = _time.time() if time is None else check_finite_scalar(time, "time")
-        meta = {} if metadata is None else metadata
-        if not isinstance(meta, Mapping):
-            raise ValueRangeError(f"metadata: expected a dict or None, got {type(meta).__name__}")
-        try:
-            meta_json = json.dumps(dict(meta), default=_json_default, allow_nan=False)
-        except (TypeError, ValueError, RecursionError) as exc:
-            raise ValueRangeError(f"metadata: expected JSON-serialisable values: {exc}") from exc
+        meta_json = _metadata_json(metadata)
         dim = int(vec.shape[0])
         if self._declared_dim is not None and dim != self._declared_dim:
             raise ShapeError(
@@ -744,7 +586,7 @@ class RatingStore:
         blob = None if arr is None else arr.astype(_STEPS_DTYPE).tobytes()
         with self._lock:
             conn = self._connection()
-            if arr is not None and not self._has_steps:
+            if arr is not None and "steps" not in self._tables:
                 raise StoreError(
                     f"path: cannot write step features to {str(self.path)!r}: the file "
                     "predates the 'steps' table and could not be upgraded (read-only)"
@@ -758,13 +600,12 @@ class RatingStore:
                             f"outcome: expected {stored} entries (the outcome_dim of run "
                             f"{self.run_id!r}), got {dim}"
                         )
-                    if arr is not None:
-                        step_dim = self._stored_step_dim(conn)
-                        if step_dim is not None and step_dim != arr.shape[1]:
-                            raise ShapeError(
-                                f"steps: expected step features of {step_dim} entries (those "
-                                f"of run {self.run_id!r}), got {arr.shape[1]}"
-                            )
+                    step_dim = None if arr is None else self._stored_step_dim(conn)
+                    if arr is not None and step_dim is not None and step_dim != arr.shape[1]:
+                        raise ShapeError(
+                            f"steps: expected step features of {step_dim} entries (those "
+                            f"of run {self.run_id!r}), got {arr.shape[1]}"
+                        )
                     cur = conn.execute(
                         "INSERT INTO ratings (run_id, episode_id, outcome, outcome_dim, "
                         "rating, rater, time, metadata) VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
@@ -854,7 +695,7 @@ class RatingStore:
     def _iter_rows(self, run_id: str | None) -> Iterator[tuple[Any, ...]]:
         """Rows of ``ratings`` with their ``steps`` row (NULLs: none), one query."""
         where, params = self._run_filter(run_id, "r.run_id")
-        if self._has_steps:
+        if "steps" in self._tables:
             steps_cols = "s.rating_id, s.n_steps, s.dim, s.data"
             join = "LEFT JOIN steps s ON s.rating_id = r.id"
         else:  # a read-only file from before the steps table
@@ -915,7 +756,8 @@ class RatingStore:
         Returns:
             ``(outcomes, ratings)``: float64 arrays of shape ``(m, d)`` and ``(m,)`` in
             insertion order. An empty selection gives ``(0, d)`` and ``(0,)`` when d
-            is known (declared ``outcome_dim`` for this run), else ``(0, 0)``.
+            of this run is known (declared ``outcome_dim``, or its comparisons'),
+            else ``(0, 0)``.
 
         Raises:
             ShapeError: ``run_id="all"`` over runs of different d.
@@ -928,7 +770,7 @@ class RatingStore:
             params,
         )
         if not rows:
-            dim = self._declared_dim if run_id in (None, self.run_id) else None
+            dim = self.outcome_dim if run_id in (None, self.run_id) else None
             return np.zeros((0, dim or 0)), np.zeros(0)
         vectors = []
         values = []
@@ -956,16 +798,19 @@ class RatingStore:
         }
 
     def runs(self) -> list[str]:
-        """Run ids present in the file, ordered by their first rating."""
+        """Run ids present in the file: those with ratings, ordered by their first
+        rating, then those with comparisons only, ordered by their first comparison."""
         rows = self._query("SELECT run_id FROM ratings GROUP BY run_id ORDER BY MIN(id)")
-        return [r[0] for r in rows]
+        out = [r[0] for r in rows]
+        seen = set(out)
+        return out + [run for run in self._comparison_runs() if run not in seen]
 
     def __bool__(self) -> bool:
         """Always True, so an empty store is not falsy in ``store or default``."""
         return True
 
     def __len__(self) -> int:
-        """Number of ratings of this store's run."""
+        """Number of ratings of this store's run (comparisons: :meth:`n_comparisons`)."""
         return int(
             self._query("SELECT count(*) FROM ratings WHERE run_id = ?", (self.run_id,))[0][0]
         )
@@ -997,24 +842,7 @@ class RatingStore:
                 ``run_id``) ``run_id`` names a run that is not in the store (the
                 message lists the runs there); a stored row does not parse.
         """
-        if not isinstance(path, str | os.PathLike):
-            raise StoreError(f"path: expected a str or os.PathLike, got {type(path).__name__}")
-        if not self._in_memory:
-            own = Path(os.path.realpath(self.path))
-            target = Path(os.path.realpath(path))
-            if target in (own, *(own.with_name(own.name + s) for s in _SIDE_FILES)):
-                raise StoreError(
-                    f"path: {str(path)!r} is this rating store's own file; exporting there "
-                    "would replace the ratings with CSV"
-                )
-        self._run_filter(run_id)  # validates run_id
-        if run_id is not None and run_id not in (_ALL_RUNS, self.run_id):
-            runs = self.runs()
-            if run_id not in runs:
-                raise StoreError(
-                    f"run_id: no run {run_id!r} in {str(self.path)!r}; runs there: {runs} "
-                    f"(or {_ALL_RUNS!r} for every run)"
-                )
+        self._check_export(path, run_id)
         records = self.records(run_id)
         dim = max((r.outcome_dim for r in records), default=self.outcome_dim or 0)
         header = ["id", "run_id", "episode_id", "rating", "rater", "time"]
@@ -1036,3 +864,113 @@ class RatingStore:
                 cells.append(json.dumps(r.metadata))
                 writer.writerow(cells)
         return len(records)
+
+    def _check_export(self, path: Any, run_id: str | None) -> None:
+        """Refuse an export to the store's own files or of a run that is not there."""
+        if not isinstance(path, str | os.PathLike):
+            raise StoreError(f"path: expected a str or os.PathLike, got {type(path).__name__}")
+        if not self._in_memory:
+            own = Path(os.path.realpath(self.path))
+            target = Path(os.path.realpath(path))
+            if target in (own, *(own.with_name(own.name + s) for s in _SIDE_FILES)):
+                raise StoreError(
+                    f"path: {str(path)!r} is this rating store's own file; exporting there "
+                    "would replace the ratings with CSV"
+                )
+        self._run_filter(run_id)  # validates run_id
+        if run_id is not None and run_id not in (_ALL_RUNS, self.run_id):
+            runs = self.runs()
+            if run_id not in runs:
+                raise StoreError(
+                    f"run_id: no run {run_id!r} in {str(self.path)!r}; runs there: {runs} "
+                    f"(or {_ALL_RUNS!r} for every run)"
+                )
+
+    # ------------------------------------------------------------------ raters
+
+    def add_rater(self, name: str, metadata: Mapping[str, Any] | None = None) -> str:
+        """Register a rater and return their token for the rating web page.
+
+        A new name gets a new url-safe token (``secrets.token_urlsafe(16)``, 22
+        characters), committed before this returns; a name already registered gets
+        its existing token back (its stored metadata is left as it was). Answers are
+        not tied to this table: ratings and comparisons carry their rater as text.
+
+        Args:
+            name: non-blank text of at most 200 characters, without control characters.
+            metadata: optional JSON-serialisable mapping stored with a new rater.
+
+        Raises:
+            ValueRangeError: (naming ``name``/``metadata``) a bad name or metadata.
+            StoreError: the database cannot be written, or is a read-only file that
+                predates the ``raters`` table.
+        """
+        name = _check_rater_name(name, "name")
+        meta_json = _metadata_json(metadata)
+        where = f"{str(self.path)!r}"
+        with self._lock:
+            conn = self._connection()
+            if "raters" not in self._tables:
+                raise StoreError(
+                    f"path: cannot add raters to {where}: the file predates the 'raters' "
+                    "table and could not be upgraded (read-only)"
+                )
+            try:
+                row = conn.execute("SELECT token FROM raters WHERE name = ?", (name,)).fetchone()
+                if row is not None:  # known: no write (a read-only file answers too)
+                    return self._token(row[0], name)
+                conn.execute("BEGIN IMMEDIATE")
+                try:
+                    # Re-read under the write lock: another process may have added it.
+                    row = conn.execute(
+                        "SELECT token FROM raters WHERE name = ?", (name,)
+                    ).fetchone()
+                    if row is None:
+                        token = secrets.token_urlsafe(16)
+                        while conn.execute(
+                            "SELECT 1 FROM raters WHERE token = ?", (token,)
+                        ).fetchone():  # pragma: no cover - 128 random bits
+                            token = secrets.token_urlsafe(16)
+                        conn.execute(
+                            "INSERT INTO raters (name, token, time, metadata) VALUES (?, ?, ?, ?)",
+                            (name, token, _time.time(), meta_json),
+                        )
+                    else:
+                        token = row[0]
+                    conn.execute("COMMIT")
+                except BaseException:
+                    if conn.in_transaction:
+                        conn.execute("ROLLBACK")
+                    raise
+            except sqlite3.Error as exc:
+                raise StoreError(f"path: cannot write to {where}: {exc}") from exc
+        return self._token(token, name)
+
+    def _token(self, token: Any, name: str) -> str:
+        if not isinstance(token, str) or not token:
+            raise StoreError(
+                f"path: {str(self.path)!r} holds a corrupt token for rater {name!r}: {token!r}"
+            )
+        return token
+
+    def rater_for_token(self, token: str | None) -> str | None:
+        """The name of the rater whose token is ``token``; None for an unknown token
+        (also ``None`` or ``""``, and in a file without the ``raters`` table).
+
+        Raises:
+            ValueRangeError: (naming ``token``) ``token`` is not a string or None.
+        """
+        if token is None:
+            return None
+        if not isinstance(token, str):
+            raise ValueRangeError(f"token: expected a string, got {type(token).__name__}")
+        if not token or "raters" not in self._tables:
+            return None
+        rows = self._query("SELECT name FROM raters WHERE token = ?", (token,))
+        return str(rows[0][0]) if rows else None
+
+    def raters(self) -> list[str]:
+        """Names of the registered raters, in the order they were added."""
+        if "raters" not in self._tables:
+            return []
+        return [str(r[0]) for r in self._query("SELECT name FROM raters ORDER BY rowid")]

@@ -93,3 +93,20 @@ def test_sb3_ppo_pendulum_steps(capsys):
     out = capsys.readouterr().out
     assert "final policy: true return" in out and "queries used:" in out
     assert result["iterations"] == 2 and result["queries"] >= 1  # the prior is uncertain
+
+
+@pytest.mark.parametrize("query", ["rating", "comparison"])
+def test_sb3_ppo_pendulum_person_unattended(query, capsys):
+    ex = load("sb3_ppo_pendulum_person")
+    args = ex.Args(
+        oracle="noisy",
+        query=query,
+        total_timesteps=800,
+        n_steps=400,
+        update_every=2,
+        eval_episodes=1,
+    )
+    result = ex.main(args)
+    out = capsys.readouterr().out
+    assert "final policy: true return" in out and "queries used:" in out
+    assert result["iterations"] == 2 and result["queries"] >= 1  # the prior is uncertain

@@ -422,7 +422,9 @@ def test_acknowledged_ratings_survive_sigkill(tmp_path: Path) -> None:
         stderr=subprocess.PIPE,
     )
     try:
-        lines = _read_lines(proc, want=30, deadline=time.monotonic() + 8.0)
+        # the deadline only bounds a hung writer: reading stops at 30 ACKs, and on a
+        # loaded machine importing torch alone can take 10 s
+        lines = _read_lines(proc, want=30, deadline=time.monotonic() + 60.0)
         os.kill(proc.pid, signal.SIGKILL)
         proc.wait(timeout=5)
         # ACKs already in the pipe were also printed after their add returned

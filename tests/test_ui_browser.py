@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import ctypes.util
 import os
-import shutil
 import threading
 from pathlib import Path
 from typing import Any
@@ -27,6 +26,8 @@ gym = pytest.importorskip("gymnasium")
 pytest.importorskip("fastapi")
 sync_api = pytest.importorskip("playwright.sync_api")
 
+from _browser import CHROMIUM, CHROMIUM_ARGS  # noqa: E402
+
 from arl_wrappers import (  # noqa: E402
     ActiveRewardLearner,
     Episode,
@@ -38,15 +39,6 @@ from arl_wrappers import (  # noqa: E402
 from arl_wrappers.acquisition import PI  # noqa: E402
 from arl_wrappers.ui import EpisodeRenderer, WebOracle  # noqa: E402
 
-CHROMIUM = os.environ.get("ARL_CHROMIUM") or shutil.which("chromium") or "/usr/bin/chromium"
-CHROMIUM_ARGS = [
-    "--headless",
-    "--no-sandbox",
-    "--disable-gpu",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--no-first-run",
-]
 ENV_ID = "InvertedPendulum-v5"
 SCREENSHOT = Path(__file__).resolve().parents[1] / "docs" / "rating_page.png"
 

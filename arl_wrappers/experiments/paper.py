@@ -16,7 +16,16 @@ from dataclasses import replace
 
 from arl_wrappers.experiments.runner import Experiment, Method
 
-__all__ = ["EXPERIMENTS", "GP_PRIORS", "PI_XI", "RATERS", "get_experiment"]
+__all__ = [
+    "EXPERIMENTS",
+    "GP_PRIORS",
+    "PAIRS_PER_ITERATION",
+    "PAIR_BUDGET",
+    "PANEL_NOISE",
+    "PI_XI",
+    "RATERS",
+    "get_experiment",
+]
 
 _FL = {"task": "five_link", "iterations": 40, "samples": 50}
 
@@ -119,6 +128,76 @@ def _fig7_raters() -> Experiment:
     )
 
 
+#: comparisons asked per iteration at most, and in all. pair-EPD stays above κ for many
+#: of the 1225 pairs of 50 samples (an answer carries at most one bit and, with the
+#: paper's expert noise σ = 20, much less between close samples): uncapped, seed 0
+#: asked 591 comparisons for 962.6; 2 per iteration: 962.5 with 73; 3: 997.7 with 118.
+PAIRS_PER_ITERATION = 3
+PAIR_BUDGET = 100
+
+
+def _pairs(label: str, kind: str) -> Method:
+    """Comparison queries only: ``kind`` "epd" (pair-EPD κ = 0.02) or "random"."""
+    pair: dict[str, object] = {"kind": kind}
+    pair.update({"kappa": 0.02} if kind == "epd" else {"threshold": None})
+    options = {
+        "query": "comparison",
+        "pair": pair,
+        "max_queries_per_iteration": PAIRS_PER_ITERATION,
+    }
+    return Method(label, options=options, max_queries=PAIR_BUDGET)
+
+
+def _comparisons() -> Experiment:
+    mixed = _epd(
+        "mixed EPD + pair-EPD",
+        0.02,
+        options={
+            "query": "mixed",
+            "pair": {"kind": "epd", "kappa": 0.02},
+            "max_queries_per_iteration": PAIRS_PER_ITERATION,
+        },
+        max_queries=PAIR_BUDGET,
+    )
+    return Experiment(
+        name="comparisons",
+        title="Comparisons: pair-EPD vs random pairs vs ratings vs mixed, five-link",
+        methods=(
+            _pairs("pair-EPD comparisons", "epd"),
+            _priors(_pairs("pair-EPD comparisons", "epd")),
+            _pairs("random pairs", "random"),
+            _epd("EPD ratings", 0.02),
+            mixed,
+        ),
+        paper="not in the paper (issue 17): comparisons only reach 980 with <= 100 "
+        "comparisons; mixed reaches 980 with fewer interactions than either alone",
+        **_FL,  # type: ignore[arg-type]
+    )
+
+
+#: three simulated raters taking turns: noise stds (rating units)
+PANEL_NOISE = (5.0, 20.0, 60.0)
+
+
+def _raters_panel() -> Experiment:
+    panel = {"rater": {"kind": "panel", "noise": list(PANEL_NOISE)}}
+    return Experiment(
+        name="raters_panel",
+        title="Three raters (noise 5 / 20 / 60) taking turns: per-rater noise vs one noise",
+        methods=tuple(
+            _epd(label, 0.02, options={**panel, "rater_model": model})
+            for label, model in (
+                ("EPD per-rater noise", "noise"),
+                ("EPD per-rater noise, offset, scale", "affine"),
+                ("EPD one noise (pooled)", "pooled"),
+            )
+        ),
+        paper="not in the paper (issue 17): the learned noise ranks the raters; the final "
+        "reward is at least the pooled model's",
+        **_FL,  # type: ignore[arg-type]
+    )
+
+
 EXPERIMENTS: dict[str, Experiment] = {
     e.name: e
     for e in [
@@ -151,6 +230,8 @@ EXPERIMENTS: dict[str, Experiment] = {
             **_FL,  # type: ignore[arg-type]
         ),
         _fig7_raters(),
+        _comparisons(),
+        _raters_panel(),
         Experiment(
             name="fig8_bo",
             title="Fig. 8: ARL (PI) vs direct BO over omega (PI), 50 queries, five-link",

@@ -374,7 +374,7 @@ def make_acquisition(method: Method, epsilon: float, seed: int) -> Any:
 
 
 #: The ``Method.options["rater"]["kind"]`` values of :func:`make_oracle`.
-RATER_KINDS: tuple[str, ...] = ("noisy", "skip", "mistake", "quantised", "biased")
+RATER_KINDS: tuple[str, ...] = ("noisy", "skip", "mistake", "quantised", "biased", "panel")
 
 
 def make_oracle(method: Method, exp: Experiment, rate: Callable[[Any], float], seed: int) -> Any:
@@ -391,7 +391,10 @@ def make_oracle(method: Method, exp: Experiment, rate: Callable[[Any], float], s
       ``rating_range``, ``mode``;
     - ``quantised``: :class:`~arl_wrappers.oracle.QuantizedRater`, ``levels``,
       ``rating_range``;
-    - ``biased``: :class:`~arl_wrappers.oracle.BiasedRater`, ``scale``, ``offset``.
+    - ``biased``: :class:`~arl_wrappers.oracle.BiasedRater`, ``scale``, ``offset``;
+    - ``panel``: a :class:`~arl_wrappers.oracle.RaterPanel` of noisy oracles taking
+      turns, one per entry of ``noise`` (their noise stds, instead of the
+      experiment's), named ``rater-<std>``.
     """
     from arl_wrappers import oracle as orc
     from arl_wrappers.errors import ConfigurationError
@@ -401,6 +404,12 @@ def make_oracle(method: Method, exp: Experiment, rate: Callable[[Any], float], s
     common: dict[str, Any] = {"noise_std": exp.noise_std, "seed": seed, "name": f"{kind}-rater"}
     if kind == "noisy":
         return orc.NoisyOracle(rate, exp.noise_std, seed=seed, name="noisy-oracle")
+    if kind == "panel":
+        members = [
+            orc.NoisyOracle(rate, float(s), seed=1000 * seed + k, name=f"rater-{float(s):g}")
+            for k, s in enumerate(spec["noise"])
+        ]
+        return orc.RaterPanel(members)
     if kind == "skip":
         return orc.SkippingRater(rate, float(spec["skip_below"]), **common)
     if kind == "mistake":
@@ -447,9 +456,31 @@ def make_learner(
             return float(task.true_reward({"outcomes": np.asarray(ep.outcome)[None]})[0])
 
     oracle = make_oracle(method, exp, rate, seed)
+    opts = method.options
+    extra: dict[str, Any] = {}
+    if "query" in opts:  # comparisons: options query, pair {"kind", params}, effort
+        from arl_wrappers.pair_acquisition import make_pair_acquisition
+
+        pair = dict(opts.get("pair", {"kind": "epd"}))
+        kind = pair.pop("kind", "epd")
+        if kind == "epd":
+            pair.setdefault("epsilon", exp.epsilon)
+        if kind == "random":
+            pair.setdefault("seed", seed)
+        extra = {
+            "query": opts["query"],
+            "pair_acquisition": make_pair_acquisition(kind, **pair),
+            "effort": opts.get("effort"),
+            "max_queries_per_iteration": opts.get("max_queries_per_iteration"),
+        }
     return _DelayedRefitLearner(
         exp.refit_from,
-        GPRewardModel(task.outcome_dim, seed=seed, hyperpriors=method.options.get("hyperpriors")),
+        GPRewardModel(
+            task.outcome_dim,
+            seed=seed,
+            hyperpriors=opts.get("hyperpriors"),
+            rater_model=opts.get("rater_model", "affine"),
+        ),
         oracle,
         acquisition=acquisition,
         store=store,
@@ -457,6 +488,7 @@ def make_learner(
         sparse=method.sparse,
         max_queries=method.max_queries if max_queries is None else max_queries,
         seed_ratings=seed_ratings,
+        **extra,
     )
 
 
@@ -1039,8 +1071,9 @@ def run_experiment(
 def code_digest(root: str | Path | None = None) -> str:
     """SHA-256 over the source files that determine an experiment's numbers.
 
-    Covers every ``*.py`` of ``arl_wrappers`` (except ``cli.py`` and the ``ui``
-    rating page) and every ``*.py`` / ``*.json`` of ``arl_envs``, in path order.
+    Covers every ``*.py`` of ``arl_wrappers`` (except ``cli.py``, ``demo.py`` and the
+    ``ui`` rating page: no experiment imports them) and every ``*.py`` / ``*.json``
+    of ``arl_envs``, in path order.
     ``summary.json`` stores it as ``code_sha256``: a result was produced by the code
     of a checkout exactly when its digest equals ``code_digest()`` there.
 
@@ -1061,7 +1094,7 @@ def code_digest(root: str | Path | None = None) -> str:
     files = [
         (f.relative_to(pkg.parent), f)
         for f in sorted(pkg.rglob("*.py"))
-        if f.name != "cli.py" and f.relative_to(pkg).parts[0] != "ui"
+        if f.name not in ("cli.py", "demo.py") and f.relative_to(pkg).parts[0] != "ui"
     ]
     files += [
         (f.relative_to(envs.parent), f)

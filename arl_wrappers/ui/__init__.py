@@ -3,9 +3,12 @@
 - :mod:`arl_wrappers.ui.replay` — :func:`replay_episode`, :func:`render_episode`,
   :class:`EpisodeRenderer` (imageio / imageio-ffmpeg; MuJoCo renders headless
   through OSMesa).
-- :mod:`arl_wrappers.ui.server` — :class:`WebOracle` (an oracle that asks on a web
-  page) and :class:`RatingServer` (the page on its own, for ``arl ui``); needs the
-  ``ui`` extra (FastAPI, uvicorn, Jinja2).
+- :mod:`arl_wrappers.ui.web_oracle` — :class:`WebOracle` (an oracle that asks one or
+  several raters on a web page to rate an episode or compare two), with its option
+  groups :class:`RendererOptions` and :class:`ServerOptions` (:mod:`arl_wrappers.ui.options`).
+- :mod:`arl_wrappers.ui.server` — :class:`RatingServer` (the web app; on its own the
+  ratings page of ``arl ui``); re-exports :class:`WebOracle`. Both need the ``ui``
+  extra (FastAPI, uvicorn, Jinja2; pygame to render the classic-control envs).
 
 Names are imported lazily, so importing this package needs none of the extras.
 
@@ -26,7 +29,9 @@ __all__ = [
     "RenderedEpisode",
     "ReplayCheck",
     "ReplayResult",
+    "RendererOptions",
     "ReplayWarning",
+    "ServerOptions",
     "WebOracle",
     "encode_video",
     "ensure_headless_gl",
@@ -45,7 +50,9 @@ _LAZY = {
     "render_episode": "arl_wrappers.ui.replay",
     "replay_episode": "arl_wrappers.ui.replay",
     "RatingServer": "arl_wrappers.ui.server",
-    "WebOracle": "arl_wrappers.ui.server",
+    "WebOracle": "arl_wrappers.ui.web_oracle",
+    "RendererOptions": "arl_wrappers.ui.options",
+    "ServerOptions": "arl_wrappers.ui.options",
 }
 
 
@@ -59,4 +66,4 @@ def __getattr__(name: str) -> Any:
 
 
 def __dir__() -> list[str]:
-    return sorted(set(__all__) | {"replay", "server"})
+    return sorted(set(__all__) | {"options", "replay", "server", "web_oracle"})

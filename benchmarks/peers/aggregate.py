@@ -46,7 +46,7 @@ HERE = Path(__file__).resolve().parent
 #: reference arms (no human interactions), drawn as horizontal bands
 REFERENCES = ("random", "initial", "true", "sac-true")
 #: our arms (a reward learned from ratings), in table order
-OURS = ("epd", "pi", "step-user", "step-user-ml", "step-flat", "sac-step-user")
+OURS = ("epd", "pi", "step-user", "step-user-ml", "step-flat", "step-cmp", "sac-step-user")
 #: rows of an earlier configuration of an arm, renamed (no run_ours.py arm of that name)
 RENAMED = ("step-user-ml",)
 #: our arms on SAC (their gap is measured against ``sac-true`` where that was run)
@@ -77,6 +77,7 @@ LABELS = {
     "(the run before hyper-priors were set for this task)",
     "step-flat": "ours, dense step reward (default features: obs + action) + EPD ratings",
     "sac-step-user": "ours, SAC 20k steps, dense step reward (user features) + EPD ratings",
+    "step-cmp": "ours, dense step reward (user step features) + pair-EPD comparisons",
 }
 #: how an outcome-GP arm's reward mode reads in its label
 MODE_TEXT = {"uniform": "uniform μ(o)/T", "sparse": "sparse μ(o) at the last step"}
@@ -87,6 +88,8 @@ TARGETS = {
     ("pendulum", "step-flat"): (-300.0, STEP_BUDGETS[("pendulum", "step-flat")], 0),
     ("pendulum", "sac-step-user"): (-250.0, STEP_BUDGETS[("pendulum", "sac-step-user")], SAC_STEPS),
     ("reacher", "step-user"): (-8.5, STEP_BUDGETS[("reacher", "step-user")], 0),
+    # issue 17: comparisons, imitation's unit; >= 10x fewer than imitation needs
+    ("reacher", "step-cmp"): (-8.5, STEP_BUDGETS[("reacher", "step-cmp")], 0),
 }
 #: our arm counts for the goal only where it learned: it closes at least this fraction
 #: of the gap between the better of the random and the untrained policy and the
@@ -223,13 +226,18 @@ def _ref_name(r: dict[str, Any]) -> str:
     return "true-reward SAC" if r["gap_reference"] == "sac-true" else "true-reward PPO"
 
 
+def _unit(r: dict[str, Any]) -> str:
+    """The arm's interaction unit, plural ("ratings" or "comparisons")."""
+    return "comparisons" if r.get("unit") == "comparison" else "ratings"
+
+
 def _goal_line(ours: dict[str, Any], imit: list[dict[str, Any]]) -> tuple[str, bool | None]:
     """One arm's goal line and whether it meets the goal (None: not evaluated)."""
     ratings = max(ours["interactions_mean"], 1e-9)
     head = (
         f"`{ours['arm']}` ({ours['label']}): ours {ours['return_mean']:.1f} ± "
         f"{ours['return_std']:.1f} (n={ours['seeds']}) with {ours['interactions_mean']:.1f} "
-        f"ratings (seeds: {ours['interactions']}; {fmt_gap(ours)} of the floor → "
+        f"{_unit(ours)} (seeds: {ours['interactions']}; {fmt_gap(ours)} of the floor → "
         f"{_ref_name(ours)} gap)"
     )
     if math.isnan(ours["gap_closed"]):
@@ -329,7 +337,8 @@ def targets(summary: list[dict[str, Any]]) -> list[str]:
     """Issue 14's absolute targets of the step arms, each MET / MISSED (or no rows)."""
     lines = []
     for (task, arm), (min_return, max_ratings, max_steps) in TARGETS.items():
-        want = f"mean true return ≥ {min_return:g} with ≤ {max_ratings} ratings"
+        unit = "comparisons" if arm == "step-cmp" else "ratings"
+        want = f"mean true return ≥ {min_return:g} with ≤ {max_ratings} {unit}"
         if max_steps:
             want += f" in ≤ {max_steps:,} env steps"
         r = next((r for r in summary if r["task"] == task and r["arm"] == arm), None)
@@ -343,7 +352,7 @@ def targets(summary: list[dict[str, Any]]) -> list[str]:
         )
         got = (
             f"{r['return_mean']:.1f} ± {r['return_std']:.1f} (n={r['seeds']}), at most "
-            f"{r['interactions_max']} ratings"
+            f"{r['interactions_max']} {unit}"
         )
         if max_steps:
             got += f" and {r['env_steps_max']:,} env steps"
@@ -444,7 +453,7 @@ def plot(summary: list[dict[str, Any]], path: Path) -> None:
                 ms=10 if marker == "*" else 8,
                 capsize=3,
                 ls="none",
-                label=f"{r['label']} (x: ratings)",
+                label=f"{r['label']} (x: {_unit(r)})",
             )
         ax.set_xscale("log")
         ax.set_xlabel(

@@ -26,6 +26,11 @@ Arms (``--arm``):
   EPD as above, ``max_queries`` from ``tasks.STEP_BUDGETS``): step features the user
   picks (Pendulum (θ², θ̇², u²); Reacher (fingertip distance after the step, ‖a‖²)) or
   the default flattened observation + action (``step-flat``, Pendulum).
+- ``step-cmp``: ``step-user`` with comparisons instead of ratings: the learner asks
+  which of two of the rollout's episodes is better (``query="comparison"``, pair-EPD
+  with the same κ and ε), the oracle answers by comparing two noisy perceptions of the
+  true returns (``NoisyOracle.compare``: Thurstone), the step model learns from the
+  comparisons (docs/comparisons.md); the unit is a comparison, as imitation's.
 - ``sac-step-user``: SB3's default SAC for ``tasks.SAC_STEPS`` steps with the
   ``step-user`` reward (Pendulum); the replay buffer is relabelled after each refit.
 - ``true``: the same PPO on the env's own reward (upper reference, 0 interactions).
@@ -70,6 +75,7 @@ from arl_wrappers.args import parse_args
 from arl_wrappers.episode import Trajectory
 from arl_wrappers.experiments.paper import GP_PRIORS
 from arl_wrappers.outcomes import Concat, OutcomeFunction, info_mean, info_sum
+from arl_wrappers.pair_acquisition import PairEPD
 from benchmarks.peers.tasks import (
     EVAL_EPISODES,
     EVAL_SEED_OFFSET,
@@ -88,6 +94,7 @@ ARMS = (
     "pi",
     "step-user",
     "step-flat",
+    "step-cmp",
     "true",
     "initial",
     "random",
@@ -135,7 +142,8 @@ class Args:
     task: str = "pendulum"
     """pendulum | reacher (see benchmarks/peers/tasks.py)"""
     arm: str = "epd"
-    """epd | pi (outcome GP) | step-user | step-flat (StepRewardModel, PPO) | sac-step-user
+    """epd | pi (outcome GP) | step-user | step-flat | step-cmp (StepRewardModel, PPO;
+    step-cmp asks comparisons) | sac-step-user
     (StepRewardModel, SAC) | true | initial (the untrained PPO policy) | random"""
     seed: int = 0
     """seed of the envs, PPO, the oracle and the GP"""
@@ -188,7 +196,7 @@ def true_return(model: PPO | None, task: Task, seed: int) -> tuple[float, float]
 
 
 def _step_arm(
-    task: Task, args: Args, noise_std: float, features: Any, n_envs: int
+    task: Task, args: Args, noise_std: float, features: Any, n_envs: int, query: str = "rating"
 ) -> tuple[Any, arl.ActiveRewardLearner]:
     """The sub-envs (recording step features) and the StepRewardModel learner of a step arm."""
     venv = make_vec_env(
@@ -205,6 +213,8 @@ def _step_arm(
         oracle,
         EPD(kappa=args.kappa, epsilon=args.epsilon),
         max_queries=STEP_BUDGETS[(task.name, args.arm)],
+        query=query,
+        pair_acquisition=PairEPD(kappa=args.kappa, epsilon=args.epsilon),
     )
     return venv, learner
 
@@ -240,9 +250,10 @@ def main(args: Args) -> dict[str, Any]:
             model = SAC("MlpPolicy", venv, seed=args.seed)
             model.learn(total, callback=callback)
         venv.close()
-    elif args.arm in ("step-user", "step-flat"):
-        features = STEP_FEATURES[task.name] if args.arm == "step-user" else "flat"
-        venv, learner = _step_arm(task, args, noise_std, features, task.n_envs)
+    elif args.arm in ("step-user", "step-flat", "step-cmp"):
+        features = STEP_FEATURES[task.name] if args.arm != "step-flat" else "flat"
+        query = "comparison" if args.arm == "step-cmp" else "rating"
+        venv, learner = _step_arm(task, args, noise_std, features, task.n_envs, query)
         callback = arl.ActiveRewardCallback(
             learner, policy_update=REPSPolicyUpdate(args.epsilon), bootstrap_truncated=False
         )
@@ -286,7 +297,11 @@ def main(args: Args) -> dict[str, Any]:
         "env": task.env_ours,
         "seed": args.seed,
         "interactions": interactions,
-        "interaction_unit": "rating" if learner is not None else "none",
+        "interaction_unit": (
+            ("comparison" if learner.query == "comparison" else "rating")
+            if learner is not None
+            else "none"
+        ),
         "true_return": mean,
         "true_return_episode_std": std,
         "ppo_timesteps": int(model.num_timesteps) if model is not None else 0,

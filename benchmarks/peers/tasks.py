@@ -39,12 +39,13 @@ STEP_BUDGETS = {
     ("pendulum", "step-flat"): 100,
     ("pendulum", "sac-step-user"): 30,
     ("reacher", "step-user"): 20,
+    ("reacher", "step-cmp"): 100,
 }
 #: step arms whose StepRewardModel fits with the library's log-normal hyper-priors
 #: (``arl_wrappers.experiments.paper.GP_PRIORS``, MAP instead of ML-II): Reacher's
 #: ``step-user``, where with ML-II seed 0 stopped after 4 ratings with lengthscales
 #: collapsed to 0.02 (true return −34.5; row ``step-user-ml`` in RESULTS.md)
-STEP_PRIORS = {("reacher", "step-user")}
+STEP_PRIORS = {("reacher", "step-user"), ("reacher", "step-cmp")}
 #: environment steps of the SAC arms (SB3's default SAC; issue 14: ≤ 20k)
 SAC_STEPS = 20_000
 

@@ -1,5 +1,6 @@
-// Rating page of arl_wrappers: polls the training run for the episode to rate,
-// shows its video and outcome, and posts the rating (or a skip). No dependencies.
+// Rating page of arl_wrappers: polls the training run for the query waiting on the
+// page (an episode to rate, or two episodes to compare), shows the video(s) and
+// outcomes, and posts the answer (or a skip). No dependencies.
 "use strict";
 
 (function () {
@@ -28,8 +29,14 @@
   const skipButton = el("skip");
   const message = el("message");
   const confirm = el("confirm");
+  const compare = el("compare");
+  const compareMessage = el("compare-message");
+  const answerButtons = [el("answer-a"), el("answer-b"), el("answer-equal")];
+  const compareSkip = el("compare-skip");
+  const LABEL_TEXT = { 1: "A better", 0: "B better", 0.5: "Equal" };
 
   let currentId = null;
+  let currentKind = null;
   let busy = false;
   let touched = false;
 
@@ -66,13 +73,19 @@
     return Number(x).toPrecision(4).replace(/\.?0+(e|$)/, "$1");
   }
 
-  function progressText(p, status) {
+  function progressText(p, status, rater, kind) {
     const parts = [];
+    const comparing = kind === "comparison" || p.session_comparisons > 0;
+    if (rater) parts.push("Rater " + rater);
     if (p.iteration !== null && p.iteration !== undefined) parts.push("Iteration " + p.iteration);
     parts.push("queries so far: " + p.queries);
-    parts.push("rated here: " + p.session);
+    if (!comparing || p.session) parts.push("rated here: " + p.session);
+    if (comparing) parts.push("compared here: " + p.session_comparisons);
     if (p.stored !== null && p.stored !== undefined) {
-      parts.push(p.stored + " stored in run “" + p.run_id + "”");
+      const stored = comparing || p.stored_comparisons
+        ? p.stored + " ratings and " + (p.stored_comparisons || 0) + " comparisons"
+        : String(p.stored);
+      parts.push(stored + " stored in run “" + p.run_id + "”");
     }
     if (status === "closed") parts.push("the training run has ended");
     return parts.join(" · ");
@@ -82,14 +95,19 @@
     busy = value;
     submitButton.disabled = value;
     skipButton.disabled = value;
+    for (const b of answerButtons) b.disabled = value;
+    compareSkip.disabled = value;
   }
 
-  function showQuery(q) {
-    currentId = q.id;
-    touched = false;
-    el("episode-id").textContent = q.episode_id;
-    rows.replaceChildren(
-      ...q.outcome.map((f) => {
+  function confirmText(text, notice) {
+    confirm.textContent = text;
+    confirm.className = "confirm" + (notice ? " notice" : "");
+  }
+
+  // One episode's video, outcome table, replay warning and prediction.
+  function fillEpisode(ids, ep, name) {
+    ids.rows.replaceChildren(
+      ...ep.outcome.map((f) => {
         const tr = document.createElement("tr");
         const th = document.createElement("th");
         th.scope = "row";
@@ -101,53 +119,113 @@
         return tr;
       })
     );
-    video.hidden = true;
-    image.hidden = true;
-    noVideo.hidden = true;
-    video.removeAttribute("src");
-    if (q.video && q.video.kind === "video") {
-      video.src = withToken(q.video.url);
-      video.hidden = false;
-      video.load();
-      const played = video.play();
+    ids.video.hidden = true;
+    ids.image.hidden = true;
+    ids.noVideo.hidden = true;
+    ids.video.removeAttribute("src");
+    if (ep.video && ep.video.kind === "video") {
+      ids.video.src = withToken(ep.video.url);
+      ids.video.hidden = false;
+      ids.video.load();
+      const played = ids.video.play();
       if (played && played.catch) played.catch(() => {});
-    } else if (q.video && q.video.kind === "image") {
-      image.src = withToken(q.video.url);
-      image.alt = "Replay of episode " + q.episode_id + " (animated)";
-      image.hidden = false;
+    } else if (ep.video && ep.video.kind === "image") {
+      ids.image.src = withToken(ep.video.url);
+      ids.image.alt = "Replay of " + name + " (animated)";
+      ids.image.hidden = false;
     } else {
-      noVideo.hidden = false;
+      ids.noVideo.hidden = false;
     }
-    replayWarning.hidden = !q.replay_warning;
-    replayWarning.textContent = q.replay_warning ? "Note: " + q.replay_warning + "." : "";
-    if (q.prediction) {
-      prediction.hidden = false;
-      prediction.textContent =
-        q.prediction.mean === null
+    ids.warning.hidden = !ep.replay_warning;
+    ids.warning.textContent = ep.replay_warning ? "Note: " + ep.replay_warning + "." : "";
+    if (ep.prediction) {
+      ids.prediction.hidden = false;
+      ids.prediction.textContent =
+        ep.prediction.mean === null
           ? "Model prediction: none yet (no ratings)."
-          : "Model prediction: " + format(q.prediction.mean) + " ± " + format(q.prediction.std) +
-            " (posterior mean ± 1 std).";
+          : "Model prediction: " + format(ep.prediction.mean) + " ± " +
+            format(ep.prediction.std) + " (posterior mean ± 1 std).";
     } else {
-      prediction.hidden = true;
+      ids.prediction.hidden = true;
     }
+  }
+
+  function sideIds(side) {
+    return {
+      video: el(side + "-video"),
+      image: el(side + "-video-image"),
+      noVideo: el(side + "-no-video"),
+      warning: el(side + "-replay-warning"),
+      rows: el(side + "-outcome-rows"),
+      prediction: el(side + "-prediction"),
+    };
+  }
+  const sides = { a: sideIds("a"), b: sideIds("b") };
+
+  function showQuery(q) {
+    currentId = q.id;
+    currentKind = "rating";
+    touched = false;
+    el("episode-id").textContent = q.episode_id;
+    const ids = { video, image, noVideo, warning: replayWarning, rows, prediction };
+    fillEpisode(ids, q, "episode " + q.episode_id);
     slider.value = String((low + high) / 2);
     number.value = "";
     say("", "");
     setBusy(false);
     waiting.hidden = true;
+    compare.hidden = true;
+    pauseSides();
     query.hidden = false;
     slider.focus();
   }
 
+  function pauseSides() {
+    for (const s of Object.values(sides)) s.video.pause();
+  }
+
+  function showComparison(q) {
+    currentId = q.id;
+    currentKind = "comparison";
+    el("a-episode-id").textContent = q.a.episode_id;
+    el("b-episode-id").textContent = q.b.episode_id;
+    fillEpisode(sides.a, q.a, "episode A (" + q.a.episode_id + ")");
+    fillEpisode(sides.b, q.b, "episode B (" + q.b.episode_id + ")");
+    compareMessage.textContent = "";
+    compareMessage.className = "message";
+    setBusy(false);
+    waiting.hidden = true;
+    query.hidden = true;
+    video.pause();
+    compare.hidden = false;
+    answerButtons[0].focus();
+  }
+
+  // Back to the waiting card (after an answer, a skip, or a 409: someone else answered).
+  function moveOn(text) {
+    currentId = null;
+    currentKind = null;
+    query.hidden = true;
+    compare.hidden = true;
+    video.pause();
+    pauseSides();
+    waiting.hidden = false;
+    waitingText.textContent = text || "Waiting for the next episode…";
+  }
+
   function showWaiting(state) {
     currentId = null;
+    currentKind = null;
     query.hidden = true;
+    compare.hidden = true;
     waiting.hidden = false;
     video.pause();
+    pauseSides();
     if (state.status === "closed") {
       waitingText.textContent = "The training run has ended. You can close this page.";
     } else if (state.status === "rendering") {
-      waitingText.textContent = "Rendering episode " + state.rendering + "…";
+      const what = state.rendering_kind === "comparison" ? "episodes " : "episode ";
+      waitingText.textContent = "Rendering " + what + state.rendering + "…";
     } else {
       waitingText.textContent = "Waiting for the learner to pick an episode to rate…";
     }
@@ -166,9 +244,17 @@
       progress.textContent = "Lost contact with the training run; retrying…";
       return;
     }
-    progress.textContent = progressText(state.progress, state.status);
+    progress.textContent = progressText(
+      state.progress,
+      state.status,
+      state.raters > 1 ? state.rater : null,
+      state.kind
+    );
     if (state.query) {
-      if (state.query.id !== currentId) showQuery(state.query);
+      if (state.query.id !== currentId && !busy) {
+        if (state.query.kind === "comparison") showComparison(state.query);
+        else showQuery(state.query);
+      }
     } else if (!busy) {
       showWaiting(state);
     }
@@ -202,12 +288,13 @@
       const r = await api("/api/rate", { query_id: id, rating: value });
       if (r.ok) {
         const what = r.data.status === "saved" ? "Saved" : "Sent";
-        confirm.textContent =
-          what + " rating " + format(r.data.rating) + " for episode " + r.data.episode_id + ".";
-        currentId = null;
-        query.hidden = true;
-        waiting.hidden = false;
-        waitingText.textContent = "Waiting for the next episode…";
+        confirmText(
+          what + " rating " + format(r.data.rating) + " for episode " + r.data.episode_id + "."
+        );
+        moveOn();
+      } else if (r.status === 409) {
+        confirmText("Not saved: " + (r.data.detail || "this episode no longer waits") + ".", true);
+        moveOn();
       } else {
         say("Not saved: " + (r.data.detail || r.status), "error");
       }
@@ -224,14 +311,25 @@
     try {
       const r = await api("/api/skip", { query_id: currentId });
       if (r.ok) {
-        confirm.textContent = "Skipped episode " + r.data.episode_id + ".";
-        currentId = null;
-        query.hidden = true;
-        waiting.hidden = false;
-        waitingText.textContent = "Waiting for the next episode…";
+        confirmText(
+          r.data.episode_id !== undefined
+            ? "Skipped episode " + r.data.episode_id + "."
+            : "Skipped the comparison of " + r.data.episode_a + " and " + r.data.episode_b + "."
+        );
+        moveOn();
+      } else if (r.status === 409) {
+        confirmText("Not skipped: " + (r.data.detail || "this query no longer waits") + ".", true);
+        moveOn();
+      } else if (currentKind === "comparison") {
+        compareMessage.textContent = "Could not skip: " + (r.data.detail || r.status);
+        compareMessage.className = "message error";
       } else {
         say("Could not skip: " + (r.data.detail || r.status), "error");
       }
+    } catch (err) {
+      const text = "Could not skip: the training run did not answer. Try again.";
+      if (currentKind === "comparison") compareMessage.textContent = text;
+      else say(text, "error");
     } finally {
       setBusy(false);
     }
@@ -248,10 +346,55 @@
     }
   });
   skipButton.addEventListener("click", skip);
+  async function answerComparison(label) {
+    if (busy || !currentId || currentKind !== "comparison") return;
+    setBusy(true);
+    const id = currentId;
+    try {
+      const r = await api("/api/compare", { query_id: id, label: label });
+      if (r.ok) {
+        const what = r.data.status === "saved" ? "Saved" : "Sent";
+        confirmText(
+          what + " “" + LABEL_TEXT[r.data.label] + "” for " + r.data.episode_a + " (A) vs " +
+            r.data.episode_b + " (B)."
+        );
+        moveOn("Waiting for the next comparison…");
+      } else if (r.status === 409) {
+        confirmText("Not saved: " + (r.data.detail || "this comparison no longer waits") + ".", true);
+        moveOn();
+      } else {
+        compareMessage.textContent = "Not saved: " + (r.data.detail || r.status);
+        compareMessage.className = "message error";
+      }
+    } catch (err) {
+      compareMessage.textContent = "Not saved: the training run did not answer. Try again.";
+      compareMessage.className = "message error";
+    } finally {
+      setBusy(false);
+    }
+  }
+
+  for (const button of answerButtons) {
+    button.addEventListener("click", () => answerComparison(Number(button.dataset.label)));
+  }
+  compareSkip.addEventListener("click", skip);
+
+  const COMPARE_KEYS = { "1": 1, "2": 0, "=": 0.5 };
   document.addEventListener("keydown", (event) => {
+    if (event.ctrlKey || event.metaKey || event.altKey || event.repeat) return;
+    const isSkip = event.key === "s" || event.key === "S";
+    if (!compare.hidden) {
+      if (Object.prototype.hasOwnProperty.call(COMPARE_KEYS, event.key)) {
+        event.preventDefault();
+        answerComparison(COMPARE_KEYS[event.key]);
+      } else if (isSkip) {
+        event.preventDefault();
+        skip();
+      }
+      return;
+    }
     const inText = event.target === number;
-    if ((event.key === "s" || event.key === "S") && !inText && !event.ctrlKey && !event.metaKey &&
-        !event.altKey && !query.hidden) {
+    if (isSkip && !inText && !query.hidden) {
       event.preventDefault();
       skip();
     }

@@ -1,0 +1,140 @@
+"""Comparison-query acquisitions: batched pair-EPD against the naive loop, and the rest."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from scipy import integrate, stats
+
+import arl_wrappers as arl
+from arl_wrappers.acquisition import REPSPolicyUpdate
+from arl_wrappers.errors import ShapeError
+from arl_wrappers.pair_acquisition import (
+    PairEPD,
+    PairInfoGain,
+    PairVariance,
+    RandomPairs,
+    candidate_pairs,
+)
+
+
+def _model(step: bool = False, seed: int = 0):
+    rng = np.random.default_rng(seed)
+    if step:
+        eps = [rng.normal(size=(int(rng.integers(2, 5)), 2)) for _ in range(14)]
+        model = arl.StepRewardModel(2)
+        model.add(eps[:4], [e[:, 0].sum() * 10 for e in eps[:4]])
+        model.add_comparisons(eps[4:7], eps[7:10], [1.0, 0.0, 0.5])
+        model.set_hyperparameters(lengthscale=[1.0, 2.0], outputscale=50.0, noise=4.0)
+        return model, eps[10:] + eps[:3]
+    x = rng.uniform(-1, 1, size=(30, 2))
+    model = arl.GPRewardModel(2)
+    model.add(x[:5], 100 * x[:5, 0])
+    model.add_comparisons(x[5:9], x[9:13], [1.0, 0.0, 1.0, 0.5])
+    model.set_hyperparameters(lengthscale=[0.5, 0.8], outputscale=900.0, noise=40.0)
+    return model, x[13:]
+
+
+@pytest.mark.parametrize("step", [False, True])
+def test_batched_pair_epd_equals_the_naive_loop(step):
+    model, cands = _model(step)
+    n = len(cands)
+    pairs = candidate_pairs(n)
+    update = REPSPolicyUpdate(0.5)
+    acq = PairEPD(kappa=0.0, max_elements=97)  # small chunks: the chunking is exercised
+    batched = acq.score(model, cands, pairs, policy_update=update)
+    base_mean = model.mean(cands)
+    w0 = update(base_mean[None, :])[0]
+    naive = torch.zeros(len(pairs), dtype=torch.float64)
+    for k, (i, j) in enumerate(pairs.tolist()):
+        a = model.as_outcomes([cands[i]] if step else cands[i : i + 1])
+        b = model.as_outcomes([cands[j]] if step else cands[j : j + 1])
+        mean, var, noise = model.difference_moments(a, b)
+        p_a = float(stats.norm.cdf(float(mean[0]) / math.sqrt(2 * noise + float(var[0]))))
+        for label, prob in ((1.0, p_a), (0.0, 1.0 - p_a)):
+            fant = model.condition_comparisons(a, b, [label])
+            w = update(fant.mean(cands)[None, :])[0]
+            naive[k] += prob * float((w * (w.log() - w0.log())).sum())
+    assert torch.allclose(batched, naive, rtol=1e-6, atol=1e-12)
+    assert float(naive.max()) > 1e-3  # the scores carry signal
+
+
+def test_info_gain_equals_numerical_integration():
+    model, cands = _model()
+    pairs = candidate_pairs(len(cands))[:20]
+    got = PairInfoGain().score(model, cands, pairs)
+    mom_a = model.as_outcomes(cands[pairs[:, 0].numpy()])
+    mom_b = model.as_outcomes(cands[pairs[:, 1].numpy()])
+    mean, var, noise = model.difference_moments(mom_a, mom_b)
+
+    def h2(p):
+        p = min(max(p, 1e-300), 1 - 1e-16)
+        return -(p * math.log(p) + (1 - p) * math.log(1 - p))
+
+    for k in range(len(pairs)):
+        mu, sd = float(mean[k]), math.sqrt(float(var[k]))
+        marg = h2(stats.norm.cdf(mu / math.sqrt(2 * noise + sd**2)))
+        cond, _ = integrate.quad(
+            lambda h, mu=mu, sd=sd: (
+                stats.norm.pdf(h, mu, sd) * h2(stats.norm.cdf(h / math.sqrt(2 * noise)))
+            ),
+            mu - 10 * sd,
+            mu + 10 * sd,
+        )
+        assert abs(float(got[k]) - (marg - cond)) < 1e-6
+
+
+def test_pair_variance_and_threshold_rule():
+    model, cands = _model()
+    pairs = candidate_pairs(len(cands))
+    var = PairVariance().score(model, cands, pairs)
+    post = model.posterior(model.as_outcomes(cands))
+    full = post.covariance()
+    i, j = pairs[:, 0], pairs[:, 1]
+    ref = full[i, i] + full[j, j] - 2 * full[i, j]
+    assert torch.allclose(var, ref, atol=1e-8)
+    best = int(var.argmax())
+    a, b = cands[i[best] : i[best] + 1], cands[j[best] : j[best] + 1]
+    ratio = PairVariance().noise_ratio(model, a, b)
+    assert ratio == pytest.approx(
+        math.sqrt((float(ref[best]) + 2 * model.comparison_noise) / (2 * model.comparison_noise))
+    )
+    assert PairVariance(threshold=ratio * 0.99).wants_query(0.0, model, a, b)
+    assert not PairVariance(threshold=ratio * 1.01).wants_query(0.0, model, a, b)
+
+
+def test_candidate_pairs_all_or_a_seeded_sample():
+    assert candidate_pairs(4).tolist() == [[0, 1], [0, 2], [0, 3], [1, 2], [1, 3], [2, 3]]
+    p = candidate_pairs(200, max_pairs=500, seed=3)
+    assert p.shape == (500, 2) and bool((p[:, 0] < p[:, 1]).all())
+    assert len({tuple(r) for r in p.tolist()}) == 500
+    assert torch.equal(p, candidate_pairs(200, max_pairs=500, seed=3))
+    assert candidate_pairs(1).shape == (0, 2)
+
+
+def test_random_pairs_is_seeded_and_bad_pairs_are_refused():
+    model, cands = _model()
+    pairs = candidate_pairs(len(cands))
+    s1 = RandomPairs(seed=1).score(model, cands, pairs)
+    s2 = RandomPairs(seed=1).score(model, cands, pairs)
+    assert torch.equal(s1, s2) and not torch.equal(
+        s1, RandomPairs(seed=2).score(model, cands, pairs)
+    )
+    for bad in ([[0, 0]], [[0, 99]], [[0.0, 1.0]], [0, 1]):
+        with pytest.raises(ShapeError, match="pairs"):
+            PairVariance().score(model, cands, bad)
+
+
+@pytest.mark.parametrize("method", ["exact", "inducing"])
+def test_step_pair_kernel_is_the_diagonal_of_the_episode_kernel(method):
+    rng = np.random.default_rng(7)
+    eps = [rng.normal(size=(int(rng.integers(1, 7)), 3)) for _ in range(30)]
+    model = arl.StepRewardModel(3, method=method, n_inducing=20)
+    model.add(eps[:8], [e[:, 0].sum() for e in eps[:8]])
+    model.fit()
+    z = model._scale_x(model.as_outcomes(eps[8:]))
+    za, zb = z[torch.arange(0, 11)], z[torch.arange(11, 22)]
+    assert torch.allclose(model._pair_kernel(za, zb), model._kernel(za, zb).diagonal(), rtol=1e-12)
