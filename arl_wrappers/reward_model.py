@@ -51,11 +51,9 @@ from arl_wrappers._atomic import atomic_write
 from arl_wrappers._validation import (
     as_matrix,
     as_vector,
-    check_finite_scalar,
-    check_max_abs,
     check_positive,
 )
-from arl_wrappers.answers import Answers, _rater_names, check_answers_state
+from arl_wrappers.answers import Answers, _rater_names
 from arl_wrappers.errors import (
     ARLError,
     ConfigurationError,
@@ -64,6 +62,12 @@ from arl_wrappers.errors import (
     StoreError,
     ValueRangeError,
 )
+from arl_wrappers.model_state import FORMAT_VERSION as _FORMAT_VERSION
+from arl_wrappers.model_state import MAX_ABS
+from arl_wrappers.model_state import MAX_VARIANCE as _MAX_VARIANCE
+from arl_wrappers.model_state import MIN_STD as _MIN_STD
+from arl_wrappers.model_state import is_int as _is_int
+from arl_wrappers.model_state import validate_state as _validate_state
 
 __all__ = [
     "MAX_ABS",
@@ -73,17 +77,8 @@ __all__ = [
     "NumericalWarning",
 ]
 
-_FORMAT_VERSION = 1
 _PREDICT_CHUNK = 8192
 
-#: Largest |outcome| and |rating| accepted (see the module docstring): squares stay
-#: <= 1e200, so sums of squares over many rows and their products with the
-#: hyper-parameters stay finite in float64.
-MAX_ABS = 1e100
-#: Largest variance hyper-parameter (outputscale θ0², noise β) in rating units²:
-#: ratings within ±MAX_ABS have variances <= 2e200; 1e250 leaves room while
-#: β / y_std² (y_std >= 1e-12) and kernel diagonals K + βI stay finite.
-_MAX_VARIANCE = 1e250
 #: Largest ``noise_floor`` (internal units). The internal outputscale is bounded by
 #: 1e6, so a floor of 1e12 already makes every rating noise 1e6 times the largest
 #: signal; far larger floors (>= ~3e38, float32's range) break the optimiser's bounds.
@@ -94,8 +89,6 @@ _MAX_PRIOR_LOC = 100.0
 _PRIOR_SCALE_RANGE = (1e-6, 1e6)
 #: Ratings count as all equal when max − min <= _EQUAL_RTOL · max(1, max |rating|).
 _EQUAL_RTOL = 1e-12
-#: The standardisation falls back to y_std = 1 below this rating std (as always).
-_MIN_STD = 1e-12
 
 
 class NumericalWarning(RuntimeWarning):
@@ -213,10 +206,6 @@ def _register_prior(
         likelihood.noise_covar.register_prior(
             "noise_prior", prior, lambda m: m.noise, lambda m, v: m._set_noise(v)
         )
-
-
-def _is_int(value: Any) -> bool:
-    return isinstance(value, int | np.integer) and not isinstance(value, bool | np.bool_)
 
 
 def _check_flag(value: Any, name: str) -> bool:
@@ -1170,174 +1159,3 @@ def _robust_cholesky(k: torch.Tensor, max_tries: int = 8) -> torch.Tensor:
     raise ValueRangeError(  # pragma: no cover - only for pathological inputs
         "kernel matrix: not positive definite even with jitter; check the outcomes"
     )
-
-
-_STATE_KEYS = frozenset(
-    {
-        "format_version",
-        "config",
-        "train_x",
-        "train_y",
-        "stats_count",
-        "stats_mean",
-        "stats_m2",
-        "x_shift",
-        "x_scale",
-        "y_mean",
-        "y_std",
-        "fitted",
-        "lengthscale",
-        "outputscale",
-        "noise",
-    }
-)
-_CONFIG_KEYS = frozenset(
-    {
-        "outcome_dim",
-        "standardize",
-        "scale_outcomes",
-        "noise_floor",
-        "n_restarts",
-        "max_iter",
-        "seed",
-        "optimizer",
-        "hyperpriors",
-    }
-)
-
-
-#: configuration written only when it differs from the default
-_OPTIONAL_CONFIG_KEYS = frozenset({"rater_model", "comparison_noise"})
-
-_INT_DTYPES = (torch.int8, torch.int16, torch.int32, torch.int64, torch.uint8)
-
-
-def _state_array(
-    state: Mapping[str, Any],
-    key: str,
-    shape: tuple[int, ...],
-    max_abs: float | None = None,
-    low: float | None = None,
-    low_strict: bool = False,
-) -> torch.Tensor:
-    """``state[key]`` as a float64 CPU tensor of ``shape`` with checked values."""
-    value = state[key]
-    if not isinstance(value, torch.Tensor | np.ndarray):
-        raise StoreError(f"state: {key} expected a tensor, got {type(value).__name__}")
-    try:
-        t = torch.as_tensor(value)
-    except (TypeError, ValueError, RuntimeError) as exc:
-        raise StoreError(f"state: {key} expected a numeric tensor: {exc}") from exc
-    if t.is_complex() or not (t.is_floating_point() or t.dtype in _INT_DTYPES):
-        raise StoreError(f"state: {key} expected a real-valued tensor, got dtype {t.dtype}")
-    if tuple(t.shape) != shape:
-        raise ShapeError(f"state: {key} expected shape {shape}, got {tuple(t.shape)}")
-    t = t.detach().to(device="cpu", dtype=torch.float64)
-    if not bool(torch.isfinite(t).all()):
-        raise ValueRangeError(f"state: {key} expected finite values, got NaN/inf entries")
-    if max_abs is not None:
-        check_max_abs(t.numpy(), f"state: {key}", max_abs)
-    if low is not None and t.numel() > 0:
-        smallest = float(t.min())
-        if smallest < low or (low_strict and smallest == low):
-            rel = ">" if low_strict else ">="
-            raise ValueRangeError(f"state: {key} expected values {rel} {low:g}, got {smallest:g}")
-    return t
-
-
-def _state_number(state: Mapping[str, Any], key: str) -> float:
-    """``state[key]`` as a finite float (a real number or a one-element tensor)."""
-    value = state[key]
-    if isinstance(value, torch.Tensor):
-        if value.numel() != 1 or value.is_complex() or value.dtype == torch.bool:
-            raise StoreError(f"state: {key} expected a number, got a {value.dtype} tensor")
-        value = value.item()
-    elif isinstance(value, np.ndarray):
-        if value.size != 1 or value.dtype.kind not in "iuf":
-            raise StoreError(f"state: {key} expected a number, got a {value.dtype} array")
-        value = value.item()
-    if isinstance(value, bool | np.bool_) or not isinstance(
-        value, int | float | np.integer | np.floating
-    ):
-        raise StoreError(f"state: {key} expected a number, got {type(value).__name__}")
-    return check_finite_scalar(value, f"state: {key}")
-
-
-def _validate_state(state: Any, outcome_dim: int | None) -> dict[str, Any]:
-    """Check a :meth:`GPRewardModel.state_dict` completely; return it with clean values.
-
-    ``outcome_dim`` None takes it from ``state["config"]``. Raises StoreError (format,
-    keys, types), ShapeError (shapes against ``outcome_dim``) or ValueRangeError
-    (NaN/inf, ranges), each message starting with ``state``.
-    """
-    if not isinstance(state, Mapping):
-        raise StoreError(
-            f"state: expected a mapping from GPRewardModel.state_dict(), got {type(state).__name__}"
-        )
-    version = state.get("format_version")
-    if not _is_int(version) or version != _FORMAT_VERSION:
-        raise StoreError(
-            f"state: unsupported format_version {version!r}, expected {_FORMAT_VERSION}"
-        )
-    keys = set(state.keys()) - {"answers"}
-    if keys != _STATE_KEYS:
-        missing = sorted(_STATE_KEYS - keys)
-        unknown = sorted(map(str, keys - _STATE_KEYS))
-        raise StoreError(f"state: missing keys {missing}, unknown keys {unknown}")
-    cfg = state["config"]
-    if not isinstance(cfg, Mapping) or not (
-        _CONFIG_KEYS <= set(cfg.keys()) <= _CONFIG_KEYS | _OPTIONAL_CONFIG_KEYS
-    ):
-        got = sorted(map(str, cfg.keys())) if isinstance(cfg, Mapping) else type(cfg).__name__
-        raise StoreError(f"state: config expected the keys {sorted(_CONFIG_KEYS)}, got {got}")
-    dim = cfg["outcome_dim"]
-    if not _is_int(dim) or dim < 1:
-        raise StoreError(f"state: config outcome_dim expected an int >= 1, got {dim!r}")
-    if outcome_dim is not None and int(dim) != outcome_dim:
-        raise ShapeError(f"state: outcome_dim {dim} does not match {outcome_dim}")
-    d = int(dim)
-    x = state["train_x"]
-    m = int(x.shape[0]) if isinstance(x, torch.Tensor | np.ndarray) and x.ndim == 2 else -1
-    if m < 0:
-        shape = tuple(x.shape) if isinstance(x, torch.Tensor | np.ndarray) else None
-        raise ShapeError(f"state: train_x expected shape (m, {d}), got {shape}")
-    out: dict[str, Any] = {"format_version": _FORMAT_VERSION, "config": dict(cfg)}
-    out["train_x"] = _state_array(state, "train_x", (m, d), max_abs=MAX_ABS)
-    out["train_y"] = _state_array(state, "train_y", (m,), max_abs=MAX_ABS)
-    count = state["stats_count"]
-    if isinstance(count, torch.Tensor) and count.numel() == 1 and not count.is_floating_point():
-        count = int(count.item())
-    if not _is_int(count) or count < 0:
-        raise ValueRangeError(f"state: stats_count expected an int >= 0, got {count!r}")
-    out["stats_count"] = int(count)
-    out["stats_mean"] = _state_array(state, "stats_mean", (d,), max_abs=MAX_ABS)
-    out["stats_m2"] = _state_array(state, "stats_m2", (d,), low=0.0)
-    out["x_shift"] = _state_array(state, "x_shift", (d,), max_abs=MAX_ABS)
-    out["x_scale"] = _state_array(
-        state, "x_scale", (d,), max_abs=2 * MAX_ABS, low=_MIN_STD, low_strict=True
-    )
-    for key, low, high in (("y_mean", None, MAX_ABS), ("y_std", _MIN_STD, 2 * MAX_ABS)):
-        v = _state_number(state, key)
-        if (low is not None and v <= low) or abs(v) > high:
-            lo_txt = f"> {low:g} and " if low is not None else ""
-            raise ValueRangeError(f"state: {key} expected {lo_txt}|value| <= {high:g}, got {v:g}")
-        out[key] = v
-    fitted = state["fitted"]
-    if not isinstance(fitted, bool | np.bool_):
-        raise StoreError(f"state: fitted expected True or False, got {fitted!r}")
-    out["fitted"] = bool(fitted)
-    out["lengthscale"] = _state_array(state, "lengthscale", (d,), low=0.0, low_strict=True)
-    y_var = out["y_std"] ** 2
-    for key in ("outputscale", "noise"):
-        v = _state_number(state, key)
-        if v <= 0 or v * y_var > _MAX_VARIANCE:
-            raise ValueRangeError(
-                f"state: {key} expected > 0 and <= {_MAX_VARIANCE:g} in rating units², got "
-                f"{v:g} (internal units, rating std {out['y_std']:g})"
-            )
-        out[key] = v
-    m_ratings = int(out["train_y"].shape[0])
-    answers = check_answers_state(state.get("answers"), m_ratings, d)
-    if answers is not None:
-        out["answers"] = answers
-    return out

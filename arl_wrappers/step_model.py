@@ -25,12 +25,12 @@ from arl_wrappers.errors import (
     StoreError,
     ValueRangeError,
 )
+from arl_wrappers.model_state import _state_array
+from arl_wrappers.model_state import validate_state as _validate_state
 from arl_wrappers.reward_model import (
     MAX_ABS,
     GPRewardModel,
     _ExactGP,
-    _state_array,
-    _validate_state,
 )
 from arl_wrappers.step_batch import StepBatch
 
@@ -77,9 +77,10 @@ def _padded(batch: StepBatch) -> tuple[torch.Tensor, torch.Tensor]:
     n, t_max = len(batch), int(batch.lengths.max()) if len(batch) else 0
     feats = batch.features.new_zeros((n, t_max, batch.features.shape[1]))
     weights = batch.weights.new_zeros((n, t_max))
-    within = torch.arange(batch.n_steps, device=batch.features.device) - batch.offsets[
-        batch.episode_index
-    ]
+    within = (
+        torch.arange(batch.n_steps, device=batch.features.device)
+        - batch.offsets[batch.episode_index]
+    )
     feats[batch.episode_index, within] = batch.features
     weights[batch.episode_index, within] = batch.weights
     return feats, weights
