@@ -107,10 +107,10 @@ class Answers:
     @property
     def comparison_noise(self) -> float:
         """β_c of the reference rater in rating units² (P(a ≻ b) = Φ(Δf / √(2 β_c)))."""
-        ref = self._reference()
-        value = self.comparison_noise_init if ref is None else float(self._rp["cnoise"][ref])
-        if ref is None and self.n_comparisons:
-            value = float(self._rp["cnoise"][int(self._cr[0])])
+        slot = self._reference()
+        if slot is None and self.n_comparisons:  # comparisons only: the first comparer's
+            slot = self._group(int(self._cr[0]))
+        value = self.comparison_noise_init if slot is None else float(self._rp["cnoise"][slot])
         return value * self._y_std**2  # type: ignore[attr-defined]
 
     def rater_parameters(self) -> dict[str, dict[str, float]]:
@@ -253,15 +253,11 @@ class Answers:
 
     def _delta(self, a: Any, b: Any) -> torch.Tensor:
         """Prior-mean difference of f(a) − f(b) in internal units ``(c,)``."""
-        y_std = self._y_std  # type: ignore[attr-defined]
-        diff = torch.as_tensor(
-            self._offset(a), dtype=self.dtype, device=self.device
-        ) - torch.as_tensor(  # type: ignore[attr-defined]
-            self._offset(b),
-            dtype=self.dtype,
-            device=self.device,  # type: ignore[attr-defined]
-        )
-        return (diff / y_std).expand(len(a)).clone() if diff.ndim == 0 else diff / y_std
+        kw = {"dtype": self.dtype, "device": self.device}
+        off_a = torch.as_tensor(self._offset(a), **kw)  # type: ignore[attr-defined]
+        off_b = torch.as_tensor(self._offset(b), **kw)  # type: ignore[attr-defined]
+        diff = (off_a - off_b).expand(len(a))  # a constant prior mean cancels: zeros
+        return diff / self._y_std  # type: ignore[attr-defined]
 
     def _observations(self) -> StepBatch:
         """The observed functionals as signed sums of inputs (ratings, then comparisons)."""
@@ -355,10 +351,14 @@ class Answers:
         alpha = torch.cholesky_solve(target[:, None], chol).squeeze(-1)
         return chol, alpha
 
-    def _general_cross(self, z: Any) -> torch.Tensor:
-        """``(n_obs, N)`` prior covariance of the functionals with scaled inputs ``z``."""
-        k = self._obs_kernel(self._observations(), z)
-        return k.mul_(self._row_scale()[:, None])
+    def _general_cross(
+        self, z: Any, obs: StepBatch | None = None, scale: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """``(n_obs, N)`` prior covariance of the functionals with scaled inputs ``z``
+        (``obs``, ``scale``: the functionals and their row scales, when already built)."""
+        obs = self._observations() if obs is None else obs
+        scale = self._row_scale() if scale is None else scale
+        return self._obs_kernel(obs, z).mul_(scale[:, None])
 
     # --------------------------------------------------------------- fit
     def _fit_general(self) -> dict[str, Any]:
@@ -623,7 +623,8 @@ def check_answers_state(state: Any, n_ratings: int, dim: int) -> dict[str, Any] 
     labels = state["labels"]
     if not isinstance(labels, torch.Tensor) or labels.ndim != 1:
         raise ShapeError("state: answers labels expected a vector")
-    check_labels(labels.numpy(), "state: answers labels") if labels.numel() else None
+    if labels.numel():
+        check_labels(labels.numpy(), "state: answers labels")
     c = int(labels.shape[0])
     cr = state["comp_raters"]
     if not isinstance(cr, torch.Tensor) or cr.shape != (c,) or cr.is_floating_point():

@@ -125,9 +125,8 @@ def laplace_mode(
     """
     with torch.no_grad():
         n = k.shape[0]
-        u = torch.zeros(n, dtype=k.dtype, device=k.device) if start is None else start.clone()
-        if start is not None and start.shape != (n,):
-            u = torch.zeros(n, dtype=k.dtype, device=k.device)
+        warm = start is not None and start.shape == (n,)  # a stale start (other n): cold
+        u = start.clone() if warm else torch.zeros(n, dtype=k.dtype, device=k.device)
         # Ψ at u needs a = K⁻¹u; track (u, a) pairs produced by Newton steps
         u_new, a_new, _ = _newton(k, sites, u)
         best_u, best_a = u_new, a_new

@@ -629,23 +629,23 @@ class ActiveRewardLearner:
             if not self._budget_left(len(log.queries)):
                 reasons = {"rating": "budget"}
                 break
-            pick: tuple[str, int, float] | None = None
+            # (kind, index, score, score per unit of effort)
+            pick: tuple[str, int, float, float] | None = None
             if want_rating:
                 got = self._nominate(candidates, rated, excluded, policy_update, samples, log)
                 if isinstance(got, str):
                     reasons["rating"], want_rating = got, False
                 else:
-                    pick = ("rating", got[0], got[1] / self.effort["rating"])
+                    pick = ("rating", got[0], got[1], got[1] / self.effort["rating"])
             if want_pairs:
                 got = self._nominate_pair(candidates, pairs, asked, policy_update, samples, log)
                 if isinstance(got, str):
                     reasons["comparison"], want_pairs = got, False
-                elif pick is None or got[1] / self.effort["comparison"] > pick[2]:
-                    pick = ("comparison", got[0], got[1] / self.effort["comparison"])
+                elif pick is None or got[1] / self.effort["comparison"] > pick[3]:
+                    pick = ("comparison", got[0], got[1], got[1] / self.effort["comparison"])
             if pick is None:
                 break
-            kind, j, _ = pick
-            score = float(log.max_score) if kind == "rating" else float(log.pair_score)
+            kind, j, score, _ = pick
             if kind == "rating":
                 episode = pool[j]
                 if self._oracle_stores():

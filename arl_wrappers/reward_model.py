@@ -912,10 +912,13 @@ class GPRewardModel(Answers):
         chol, alpha = factor
         general = self._general()
         zx = None if general else self._scale_x(self._x)
+        obs = self._observations() if general else None  # built once for all chunks
+        scale = self._row_scale() if general else None
         means, variances, factors = [], [], []
         for start in range(0, n, _PREDICT_CHUNK):
             zc = z[start : start + _PREDICT_CHUNK]
-            kxo = self._general_cross(zc) if general else self._kernel(zx, zc)  # (m, chunk)
+            # (n_obs, chunk): ratings (and comparisons) x candidates
+            kxo = self._general_cross(zc, obs, scale) if general else self._kernel(zx, zc)
             means.append(kxo.T @ alpha)
             if with_var or keep_factor:
                 v = torch.linalg.solve_triangular(chol, kxo, upper=False)

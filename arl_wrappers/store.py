@@ -439,15 +439,7 @@ class RatingStore(ComparisonsMixin):
                 "SELECT id, episode_a, outcome_dim, episode_b FROM comparisons WHERE run_id = ? "
                 "ORDER BY id LIMIT 1",
             )
-        if row is None:
-            return None
-        dim = row[2]
-        if isinstance(dim, bool) or not isinstance(dim, int) or dim < 1:
-            why = f"outcome_dim is {dim!r}, expected an int >= 1"
-            if len(row) == 4:
-                raise self._corrupt_comparison(row[0], self.run_id, row[1], row[3], why)
-            raise self._corrupt(row[0], self.run_id, row[1], why)
-        return dim
+        return self._checked_dim(row, "outcome_dim")
 
     @property
     def step_dim(self) -> int | None:
@@ -478,11 +470,17 @@ class RatingStore(ComparisonsMixin):
                 "comparison_steps s ON s.comparison_id = c.id WHERE c.run_id = ? "
                 "ORDER BY c.id, s.side LIMIT 1",
             )
+        return self._checked_dim(row, "steps dim")
+
+    def _checked_dim(self, row: tuple[Any, ...] | None, what: str) -> int | None:
+        """The dimension in ``row[2]`` of a first rating row ``(id, episode_id, dim)``
+        or comparison row ``(id, episode_a, dim, episode_b)``; a bad one raises a
+        StoreError naming the row."""
         if row is None:
             return None
         dim = row[2]
         if isinstance(dim, bool) or not isinstance(dim, int) or dim < 1:
-            why = f"steps dim is {dim!r}, expected an int >= 1"
+            why = f"{what} is {dim!r}, expected an int >= 1"
             if len(row) == 4:
                 raise self._corrupt_comparison(row[0], self.run_id, row[1], row[3], why)
             raise self._corrupt(row[0], self.run_id, row[1], why)
