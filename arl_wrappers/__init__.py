@@ -38,7 +38,7 @@ _LAZY: dict[str, str] = {
     "ActiveRewardLearner": "arl_wrappers.learner",
     "ActiveRewardWrapper": "arl_wrappers.wrappers",
     "OutcomeWrapper": "arl_wrappers.wrappers",
-    "ActiveRewardCallback": "arl_wrappers.epd_callback",
+    "ActiveRewardCallback": "arl_wrappers.sb3",
     "WebOracle": "arl_wrappers.ui",
 }
 _SUBMODULES = {

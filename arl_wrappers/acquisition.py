@@ -26,18 +26,21 @@ because no library computes it: it is the paper's contribution (see :class:`EPD`
 from __future__ import annotations
 
 import math
+import threading
 from collections.abc import Callable, Sequence
 from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
 
 import numpy as np
 import torch
 
+from arl_wrappers import _parallel
 from arl_wrappers._validation import check_positive, check_probability
 from arl_wrappers.errors import ConfigurationError, ShapeError
 from arl_wrappers.policy_search.agents import REPSUpdate, rank_one_kl
+from arl_wrappers.policy_search.reps import RankOneSolver
 
 if TYPE_CHECKING:
-    from arl_wrappers.reward_model import GPRewardModel
+    from arl_wrappers.reward_model import GPPosterior, GPRewardModel
 
 __all__ = [
     "EI",
@@ -54,6 +57,16 @@ __all__ = [
 ]
 
 _INV_SQRT_2PI = 1.0 / math.sqrt(2.0 * math.pi)
+#: elements (rows × columns) of one block of the posterior covariance EPD forms on CPU
+_COV_BLOCK_ELEMENTS = 2**20
+#: fewest columns per covariance block (bounds the number of kernel calls)
+_COV_MIN_COLUMNS = 256
+#: CPU, fused REPS path: most elements of one chunk's gain rows (16 MiB of float64)
+_GAIN_ELEMENTS = 2**21
+#: CPU, fused REPS path with worker threads: chunks per worker (for balance), and the
+#: fewest candidates per chunk (the covariance's matrix product stays efficient)
+_CHUNKS_PER_WORKER = 2
+_MIN_CHUNK_COLUMNS = 64
 
 
 def _normal_pdf(z: torch.Tensor) -> torch.Tensor:
@@ -320,8 +333,16 @@ class EPD(Acquisition):
     μ + s·G[:, j] with G[i, j] = C_ij / (C_jj + β) (exact rank-one update); all P·N
     fantasised mean vectors are weighed in one batched call per chunk of candidate
     columns (memory bounded by ``max_elements``), and the KL is taken in weight space
-    (Eq. 6). The call is ``policy_update.rank_one_kl(mean, G_chunkᵀ, steps)`` where the
-    update offers it (:class:`REPSPolicyUpdate` does: a fused, warm-started REPS solve),
+    (Eq. 6). For episodic REPS (:class:`REPSPolicyUpdate`, or any
+    :class:`~arl_wrappers.policy_search.agents.REPSUpdate` that keeps its own
+    ``rank_one_kl``) the update's fused solver is used directly
+    (:class:`~arl_wrappers.policy_search.reps.RankOneSolver`: the base row solved once,
+    then one exponential pass per fantasised row), and on CPU the chunks of candidates,
+    their covariance rows included, are shared among ``torch.get_num_threads()`` worker
+    threads of one torch thread each (:mod:`arl_wrappers._parallel`), while the calling
+    thread runs its own part (the posterior, the row scalars) on one torch thread; the
+    caller's thread count is restored on return. Otherwise the call
+    is ``policy_update.rank_one_kl(mean, G_chunkᵀ, steps)`` where the update offers it,
     else :func:`~arl_wrappers.policy_search.agents.rank_one_kl` through its
     ``log_weights`` (or weights).
 
@@ -337,7 +358,9 @@ class EPD(Acquisition):
         epsilon: ε of the default policy update (:class:`REPSPolicyUpdate`) used when
             ``score`` gets no ``policy_update``.
         max_elements: bound on the elements of one fantasised-means block
-            (P × chunk × N float64); the candidate columns are processed in chunks.
+            (P × chunk × N float64); the candidate columns are processed in chunks
+            (on CPU with the fused REPS solver also of at most ``_GAIN_ELEMENTS`` gain
+            elements, one chunk per worker thread at a time).
         seed: seed of the ``"mc"`` draws (common random numbers for all candidates).
     """
 
@@ -409,8 +432,27 @@ class EPD(Acquisition):
         if samples is not None:
             samples = model.as_outcomes(samples, "samples")
         update = policy_update if policy_update is not None else self.default_update
-        divergence = policy_divergence(update)
+        if _fused(update):
+            # The worker threads do the parallel work; this thread's own operations (the
+            # posterior, row scalars) run on one torch thread meanwhile: with a team of
+            # OpenMP threads, each of its many small operations waits for every thread of
+            # the team, which on a loaded machine costs more than the team saves.
+            with _parallel.caller_on_one_thread(
+                torch.device(model.device).type == "cpu"
+            ) as threads:
+                return self._score(model, candidates, update, samples, threads)
+        return self._score(model, candidates, update, samples, None)
 
+    def _score(
+        self,
+        model: GPRewardModel,
+        candidates: torch.Tensor,
+        update: Any,
+        samples: torch.Tensor | None,
+        threads: int | None,
+    ) -> torch.Tensor:
+        """:meth:`score` on checked inputs; ``threads``: the fused path's workers."""
+        divergence = policy_divergence(update)
         n_c = len(candidates)
         if samples is None:
             post = model.posterior(candidates)
@@ -425,21 +467,110 @@ class EPD(Acquisition):
         p = units.shape[0]
         chunk = max(1, self.max_elements // max(1, p * n_s))
         scores = torch.empty(n_c, dtype=dtype, device=device)
+        if _fused(update):
+            self._score_fused(
+                post, update, mu_s, n_s, offset, spread, units, chunk, scores, threads
+            )
+            return scores
+        # one buffer for every chunk's gain rows (fresh pages for each would be faulted in)
+        buf = torch.empty(min(chunk, n_c) * n_s, dtype=dtype, device=device)
         for start in range(0, n_c, chunk):
-            cols = torch.arange(start, min(start + chunk, n_c), device=device)
-            # G[j, :] = C[j, samples] / (C_jj + β): row j is the change of the sample
-            # means per unit of a fantasised rating at candidate j.
-            gain = post.covariance(slice(0, n_s), rows=cols + offset)  # (J, N_s)
-            gain.div_((post.variance[cols + offset] + post.noise)[:, None])
-            shift = units[:, None] * spread[cols][None, :]  # (P, J)
+            stop = min(start + chunk, n_c)
+            gain = buf[: (stop - start) * n_s].view(stop - start, n_s)
+            _gain_rows(post, n_s, offset + start, offset + stop, gain)  # (J, N_s)
+            shift = units[:, None] * spread[start:stop][None, :]  # (P, J)
             kl = divergence(mu_s, gain, shift)
-            if not isinstance(kl, torch.Tensor) or tuple(kl.shape) != (p, len(cols)):
+            if not isinstance(kl, torch.Tensor) or tuple(kl.shape) != (p, stop - start):
                 raise ShapeError(
-                    f"policy_update.rank_one_kl: expected shape {(p, len(cols))}, "
+                    f"policy_update.rank_one_kl: expected shape {(p, stop - start)}, "
                     f"got {getattr(kl, 'shape', type(kl))}"
                 )
-            scores[cols] = kl.clamp_min(0.0).mean(0)
+            scores[start:stop] = kl.clamp_min(0.0).mean(0)
         return scores
+
+    @staticmethod
+    def _score_fused(
+        post: GPPosterior,
+        update: REPSUpdate,
+        mean: torch.Tensor,
+        n_s: int,
+        offset: int,
+        spread: torch.Tensor,
+        units: torch.Tensor,
+        chunk: int,
+        scores: torch.Tensor,
+        threads: int | None,
+    ) -> None:
+        """EPD through the fused REPS solver: ``scores`` ``(N_c,)`` filled in place.
+
+        The chunks of candidates, each its gain rows (:func:`_gain_rows`) and the one
+        exponential pass over its fantasised rows (:meth:`RankOneSolver.sums`), are
+        shared on CPU among the worker threads of :mod:`arl_wrappers._parallel` (one
+        torch thread each), with chunks small enough to share (about
+        ``_CHUNKS_PER_WORKER`` per worker) and gain blocks of at most
+        ``_GAIN_ELEMENTS``; each worker keeps its gain buffer between calls. The base
+        row's solve (``update.rank_one_solver(mean)``) is made on this thread while the
+        workers form their first gain rows. The series solve of all rows
+        (:meth:`RankOneSolver.finish`, row scalars) then runs once on this thread.
+        """
+        n_c = len(scores)
+        p = units.shape[0]
+        on_cpu = scores.device.type == "cpu"
+        if on_cpu:
+            chunk = min(chunk, max(1, _GAIN_ELEMENTS // n_s))
+            workers = _parallel.n_workers(on_cpu, n_c, threads)
+            if workers > 1:
+                share = -(-n_c // (_CHUNKS_PER_WORKER * workers))
+                chunk = min(chunk, max(_MIN_CHUNK_COLUMNS, share))
+        n_chunks = -(-n_c // chunk)
+        steps = units[:, None] * spread[None, :]  # (P, N_c)
+        made: list[RankOneSolver] = []
+        ready = threading.Event()
+        sums: dict[str, torch.Tensor] = {}
+
+        def make() -> None:  # on this thread, while the workers form gain rows
+            try:
+                made.append(update.rank_one_solver(mean))  # type: ignore[arg-type]
+                if made[0].start is not None:
+                    sums.update(made[0].new_sums(p, n_c))
+            finally:
+                ready.set()
+
+        def solver() -> RankOneSolver:
+            ready.wait()
+            if not made:  # make() failed: its error is raised on the calling thread
+                raise RuntimeError("EPD: the base row's REPS solve failed")
+            return made[0]
+
+        # Lazy state of the model, if any, is made here and not on several threads at once.
+        post.covariance(slice(0, 1), rows=slice(offset, offset + 1))
+
+        def work(b: int, scratch: dict[str, Any]) -> None:
+            start, stop = b * chunk, min((b + 1) * chunk, n_c)
+            n_el = (stop - start) * n_s
+            buf = scratch.get("epd_gain")  # kept by each worker between calls
+            if buf is None or buf.numel() < n_el or buf.dtype != scores.dtype:
+                buf = scratch["epd_gain"] = torch.empty(
+                    chunk * n_s, dtype=scores.dtype, device=scores.device
+                )
+            gain = buf[:n_el].view(stop - start, n_s)
+            _gain_rows(post, n_s, offset + start, offset + stop, gain)  # (J, N_s)
+            fused = solver()
+            if fused.start is None:  # a base row without spread: the general solver
+                kl = fused.kl(gain, steps[:, start:stop], 1)
+                scores[start:stop] = kl.clamp_min(0.0).mean(0)
+            else:
+                fused.sums(gain, steps[:, start:stop], sums, start, scratch)
+
+        def gains_of(j: torch.Tensor) -> torch.Tensor:
+            rows = j + offset
+            gain = post.covariance(slice(0, n_s), rows=rows)
+            return gain.div_((post.variance[rows] + post.noise)[:, None])
+
+        _parallel.run_blocks(n_chunks, work, on_cpu, threads, meanwhile=make)
+        fused = solver()
+        if fused.start is not None:
+            scores.copy_(fused.finish(sums, steps, gains_of).clamp_min(0.0).mean(0))
 
     def wants_query(self, score: float, model: GPRewardModel, outcome: torch.Tensor) -> bool:
         """EPD(o) ≥ κ (Eq. 4)."""
@@ -450,6 +581,37 @@ class EPD(Acquisition):
             f"EPD(kappa={self.kappa}, strategy={self.strategy!r}, "
             f"remove_human_noise={self.remove_human_noise})"
         )
+
+
+def _fused(update: Any) -> bool:
+    """Whether EPD may use ``update``'s fused REPS solver directly: an episodic
+    :class:`~arl_wrappers.policy_search.agents.REPSUpdate` whose ``rank_one_kl`` and
+    ``rank_one_solver`` are its own (a subclass that overrides them is called as given)."""
+    return (
+        isinstance(update, REPSUpdate)
+        and not update.contextual
+        and type(update).rank_one_kl is REPSUpdate.rank_one_kl
+        and type(update).rank_one_solver is REPSUpdate.rank_one_solver
+    )
+
+
+def _gain_rows(post: GPPosterior, n_s: int, r0: int, r1: int, out: torch.Tensor) -> None:
+    """Rows ``r0:r1`` of EPD's gain matrix into ``out`` ``(r1 - r0, n_s)`` (contiguous).
+
+    ``G[j, :] = C[j, samples] / (C_jj + β)`` (the samples are the posterior's first
+    ``n_s`` outcomes; dimensionless, rating units per rating unit): row j is the change
+    of the sample means per unit of a fantasised rating at outcome j. On CPU the
+    covariance is formed in blocks of about ``_COV_BLOCK_ELEMENTS`` columns × rows, so
+    that the kernel's elementwise passes run in cache rather than streaming the whole
+    chunk from memory (one matrix product per block, of all the chunk's rows).
+    """
+    rows = slice(r0, r1)
+    denom = (post.variance[rows] + post.noise)[:, None]
+    cpu = post.mean.device.type == "cpu"
+    step = max(_COV_MIN_COLUMNS, _COV_BLOCK_ELEMENTS // (r1 - r0)) if cpu else n_s
+    for c0 in range(0, n_s, step):
+        c1 = min(c0 + step, n_s)
+        torch.div(post.covariance(slice(c0, c1), rows=rows), denom, out=out[:, c0:c1])
 
 
 def policy_divergence(

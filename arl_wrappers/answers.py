@@ -154,6 +154,7 @@ class Answers:
             raise ShapeError(f"outcomes_b: expected {len(a)} rows like outcomes_a, got {len(b)}")
         lab = check_labels(labels, "labels", length=len(a))
         names = _rater_names(raters, len(a), "raters")
+        self._check_inducing(names, comparisons=True)  # type: ignore[attr-defined]
         if observe:
             self._stats.merge(self._rows(a))  # type: ignore[attr-defined]
             self._stats.merge(self._rows(b))  # type: ignore[attr-defined]

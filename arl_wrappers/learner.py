@@ -755,9 +755,7 @@ class ActiveRewardLearner:
             return None
         return float(check_labels([label], "label")[0])
 
-    def _record_comparison(
-        self, ep_a: Episode, ep_b: Episode, label: float, score: float
-    ) -> Query:
+    def _record_comparison(self, ep_a: Episode, ep_b: Episode, label: float, score: float) -> Query:
         """Store first (commit), then add the comparison to the GP."""
         rater = self._rater()
         if self.store is not None and not self._oracle_stores("comparisons"):

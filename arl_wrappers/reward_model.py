@@ -1,35 +1,8 @@
 """Gaussian-process reward model over episode outcomes (paper Section 2.1).
 
-The model is an exact GP defined with GPyTorch: zero-mean prior, squared-exponential
-kernel with one lengthscale per outcome dimension (ARD) and an output scale θ0²,
-Gaussian rating noise β with a floor. Hyper-parameters maximise the log marginal
-likelihood (L-BFGS-B through BoTorch's ``fit_gpytorch_mll_scipy``, with restarts).
-
-Units. Everything public is in the user's units: outcomes in outcome units,
-``predict`` in rating units, ``lengthscale`` in outcome units (d,), ``outputscale``
-(θ0²) and ``noise`` (β) as variances in rating units². Internally the GP works on
-scaled outcomes z = (o − shift) / scale and, with ``standardize=True``, on
-standardised ratings (y − y_mean) / y_std. The ARD-SE kernel makes input scaling an
-exact re-parameterisation (a scaled lengthscale), so scaling only conditions the
-optimisation: its statistics come from *all* outcomes the model was shown
-(:meth:`GPRewardModel.observe`), not just the few rated ones, so that lengthscales
-are initialised and bounded relative to the spread of the outcomes the policy
-actually produces. The transforms are refreshed by :meth:`fit` (and by :meth:`add`
-while the model has never been fitted) and stay frozen otherwise, so fantasies
-(:meth:`condition`) and the rank-one EPD updates see fixed hyper-parameters.
-
-Value range. Outcomes and ratings must satisfy ``|value| <= 1e100`` (``MAX_ABS``):
-squares are then <= 1e200 and sums of squares over up to 1e100 rows, times the
-hyper-parameter factors the GP multiplies in (outputscale <= 1e6, 1/noise floor),
-stay far below float64's 1.8e308, so the scaling statistics, the standardisation
-and the kernel matrix stay finite. Larger values are refused with a
-:class:`~arl_wrappers.errors.ValueRangeError` before anything is stored.
-
-Prediction is written out by hand on top of the cached Cholesky factor (mean
-O(N·m·d), variance O(N·m²), chunked over N) instead of GPyTorch's lazy posterior:
-the EPD needs the same factors (``posterior``: columns of the N×N latent
-covariance on demand), and the explicit form is both faster here and exactly the
-textbook formula of Section 2.1.
+An ARD squared-exponential GP on scaled outcomes and standardised ratings, defined
+with GPyTorch and fitted by ML-II; exact up to ``max_exact`` ratings, inducing points
+beyond. Units, value range and the prediction formulas: docs/algorithms.md §2 and §12.
 """
 
 from __future__ import annotations
@@ -57,15 +30,15 @@ from arl_wrappers.answers import Answers, _rater_names
 from arl_wrappers.errors import (
     ARLError,
     ConfigurationError,
-    NotFittedError,
     ShapeError,
     StoreError,
     ValueRangeError,
 )
+from arl_wrappers.gp_fit import DegenerateRatingsWarning, Fitting, NumericalWarning
+from arl_wrappers.gp_scaling import Scaling, _Stats
+from arl_wrappers.inducing import LowRankPosterior, greedy_inducing, low_rank_posterior
 from arl_wrappers.model_state import FORMAT_VERSION as _FORMAT_VERSION
 from arl_wrappers.model_state import MAX_ABS
-from arl_wrappers.model_state import MAX_VARIANCE as _MAX_VARIANCE
-from arl_wrappers.model_state import MIN_STD as _MIN_STD
 from arl_wrappers.model_state import is_int as _is_int
 from arl_wrappers.model_state import validate_state as _validate_state
 
@@ -78,6 +51,10 @@ __all__ = [
 ]
 
 _PREDICT_CHUNK = 8192
+#: how the posterior is computed (``method`` of GPRewardModel and StepRewardModel)
+METHODS = ("auto", "exact", "inducing")
+#: the scaling configuration, written to a state only where it differs from these
+_SCALING_DEFAULTS = {"method": "auto", "n_inducing": 256, "max_exact": 2000, "fit_ratings": 1000}
 
 #: Largest ``noise_floor`` (internal units). The internal outputscale is bounded by
 #: 1e6, so a floor of 1e12 already makes every rating noise 1e6 times the largest
@@ -87,22 +64,6 @@ _MAX_NOISE_FLOOR = 1e12
 #: stay finite for every θ the constraints allow.
 _MAX_PRIOR_LOC = 100.0
 _PRIOR_SCALE_RANGE = (1e-6, 1e6)
-#: Ratings count as all equal when max − min <= _EQUAL_RTOL · max(1, max |rating|).
-_EQUAL_RTOL = 1e-12
-
-
-class NumericalWarning(RuntimeWarning):
-    """A kernel matrix needed added jitter to be positive definite."""
-
-
-class DegenerateRatingsWarning(NumericalWarning):
-    """:meth:`GPRewardModel.fit` saw two or more ratings that are all equal.
-
-    ML-II would then drive the signal variance to its lower bound (the ratings show
-    no variation to explain), making the model claim certainty everywhere; the fit
-    keeps default hyper-parameters instead. Filter with
-    ``warnings.filterwarnings("ignore", category=DegenerateRatingsWarning)``.
-    """
 
 
 class _ExactGP(gpytorch.models.ExactGP, GPyTorchModel):
@@ -230,41 +191,12 @@ def _check_device(device: Any) -> torch.device:
     return dev
 
 
-def _check_variance(value: Any, name: str) -> float:
-    """A variance hyper-parameter in rating units², in (0, _MAX_VARIANCE]."""
-    if isinstance(value, str | bytes):
-        raise ValueRangeError(f"{name}: expected a number, got {value!r}")
-    out = check_positive(value, name)
-    if out > _MAX_VARIANCE:
-        raise ValueRangeError(f"{name}: expected a number <= {_MAX_VARIANCE:g}, got {out:g}")
-    return out
-
-
 @dataclass
-class _Stats:
-    """Running count/mean/M2 (parallel Welford) of observed outcomes, (d,) each."""
+class _Inducing:
+    """The inducing posterior's cache: scaled inducing points and the DTC factors."""
 
-    count: int
-    mean: np.ndarray
-    m2: np.ndarray
-
-    def merge(self, x: np.ndarray) -> None:
-        n_b = x.shape[0]
-        if n_b == 0:
-            return
-        mean_b = x.mean(axis=0)
-        m2_b = ((x - mean_b) ** 2).sum(axis=0)
-        n = self.count + n_b
-        delta = mean_b - self.mean
-        self.mean = self.mean + delta * (n_b / n)
-        self.m2 = self.m2 + m2_b + delta**2 * (self.count * n_b / n)
-        self.count = n
-
-    @property
-    def std(self) -> np.ndarray:
-        if self.count < 2:
-            return np.ones_like(self.mean)
-        return np.sqrt(self.m2 / (self.count - 1))
+    points: torch.Tensor  # (M, d) scaled outcomes
+    posterior: LowRankPosterior
 
 
 class GPPosterior:
@@ -328,7 +260,7 @@ class GPPosterior:
         return out * self._model._y_std**2
 
 
-class GPRewardModel(Answers):
+class GPRewardModel(Scaling, Fitting, Answers):
     """GP reward model p(R | o, D) over d-dimensional outcomes, from ratings and comparisons.
 
     Args:
@@ -361,6 +293,17 @@ class GPRewardModel(Answers):
             units); held fixed when there are no ratings (only its ratio to the
             outputscale is identifiable then; 1.0 is BoTorch PairwiseGP's convention),
             fitted per rater otherwise.
+        method: ``"exact"`` — the posterior on the Cholesky factor of all m ratings;
+            ``"inducing"`` — the DTC posterior on ``n_inducing`` inducing points chosen
+            among the rated outcomes (greedy pivoted Cholesky), O(m M²) to build and
+            O(N M²) to predict, with the hyper-parameters fitted on ``fit_ratings``
+            ratings drawn at random; ratings of one rater only (comparisons and
+            several raters need the exact posterior); ``"auto"`` (default) — exact up
+            to ``max_exact`` ratings, inducing beyond (docs/scaling.md has the
+            measured error and speed).
+        n_inducing: M, the largest number of inducing points.
+        max_exact: with ``method="auto"``, the most ratings the exact posterior takes.
+        fit_ratings: with the inducing posterior, the ratings :meth:`fit` uses.
 
     Example:
         >>> import numpy as np
@@ -386,7 +329,20 @@ class GPRewardModel(Answers):
         hyperpriors: Mapping[str, tuple[float, float]] | None = None,
         rater_model: str = "affine",
         comparison_noise: float = 1.0,
+        method: str = "auto",
+        n_inducing: int = 256,
+        max_exact: int = 2000,
+        fit_ratings: int = 1000,
     ) -> None:
+        if not isinstance(method, str) or method not in METHODS:
+            raise ConfigurationError(f"method: expected one of {METHODS}, got {method!r}")
+        for name, value in (
+            ("n_inducing", n_inducing),
+            ("max_exact", max_exact),
+            ("fit_ratings", fit_ratings),
+        ):
+            if not _is_int(value) or value < 1:
+                raise ConfigurationError(f"{name}: expected an int >= 1, got {value!r}")
         if not isinstance(optimizer, str) or optimizer not in ("scipy", "torch"):
             raise ConfigurationError(f"optimizer: expected 'scipy' or 'torch', got {optimizer!r}")
         if not isinstance(outcome_dim, int | np.integer) or outcome_dim < 1:
@@ -416,6 +372,10 @@ class GPRewardModel(Answers):
         self.n_restarts = int(n_restarts)
         self.max_iter = int(max_iter)
         self.seed = int(seed)
+        self.method = method
+        self.n_inducing = int(n_inducing)
+        self.max_exact = int(max_exact)
+        self.fit_ratings = int(fit_ratings)
         self.dtype = torch.float64
 
         d = self.outcome_dim
@@ -423,7 +383,7 @@ class GPRewardModel(Answers):
         self._x = torch.empty(0, d, dtype=self.dtype, device=self.device)  # raw outcomes
         self._y = torch.empty(0, dtype=self.dtype, device=self.device)  # raw ratings
         self._fitted = False
-        # frozen transforms (see module docstring)
+        # frozen transforms (docs/algorithms.md §2.2)
         self._x_shift = torch.zeros(d, dtype=self.dtype, device=self.device)
         self._x_scale = torch.ones(d, dtype=self.dtype, device=self.device)
         self._y_mean = 0.0
@@ -441,7 +401,8 @@ class GPRewardModel(Answers):
             )
             _register_prior(self._gp, self._likelihood, name, prior)
         self._set_internal(lengthscale=np.ones(d), outputscale=1.0, noise=0.1)
-        self._cache: tuple[torch.Tensor, torch.Tensor] | None = None  # (L, alpha)
+        # (L, alpha) of the exact posterior, or the inducing one
+        self._cache: tuple[torch.Tensor, torch.Tensor] | _Inducing | None = None
         self._init_answers(rater_model, comparison_noise)
 
     def _make_gp(self, d: int) -> _ExactGP:
@@ -546,7 +507,7 @@ class GPRewardModel(Answers):
                 outcomes already given to :meth:`observe`.
             raters: None (the default rater), one name, or m names.
 
-        Both must be finite with ``|value| <= MAX_ABS`` (1e100, see the module docstring).
+        Both must be finite with ``|value| <= MAX_ABS`` (1e100, docs/algorithms.md §2.7).
 
         Raises:
             ShapeError, ValueRangeError: naming ``outcomes`` or ``ratings``, before
@@ -555,6 +516,7 @@ class GPRewardModel(Answers):
         x = self.as_outcomes(outcomes)
         y = self._as_ratings(ratings, x.shape[0])
         names = _rater_names(raters, len(y), "raters")
+        self._check_inducing(names)
         if observe:
             self._stats.merge(self._rows(x))
         self._r = torch.cat([self._r, self._register_raters(names)])
@@ -563,289 +525,6 @@ class GPRewardModel(Answers):
         if not self._fitted:
             self._refresh_transforms()
         self._cache = None
-
-    # ------------------------------------------------------------ transforms
-    def _refresh_transforms(self) -> None:
-        """Recompute the frozen outcome/rating transforms, keeping raw hyper-parameters."""
-        raw = self._raw_hyperparameters()
-        d = self.outcome_dim
-        if self.scale_outcomes:
-            stats = self._stats
-            if stats.count == 0 and self.n_ratings > 0:
-                stats = _Stats(0, np.zeros(d), np.zeros(d))
-                stats.merge(self._rows(self._x))
-            std = stats.std
-            std = np.where(std > 1e-12, std, 1.0)
-            self._x_shift = torch.as_tensor(stats.mean, dtype=self.dtype, device=self.device)
-            self._x_scale = torch.as_tensor(std, dtype=self.dtype, device=self.device)
-        if self.standardize and self.n_ratings > 0:
-            self._y_mean = float(self._y.mean())
-            std = float(self._y.std()) if self.n_ratings > 1 else 0.0
-            # equal ratings leave a rounding residue as their std (e.g. 3e-7 for five
-            # copies of 1.6e9): that is no scale to standardise by
-            self._y_std = std if std > _MIN_STD and not self._equal_ratings() else 1.0
-        self._set_raw(**raw)
-
-    def _equal_ratings(self) -> bool:
-        """Two or more ratings, all equal up to float rounding (``_EQUAL_RTOL``)."""
-        if self.n_ratings < 2:
-            return False
-        y = self._y
-        spread = float(y.max() - y.min())
-        return spread <= _EQUAL_RTOL * max(1.0, float(y.abs().max()))
-
-    def _degenerate(self) -> bool:
-        """The internal targets carry no signal: ML-II would collapse the outputscale.
-
-        Standardised: two or more ratings, all equal. Raw (``standardize=False``): two or
-        more ratings, all (near) zero, the GP's prior mean. One rating is left to ML-II
-        as it always was (the paper's runs fit after the first rating).
-        """
-        if self.n_ratings < 2:
-            return False
-        if self.standardize:
-            return self._equal_ratings()
-        return float(self._y.abs().max()) <= _EQUAL_RTOL
-
-    def _scale_x(self, x: torch.Tensor) -> torch.Tensor:
-        return (x - self._x_shift) / self._x_scale
-
-    def _scaled_y(self) -> torch.Tensor:
-        return (self._y - self._y_mean) / self._y_std
-
-    # ------------------------------------------------------- hyper-parameters
-    def _set_internal(self, lengthscale: Any, outputscale: float, noise: float) -> None:
-        kern = self._gp.covar_module
-        with torch.no_grad():
-            ls = torch.as_tensor(lengthscale, dtype=self.dtype, device=self.device)
-            lo, hi = 1.0001e-3, 0.9999e3
-            kern.base_kernel.lengthscale = ls.clamp(lo, hi).reshape(1, -1)
-            kern.outputscale = torch.as_tensor(outputscale, dtype=self.dtype).clamp(1.0001e-6, 1e6)
-            floor = self.noise_floor * 1.0001
-            self._likelihood.noise = torch.as_tensor(max(float(noise), floor), dtype=self.dtype)
-        self._cache = None
-
-    def _internal(self) -> tuple[torch.Tensor, float, float]:
-        kern = self._gp.covar_module
-        ls = kern.base_kernel.lengthscale.detach().reshape(-1)
-        return ls, float(kern.outputscale.detach()), float(self._likelihood.noise.detach())
-
-    def _raw_hyperparameters(self) -> dict[str, Any]:
-        ls, os_, noise = self._internal()
-        return {
-            "lengthscale": (ls * self._x_scale).cpu().numpy(),
-            "outputscale": os_ * self._y_std**2,
-            "noise": noise * self._y_std**2,
-        }
-
-    def _set_raw(self, lengthscale: Any, outputscale: float, noise: float) -> None:
-        ls = torch.as_tensor(lengthscale, dtype=self.dtype, device=self.device) / self._x_scale
-        self._set_internal(ls, outputscale / self._y_std**2, noise / self._y_std**2)
-
-    @property
-    def lengthscale(self) -> torch.Tensor:
-        """``(d,)`` ARD lengthscales θ1 in outcome units."""
-        return torch.as_tensor(self._raw_hyperparameters()["lengthscale"], dtype=self.dtype)
-
-    @property
-    def outputscale(self) -> float:
-        """θ0², the prior variance of the reward, rating units²."""
-        return float(self._raw_hyperparameters()["outputscale"])
-
-    @property
-    def noise(self) -> float:
-        """β, the rating-noise variance, rating units²."""
-        return float(self._raw_hyperparameters()["noise"])
-
-    def set_hyperparameters(
-        self,
-        lengthscale: Any | None = None,
-        outputscale: float | None = None,
-        noise: float | None = None,
-    ) -> None:
-        """Set hyper-parameters in user units (see the class attributes); None keeps one.
-
-        Args:
-            lengthscale: a scalar or ``(d,)`` lengthscales in outcome units, > 0.
-            outputscale: θ0², rating units², in (0, 1e250].
-            noise: β, rating units², in (0, 1e250] (raised to the noise floor if below it).
-
-        Raises:
-            ShapeError, ValueRangeError: naming the argument; nothing is set then.
-        """
-        raw = self._raw_hyperparameters()
-        if lengthscale is not None:
-            ls = as_vector(lengthscale, "lengthscale")
-            if ls.shape[0] not in (1, self.outcome_dim):
-                raise ShapeError(
-                    f"lengthscale: expected a scalar or {self.outcome_dim} entries, "
-                    f"got {ls.shape[0]}"
-                )
-            if np.any(ls <= 0):
-                raise ValueRangeError(f"lengthscale: expected positive values, got {ls}")
-            raw["lengthscale"] = np.broadcast_to(ls, (self.outcome_dim,)).copy()
-        if outputscale is not None:
-            raw["outputscale"] = _check_variance(outputscale, "outputscale")
-        if noise is not None:
-            raw["noise"] = _check_variance(noise, "noise")
-        self._set_raw(**raw)
-
-    # ------------------------------------------------------------------- fit
-    def fit(self) -> dict[str, Any]:
-        """Maximise the log marginal likelihood over (lengthscale, outputscale, β).
-
-        Runs L-BFGS-B (BoTorch's ``fit_gpytorch_mll_scipy``) from ``n_restarts``
-        starting points and keeps the best. Refreshes the frozen transforms first.
-
-        Returns:
-            dict with the fitted hyper-parameters (user units) and ``mll`` (the
-            per-datum log marginal likelihood of the best restart, internal units;
-            with ``hyperpriors``, plus the log prior densities divided by the number
-            of ratings).
-
-        With two or more ratings that are all equal (and, for ``standardize=False``,
-        zero) the ratings show no variation to fit: the hyper-parameters are then held
-        at defaults (see :meth:`_fit_degenerate`) and a :class:`DegenerateRatingsWarning`
-        is issued, so the posterior keeps honest uncertainty away from the data.
-
-        Raises:
-            NotFittedError: with no ratings.
-        """
-        from botorch.optim.fit import fit_gpytorch_mll_scipy
-
-        if self._general():
-            return self._fit_general()
-        if self.n_ratings == 0:
-            raise NotFittedError("fit: the model has no ratings; add(outcomes, ratings) first")
-        self._refresh_transforms()
-        x, y = self._fit_inputs(), self._scaled_y()
-        self._gp.set_train_data(x, y, strict=False)
-        mll = gpytorch.mlls.ExactMarginalLogLikelihood(self._likelihood, self._gp)
-        if self._degenerate():
-            return self._fit_degenerate(mll, x, y)
-        d = self.outcome_dim
-        rng = np.random.default_rng(self.seed + self.n_ratings)
-        current = self._internal()
-        starts: list[tuple[Any, float, float]] = [
-            (current[0].cpu().numpy(), current[1], current[2]),
-        ]
-        if self._fitted is False:
-            starts[0] = (np.full(d, math.sqrt(d) * 0.5), 1.0, 0.1)
-        for _ in range(self.n_restarts - 1):
-            starts.append(
-                (
-                    np.exp(rng.uniform(math.log(0.1), math.log(5.0), size=d)),
-                    float(np.exp(rng.uniform(math.log(0.3), math.log(3.0)))),
-                    float(np.exp(rng.uniform(math.log(1e-3), math.log(0.5)))),
-                )
-            )
-        best: tuple[float, dict[str, torch.Tensor]] | None = None
-        self._gp.train()
-        self._likelihood.train()
-        for ls, os_, noise in starts:
-            self._set_internal(ls, os_, noise)
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore")
-                try:
-                    if self.optimizer == "scipy":
-                        fit_gpytorch_mll_scipy(mll, options={"maxiter": self.max_iter})
-                    else:
-                        self._fit_torch_lbfgs(mll, x, y)
-                except (RuntimeError, ValueError):  # pragma: no cover - numerical failure
-                    continue
-                with torch.no_grad(), gpytorch.settings.max_cholesky_size(10**6):
-                    value = float(mll(self._gp(x), y))
-            if math.isfinite(value) and (best is None or value > best[0]):
-                best = (value, {k: v.detach().clone() for k, v in self._state().items()})
-        self._gp.eval()
-        self._likelihood.eval()
-        if best is None:  # pragma: no cover - all restarts failed
-            raise NotFittedError("fit: every L-BFGS restart failed; check the ratings")
-        self._load_state(best[1])
-        self._fitted = True
-        self._cache = None
-        out = {k: v for k, v in self._raw_hyperparameters().items()}
-        out["mll"] = best[0]
-        return out
-
-    def _fit_inputs(self) -> torch.Tensor:
-        """The training inputs of the GPyTorch model (the scaled rated outcomes)."""
-        return self._scale_x(self._x)
-
-    def _fit_degenerate(
-        self, mll: gpytorch.mlls.ExactMarginalLogLikelihood, x: torch.Tensor, y: torch.Tensor
-    ) -> dict[str, Any]:
-        """Hold default hyper-parameters when all ratings are equal, and warn.
-
-        With constant targets ML-II explains the ratings by no signal at all (the
-        outputscale goes to its lower bound, the noise to its floor), so the model
-        would predict the mean ± ~0 everywhere and PI's rule σ(o)/√β > λ would never
-        ask again. Instead the internal hyper-parameters are the start point of a
-        first fit: lengthscales √d/2 of the scaled outcomes, outputscale 1, noise 0.1
-        (standardised-rating units, i.e. rating units as the rating std falls back to
-        1), or the medians exp(loc) of the ``hyperpriors`` given. Far from the rated
-        outcomes σ(o)/√β is then √(1 + 1/0.1) ≈ 3.3, near them it shrinks.
-        """
-        d = self.outcome_dim
-        start: dict[str, Any] = {
-            "lengthscale": np.full(d, math.sqrt(d) * 0.5),
-            "outputscale": 1.0,
-            "noise": 0.1,
-        }
-        for name, (loc, _) in self.hyperpriors.items():
-            start[name] = np.full(d, math.exp(loc)) if name == "lengthscale" else math.exp(loc)
-        self._set_internal(start["lengthscale"], start["outputscale"], start["noise"])
-        self._gp.train()
-        self._likelihood.train()
-        with torch.no_grad(), gpytorch.settings.max_cholesky_size(10**6):
-            value = float(mll(self._gp(x), y))
-        self._gp.eval()
-        self._likelihood.eval()
-        self._fitted = True
-        self._cache = None
-        value_txt = f"{float(self._y[0]):.6g}"
-        warnings.warn(
-            f"fit: all {self.n_ratings} ratings are equal ({value_txt}); ML-II would claim "
-            "certainty everywhere, so default hyper-parameters are kept "
-            f"(outputscale {self.outputscale:.3g}, noise {self.noise:.3g} rating units²)",
-            DegenerateRatingsWarning,
-            stacklevel=3,
-        )
-        out = {k: v for k, v in self._raw_hyperparameters().items()}
-        out["mll"] = value
-        return out
-
-    def _fit_torch_lbfgs(
-        self, mll: gpytorch.mlls.ExactMarginalLogLikelihood, x: torch.Tensor, y: torch.Tensor
-    ) -> None:
-        params = [p for p in mll.parameters() if p.requires_grad]
-        opt = torch.optim.LBFGS(
-            params,
-            lr=1.0,
-            max_iter=self.max_iter,
-            line_search_fn="strong_wolfe",
-            tolerance_grad=1e-6,
-            tolerance_change=1e-10,
-        )
-
-        def closure() -> torch.Tensor:
-            opt.zero_grad()
-            loss = -mll(self._gp(x), y)
-            loss.backward()
-            return loss
-
-        opt.step(closure)
-
-    def _state(self) -> dict[str, torch.Tensor]:
-        ls, os_, noise = self._internal()
-        return {
-            "lengthscale": ls,
-            "outputscale": torch.tensor(os_),
-            "noise": torch.tensor(noise),
-        }
-
-    def _load_state(self, state: dict[str, torch.Tensor]) -> None:
-        self._set_internal(state["lengthscale"], float(state["outputscale"]), float(state["noise"]))
 
     # ------------------------------------------------------------ prediction
     def _kernel(self, z1: torch.Tensor, z2: torch.Tensor) -> torch.Tensor:
@@ -870,12 +549,15 @@ class GPRewardModel(Answers):
         os_ = self._internal()[1]
         return torch.full((len(z),), os_, dtype=self.dtype, device=self.device)
 
-    def _factor(self) -> tuple[torch.Tensor, torch.Tensor] | None:
-        """Cached (L, α) with L Lᵀ = K + βI and α = (K + βI)⁻¹ y (internal units)."""
+    def _factor(self) -> tuple[torch.Tensor, torch.Tensor] | _Inducing | None:
+        """Cached (L, α) with L Lᵀ = K + βI and α = (K + βI)⁻¹ y (internal units), or
+        the inducing posterior's factors (:meth:`_weight_space`)."""
         if self.n_ratings == 0 and self.n_comparisons == 0:
             return None
         if self._cache is None and self._general():
             self._cache = self._general_factor()
+        if self._cache is None and self._weight_space():
+            self._cache = self._inducing_factor_dtc()
         if self._cache is None:
             z = self._scale_x(self._x)
             _, _, noise = self._internal()
@@ -886,6 +568,45 @@ class GPRewardModel(Answers):
             alpha = torch.cholesky_solve(self._scaled_y()[:, None], chol).squeeze(-1)
             self._cache = (chol, alpha)
         return self._cache
+
+    # ----------------------------------------------------- inducing points
+    @property
+    def uses_inducing(self) -> bool:
+        """Whether the posterior is the inducing-point one (see ``method``)."""
+        return self._weight_space()
+
+    def _weight_space(self) -> bool:
+        """Whether the posterior is the inducing (DTC) one rather than exact."""
+        if self.method == "exact" or self._general():
+            return False
+        return self.method == "inducing" or self.n_ratings > self.max_exact
+
+    def _inducing_factor_dtc(self) -> _Inducing:
+        """Inducing points among the rated outcomes and the DTC factors on them."""
+        z = self._scale_x(self._x)
+        os_, noise = self._internal()[1], self._internal()[2]
+        idx = greedy_inducing(z, self._kernel, self.n_inducing, os_)
+        points = z[idx]
+        post = low_rank_posterior(
+            self._kernel(points, points), self._kernel(points, z), self._scaled_y(), noise
+        )
+        return _Inducing(points, post)
+
+    def _check_inducing(self, names: Any = None, comparisons: bool = False) -> None:
+        """Refuse answers the inducing posterior does not model, before any is kept."""
+        if self.method != "inducing":
+            return
+        several = (
+            names is not None
+            and self.rater_model != "pooled"
+            and (len(set(names) | set(self._rater_list)) > 1)
+        )
+        if comparisons or several:
+            what = "comparisons" if comparisons else "ratings of several raters"
+            raise ConfigurationError(
+                f"method: 'inducing' takes ratings of one rater, not {what}; use "
+                "method='auto' (exact for these answers) or 'exact'"
+            )
 
     def _offset(self, x: Any) -> float | torch.Tensor:
         """The prior mean of a rating of each checked input ``x`` (ȳ for every outcome)."""
@@ -909,19 +630,26 @@ class GPRewardModel(Answers):
             mean = torch.zeros(n, dtype=self.dtype, device=self.device) + offset
             var = self._prior_variance(z) * self._y_std**2 if with_var else None
             return mean, var, None
-        chol, alpha = factor
         general = self._general()
-        zx = None if general else self._scale_x(self._x)
+        inducing = isinstance(factor, _Inducing)
+        if inducing:
+            rows, alpha = factor.points, factor.posterior.weights
+        else:
+            chol, alpha = factor
+            rows = None if general else self._scale_x(self._x)
         obs = self._observations() if general else None  # built once for all chunks
         scale = self._row_scale() if general else None
         means, variances, factors = [], [], []
         for start in range(0, n, _PREDICT_CHUNK):
             zc = z[start : start + _PREDICT_CHUNK]
-            # (n_obs, chunk): ratings (and comparisons) x candidates
-            kxo = self._general_cross(zc, obs, scale) if general else self._kernel(zx, zc)
+            # (n_obs, chunk): ratings (and comparisons), or inducing points, x candidates
+            kxo = self._general_cross(zc, obs, scale) if general else self._kernel(rows, zc)
             means.append(kxo.T @ alpha)
             if with_var or keep_factor:
-                v = torch.linalg.solve_triangular(chol, kxo, upper=False)
+                if inducing:
+                    v = factor.posterior.root @ kxo
+                else:
+                    v = torch.linalg.solve_triangular(chol, kxo, upper=False)
                 if with_var:
                     variances.append((self._prior_variance(zc) - (v * v).sum(0)).clamp_min(0.0))
                 if keep_factor:
@@ -1040,6 +768,9 @@ class GPRewardModel(Answers):
             state["config"]["rater_model"] = self.rater_model
         if self.comparison_noise_init != 1.0:
             state["config"]["comparison_noise"] = self.comparison_noise_init
+        for key, default in _SCALING_DEFAULTS.items():
+            if getattr(self, key) != default:
+                state["config"][key] = getattr(self, key)
         answers = self._answers_state()
         if answers is not None:
             state["answers"] = answers

@@ -28,7 +28,9 @@ from arl_wrappers.errors import (
 from arl_wrappers.model_state import _state_array
 from arl_wrappers.model_state import validate_state as _validate_state
 from arl_wrappers.reward_model import (
+    _SCALING_DEFAULTS,
     MAX_ABS,
+    METHODS,
     GPRewardModel,
     _ExactGP,
 )
@@ -37,7 +39,6 @@ from arl_wrappers.step_batch import StepBatch
 __all__ = ["StepBatch", "StepRewardModel"]
 
 _AGGREGATES = ("sum", "mean")
-_METHODS = ("auto", "exact", "inducing")
 #: kernel entries per block when the exact episode kernel is summed blockwise
 _BLOCK = 2**22
 #: relative jitter on K_ZZ of the inducing construction
@@ -209,23 +210,18 @@ class StepRewardModel(GPRewardModel):
     ) -> None:
         if not isinstance(aggregate, str) or aggregate not in _AGGREGATES:
             raise ConfigurationError(f"aggregate: expected one of {_AGGREGATES}, got {aggregate!r}")
-        if not isinstance(method, str) or method not in _METHODS:
-            raise ConfigurationError(f"method: expected one of {_METHODS}, got {method!r}")
-        if isinstance(n_inducing, bool) or not isinstance(n_inducing, int) or n_inducing < 1:
-            raise ConfigurationError(f"n_inducing: expected an int >= 1, got {n_inducing!r}")
-        if "outcome_dim" in kwargs:
-            raise ConfigurationError("outcome_dim: a StepRewardModel takes step_dim")
+        for key in ("outcome_dim", "max_exact", "fit_ratings"):
+            if key in kwargs:  # GPRewardModel's, not a step model's (see fit_steps)
+                raise ConfigurationError(f"{key}: not an argument of StepRewardModel")
         if step_dim is not None and (
             isinstance(step_dim, bool) or not isinstance(step_dim, int | np.integer) or step_dim < 1
         ):
             raise ConfigurationError(f"step_dim: expected None or an int >= 1, got {step_dim!r}")
         self.aggregate = aggregate
-        self.method = method
-        self.n_inducing = int(n_inducing)
         if isinstance(fit_steps, bool) or not isinstance(fit_steps, int) or fit_steps < 1:
             raise ConfigurationError(f"fit_steps: expected an int >= 1, got {fit_steps!r}")
         self.fit_steps = int(fit_steps)
-        self._kwargs = dict(kwargs)
+        self._kwargs = dict(kwargs, method=method, n_inducing=n_inducing)
         self._inducing: torch.Tensor | None = None  # (M, p) scaled, frozen between fits
         self._reservoir: np.ndarray | None = None  # (≤ _RESERVOIR, p) raw observed steps
         self._reservoir_seen = 0
@@ -234,7 +230,7 @@ class StepRewardModel(GPRewardModel):
         if step_dim is not None:
             self._build(int(step_dim))
         else:  # the dimension comes with the first episodes (see _build)
-            GPRewardModel.__init__(self, 1, **kwargs)  # checks the keyword arguments
+            GPRewardModel.__init__(self, 1, **self._kwargs)  # checks the keyword arguments
             self.outcome_dim = None  # type: ignore[assignment]
             self._x = StepBatch(
                 torch.empty(0, 1, dtype=self.dtype), torch.empty(0, dtype=torch.long)
@@ -560,6 +556,14 @@ class StepRewardModel(GPRewardModel):
         return out.mul_(os_)
 
     # ------------------------------------------------------------------- fit
+    def _weight_space(self) -> bool:
+        """Never: a step model's inducing construction replaces the step kernel (Nyström
+        embeddings, :meth:`_embed`) and keeps the exact posterior over episodes."""
+        return False
+
+    def _check_inducing(self, names: Any = None, comparisons: bool = False) -> None:
+        """Every answer is modelled (comparisons as signed episodes)."""
+
     def _use_inducing(self) -> bool:
         if self.method == "exact":
             return False
@@ -715,6 +719,8 @@ class StepRewardModel(GPRewardModel):
         if self.outcome_dim is None:
             raise NotFittedError("state_dict: the model has seen no episodes yet")
         state = super().state_dict()
+        for key in _SCALING_DEFAULTS:  # kept in the step part
+            state["config"].pop(key, None)
         state["step"] = {
             "aggregate": self.aggregate,
             "method": self.method,
@@ -780,7 +786,7 @@ def _validate_step_state(state: Any, step_dim: int | None) -> dict[str, Any]:
         raise StoreError(
             f"state: step expected the keys {sorted(keys)}, got {sorted(map(str, step))}"
         )
-    if step["aggregate"] not in _AGGREGATES or step["method"] not in _METHODS:
+    if step["aggregate"] not in _AGGREGATES or step["method"] not in METHODS:
         raise StoreError("state: step aggregate/method not recognised")
     for key in ("n_inducing", "fit_steps"):
         n_ind = step[key]

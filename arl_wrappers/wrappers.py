@@ -1,34 +1,8 @@
-"""Gymnasium wrappers that turn episodes into outcome records, and rewards into μ(o).
+"""Gymnasium wrappers: episodes into outcome records, rewards into μ(o) (docs/integrations.md).
 
-Two wrappers, one concept each:
-
-- :class:`OutcomeWrapper` (env side; safe in subprocesses: it holds no reward model)
-  records each episode's trajectory and, at the episode's last step (terminated or
-  truncated), puts an :class:`~arl_wrappers.Episode` in ``info["arl_episode"]``:
-  the outcome o = φ(τ), a unique id, the env's own return (monitoring only), the
-  trajectory, and a :class:`~arl_wrappers.Replay` handle (reset seed + actions, and
-  the MuJoCo ``qpos``/``qvel`` after the reset where there is one). The agent does not
-  see the task reward: the wrapper's reward is 0.0 (``env_reward=True`` passes the
-  env's reward through), the env's own reward stays in ``info["arl_env_reward"]``.
-  Trainer-side integrations read the records and write μ(o) into what the agent
-  trains on: :class:`~arl_wrappers.ActiveRewardCallback` (SB3 buffers) or
-  :class:`ActiveRewardVecEnvWrapper` (SB3 VecEnv rewards).
-- :class:`ActiveRewardWrapper` — the one line for a single in-process env: it emits
-  the same records as :class:`OutcomeWrapper` (they share a private base class), also
-  holds the learner, calls its query loop every ``update_every`` finished episodes,
-  and rewards the episode's last step with μ(o_episode) (0 at every other step: a
-  sparse terminal reward).
-
-:class:`ActiveRewardVecEnvWrapper` (SB3 ``VecEnvWrapper``; needs stable-baselines3,
-imported lazily through the module ``__getattr__``) does the same relabelling on the
-trainer side of a ``DummyVecEnv``/``SubprocVecEnv`` whose sub-envs are wrapped with
-:class:`OutcomeWrapper`, reading ``infos[i]["arl_episode"]``.
-
-Ordering with other wrappers: :class:`OutcomeWrapper` must see the episode end, so
-``TimeLimit`` belongs *inside* it (``gym.make`` puts it there). Keys of other wrappers
-(``episode`` of ``RecordEpisodeStatistics``/``Monitor``) are left alone; a
-``RecordEpisodeStatistics`` inside records the env's true return, one outside the
-reward the agent sees.
+:class:`OutcomeWrapper` (env side, no reward model) and :class:`ActiveRewardWrapper` (the
+one line for an in-process env); ``ActiveRewardVecEnvWrapper`` (SB3) is re-exported from
+:mod:`arl_wrappers.sb3` on first use.
 """
 
 from __future__ import annotations
@@ -42,7 +16,7 @@ from typing import TYPE_CHECKING, Any, SupportsFloat
 
 import numpy as np
 
-from arl_wrappers._optional import GYM_EXTRAS, optional_imports, require
+from arl_wrappers._optional import GYM_EXTRAS, optional_imports
 
 with optional_imports(GYM_EXTRAS, feature="arl_wrappers.wrappers (the Gymnasium wrappers)"):
     import gymnasium as gym
@@ -619,126 +593,11 @@ def finished_episodes(infos: Any, info_key: str = EPISODE_KEY) -> list[tuple[int
 
 
 # ---------------------------------------------------------------- SB3 (lazy)
-_VEC_DOC = """Trainer-side relabelling of an SB3 VecEnv whose sub-envs carry OutcomeWrapper.
-
-    The reward the agent sees is μ(o_episode) at each episode's last step and 0.0 at
-    every other step (with a StepRewardModel learner: μ_f(ψ_t) at every step, from the
-    sub-envs' ``info["arl_step"]``); μ comes from the learner in the trainer process (the reward
-    model never travels to ``SubprocVecEnv`` workers). Every ``update_every``
-    episodes finished across all sub-envs form an iteration: ``learner.update(...)``
-    runs before the rewards of that step are computed. With ``auto_update=False`` the
-    model is only read (updates left to the caller or a callback).
-
-    The rewards are computed when the step happens; rewards already stored in an
-    agent's buffer are not revisited (that is what
-    :class:`~arl_wrappers.ActiveRewardCallback` does). Place it below ``VecNormalize``
-    so that normalisation sees μ(o).
-
-    Args:
-        venv: the SB3 VecEnv (its sub-envs wrapped with :class:`OutcomeWrapper`).
-        learner: the :class:`~arl_wrappers.ActiveRewardLearner`.
-        update_every: finished episodes per learner iteration (default: 10).
-        policy_update: surrogate policy update for EPD (default
-            :class:`~arl_wrappers.acquisition.REPSPolicyUpdate`).
-        auto_update: run the query loop from inside ``step_wait``.
-        info_key: the info key of the episode records.
-
-    Attributes:
-        pending: ``(env index, Episode)`` of the iteration in progress.
-        last_queries: the queries of the latest update.
-    """
-
-_VEC_CLASS: type | None = None
-
-
-def _vec_env_wrapper_class() -> type:
-    """Define the SB3 ``VecEnvWrapper`` subclass on first use (SB3 imported here)."""
-    global _VEC_CLASS
-    if _VEC_CLASS is not None:
-        return _VEC_CLASS
-    vec_env = require(
-        "stable_baselines3.common.vec_env", "sb3", feature="ActiveRewardVecEnvWrapper"
-    )
-    VecEnvWrapper = vec_env.VecEnvWrapper
-
-    class ActiveRewardVecEnvWrapper(VecEnvWrapper):
-        __doc__ = _VEC_DOC
-
-        def __init__(
-            self,
-            venv: Any,
-            learner: ActiveRewardLearner,
-            update_every: int = 10,
-            policy_update: PolicyUpdate | None = None,
-            auto_update: bool = True,
-            info_key: str = EPISODE_KEY,
-        ) -> None:
-            super().__init__(venv)
-            if not isinstance(update_every, int) or update_every < 1:
-                raise ConfigurationError(
-                    f"update_every: expected an int >= 1, got {update_every!r}"
-                )
-            self.learner = learner
-            self.update_every = update_every
-            self.policy_update = policy_update if policy_update is not None else REPSPolicyUpdate()
-            self.auto_update = bool(auto_update)
-            self.info_key = info_key
-            self.pending: list[tuple[int, Episode]] = []
-            self.last_queries: list[Query] = []
-
-        def reset(self) -> Any:
-            return self.venv.reset()
-
-        def update(self) -> list[Query]:
-            """Run the query loop over the pending episodes now; clears them."""
-            episodes, self.pending = [ep for _, ep in self.pending], []
-            if episodes:
-                self.last_queries = self.learner.update(episodes, policy_update=self.policy_update)
-            return self.last_queries
-
-        def step_wait(self) -> Any:
-            obs, _, dones, infos = self.venv.step_wait()
-            missing = [i for i in np.flatnonzero(dones) if self.info_key not in infos[i]]
-            if missing:
-                raise ConfigurationError(
-                    f"venv: sub-env {missing[0]} finished an episode without "
-                    f"info[{self.info_key!r}]: wrap each sub-env with "
-                    "arl_wrappers.OutcomeWrapper (inside any TimeLimit-like wrapper "
-                    "that ends episodes)"
-                )
-            rewards = np.zeros(self.num_envs, dtype=np.float32)
-            finished = finished_episodes(infos, self.info_key)
-            for i, ep in finished:
-                if self.auto_update:
-                    self.pending.append((i, ep))
-                    if len(self.pending) >= self.update_every:
-                        self.update()
-            if getattr(self.learner, "per_step", False):  # dense: μ_f(ψ_t) in every env
-                missing = [i for i, info in enumerate(infos) if STEP_KEY not in info]
-                if missing:
-                    raise ConfigurationError(
-                        f"venv: sub-env {missing[0]} gave no info[{STEP_KEY!r}]: a "
-                        "StepRewardModel learner needs OutcomeWrapper(step_features=...)"
-                    )
-                psi = np.stack([np.asarray(info[STEP_KEY]) for info in infos])
-                rewards[:] = self.learner.step_reward(psi)
-                for i, _ in finished:
-                    rewards[i] += self.learner.model.episode_offset
-                return obs, rewards, dones, infos
-            if finished:
-                idx = [i for i, _ in finished]
-                mu = self.learner.rewards_for([ep for _, ep in finished])
-                rewards[idx] = mu
-            return obs, rewards, dones, infos
-
-    ActiveRewardVecEnvWrapper.__module__ = __name__
-    _VEC_CLASS = ActiveRewardVecEnvWrapper
-    return _VEC_CLASS
-
-
 def __getattr__(name: str) -> Any:
-    if name == "ActiveRewardVecEnvWrapper":
-        return _vec_env_wrapper_class()
+    if name == "ActiveRewardVecEnvWrapper":  # defined with SB3 in arl_wrappers.sb3
+        from arl_wrappers.sb3 import ActiveRewardVecEnvWrapper
+
+        return ActiveRewardVecEnvWrapper
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 

@@ -81,6 +81,10 @@ def test_batched_epd_matches_naive(seed, n, m, d, epsilon, variant, separate_sam
     acq = EPD(strategy=strategy, remove_human_noise=remove, epsilon=epsilon)
     batched = acq.score(model, candidates, samples=samples if separate_samples else None)
     ref = naive_epd(model, candidates, samples, epsilon, OFFSETS[variant])
+    # A base weight below float64's range (e.g. log weight -1855 for a sample far below
+    # the others) makes the naive reference, which takes logs of weights, infinite; the
+    # batched EPD keeps exact logs (HEAD's code gives the same numbers there).
+    assume(np.isfinite(ref).all())
     np.testing.assert_allclose(batched.numpy(), ref, rtol=1e-6, atol=1e-9)
     assert torch.all(batched >= 0)
 
@@ -112,6 +116,36 @@ def test_epd_chunking_does_not_change_scores():
     whole = EPD().score(model, cand)
     chunked = EPD(max_elements=2 * 40 * 3).score(model, cand)  # 3 columns per chunk
     torch.testing.assert_close(whole, chunked, rtol=1e-12, atol=1e-15)
+
+
+def test_epd_on_worker_threads_matches_one_thread_and_the_generic_path():
+    """The fused path's chunks shared among worker threads (arl_wrappers._parallel) give
+    the one-thread numbers; the generic rank_one_kl path agrees with it."""
+    from arl_wrappers import acquisition as acquisition_module
+
+    rng = np.random.default_rng(12)
+    model = make_model(rng)
+    cand = torch.as_tensor(rng.uniform(-1, 1, size=(300, 3)))
+    samples = torch.as_tensor(rng.uniform(-1, 1, size=(120, 3)))
+    threads = torch.get_num_threads()
+    old = acquisition_module._MIN_CHUNK_COLUMNS
+    try:
+        acquisition_module._MIN_CHUNK_COLUMNS = 8  # several chunks per worker
+        torch.set_num_threads(1)
+        one = EPD().score(model, cand)
+        one_s = EPD().score(model, cand, samples=samples)
+        torch.set_num_threads(2)
+        two = EPD().score(model, cand)
+        two_s = EPD().score(model, cand, samples=samples)
+        assert torch.get_num_threads() == 2  # the caller's setting is restored
+    finally:
+        acquisition_module._MIN_CHUNK_COLUMNS = old
+        torch.set_num_threads(threads)
+    torch.testing.assert_close(one, two, rtol=1e-9, atol=1e-14)
+    torch.testing.assert_close(one_s, two_s, rtol=1e-9, atol=1e-14)
+    update = REPSPolicyUpdate(0.5)
+    generic = EPD().score(model, cand, policy_update=lambda r: update(r))
+    torch.testing.assert_close(one, generic, rtol=1e-8, atol=1e-12)
 
 
 def test_epd_accepts_any_policy_update_callable():

@@ -347,9 +347,9 @@ def test_logging_queries_and_progress_bar(progress_bar):
 
 
 def test_info_key_agrees_with_the_wrappers():
-    from arl_wrappers import epd_callback, wrappers
+    from arl_wrappers import sb3, wrappers
 
-    assert epd_callback.EPISODE_KEY == wrappers.EPISODE_KEY == "arl_episode"
+    assert sb3.EPISODE_KEY == wrappers.EPISODE_KEY == "arl_episode"
 
 
 def test_clear_errors():
@@ -497,7 +497,7 @@ def test_monitor_inside_the_wrapper_records_the_true_return():
 def test_docstring_examples():
     import doctest
 
-    import arl_wrappers.epd_callback as module
+    import arl_wrappers.sb3 as module
 
     result = doctest.testmod(module, optionflags=doctest.ELLIPSIS)
     assert result.attempted > 0 and result.failed == 0

@@ -75,6 +75,21 @@ def test_torchrl_ppo(capsys):
     assert result["iterations"] == 2 and result["queries"] >= 1  # the prior is uncertain
 
 
+def test_torchrl_ray(capsys):
+    pytest.importorskip("torchrl")
+    pytest.importorskip("ray", reason="ray is not installed (pip install -e '.[ray]')")
+    import ray
+
+    assert not ray.is_initialized()  # the example starts (and stops) its own local Ray
+    ex = load("torchrl_ray")
+    args = ex.Args(iterations=2, workers=1, num_cpus=1, horizon=10, epochs=1, eval_episodes=1)
+    result = ex.main(args)
+    out = capsys.readouterr().out
+    assert out.count("iter ") == 2 and "queries used:" in out
+    assert result["iterations"] == 2 and result["queries"] >= 1  # the prior is uncertain
+    assert not ray.is_initialized()  # the collector stopped the Ray it started
+
+
 def test_sb3_sac_pendulum_step_model(capsys):
     ex = load("sb3_sac_pendulum")
     args = ex.Args(

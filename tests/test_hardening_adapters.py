@@ -425,7 +425,7 @@ def _blocked_import(
         ("arl_envs", "gymnasium", "envs", "gymnasium", None),
         ("arl_envs._mujoco", "mujoco", "envs", "mujoco", "arl_envs._mujoco"),
         ("arl_wrappers.wrappers", "gymnasium", "sb3", "gymnasium", None),
-        ("arl_wrappers.epd_callback", "stable_baselines3", "sb3", "stable-baselines3", None),
+        ("arl_wrappers.sb3", "stable_baselines3", "sb3", "stable-baselines3", None),
         ("arl_wrappers.ui.server", "fastapi", "ui", "fastapi", None),
         ("arl_wrappers.policy_search.episodic", "gymnasium", "sb3", "gymnasium", None),
     ],

@@ -347,6 +347,51 @@ def test_reps_rank_one_kl_greedy_constant_and_large_steps():
     np.testing.assert_allclose(kl[:, 1], 0.0, atol=1e-12)
 
 
+def test_reps_rank_one_kl_threads_and_the_series_fallbacks():
+    """Blocks shared among threads give the same bits; rows the series bound does not
+    certify (a short series) go through the second pass and the general solver."""
+    rng = np.random.default_rng(11)
+    N, J = 60, 25
+    mean = rng.normal(1000.0, 100.0, N)
+    directions = rng.uniform(0, 1, (J, N)) ** 2
+    steps = rng.normal(0, 30.0, (2, J))
+    rows = torch.as_tensor(mean + steps[:, :, None] * directions[None]).reshape(-1, N)
+    log_base = reps_log_weights(mean, 0.5).numpy()
+    ref = _kl_rows(reps_log_weights(rows, 0.5).numpy(), log_base).reshape(2, J)
+    bad = directions.copy()
+    bad[3, 5] = np.nan
+    threads = torch.get_num_threads()
+    old_block, old_order = reps_module._BLOCK_ELEMENTS, reps_module._SERIES_ORDER
+    solve = reps_module._kl_solution
+    try:
+        reps_module._BLOCK_ELEMENTS = 2 * N  # one column per block
+        torch.set_num_threads(1)
+        one = reps_rank_one_kl(mean, directions, steps, 0.5)
+        torch.set_num_threads(2)
+        two = reps_rank_one_kl(mean, directions, steps, 0.5)
+        assert torch.get_num_threads() == 2  # the caller's setting is restored
+        with pytest.raises(ValueRangeError, match="directions"):
+            reps_rank_one_kl(mean, bad, steps, 0.5)
+        assert torch.get_num_threads() == 2
+        calls = []
+
+        def counted(R, *args):
+            calls.append(R.shape[0])
+            return solve(R, *args)
+
+        reps_module._kl_solution = counted
+        reps_module._SERIES_ORDER = 2  # certifies few rows at the first pass
+        short = reps_rank_one_kl(mean, directions, steps, 0.5)
+    finally:
+        reps_module._kl_solution = solve
+        reps_module._BLOCK_ELEMENTS, reps_module._SERIES_ORDER = old_block, old_order
+        torch.set_num_threads(threads)
+    assert torch.equal(one, two)  # each block's operations run on one thread either way
+    np.testing.assert_allclose(one.numpy(), ref, rtol=1e-8, atol=1e-12)
+    np.testing.assert_allclose(short.numpy(), ref, rtol=1e-8, atol=1e-12)
+    assert calls and 0 < sum(calls) <= 2 * J
+
+
 def test_reps_rank_one_kl_bad_inputs_name_the_argument():
     mean, d, s = np.zeros(4) + [0, 1, 2, 3], np.ones((2, 4)), np.ones((1, 2))
     cases = [

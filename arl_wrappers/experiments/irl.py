@@ -122,7 +122,7 @@ class MaxEntIRL:
 def run_irl(task: Any, exp: Any, method: Any, seed: int, quick: bool) -> list[dict[str, Any]]:
     """MaxEnt IRL from ``method.max_queries`` demonstrations, then REPS on its reward."""
     from arl_envs.via_points import imperfect_demonstrations
-    from arl_wrappers.experiments.runner import train_agent
+    from arl_wrappers.experiments.training import train_agent
     from arl_wrappers.policy_search import GaussianPolicy
 
     env = task.make_env()

@@ -147,7 +147,9 @@ from arl_wrappers.policy_search.policies import (
 )
 from arl_wrappers.policy_search.reps import (
     DEFAULT_ETA_MIN,
+    RankOneSolver,
     creps_log_weights,
+    rank_one_solver,
     reps_log_weights,
     reps_rank_one_kl,
 )
@@ -304,9 +306,9 @@ class REPSUpdate:
         """``KL(w(mean + steps[p, j] directions[j]) || w(mean))``, (P, J) nats.
 
         The divergences EPD takes (see :func:`rank_one_kl`): for episodic REPS the
-        fused solver :func:`~arl_wrappers.policy_search.reps_rank_one_kl` (warm-started,
-        about two passes over the rows), else the generic path through
-        :meth:`log_weights`.
+        fused solver :func:`~arl_wrappers.policy_search.reps_rank_one_kl` (a
+        second-order warm start and one exponential pass over the rows), else the
+        generic path through :meth:`log_weights`.
 
         Args:
             mean: (N,) base rewards; directions: (J, N); steps: (P, J).
@@ -315,6 +317,14 @@ class REPSUpdate:
             self._check(torch.as_tensor(mean)[None, :])
             return reps_rank_one_kl(mean, directions, steps, self.epsilon, eta_min=self.eta_min)
         return rank_one_kl(self.log_weights, mean, directions, steps)
+
+    def rank_one_solver(self, mean: Any) -> RankOneSolver | None:
+        """The fused solver behind :meth:`rank_one_kl` around ``mean`` (N,), reusable over
+        blocks of directions (and threads); None for C-REPS, which has no fused path."""
+        if self.features is not None:
+            return None
+        self._check(torch.as_tensor(mean)[None, :])
+        return rank_one_solver(mean, self.epsilon, eta_min=self.eta_min)
 
     def solve(self, rewards: Any) -> dict[str, Any]:
         """Weights and multipliers for rewards (N,) (or (B, N)).

@@ -3,6 +3,13 @@
 Run: ``python -m benchmarks.speed.bench_epd`` (from the repository root).
 Goals (issue 3): batched ≥ 100× the naive loop at N = 1000, n = 200; EPD over
 N = 10,000 candidates < 30 s with memory bounded by chunking (peak RSS reported).
+Targets of issue 18, in one run: ``python -m benchmarks.speed.bench_epd --issue18 true``
+(2 torch threads; N = 1000, n = 200 with the whole naive loop alongside: ≥ 300× the
+naive loop and within 3× of the arithmetic floor; N = 10,000, n = 200 in ≤ 2 s, its
+floor printed too); the script prints each target met or missed.
+
+``--device cuda`` (the default where CUDA is available) runs the batched EPD and the
+floor on the GPU; the naive loop is CPU code and is skipped there.
 
 The naive loop (``arl_wrappers._reference.naive_epd``) refits per candidate and solves
 each REPS dual with SciPy; where it would take longer than ``--naive-budget`` seconds it
@@ -10,20 +17,23 @@ is timed on a subset of candidates and extrapolated linearly (it is a loop over
 candidates, each costing the same), which the table marks with ``~``.
 
 Both arms run with the same number of torch threads (``--threads``; SciPy's root
-finder in the naive loop is single-threaded either way).
+finder in the naive loop is single-threaded either way). The load average of the
+machine is printed before and after (timings on a shared machine vary with it).
 
 The arithmetic floor (printed per N): the work no EPD implementation can skip — the
 ``N x N`` posterior covariance block (``2 n N^2`` flops of its ``V^T V`` product plus the
 kernel's ``N^2`` exponentials) and one exponential per fantasised weight (``P N^2``: even
 with the optimal temperatures known, every weight must be formed once) — timed at the
 rates this machine measures in the same run for a matrix product of the same shape and
-for ``exp`` over a cache-sized block.
+for ``exp`` over a cache-sized block. For large N the product is timed on blocks of
+columns (the same flops, at most 2**24 output elements at a time).
 """
 
 from __future__ import annotations
 
 import contextlib
 import multiprocessing as mp
+import os
 import statistics
 import time
 from dataclasses import dataclass, field
@@ -58,6 +68,18 @@ class Args:
     )
     threads: int = field(default=0, metadata={"help": "torch threads (0: torch's default)"})
     seed: int = field(default=0, metadata={"help": "data seed"})
+    issue18: bool = field(
+        default=False,
+        metadata={
+            "help": "the issue-18 configuration: 2 threads, N=1000 n=200 with the whole "
+            "naive loop, N=10,000 n=200; prints the targets met or missed"
+        },
+    )
+
+
+#: issue 18's targets: ratio to the naive loop (N = 1000, n = 200), batched / floor
+#: there, and seconds of EPD at N = 10,000, n = 200 (2 torch threads)
+ISSUE18 = {"ratio": 300.0, "floor": 3.0, "large_s": 2.0}
 
 
 def problem(n_ratings: int, n: int, d: int, seed: int, device: str):
@@ -86,6 +108,7 @@ def time_batched(model, cand, epsilon, repeats) -> tuple[float, torch.Tensor]:
 
 
 def time_naive(model, cand, epsilon, budget) -> tuple[float, bool, np.ndarray]:
+    """Seconds of the naive loop (extrapolated from 10 candidates beyond ``budget``)."""
     n = cand.shape[0]
     probe = min(n, 10)
     t0 = time.perf_counter()
@@ -118,9 +141,10 @@ def floor_seconds(n: int, n_ratings: int, p: int, device: str) -> tuple[float, f
     """
     cuda = device.startswith("cuda")
     a = torch.randn(n_ratings, n, dtype=torch.float64, device=device)
-    out = torch.empty(n, n, dtype=torch.float64, device=device)
-    t_mm = _median_time(lambda: torch.mm(a.T, a, out=out), 5, cuda)
-    gemm = 2.0 * n_ratings * n * n / t_mm
+    cols = min(n, max(1, 2**24 // n))  # N x N output in blocks of columns beyond 2**24
+    out = torch.empty(n, cols, dtype=torch.float64, device=device)
+    t_mm = _median_time(lambda: torch.mm(a.T, a[:, :cols], out=out), 5, cuda)
+    gemm = 2.0 * n_ratings * n * cols / t_mm
     block = torch.rand(2**17, dtype=torch.float64, device=device)
     buf = torch.empty_like(block)
     reps = max(1, (p + 1) * n * n // block.numel())
@@ -170,32 +194,44 @@ def _large(
 
 
 def main(args: Args) -> None:
+    if args.issue18:
+        args.device, args.threads = "cpu", 2
+        args.n_candidates, args.n_ratings = [1000], [200]
+        args.large_n, args.naive_budget = 10_000, max(args.naive_budget, 900.0)
     if args.threads:
         torch.set_num_threads(args.threads)
+    on_cpu = args.device == "cpu"
     print(
         f"device={args.device} torch threads={torch.get_num_threads()} d={args.dim} "
-        f"epsilon={args.epsilon}"
+        f"epsilon={args.epsilon}; load average {_load()}"
     )
     print(
         f"{'N':>6} {'n':>5} {'batched s':>10} {'naive s':>10} {'ratio':>9} {'max rel err':>12} "
         f"{'floor s':>9} {'/floor':>7}"
     )
-    rates = []
+    rates, rows = [], {}
     for n in args.n_candidates:
         for m in args.n_ratings:
             model, cand = problem(m, n, args.dim, args.seed, args.device)
             t_b, scores = time_batched(model, cand, args.epsilon, args.repeats)
-            t_n, extrapolated, ref = time_naive(model, cand, args.epsilon, args.naive_budget)
+            if on_cpu:
+                t_n, extrapolated, ref = time_naive(model, cand, args.epsilon, args.naive_budget)
+            else:  # the naive loop is CPU code
+                t_n, extrapolated, ref = float("nan"), False, np.array([])
             floor, gemm, exp_rate = floor_seconds(n, m, 2, args.device)
             rates.append((gemm, exp_rate))
+            rows[(n, m)] = (t_n / t_b, t_b / floor, extrapolated)
             mark = "~" if extrapolated else " "
             if ref.size:
                 err = float(np.max(np.abs(scores.cpu().numpy() - ref) / np.maximum(ref, 1e-12)))
                 err_s = f"{err:.1e}"
             else:
                 err_s = "-"
+            naive_s, ratio_s = (
+                (f"{t_n:>9.2f}", f"{t_n / t_b:>8.0f}x") if on_cpu else (f"{'-':>9}", f"{'-':>9}")
+            )
             print(
-                f"{n:>6} {m:>5} {t_b:>10.4f} {mark}{t_n:>9.2f} {t_n / t_b:>8.0f}x {err_s:>12} "
+                f"{n:>6} {m:>5} {t_b:>10.4f} {mark}{naive_s} {ratio_s} {err_s:>12} "
                 f"{floor:>9.4f} {t_b / floor:>6.1f}x"
             )
     print(
@@ -213,13 +249,53 @@ def main(args: Args) -> None:
         p.start()
         t_pred, t_epd, base, extra, gpu = q.get()
         p.join()
+        floor, gemm, exp_rate = floor_seconds(args.large_n, 200, 2, args.device)
         print(
-            f"\nN={args.large_n}, n=200: GP predict {t_pred:.3f} s, EPD {t_epd:.2f} s; "
-            f"RSS before {base:.0f} MiB, peak RSS growth during predict + EPD {extra:.0f} MiB "
-            f"(EPD chunks of {EPD().max_elements} elements = "
-            f"{EPD().max_elements * 8 / 2**20:.0f} MiB per fantasised-means block)"
-            + (f", CUDA peak {gpu:.0f} MiB" if gpu is not None else "")
+            f"\nN={args.large_n}, n=200: GP predict {t_pred:.3f} s, EPD {t_epd:.2f} s "
+            f"(floor {floor:.3f} s: batched / floor {t_epd / floor:.1f}x; gemm {gemm:.1f} "
+            f"GFLOP/s, exp {exp_rate:.2f} Gelem/s); RSS before {base:.0f} MiB, peak RSS "
+            f"growth during predict + EPD {extra:.0f} MiB (EPD chunks of "
+            f"{EPD().max_elements} elements = {EPD().max_elements * 8 / 2**20:.0f} MiB per "
+            "fantasised-means block)" + (f", CUDA peak {gpu:.0f} MiB" if gpu is not None else "")
         )
+        rows["large"] = t_epd
+    print(f"load average {_load()}")
+    if args.issue18:
+        _report_issue18(rows)
+
+
+def _load() -> str:
+    """The 1/5/15-minute load averages (Unix), as text."""
+    try:
+        return ", ".join(f"{x:.2f}" for x in os.getloadavg())
+    except OSError:
+        return "unknown"
+
+
+def _report_issue18(rows: dict) -> None:
+    """Print issue 18's targets, each met or missed, from this run's numbers."""
+    ratio, per_floor, extrapolated = rows[(1000, 200)]
+    large = rows.get("large", float("nan"))
+    checks = [
+        (
+            f"N=1000 n=200: >= {ISSUE18['ratio']:.0f}x the naive loop",
+            ratio >= ISSUE18["ratio"],
+            f"{ratio:.0f}x" + (" (naive extrapolated)" if extrapolated else ""),
+        ),
+        (
+            f"N=1000 n=200: within {ISSUE18['floor']:.0f}x of the floor",
+            per_floor <= ISSUE18["floor"],
+            f"{per_floor:.2f}x",
+        ),
+        (
+            f"N=10000 n=200: EPD <= {ISSUE18['large_s']:.0f} s",
+            large <= ISSUE18["large_s"],
+            f"{large:.2f} s",
+        ),
+    ]
+    print("\nissue 18 targets (2 torch threads):")
+    for name, met, value in checks:
+        print(f"  {name}: {value} -> {'met' if met else 'MISSED'}")
 
 
 if __name__ == "__main__":

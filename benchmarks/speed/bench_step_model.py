@@ -68,6 +68,9 @@ class Args:
     err_steps: int = field(default=50, metadata={"help": "steps per episode of the error check"})
     repeats: int = field(default=3, metadata={"help": "repeats per timing (median reported)"})
     threads: int = field(default=2, metadata={"help": "torch threads"})
+    device: str = field(
+        default="cuda" if torch.cuda.is_available() else "cpu", metadata={"help": "torch device"}
+    )
     seed: int = field(default=0, metadata={"help": "data seed"})
     quick: bool = field(default=False, metadata={"help": "a small smoke run"})
 
@@ -102,7 +105,7 @@ def rated(rng: np.random.Generator, n: int, t: int, p: int) -> tuple[np.ndarray,
 
 def new_model(args: Args, x: np.ndarray, y: np.ndarray, **kw) -> StepRewardModel:
     kw = {"n_inducing": args.n_inducing, "fit_steps": args.fit_steps, **kw}
-    model = StepRewardModel(args.dim, seed=args.seed, **kw)
+    model = StepRewardModel(args.dim, seed=args.seed, device=args.device, **kw)
     model.add(x, y)
     return model
 
@@ -192,6 +195,7 @@ def error_check(args: Args) -> dict[str, object]:
             max_iter=1,
             n_restarts=1,
             seed=args.seed,
+            device=args.device,
         )
         if observed:
             approx.observe(q)

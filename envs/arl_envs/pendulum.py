@@ -1,109 +1,8 @@
 """Pendulum swing-up (Daniel et al. sections 6.2.4, 6.2.5), step-based and episodic.
 
-A rigid pole on an actuated hinge, simulated in MuJoCo, starts hanging down at rest and
-has to be swung up to the upright position and held there. Both swing directions
-(positive and negative ``theta``) solve the task equally well, so the task is
-multi-modal (the paper solves it with HiREPS, which learns both swing-ups).
-
-Model (SI units: m, kg, s, rad, N m)
-------------------------------------
-- Pole: ``POLE_LENGTH = l = 0.5`` m, ``POLE_MASS = m = 10`` kg distributed evenly along
-  it (a thin uniform rod: centre of mass at ``l / 2``, inertia about the pivot
-  ``m l^2 / 3 = 0.833`` kg m^2, given to MuJoCo as an explicit ``inertial``; the
-  drawn capsule has no mass). Gravity 9.81 m/s^2.
-- Angle ``theta`` (rad): ``theta = 0`` hanging down, ``theta = +-pi`` upright; positive
-  ``theta`` is counter-clockwise as seen by the ``front`` camera (the renderer's view).
-  Unwrapped: a full turn adds ``2 pi``.
-- Joint friction: the paper's "friction coefficient of 0.3" is modelled as **viscous
-  damping** ``FRICTION = 0.3`` N m s/rad (MuJoCo joint ``damping``), i.e. a friction
-  torque ``-0.3 dtheta/dt``. Why viscous and not dry (``frictionloss``): a coefficient
-  without a force unit is how friction enters the usual simulated-pendulum equation
-  ``I theta'' = u - b theta' - m g (l/2) sin theta``; a dry friction of 0.3 N m would be
-  1 % of the torque limit and only make the simulation non-smooth. (Either way it is
-  small: at 10 rad/s the viscous torque is 3 N m.)
-- Actuation: the joint torque is limited to ``TORQUE_LIMIT = 30`` N m. The policy
-  commands a joint-angle *target*, tracked by a torque-limited PD servo (a MuJoCo
-  ``position`` actuator with ``forcerange = [-30, 30]``):
-  ``u = clip(KP (theta_des - theta) - KV dtheta/dt, -30, 30)``, ``KP = 150`` N m/rad,
-  ``KV = 10`` N m s/rad (``KP`` above the 24.5 N m/rad gravity stiffness at the top, so a
-  target of ``+-pi`` holds the pole upright). Targets are clamped to ``[-2 pi, 2 pi]``
-  (``TARGET_LIMIT``).
-- Time: ``N_STEPS = T = 250`` control steps (the paper's T) of ``CONTROL_DT = 0.02`` s,
-  i.e. a 5 s episode; physics step ``PHYSICS_TIMESTEP = 0.005`` s (``N_SUBSTEPS = 4``,
-  semi-implicit Euler). Why 0.02 s: 5 s leave room for a pre-swing (a natural half
-  period of the pendulum is 0.58 s), the swing-up and more than three seconds of
-  balancing, so the feature separates "reaches the top and stays" from "reaches it
-  late" or "falls over"; 50 Hz is a usual control rate for such a pendulum.
-  (``CONTROL_DT = 0.01`` s would leave a 2.5 s episode; it is not used.)
-
-**Direct swing-up finding.** The paper states that 30 N m "is insufficient to directly
-swing up the pendulum". With the stated numbers this does not hold for a pole whose mass
-is distributed evenly: the largest static gravity torque (pole horizontal) is
-``m g l / 2 = 24.5`` N m < 30 N m, and a constant torque of 30 N m takes the pole from
-hanging to upright in 0.55 s (reaching the top at 9.6 rad/s); a constant target
-``theta_des = pi`` through the PD servo swings it straight up and holds it there (see
-``tests/test_pendulum.py``). A pre-swing would only be *necessary* with at most
-``m g l / 2`` of torque, or with the mass at the tip (``m g l = 49`` N m). We keep the
-paper's numbers: no choice of horizon or time step would make a pre-swing necessary (the
-direct swing-up takes well under one second), and the task stays a swing-up task with
-two symmetric solutions. Under these numbers true-reward REPS finds a *direct*
-swing-up; the fixtures are direct swing-ups in either direction.
-
-Outcome features ``phi(tau)`` and true reward
----------------------------------------------
-Sums over the states *after* each of the T control steps, ``t = 1 .. T`` (the start
-state ``theta_0 = 0`` is not included):
-
-- ``phi1 = -sum_t (1 - cos(theta_t + pi)) = -sum_t (1 + cos theta_t)`` (dimensionless,
-  per-step values in ``[-2, 0]``, so ``phi1`` lies in ``[-500, 0]``). ``1 - cos(theta +
-  pi) = |tip - top|^2 / (2 l^2)`` is the squared distance of the pole tip from its
-  upright position, scaled: ``phi1`` is the paper's "negative sum of the pole tip
-  position to the upright position". Our reading: ``phi1`` is maximal (0) only if the
-  pole were upright at every step; hanging still gives -500; as the pole starts
-  hanging, the best reachable value is about -40 (a fast direct swing-up). Larger is
-  better.
-- ``phi2`` (section 6.2.5, optional; ``energy="paper"``, default): the paper's formula
-  taken literally, ``phi2 = sum_t [ 1/2 m v_t^2 + m (l - cos(theta_t + pi)) ]`` with
-  ``m = 10`` kg, ``l = 0.5`` m and ``v_t = l dtheta_t/dt`` the tip speed (m/s). The
-  first term is in J; the second is not an energy (it mixes a length and a cosine; it
-  is ``m (l + cos theta)``, 15 hanging, -5 upright); we keep it as the paper writes it
-  and report ``phi2`` as a plain number. ``energy="mechanical"``: the physical
-  mechanical energy instead, ``sum_t [ 1/2 I dtheta_t^2 + m g (l/2) (1 - cos theta_t) ]``
-  in J (``I = m l^2 / 3``; zero hanging at rest, 49 J upright at rest).
-- ``features=("phi1",)`` (default): outcome ``[phi1]`` ``(1,)``; ``("phi1", "phi2")``:
-  ``[phi1, phi2]`` ``(2,)`` (the paper's real-robot feature vector).
-- True reward (the programmed expert's, :func:`true_reward`): ``phi1`` (the oracle adds
-  its noise), also for the two-feature outcome (as in the paper, the reported reward is
-  computed from ``phi1`` only).
-
-Envs
-----
-- :class:`PendulumSwingUpEnv` (``arl/PendulumSwingUp-v0``), step-based: action = the
-  joint-angle target ``Box(-2 pi, 2 pi, (1,), float32)`` rad; observation ``(5,)``
-  float64 = ``[theta (rad, unwrapped), dtheta/dt (rad/s), cos theta, sin theta, t / T]``;
-  reward at step t = ``-(1 + cos theta_t)``, so the return is ``phi1``; the step
-  ``T = 250`` has ``terminated=True`` and ``info["outcome"]``, ``info["phi1"]``,
-  ``info["phi2"]``, ``info["true_reward"]`` and ``info["final_angle"]`` (rad).
-- :class:`PendulumSwingUpEpisodicEnv` (``arl/PendulumSwingUpEpisodic-v0``), episodic:
-  action = ``omega`` ``(10,)``, the weights of a 1-DoF DMP of the joint-angle target
-  (``N_BASIS = 10``, T = 5 s, dt = 0.02 s, from 0 to goal 0, ``"sustained"`` forcing:
-  the weights are offsets of the moving attractor in rad, so the last weights set the
-  final target, e.g. ``+-pi``); ``Box(-20, 20)`` (``OMEGA_BOUND``; not clipped);
-  observation the constant context ``[0.0]``; reward ``phi1``.
-  :meth:`PendulumSwingUpEpisodicEnv.rollout_batch` runs B rollouts through
-  ``mujoco.rollout``.
-
-Both directions: the model is mirror-symmetric (``theta -> -theta``), the DMP starts and
-ends at 0, so ``-omega`` gives exactly the mirrored rollout with the same features; the
-recommended initial exploration ``omega ~ N(0, EXPLORATION_SIGMA^2 I)`` with
-``EXPLORATION_SIGMA = 2`` rad is symmetric, so both swing directions are equally
-reachable. Under it (1000 rollouts, seed 0) ``phi1`` has mean -436, std 48, maximum
--188, and 2.6 % of the rollouts swing beyond 2.5 rad (as many to either side); the
-two known-good fixtures (:func:`known_good_omega`, ``direction=+1`` / ``-1``, found by
-two REPS runs from that same start) score -39.5 and -37.7 and stay within 0.13 rad of
-upright over the last second. For comparison, the step env with the constant target
-``pi`` (the direct swing-up above) scores -33.2; the DMP's smooth start makes its
-swing-ups slightly later.
+A pole on a torque-limited hinge, swung up from hanging and balanced (two symmetric
+solutions); the model, the features and the reasons behind the numbers are in
+``docs/pendulum.md``.
 """
 
 from __future__ import annotations
@@ -208,7 +107,7 @@ def phi2(theta: Any, dtheta: Any, energy: Energy = "paper") -> Any:
     """The energy feature of section 6.2.5 over the last axis.
 
     ``energy="paper"``: ``sum_t [1/2 m (l dtheta_t)^2 + m (l - cos(theta_t + pi))]`` with
-    ``m = 10`` kg, ``l = 0.5`` m (the paper's formula literally; see the module docstring
+    ``m = 10`` kg, ``l = 0.5`` m (the paper's formula literally; see ``docs/pendulum.md``
     for its units). ``energy="mechanical"``:
     ``sum_t [1/2 I dtheta_t^2 + m g (l/2) (1 - cos theta_t)]`` in J.
 
@@ -372,7 +271,7 @@ def _final_info(outcome: np.ndarray, p1: float, p2: float, final_angle: float) -
 
 # --------------------------------------------------------------------------- step env
 class PendulumSwingUpEnv(MujocoStepEnv):
-    """Pendulum swing-up, step-based: action = joint-angle target (see module doc).
+    """Pendulum swing-up, step-based: action = joint-angle target (``docs/pendulum.md``).
 
     Args:
         render_mode: ``None`` or ``"rgb_array"`` (front view, ``(height, width, 3)`` uint8).

@@ -1,0 +1,189 @@
+"""Blocks of CPU work shared among persistent worker threads, one torch thread each.
+
+EPD (``acquisition.EPD``) and the fused REPS divergences
+(``policy_search.reps.reps_rank_one_kl``) run many small torch operations per block
+of rows. With torch's own intra-op threads every one of them forks and joins a team of
+OpenMP threads, and on a machine whose other cores are busy each join waits for a
+descheduled thread (measured: 10-100x slower with 2 threads on a loaded 2-core
+machine). Here the blocks are shared instead among ``torch.get_num_threads()`` worker
+threads that each run their operations on one thread: a core works on a block from
+start to end, and a busy core only slows its own block. Torch operations release the
+GIL while they compute, so the workers run in parallel.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import queue
+import threading
+from collections.abc import Callable, Iterator
+from typing import Any
+
+import torch
+
+__all__ = [
+    "THREADED",
+    "caller_on_one_thread",
+    "in_worker",
+    "n_workers",
+    "run_blocks",
+]
+
+#: share blocks among worker threads on CPU (False: one block at a time on the calling
+#: thread, each operation parallel by itself)
+THREADED = True
+
+_LOCAL = threading.local()
+
+
+class _Pool:
+    """Persistent daemon worker threads, each with one OpenMP/MKL thread.
+
+    Made on first use (one per worker asked for) and kept, with their scratch dicts,
+    so that a call pays neither thread start-up nor fresh pages for its buffers. A
+    worker sets its own thread count to 1; the process-wide count that this changes
+    is restored on the calling thread after every call (:func:`run_blocks`).
+    """
+
+    def __init__(self) -> None:
+        self._reset()
+
+    def _reset(self) -> None:
+        """Forget the workers (a forked child has none of its parent's threads)."""
+        self._pid = os.getpid()
+        self._lock = threading.Lock()
+        self._tasks: list[queue.SimpleQueue] = []
+
+    def run(
+        self,
+        n: int,
+        job: Callable[[dict[str, Any]], None],
+        meanwhile: Callable[[], None] | None = None,
+    ) -> None:
+        """Run ``job(scratch)`` on ``n`` workers at once, and ``meanwhile()`` on the
+        calling thread while they do; re-raise the first error (the caller's first)."""
+        if self._pid != os.getpid():
+            self._reset()
+        with self._lock:  # one call at a time: the workers are shared
+            while len(self._tasks) < n:
+                tasks: queue.SimpleQueue = queue.SimpleQueue()
+                threading.Thread(target=_serve, args=(tasks,), daemon=True).start()
+                self._tasks.append(tasks)
+            done: queue.SimpleQueue = queue.SimpleQueue()
+            for tasks in self._tasks[:n]:
+                tasks.put((job, done))
+            errors: list[BaseException | None] = []
+            if meanwhile is not None:
+                try:
+                    meanwhile()
+                except BaseException as exc:  # noqa: BLE001 - re-raised below
+                    errors.append(exc)
+            errors += [done.get() for _ in range(n)]
+        for err in errors:
+            if err is not None:
+                raise err
+
+
+def _serve(tasks: queue.SimpleQueue) -> None:
+    """A worker's loop: run the jobs it is given, report each one's error or None."""
+    torch.set_num_threads(1)  # this thread's OpenMP team and MKL only
+    _LOCAL.worker = True
+    scratch: dict[str, Any] = {}
+    while True:
+        job, done = tasks.get()
+        try:
+            job(scratch)
+        except BaseException as exc:  # noqa: BLE001 - re-raised on the caller's thread
+            done.put(exc)
+        else:
+            done.put(None)
+
+
+_POOL = _Pool()
+
+
+def in_worker() -> bool:
+    """True on one of the worker threads (work there runs inline, not nested)."""
+    return getattr(_LOCAL, "worker", False)
+
+
+def n_workers(on_cpu: bool, n_blocks: int, threads: int | None = None) -> int:
+    """How many workers :func:`run_blocks` would use for ``n_blocks`` blocks (>= 1);
+    ``threads``: the threads to share them among (default ``torch.get_num_threads()``)."""
+    if not (on_cpu and THREADED) or in_worker():
+        return 1
+    threads = torch.get_num_threads() if threads is None else threads
+    return max(1, min(threads, n_blocks))
+
+
+@contextlib.contextmanager
+def caller_on_one_thread(on_cpu: bool) -> Iterator[int]:
+    """Run the calling thread's own torch operations on one thread meanwhile.
+
+    Yields the torch thread count it had (the workers to share blocks among, for
+    :func:`run_blocks`'s ``threads``), and restores it on exit. The small operations a
+    caller runs between its blocks of work (row scalars, a model's posterior) then
+    never wait for a team of OpenMP threads either. A no-op (yielding the count as it
+    is) off CPU, with one thread, on a worker, or with :data:`THREADED` off.
+    """
+    n = torch.get_num_threads()
+    if not (on_cpu and THREADED) or n <= 1 or in_worker():
+        yield n
+        return
+    torch.set_num_threads(1)
+    try:
+        yield n
+    finally:
+        torch.set_num_threads(n)
+
+
+def run_blocks(
+    n_blocks: int,
+    work: Callable[[int, dict[str, Any]], None],
+    on_cpu: bool,
+    threads: int | None = None,
+    meanwhile: Callable[[], None] | None = None,
+) -> None:
+    """Call ``work(block, scratch)`` for ``block = 0 .. n_blocks - 1``.
+
+    On CPU with several threads (``threads``, default ``torch.get_num_threads()``; not
+    already on a worker) the blocks are handed out, as they come, to that many
+    workers, each running its torch operations on one thread; else they run in order
+    on the calling thread. ``scratch`` is a dict
+    that ``work`` may keep buffers in, under a key of its own: per worker and kept
+    between calls on the workers, fresh for each call on the calling thread. ``work``
+    must only write disjoint outputs per block. ``meanwhile()``, if given, runs on the
+    calling thread while the workers work (first, where there are no workers), e.g. to
+    prepare what later steps of the blocks wait for. The caller's torch thread count
+    is restored afterwards.
+    """
+    n = n_workers(on_cpu, n_blocks, threads)
+    if n <= 1:
+        if meanwhile is not None:
+            meanwhile()
+        scratch: dict[str, Any] = {}
+        for b in range(n_blocks):
+            work(b, scratch)
+        return
+    n_threads = torch.get_num_threads()
+    blocks = iter(range(n_blocks))
+    lock = threading.Lock()
+    failed: list[bool] = []
+
+    def job(scratch: dict[str, Any]) -> None:
+        while not failed:
+            with lock:
+                b = next(blocks, None)
+            if b is None:
+                return
+            try:
+                work(b, scratch)
+            except BaseException:
+                failed.append(True)
+                raise
+
+    try:
+        _POOL.run(n, job, meanwhile)
+    finally:
+        torch.set_num_threads(n_threads)

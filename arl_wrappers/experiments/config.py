@@ -1,0 +1,278 @@
+"""The experiments' declarative pieces: the paper's tasks, methods and experiments."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+__all__ = [
+    "MAX_SEED",
+    "MAX_SEEDS",
+    "PESTLE_FAILING_PRESHAPE",
+    "RECORD_KEYS",
+    "TASKS",
+    "Experiment",
+    "Method",
+    "RunResult",
+    "Task",
+]
+
+#: The largest seed value (every seeded component, SB3's ``np.random.seed`` included,
+#: accepts 0 .. 2**32 - 1).
+MAX_SEED: int = 2**32 - 1
+
+#: The most seeds one :func:`run_experiment` call runs (the paper uses 10).
+MAX_SEEDS: int = 10_000
+
+#: Columns of the per-iteration CSVs (missing values are written empty).
+RECORD_KEYS: tuple[str, ...] = (
+    "method",
+    "seed",
+    "iteration",
+    "episodes",
+    "true_reward",
+    "sample_true_reward",
+    "learned_reward",
+    "queries",
+    "total_queries",
+    "lengthscale",
+    "outputscale",
+    "noise",
+    "kl",
+    "n_options",
+    "grade",
+    "seconds",
+)
+
+
+@dataclass(frozen=True)
+class Task:
+    """How to build one of the paper's tasks (all lazily imported from ``arl_envs``).
+
+    Attributes:
+        name: the task's key in :data:`TASKS`.
+        outcome_dim: d, the outcome features' dimension.
+        make_env: ``() -> env``, the episodic env (has ``rollout_batch``).
+        true_reward: ``(rollout_batch output) -> (B,)`` the noiseless reward of the
+            programmed expert (the oracle adds its noise).
+        init: ``(d_omega) -> (mean (d_omega,), std)`` of the initial search Gaussian.
+        expert_in_env: the env's own reward is the expert's rating (it depends on
+            quantities the outcome does not hold: grasping's tilt and slip), so the
+            programmed expert rates an episode by its return.
+        naive: ``(rollout_batch output) -> (B,)`` a hand-coded reward (the
+            ``"naive"`` acquisition's baseline), or None.
+    """
+
+    name: str
+    outcome_dim: int
+    make_env: Callable[[], Any]
+    true_reward: Callable[[Mapping[str, Any]], np.ndarray]
+    init: Callable[[int], tuple[np.ndarray, float]]
+    expert_in_env: bool = False
+    naive: Callable[[Mapping[str, Any]], np.ndarray] | None = None
+
+
+def _five_link_env() -> Any:
+    from arl_envs.five_link import FiveLinkReachEpisodicEnv
+
+    return FiveLinkReachEpisodicEnv()
+
+
+def _five_link_reward(out: Mapping[str, Any]) -> np.ndarray:
+    from arl_envs.five_link import true_reward
+
+    return np.atleast_1d(np.asarray(true_reward(np.asarray(out["outcomes"])), dtype=float))
+
+
+def _via_env(k: int) -> Callable[[], Any]:
+    def make() -> Any:
+        from arl_envs.via_points import ViaPointEpisodicEnv
+
+        return ViaPointEpisodicEnv(k)
+
+    return make
+
+
+def _via_reward(out: Mapping[str, Any]) -> np.ndarray:
+    from arl_envs.via_points import true_reward
+
+    return np.atleast_1d(np.asarray(true_reward(np.asarray(out["outcomes"])), dtype=float))
+
+
+def _pendulum_env() -> Any:
+    from arl_envs.pendulum import PendulumSwingUpEpisodicEnv
+
+    return PendulumSwingUpEpisodicEnv()
+
+
+def _pendulum_reward(out: Mapping[str, Any]) -> np.ndarray:
+    from arl_envs.pendulum import true_reward
+
+    return np.atleast_1d(np.asarray(true_reward(np.asarray(out["outcomes"])), dtype=float))
+
+
+def _grasp_env(obj: str) -> Callable[[], Any]:
+    def make() -> Any:
+        from arl_envs.grasping import GraspBoxEnv, GraspPestleEnv
+
+        return GraspBoxEnv() if obj == "box" else GraspPestleEnv()
+
+    return make
+
+
+def _grasp_reward(out: Mapping[str, Any]) -> np.ndarray:
+    # the expert rating depends on hidden quantities (tilt, slip): the env's reward
+    return np.asarray(out["rewards"], dtype=float)
+
+
+def _grasp_naive(out: Mapping[str, Any]) -> np.ndarray:
+    from arl_envs.grasping import naive_reward
+
+    return np.asarray(naive_reward(out["outcomes"]))
+
+
+def _zero_init(std: float) -> Callable[[int], tuple[np.ndarray, float]]:
+    return lambda d: (np.zeros(d), std)
+
+
+def _grasp_init(
+    preshape: Sequence[float] | None = None,
+) -> Callable[[int], tuple[np.ndarray, float]]:
+    """The grasping search Gaussian: ``preshape`` (one finger's normalised abduction,
+    proximal, middle targets, repeated per finger; None: the env's ``INITIAL_MEAN``)
+    with the env's ``EXPLORATION_SIGMA``."""
+
+    def init(d: int) -> tuple[np.ndarray, float]:
+        from arl_envs.grasping import EXPLORATION_SIGMA, INITIAL_MEAN
+
+        mean = INITIAL_MEAN if preshape is None else preshape
+        return np.resize(np.asarray(mean, dtype=float), d), float(EXPLORATION_SIGMA)
+
+    return init
+
+
+#: A pestle start as hard as the box's standard start: the half-closed preshape
+#: ``INITIAL_MEAN`` = (0, 0.5, 0.7) already grasps the (thicker) pestle (its mean
+#: grade +1, expert rating 502; 40 exploration grasps 55/20/25 % graded -1/0/+1), so
+#: the pestle alone shows little learning from it. From (0, 0.3, 0.5) the mean fails
+#: (-1, rating -850) and 40 exploration grasps are 72.5/20/7.5 % -1/0/+1 -- what the
+#: box's standard start gives on the box (72.5/20/7.5 %, same probe, seed 0).
+PESTLE_FAILING_PRESHAPE = (0.0, 0.3, 0.5)
+
+
+#: The paper's tasks by name.
+TASKS: dict[str, Task] = {
+    "five_link": Task("five_link", 5, _five_link_env, _five_link_reward, _zero_init(1.0)),
+    "via1": Task("via1", 2, _via_env(1), _via_reward, _zero_init(0.5)),
+    "via2": Task("via2", 4, _via_env(2), _via_reward, _zero_init(0.5)),
+    "pendulum": Task("pendulum", 1, _pendulum_env, _pendulum_reward, _zero_init(2.0)),
+    "grasp_box": Task(
+        "grasp_box", 5, _grasp_env("box"), _grasp_reward, _grasp_init(), True, _grasp_naive
+    ),
+    "grasp_pestle": Task(
+        "grasp_pestle", 5, _grasp_env("pestle"), _grasp_reward, _grasp_init(), True, _grasp_naive
+    ),
+    "grasp_pestle_failing": Task(
+        "grasp_pestle_failing",
+        5,
+        _grasp_env("pestle"),
+        _grasp_reward,
+        _grasp_init(PESTLE_FAILING_PRESHAPE),
+        True,
+        _grasp_naive,
+    ),
+}
+
+
+# --------------------------------------------------------------------------- configs
+@dataclass(frozen=True)
+class Method:
+    """One curve of a figure (one row of a table).
+
+    Attributes:
+        label: legend label (also the CSV file stem, slugified).
+        learner: ``"reps"``, ``"hireps"``, ``"bo"`` (direct BO over ω), ``"irl"``
+            (MaxEnt IRL from demonstrations, then REPS), ``"transfer"`` (grasping:
+            box run, then the pestle with the box ratings and no new queries).
+        acquisition: ``"epd"``, ``"pi"``, ``"ei"``, ``"ucb"``, ``"hedge"``, or
+            ``"none"`` (no reward model: the learner uses the noisy oracle's rating of
+            every sample, the paper's vanilla REPS), or ``"naive"`` (the grasping
+            task's hand-coded reward).
+        params: the acquisition's parameters (``threshold`` λ, ``kappa`` κ,
+            ``strategy``, ``n_samples`` ...).
+        history: earlier iterations kept as candidates (None: all; 0: the current
+            iteration only).
+        sparse: the paper's sparse sampling.
+        max_queries: total rating budget (None: unlimited); for ``"irl"`` the number of
+            demonstrations.
+        options: extra learner options (HiREPS ``n_options``, warm-up rollouts ...;
+            ``hyperpriors``: the GP's log-normal hyper-priors, see
+            :class:`~arl_wrappers.GPRewardModel`; ``"transfer"``: ``targets``, the
+            :data:`TASKS` learned with the box's ratings, default ``("grasp_pestle",)``).
+        task: a key of :data:`TASKS` that replaces the experiment's task for this
+            method (None: the experiment's).
+    """
+
+    label: str
+    learner: str = "reps"
+    acquisition: str = "epd"
+    params: Mapping[str, Any] = field(default_factory=dict)
+    history: int | None = 0
+    sparse: bool = True
+    max_queries: int | None = None
+    options: Mapping[str, Any] = field(default_factory=dict)
+    task: str | None = None
+
+
+@dataclass(frozen=True)
+class Experiment:
+    """A declarative experiment: a task, methods, budgets, seeds.
+
+    Attributes:
+        name: the ``arl reproduce NAME``.
+        title: figure title (names the paper's figure).
+        task: key of :data:`TASKS`.
+        methods: the compared methods.
+        iterations / samples: policy-learning iterations and rollouts per iteration.
+        quick_iterations / quick_samples: the ``--quick`` budget.
+        seeds: default number of seeds (the paper: 10).
+        epsilon: REPS / HiREPS KL bound.
+        noise_std: the programmed expert's rating noise (rating units).
+        kind: ``"curves"`` (reward and queries vs episodes), ``"queries"`` (reward vs
+            queries, standard error: Fig. 8) or ``"table"`` (Table 2).
+        paper: what the paper reports (for REPRODUCTION.md and ``--list``).
+    """
+
+    name: str
+    title: str
+    task: str
+    methods: tuple[Method, ...]
+    iterations: int = 40
+    samples: int = 50
+    quick_iterations: int = 3
+    quick_samples: int = 12
+    seeds: int = 10
+    epsilon: float = 0.5
+    noise_std: float = 20.0
+    kind: str = "curves"
+    paper: str = ""
+
+    def budget(self, quick: bool) -> tuple[int, int]:
+        """``(iterations, samples)`` of the full or the quick budget."""
+        if quick:
+            return self.quick_iterations, self.quick_samples
+        return self.iterations, self.samples
+
+
+@dataclass
+class RunResult:
+    """One (method, seed) run: its per-iteration records and wall time."""
+
+    method: str
+    seed: int
+    records: list[dict[str, Any]]
+    wall_s: float
+    extra: dict[str, Any] = field(default_factory=dict)

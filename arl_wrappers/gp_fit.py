@@ -1,0 +1,196 @@
+"""Fitting GPRewardModel's hyper-parameters: ML-II (or MAP) with L-BFGS restarts."""
+
+from __future__ import annotations
+
+import math
+import warnings
+from typing import Any
+
+import gpytorch
+import numpy as np
+import torch
+
+from arl_wrappers.errors import NotFittedError
+
+__all__ = ["DegenerateRatingsWarning", "Fitting", "NumericalWarning"]
+
+
+class NumericalWarning(RuntimeWarning):
+    """A kernel matrix needed added jitter to be positive definite."""
+
+
+class DegenerateRatingsWarning(NumericalWarning):
+    """:meth:`GPRewardModel.fit` saw two or more ratings that are all equal.
+
+    ML-II would then drive the signal variance to its lower bound (the ratings show
+    no variation to explain), making the model claim certainty everywhere; the fit
+    keeps default hyper-parameters instead. Filter with
+    ``warnings.filterwarnings("ignore", category=DegenerateRatingsWarning)``.
+    """
+
+
+class Fitting:
+    """GPRewardModel's :meth:`fit` and its pieces (a mixin; docs/algorithms.md §2.3)."""
+
+    def fit(self) -> dict[str, Any]:
+        """Maximise the log marginal likelihood over (lengthscale, outputscale, β).
+
+        Runs L-BFGS-B (BoTorch's ``fit_gpytorch_mll_scipy``) from ``n_restarts``
+        starting points and keeps the best. Refreshes the frozen transforms first.
+
+        Returns:
+            dict with the fitted hyper-parameters (user units) and ``mll`` (the
+            per-datum log marginal likelihood of the best restart, internal units;
+            with ``hyperpriors``, plus the log prior densities divided by the number
+            of ratings).
+
+        With two or more ratings that are all equal (and, for ``standardize=False``,
+        zero) the ratings show no variation to fit: the hyper-parameters are then held
+        at defaults (see :meth:`_fit_degenerate`) and a :class:`DegenerateRatingsWarning`
+        is issued, so the posterior keeps honest uncertainty away from the data.
+
+        Raises:
+            NotFittedError: with no ratings.
+        """
+        from botorch.optim.fit import fit_gpytorch_mll_scipy
+
+        if self._general():
+            return self._fit_general()
+        if self.n_ratings == 0:
+            raise NotFittedError("fit: the model has no ratings; add(outcomes, ratings) first")
+        self._refresh_transforms()
+        x, y = self._fit_inputs(), self._scaled_y()
+        if self._weight_space() and self.n_ratings > self.fit_ratings:
+            keep = np.random.default_rng([self.seed, self.n_ratings]).choice(
+                self.n_ratings, self.fit_ratings, replace=False
+            )
+            keep = torch.as_tensor(np.sort(keep), device=self.device)
+            x, y = x[keep], y[keep]
+        self._gp.set_train_data(x, y, strict=False)
+        mll = gpytorch.mlls.ExactMarginalLogLikelihood(self._likelihood, self._gp)
+        if self._degenerate():
+            return self._fit_degenerate(mll, x, y)
+        d = self.outcome_dim
+        rng = np.random.default_rng(self.seed + self.n_ratings)
+        current = self._internal()
+        starts: list[tuple[Any, float, float]] = [
+            (current[0].cpu().numpy(), current[1], current[2]),
+        ]
+        if self._fitted is False:
+            starts[0] = (np.full(d, math.sqrt(d) * 0.5), 1.0, 0.1)
+        for _ in range(self.n_restarts - 1):
+            starts.append(
+                (
+                    np.exp(rng.uniform(math.log(0.1), math.log(5.0), size=d)),
+                    float(np.exp(rng.uniform(math.log(0.3), math.log(3.0)))),
+                    float(np.exp(rng.uniform(math.log(1e-3), math.log(0.5)))),
+                )
+            )
+        best: tuple[float, dict[str, torch.Tensor]] | None = None
+        self._gp.train()
+        self._likelihood.train()
+        for ls, os_, noise in starts:
+            self._set_internal(ls, os_, noise)
+            # Cholesky at every size (GPyTorch's default switches to CG beyond 800)
+            with warnings.catch_warnings(), gpytorch.settings.max_cholesky_size(10**6):
+                warnings.simplefilter("ignore")
+                try:
+                    if self.optimizer == "scipy":
+                        fit_gpytorch_mll_scipy(mll, options={"maxiter": self.max_iter})
+                    else:
+                        self._fit_torch_lbfgs(mll, x, y)
+                except (RuntimeError, ValueError):  # pragma: no cover - numerical failure
+                    continue
+                with torch.no_grad():
+                    value = float(mll(self._gp(x), y))
+            if math.isfinite(value) and (best is None or value > best[0]):
+                best = (value, {k: v.detach().clone() for k, v in self._state().items()})
+        self._gp.eval()
+        self._likelihood.eval()
+        if best is None:  # pragma: no cover - all restarts failed
+            raise NotFittedError("fit: every L-BFGS restart failed; check the ratings")
+        self._load_state(best[1])
+        self._fitted = True
+        self._cache = None
+        out = {k: v for k, v in self._raw_hyperparameters().items()}
+        out["mll"] = best[0]
+        return out
+
+    def _fit_inputs(self) -> torch.Tensor:
+        """The training inputs of the GPyTorch model (the scaled rated outcomes)."""
+        return self._scale_x(self._x)
+
+    def _fit_degenerate(
+        self, mll: gpytorch.mlls.ExactMarginalLogLikelihood, x: torch.Tensor, y: torch.Tensor
+    ) -> dict[str, Any]:
+        """Hold default hyper-parameters when all ratings are equal, and warn.
+
+        With constant targets ML-II explains the ratings by no signal at all (the
+        outputscale goes to its lower bound, the noise to its floor), so the model
+        would predict the mean ± ~0 everywhere and PI's rule σ(o)/√β > λ would never
+        ask again. Instead the internal hyper-parameters are the start point of a
+        first fit: lengthscales √d/2 of the scaled outcomes, outputscale 1, noise 0.1
+        (standardised-rating units, i.e. rating units as the rating std falls back to
+        1), or the medians exp(loc) of the ``hyperpriors`` given. Far from the rated
+        outcomes σ(o)/√β is then √(1 + 1/0.1) ≈ 3.3, near them it shrinks.
+        """
+        d = self.outcome_dim
+        start: dict[str, Any] = {
+            "lengthscale": np.full(d, math.sqrt(d) * 0.5),
+            "outputscale": 1.0,
+            "noise": 0.1,
+        }
+        for name, (loc, _) in self.hyperpriors.items():
+            start[name] = np.full(d, math.exp(loc)) if name == "lengthscale" else math.exp(loc)
+        self._set_internal(start["lengthscale"], start["outputscale"], start["noise"])
+        self._gp.train()
+        self._likelihood.train()
+        with torch.no_grad(), gpytorch.settings.max_cholesky_size(10**6):
+            value = float(mll(self._gp(x), y))
+        self._gp.eval()
+        self._likelihood.eval()
+        self._fitted = True
+        self._cache = None
+        value_txt = f"{float(self._y[0]):.6g}"
+        warnings.warn(
+            f"fit: all {self.n_ratings} ratings are equal ({value_txt}); ML-II would claim "
+            "certainty everywhere, so default hyper-parameters are kept "
+            f"(outputscale {self.outputscale:.3g}, noise {self.noise:.3g} rating units²)",
+            DegenerateRatingsWarning,
+            stacklevel=3,
+        )
+        out = {k: v for k, v in self._raw_hyperparameters().items()}
+        out["mll"] = value
+        return out
+
+    def _fit_torch_lbfgs(
+        self, mll: gpytorch.mlls.ExactMarginalLogLikelihood, x: torch.Tensor, y: torch.Tensor
+    ) -> None:
+        params = [p for p in mll.parameters() if p.requires_grad]
+        opt = torch.optim.LBFGS(
+            params,
+            lr=1.0,
+            max_iter=self.max_iter,
+            line_search_fn="strong_wolfe",
+            tolerance_grad=1e-6,
+            tolerance_change=1e-10,
+        )
+
+        def closure() -> torch.Tensor:
+            opt.zero_grad()
+            loss = -mll(self._gp(x), y)
+            loss.backward()
+            return loss
+
+        opt.step(closure)
+
+    def _state(self) -> dict[str, torch.Tensor]:
+        ls, os_, noise = self._internal()
+        return {
+            "lengthscale": ls,
+            "outputscale": torch.tensor(os_),
+            "noise": torch.tensor(noise),
+        }
+
+    def _load_state(self, state: dict[str, torch.Tensor]) -> None:
+        self._set_internal(state["lengthscale"], float(state["outputscale"]), float(state["noise"]))

@@ -1,0 +1,513 @@
+"""Stable-Baselines3 adapters: the callback and the VecEnv wrapper (docs/integrations.md).
+
+Import it explicitly or through ``arl_wrappers`` (lazily); ``import arl_wrappers``
+never imports SB3.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from arl_wrappers._optional import optional_imports
+from arl_wrappers.acquisition import PolicyUpdate, REPSPolicyUpdate
+from arl_wrappers.episode import EPISODE_KEY, Episode
+from arl_wrappers.errors import ConfigurationError
+from arl_wrappers.wrappers import STEP_KEY, finished_episodes
+
+with optional_imports("sb3", feature="ActiveRewardCallback"):
+    import torch as th
+    from stable_baselines3.common.buffers import ReplayBuffer, RolloutBuffer
+    from stable_baselines3.common.callbacks import BaseCallback
+    from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
+    from stable_baselines3.common.on_policy_algorithm import OnPolicyAlgorithm
+    from stable_baselines3.common.vec_env import VecEnvWrapper
+
+if TYPE_CHECKING:
+    from arl_wrappers.learner import ActiveRewardLearner, Query
+
+__all__ = ["ActiveRewardCallback", "ActiveRewardVecEnvWrapper", "EpisodeEnd"]
+
+_REWARD_MODES = ("sparse", "uniform", "dense")
+
+
+@dataclass
+class EpisodeEnd:
+    """Where a finished episode sits in the agent's buffer.
+
+    Attributes:
+        episode: the record from ``infos[env]["arl_episode"]``.
+        pos: the buffer row of its last transition (``buffer.pos`` during ``_on_step``).
+        env: the env index (buffer column).
+        step: the callback's count of vector steps before this one (a global row index).
+        length: T, the episode's number of steps.
+    """
+
+    episode: Episode
+    pos: int
+    env: int
+    step: int
+    length: int
+
+
+def _episode_length(episode: Episode) -> int:
+    length = episode.info.get("length")
+    if length is None and episode.replay is not None:
+        length = len(episode.replay.actions)
+    if length is None and episode.trajectory is not None:
+        length = len(episode.trajectory)
+    return max(1, int(length or 1))
+
+
+def _light(episode: Episode) -> Episode:
+    """The episode without its trajectory (what a stored replay-buffer end keeps)."""
+    return Episode(outcome=episode.outcome, episode_id=episode.episode_id)
+
+
+def _targets(
+    ends: list[EpisodeEnd], oldest: int, buffer_size: int, uniform: bool
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Rows, columns, episode index and share of μ for every buffer cell to write.
+
+    A cell holding global step ``s`` is still in the buffer iff ``s >= oldest``.
+    Sparse: one cell per episode (its end), share 1. Uniform: the episode's cells in
+    the buffer, share 1/T each.
+    """
+    rows, cols, which, share = [], [], [], []
+    for j, end in enumerate(ends):
+        if end.step < oldest:
+            continue
+        k = np.arange(min(end.length, end.step - oldest + 1)) if uniform else np.zeros(1, int)
+        rows.append((end.pos - k) % buffer_size)
+        cols.append(np.full(k.size, end.env))
+        which.append(np.full(k.size, j))
+        share.append(np.full(k.size, 1.0 / end.length if uniform else 1.0))
+    if not rows:
+        empty = np.zeros(0, dtype=int)
+        return empty, empty, empty, np.zeros(0)
+    return np.concatenate(rows), np.concatenate(cols), np.concatenate(which), np.concatenate(share)
+
+
+def _stack_obs(observations: list[Any]) -> Any:
+    if isinstance(observations[0], dict):
+        return {k: np.stack([o[k] for o in observations]) for k in observations[0]}
+    return np.stack([np.asarray(o) for o in observations])
+
+
+class ActiveRewardCallback(BaseCallback):
+    """Trains an SB3 agent on the learned reward μ(o), querying the oracle via EPD & co.
+
+    See the module docstring for what happens when. The agent's env must be wrapped
+    with :class:`~arl_wrappers.OutcomeWrapper` (e.g. ``make_vec_env(env_id,
+    wrapper_class=OutcomeWrapper, wrapper_kwargs={"outcome_fn": ...})``); the callback
+    raises a :class:`~arl_wrappers.errors.ConfigurationError` naming the problem at the
+    first episode end without ``info["arl_episode"]``. An
+    :class:`~arl_wrappers.ActiveRewardWrapper` env also emits the records; give it
+    ``auto_update=False`` so that only the callback runs the learner's iterations.
+
+    Args:
+        learner: the :class:`~arl_wrappers.ActiveRewardLearner` (trainer process).
+        policy_update: surrogate policy update for EPD, rewards ``(B, N)`` → weights
+            ``(B, N)`` over the iteration's episodes; default
+            :class:`~arl_wrappers.acquisition.REPSPolicyUpdate` (ε = 0.5).
+        reward: ``"sparse"`` — μ(o) at the episode's last step, 0 elsewhere;
+            ``"uniform"`` — μ(o)/T at each of its steps still in the buffer;
+            ``"dense"`` — with a :class:`~arl_wrappers.StepRewardModel`: μ_f(ψ_t) at
+            every step from the step features in ``info["arl_step"]`` (the env wrapped
+            with ``OutcomeWrapper(step_features=...)``), the model's ``episode_offset``
+            added at each episode's last step; every stored transition is relabelled
+            after each refit. Default: ``"dense"`` for a step model, else ``"sparse"``.
+        refit_every: off-policy only: finished episodes per learner iteration (query
+            loop + GP refit + relabelling of the whole replay buffer). On-policy
+            algorithms run one iteration per rollout.
+        bootstrap_truncated: on-policy: re-add SB3's γ·V(terminal_obs) for episodes
+            ended by a time limit (SB3's behaviour; False treats truncation as the
+            episode's true end, which fits a terminal outcome reward).
+        info_key: the info key of the episode records.
+        verbose: 1 prints one line per iteration.
+
+    Attributes:
+        n_episodes: episodes seen so far.
+        iteration_queries: the queries of the latest iteration.
+
+    Example:
+        >>> import arl_wrappers as arl
+        >>> from stable_baselines3 import PPO
+        >>> from stable_baselines3.common.env_util import make_vec_env
+        >>> from arl_wrappers.outcomes import FinalObservation
+        >>> venv = make_vec_env("CartPole-v1", n_envs=2, seed=0,
+        ...     wrapper_class=arl.OutcomeWrapper,
+        ...     wrapper_kwargs={"outcome_fn": FinalObservation(index=[0, 2])})
+        >>> oracle = arl.NoisyOracle(lambda ep: ep.true_return, noise_std=1.0, seed=0)
+        >>> learner = arl.ActiveRewardLearner(arl.GPRewardModel(2), oracle)
+        >>> model = PPO("MlpPolicy", venv, n_steps=64, batch_size=64, n_epochs=1, seed=0)
+        >>> _ = model.learn(256, callback=ActiveRewardCallback(learner))  # 2 rollouts
+        >>> learner.iteration, learner.total_queries > 0
+        (2, True)
+    """
+
+    def __init__(
+        self,
+        learner: ActiveRewardLearner,
+        policy_update: PolicyUpdate | None = None,
+        reward: str | None = None,
+        refit_every: int = 10,
+        bootstrap_truncated: bool = True,
+        info_key: str = EPISODE_KEY,
+        verbose: int = 0,
+    ) -> None:
+        super().__init__(verbose=verbose)
+        if not callable(getattr(learner, "update", None)) or not hasattr(learner, "model"):
+            raise ConfigurationError(
+                f"learner: expected an ActiveRewardLearner, got {type(learner).__name__}"
+            )
+        per_step = bool(getattr(learner, "per_step", False))
+        if reward is None:
+            reward = "dense" if per_step else "sparse"
+        if reward not in _REWARD_MODES:
+            raise ConfigurationError(f"reward: expected one of {_REWARD_MODES}, got {reward!r}")
+        if (reward == "dense") != per_step:
+            raise ConfigurationError(
+                "reward: 'dense' needs a learner on a StepRewardModel, and a StepRewardModel "
+                f"rewards per step ('dense'); got {reward!r} with "
+                f"{type(learner.model).__name__}"
+            )
+        if not isinstance(refit_every, int) or refit_every < 1:
+            raise ConfigurationError(f"refit_every: expected an int >= 1, got {refit_every!r}")
+        self.learner = learner
+        self.policy_update = policy_update if policy_update is not None else REPSPolicyUpdate()
+        self.reward_mode = reward
+        self.refit_every = refit_every
+        self.bootstrap_truncated = bool(bootstrap_truncated)
+        self.info_key = info_key
+        self.n_episodes = 0
+        self.iteration_queries: list[Query] = []
+        self._on_policy = True
+        self._n_steps = 0  # vector steps seen (= rows written, one per step)
+        self._rollout_start = 0
+        self._new: list[EpisodeEnd] = []  # ended since the last on_rollout_end
+        self._iteration: list[EpisodeEnd] = []  # off-policy: the iteration in progress
+        self._stored: list[EpisodeEnd] = []  # off-policy: ends still in the replay buffer
+        self._truncated: list[tuple[int, int, Any]] = []  # on-policy: (pos, env, obs)
+        self._psi: np.ndarray | None = None  # dense: (buffer rows, n_envs, p) step features
+        self._filled = 0  # dense off-policy: rows of the replay buffer written so far
+        self._written = 0  # dense off-policy: self._n_steps at the last reward write
+
+    # -------------------------------------------------------------- SB3 hooks
+    def _init_callback(self) -> None:
+        if isinstance(self.model, OnPolicyAlgorithm):
+            self._on_policy = True
+            if not isinstance(self.model.rollout_buffer, RolloutBuffer):
+                raise ConfigurationError(
+                    "model: expected a RolloutBuffer, got "
+                    f"{type(self.model.rollout_buffer).__name__}"
+                )
+        elif isinstance(self.model, OffPolicyAlgorithm):
+            self._on_policy = False
+            buffer = self.model.replay_buffer
+            if type(buffer).__name__ == "HerReplayBuffer" or not isinstance(buffer, ReplayBuffer):
+                raise ConfigurationError(
+                    "model: ActiveRewardCallback relabels a ReplayBuffer/DictReplayBuffer; "
+                    f"got {type(buffer).__name__} (HER recomputes rewards itself)"
+                )
+        else:
+            raise ConfigurationError(
+                f"model: expected an SB3 on- or off-policy algorithm, got {type(self.model)}"
+            )
+        vec_normalize = self.model.get_vec_normalize_env()
+        if vec_normalize is not None and vec_normalize.norm_reward:
+            raise ConfigurationError(
+                "env: VecNormalize(norm_reward=True) would normalise the learned rewards "
+                "with statistics of the env's zero rewards; use norm_reward=False"
+            )
+
+    def _on_rollout_start(self) -> None:
+        if self._on_policy:
+            self._new, self._truncated = [], []
+            self._rollout_start = self._n_steps
+
+    def _on_step(self) -> bool:
+        if self.reward_mode == "dense":
+            self._record_steps()
+        dones = self.locals["dones"]
+        if np.any(dones):
+            infos = self.locals["infos"]
+            buffer = self.model.rollout_buffer if self._on_policy else self.model.replay_buffer
+            pos = int(buffer.pos)
+            for i in np.flatnonzero(dones):
+                info = infos[i]
+                episode = info.get(self.info_key)
+                if not isinstance(episode, Episode):
+                    raise ConfigurationError(
+                        f"env: sub-env {i} finished an episode without info[{self.info_key!r}]"
+                        ": ActiveRewardCallback needs the training env wrapped with "
+                        "arl_wrappers.OutcomeWrapper (every sub-env, inside any wrapper "
+                        "that ends episodes, e.g. make_vec_env(..., wrapper_class="
+                        "OutcomeWrapper, wrapper_kwargs={'outcome_fn': ...}))"
+                    )
+                self._new.append(
+                    EpisodeEnd(episode, pos, int(i), self._n_steps, _episode_length(episode))
+                )
+                if (
+                    self._on_policy
+                    and self.bootstrap_truncated
+                    and info.get("terminal_observation") is not None
+                    and info.get("TimeLimit.truncated", False)
+                ):
+                    self._truncated.append((pos, int(i), info["terminal_observation"]))
+            self.n_episodes += int(np.count_nonzero(dones))
+        self._n_steps += 1
+        return True
+
+    def _record_steps(self) -> None:
+        """Keep this step's ψ of every env at the buffer row being written."""
+        infos = self.locals["infos"]
+        buffer = self.model.rollout_buffer if self._on_policy else self.model.replay_buffer
+        rows = []
+        for i, info in enumerate(infos):
+            psi = info.get(STEP_KEY)
+            if psi is None:
+                raise ConfigurationError(
+                    f"env: sub-env {i} gave no info[{STEP_KEY!r}]: reward='dense' needs the "
+                    "training env wrapped with arl_wrappers.OutcomeWrapper(step_features=...)"
+                    " (e.g. step_features='flat')"
+                )
+            rows.append(np.asarray(psi, dtype=np.float64))
+        step = np.stack(rows)
+        if self._psi is None:
+            self._psi = np.zeros((buffer.buffer_size, len(infos), step.shape[1]))
+        self._psi[int(buffer.pos)] = step
+
+    def _on_rollout_end(self) -> None:
+        if self._on_policy:
+            self._relabel_rollout()
+        else:
+            self._relabel_replay()
+
+    # ------------------------------------------------------------- on-policy
+    def _relabel_rollout(self) -> None:
+        buffer: RolloutBuffer = self.model.rollout_buffer
+        ends, self._new = self._new, []
+        self._update([e.episode for e in ends])
+        rewards = np.zeros_like(buffer.rewards, dtype=np.float64)  # (n_steps, n_envs)
+        if self.reward_mode == "dense":
+            rewards = self._dense_rewards(ends, buffer.buffer_size)
+        elif ends:
+            mu = self.learner.rewards_for([e.episode for e in ends])
+            rows, cols, which, share = _targets(
+                ends, self._rollout_start, buffer.buffer_size, self.reward_mode == "uniform"
+            )
+            np.add.at(rewards, (rows, cols), mu[which] * share)
+        if self._truncated:
+            rows = np.array([p for p, _, _ in self._truncated])
+            cols = np.array([e for _, e, _ in self._truncated])
+            np.add.at(rewards, (rows, cols), self.model.gamma * self._values(self._truncated))
+        self._truncated = []
+        buffer.rewards[:] = rewards.astype(buffer.rewards.dtype)
+        buffer.compute_returns_and_advantage(
+            last_values=self.locals["values"], dones=self.locals["dones"]
+        )
+
+    def _dense_rewards(self, ends: list[EpisodeEnd], rows: int) -> np.ndarray:
+        """μ_f(ψ) of every buffer cell ``(rows, n_envs)``, the offset at episode ends."""
+        assert self._psi is not None
+        psi = self._psi[:rows]
+        r = self.learner.step_reward(psi.reshape(-1, psi.shape[-1])).reshape(psi.shape[:2])
+        offset = self.learner.model.episode_offset
+        for e in ends:
+            if e.pos < rows:
+                r[e.pos, e.env] += offset
+        return r
+
+    def _values(self, truncated: list[tuple[int, int, Any]]) -> np.ndarray:
+        """V(terminal_obs) of the truncated episodes, ``(k,)``, as SB3 computes it."""
+        policy = self.model.policy
+        obs, _ = policy.obs_to_tensor(_stack_obs([o for _, _, o in truncated]))
+        with th.no_grad():
+            values = policy.predict_values(obs)
+        return values.cpu().numpy().reshape(-1).astype(np.float64)
+
+    # ------------------------------------------------------------ off-policy
+    def _relabel_replay(self) -> None:
+        if self.reward_mode == "dense":
+            self._relabel_replay_dense()
+            return
+        new, self._new = self._new, []
+        if not new:
+            return
+        self._iteration.extend(new)
+        # the stored ends keep only what relabelling needs (not the trajectories)
+        self._stored.extend(replace(e, episode=_light(e.episode)) for e in new)
+        oldest = self._n_steps - self.model.replay_buffer.buffer_size
+        if len(self._iteration) >= self.refit_every:
+            iteration, self._iteration = self._iteration, []
+            self._update([e.episode for e in iteration])
+            self._stored = [e for e in self._stored if e.step >= oldest]
+            self._write_replay(self._stored, oldest)
+        else:
+            self._write_replay(new, oldest)
+
+    def _relabel_replay_dense(self) -> None:
+        """Write μ_f(ψ) into the new replay rows; after a refit, into every stored row."""
+        buffer = self.model.replay_buffer
+        new, self._new = self._new, []
+        self._iteration.extend(new)
+        oldest = self._n_steps - buffer.buffer_size
+        self._stored.extend(replace(e, episode=_light(e.episode)) for e in new)
+        self._stored = [e for e in self._stored if e.step >= oldest]
+        size = buffer.buffer_size
+        filled = min(self._n_steps, size)
+        if len(self._iteration) >= self.refit_every:
+            iteration, self._iteration = self._iteration, []
+            self._update([e.episode for e in iteration])
+            rows = np.arange(filled)
+        else:  # the rows written since the last call (a ring buffer)
+            count = min(self._n_steps - self._written, size)
+            rows = (np.arange(self._n_steps - count, self._n_steps)) % size
+        self._written = self._n_steps
+        if rows.size == 0 or self._psi is None:
+            return
+        psi = self._psi[rows]
+        r = self.learner.step_reward(psi.reshape(-1, psi.shape[-1])).reshape(psi.shape[:2])
+        where = {int(row): k for k, row in enumerate(rows)}
+        offset = self.learner.model.episode_offset
+        for e in self._stored:
+            k = where.get(int(e.pos))
+            if k is not None:
+                r[k, e.env] += offset
+        buffer.rewards[rows] = r.astype(buffer.rewards.dtype)
+
+    def _write_replay(self, ends: list[EpisodeEnd], oldest: int) -> None:
+        buffer = self.model.replay_buffer
+        rows, cols, which, share = _targets(
+            ends, oldest, buffer.buffer_size, self.reward_mode == "uniform"
+        )
+        if rows.size == 0:
+            return
+        outcomes = np.stack([e.episode.outcome for e in ends])
+        mu = self.learner.reward(outcomes).cpu().numpy()
+        buffer.rewards[rows, cols] = (mu[which] * share).astype(buffer.rewards.dtype)
+
+    # ---------------------------------------------------------------- common
+    def _update(self, episodes: list[Episode]) -> None:
+        """One learner iteration over ``episodes`` and its log lines."""
+        if not episodes:
+            return
+        self.iteration_queries = self.learner.update(episodes, policy_update=self.policy_update)
+        mu = self.learner.rewards_for(episodes)
+        returns = [ep.true_return for ep in episodes if ep.true_return is not None]
+        log = self.learner.last_log
+        self.logger.record("arl/queries", len(self.iteration_queries))
+        self.logger.record("arl/total_queries", self.learner.total_queries)
+        self.logger.record("arl/episodes", len(episodes))
+        self.logger.record("arl/reward", float(np.mean(mu)))
+        if returns:
+            self.logger.record("arl/true_return", float(np.mean(returns)))
+        if log is not None:
+            self.logger.record("arl/noise", float(log.hyperparameters["noise"]))
+            self.logger.record("arl/outputscale", float(log.hyperparameters["outputscale"]))
+        if self.verbose >= 1:
+            true = f"{np.mean(returns):.2f}" if returns else "n/a"
+            print(
+                f"arl: iteration {self.learner.iteration - 1} episodes {len(episodes)} "
+                f"queries {len(self.iteration_queries)} (total {self.learner.total_queries}) "
+                f"true return {true} mean μ {np.mean(mu):.2f}"
+            )
+
+
+class ActiveRewardVecEnvWrapper(VecEnvWrapper):
+    """Trainer-side relabelling of an SB3 VecEnv whose sub-envs carry OutcomeWrapper.
+
+    The reward the agent sees is μ(o_episode) at each episode's last step and 0.0 at
+    every other step (with a StepRewardModel learner: μ_f(ψ_t) at every step, from the
+    sub-envs' ``info["arl_step"]``); μ comes from the learner in the trainer process (the reward
+    model never travels to ``SubprocVecEnv`` workers). Every ``update_every``
+    episodes finished across all sub-envs form an iteration: ``learner.update(...)``
+    runs before the rewards of that step are computed. With ``auto_update=False`` the
+    model is only read (updates left to the caller or a callback).
+
+    The rewards are computed when the step happens; rewards already stored in an
+    agent's buffer are not revisited (that is what
+    :class:`~arl_wrappers.ActiveRewardCallback` does). Place it below ``VecNormalize``
+    so that normalisation sees μ(o).
+
+    Args:
+        venv: the SB3 VecEnv (its sub-envs wrapped with :class:`OutcomeWrapper`).
+        learner: the :class:`~arl_wrappers.ActiveRewardLearner`.
+        update_every: finished episodes per learner iteration (default: 10).
+        policy_update: surrogate policy update for EPD (default
+            :class:`~arl_wrappers.acquisition.REPSPolicyUpdate`).
+        auto_update: run the query loop from inside ``step_wait``.
+        info_key: the info key of the episode records.
+
+    Attributes:
+        pending: ``(env index, Episode)`` of the iteration in progress.
+        last_queries: the queries of the latest update.
+    """
+
+    def __init__(
+        self,
+        venv: Any,
+        learner: ActiveRewardLearner,
+        update_every: int = 10,
+        policy_update: PolicyUpdate | None = None,
+        auto_update: bool = True,
+        info_key: str = EPISODE_KEY,
+    ) -> None:
+        super().__init__(venv)
+        if not isinstance(update_every, int) or update_every < 1:
+            raise ConfigurationError(f"update_every: expected an int >= 1, got {update_every!r}")
+        self.learner = learner
+        self.update_every = update_every
+        self.policy_update = policy_update if policy_update is not None else REPSPolicyUpdate()
+        self.auto_update = bool(auto_update)
+        self.info_key = info_key
+        self.pending: list[tuple[int, Episode]] = []
+        self.last_queries: list[Query] = []
+
+    def reset(self) -> Any:
+        return self.venv.reset()
+
+    def update(self) -> list[Query]:
+        """Run the query loop over the pending episodes now; clears them."""
+        episodes, self.pending = [ep for _, ep in self.pending], []
+        if episodes:
+            self.last_queries = self.learner.update(episodes, policy_update=self.policy_update)
+        return self.last_queries
+
+    def step_wait(self) -> Any:
+        obs, _, dones, infos = self.venv.step_wait()
+        missing = [i for i in np.flatnonzero(dones) if self.info_key not in infos[i]]
+        if missing:
+            raise ConfigurationError(
+                f"venv: sub-env {missing[0]} finished an episode without "
+                f"info[{self.info_key!r}]: wrap each sub-env with "
+                "arl_wrappers.OutcomeWrapper (inside any TimeLimit-like wrapper "
+                "that ends episodes)"
+            )
+        rewards = np.zeros(self.num_envs, dtype=np.float32)
+        finished = finished_episodes(infos, self.info_key)
+        for i, ep in finished:
+            if self.auto_update:
+                self.pending.append((i, ep))
+                if len(self.pending) >= self.update_every:
+                    self.update()
+        if getattr(self.learner, "per_step", False):  # dense: μ_f(ψ_t) in every env
+            missing = [i for i, info in enumerate(infos) if STEP_KEY not in info]
+            if missing:
+                raise ConfigurationError(
+                    f"venv: sub-env {missing[0]} gave no info[{STEP_KEY!r}]: a "
+                    "StepRewardModel learner needs OutcomeWrapper(step_features=...)"
+                )
+            psi = np.stack([np.asarray(info[STEP_KEY]) for info in infos])
+            rewards[:] = self.learner.step_reward(psi)
+            for i, _ in finished:
+                rewards[i] += self.learner.model.episode_offset
+            return obs, rewards, dones, infos
+        if finished:
+            idx = [i for i, _ in finished]
+            mu = self.learner.rewards_for([ep for _, ep in finished])
+            rewards[idx] = mu
+        return obs, rewards, dones, infos
