@@ -1,7 +1,7 @@
 """Blocks of CPU work shared among persistent worker threads, one torch thread each.
 
 EPD (``acquisition.EPD``) and the fused REPS divergences
-(``policy_search.reps.reps_rank_one_kl``) run many small torch operations per block
+(``policy_search.rank_one.reps_rank_one_kl``) run many small torch operations per block
 of rows. With torch's own intra-op threads every one of them forks and joins a team of
 OpenMP threads, and on a machine whose other cores are busy each join waits for a
 descheduled thread (measured: 10-100x slower with 2 threads on a loaded 2-core

@@ -36,8 +36,8 @@ import torch
 from arl_wrappers import _parallel
 from arl_wrappers._validation import check_positive, check_probability
 from arl_wrappers.errors import ConfigurationError, ShapeError
-from arl_wrappers.policy_search.agents import REPSUpdate, rank_one_kl
-from arl_wrappers.policy_search.reps import RankOneSolver
+from arl_wrappers.policy_search.rank_one import RankOneSolver
+from arl_wrappers.policy_search.reps_update import REPSUpdate, rank_one_kl
 
 if TYPE_CHECKING:
     from arl_wrappers.reward_model import GPPosterior, GPRewardModel
@@ -334,16 +334,16 @@ class EPD(Acquisition):
     fantasised mean vectors are weighed in one batched call per chunk of candidate
     columns (memory bounded by ``max_elements``), and the KL is taken in weight space
     (Eq. 6). For episodic REPS (:class:`REPSPolicyUpdate`, or any
-    :class:`~arl_wrappers.policy_search.agents.REPSUpdate` that keeps its own
+    :class:`~arl_wrappers.policy_search.reps_update.REPSUpdate` that keeps its own
     ``rank_one_kl``) the update's fused solver is used directly
-    (:class:`~arl_wrappers.policy_search.reps.RankOneSolver`: the base row solved once,
+    (:class:`~arl_wrappers.policy_search.rank_one.RankOneSolver`: the base row solved once,
     then one exponential pass per fantasised row), and on CPU the chunks of candidates,
     their covariance rows included, are shared among ``torch.get_num_threads()`` worker
     threads of one torch thread each (:mod:`arl_wrappers._parallel`), while the calling
     thread runs its own part (the posterior, the row scalars) on one torch thread; the
     caller's thread count is restored on return. Otherwise the call
     is ``policy_update.rank_one_kl(mean, G_chunkᵀ, steps)`` where the update offers it,
-    else :func:`~arl_wrappers.policy_search.agents.rank_one_kl` through its
+    else :func:`~arl_wrappers.policy_search.reps_update.rank_one_kl` through its
     ``log_weights`` (or weights).
 
     Args:
@@ -585,7 +585,7 @@ class EPD(Acquisition):
 
 def _fused(update: Any) -> bool:
     """Whether EPD may use ``update``'s fused REPS solver directly: an episodic
-    :class:`~arl_wrappers.policy_search.agents.REPSUpdate` whose ``rank_one_kl`` and
+    :class:`~arl_wrappers.policy_search.reps_update.REPSUpdate` whose ``rank_one_kl`` and
     ``rank_one_solver`` are its own (a subclass that overrides them is called as given)."""
     return (
         isinstance(update, REPSUpdate)
@@ -620,7 +620,7 @@ def policy_divergence(
     """``divergence(mean (N,), directions (J, N), steps (P, J)) -> (P, J)`` KL in nats.
 
     The update's own ``rank_one_kl`` (a fused solver) where it has one, else the
-    generic :func:`~arl_wrappers.policy_search.agents.rank_one_kl` through its
+    generic :func:`~arl_wrappers.policy_search.reps_update.rank_one_kl` through its
     ``log_weights`` (or its weights).
     """
     fused = getattr(update, "rank_one_kl", None)

@@ -25,7 +25,7 @@ from arl_wrappers.policy_search import (
     reps_rank_one_kl,
     reps_weights,
 )
-from arl_wrappers.policy_search import reps as reps_module
+from arl_wrappers.policy_search import rank_one as reps_module
 
 # --------------------------------------------------------------------------------------
 # references (independent NumPy/SciPy code, one row at a time)

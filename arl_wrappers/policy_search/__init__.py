@@ -15,6 +15,12 @@ from arl_wrappers.policy_search.agents import (
     linear_features,
     quadratic_features,
 )
+from arl_wrappers.policy_search.creps import (
+    creps_dual,
+    creps_dual_grad,
+    creps_log_weights,
+    creps_weights,
+)
 from arl_wrappers.policy_search.dmp import DMP, DMPTrajectory
 from arl_wrappers.policy_search.hireps import (
     HiREPSPolicyUpdate,
@@ -31,16 +37,12 @@ from arl_wrappers.policy_search.policies import (
     LinearGaussianPolicy,
     gaussian_kl,
 )
+from arl_wrappers.policy_search.rank_one import reps_rank_one_kl
 from arl_wrappers.policy_search.reps import (
     DEFAULT_ETA_MIN,
-    creps_dual,
-    creps_dual_grad,
-    creps_log_weights,
-    creps_weights,
     reps_dual,
     reps_dual_grad,
     reps_log_weights,
-    reps_rank_one_kl,
     reps_weights,
 )
 
