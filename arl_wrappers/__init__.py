@@ -39,6 +39,7 @@ _LAZY: dict[str, str] = {
     "ActiveRewardWrapper": "arl_wrappers.wrappers",
     "OutcomeWrapper": "arl_wrappers.wrappers",
     "ActiveRewardCallback": "arl_wrappers.sb3",
+    "ActiveRewardVecEnvWrapper": "arl_wrappers.sb3",
     "WebOracle": "arl_wrappers.ui",
 }
 _SUBMODULES = {

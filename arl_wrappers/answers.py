@@ -344,7 +344,7 @@ class Answers:
 
     def _general_factor(self) -> tuple[torch.Tensor, torch.Tensor]:
         """(L, α) of the Gaussian-site form: L Lᵀ = K + diag(noise), α = (·)⁻¹ ỹ."""
-        from arl_wrappers.reward_model import _robust_cholesky
+        from arl_wrappers.gp_fit import robust_cholesky as _robust_cholesky
 
         k = self._scaled_gram()
         target, noise = self._pseudo_sites()

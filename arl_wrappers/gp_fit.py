@@ -10,9 +10,9 @@ import gpytorch
 import numpy as np
 import torch
 
-from arl_wrappers.errors import NotFittedError
+from arl_wrappers.errors import NotFittedError, ValueRangeError
 
-__all__ = ["DegenerateRatingsWarning", "Fitting", "NumericalWarning"]
+__all__ = ["DegenerateRatingsWarning", "Fitting", "NumericalWarning", "robust_cholesky"]
 
 
 class NumericalWarning(RuntimeWarning):
@@ -194,3 +194,26 @@ class Fitting:
 
     def _load_state(self, state: dict[str, torch.Tensor]) -> None:
         self._set_internal(state["lengthscale"], float(state["outputscale"]), float(state["noise"]))
+
+
+def robust_cholesky(k: torch.Tensor, max_tries: int = 8) -> torch.Tensor:
+    """Cholesky factor of ``k``; on failure adds growing jitter and warns."""
+    chol, info = torch.linalg.cholesky_ex(k)
+    if int(info) == 0:
+        return chol
+    scale = float(k.diagonal().mean().abs()) or 1.0
+    eye = torch.eye(k.shape[0], dtype=k.dtype, device=k.device)
+    jitter = 1e-10 * scale
+    for _ in range(max_tries):
+        chol, info = torch.linalg.cholesky_ex(k + jitter * eye)
+        if int(info) == 0:
+            warnings.warn(
+                f"kernel matrix not positive definite; added jitter {jitter:.3g}",
+                NumericalWarning,
+                stacklevel=3,
+            )
+            return chol
+        jitter *= 100.0
+    raise ValueRangeError(  # pragma: no cover - only for pathological inputs
+        "kernel matrix: not positive definite even with jitter; check the outcomes"
+    )

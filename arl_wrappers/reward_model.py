@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import math
 import os
-import warnings
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -35,6 +34,7 @@ from arl_wrappers.errors import (
     ValueRangeError,
 )
 from arl_wrappers.gp_fit import DegenerateRatingsWarning, Fitting, NumericalWarning
+from arl_wrappers.gp_fit import robust_cholesky as _robust_cholesky
 from arl_wrappers.gp_scaling import Scaling, _Stats
 from arl_wrappers.inducing import LowRankPosterior, greedy_inducing, low_rank_posterior
 from arl_wrappers.model_state import FORMAT_VERSION as _FORMAT_VERSION
@@ -870,26 +870,3 @@ class GPRewardModel(Scaling, Fitting, Answers):
             f"GPRewardModel(outcome_dim={self.outcome_dim}, n_ratings={self.n_ratings}, "
             f"lengthscale=[{ls}], outputscale={self.outputscale:.4g}, noise={self.noise:.4g})"
         )
-
-
-def _robust_cholesky(k: torch.Tensor, max_tries: int = 8) -> torch.Tensor:
-    """Cholesky factor of ``k``; on failure adds growing jitter and warns."""
-    chol, info = torch.linalg.cholesky_ex(k)
-    if int(info) == 0:
-        return chol
-    scale = float(k.diagonal().mean().abs()) or 1.0
-    eye = torch.eye(k.shape[0], dtype=k.dtype, device=k.device)
-    jitter = 1e-10 * scale
-    for _ in range(max_tries):
-        chol, info = torch.linalg.cholesky_ex(k + jitter * eye)
-        if int(info) == 0:
-            warnings.warn(
-                f"kernel matrix not positive definite; added jitter {jitter:.3g}",
-                NumericalWarning,
-                stacklevel=3,
-            )
-            return chol
-        jitter *= 100.0
-    raise ValueRangeError(  # pragma: no cover - only for pathological inputs
-        "kernel matrix: not positive definite even with jitter; check the outcomes"
-    )

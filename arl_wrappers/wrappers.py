@@ -1,8 +1,7 @@
 """Gymnasium wrappers: episodes into outcome records, rewards into μ(o) (docs/integrations.md).
 
 :class:`OutcomeWrapper` (env side, no reward model) and :class:`ActiveRewardWrapper` (the
-one line for an in-process env); ``ActiveRewardVecEnvWrapper`` (SB3) is re-exported from
-:mod:`arl_wrappers.sb3` on first use.
+one line for an in-process env); the SB3 VecEnv wrapper is in :mod:`arl_wrappers.sb3`.
 """
 
 from __future__ import annotations
@@ -11,7 +10,7 @@ import itertools
 import numbers
 import os
 import uuid
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from typing import TYPE_CHECKING, Any, SupportsFloat
 
 import numpy as np
@@ -34,7 +33,6 @@ __all__ = [
     "ENV_REWARD_KEY",
     "EPISODE_KEY",
     "STEP_KEY",
-    "ActiveRewardVecEnvWrapper",  # noqa: F822 - lazy: module __getattr__ (needs SB3)
     "ActiveRewardWrapper",
     "OutcomeWrapper",
     "finished_episodes",
@@ -590,16 +588,3 @@ def finished_episodes(infos: Any, info_key: str = EPISODE_KEY) -> list[tuple[int
         if isinstance(ep, Episode):
             out.append((i, ep))
     return out
-
-
-# ---------------------------------------------------------------- SB3 (lazy)
-def __getattr__(name: str) -> Any:
-    if name == "ActiveRewardVecEnvWrapper":  # defined with SB3 in arl_wrappers.sb3
-        from arl_wrappers.sb3 import ActiveRewardVecEnvWrapper
-
-        return ActiveRewardVecEnvWrapper
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-
-
-def __dir__() -> Sequence[str]:
-    return sorted(set(globals()) | {"ActiveRewardVecEnvWrapper"})

@@ -442,7 +442,7 @@ def test_dqn_discrete_replay_relabel():
 
 # ------------------------------------------------------------- subprocesses
 def test_subproc_vec_env_reward_model_only_in_the_trainer():
-    from arl_wrappers.wrappers import ActiveRewardVecEnvWrapper
+    from arl_wrappers.sb3 import ActiveRewardVecEnvWrapper
 
     venv = venv_of(
         "CartPole-v1", 2, 16, outcome=FinalObservation(index=[0, 2]), vec_env_cls=SubprocVecEnv

@@ -342,7 +342,7 @@ def test_one_line_wrap_and_two_ppo_iterations(env_id):
 def test_sb3_vec_env_wrapper_relabels_at_episode_ends():
     from stable_baselines3.common.env_util import make_vec_env
 
-    from arl_wrappers.wrappers import ActiveRewardVecEnvWrapper
+    from arl_wrappers.sb3 import ActiveRewardVecEnvWrapper
 
     learner = live_learner(2)
     venv = make_vec_env(
@@ -383,8 +383,9 @@ def test_import_without_sb3():
         "from arl_wrappers.outcomes import EpisodeLength\n"
         "env = w.OutcomeWrapper(gym.make('CartPole-v1'), EpisodeLength()); env.reset(seed=0)\n"
         "from arl_wrappers.errors import DependencyNotInstalled\n"
+        "import arl_wrappers\n"
         "try:\n"
-        "    w.ActiveRewardVecEnvWrapper\n"
+        "    arl_wrappers.ActiveRewardVecEnvWrapper\n"
         "except DependencyNotInstalled as e:\n"
         "    print('missing:', e)\n"
     )

@@ -7,7 +7,7 @@
   several raters on a web page to rate an episode or compare two), with its option
   groups :class:`RendererOptions` and :class:`ServerOptions` (:mod:`arl_wrappers.ui.options`).
 - :mod:`arl_wrappers.ui.server` — :class:`RatingServer` (the web app; on its own the
-  ratings page of ``arl ui``); re-exports :class:`WebOracle`. Both need the ``ui``
+  ratings page of ``arl ui``). Both need the ``ui``
   extra (FastAPI, uvicorn, Jinja2; pygame to render the classic-control envs).
 
 Names are imported lazily, so importing this package needs none of the extras.

@@ -76,13 +76,12 @@ with optional_imports("ui", feature="the rating page (arl_wrappers.ui.server)"):
     from fastapi.responses import FileResponse, HTMLResponse, JSONResponse, Response
 
 if TYPE_CHECKING:
-    from arl_wrappers.ui.web_oracle import WebOracle
+    pass
 
 __all__ = [
     "MAX_BODY_BYTES",
     "MEDIA_TYPES",
     "RatingServer",
-    "WebOracle",
     "default_media_dir",
     "is_loopback_host",
 ]
@@ -593,12 +592,3 @@ class RatingServer:
             return FileResponse(target, media_type=media_type)
 
         return app
-
-
-def __getattr__(name: str) -> Any:
-    """``WebOracle`` lives in :mod:`arl_wrappers.ui.web_oracle` (imported on first use)."""
-    if name == "WebOracle":
-        from arl_wrappers.ui.web_oracle import WebOracle
-
-        return WebOracle
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
