@@ -584,7 +584,7 @@ class GPRewardModel(Scaling, Fitting, Answers):
     def _inducing_factor_dtc(self) -> _Inducing:
         """Inducing points among the rated outcomes and the DTC factors on them."""
         z = self._scale_x(self._x)
-        os_, noise = self._internal()[1], self._internal()[2]
+        _, os_, noise = self._internal()
         idx = greedy_inducing(z, self._kernel, self.n_inducing, os_)
         points = z[idx]
         post = low_rank_posterior(
