@@ -27,8 +27,8 @@ from __future__ import annotations
 
 import math
 import threading
-from collections.abc import Callable, Sequence
-from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
+from collections.abc import Callable, Mapping, Sequence
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
@@ -37,7 +37,8 @@ from arl_wrappers import _parallel
 from arl_wrappers._validation import check_positive, check_probability
 from arl_wrappers.errors import ConfigurationError, ShapeError
 from arl_wrappers.policy_search.rank_one import RankOneSolver
-from arl_wrappers.policy_search.reps_update import REPSUpdate, rank_one_kl
+from arl_wrappers.policy_search.reps_update import REPSUpdate
+from arl_wrappers.policy_search.update import PolicyUpdate, PolicyUpdateLike, as_policy_update
 
 if TYPE_CHECKING:
     from arl_wrappers.reward_model import GPPosterior, GPRewardModel
@@ -51,6 +52,7 @@ __all__ = [
     "Acquisition",
     "Hedge",
     "PolicyUpdate",
+    "PolicyUpdateLike",
     "REPSPolicyUpdate",
     "Random",
     "gp_ucb_beta",
@@ -73,35 +75,12 @@ def _normal_pdf(z: torch.Tensor) -> torch.Tensor:
     return torch.exp(-0.5 * z * z) * _INV_SQRT_2PI
 
 
-@runtime_checkable
-class PolicyUpdate(Protocol):
-    """Maps reward vectors over the iteration's N policy samples to sample weights.
-
-    ``__call__(rewards (B, N)) -> weights (B, N)``, rows non-negative summing to 1.
-    An implementation may also offer ``log_weights(rewards) -> (B, N)`` (exact logs,
-    used by EPD where weights would underflow).
-    """
-
-    def __call__(self, rewards: torch.Tensor) -> torch.Tensor: ...
-
-
-class REPSPolicyUpdate(REPSUpdate):
-    """Episodic REPS weighting of N samples: γ ∝ exp(R/η*) with KL(γ‖uniform) = ε.
-
-    The policy update of non-contextual REPS (paper Table 1, no baseline), for any N:
-    :class:`arl_wrappers.policy_search.REPSUpdate` without a fixed sample count. The
-    SB3 callback uses it as the surrogate of how the agent's update would move, and EPD
-    uses it when it is given no ``policy_update``.
-
-    Args:
-        epsilon: the KL bound ε (nats), > 0.
-    """
-
-    def __init__(self, epsilon: float = 0.5) -> None:
-        super().__init__(epsilon)
-
-    def __repr__(self) -> str:
-        return f"REPSPolicyUpdate(epsilon={self.epsilon})"
+#: The episodic REPS policy update, γ ∝ exp(R/η*) with KL(γ‖uniform) = ε, for any N
+#: (paper Table 1, no baseline): :class:`~arl_wrappers.policy_search.REPSUpdate` under
+#: the name this module has always exported (``REPSPolicyUpdate(epsilon)`` is
+#: ``REPSUpdate(epsilon)``, ε = 0.5 by default). The adapters use it as the surrogate
+#: of how the agent's update would move, and EPD uses it when given no ``policy_update``.
+REPSPolicyUpdate = REPSUpdate
 
 
 class Acquisition:
@@ -114,7 +93,7 @@ class Acquisition:
         self,
         model: GPRewardModel,
         candidates: torch.Tensor,
-        policy_update: PolicyUpdate | None = None,
+        policy_update: PolicyUpdateLike | None = None,
         samples: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """Scores of ``candidates`` ``(N, d)`` → ``(N,)`` float64 (higher is better)."""
@@ -154,6 +133,16 @@ def _incumbent(model: GPRewardModel) -> float:
     return float(model.mean(model.train_outcomes).max())
 
 
+_INCUMBENTS = ("mean", "rating")
+
+
+def _best_rating(model: GPRewardModel) -> float:
+    """f(o*) read literally: the best rating in D (prior mean with none)."""
+    if model.n_ratings == 0:
+        return model.prior_mean
+    return float(model.train_ratings.max())
+
+
 class PI(_NoiseThresholded):
     """Probability of improvement Φ((μ(o) − f(o*) − ξ)/σ(o)) (paper Section 5.4).
 
@@ -161,24 +150,51 @@ class PI(_NoiseThresholded):
         xi: ξ ≥ 0, the exploration margin, in units of the rating std the model
             standardises with (ξ = 0.01 as suggested by Hoffman et al.).
         threshold: λ of the query rule σ(o)/√β > λ; None queries whenever nominated.
+        incumbent: f(o*) — ``"mean"``: the best posterior mean over the rated
+            outcomes; ``"rating"``: the best rating in D (the paper's wording, "o* is
+            the best sample in the training set"). docs/algorithms.md §4.1.
+        observation_noise: σ(o) is the predictive std of a rating (β included, as
+            the paper's σ) instead of the latent std.
     """
 
-    def __init__(self, xi: float = 0.01, threshold: float | None = 1.1) -> None:
+    def __init__(
+        self,
+        xi: float = 0.01,
+        threshold: float | None = 1.1,
+        incumbent: str = "mean",
+        observation_noise: bool = False,
+    ) -> None:
         super().__init__(threshold)
         self.xi = check_positive(xi, "xi", strict=False)
+        if incumbent not in _INCUMBENTS:
+            raise ConfigurationError(f"incumbent: expected one of {_INCUMBENTS}, got {incumbent!r}")
+        if not isinstance(observation_noise, bool):
+            raise ConfigurationError(
+                f"observation_noise: expected a bool, got {observation_noise!r}"
+            )
+        self.incumbent = incumbent
+        self.observation_noise = observation_noise
 
     def _z(self, model: GPRewardModel, candidates: torch.Tensor) -> tuple[torch.Tensor, ...]:
-        mean, std = model.predict(model.as_outcomes(candidates, "candidates"))
-        improvement = mean - _incumbent(model) - self.xi * model.rating_scale
+        mean, std = model.predict(
+            model.as_outcomes(candidates, "candidates"), observation_noise=self.observation_noise
+        )
+        best = _incumbent(model) if self.incumbent == "mean" else _best_rating(model)
+        improvement = mean - best - self.xi * model.rating_scale
         std = std.clamp_min(1e-12)
         return improvement, std, improvement / std
+
+    def _options(self) -> str:
+        extra = "" if self.incumbent == "mean" else f", incumbent={self.incumbent!r}"
+        extra += ", observation_noise=True" if self.observation_noise else ""
+        return f"xi={self.xi}, threshold={self.threshold}{extra}"
 
     def score(self, model, candidates, policy_update=None, samples=None) -> torch.Tensor:
         _, _, z = self._z(model, candidates)
         return torch.special.log_ndtr(z).exp()  # accurate far in the lower tail
 
     def __repr__(self) -> str:
-        return f"PI(xi={self.xi}, threshold={self.threshold})"
+        return f"PI({self._options()})"
 
 
 class EI(PI):
@@ -192,7 +208,7 @@ class EI(PI):
         return improvement * torch.special.log_ndtr(z).exp() + std * _normal_pdf(z)
 
     def __repr__(self) -> str:
-        return f"EI(xi={self.xi}, threshold={self.threshold})"
+        return f"EI({self._options()})"
 
 
 def gp_ucb_beta(n: int, dim: int, delta: float) -> float:
@@ -264,26 +280,35 @@ class Hedge(_NoiseThresholded):
     """GP-Hedge (Hoffman et al. 2011): a softmax portfolio over acquisition functions.
 
     Each member nominates its argmax; member j is picked with probability
-    ``exp(η g_j) / Σ exp(η g_i)``; after each query every member's gain grows by the
-    updated posterior mean at its own nominee (in units of the rating std, so η ≈ 1
+    ``exp(η g_j) / Σ exp(η g_i)``; after each query the gains grow by the updated
+    posterior mean at the members' nominees (in units of the rating std, so η ≈ 1
     is meaningful). ``score`` returns the picked member's scores.
 
     Args:
-        portfolio: the member acquisitions (default PI, EI, UCB).
+        portfolio: the member acquisitions (default PI, EI, UCB): objects, names, or
+            ``(name, keyword arguments)`` pairs for :func:`make_acquisition`.
         eta: η > 0, the softmax temperature.
         threshold: λ of the query rule.
         seed: seed of the member draws.
+        update: whose gain grows after a query — ``"all"``: every member's, by the
+            mean at its own nominee (Hoffman et al.'s GP-Hedge); ``"selected"``: only
+            the picked member's (the paper's Section 5.4: g^j += μ(o^j), the others
+            unchanged).
     """
 
     def __init__(
         self,
-        portfolio: Sequence[Acquisition] | None = None,
+        portfolio: Sequence[Any] | None = None,
         eta: float = 1.0,
         threshold: float | None = 1.1,
         seed: int | None = None,
+        update: str = "all",
     ) -> None:
         super().__init__(threshold)
-        members = list(portfolio) if portfolio is not None else [PI(), EI(), UCB()]
+        if update not in ("all", "selected"):
+            raise ConfigurationError(f"update: expected 'all' or 'selected', got {update!r}")
+        self.update = update
+        members = [_member(m) for m in portfolio] if portfolio is not None else [PI(), EI(), UCB()]
         if not members or not all(isinstance(m, Acquisition) for m in members):
             raise ConfigurationError("portfolio: expected a non-empty list of Acquisition objects")
         if any(m.uses_policy_update for m in members):
@@ -312,11 +337,19 @@ class Hedge(_NoiseThresholded):
     def after_query(self, model: GPRewardModel) -> None:
         if self._nominees is None:
             return
-        self.gains = self.gains + (model.mean(self._nominees) / model.rating_scale).numpy()
+        gain = (model.mean(self._nominees) / model.rating_scale).numpy()
+        if self.update == "selected":
+            picked = np.zeros_like(gain)
+            picked[self.last_choice] = gain[self.last_choice]
+            gain = picked
+        self.gains = self.gains + gain
         self._nominees = None
 
     def __repr__(self) -> str:
-        return f"Hedge(portfolio={self.portfolio}, eta={self.eta}, threshold={self.threshold})"
+        extra = "" if self.update == "all" else f", update={self.update!r}"
+        return (
+            f"Hedge(portfolio={self.portfolio}, eta={self.eta}, threshold={self.threshold}{extra})"
+        )
 
 
 _STRATEGIES = ("sigma", "ucb", "lcb", "mc")
@@ -333,18 +366,20 @@ class EPD(Acquisition):
     μ + s·G[:, j] with G[i, j] = C_ij / (C_jj + β) (exact rank-one update); all P·N
     fantasised mean vectors are weighed in one batched call per chunk of candidate
     columns (memory bounded by ``max_elements``), and the KL is taken in weight space
-    (Eq. 6). For episodic REPS (:class:`REPSPolicyUpdate`, or any
-    :class:`~arl_wrappers.policy_search.reps_update.REPSUpdate` that keeps its own
-    ``rank_one_kl``) the update's fused solver is used directly
+    (Eq. 6). For episodic REPS (a
+    :class:`~arl_wrappers.policy_search.reps_update.REPSUpdate` without context features
+    that keeps its own ``rank_one_kl``) the update's fused solver is used directly
     (:class:`~arl_wrappers.policy_search.rank_one.RankOneSolver`: the base row solved once,
     then one exponential pass per fantasised row), and on CPU the chunks of candidates,
     their covariance rows included, are shared among ``torch.get_num_threads()`` worker
     threads of one torch thread each (:mod:`arl_wrappers._parallel`), while the calling
     thread runs its own part (the posterior, the row scalars) on one torch thread; the
     caller's thread count is restored on return. Otherwise the call
-    is ``policy_update.rank_one_kl(mean, G_chunkᵀ, steps)`` where the update offers it,
-    else :func:`~arl_wrappers.policy_search.reps_update.rank_one_kl` through its
-    ``log_weights`` (or weights).
+    is ``policy_update.rank_one_kl(mean, G_chunkᵀ, steps)``
+    (:class:`~arl_wrappers.policy_search.update.PolicyUpdate`; a plain callable is
+    wrapped, :func:`~arl_wrappers.policy_search.update.as_policy_update`), by default
+    :func:`~arl_wrappers.policy_search.update.rank_one_kl` through its ``log_weights``
+    (or weights).
 
     Args:
         kappa: κ, query when EPD ≥ κ (Eq. 4).
@@ -355,13 +390,17 @@ class EPD(Acquisition):
         remove_human_noise: use σ − √β instead of σ (Section 4.1), clamped at ≥ 0
             (for ``"mc"``: draws with the latent std).
         n_samples: draws for ``"mc"``.
-        epsilon: ε of the default policy update (:class:`REPSPolicyUpdate`) used when
-            ``score`` gets no ``policy_update``.
+        epsilon: ε of the default policy update
+            (:class:`~arl_wrappers.policy_search.REPSUpdate`) used when ``score`` gets no
+            ``policy_update``.
         max_elements: bound on the elements of one fantasised-means block
             (P × chunk × N float64); the candidate columns are processed in chunks
             (on CPU with the fused REPS solver also of at most ``_GAIN_ELEMENTS`` gain
             elements, one chunk per worker thread at a time).
         seed: seed of the ``"mc"`` draws (common random numbers for all candidates).
+        fresh_draws: ``"mc"`` draws new R offsets on every call (the paper's Monte
+            Carlo: a generator seeded once with ``seed``) instead of the same
+            ``n_samples`` draws on every call.
     """
 
     uses_policy_update = True
@@ -375,6 +414,7 @@ class EPD(Acquisition):
         epsilon: float = 0.5,
         max_elements: int = 2**24,
         seed: int | None = 0,
+        fresh_draws: bool = False,
     ) -> None:
         self.kappa = check_positive(kappa, "kappa", strict=False)
         if strategy not in _STRATEGIES:
@@ -386,9 +426,13 @@ class EPD(Acquisition):
         self.strategy = strategy
         self.remove_human_noise = bool(remove_human_noise)
         self.n_samples = n_samples
-        self.default_update = REPSPolicyUpdate(epsilon)
+        self.default_update = REPSUpdate(epsilon)
         self.max_elements = max_elements
         self.seed = seed
+        if not isinstance(fresh_draws, bool):
+            raise ConfigurationError(f"fresh_draws: expected a bool, got {fresh_draws!r}")
+        self.fresh_draws = fresh_draws
+        self._draws = torch.Generator().manual_seed(0 if seed is None else int(seed))
 
     def _unit_offsets(self, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
         """``(P,)`` offsets in units of the spread: ±1, +1, −1 or standard normal draws."""
@@ -398,7 +442,10 @@ class EPD(Acquisition):
             return torch.tensor([1.0], dtype=dtype, device=device)
         if self.strategy == "lcb":
             return torch.tensor([-1.0], dtype=dtype, device=device)
-        gen = torch.Generator().manual_seed(0 if self.seed is None else int(self.seed))
+        if self.fresh_draws:
+            gen = self._draws
+        else:
+            gen = torch.Generator().manual_seed(0 if self.seed is None else int(self.seed))
         draws = torch.randn(self.n_samples, generator=gen, dtype=dtype)
         return draws.to(device)
 
@@ -415,7 +462,7 @@ class EPD(Acquisition):
         self,
         model: GPRewardModel,
         candidates: torch.Tensor,
-        policy_update: PolicyUpdate | Callable[[torch.Tensor], torch.Tensor] | None = None,
+        policy_update: PolicyUpdateLike | None = None,
         samples: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """EPD of every candidate, ``(N_c,)`` nats (≥ 0).
@@ -424,14 +471,16 @@ class EPD(Acquisition):
             model: the current reward model.
             candidates: ``(N_c, d)`` outcomes that could be rated.
             policy_update: rewards ``(B, N_s)`` → weights ``(B, N_s)`` of the policy
-                samples; default :class:`REPSPolicyUpdate` with this EPD's ε.
+                samples; default :class:`~arl_wrappers.policy_search.REPSUpdate` with this EPD's ε.
             samples: ``(N_s, d)`` outcomes of the policy samples the update weighs;
                 default: the candidates themselves.
         """
         candidates = model.as_outcomes(candidates, "candidates")
         if samples is not None:
             samples = model.as_outcomes(samples, "samples")
-        update = policy_update if policy_update is not None else self.default_update
+        update = as_policy_update(
+            policy_update if policy_update is not None else self.default_update
+        )
         if _fused(update):
             # The worker threads do the parallel work; this thread's own operations (the
             # posterior, row scalars) run on one torch thread meanwhile: with a team of
@@ -447,12 +496,11 @@ class EPD(Acquisition):
         self,
         model: GPRewardModel,
         candidates: torch.Tensor,
-        update: Any,
+        update: PolicyUpdate,
         samples: torch.Tensor | None,
         threads: int | None,
     ) -> torch.Tensor:
         """:meth:`score` on checked inputs; ``threads``: the fused path's workers."""
-        divergence = policy_divergence(update)
         n_c = len(candidates)
         if samples is None:
             post = model.posterior(candidates)
@@ -479,11 +527,11 @@ class EPD(Acquisition):
             gain = buf[: (stop - start) * n_s].view(stop - start, n_s)
             _gain_rows(post, n_s, offset + start, offset + stop, gain)  # (J, N_s)
             shift = units[:, None] * spread[start:stop][None, :]  # (P, J)
-            kl = divergence(mu_s, gain, shift)
+            kl = update.rank_one_kl(mu_s, gain, shift)
             if not isinstance(kl, torch.Tensor) or tuple(kl.shape) != (p, stop - start):
+                got = tuple(kl.shape) if isinstance(kl, torch.Tensor) else type(kl)
                 raise ShapeError(
-                    f"policy_update.rank_one_kl: expected shape {(p, stop - start)}, "
-                    f"got {getattr(kl, 'shape', type(kl))}"
+                    f"policy_update.rank_one_kl: expected shape {(p, stop - start)}, got {got}"
                 )
             scores[start:stop] = kl.clamp_min(0.0).mean(0)
         return scores
@@ -583,8 +631,9 @@ class EPD(Acquisition):
         )
 
 
-def _fused(update: Any) -> bool:
-    """Whether EPD may use ``update``'s fused REPS solver directly: an episodic
+def _fused(update: PolicyUpdate) -> bool:
+    """Whether EPD may use ``update``'s fused REPS solver directly (sharing the base
+    row's solve among worker threads) rather than call its ``rank_one_kl``: an episodic
     :class:`~arl_wrappers.policy_search.reps_update.REPSUpdate` whose ``rank_one_kl`` and
     ``rank_one_solver`` are its own (a subclass that overrides them is called as given)."""
     return (
@@ -615,34 +664,17 @@ def _gain_rows(post: GPPosterior, n_s: int, r0: int, r1: int, out: torch.Tensor)
 
 
 def policy_divergence(
-    update: Any,
+    update: PolicyUpdateLike,
 ) -> Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]:
     """``divergence(mean (N,), directions (J, N), steps (P, J)) -> (P, J)`` KL in nats.
 
-    The update's own ``rank_one_kl`` (a fused solver) where it has one, else the
-    generic :func:`~arl_wrappers.policy_search.reps_update.rank_one_kl` through its
-    ``log_weights`` (or its weights).
+    :meth:`PolicyUpdate.rank_one_kl` of the update (a plain callable wrapped by
+    :func:`~arl_wrappers.policy_search.update.as_policy_update`): its fused solver
+    where it has one, else the generic
+    :func:`~arl_wrappers.policy_search.update.rank_one_kl` through its ``log_weights``
+    (or its weights).
     """
-    fused = getattr(update, "rank_one_kl", None)
-    if fused is not None:
-        return fused
-    log_fn = getattr(update, "log_weights", None)
-
-    def log_weights(rewards: torch.Tensor) -> torch.Tensor:
-        if log_fn is not None:
-            return log_fn(rewards)
-        w = update(rewards)
-        if not isinstance(w, torch.Tensor) or w.shape != rewards.shape:
-            raise ShapeError(
-                f"policy_update: expected weights of shape {tuple(rewards.shape)}, "
-                f"got {getattr(w, 'shape', type(w))}"
-            )
-        return torch.log(w.to(torch.float64))
-
-    def divergence(mean: torch.Tensor, gains: torch.Tensor, steps: torch.Tensor) -> torch.Tensor:
-        return rank_one_kl(log_weights, mean, gains, steps)
-
-    return divergence
+    return as_policy_update(update).rank_one_kl
 
 
 def build_named(spec: Any, table: dict[str, type], base: type, name: str, **kwargs: Any) -> Any:
@@ -657,6 +689,15 @@ def build_named(spec: Any, table: dict[str, type], base: type, name: str, **kwar
             f"{name}: expected one of {sorted(table)} or an {base.__name__}, got {spec!r}"
         ) from None
     return cls(**kwargs)
+
+
+def _member(spec: Any) -> Any:
+    """A GP-Hedge member from an object, a name or a ``(name, kwargs)`` pair."""
+    if isinstance(spec, (tuple, list)) and len(spec) == 2 and isinstance(spec[1], Mapping):
+        return make_acquisition(spec[0], **spec[1])
+    if isinstance(spec, str):
+        return make_acquisition(spec)
+    return spec
 
 
 def make_acquisition(spec: str | Acquisition, **kwargs: Any) -> Acquisition:

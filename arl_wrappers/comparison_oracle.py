@@ -16,6 +16,7 @@ from arl_wrappers._validation import check_finite_scalar, check_positive, check_
 from arl_wrappers.episode import Episode
 from arl_wrappers.errors import ConfigurationError, ValueRangeError
 from arl_wrappers.oracle import (
+    ComparisonOracle,
     RewardFn,
     SeedLike,
     _check_reward,
@@ -46,7 +47,7 @@ def _check_beta(beta: Any) -> float:
     return value
 
 
-class PreferenceTeacher:
+class PreferenceTeacher(ComparisonOracle):
     """B-Pref's simulated teacher: compares two episodes by their returns.
 
     ``compare(a, b)``, with plain returns ``R`` and myopic returns

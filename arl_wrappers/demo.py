@@ -60,6 +60,8 @@ from typing import Any
 
 import numpy as np
 
+from arl_wrappers.oracle import ComparisonOracle, Oracle
+
 __all__ = [
     "FIVE_LINK_OUTCOME_NAMES",
     "STEP_ENV_ID",
@@ -322,14 +324,15 @@ def _check_config(cfg: DemoConfig) -> None:
 
 
 # ------------------------------------------------------------------ the person's page
-class _AnsweredBefore:
+class _AnsweredBefore(Oracle, ComparisonOracle):
     """The web oracle, minus questions the store already holds an answer to.
 
     After a crash the restored agent repeats the interrupted iteration with the same
     episodes; their stored answers are already in the model (``resume=True``), so an
     episode rated or a pair compared before the crash is answered "skipped" here
     instead of being asked again (the learner then moves on to another candidate).
-    Everything else is the wrapped oracle's (``__getattr__``).
+    The oracle hooks are the wrapped oracle's, and so is everything else
+    (``__getattr__``).
     """
 
     def __init__(self, oracle: Any, store: Any) -> None:
@@ -341,6 +344,30 @@ class _AnsweredBefore:
 
     def __getattr__(self, name: str) -> Any:
         return getattr(self._oracle, name)
+
+    # the hooks are class attributes of the base, out of __getattr__'s reach
+    @property
+    def name(self) -> str | None:
+        return self._oracle.name
+
+    @property
+    def store(self) -> Any:
+        return self._oracle.store
+
+    @property
+    def stores_ratings(self) -> bool:
+        return self._oracle.stores_ratings
+
+    @property
+    def stores_comparisons(self) -> bool:
+        return self._oracle.stores_comparisons
+
+    @property
+    def last_rater(self) -> str | None:
+        return self._oracle.last_rater
+
+    def attach(self, learner: Any) -> None:
+        self._oracle.attach(learner)
 
     def rate(self, episode: Any, metadata: Any = None) -> float | None:
         if episode.episode_id in self._rated:

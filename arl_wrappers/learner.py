@@ -37,7 +37,7 @@ from arl_wrappers._validation import as_matrix, as_vector, check_finite_scalar, 
 from arl_wrappers.acquisition import EPD, Acquisition, PolicyUpdate, make_acquisition
 from arl_wrappers.episode import Episode, as_steps
 from arl_wrappers.errors import ConfigurationError, ShapeError, StoreError, ValueRangeError
-from arl_wrappers.oracle import rater_name
+from arl_wrappers.oracle import as_oracle, can_compare, can_rate, rater_name
 from arl_wrappers.pair_acquisition import (
     PairAcquisition,
     PairEPD,
@@ -153,9 +153,13 @@ class ActiveRewardLearner:
 
     Args:
         model: the reward model (its ``outcome_dim`` fixes d).
-        oracle: anything with ``rate(episode) -> float | None`` (None = skipped); for
-            comparison queries also ``compare(episode_a, episode_b) -> 1.0 | 0.0 |
-            0.5 | None``.
+        oracle: an :class:`~arl_wrappers.oracle.Oracle`, or anything with
+            ``rate(episode) -> float | None`` (None = skipped); for comparison
+            queries a :class:`~arl_wrappers.oracle.ComparisonOracle` (``compare(
+            episode_a, episode_b) -> 1.0 | 0.0 | 0.5 | None``). Its hooks
+            (:class:`~arl_wrappers.oracle.OracleHooks`: ``attach``, ``store``,
+            ``stores_ratings``, ``stores_comparisons``, ``last_rater``) are read;
+            an oracle that lacks one gets the hook's no-op default.
         acquisition: an :class:`~arl_wrappers.acquisition.Acquisition`, or a name
             (``"epd"``, ``"pi"``, ...) built with default parameters; default EPD().
         store: a :class:`RatingStore`, a path to one, or None (ratings kept in memory
@@ -225,9 +229,9 @@ class ActiveRewardLearner:
             raise ConfigurationError(f"model: expected a GPRewardModel, got {type(model).__name__}")
         if not isinstance(query, str) or query not in _QUERIES:
             raise ConfigurationError(f"query: expected one of {_QUERIES}, got {query!r}")
-        if query != "comparison" and not callable(getattr(oracle, "rate", None)):
+        if query != "comparison" and not can_rate(oracle):
             raise ConfigurationError("oracle: expected an object with rate(episode) -> float")
-        if query != "rating" and not callable(getattr(oracle, "compare", None)):
+        if query != "rating" and not can_compare(oracle):
             raise ConfigurationError(
                 f"oracle: query={query!r} needs an object with compare(episode_a, episode_b)"
             )
@@ -258,6 +262,9 @@ class ActiveRewardLearner:
         #: the model is rated on episodes' step features (Episode.steps), not outcomes
         self.per_step = isinstance(model, StepRewardModel)
         self.oracle = oracle
+        #: the oracle as seen through the hooks of oracle.OracleHooks (no-op defaults
+        #: for a duck-typed oracle that lacks some): all the learner asks it goes here
+        self._oracle = as_oracle(oracle)
         self.acquisition = make_acquisition(acquisition if acquisition is not None else EPD())
         self.query = query
         self.pair_acquisition = make_pair_acquisition(
@@ -305,16 +312,14 @@ class ActiveRewardLearner:
                 if opened and store is not None:
                     store.close()
                 raise
-        attach = getattr(oracle, "attach", None)
-        if callable(attach):  # e.g. WebOracle: share this learner's store and model
-            attach(self)
-        oracle_store = getattr(oracle, "store", None)
+        self._oracle.attach(self)  # e.g. WebOracle: share this learner's store and model
+        own_store = self._oracle.store
         if (
-            getattr(oracle, "stores_ratings", False)
-            and isinstance(oracle_store, RatingStore)
-            and oracle_store is not store
+            (self._oracle.stores_ratings or self._oracle.stores_comparisons)
+            and isinstance(own_store, RatingStore)
+            and own_store is not store
         ):
-            self._check_store(oracle_store, "oracle")
+            self._check_store(own_store, "oracle")
 
     # ------------------------------------------------------------ validation
     @staticmethod
@@ -649,11 +654,11 @@ class ActiveRewardLearner:
             if kind == "rating":
                 episode = pool[j]
                 if self._oracle_stores():
-                    rating = self.oracle.rate(
+                    rating = self._oracle.rate(
                         episode, metadata={"iteration": self.iteration, "score": score}
                     )
                 else:
-                    rating = self.oracle.rate(episode)
+                    rating = self._oracle.rate(episode)
                 if rating is None:
                     log.skipped.append(str(episode.episode_id))
                     excluded[j] = True
@@ -746,11 +751,11 @@ class ActiveRewardLearner:
     def _compare(self, ep_a: Episode, ep_b: Episode, score: float) -> float | None:
         """The oracle's comparison, checked (a bad answer raises naming ``label``)."""
         if self._oracle_stores("comparisons"):
-            label = self.oracle.compare(
+            label = self._oracle.compare(
                 ep_a, ep_b, metadata={"iteration": self.iteration, "score": score}
             )
         else:
-            label = self.oracle.compare(ep_a, ep_b)
+            label = self._oracle.compare(ep_a, ep_b)
         if label is None:
             return None
         return float(check_labels([label], "label")[0])
@@ -788,7 +793,7 @@ class ActiveRewardLearner:
     def _rater(self) -> str:
         """Who gave the last answer: the oracle's ``last_rater`` (a page with several
         raters) or its name."""
-        last = getattr(self.oracle, "last_rater", None)
+        last = self._oracle.last_rater
         return last if isinstance(last, str) and last else rater_name(self.oracle)
 
     def _candidates(self, pool: list[Episode]) -> Any:
@@ -812,9 +817,12 @@ class ActiveRewardLearner:
         when that is this learner's store (or the learner has none) the learner must
         not write it again.
         """
-        if not getattr(self.oracle, f"stores_{what}", False):
+        stores = (
+            self._oracle.stores_ratings if what == "ratings" else self._oracle.stores_comparisons
+        )
+        if not stores:
             return False
-        return self.store is None or getattr(self.oracle, "store", None) is self.store
+        return self.store is None or self._oracle.store is self.store
 
     def _rating(self, rating: Any) -> float:
         """The oracle's answer as a float; a non-number raises naming ``rating``."""

@@ -1,23 +1,10 @@
-"""Who gives the ratings: the :class:`Oracle` protocol and ready-made oracles.
+"""Who answers the learner's queries: the oracle base classes and ready-made oracles.
 
-An oracle is any object with ``rate(episode) -> float | None``: it looks at one
-finished :class:`~arl_wrappers.Episode` and returns a numeric rating, or None when
-the rater skips the episode. An optional ``name: str`` attribute names the rater in
-the rating store's ``rater`` column (:func:`rater_name`). An oracle that also answers
-comparisons has ``compare(episode_a, episode_b) -> 1.0 | 0.0 | 0.5 | None``
-(:class:`ComparisonOracle`, :func:`can_compare`); every :class:`SimulatedRater` does.
-
-Provided here:
-
-- :class:`NoisyOracle` — the paper's programmed expert: a known reward function of
-  the episode plus Gaussian rating noise N(0, noise_std²).
-- :class:`ConsoleOracle` — a human at a terminal, asked for a number.
-- Simulated imperfect raters for robustness studies, after B-Pref's simulated
-  teachers (Lee et al., 2021) but for numeric ratings: :class:`GaussianRater`,
-  :class:`MyopicRater`, :class:`SkippingRater`, :class:`MistakeRater`,
-  :class:`QuantizedRater`, :class:`BiasedRater`. They share
-  :class:`SimulatedRater`, so each also takes ``noise_std`` (composition: a biased
-  *and* noisy rater is ``BiasedRater(f, 0.5, 10.0, noise_std=5.0)``).
+:class:`Oracle` rates one episode, :class:`ComparisonOracle` compares two; both
+carry the no-op hooks of :class:`OracleHooks` that the learner reads. Provided:
+:class:`NoisyOracle` (the paper's programmed expert), :class:`ConsoleOracle` (a
+person at a terminal), :class:`RaterPanel` and the simulated imperfect raters
+sharing :class:`SimulatedRater`. Vocabulary, hooks and design: ``docs/oracles.md``.
 
 Example:
     >>> import numpy as np
@@ -30,9 +17,11 @@ Example:
 
 from __future__ import annotations
 
+from abc import ABCMeta, abstractmethod
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any, Protocol, runtime_checkable
+from types import NotImplementedType
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -46,6 +35,9 @@ from arl_wrappers._validation import (
 from arl_wrappers.episode import Episode
 from arl_wrappers.errors import ConfigurationError, ValueRangeError
 
+if TYPE_CHECKING:
+    from arl_wrappers.store import RatingStore
+
 __all__ = [
     "BiasedRater",
     "ComparisonOracle",
@@ -55,11 +47,14 @@ __all__ = [
     "MyopicRater",
     "NoisyOracle",
     "Oracle",
+    "OracleHooks",
     "QuantizedRater",
     "SimulatedRater",
     "RaterPanel",
     "SkippingRater",
+    "as_oracle",
     "can_compare",
+    "can_rate",
     "describe_episode",
     "rater_name",
 ]
@@ -68,39 +63,160 @@ RewardFn = Callable[[Episode], float]
 SeedLike = int | np.random.Generator | None
 
 
-@runtime_checkable
-class Oracle(Protocol):
-    """Anything that rates episodes.
+class OracleHooks:
+    """What :class:`~arl_wrappers.ActiveRewardLearner` reads from an oracle besides
+    its answers, with defaults that do nothing.
 
-    ``rate(episode)`` returns the rating (a finite float, in the units of the
-    ratings the reward model is trained on), or None when the rater skips the
-    episode. By convention an oracle may carry a ``name: str`` attribute, stored as
-    the ``rater`` of its ratings (see :func:`rater_name`); it is not required, so it
-    is not part of the runtime ``isinstance`` check.
+    Subclass :class:`Oracle` (it rates) and/or :class:`ComparisonOracle` (it
+    compares), not this class, and override a hook only when the oracle uses it.
+
+    Attributes:
+        name: the ``rater`` label of its answers; None (default): the class name
+            (see :func:`rater_name`).
+        store: the :class:`~arl_wrappers.store.RatingStore` the oracle itself writes
+            its answers to, if any (default None).
+        stores_ratings: True when ``rate`` commits each rating to :attr:`store`
+            before returning it; the learner then calls ``rate(episode,
+            metadata={"iteration": ..., "score": ...})`` and does not store the
+            rating again (default False).
+        stores_comparisons: the same for ``compare`` (default False).
+        last_rater: the name of whoever gave the latest answer, when several people
+            answer through one oracle; None (default): :func:`rater_name`.
     """
 
+    name: str | None = None
+    store: RatingStore | None = None
+    stores_ratings: bool = False
+    stores_comparisons: bool = False
+    last_rater: str | None = None
+
+    def attach(self, learner: Any) -> None:
+        """Called once by the learner at its construction, with the learner itself
+        (e.g. to share its store and model). Does nothing by default."""
+        return None
+
+
+_MISSING = object()
+
+
+def _answers(klass: type, method: str) -> bool | NotImplementedType:
+    """Structural test of ``klass`` for ``__subclasshook__``: True when it has a
+    callable ``method``, False when ``method`` is set to something else (``None``),
+    NotImplemented (ordinary subclass check) when it has none."""
+    value = getattr(klass, method, _MISSING)
+    if value is _MISSING:
+        return NotImplemented
+    return callable(value)
+
+
+class Oracle(OracleHooks, metaclass=ABCMeta):
+    """Base of the oracles that rate episodes: subclass it and define :meth:`rate`.
+
+    ``isinstance(x, Oracle)`` is structural (as for :mod:`collections.abc`): it is
+    True for any object whose class has a callable ``rate``, inherited or not. The
+    learner also takes such duck-typed oracles; it gives them the defaults of
+    :class:`OracleHooks` for the hooks they lack (:func:`as_oracle`).
+    """
+
+    @classmethod
+    def __subclasshook__(cls, klass: type) -> bool | NotImplementedType:
+        if cls is Oracle:
+            return _answers(klass, "rate")
+        return NotImplemented
+
+    @abstractmethod
     def rate(self, episode: Episode) -> float | None:
-        """Rate one episode; None means skipped."""
-        ...
+        """Rate one episode: a finite float in rating units, or None (skipped)."""
+        raise NotImplementedError(f"{type(self).__name__}.rate: an Oracle must define rate")
 
 
-@runtime_checkable
-class ComparisonOracle(Protocol):
-    """Anything that compares two episodes.
+class ComparisonOracle(OracleHooks, metaclass=ABCMeta):
+    """Base of the oracles that compare two episodes: define :meth:`compare`.
 
     ``compare(episode_a, episode_b)`` returns 1.0 when a is preferred, 0.0 when b
-    is, 0.5 when they are equal, or None when the comparison is skipped. Test for it
-    with :func:`can_compare`. ``name`` is optional, as for :class:`Oracle`.
+    is, 0.5 when they are equal, or None when the comparison is skipped. An oracle
+    that also rates inherits both bases (as :class:`SimulatedRater` does).
+    ``isinstance(x, ComparisonOracle)`` is structural, as for :class:`Oracle`; test
+    an object with :func:`can_compare`.
     """
 
+    @classmethod
+    def __subclasshook__(cls, klass: type) -> bool | NotImplementedType:
+        if cls is ComparisonOracle:
+            return _answers(klass, "compare")
+        return NotImplemented
+
+    @abstractmethod
     def compare(self, episode_a: Episode, episode_b: Episode) -> float | None:
         """Compare two episodes: 1.0 (a preferred), 0.0 (b), 0.5 (equal), None (skipped)."""
-        ...
+        raise NotImplementedError(
+            f"{type(self).__name__}.compare: a ComparisonOracle must define compare"
+        )
+
+
+def can_rate(oracle: Any) -> bool:
+    """Whether ``oracle`` answers ratings: it has a callable ``rate``."""
+    return callable(getattr(oracle, "rate", None))
 
 
 def can_compare(oracle: Any) -> bool:
     """Whether ``oracle`` answers comparisons: it has a callable ``compare``."""
     return callable(getattr(oracle, "compare", None))
+
+
+class _DuckOracle(OracleHooks):
+    """A duck-typed oracle (one that does not inherit :class:`OracleHooks`) seen
+    through the hooks: its own ``rate``, ``compare`` and hooks where it has them, the
+    defaults of :class:`OracleHooks` where it has not. Read live, on every use (an
+    oracle may change ``last_rater`` or ``store`` as it goes)."""
+
+    def __init__(self, oracle: Any) -> None:
+        self.oracle = oracle
+
+    def _hook(self, hook: str) -> Any:
+        return getattr(self.oracle, hook, getattr(OracleHooks, hook))
+
+    @property
+    def name(self) -> str | None:
+        return self._hook("name")
+
+    @property
+    def store(self) -> RatingStore | None:
+        return self._hook("store")
+
+    @property
+    def stores_ratings(self) -> bool:
+        return bool(self._hook("stores_ratings"))
+
+    @property
+    def stores_comparisons(self) -> bool:
+        return bool(self._hook("stores_comparisons"))
+
+    @property
+    def last_rater(self) -> str | None:
+        return self._hook("last_rater")
+
+    def attach(self, learner: Any) -> None:
+        attach = getattr(self.oracle, "attach", None)
+        if callable(attach):
+            attach(learner)
+
+    def rate(self, episode: Episode, **kwargs: Any) -> float | None:
+        return self.oracle.rate(episode, **kwargs)
+
+    def compare(self, episode_a: Episode, episode_b: Episode, **kwargs: Any) -> float | None:
+        return self.oracle.compare(episode_a, episode_b, **kwargs)
+
+
+def as_oracle(oracle: Any) -> OracleHooks:
+    """``oracle`` as an object with every hook of :class:`OracleHooks`.
+
+    An oracle inheriting :class:`Oracle` or :class:`ComparisonOracle` is returned as
+    it is; a duck-typed one (a class with just ``rate``) is wrapped in a view that
+    forwards ``rate``/``compare`` and gives each missing hook its no-op default.
+    The one place where hooks are looked up by name.
+    """
+    return oracle if isinstance(oracle, OracleHooks) else _DuckOracle(oracle)
 
 
 def _label_of(value_a: float, value_b: float) -> float:
@@ -193,7 +309,7 @@ def _make_rng(seed: SeedLike) -> np.random.Generator:
         raise ConfigurationError(f"seed: {exc}") from exc
 
 
-class SimulatedRater:
+class SimulatedRater(Oracle, ComparisonOracle):
     """Base of the programmed raters: perceive a value, add noise, respond.
 
     ``rate(episode)`` computes :meth:`perceive` (the noiseless value the rater sees;
@@ -297,6 +413,7 @@ class NoisyOracle(SimulatedRater):
     Same arguments as :class:`SimulatedRater`; only the default ``noise_std`` (20,
     in rating units) differs. With ``clip=False`` and a ``rating_range``, noisy
     ratings outside the range are still returned.
+    :data:`GaussianRater` is another name of this class (B-Pref-style).
 
     Example:
         >>> from arl_wrappers import Episode
@@ -318,7 +435,8 @@ class NoisyOracle(SimulatedRater):
         super().__init__(reward_fn, noise_std, seed, rating_range, clip, name=name)
 
 
-#: B-Pref's "stochastic" teacher for numeric ratings: the same as :class:`NoisyOracle`.
+#: An alias of :class:`NoisyOracle` (one class, two names), kept for the scripts
+#: that use it: the name of B-Pref's "stochastic" teacher, for numeric ratings.
 GaussianRater = NoisyOracle
 
 
@@ -536,7 +654,7 @@ class BiasedRater(SimulatedRater):
         return self.scale * super().perceive(episode) + self.offset
 
 
-class RaterPanel:
+class RaterPanel(Oracle, ComparisonOracle):
     """Several raters answering in turn, as a team sharing one rating queue.
 
     Each question (a rating or a comparison) goes to the next rater (round robin, or
@@ -564,7 +682,7 @@ class RaterPanel:
         if len(set(names)) != len(names):
             raise ConfigurationError(f"raters: expected distinct names, got {names}")
         for r in members:
-            if not callable(getattr(r, "rate", None)):
+            if not can_rate(r):
                 raise ConfigurationError(f"raters: {r!r} has no rate(episode)")
         if order not in ("round", "random"):
             raise ConfigurationError(f"order: expected 'round' or 'random', got {order!r}")
@@ -599,7 +717,7 @@ class RaterPanel:
         return f"RaterPanel({[rater_name(r) for r in self.raters]}, order={self.order!r})"
 
 
-class ConsoleOracle:
+class ConsoleOracle(Oracle):
     """A human rating at a terminal: shows an episode summary and reads a number.
 
     For each episode it prints :func:`describe_episode` (id, outcome, true return

@@ -1,34 +1,9 @@
 """Outcome functions: what low-dimensional vector o = φ(τ) an episode is rated by.
 
-The reward model never sees a whole trajectory, only an outcome vector of a few
-numbers that a rater could judge: where the arm ended, how long the episode lasted,
-how much energy it used. An *outcome function* maps one episode's record to that
-vector::
+An outcome function maps an :class:`arl_wrappers.Trajectory` to a ``(d,)`` array; the
+extractors here know their ``dim`` where they can and combine with :class:`Concat`.
 
-    outcome_fn(traj) -> np.ndarray, shape (d,)
-
-where ``traj`` is an :class:`arl_wrappers.Trajectory` with ``.observations``
-(T+1 of them, the reset observation first), ``.actions`` (T), ``.rewards`` (T, the
-env's own rewards) and ``.infos`` (T step info dicts). Any callable with that
-signature works; it may carry a ``dim`` attribute (its output length d, or None when
-not known in advance), which the wrappers use to check the reward model's
-``outcome_dim`` before the first episode.
-
-The ready-made extractors here know their ``dim`` where they can, resolve it from an
-observation space with :meth:`Extractor.output_dim`, and read Dict observations
-(goal-conditioned envs) through a ``key``:
-
-- :class:`ObservationStatistic` / :class:`FinalObservation` — the final (or mean,
-  min, max, initial) observation, or an index/slice of it;
-- :class:`FinalGoalOffset` — ``achieved_goal − desired_goal`` at the end (Dict obs);
-- :class:`InfoStatistic` (:func:`info_sum`, :func:`info_mean`, :func:`info_final`)
-  — the sum/mean/final/min/max of a numeric ``info`` key over the episode;
-- :class:`EpisodeLength` — T;
-- :class:`OutcomeFunction` — any user callable over the trajectory, with a ``dim``;
-- :class:`Concat` — several extractors side by side.
-
-:func:`compute_outcome` evaluates an outcome function and checks its output (a finite
-float64 vector of the expected length), naming the function when it is not.
+Rationale and details: docs/integrations.md, "Outcome functions".
 
 Example:
     >>> import numpy as np

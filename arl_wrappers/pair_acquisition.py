@@ -7,21 +7,16 @@ says whether the best pair is worth asking about; docs/comparisons.md has the ma
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
 
 from arl_wrappers._validation import check_positive
-from arl_wrappers.acquisition import (
-    PolicyUpdate,
-    REPSPolicyUpdate,
-    build_named,
-    policy_divergence,
-)
+from arl_wrappers.acquisition import PolicyUpdateLike, build_named, policy_divergence
 from arl_wrappers.errors import ConfigurationError, ShapeError
 from arl_wrappers.laplace import probit_terms
+from arl_wrappers.policy_search.reps_update import REPSUpdate
 
 if TYPE_CHECKING:
     from arl_wrappers.reward_model import GPRewardModel
@@ -111,7 +106,7 @@ class PairAcquisition:
         model: GPRewardModel,
         candidates: Any,
         pairs: Any,
-        policy_update: PolicyUpdate | None = None,
+        policy_update: PolicyUpdateLike | None = None,
         samples: Any | None = None,
     ) -> torch.Tensor:
         """Scores ``(P,)`` of ``pairs`` (indices into ``candidates``); higher is better."""
@@ -209,7 +204,8 @@ class PairEPD(PairAcquisition):
 
     Args:
         kappa: κ (nats).
-        epsilon: ε of the default policy update (:class:`REPSPolicyUpdate`).
+        epsilon: ε of the default policy update
+            (:class:`~arl_wrappers.policy_search.REPSUpdate`).
         max_elements: bound on one block of fantasised means (2 × pairs × samples).
     """
 
@@ -220,7 +216,7 @@ class PairEPD(PairAcquisition):
         self.kappa = check_positive(kappa, "kappa", strict=False)
         if not isinstance(max_elements, int) or max_elements < 1:
             raise ConfigurationError(f"max_elements: expected an int >= 1, got {max_elements!r}")
-        self.default_update = REPSPolicyUpdate(epsilon)
+        self.default_update = REPSUpdate(epsilon)
         self.max_elements = max_elements
 
     def score(
@@ -228,7 +224,7 @@ class PairEPD(PairAcquisition):
         model: GPRewardModel,
         candidates: Any,
         pairs: Any,
-        policy_update: PolicyUpdate | Callable[[torch.Tensor], torch.Tensor] | None = None,
+        policy_update: PolicyUpdateLike | None = None,
         samples: Any | None = None,
     ) -> torch.Tensor:
         """EPD of every pair, ``(P,)`` nats (≥ 0); ``samples`` as in EPD (default: the
@@ -265,9 +261,9 @@ class PairEPD(PairAcquisition):
             gain = torch.where(v[:, None] > 0, direction / v.clamp_min(1e-300)[:, None], 0.0)
             kl = divergence(mu_s, gain, steps_all[:, idx])
             if not isinstance(kl, torch.Tensor) or tuple(kl.shape) != (2, len(idx)):
+                got = tuple(kl.shape) if isinstance(kl, torch.Tensor) else type(kl)
                 raise ShapeError(
-                    f"policy_update.rank_one_kl: expected shape {(2, len(idx))}, "
-                    f"got {getattr(kl, 'shape', type(kl))}"
+                    f"policy_update.rank_one_kl: expected shape {(2, len(idx))}, got {got}"
                 )
             scores[idx] = (probs[:, idx] * kl.clamp_min(0.0)).sum(0)
         return scores

@@ -65,10 +65,19 @@ def _save(fig: Any, out: Path, fmt: str) -> Path:
     return out
 
 
+def sample_std(values: Any, axis: int | None = None) -> Any:
+    """The sample standard deviation (ddof = 1) of ``values`` along ``axis``; 0 where
+    there is a single value (one seed: no spread to estimate)."""
+    v = np.asarray(values, dtype=float)
+    n = v.size if axis is None else v.shape[axis]
+    return v.std(axis=axis, ddof=1) if n > 1 else np.zeros_like(v.mean(axis=axis))
+
+
 def mean_std_curve(
     runs: Sequence[Sequence[Mapping[str, Any]]], key: str, x: str = "episodes"
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Mean and std over runs of ``key`` against ``x``, truncated to the shortest run.
+    """Mean and sample std over runs of ``key`` against ``x``, truncated to the shortest
+    run.
 
     Args:
         runs: one list of per-iteration records per seed.
@@ -81,7 +90,7 @@ def mean_std_curve(
     length = min(len(r) for r in runs)
     xs = np.array([float(rec[x]) for rec in runs[0][:length]])
     ys = np.array([[float(rec[key]) for rec in r[:length]] for r in runs])
-    return xs, ys.mean(axis=0), ys.std(axis=0)
+    return xs, ys.mean(axis=0), sample_std(ys, axis=0)
 
 
 def plot_learning_curves(
@@ -201,7 +210,7 @@ def plot_reward_vs_queries(
                 for r in runs
             ]
         )
-        m, s = ys.mean(axis=0), ys.std(axis=0)
+        m, s = ys.mean(axis=0), sample_std(ys, axis=0)
         if standard_error:
             s = s / np.sqrt(len(runs))
         (line,) = ax.plot(grid, m, label=f"{label} (n={len(runs)})")
@@ -243,11 +252,12 @@ def plot_table_bars(
     finals = [np.array([float(run[-1][reward_key]) for run in groups[k]]) for k in labels]
     fig, ax = plt.subplots(figsize=(max(6.0, 0.7 * len(labels)), 4.0))
     x = np.arange(len(labels))
-    ax.bar(x, [f.mean() for f in finals], yerr=[f.std() for f in finals], capsize=3)
+    spread = [float(sample_std(f)) for f in finals]
+    ax.bar(x, [f.mean() for f in finals], yerr=spread, capsize=3)
     ax.set_xticks(x)
     ax.set_xticklabels(labels, rotation=45, ha="right", fontsize=8)
-    lo = min(float(f.mean() - f.std()) for f in finals)
-    hi = max(float(f.mean() + f.std()) for f in finals)
+    lo = min(float(f.mean()) - s for f, s in zip(finals, spread, strict=True))
+    hi = max(float(f.mean()) + s for f, s in zip(finals, spread, strict=True))
     ax.set_ylim(lo - 0.1 * (hi - lo + 1.0), hi + 0.1 * (hi - lo + 1.0))
     ax.set_ylabel("final true reward (mean ± std)")
     ax.grid(alpha=0.3, axis="y")

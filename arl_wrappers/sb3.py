@@ -12,9 +12,10 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from arl_wrappers._optional import optional_imports
-from arl_wrappers.acquisition import PolicyUpdate, REPSPolicyUpdate
+from arl_wrappers.acquisition import PolicyUpdateLike
 from arl_wrappers.episode import EPISODE_KEY, Episode
 from arl_wrappers.errors import ConfigurationError
+from arl_wrappers.policy_search.reps_update import REPSUpdate
 from arl_wrappers.wrappers import STEP_KEY, finished_episodes
 
 with optional_imports("sb3", feature="ActiveRewardCallback"):
@@ -111,7 +112,7 @@ class ActiveRewardCallback(BaseCallback):
         learner: the :class:`~arl_wrappers.ActiveRewardLearner` (trainer process).
         policy_update: surrogate policy update for EPD, rewards ``(B, N)`` → weights
             ``(B, N)`` over the iteration's episodes; default
-            :class:`~arl_wrappers.acquisition.REPSPolicyUpdate` (ε = 0.5).
+            :class:`~arl_wrappers.policy_search.REPSUpdate` (ε = 0.5).
         reward: ``"sparse"`` — μ(o) at the episode's last step, 0 elsewhere;
             ``"uniform"`` — μ(o)/T at each of its steps still in the buffer;
             ``"dense"`` — with a :class:`~arl_wrappers.StepRewardModel`: μ_f(ψ_t) at
@@ -151,7 +152,7 @@ class ActiveRewardCallback(BaseCallback):
     def __init__(
         self,
         learner: ActiveRewardLearner,
-        policy_update: PolicyUpdate | None = None,
+        policy_update: PolicyUpdateLike | None = None,
         reward: str | None = None,
         refit_every: int = 10,
         bootstrap_truncated: bool = True,
@@ -177,7 +178,7 @@ class ActiveRewardCallback(BaseCallback):
         if not isinstance(refit_every, int) or refit_every < 1:
             raise ConfigurationError(f"refit_every: expected an int >= 1, got {refit_every!r}")
         self.learner = learner
-        self.policy_update = policy_update if policy_update is not None else REPSPolicyUpdate()
+        self.policy_update = policy_update if policy_update is not None else REPSUpdate()
         self.reward_mode = reward
         self.refit_every = refit_every
         self.bootstrap_truncated = bool(bootstrap_truncated)
@@ -438,7 +439,7 @@ class ActiveRewardVecEnvWrapper(VecEnvWrapper):
         learner: the :class:`~arl_wrappers.ActiveRewardLearner`.
         update_every: finished episodes per learner iteration (default: 10).
         policy_update: surrogate policy update for EPD (default
-            :class:`~arl_wrappers.acquisition.REPSPolicyUpdate`).
+            :class:`~arl_wrappers.policy_search.REPSUpdate`).
         auto_update: run the query loop from inside ``step_wait``.
         info_key: the info key of the episode records.
 
@@ -452,7 +453,7 @@ class ActiveRewardVecEnvWrapper(VecEnvWrapper):
         venv: Any,
         learner: ActiveRewardLearner,
         update_every: int = 10,
-        policy_update: PolicyUpdate | None = None,
+        policy_update: PolicyUpdateLike | None = None,
         auto_update: bool = True,
         info_key: str = EPISODE_KEY,
     ) -> None:
@@ -461,7 +462,7 @@ class ActiveRewardVecEnvWrapper(VecEnvWrapper):
             raise ConfigurationError(f"update_every: expected an int >= 1, got {update_every!r}")
         self.learner = learner
         self.update_every = update_every
-        self.policy_update = policy_update if policy_update is not None else REPSPolicyUpdate()
+        self.policy_update = policy_update if policy_update is not None else REPSUpdate()
         self.auto_update = bool(auto_update)
         self.info_key = info_key
         self.pending: list[tuple[int, Episode]] = []

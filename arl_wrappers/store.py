@@ -1,56 +1,6 @@
 """Durable storage of ratings and comparisons: one SQLite row each, committed before use.
 
-Ratings are precious human effort, so :meth:`RatingStore.add` validates a rating,
-INSERTs it and COMMITs the transaction before it returns; only then may the caller
-feed the rating to the reward model (:meth:`RatingStore.add_comparison` does the same
-for a comparison of two episodes). The database runs in WAL journal mode with
-``synchronous=FULL``, so every commit is fsync'ed to the write-ahead log: a rating
-whose ``add`` returned survives the writing process being killed (``SIGKILL``) and,
-on ordinary local disks, a power cut.
-
-One file can hold several *runs* (a ``run_id`` column), so ratings gathered on one
-task can be reloaded to resume a run or reused to warm-start another.
-
-Schema (version 1, kept in ``PRAGMA user_version``; the file is tagged with
-``PRAGMA application_id``; DDL in :mod:`arl_wrappers.store_records`)::
-
-    ratings(id          INTEGER PRIMARY KEY AUTOINCREMENT,
-            run_id      TEXT    NOT NULL,
-            episode_id  TEXT    NOT NULL,
-            outcome     TEXT    NOT NULL,   -- JSON list of d floats
-            outcome_dim INTEGER NOT NULL,   -- d
-            rating      REAL    NOT NULL,
-            rater       TEXT    NOT NULL,
-            time        REAL    NOT NULL,   -- unix seconds
-            metadata    TEXT    NOT NULL)   -- JSON object
-    steps(rating_id INTEGER PRIMARY KEY REFERENCES ratings (id),
-          n_steps   INTEGER NOT NULL,       -- T
-          dim       INTEGER NOT NULL,       -- p
-          data      BLOB    NOT NULL)       -- T * p float64, little-endian, row-major
-    comparisons(id, run_id, episode_a, episode_b, outcome_a, outcome_b, outcome_dim,
-                label REAL,                 -- 1.0: a preferred, 0.0: b, 0.5: equal
-                rater, time, metadata)      -- types as in ratings, all NOT NULL
-    comparison_steps(comparison_id INTEGER REFERENCES comparisons (id),
-                     side TEXT CHECK (side IN ('a', 'b')),
-                     n_steps, dim, data,    -- as in steps
-                     PRIMARY KEY (comparison_id, side))
-    raters(name TEXT PRIMARY KEY, token TEXT UNIQUE, time REAL, metadata TEXT)
-
-``steps`` holds the ``(T, p)`` per-step features of a rated episode
-(:attr:`arl_wrappers.Episode.steps`, what a :class:`~arl_wrappers.StepRewardModel`
-is rated on), at most one row per rating, written in the rating's own transaction;
-a rating without step features has no row there. ``comparisons`` holds the answers
-about two episodes (a skipped comparison is not stored), ``comparison_steps`` the
-step features of both sides (both rows or none), written in the comparison's
-transaction; a run's ratings and comparisons share one d and one p. ``raters`` maps
-each rater's name to the token of their rating page; answers are not tied to it.
-
-All but ``ratings`` are additive: files written before a table existed (version 1
-too) gain it, empty, when opened, and the version was not bumped for them, so older
-arl_wrappers, which check only the tables they know, keep reading and writing newer
-files. A read-only older file opens without the missing tables: its records have no
-steps, it has no comparisons or raters, and writing to a missing table is refused
-(:class:`~arl_wrappers.errors.StoreError`).
+Rationale and details: docs/store.md (durability, runs, schema, older files).
 
 Example:
     >>> from arl_wrappers.store import RatingStore
@@ -155,8 +105,8 @@ class RatingStore(ComparisonsMixin):
             opened, is not an SQLite file, is an SQLite file of another application,
             has a schema version newer than :data:`SCHEMA_VERSION`, or is tagged as a
             rating store but one of its tables (``ratings``, ``steps``, ...) lacks or
-            changes columns. A file without an additive table gains it (see the
-            module docstring).
+            changes columns. A file without an additive table gains it (see
+            docs/store.md).
         ShapeError: (naming ``outcome_dim``) the declared ``outcome_dim`` differs
             from the d of the ratings (or comparisons) already stored in the run.
 

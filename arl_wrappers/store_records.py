@@ -1,7 +1,7 @@
 """The rating store's on-disk schema, its records, and the parsing of stored rows.
 
 :class:`~arl_wrappers.store.RatingStore` (``arl_wrappers.store``, which re-exports
-everything public here) writes and reads these tables; see that module's docstring for
+everything public here) writes and reads these tables; see docs/store.md for
 what each table holds and how files written by older versions are upgraded. This
 module has no SQLite connection of its own: DDL and column lists, the
 :class:`RatingRecord` and :class:`ComparisonRecord` dataclasses, argument checks shared

@@ -3,60 +3,7 @@
 Import it explicitly (``from arl_wrappers.torchrl import ActiveRewardTransform,
 relabel``); ``import arl_wrappers`` never imports TorchRL.
 
-Two pieces, matching the two ways TorchRL runs envs:
-
-- :class:`ActiveRewardTransform` — append it to a ``TransformedEnv``. Every step it
-  records what the outcome function needs; at an episode's last step (``done``:
-  terminated or truncated) it writes the outcome o = φ(τ) under ``"arl_outcome"`` and
-  the env's own return under ``"arl_env_return"`` of the step's ``"next"`` data (both
-  zero at every other step and after a reset). The reward the agent sees is replaced:
-  0 inside an episode, and — when the transform holds a learner — μ(o) at the
-  episode's last step (a sparse terminal reward). Without a learner (the
-  *outcome-only* mode, for env workers) the reward is 0 at every step and the
-  trainer writes μ(o) with :func:`relabel`.
-- :func:`relabel` — trainer side, for batches from ``Collector`` /
-  ``MultiSyncCollector`` (TorchRL 0.14 names of the former ``SyncDataCollector`` /
-  ``MultiSyncDataCollector``; multi-process rollouts are TorchRL's own engine). The
-  worker envs carry the outcome-only transform (no reward model in workers); the
-  trainer reads the episode ends (``("next", "done")``) and outcomes from the batch,
-  runs ``learner.update(episodes)`` once, and writes μ(o) into
-  ``("next", "reward")`` at the episode ends, 0 elsewhere.
-
-Outcome functions, two modes:
-
-- an outcome function ``fn(traj) -> (d,)`` (e.g. any extractor of
-  :mod:`arl_wrappers.outcomes`): the transform accumulates, per env of the batch, an
-  :class:`arl_wrappers.Trajectory` from the tensordict — ``observations`` (T+1: the
-  reset observation first) read from ``observation_keys`` (default
-  ``("observation",)``; one key: each observation is that entry as a NumPy array;
-  several keys: a dict ``{key: array}``, so extractors with ``key=...`` work),
-  ``actions`` (T) from ``action_key``, ``rewards`` (T) the env's own rewards, and
-  ``infos`` (T dicts holding the ``info_keys`` entries of each step's ``"next"``
-  data, e.g. what a ``GymEnv`` info-dict reader writes);
-- an index (int, slice or sequence of ints): the *final-observation-slice* mode,
-  o = ``next[observation_keys[0]].flatten()[index]`` at the last step — no
-  trajectory is stored.
-
-Per-step rewards (a :class:`~arl_wrappers.StepRewardModel` learner, or
-``step_features=`` given): the transform also computes the step features
-ψ_t = ψ(s_t, a_t, s_{t+1}) at every step and writes them under ``("next",``
-:data:`STEP_KEY` ``)`` ``(*batch, p)`` float64, with the step's number within its
-episode under :data:`STEP_COUNT_KEY` ``(*batch, 1)`` int64; the Episode built at the
-episode end carries the episode's ``(T, p)`` steps. The default features are
-:class:`~arl_wrappers.step_features.FlatStepFeatures` of the env's Gymnasium spaces
-when the transform's parent is a ``GymEnv`` whose entries it reads unchanged, else a
-flattening of the TorchRL specs of ``observation_keys`` and ``action_key``
-(Categorical one-hot); pass ``step_features=`` when neither fits. With a step-model
-learner the reward at each step is μ_f(ψ_t) (plus ``model.episode_offset`` at the
-episode's last step, so an episode's rewards add up to its predicted rating); in the
-outcome-only mode it is 0 and :func:`relabel` rewrites every step. Without an outcome
-function (``outcome_fn=None``) an episode's outcome is the mean of its steps.
-
-Batched envs: the transform works on any batch size (its state is one record per
-env of the batch, flattened row-major), so it can sit outside a ``SerialEnv`` /
-``ParallelEnv`` (in the main process, with a learner) or inside each worker's
-``TransformedEnv`` (outcome-only; holding a learner there raises). Steps with a
-partial ``"_step"`` mask are not supported.
+Rationale and details: docs/integrations.md, "The TorchRL transform and relabelling".
 """
 
 from __future__ import annotations
@@ -83,7 +30,7 @@ with optional_imports("torchrl", feature="arl_wrappers.torchrl"):
 
 from arl_wrappers.episode import Episode, Trajectory
 from arl_wrappers.errors import ConfigurationError, ShapeError
-from arl_wrappers.outcomes import compute_outcome
+from arl_wrappers.outcomes import OutcomeFn, compute_outcome
 from arl_wrappers.outcomes import outcome_dim as _outcome_fn_dim
 from arl_wrappers.step_features import FlatStepFeatures, StepFeatures, compute_step
 from arl_wrappers.torchrl_features import (
@@ -117,7 +64,8 @@ STEP_COUNT_KEY = "arl_step_count"
 """Observation entry ``(*batch, 1)`` int64: the step's number within its episode (1 … T; 0
 after a reset); :func:`relabel` finds where an episode began with it."""
 
-Index = int | slice | Sequence[int]
+#: entries of an observation key that make the outcome (never None: see outcomes.Index)
+EntryIndex = int | slice | Sequence[int]
 NestedKey = str | tuple[str, ...]
 
 
@@ -133,7 +81,7 @@ def _is_index(value: Any) -> bool:
     )
 
 
-def _index_len(index: Index, size: int) -> int:
+def _index_len(index: EntryIndex, size: int) -> int:
     return int(np.arange(size)[index].size)
 
 
@@ -199,7 +147,7 @@ class ActiveRewardTransform(Transform):
 
     def __init__(
         self,
-        outcome_fn: Callable[[Trajectory], Any] | Index | None = None,
+        outcome_fn: OutcomeFn | EntryIndex | None = None,
         learner: ActiveRewardLearner | None = None,
         *,
         outcome_dim: int | None = None,
@@ -263,7 +211,7 @@ class ActiveRewardTransform(Transform):
         ):
             raise ConfigurationError(f"keep_episodes: expected an int >= 0, got {keep_episodes!r}")
         self.keep_episodes = keep_episodes
-        self.final_index: Index | None = None
+        self.final_index: EntryIndex | None = None
         self.outcome_fn: Callable[[Trajectory], Any] | None = None
         if outcome_fn is None:
             if not self.records_steps:

@@ -19,13 +19,13 @@ from typing import TYPE_CHECKING, Any
 
 from arl_wrappers._optional import require
 from arl_wrappers.errors import ConfigurationError, DependencyNotInstalled
-from arl_wrappers.torchrl import ActiveRewardTransform, Index
+from arl_wrappers.outcomes import OutcomeFn
+from arl_wrappers.torchrl import ActiveRewardTransform, EntryIndex
 
 if TYPE_CHECKING:
     from torchrl.collectors.distributed import RayCollector
     from torchrl.envs import EnvBase, TransformedEnv
 
-    from arl_wrappers.episode import Trajectory
 
 __all__ = ["OutcomeEnvFactory", "ray_collector"]
 
@@ -77,7 +77,7 @@ class OutcomeEnvFactory:
     def __init__(
         self,
         env_maker: Callable[[], EnvBase],
-        outcome_fn: Callable[[Trajectory], Any] | Index | None = None,
+        outcome_fn: OutcomeFn | EntryIndex | None = None,
         *,
         seed: int | None = None,
         **transform_kwargs: Any,
@@ -128,7 +128,7 @@ def _import_ray() -> ModuleType:
 
 def ray_collector(
     env_maker: Callable[[], EnvBase],
-    outcome_fn: Callable[[Trajectory], Any] | Index | None,
+    outcome_fn: OutcomeFn | EntryIndex | None,
     *,
     frames_per_batch: int,
     num_workers: int = 1,

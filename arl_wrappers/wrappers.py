@@ -20,10 +20,11 @@ from arl_wrappers._optional import GYM_EXTRAS, optional_imports
 with optional_imports(GYM_EXTRAS, feature="arl_wrappers.wrappers (the Gymnasium wrappers)"):
     import gymnasium as gym
 
-from arl_wrappers.acquisition import PolicyUpdate, REPSPolicyUpdate
+from arl_wrappers.acquisition import PolicyUpdateLike
 from arl_wrappers.episode import EPISODE_KEY, Episode, Replay, Trajectory
 from arl_wrappers.errors import ConfigurationError, ShapeError
 from arl_wrappers.outcomes import compute_outcome, outcome_dim
+from arl_wrappers.policy_search.reps_update import REPSUpdate
 from arl_wrappers.step_features import FlatStepFeatures, compute_step
 
 if TYPE_CHECKING:
@@ -409,7 +410,7 @@ class ActiveRewardWrapper(_EpisodeRecorder):
         update_every: finished episodes per learner iteration (≥ 1).
         policy_update: the surrogate policy update EPD scores with (rewards
             ``(B, N)`` → weights ``(B, N)``); default episodic REPS,
-            :class:`~arl_wrappers.acquisition.REPSPolicyUpdate` (ε = 0.5).
+            :class:`~arl_wrappers.policy_search.REPSUpdate` (ε = 0.5).
         auto_update: run the query loop from inside the env (see above).
         **kwargs: :class:`OutcomeWrapper` keyword arguments (``info_key``,
             ``keep_trajectory``, ``record_state``, ``reseed``, ``step_features`` — a
@@ -452,7 +453,7 @@ class ActiveRewardWrapper(_EpisodeRecorder):
         learner: ActiveRewardLearner | None = None,
         *,
         update_every: int = 10,
-        policy_update: PolicyUpdate | None = None,
+        policy_update: PolicyUpdateLike | None = None,
         auto_update: bool = True,
         **kwargs: Any,
     ) -> None:
@@ -526,7 +527,7 @@ class ActiveRewardWrapper(_EpisodeRecorder):
         self.per_step = per_step
         self.learner = learner
         self.update_every = int(update_every)
-        self.policy_update = policy_update if policy_update is not None else REPSPolicyUpdate()
+        self.policy_update = policy_update if policy_update is not None else REPSUpdate()
         self.auto_update = auto_update
         self.pending: list[Episode] = []
         self.last_queries: list[Query] = []

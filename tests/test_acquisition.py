@@ -1,6 +1,6 @@
 """Acquisition functions against closed forms; batched EPD against a naive reference.
 
-The naive EPD (``arl_wrappers._reference``) builds, per candidate and sigma point, a new
+The naive EPD (``benchmarks.reference``) builds, per candidate and sigma point, a new
 GP on the augmented data with the same hyper-parameters (``GPRewardModel.condition``) and
 solves each REPS dual with ``scipy.optimize.brentq`` on its gradient g'(η) = ε − KL(w_η‖u).
 """
@@ -17,7 +17,6 @@ from hypothesis import strategies as st
 from scipy import stats
 
 from arl_wrappers import GPRewardModel
-from arl_wrappers._reference import naive_epd
 from arl_wrappers.acquisition import (
     EI,
     EPD,
@@ -31,6 +30,7 @@ from arl_wrappers.acquisition import (
     make_acquisition,
 )
 from arl_wrappers.errors import ARLError, ConfigurationError
+from benchmarks.reference import naive_epd
 
 
 def make_model(rng, m=12, d=3, standardize=True):

@@ -280,3 +280,26 @@ def test_full_table2_via1_one_seed(tmp_path: Path) -> None:
     assert res["summary"]["ARL 20 UI"]["final_true_reward"]["mean"] > 950.0
     assert res["summary"]["ARL 20 UI"]["total_queries"]["mean"] <= 20
     assert res["summary"]["IRL 20 UI"]["final_true_reward"]["mean"] > 900.0
+
+
+def test_sb3_runs_need_a_step_env() -> None:
+    """The SB3 runs take the step-based env from the task's ``step_env_id`` hook; a
+    task without one is refused, naming the task, before anything is built."""
+    import gymnasium as gym
+
+    import arl_envs  # noqa: F401 - registers the arl/ env ids
+    from arl_wrappers.experiments.paper import get_experiment
+    from arl_wrappers.experiments.runner import TASKS
+    from arl_wrappers.experiments.training import train_sb3
+
+    assert TASKS["via1"].step_env_id == "arl/ViaPoint1-v0"
+    assert TASKS["via2"].step_env_id == "arl/ViaPoint2-v0"
+    for name in ("via1", "via2"):
+        env = gym.make(TASKS[name].step_env_id)
+        assert env.unwrapped.spec.id == TASKS[name].step_env_id
+        env.close()
+    assert all(TASKS[n].step_env_id is None for n in ("five_link", "pendulum", "grasp_box"))
+    exp = get_experiment("fig9_sb3")
+    method = next(m for m in exp.methods if m.learner == "sb3")
+    with pytest.raises(ConfigurationError, match="task: 'five_link' has no step-based env"):
+        train_sb3(TASKS["five_link"], exp, method, seed=0, quick=True)

@@ -3,7 +3,7 @@
 The references: the episode kernel K_ij = Σ_t Σ_t' w_it w_jt' k(ψ_it, ψ_jt') as a
 double loop over steps; the GP posterior from that kernel by a dense K + βI solve; the
 per-step mean k(ψ, steps) (w ⊙ α); the Nyström form of k on the model's own inducing
-points; and the naive EPD loop of ``arl_wrappers._reference`` (a conditioned model per
+points; and the naive EPD loop of ``benchmarks.reference`` (a conditioned model per
 candidate and sigma point, REPS weights solved per fantasy) that EPD batches.
 """
 
@@ -18,7 +18,6 @@ from scipy import stats
 
 from arl_wrappers import GPRewardModel
 from arl_wrappers import step_model as step_module
-from arl_wrappers._reference import naive_epd
 from arl_wrappers.acquisition import EI, EPD, PI, UCB, Hedge, REPSPolicyUpdate
 from arl_wrappers.errors import (
     ARLError,
@@ -29,6 +28,7 @@ from arl_wrappers.errors import (
     ValueRangeError,
 )
 from arl_wrappers.step_model import StepBatch, StepRewardModel, _thin
+from benchmarks.reference import naive_epd
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 

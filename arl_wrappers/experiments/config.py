@@ -64,6 +64,9 @@ class Task:
             programmed expert rates an episode by its return.
         naive: ``(rollout_batch output) -> (B,)`` a hand-coded reward (the
             ``"naive"`` acquisition's baseline), or None.
+        step_env_id: the registered Gymnasium id of the task's *step-based* env (for
+            the SB3 PPO runs, :func:`~arl_wrappers.experiments.training.train_sb3`),
+            or None where the task has none.
     """
 
     name: str
@@ -73,6 +76,7 @@ class Task:
     init: Callable[[int], tuple[np.ndarray, float]]
     expert_in_env: bool = False
     naive: Callable[[Mapping[str, Any]], np.ndarray] | None = None
+    step_env_id: str | None = None
 
 
 def _five_link_env() -> Any:
@@ -166,8 +170,12 @@ PESTLE_FAILING_PRESHAPE = (0.0, 0.3, 0.5)
 #: The paper's tasks by name.
 TASKS: dict[str, Task] = {
     "five_link": Task("five_link", 5, _five_link_env, _five_link_reward, _zero_init(1.0)),
-    "via1": Task("via1", 2, _via_env(1), _via_reward, _zero_init(0.5)),
-    "via2": Task("via2", 4, _via_env(2), _via_reward, _zero_init(0.5)),
+    "via1": Task(
+        "via1", 2, _via_env(1), _via_reward, _zero_init(0.5), step_env_id="arl/ViaPoint1-v0"
+    ),
+    "via2": Task(
+        "via2", 4, _via_env(2), _via_reward, _zero_init(0.5), step_env_id="arl/ViaPoint2-v0"
+    ),
     "pendulum": Task("pendulum", 1, _pendulum_env, _pendulum_reward, _zero_init(2.0)),
     "grasp_box": Task(
         "grasp_box", 5, _grasp_env("box"), _grasp_reward, _grasp_init(), True, _grasp_naive

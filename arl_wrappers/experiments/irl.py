@@ -1,28 +1,9 @@
 """Maximum-entropy IRL from imperfect demonstrations (the baseline of Table 2).
 
-Ziebart et al.'s MaxEnt IRL models the demonstrator's trajectories as
-``p(τ) ∝ exp(θᵀ f(τ))`` and fits θ by maximum likelihood of the demonstrations, i.e.
-by matching feature expectations. Here, on the episodic via-point tasks:
+Sample-based MaxEnt IRL on features of the via-point outcome, with REPS on the learned
+reward; a user interaction (UI) is one demonstration.
 
-- features ``f(o)`` of the *same outcome* the ARL reward model sees (the via-point
-  offsets ``o``): ``[|o_j|, o_j²]`` per coordinate, divided by the spread of the
-  initial exploration's outcomes (fixed at the first fit), so that a linear reward in
-  ``f`` can express "closer is better";
-- the trajectory distribution is over the DMP weights ω (one ω is one trajectory);
-  ω-space is unbounded and ``f`` depends only on the few directions that move the via
-  positions, so the base measure is the initial exploration distribution ``q₀``:
-  ``p_θ(ω) ∝ q₀(ω) exp(θᵀ f(o(ω)))`` (the relative-entropy form of MaxEnt IRL,
-  Boularias et al. 2011);
-- the partition function is estimated by self-normalised importance sampling with all
-  rollouts seen so far (those of every REPS iteration, and the demonstrations), each
-  weighted ``q₀(ω) / q_mix(ω)`` with ``q_mix`` the uniform mixture of the search
-  distributions that drew them (the sample-based MaxEnt IRL of guided cost learning,
-  Finn et al. 2016); the log-likelihood is concave in θ and maximised with L-BFGS,
-  with an L2 penalty;
-- the policy learner is REPS on the learned reward ``θᵀ f(o)``, re-fitting θ after
-  every iteration (new background samples), no ratings.
-
-A user interaction (UI) is one demonstration.
+Rationale and details: docs/experiments.md §2.
 """
 
 from __future__ import annotations

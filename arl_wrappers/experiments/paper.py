@@ -12,16 +12,19 @@ oracle with the simulated imperfect raters of :mod:`arl_wrappers.oracle` instead
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import replace
 
 from arl_wrappers.experiments.runner import Experiment, Method
 
 __all__ = [
+    "EPD_PAPER",
     "EXPERIMENTS",
     "GP_PRIORS",
     "PAIRS_PER_ITERATION",
     "PAIR_BUDGET",
     "PANEL_NOISE",
+    "PI_PAPER",
     "PI_XI",
     "RATERS",
     "get_experiment",
@@ -74,6 +77,50 @@ def _epd(label: str, kappa: float, strategy: str = "sigma", **kw: object) -> Met
         acquisition="epd",
         params={"kappa": kappa, "strategy": strategy, "n_samples": 10},
         **kw,  # type: ignore[arg-type]
+    )
+
+
+#: The paper's protocol (issue 19) for PI and EI: the incumbent f(o*) is the best
+#: rating in D ("o* is the best sample in the training set"), σ(o) is the predictive
+#: std of a rating (β included, as the paper's σ), and ξ = 0.01 (Hoffman et al.'s
+#: value, which the paper quotes). Today's curves (posterior-mean incumbent, latent σ,
+#: ξ = 0.5) are the variant kept under the old experiment names.
+PI_PAPER: dict[str, object] = {"xi": 0.01, "incumbent": "rating", "observation_noise": True}
+
+#: The paper's protocol for EPD: the human noise removed from the fantasised rating's
+#: spread (Section 4.1: μ ± (σ − √β)) and, for the Monte-Carlo strategy, new draws on
+#: every call.
+EPD_PAPER: dict[str, object] = {"remove_human_noise": True, "fresh_draws": True}
+
+#: κ values of the tuning search (paper Section 6.1: κ and λ are chosen so that EPD's
+#: and PI's learning curves match, then their queries are compared)
+KAPPA_SEARCH_FIVE_LINK = (0.005, 0.01, 0.02, 0.04)
+KAPPA_SEARCH_PENDULUM = (0.0005, 0.001, 0.002, 0.005)
+
+
+def _pi_paper(label: str, lam: float, **kw: object) -> Method:
+    return Method(label, acquisition="pi", params={"threshold": lam, **PI_PAPER}, **kw)  # type: ignore[arg-type]
+
+
+def _epd_paper(label: str, kappa: float, strategy: str = "sigma", **kw: object) -> Method:
+    params = {"kappa": kappa, "strategy": strategy, "n_samples": 10, **EPD_PAPER}
+    return Method(label, acquisition="epd", params=params, **kw)  # type: ignore[arg-type]
+
+
+def _hireps(method: Method) -> Method:
+    """``method`` on the swing-up's HiREPS learner (100 options, 3 warm-up iterations)."""
+    return Method(
+        method.label,
+        learner="hireps",
+        acquisition=method.acquisition,
+        params=method.params,
+        max_queries=method.max_queries,
+        options={
+            **method.options,
+            "n_options": 100,
+            "warmup_iterations": 3,
+            "warmup_samples": 100,
+        },
     )
 
 
@@ -198,6 +245,121 @@ def _raters_panel() -> Experiment:
     )
 
 
+def _fig8(name: str, title: str, arl: Method) -> Experiment:
+    """Fig. 8: ``arl`` vs direct BO over ω (PI), 50 queries each, five-link."""
+    return Experiment(
+        name=name,
+        title=title,
+        methods=(arl, Method("BO on omega (PI)", learner="bo", acquisition="pi", max_queries=50)),
+        kind="queries",
+        paper="BO does not converge within 50 queries; ARL significantly better "
+        "after 50 queries (p < 0.05); standard error shown",
+        **_FL,  # type: ignore[arg-type]
+    )
+
+
+def _fig12(
+    name: str, title: str, epd: Callable[..., Method], suffixes: tuple[str, ...]
+) -> Experiment:
+    """Fig. 12: EPD's strategies (κ = 0.02) built by ``epd``, labels + ``suffixes``."""
+    strategies = (("sigma", "sigma"), ("UCB", "ucb"), ("LCB", "lcb"), ("MC(10)", "mc"))
+    return Experiment(
+        name=name,
+        title=title,
+        methods=tuple(
+            epd(f"EPD {label}{suffix}", 0.02, strategy)
+            for (label, strategy), suffix in zip(strategies, suffixes, strict=True)
+        ),
+        paper="sigma and LCB fewest queries; UCB more; MC(10) good but expensive",
+        **_FL,  # type: ignore[arg-type]
+    )
+
+
+_PENDULUM = {
+    "task": "pendulum",
+    "iterations": 40,
+    "samples": 10,
+    "quick_iterations": 3,
+    "quick_samples": 10,
+    "noise_std": 10.0,
+}
+
+
+def _paper_protocol() -> list[Experiment]:
+    """The paper-protocol runs (issue 19), beside today's under the old names."""
+    fl_search = tuple(_epd_paper(f"EPD kappa={k:g} (paper)", k) for k in KAPPA_SEARCH_FIVE_LINK)
+    pendulum_search = tuple(
+        _hireps(_epd_paper(f"EPD kappa={k:g} (paper)", k)) for k in KAPPA_SEARCH_PENDULUM
+    )
+    paper_members = [("pi", PI_PAPER), ("ei", PI_PAPER), ("ucb", {})]
+    return [
+        Experiment(
+            name="fig10_paper",
+            title="Fig. 10, paper protocol: PI (lambda=1.1) vs EPD over a kappa search, five-link",
+            methods=(_pi_paper("PI lambda=1.1 (paper)", 1.1), *fl_search),
+            paper="similar reward, EPD fewer queries (tuned so the curves match); EPD asks "
+            "early and stops after convergence (around episode 400)",
+            **_FL,  # type: ignore[arg-type]
+        ),
+        Experiment(
+            name="fig14_paper",
+            title="Fig. 14, paper protocol: PI (lambda=1.1) vs EPD over a kappa search, "
+            "pendulum swing-up (HiREPS)",
+            methods=(_hireps(_pi_paper("PI lambda=1.1 (paper)", 1.1)), *pendulum_search),
+            paper="EPD slightly better reward with less than half PI's queries",
+            **_PENDULUM,  # type: ignore[arg-type]
+        ),
+        Experiment(
+            name="fig4_paper",
+            title="Fig. 4, paper protocol: PI, EI, GP-Hedge (selected member's gain), five-link",
+            methods=(
+                _pi_paper("PI (paper)", 1.1),
+                Method("EI (paper)", acquisition="ei", params={"threshold": 1.1, **PI_PAPER}),
+                Method(
+                    "GP-Hedge (paper)",
+                    acquisition="hedge",
+                    params={"threshold": 1.1, "portfolio": paper_members, "update": "selected"},
+                ),
+            ),
+            paper="similar asymptotic reward; PI lowest asymptote but fewest queries",
+            **_FL,  # type: ignore[arg-type]
+        ),
+        _fig12(
+            "fig12_paper",
+            "Fig. 12, paper protocol: EPD strategies with the human noise removed "
+            "(kappa=0.02), five-link",
+            _epd_paper,
+            (" (paper)", " (paper)", " (paper)", " fresh draws (paper)"),
+        ),
+        _fig8(
+            "fig8_paper",
+            "Fig. 8, paper protocol: ARL (PI) vs direct BO over omega (PI), 50 queries",
+            _pi_paper("ARL (PI, paper)", 1.1, max_queries=50),
+        ),
+        Experiment(
+            name="grasp_paper",
+            title="Sec. 6.3, paper protocol: grasping the box with PI (lambda=3), "
+            "10 iterations x 15 rollouts, and the transfer to the pestle",
+            task="grasp_box",
+            methods=(
+                _pi_paper(
+                    "PI lambda=3 (paper)",
+                    3.0,
+                    learner="transfer",
+                    options={"targets": ("grasp_pestle", "grasp_pestle_failing")},
+                ),
+                Method("naive reward (box)", acquisition="naive"),
+            ),
+            iterations=10,
+            samples=15,
+            quick_iterations=2,
+            quick_samples=8,
+            paper="box learned in 3/3 real trials with 6, 12, 27 queries (PI, lambda = 3, "
+            "15 samples per iteration, 10 iterations); pestle learned with box ratings only",
+        ),
+    ]
+
+
 EXPERIMENTS: dict[str, Experiment] = {
     e.name: e
     for e in [
@@ -232,17 +394,10 @@ EXPERIMENTS: dict[str, Experiment] = {
         _fig7_raters(),
         _comparisons(),
         _raters_panel(),
-        Experiment(
-            name="fig8_bo",
-            title="Fig. 8: ARL (PI) vs direct BO over omega (PI), 50 queries, five-link",
-            methods=(
-                _pi("ARL (PI)", 1.1, max_queries=50),
-                Method("BO on omega (PI)", learner="bo", acquisition="pi", max_queries=50),
-            ),
-            kind="queries",
-            paper="BO does not converge within 50 queries; ARL significantly better "
-            "after 50 queries (p < 0.05); standard error shown",
-            **_FL,  # type: ignore[arg-type]
+        _fig8(
+            "fig8_bo",
+            "Fig. 8: ARL (PI) vs direct BO over omega (PI), 50 queries, five-link",
+            _pi("ARL (PI)", 1.1, max_queries=50),
         ),
         _table2(
             "via1",
@@ -295,35 +450,17 @@ EXPERIMENTS: dict[str, Experiment] = {
             "mostly unaffected",
             **_FL,  # type: ignore[arg-type]
         ),
-        Experiment(
-            name="fig12_epd_strategies",
-            title="Fig. 12: EPD sampling strategies (kappa=0.02), five-link",
-            methods=(
-                _epd("EPD sigma", 0.02, "sigma"),
-                _epd("EPD UCB", 0.02, "ucb"),
-                _epd("EPD LCB", 0.02, "lcb"),
-                _epd("EPD MC(10)", 0.02, "mc"),
-            ),
-            paper="sigma and LCB fewest queries; UCB more; MC(10) good but expensive",
-            **_FL,  # type: ignore[arg-type]
+        _fig12(
+            "fig12_epd_strategies",
+            "Fig. 12: EPD sampling strategies (kappa=0.02), five-link",
+            _epd,
+            ("", "", "", ""),
         ),
         Experiment(
             name="fig14_pendulum",
             title="Fig. 14: pendulum swing-up, HiREPS, EPD (kappa=0.001) vs PI (lambda=1.1)",
-            task="pendulum",
             methods=tuple(
-                Method(
-                    m.label,
-                    learner="hireps",
-                    acquisition=m.acquisition,
-                    params=m.params,
-                    options={
-                        **m.options,
-                        "n_options": 100,
-                        "warmup_iterations": 3,
-                        "warmup_samples": 100,
-                    },
-                )
+                _hireps(m)
                 for m in (
                     _epd("EPD kappa=0.001", 0.001),
                     _pi("PI lambda=1.1", 1.1),
@@ -331,12 +468,8 @@ EXPERIMENTS: dict[str, Experiment] = {
                     _priors(_pi("PI lambda=1.1", 1.1)),
                 )
             ),
-            iterations=40,
-            samples=10,
-            quick_iterations=3,
-            quick_samples=10,
-            noise_std=10.0,
             paper="EPD slightly better reward with less than half PI's queries",
+            **_PENDULUM,  # type: ignore[arg-type]
         ),
         Experiment(
             name="grasp_transfer",
@@ -364,6 +497,7 @@ EXPERIMENTS: dict[str, Experiment] = {
             "lifts but does not keep orientation; pestle learned with box ratings only "
             "(here also from a failing start: runner.PESTLE_FAILING_PRESHAPE)",
         ),
+        *_paper_protocol(),
     ]
 }
 

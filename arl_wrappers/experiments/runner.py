@@ -1,27 +1,10 @@
 """The generic experiment runner behind ``arl reproduce``.
 
-An experiment (:class:`Experiment`) is a small declarative config: a task name (see
-:data:`TASKS`), the methods to compare (:class:`Method`: policy learner, acquisition
-function and its parameters, history window, sparse sampling, query budget), the
-budgets (iterations x rollouts per iteration, full and ``--quick``), the oracle noise
-and the number of seeds. :func:`run_experiment` runs every (method, seed) pair in its
-own process (``concurrent.futures`` with the ``spawn`` start method, default 2
-workers), with a tqdm progress bar over runs, and writes under ``OUT/NAME/``:
+:func:`run_experiment` runs every (method, seed) pair of an :class:`Experiment` in its
+own process and writes per-run CSVs, ``records.csv``, ``summary.json`` and a figure
+under ``OUT/NAME/``.
 
-- ``runs/<method>_seed<k>.csv``: one row per iteration (:data:`RECORD_KEYS`:
-  episodes, true reward of the policy mean, mean true reward of the samples, mean
-  learned reward μ(o), queries, cumulative queries, GP hyper-parameters, ...);
-- ``records.csv``: all of them, with ``method`` and ``seed`` columns;
-- ``summary.json``: per method the final true reward, the best true reward the
-  policy reached, total queries and (grasping) the final grade, each mean ± std over
-  seeds; the config, the wall time and ``code_sha256`` (:func:`code_digest`);
-- ``NAME.png``: the figure in the paper's style (mean ± std over seeds of true reward
-  vs episodes, and cumulative queries vs episodes), or what :attr:`Experiment.kind`
-  asks for.
-
-Process-level work is plain functions of picklable arguments (the experiment config,
-the method, the seed), so it works with ``spawn``. The torch thread count of each
-worker is set to 1 (two workers on two cores).
+Rationale and details: docs/experiments.md §1.
 """
 
 from __future__ import annotations
@@ -60,6 +43,7 @@ from arl_wrappers.experiments.training import (
     train_agent,
     train_sb3,
 )
+from arl_wrappers.plots import sample_std
 
 __all__ = [
     "MAX_SEED",
@@ -280,7 +264,7 @@ def _mean_std(values: Iterable[float]) -> dict[str, float]:
     v = np.asarray([x for x in values if x is not None and math.isfinite(x)], dtype=float)
     if v.size == 0:
         return {"mean": float("nan"), "std": float("nan"), "n": 0}
-    return {"mean": float(v.mean()), "std": float(v.std()), "n": int(v.size)}
+    return {"mean": float(v.mean()), "std": float(sample_std(v)), "n": int(v.size)}
 
 
 def summarize(exp: Experiment, results: Sequence[RunResult]) -> dict[str, Any]:

@@ -8,6 +8,7 @@ from typing import Any
 
 import numpy as np
 
+from arl_wrappers.errors import ConfigurationError
 from arl_wrappers.experiments.config import Experiment, Method, Task
 
 __all__ = [
@@ -91,7 +92,6 @@ def make_oracle(method: Method, exp: Experiment, rate: Callable[[Any], float], s
       experiment's), named ``rater-<std>``.
     """
     from arl_wrappers import oracle as orc
-    from arl_wrappers.errors import ConfigurationError
 
     spec = dict(method.options.get("rater", {"kind": "noisy"}))
     kind = spec.pop("kind", "noisy")
@@ -312,8 +312,14 @@ def train_sb3(
 
     One PPO rollout = ``samples`` episodes = one learner iteration (as one REPS
     iteration); after each, the deterministic policy is rolled out once on the true
-    reward (the task is deterministic). Only the via-point tasks have this wiring.
+    reward (the task is deterministic). Only tasks with a ``step_env_id`` (the
+    via-point tasks) have this wiring.
     """
+    env_id = task.step_env_id
+    if env_id is None:
+        raise ConfigurationError(
+            f"task: {task.name!r} has no step-based env (Task.step_env_id) for the SB3 runs"
+        )
     from arl_wrappers._optional import optional_imports
 
     with optional_imports("sb3", feature="the SB3 PPO runs"):
@@ -322,11 +328,10 @@ def train_sb3(
         from stable_baselines3.common.env_util import make_vec_env
 
     from arl_wrappers.acquisition import REPSPolicyUpdate
-    from arl_wrappers.epd_callback import ActiveRewardCallback
     from arl_wrappers.outcomes import info_final
+    from arl_wrappers.sb3 import ActiveRewardCallback
     from arl_wrappers.wrappers import OutcomeWrapper
 
-    env_id = {"via1": "arl/ViaPoint1-v0", "via2": "arl/ViaPoint2-v0"}[task.name]
     iterations, samples = exp.budget(quick)
     horizon = 100
     venv = make_vec_env(

@@ -45,6 +45,7 @@ from arl_wrappers.policy_search.reps import (
     reps_log_weights,
     reps_weights,
 )
+from arl_wrappers.policy_search.update import PolicyUpdate
 
 __all__ = [
     "DEFAULT_ETA_MIN",
@@ -56,6 +57,7 @@ __all__ = [
     "HiREPSPolicyUpdate",
     "LinearGaussianPolicy",
     "MixturePolicy",
+    "PolicyUpdate",
     "REPSUpdate",
     "creps_dual",
     "creps_dual_grad",

@@ -1,115 +1,11 @@
 """Episodic policy-search agents: REPS / contextual REPS and HiREPS, with reward learning.
 
-The learner loop of the paper (Table 1): each iteration samples ``n_samples`` parameter
-vectors ``omega_i`` from the search distribution, rolls each out as one episode, turns
-the returns into REPS (or HiREPS) sample weights and refits the distribution by
-weighted maximum likelihood. With a ``reward_learner`` (an
-:class:`arl_wrappers.ActiveRewardLearner`, or anything with its interface) the returns
-are the learned rewards ``mu(o)`` of the episodes' outcomes instead of the env's reward:
+Each iteration samples parameter vectors from the search distribution, rolls each out
+as one episode, weights the returns (the env's, or a reward learner's mu(o)) and refits
+the distribution.
 
-1. the iteration's episodes become :class:`~arl_wrappers.episode.Episode` records
-   (``outcome = info["outcome"]``, ``episode_id = f"{prefix}it{k}-{i}"`` with a random
-   per-agent ``prefix``, kept by save/load, ``true_return`` = the
-   env's reward, for monitoring only, and a ``Replay`` handle: the reset seed -- None
-   on the ``rollout_batch`` path -- and the one action ``omega``);
-2. ``reward_learner.update(episodes, policy_update=agent.policy_update)`` decides which
-   episodes to rate; ``policy_update`` is the agent's *exact* update for these samples
-   (``rewards (B, N) -> weights (B, N)``), so EPD measures the divergences the agent
-   will really take;
-3. the agent trains on ``reward_learner.rewards_for(episodes)``, through the very same
-   ``policy_update`` object.
-
-Without a reward learner the env's reward is used: the paper's "vanilla REPS" baseline,
-which needs a rating for every sample (logged as ``n_samples`` queries per iteration).
-
-The env
--------
-An episodic Gymnasium-style env, used by duck typing (gymnasium is not imported): one
-``step(omega)`` is one rollout with parameters ``omega`` (``env.action_space.shape ==
-(d,)``); the observation returned by ``reset`` is the *context*; the step's reward is
-the true return and ``info["outcome"]`` the outcome vector (needed with a reward
-learner). Each episode is ``env.reset(seed=...)`` then ``env.step(omega)``, with seeds
-drawn from the agent's generator. If the env has ``rollout_batch(omegas (B, d)) ->
-{"outcomes": (B, k), "rewards": (B,), ...}`` (the bundled MuJoCo tasks do; found also
-through Gymnasium wrappers with ``get_wrapper_attr``), a
-non-contextual iteration calls ``env.reset(seed=base)`` once and then ``rollout_batch``
-for all its samples (the loop resets episode ``i`` with ``seed=base + i``; both paths draw
-the same numbers from the agent's generator, so a deterministic env gives the same run
-either way). Actions are not clipped to the action space: the weights must
-refer to the parameters that were actually evaluated.
-
-Contextual or not (:class:`REPS`)
----------------------------------
-``contextual=True`` runs C-REPS: a :class:`LinearGaussianPolicy` ``omega ~ N(a + A s,
-Sigma)`` on the raw context ``s`` and a value baseline ``V(s) = theta^T phi(s)`` with
-``phi(s) = [s, upper triangle of s s^T]`` (``value_features="quadratic"``, or
-``"linear"``, or a callable ``(N, k) -> (N, m)``), the joint dual in ``(eta, theta)``
-solved by :func:`~arl_wrappers.policy_search.creps_weights`. ``contextual=False`` runs
-episodic REPS (:func:`~arl_wrappers.policy_search.reps_weights`) with a
-:class:`GaussianPolicy`. ``contextual=None`` (default) decides from the policy if one is
-given (linear-Gaussian: contextual), else from the env: an observation space of size 0,
-or a ``Box`` with ``low == high``, is non-contextual; otherwise the first iteration
-looks at its ``n_samples`` reset observations and runs contextual REPS iff they are not
-all equal (a constant observation, like ``EpisodicDMPEnv`` without ``context_fn``
-returns, means "no context"). The first iteration samples from the initial Gaussian
-either way (a linear-Gaussian policy with ``A = 0`` is the same distribution).
-
-HiREPS (:class:`HiREPS`) is non-contextual only; an env whose contexts vary raises
-:class:`~arl_wrappers.errors.ConfigurationError`.
-
-The M-step and the KL bound
----------------------------
-REPS bounds the *sample* KL, ``KL(w || uniform) = epsilon``; the Gaussian fitted to the
-weighted samples can differ from the old one by more (estimation noise of the
-covariance, about ``d (d + 3) / (4 n_eff)`` nats for ``n_eff`` effective samples), and
-plain weighted ML shrinks the covariance so fast that the search stalls when the
-optimum lies several standard deviations from the start (8-D quadratic, optimum 4.6
-away: 4,000 episodes end a median 0.97 away; ``benchmarks/reps_exploration.py``). Options
-(``m_step``):
-
-- ``"ml"``: plain weighted ML (the paper's update; the default before).
-- ``"trust_region"`` (``docs/algorithms.md`` §8.3, MushroomRL's ``con_wmle`` without
-  the entropy bound): interpolates between the ML fit and the old distribution,
-  ``mu = (mu_ML + nu mu_old) / (1 + nu)``, ``Sigma = (Sigma_ML + nu Sigma_old + nu /
-  (1 + nu) D D^T) / (1 + nu)`` (``D = mu_ML - mu_old``; for the linear-Gaussian policy
-  the same on ``[a, A]`` with ``D D^T`` averaged over the sampled contexts), with the
-  smallest ``nu >= 0`` for which the closed-form KL (expected over the sampled
-  contexts) is at most ``epsilon``.
-- ``"decoupled"``: the ML mean (or, with ``mean_epsilon``, the step towards it cut to
-  that mean KL) and the covariance ``(1 - s) Sigma_old + s Sigma_ML`` with the largest
-  ``s <= 1`` for which ``KL(N(mu, Sigma) || N(mu, Sigma_old)) <= cov_epsilon`` (the
-  KL of a Gaussian step is the sum of this covariance part and the mean part).
-- ``"adaptive"`` (default): ``"decoupled"``, but the covariance bound applies only
-  while the mean keeps moving or the covariance estimate is noisy; otherwise plain ML,
-  which converges fastest near an optimum. "Moving" is cumulative step-size control's
-  test (CMA-ES): the evolution path ``p <- (1 - c) p + sqrt(c (2 - c) n_eff) L^-1
-  (mu_new - mu_old)`` (``c = 0.3``, ``L`` the old Cholesky factor; for C-REPS the step
-  at the mean context) has ``E ||p||^2 = d`` when the weights ignore ``omega``; the
-  bound applies while ``||p||^2 > d``, and always while ``n_eff < 2 d`` (a rank-poor
-  covariance estimate). ``p`` is saved with the agent.
-
-Independently of ``m_step``, ``entropy_rate`` (MORE-style) scales the covariance up so
-that the entropy falls by at most ``entropy_rate * d`` nats per iteration (the
-I-projection of the fit onto that bound), and ``min_std`` floors the principal standard
-deviations. The weights, and hence ``policy_update``, are the same for every option.
-
-Logging
--------
-Per iteration the agent records (SB3 ``Logger`` interface, see
-:func:`~arl_wrappers.policy_search.logger.make_logger`; set your own with
-:meth:`set_logger`) and appends to :attr:`history` (plain dicts, for CSVs):
-``train/true_reward`` (mean env reward of the samples), ``train/learned_reward`` (mean
-``mu(o)``, with a reward learner), ``arl/queries``, ``arl/total_queries``, ``train/kl``
-(closed-form Gaussian KL between successive distributions, ``KL(new || old)``; for
-C-REPS averaged over the sampled contexts; for HiREPS a Monte Carlo estimate with 1024
-samples), ``train/sample_kl`` (``KL(w || uniform)``), ``train/n_eff``, ``train/eta``,
-``train/episodes``, ``train/iteration``, ``time/iteration_seconds``; REPS with the
-trust-region M-step also ``train/m_step_nu``, with the decoupled/adaptive ones
-``train/mean_step`` and ``train/cov_step`` (the fractions ``t``, ``s`` of the ML step
-taken), adaptive also ``train/path_ratio`` (``||p||^2 / d``) and ``train/cov_bounded``;
-with ``entropy_rate`` ``train/entropy_scale`` (the covariance factor, 1: inactive), with
-``min_std`` ``train/std_floored``; HiREPS also ``train/xi``, ``train/kappa``,
-``train/n_options``.
+Rationale and details: docs/policy_search.md §1 (the loop, the env contract, the
+M-steps, the logged keys); equations in docs/algorithms.md §5-§8.
 """
 
 from __future__ import annotations
@@ -179,7 +75,7 @@ class REPS(_EpisodicAgent):
     """Episodic REPS, or contextual REPS (C-REPS), optionally with a reward learner.
 
     Args:
-        env: the episodic env (module docstring); None only with ``policy`` (predict-only).
+        env: the episodic env (docs/policy_search.md §1); None only with ``policy`` (predict-only).
         epsilon: the KL bound ε (nats), > 0; keep it well below ``log n_samples``.
         n_samples: samples (episodes) per iteration, >= 2.
         policy: the initial search distribution, a :class:`GaussianPolicy` (episodic)
@@ -188,14 +84,14 @@ class REPS(_EpisodicAgent):
         reward_learner: an :class:`~arl_wrappers.ActiveRewardLearner` (or any object with
             ``update(episodes, policy_update=...)`` and ``rewards_for(episodes)``);
             None trains on the env's reward.
-        contextual: True (C-REPS), False (REPS), None (decide; module docstring).
+        contextual: True (C-REPS), False (REPS), None (decide; docs/policy_search.md §1.3).
         value_features: C-REPS baseline features: ``"quadratic"``, ``"linear"`` or a
             callable ``(N, k) -> (N, m)``.
         m_step: ``"adaptive"`` (default: weighted ML whose covariance step is KL-bounded
             by ``cov_epsilon`` while the mean keeps moving or the estimate is noisy),
             ``"decoupled"`` (the same bound at every iteration), ``"ml"`` (plain
             weighted ML, the paper's update and the default before) or
-            ``"trust_region"`` (joint KL bound ``epsilon``); see the module docstring.
+            ``"trust_region"`` (joint KL bound ``epsilon``); see docs/policy_search.md §1.
         cov_epsilon: ``m_step="adaptive"/"decoupled"``: bound (nats, > 0) on the
             covariance part of the step, ``KL(N(mu, Sigma_new) || N(mu, Sigma_old))``.
             The default 0.1 keeps REPS exploring when the optimum lies many standard
@@ -218,7 +114,7 @@ class REPS(_EpisodicAgent):
         policy: the current search distribution.
         policy_update: the current iteration's :class:`REPSUpdate` (None before).
         last_weights: (N,) the weights of the latest update.
-        history: one dict per iteration (module docstring).
+        history: one dict per iteration (docs/policy_search.md §1).
 
     Example:
         >>> agent = REPS(env, epsilon=0.5, n_samples=50, seed=0)   # doctest: +SKIP
@@ -395,7 +291,7 @@ class REPS(_EpisodicAgent):
         (1 - s) Sigma_old + s Sigma_ML`` with the largest ``s <= 1`` keeping
         ``KL(N(0, Sigma) || N(0, Sigma_old))`` at most ``cov_epsilon``: always
         (``"decoupled"``), or (``"adaptive"``) only while the search is moving or the
-        covariance estimate is noisy (module docstring). The two parts add up:
+        covariance estimate is noisy (docs/policy_search.md §1). The two parts add up:
         ``KL(new || old) = mean KL + covariance KL``. Returns ``{"mean_step": t,
         "cov_step": s}``, plus ``"path_ratio"`` and ``"cov_bounded"`` when adaptive.
         """

@@ -1,67 +1,10 @@
 """Discrete Dynamic Movement Primitives (Ijspeert et al., Neural Computation 2013), batched.
 
-One transformation system per joint, all joints sharing one phase ``x``::
+One transformation system per joint, all sharing one phase; ``forcing="sustained"``
+(default: the weights are attractor offsets in rad and set the final pose) or
+``"phase"`` (classic: the movement ends at ``g``).
 
-    tau * z' = alpha_y * (beta_y * (g - y) - z) + f(x)      z = tau * y'
-    tau * y' = z
-    x(t)     = exp(-alpha_x * t / tau),   x(0) = 1          (exact phase)
-
-with ``tau = duration`` (Ijspeert's convention: tau is the movement duration, not a
-speed factor). The forcing term is built from K normalised Gaussian basis functions
-on the phase, ``phi_i(x) = psi_i(x) / sum_j psi_j(x)``, ``psi_i(x) = exp(-h_i (x - c_i)^2)``.
-
-Forcing formulations (constructor option ``forcing``)
------------------------------------------------------
-``"sustained"`` (default)
-    ``f(t) = alpha_y * beta_y * phi(x(t)) . w``: not multiplied by the decaying phase
-    and not scaled by ``g - y0``. Equivalently the spring pulls towards a moving
-    attractor ``g + phi(x(t)) . w``, so **the weights are offsets of the attractor in
-    the joint's units (rad)**. The forcing stays active to the end; the last basis
-    function is centred at ``t = T``, so the last weights of each joint decide where the
-    joint is at the end of the episode. This is the formulation the five-link reaching
-    task needs: its outcome is the final joint angles, and under exploration noise
-    ``w ~ N(0, sigma^2 I)`` they spread with a std of about ``0.37 * sigma`` per joint
-    with the default constants (T = 1 s, dt = 0.01 s, K = 20: ``sigma = 1`` rad gives a
-    final-angle std of 0.36-0.38 rad; the spring lags the moving attractor, which is why
-    it is less than ``sigma``), see ``tests/test_dmp.py``. Consequence: the movement is
-    not guaranteed to end at ``g`` nor at rest (the final velocity is generally non-zero).
-``"phase"`` (classic Ijspeert)
-    ``f(x) = x * (g - y0) * phi(x) . w``. The forcing vanishes with the phase, so the
-    movement converges to ``g`` whatever the weights: the weights shape the path but
-    **cannot move the final pose** (at ``t = T``, ``x(T) = 0.01`` by default, the pose is
-    within a few hundredths of a radian of ``g`` even for weights of std 100). The weights
-    are dimensionless (relative to the amplitude ``g - y0``); if ``g == y0`` the forcing
-    term is identically zero.
-
-With ``learn_goal=True`` the parameter vector gets ``n_dims`` more entries, goal
-offsets (rad) added to ``g``; with ``forcing="phase"`` this is the usual way to let a
-policy move the final pose.
-
-Conventions
------------
-- Parameter vector ``omega`` of length :attr:`DMP.n_params`, flattened joint-major:
-  joint ``j`` uses ``omega[j*n_basis:(j+1)*n_basis]``; with ``learn_goal`` the last
-  ``n_dims`` entries are the goal offsets.
-- ``alpha_x`` defaults to ``ln(100)``, so the phase at the end is ``x(T) = 0.01``.
-- Basis centres equally spaced in time, ``t_i = i/(K-1) * T`` (``i = 0..K-1``, so the
-  first at ``t = 0`` and the last at ``t = T``), ``c_i = exp(-alpha_x t_i / tau)``; widths
-  from the overlap heuristic ``h_i = -ln(overlap) / (c_{i+1} - c_i)^2`` (basis ``i``
-  takes the value ``overlap`` at its neighbour's centre), ``h_{K-1} = h_{K-2}``. With
-  ``K = 1`` the normalised basis is the constant 1.
-- Semi-implicit Euler at step ``dt / n_substeps``, starting at rest at ``y0``::
-
-      z' = (alpha_y (beta_y (g - y) - z) + f) / tau
-      z <- z + h z' ;  y <- y + h z / tau
-
-  Samples are recorded every ``dt`` at ``t_k = k dt``, ``k = 0..n_steps``,
-  ``n_steps = duration / dt``; velocity ``y' = z / tau`` and acceleration
-  ``y'' = z' / tau`` are evaluated at the recorded state (the acceleration at the last
-  sample uses the forcing at ``t = T``).
-- Implementation: the recursion is linear in ``y0``, ``g`` and the forcing, so the
-  constructor steps it once for unit inputs (``y0``, ``g`` and each basis function) and
-  :meth:`DMP.rollout` superposes these responses: one batched matrix product, no loop
-  over rollouts or time steps, the same iterates to rounding (tested against a plain
-  scalar loop). Construction costs ``n_steps * n_substeps`` vectorised steps.
+Rationale and details: docs/policy_search.md §3; equations in docs/algorithms.md §10.
 """
 
 from __future__ import annotations
@@ -297,7 +240,7 @@ class DMP:
     def rollout(self, weights: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Integrate the DMP for a batch of parameter vectors.
 
-        Computes exactly the semi-implicit Euler iterates of the module docstring, by
+        Computes exactly the semi-implicit Euler iterates of docs/policy_search.md §3, by
         superposition: the recursion is linear in ``y0``, the goal and the forcing, so its
         response to each basis function is integrated once at construction and a rollout
         is one small matrix product per output (no loop over rollouts or time steps;
@@ -306,7 +249,7 @@ class DMP:
         Args:
             weights: ``(B, n_params)`` or ``(n_params,)`` (read as B = 1); numpy array,
                 sequence or torch tensor. Layout: joint-major basis weights, then the goal
-                offsets when ``learn_goal`` (see the module docstring).
+                offsets when ``learn_goal`` (see docs/policy_search.md §3).
 
         Returns:
             ``(positions, velocities, accelerations)``, each a float64 numpy array of

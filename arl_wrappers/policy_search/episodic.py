@@ -1,47 +1,10 @@
 """Step-based env + DMP -> episodic one-step env (one ``step`` = one whole rollout).
 
-The episodic policy-search view of a task (REPS, HiREPS; Daniel et al. section 5.2):
-the action of :class:`EpisodicDMPEnv` is the DMP parameter vector ``omega``, and one
-``step(omega)`` runs a complete episode of an ordinary step-based Gymnasium env whose
-action is joint *position targets*:
+The action of :class:`EpisodicDMPEnv` is the DMP parameter vector ``omega``; one
+``step(omega)`` runs a complete episode of a step-based Gymnasium env whose action is
+joint position targets. This module imports gymnasium.
 
-1. the inner (step-based) env is reset, with a seed drawn from this env's
-   ``np_random`` (so a seeded :meth:`EpisodicDMPEnv.reset` makes every following
-   rollout reproducible) -- unless :meth:`EpisodicDMPEnv.reset` has just done so;
-2. the DMP is rolled out for ``omega``: positions ``y(t_k)`` at ``t_k = k dt``,
-   ``k = 0..n_steps``;
-3. inner action ``k`` (``k = 0..n_steps-1``) is ``y(t_{k+1})``, the desired position
-   at the *end* of that control interval (``y(t_0)`` is the start pose itself);
-4. the episode ends when the inner env returns ``terminated`` or ``truncated`` (at the
-   latest after ``n_steps`` actions), and the returned info carries the final inner
-   info's outcome ``info["outcome"]`` (``outcome_key``), the summed inner reward
-   ``info["return"]`` (also the returned reward), the number of inner steps
-   ``info["n_steps"]`` and the seed of the inner reset ``info["inner_seed"]`` (with the
-   actions, the replay handle of the rollout). All other keys of the final inner info
-   are passed through unchanged.
-
-Contract for the inner env: its action space is a ``Box`` of shape ``(dmp.n_dims,)``
-(joint position targets in the DMP's units, rad), its start pose is ``dmp.y0`` (the
-adapter cannot check this; a DMP starting elsewhere just makes the first targets jump),
-and its last info of an episode contains ``outcome_key``. Actions are handed over as
-float64 arrays, not cast to the inner action space's dtype and not clipped: bounds are
-the inner env's business (a MuJoCo ``position`` actuator clamps to its ``ctrlrange``).
-
-Observation (the *context* of contextual policy search): by default a constant
-``Box(-1, 1, (1,))`` whose value is always ``[0.0]``, for tasks without context (not
-``Box(0, 0)``: Gymnasium warns about, and some agents divide by, a zero-width box);
-with ``context_fn`` the context is computed from the inner env's reset observation and
-info, so a contextual task (e.g. a randomised target) shows its context in
-:meth:`reset` and the following ``step`` rolls out from exactly that reset. Every
-``step`` is an independent rollout: calling ``step`` again without ``reset`` draws a
-fresh inner reset.
-
-Subclasses may replace the generic loop by a fast batched simulator (the MuJoCo tasks
-in ``arl_envs`` use ``mujoco.rollout``) by overriding :meth:`EpisodicDMPEnv._run` and
-:meth:`EpisodicDMPEnv.rollout_batch`; they must give the same outcomes.
-
-This module imports gymnasium; :mod:`arl_wrappers.policy_search` does not import it
-eagerly.
+Rationale and details: docs/policy_search.md §4.
 """
 
 from __future__ import annotations

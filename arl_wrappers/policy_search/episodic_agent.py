@@ -164,7 +164,7 @@ def _interpolate(
     outer: np.ndarray,
     nu: float,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """The trust-region family: ``(mean, cov)`` for multiplier ``nu`` (module docstring)."""
+    """The trust-region family: ``(mean, cov)`` for multiplier ``nu`` (policy_search.md §1.4)."""
     mean = (mean_ml + nu * mean_old) / (1.0 + nu)
     cov = (cov_ml + nu * cov_old + nu / (1.0 + nu) * outer) / (1.0 + nu)
     return mean, 0.5 * (cov + cov.T)
@@ -239,7 +239,7 @@ def _bisect_nu(kl_of: Callable[[float], float], epsilon: float) -> float:
 
 
 class _EpisodicAgent:
-    """Shared loop of :class:`REPS` and :class:`HiREPS` (see the module docstring)."""
+    """Shared loop of :class:`REPS` and :class:`HiREPS` (docs/policy_search.md §1.1)."""
 
     algorithm = "episodic"
     policy: Any

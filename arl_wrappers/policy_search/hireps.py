@@ -73,6 +73,7 @@ from arl_wrappers.policy_search.reps import (
     _rewards_2d,
     _solve_log_eta,
 )
+from arl_wrappers.policy_search.update import PolicyUpdate
 
 __all__ = [
     "DEFAULT_XI_MAX",
@@ -522,11 +523,14 @@ def hireps_weights(
     return torch.exp(out)
 
 
-class HiREPSPolicyUpdate:
+class HiREPSPolicyUpdate(PolicyUpdate):
     """The exact HiREPS policy update of one iteration's samples, batched over rewards.
 
+    A :class:`~arl_wrappers.policy_search.update.PolicyUpdate`:
     ``__call__(rewards (B, N)) -> (B, N)`` sample weights ``sum_o d_io`` (what EPD
-    compares), ``log_weights`` the same in log space, :meth:`solve` the joint weights
+    compares), ``log_weights`` the same in log space (EPD's divergences take the
+    default :meth:`~arl_wrappers.policy_search.update.PolicyUpdate.rank_one_kl`
+    through it), :meth:`solve` the joint weights
     and multipliers that the M-step uses. The :class:`~arl_wrappers.policy_search.agents.HiREPS`
     agent builds one per iteration and updates its policy through :meth:`solve`.
 

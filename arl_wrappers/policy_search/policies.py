@@ -1,29 +1,9 @@
 """Gaussian search distributions for the episodic REPS agents (NumPy, float64).
 
-- :class:`GaussianPolicy`: ``omega ~ N(mean, cov)``, the upper-level policy of
-  non-contextual REPS (``omega`` e.g. the flattened DMP weights).
-- :class:`LinearGaussianPolicy`: ``omega ~ N(a + A psi, cov)`` with context features
-  ``psi``, the upper-level policy of contextual REPS.
-- :func:`gaussian_kl`: closed-form ``KL(N0 || N1)``, for monitoring.
+Fitted by the weighted maximum-likelihood update of REPS from sample weights.
 
-Both policies store the covariance through its Cholesky factor, and are fitted by the
-weighted maximum-likelihood update of REPS (``docs/algorithms.md`` §5.1 and §8.1) from
-sample weights such as :func:`arl_wrappers.policy_search.reps_weights`. These objects are
-small (``d`` is tens to hundreds), so they use NumPy float64 rather than torch.
-
-Covariance estimate (both policies), with normalised weights ``p = w / sum(w)`` and
-residuals ``e_i``::
-
-    S = sum_i p_i e_i e_i^T / Z,   Z = 1 - sum_i p_i^2  (unbiased=True)   or  Z = 1,
-
-then ``S + lambda I`` with ``lambda = ridge * mean(diag(S))`` (growing tenfold until the
-Cholesky factorisation succeeds), so the result is always positive definite. If the
-effective sample size ``n_eff = 1 / sum_i p_i^2`` is below ``min_ess`` (the weights have
-collapsed onto about one sample, where ``Z -> 0`` and ``S -> 0``), the covariance is not
-re-estimated: the previous one is kept and only the mean moves (with ``min_ess`` set
-below that, ``Z`` falls back to 1 once ``1 - sum p_i^2 < 1e-12``, and the jitter takes
-its scale from the previous covariance). ``last_fit`` records ``n_eff``, whether the
-covariance was updated, and the jitter used.
+Rationale and details: docs/policy_search.md §2; equations in docs/algorithms.md
+§8.1-§8.2.
 """
 
 from __future__ import annotations
@@ -272,7 +252,7 @@ class GaussianPolicy:
     ) -> GaussianPolicy:
         """Weighted maximum-likelihood update from samples and (REPS) weights, in place.
 
-        ``mean = sum_i p_i omega_i``; covariance as in the module docstring.
+        ``mean = sum_i p_i omega_i``; covariance as in docs/policy_search.md §2.
 
         Args:
             omega: (n, d) samples.
@@ -476,7 +456,7 @@ class LinearGaussianPolicy:
         weights normalised to ``p = w / sum(w)`` (so ``reg`` is relative to a unit total
         weight, in units of ``omega^2 / psi^2``) and the bias row unregularised; solved
         as a least-squares problem with rows scaled by ``sqrt(p_i)``. The covariance is
-        then estimated from the residuals of the **new** ``W`` (module docstring).
+        then estimated from the residuals of the **new** ``W`` (docs/policy_search.md §2).
 
         Args:
             omega: (n, d) samples.

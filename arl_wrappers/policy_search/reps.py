@@ -1,53 +1,10 @@
-"""Episodic REPS and contextual REPS (C-REPS) sample weights, solved batched over rows.
+"""Episodic REPS sample weights, solved batched over rows (torch, float64).
 
-Episodic REPS (Peters et al. 2010; Deisenroth, Neumann & Peters 2013) turns the returns
-``R_1..R_N`` of samples drawn from the current search distribution into sample weights
+``gamma_i = exp(R_i / eta*) / sum_k exp(R_k / eta*)`` with ``eta*`` minimising the REPS
+dual, for many reward vectors at once (EPD's fantasies); C-REPS is in :mod:`.creps`.
 
-    gamma_i = exp(R_i / eta*) / sum_k exp(R_k / eta*),
-
-where the temperature ``eta* > 0`` minimises the dual
-
-    g(eta) = eta * epsilon + eta * log( (1/N) sum_i exp(R_i / eta) ).
-
-At the optimum the sample KL divergence ``KL(gamma || uniform)`` equals ``epsilon``
-whenever the bound is active. Contextual REPS adds a value baseline ``V(s) = theta^T phi(s)``
-and the weights become ``exp((R_i - theta^T phi(s_i)) / eta)`` (:mod:`.creps`; EPD's
-batched fantasies: :mod:`.rank_one`).
-``docs/algorithms.md`` §5 and §6 have the derivations.
-
-Why this is hand-written
-------------------------
-The EPD acquisition function (``docs/algorithms.md`` §9.4) needs the REPS weights of
-*thousands* of reward vectors at once: one per fantasised rating, typically ``B = 2 N``
-rows of ``N`` samples, every time the learner considers a query. Existing REPS code
-(MushroomRL, bolero, PyCREPS) solves one dual at a time with ``scipy.optimize`` on
-NumPy arrays; a Python loop of ``B`` SciPy solves is orders of magnitude too slow and
-cannot run on a GPU. No library we know solves batches of REPS / C-REPS duals on torch
-tensors. The solvers here are vectorised over rows (no Python loop over rows, only over
-a few solver iterations), run in float64 on the device of the input tensor, and use
-memory ``O(B N)``.
-
-Numerics
---------
-- Each row is normalised first, ``r = (R - max R) / (max R - min R)`` in ``[-1, 0]``. The
-  weights are invariant under positive affine maps of ``R`` (``eta`` simply rescales), so
-  this changes nothing but the units of ``eta``: every ``eta`` returned to the caller is in
-  the caller's reward units (``eta_raw = eta_normalised * (max R - min R)``), while the
-  lower bound ``eta_min`` is given in normalised units (bolero's convention).
-- Episodic REPS: the dual is 1-D and convex, and ``KL(w_eta || u)`` falls monotonically
-  in ``eta``. The optimality condition ``g'(eta) = epsilon - KL(w_eta || u) = 0`` is solved
-  per row by a safeguarded Newton iteration on ``log KL`` as a function of ``log eta``
-  (quadratic convergence; a bisection step replaces any Newton step leaving the current
-  bracket). The bracket ``[eta_min, -mean(r) / epsilon]`` always contains the root, since
-  ``KL(w_eta || u) <= -mean(r) / eta`` by Jensen's inequality.
-- Rows whose KL cannot reach ``epsilon`` even at ``eta_min`` (in the limit, whenever
-  ``epsilon >= log(N / n_max)`` with ``n_max`` samples tied at the maximum) get
-  ``eta = eta_min``: the bound-constrained dual optimum. The weights are then concentrated
-  on the maximal samples, ties sharing equally.
-- Rows whose rewards are all equal get uniform weights; their ``eta`` is undefined and is
-  reported as ``+inf``.
-- Log-weights are formed as ``z - logsumexp(z)``, so :func:`reps_log_weights` is exact
-  even where :func:`reps_weights` underflows to 0.
+Rationale and details: docs/algorithms.md §5 (dual, limits, batched solver and why it
+is hand-written) and §6.
 """
 
 from __future__ import annotations
@@ -429,8 +386,8 @@ def reps_weights(
     Each row of ``rewards`` is an independent REPS problem: ``eta*`` minimises
     ``g(eta) = eta epsilon + eta log((1/N) sum_i exp(R_i / eta))`` subject to
     ``eta >= eta_min * (max R - min R)``, so that ``KL(gamma || uniform) = epsilon``
-    whenever that bound is active. Solved for all rows at once in float64 (see the
-    module docstring), memory ``O(B N)``.
+    whenever that bound is active. Solved for all rows at once in float64 (see
+    docs/algorithms.md §5.3), memory ``O(B N)``.
 
     Args:
         rewards: (B, N) or (N,) returns, a torch tensor (any real dtype, any device) or

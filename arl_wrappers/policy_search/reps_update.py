@@ -13,43 +13,9 @@ from arl_wrappers.errors import ShapeError
 from arl_wrappers.policy_search.creps import creps_log_weights
 from arl_wrappers.policy_search.rank_one import RankOneSolver, rank_one_solver, reps_rank_one_kl
 from arl_wrappers.policy_search.reps import DEFAULT_ETA_MIN, reps_log_weights
+from arl_wrappers.policy_search.update import PolicyUpdate, rank_one_kl
 
 __all__ = ["REPSUpdate", "linear_features", "quadratic_features", "rank_one_kl"]
-
-
-def rank_one_kl(
-    log_weights: Callable[[torch.Tensor], torch.Tensor],
-    mean: torch.Tensor,
-    directions: torch.Tensor,
-    steps: torch.Tensor,
-) -> torch.Tensor:
-    """``KL(w(mean + steps[p, j] directions[j]) || w(mean))`` for any policy update.
-
-    The generic form of the divergences EPD takes (paper Eq. 6), for a policy update
-    given as ``log_weights(rewards (B, N)) -> (B, N)`` log sample weights: the ``P J``
-    perturbed reward rows go through one ``log_weights`` call.
-
-    Args:
-        log_weights: the update's log-weight function.
-        mean: (N,) base rewards.
-        directions: (J, N) perturbation directions.
-        steps: (P, J) step lengths.
-
-    Returns:
-        (P, J) divergences in nats, float64.
-    """
-    n = mean.shape[0]
-    p, j = steps.shape
-    log_base = log_weights(mean[None, :])[0]
-    rows = torch.addcmul(mean, steps[:, :, None], directions[None, :, :]).reshape(p * j, n)
-    log_star = log_weights(rows)
-    if not isinstance(log_star, torch.Tensor) or tuple(log_star.shape) != (p * j, n):
-        raise ShapeError(
-            f"policy_update: expected weights of shape {(p * j, n)}, "
-            f"got {getattr(log_star, 'shape', type(log_star))}"
-        )
-    log_star = log_star.reshape(p, j, n)
-    return (log_star.exp() * (log_star - log_base)).sum(-1)
 
 
 def linear_features(contexts: Any) -> np.ndarray:
@@ -70,25 +36,37 @@ _FEATURES: dict[str, Callable[[Any], np.ndarray]] = {
 }
 
 
-class REPSUpdate:
+class REPSUpdate(PolicyUpdate):
     """The exact (C-)REPS policy update of one iteration's samples, batched over rewards.
 
-    ``__call__(rewards (B, N)) -> (B, N)`` sample weights (rows sum to 1) and
-    ``log_weights`` (exact logs) — the interface EPD calls — and :meth:`solve`, which
-    the agent uses for its own update (same function, same settings).
+    One class for both uses: the agent's own update (:meth:`solve`, built by the
+    :class:`~arl_wrappers.policy_search.REPS` agent with its sample count and, for
+    C-REPS, the samples' context features) and the surrogate that EPD and the adapters
+    score with (``REPSUpdate(epsilon)``: episodic REPS, γ ∝ exp(R/η*) with
+    KL(γ‖uniform) = ε, for any N; ``arl_wrappers.acquisition.REPSPolicyUpdate`` is
+    this class under its older name).
+
+    ``__call__(rewards (B, N)) -> (B, N)`` sample weights (rows sum to 1),
+    ``log_weights`` (exact logs) and :meth:`rank_one_kl` (fused for episodic REPS)
+    are the :class:`~arl_wrappers.policy_search.update.PolicyUpdate` hooks EPD calls.
 
     Args:
-        epsilon: the KL bound (nats).
+        epsilon: the KL bound (nats), > 0.
         n_samples: N, the number of samples the update weighs (checked on every call);
             None accepts any N (episodic REPS only).
         features: None for episodic REPS, else (N, m) value features ``phi(s_i)`` of
             the samples' contexts (C-REPS).
         eta_min: lower bound on ``eta`` (units of each row's reward range).
+
+    Example:
+        >>> w = REPSUpdate(0.5)(torch.tensor([[0.0, 1.0, 2.0]], dtype=torch.float64))
+        >>> round(w.sum().item(), 12), bool((w[0, 2] > w[0, 0]).item())
+        (1.0, True)
     """
 
     def __init__(
         self,
-        epsilon: float,
+        epsilon: float = 0.5,
         n_samples: int | None = None,
         features: Any | None = None,
         eta_min: float = DEFAULT_ETA_MIN,
@@ -179,4 +157,5 @@ class REPSUpdate:
 
     def __repr__(self) -> str:
         kind = "C-REPS" if self.contextual else "REPS"
-        return f"REPSUpdate({kind}, n_samples={self.n_samples}, epsilon={self.epsilon})"
+        n = "" if self.n_samples is None else f", n_samples={self.n_samples}"
+        return f"REPSUpdate({kind}{n}, epsilon={self.epsilon})"

@@ -1,8 +1,8 @@
 """Show episodes to a human: replay/render them, and a local web page to rate them.
 
 - :mod:`arl_wrappers.ui.replay` — :func:`replay_episode`, :func:`render_episode`,
-  :class:`EpisodeRenderer` (imageio / imageio-ffmpeg; MuJoCo renders headless
-  through OSMesa).
+  :class:`EpisodeRenderer` and the :class:`ReplayOptions` they share (imageio /
+  imageio-ffmpeg; MuJoCo renders headless through OSMesa; docs/replay.md).
 - :mod:`arl_wrappers.ui.web_oracle` — :class:`WebOracle` (an oracle that asks one or
   several raters on a web page to rate an episode or compare two), with its option
   groups :class:`RendererOptions` and :class:`ServerOptions` (:mod:`arl_wrappers.ui.options`).
@@ -28,6 +28,7 @@ __all__ = [
     "RatingServer",
     "RenderedEpisode",
     "ReplayCheck",
+    "ReplayOptions",
     "ReplayResult",
     "RendererOptions",
     "ReplayWarning",
@@ -43,6 +44,7 @@ _LAZY = {
     "EpisodeRenderer": "arl_wrappers.ui.replay",
     "RenderedEpisode": "arl_wrappers.ui.replay",
     "ReplayCheck": "arl_wrappers.ui.replay",
+    "ReplayOptions": "arl_wrappers.ui.replay",
     "ReplayResult": "arl_wrappers.ui.replay",
     "ReplayWarning": "arl_wrappers.ui.replay",
     "encode_video": "arl_wrappers.ui.replay",

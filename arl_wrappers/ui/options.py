@@ -5,14 +5,17 @@
 :class:`~arl_wrappers.ui.RatingServer`. The oracle also accepts every field as a
 keyword of its own, as before these groups existed (``WebOracle(port=8000)`` is
 ``WebOracle(server_options=ServerOptions(port=8000))``); a field given both ways is
-refused.
+refused. :class:`RendererOptions` is the part of
+:class:`~arl_wrappers.ui.ReplayOptions` the oracle takes (``replay_options`` builds
+that).
 
 Example:
     >>> opts = ServerOptions(port=8765, title="Rate the reach")
     >>> opts.replace(port=0).port
     0
-    >>> merge_options(None, None, {"frame_skip": 2, "port": 5})[0].frame_skip
-    2
+    >>> render, _ = merge_options(None, None, {"frame_skip": 2, "port": 5})
+    >>> render.frame_skip, render.replay_options.frame_skip
+    (2, 2)
 """
 
 from __future__ import annotations
@@ -22,16 +25,18 @@ from collections.abc import Mapping
 from dataclasses import dataclass, fields
 from typing import Any, TypedDict
 
-from arl_wrappers.errors import ConfigurationError
 from arl_wrappers.ui._http import MAX_BODY_BYTES
-from arl_wrappers.ui.replay import EnvFactory, OutcomeFn
+from arl_wrappers.ui.replay import EnvFactory, OutcomeFn, ReplayOptions, _merge_group
 
-__all__ = ["OracleKeywords", "RendererOptions", "ServerOptions", "merge_options"]
+__all__ = ["OracleKeywords", "RendererOptions", "ReplayOptions", "ServerOptions", "merge_options"]
 
 
 @dataclass(frozen=True)
 class RendererOptions:
     """Options of the default renderer (see :func:`~arl_wrappers.ui.render_episode`).
+
+    The fields of :class:`~arl_wrappers.ui.ReplayOptions` the oracle takes, checked
+    the same way; :attr:`replay_options` is the whole group.
 
     Attributes:
         env_factory: ``env_factory() -> env`` (``render_mode="rgb_array"``); None makes
@@ -45,6 +50,14 @@ class RendererOptions:
     outcome_fn: OutcomeFn | None = None
     make_kwargs: Mapping[str, Any] | None = None
     frame_skip: int = 1
+
+    def __post_init__(self) -> None:
+        _ = self.replay_options  # checks the fields as ReplayOptions does
+
+    @property
+    def replay_options(self) -> ReplayOptions:
+        """These fields as a :class:`~arl_wrappers.ui.ReplayOptions` (others default)."""
+        return ReplayOptions(**{f.name: getattr(self, f.name) for f in fields(self)})
 
     def replace(self, **changes: Any) -> RendererOptions:
         """A copy with ``changes`` (field name → value)."""
@@ -102,18 +115,7 @@ _SERVER_FIELDS = frozenset(f.name for f in fields(ServerOptions))
 def _group(
     given: Any, cls: type[Any], name: str, names: frozenset[str], keywords: Mapping[str, Any]
 ) -> Any:
-    if given is None:
-        given = cls()
-    elif not isinstance(given, cls):
-        raise ConfigurationError(f"{name}: expected a {cls.__name__} or None, got {given!r}")
-    mine = {k: v for k, v in keywords.items() if k in names}
-    if mine and given != cls():
-        both = sorted(k for k in mine if getattr(given, k) != getattr(cls(), k))
-        if both:
-            raise ConfigurationError(
-                f"{both[0]}: given both as a keyword and in {name}; pass it once"
-            )
-    return given.replace(**mine) if mine else given
+    return _merge_group(given, cls, name, {k: v for k, v in keywords.items() if k in names})
 
 
 def merge_options(

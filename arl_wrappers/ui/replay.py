@@ -1,32 +1,10 @@
 """Re-simulate a recorded episode in a fresh env and encode it as a video.
 
-An :class:`~arl_wrappers.Episode` carries a :class:`~arl_wrappers.Replay` handle
-(the reset seed, the actions, optionally the simulator state right after the reset).
-:func:`replay_episode` steps a fresh env through those actions and checks that the
-replay reproduces what was recorded; :func:`render_episode` does the same while
-rendering every frame (``render_mode="rgb_array"``) into an MP4 (H.264, playable in
-browsers) or, when ffmpeg is unavailable, a GIF. :class:`EpisodeRenderer` wraps this
-for an oracle: it renders lazily, only for the episodes that are actually queried,
-into one media folder per run, and can be passed as ``video_path_fn`` to
-:class:`~arl_wrappers.ConsoleOracle`.
-
-The replay check compares, in this order of preference, whatever is known about the
-recorded episode:
-
-1. ``outcome_fn(trajectory)`` of the replay with ``episode.outcome`` (when an
-   ``outcome_fn`` is given);
-2. ``info["outcome"]`` of the replay's last step with ``episode.outcome``;
-3. the replay's return with ``episode.true_return``;
-4. the replay's per-step rewards with ``episode.trajectory.rewards``.
-
-A mismatch (or a replay handle without a seed or an initial state, which cannot be
-deterministic) gives a :class:`ReplayWarning`: the video may then not show what the
-learner's outcome describes.
-
-Rendering without a display: MuJoCo envs render through OSMesa when
-``MUJOCO_GL=osmesa PYOPENGL_PLATFORM=osmesa`` are set (``apt-get install
-libosmesa6``). :func:`ensure_headless_gl` sets them when neither they nor a display
-are there; every replay here calls it before creating an env.
+:func:`replay_episode` steps a fresh env through an episode's recorded actions and
+checks that the replay reproduces what was recorded; :func:`render_episode` also
+encodes the frames (MP4, or GIF without ffmpeg); :class:`EpisodeRenderer` does that
+lazily for an oracle. :class:`ReplayOptions` holds the options the three share. How
+the check works, headless rendering and examples: ``docs/replay.md``.
 
 Example:
     >>> import gymnasium as gym, numpy as np
@@ -45,6 +23,7 @@ Example:
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import hashlib
 import logging
 import math
@@ -54,8 +33,9 @@ import threading
 import warnings
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
+from numbers import Real
 from pathlib import Path
-from typing import Any
+from typing import Any, TypedDict, Unpack
 
 import numpy as np
 
@@ -63,11 +43,14 @@ from arl_wrappers._gl import release_gl_import_frames
 from arl_wrappers._optional import require
 from arl_wrappers.episode import Episode, Replay, Trajectory
 from arl_wrappers.errors import ConfigurationError, ValueRangeError
+from arl_wrappers.outcomes import OutcomeFn
 
 __all__ = [
     "EpisodeRenderer",
     "RenderedEpisode",
     "ReplayCheck",
+    "ReplayKeywords",
+    "ReplayOptions",
     "ReplayResult",
     "ReplayWarning",
     "encode_video",
@@ -83,8 +66,6 @@ logger = logging.getLogger(__name__)
 
 #: ``env_factory() -> env``: a fresh env; for rendering with ``render_mode="rgb_array"``.
 EnvFactory = Callable[[], Any]
-#: ``outcome_fn(trajectory) -> (d,)``: the outcome features of a trajectory.
-OutcomeFn = Callable[[Trajectory], Any]
 #: ``restore_state(env, initial_state)``: writes a recorded simulator state into ``env``.
 RestoreState = Callable[[Any, Any], None]
 
@@ -113,6 +94,128 @@ def ensure_headless_gl() -> str | None:
         os.environ["MUJOCO_GL"] = "osmesa"
         os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
     return os.environ.get("MUJOCO_GL")
+
+
+# ---------------------------------------------------------------------- options
+@dataclass(frozen=True)
+class ReplayOptions:
+    """How to replay and check a recorded episode: the options that travel together.
+
+    :func:`replay_episode`, :func:`render_episode` and :class:`EpisodeRenderer` take
+    one as ``options=`` or its fields as keywords (a field given both ways is
+    refused).
+
+    Attributes:
+        env_factory: ``env_factory() -> env``, a fresh env each call (with
+            ``render_mode="rgb_array"`` when frames are wanted). Give the plain env,
+            not one wrapped with a learner. None: ``gym.make(replay.env_id,
+            render_mode="rgb_array", **make_kwargs)``.
+        outcome_fn: ``outcome_fn(trajectory) -> (d,)``; when given, the replay's
+            outcome is compared with ``episode.outcome``.
+        restore_state: ``restore_state(env, replay.initial_state)``; default
+            :func:`restore_mujoco_state`.
+        make_kwargs: extra ``gym.make`` keywords for the default factory (e.g.
+            ``{"width": 320, "height": 240}``, in pixels, for MuJoCo envs).
+        frame_skip: render every ``frame_skip``-th step (an int >= 1; the reset frame
+            and the last frame are always rendered).
+        atol, rtol: tolerance of the replay check (``|a − b| ≤ atol + rtol·max|b|``,
+            both >= 0).
+        warn: issue a :class:`ReplayWarning` on a mismatch or an unseeded handle.
+
+    Example:
+        >>> opts = ReplayOptions(frame_skip=2, warn=False)
+        >>> opts.replace(frame_skip=3).frame_skip, opts.warn
+        (3, False)
+        >>> ReplayOptions.merged(opts, {"atol": 1e-3}).atol
+        0.001
+    """
+
+    env_factory: EnvFactory | None = None
+    outcome_fn: OutcomeFn | None = None
+    restore_state: RestoreState | None = None
+    make_kwargs: Mapping[str, Any] | None = None
+    frame_skip: int = 1
+    atol: float = 1e-6
+    rtol: float = 1e-6
+    warn: bool = True
+
+    def __post_init__(self) -> None:
+        skip = self.frame_skip
+        if isinstance(skip, bool) or not isinstance(skip, int) or skip < 1:
+            raise ValueRangeError(f"frame_skip: expected an int >= 1, got {skip!r}")
+        for name in ("env_factory", "outcome_fn", "restore_state"):
+            value = getattr(self, name)
+            if value is not None and not callable(value):
+                raise ConfigurationError(f"{name}: expected a callable, got {value!r}")
+        for name in ("atol", "rtol"):
+            tol = getattr(self, name)
+            if isinstance(tol, bool) or not isinstance(tol, Real) or not tol >= 0:
+                raise ValueRangeError(f"{name}: expected a number >= 0, got {tol!r}")
+        if self.make_kwargs is not None:
+            if not isinstance(self.make_kwargs, Mapping):
+                raise ConfigurationError(
+                    f"make_kwargs: expected a mapping of gym.make keywords, got "
+                    f"{self.make_kwargs!r}"
+                )
+            object.__setattr__(self, "make_kwargs", dict(self.make_kwargs))  # a copy
+
+    def replace(self, **changes: Any) -> ReplayOptions:
+        """A copy with ``changes`` (field name → value), validated again."""
+        return dataclasses.replace(self, **changes)
+
+    @classmethod
+    def merged(
+        cls,
+        options: ReplayOptions | None,
+        keywords: Mapping[str, Any],
+        *,
+        caller: str = "replay_episode",
+    ) -> ReplayOptions:
+        """``options`` (None: the defaults) with the fields given as ``keywords``.
+
+        Raises:
+            TypeError: a keyword that is no field (as Python would, naming ``caller``).
+            ConfigurationError: ``options`` of the wrong type, or a field set both in
+                ``options`` (to a non-default value) and as a keyword.
+        """
+        unknown = sorted(set(keywords) - _REPLAY_FIELDS)
+        if unknown:
+            raise TypeError(f"{caller}() got an unexpected keyword argument {unknown[0]!r}")
+        return _merge_group(options, cls, "options", keywords)
+
+
+class ReplayKeywords(TypedDict, total=False):
+    """The fields of :class:`ReplayOptions`, accepted as keywords."""
+
+    env_factory: EnvFactory | None
+    outcome_fn: OutcomeFn | None
+    restore_state: RestoreState | None
+    make_kwargs: Mapping[str, Any] | None
+    frame_skip: int
+    atol: float
+    rtol: float
+    warn: bool
+
+
+_REPLAY_FIELDS = frozenset(f.name for f in dataclasses.fields(ReplayOptions))
+
+
+def _merge_group(given: Any, cls: type[Any], name: str, keywords: Mapping[str, Any]) -> Any:
+    """The option group ``given`` (None: ``cls()``) with ``keywords`` (its fields) set.
+
+    Raises:
+        ConfigurationError: ``given`` is not a ``cls`` (naming ``name``), or a field is
+            set both in ``given`` (to a non-default value) and in ``keywords``.
+    """
+    default = cls()
+    if given is None:
+        given = default
+    elif not isinstance(given, cls):
+        raise ConfigurationError(f"{name}: expected a {cls.__name__} or None, got {given!r}")
+    both = sorted(k for k in keywords if getattr(given, k) != getattr(default, k))
+    if both:
+        raise ConfigurationError(f"{both[0]}: given both as a keyword and in {name}; pass it once")
+    return given.replace(**keywords) if keywords else given
 
 
 # ---------------------------------------------------------------------- results
@@ -200,12 +303,16 @@ class RenderedEpisode:
 
 
 # ------------------------------------------------------------------- the replay
-def _default_factory(replay: Replay, make_kwargs: Mapping[str, Any] | None) -> EnvFactory:
+def _env_factory(replay: Replay, options: ReplayOptions) -> EnvFactory:
+    """``options.env_factory``, else one that makes the env from ``replay.env_id``."""
+    if options.env_factory is not None:
+        return options.env_factory
     if replay.env_id is None:
         raise ConfigurationError(
             "env_factory: the episode's replay handle has no env_id; pass "
             "env_factory=lambda: gym.make(..., render_mode='rgb_array')"
         )
+    make_kwargs = options.make_kwargs
 
     def make() -> Any:
         gym = require("gymnasium", ("envs", "sb3", "torchrl"), feature="replaying by env_id")
@@ -301,15 +408,31 @@ def _check(
     episode: Episode,
     traj: Trajectory,
     episode_return: float,
-    outcome_fn: OutcomeFn | None,
-    atol: float,
-    rtol: float,
+    n_actions: int,
+    options: ReplayOptions,
 ) -> ReplayCheck:
+    """The :class:`ReplayCheck` of a replay of ``n_actions`` recorded actions."""
+    check = _compare(episode, traj, episode_return, options)
+    if len(traj.actions) < n_actions:
+        check = ReplayCheck(
+            check.compared,
+            False,
+            check.error,
+            f"the env ended after {len(traj.actions)} of {n_actions} recorded actions; "
+            + check.message,
+        )
+    return check
+
+
+def _compare(
+    episode: Episode, traj: Trajectory, episode_return: float, options: ReplayOptions
+) -> ReplayCheck:
+    """Compare the replay with the first thing recorded (docs/replay.md lists them)."""
     recorded = episode.outcome
     last_info = traj.infos[-1] if traj.infos else {}
     candidates: list[tuple[str, Any, Any]] = []
-    if outcome_fn is not None:
-        candidates.append(("outcome_fn", outcome_fn(traj), recorded))
+    if options.outcome_fn is not None:
+        candidates.append(("outcome_fn", options.outcome_fn(traj), recorded))
     elif isinstance(last_info, Mapping) and "outcome" in last_info:
         candidates.append(("info['outcome']", last_info["outcome"], recorded))
     if episode.true_return is not None:
@@ -322,7 +445,7 @@ def _check(
     label = _LABELS[what]
     err = _max_abs_diff(replayed, expected)
     scale = float(np.max(np.abs(np.asarray(expected, dtype=np.float64)), initial=0.0))
-    ok = err <= atol + rtol * scale
+    ok = err <= options.atol + options.rtol * scale
     if ok:
         return ReplayCheck(what, True, err, f"the replay reproduces the recorded {label}")
     return ReplayCheck(
@@ -338,15 +461,10 @@ def replay_episode(
     episode: Episode,
     env_factory: EnvFactory | None = None,
     *,
-    outcome_fn: OutcomeFn | None = None,
-    restore_state: RestoreState | None = None,
+    options: ReplayOptions | None = None,
     frame_callback: Callable[[np.ndarray], None] | None = None,
-    frame_skip: int = 1,
-    make_kwargs: Mapping[str, Any] | None = None,
-    atol: float = 1e-6,
-    rtol: float = 1e-6,
-    warn: bool = True,
     on_env: Callable[[Any], None] | None = None,
+    **option_keywords: Unpack[ReplayKeywords],
 ) -> ReplayResult:
     """Re-simulate ``episode`` from its replay handle in a fresh env.
 
@@ -358,58 +476,100 @@ def replay_episode(
 
     Args:
         episode: an :class:`~arl_wrappers.Episode` with a ``replay`` handle.
-        env_factory: ``env_factory() -> env``, a fresh env each call (with
-            ``render_mode="rgb_array"`` when frames are wanted). Give the plain env,
-            not one wrapped with a learner.
-        outcome_fn: ``outcome_fn(trajectory) -> (d,)``; when given, the replay's
-            outcome is compared with ``episode.outcome``.
-        restore_state: ``restore_state(env, replay.initial_state)``; default
-            :func:`restore_mujoco_state`.
+        env_factory: as in :class:`ReplayOptions` (here also positional).
+        options: a :class:`ReplayOptions` (None: the defaults).
         frame_callback: called with each rendered ``(H, W, 3)`` uint8 frame; None
             renders nothing.
-        frame_skip: render every ``frame_skip``-th step (the reset frame and the
-            last frame are always rendered).
-        make_kwargs: extra ``gym.make`` keyword arguments for the default factory
-            (e.g. ``{"width": 320, "height": 240}`` for MuJoCo envs).
-        atol, rtol: tolerance of the replay check (``|a − b| ≤ atol + rtol·max|b|``).
-        warn: issue a :class:`ReplayWarning` on a mismatch or an unseeded handle.
         on_env: called with the env right after it is made (to read its metadata,
             set a camera, ...).
+        **option_keywords: any field of :class:`ReplayOptions` (``outcome_fn``,
+            ``restore_state``, ``make_kwargs``, ``frame_skip``, ``atol``, ``rtol``,
+            ``warn``) instead of ``options``; a field set in both is refused.
 
     Returns:
         A :class:`ReplayResult`.
 
     Raises:
-        ConfigurationError: no replay handle, no way to make the env, or an env that
-            renders nothing while frames are wanted.
+        ConfigurationError: no replay handle, no way to make the env, an env that
+            renders nothing while frames are wanted, or a field given twice.
+        TypeError: a keyword that is no field of :class:`ReplayOptions`.
     """
+    if env_factory is not None:
+        option_keywords["env_factory"] = env_factory
+    opts = ReplayOptions.merged(options, option_keywords)
+    replay = _replay_handle(episode, opts.warn)
+    actions = list(replay.actions)
+    ensure_headless_gl()
+    env = _env_factory(replay, opts)()
+    frames = _Frames(env, frame_callback, opts.frame_skip)
+    try:
+        if on_env is not None:
+            on_env(env)
+        obs, _ = env.reset(seed=replay.seed, options=replay.reset_options)
+        if replay.initial_state is not None:
+            (opts.restore_state or restore_mujoco_state)(env, replay.initial_state)
+        frames.render()
+        traj, terminated, truncated = _step_through(env, obs, actions, frames)
+        fps = env.metadata.get("render_fps") if hasattr(env, "metadata") else None
+    finally:
+        env.close()
+        release_gl_import_frames()  # the first render may have imported OpenGL
+    episode_return = float(np.sum(traj.rewards)) if traj.rewards else 0.0
+    check = _check(episode, traj, episode_return, len(actions), opts)
+    if opts.warn and check.matched is False:
+        warnings.warn(f"episode {episode.episode_id!r}: {check.message}", ReplayWarning, 2)
+    return ReplayResult(
+        trajectory=traj,
+        episode_return=episode_return,
+        n_steps=len(traj.actions),
+        n_actions=len(actions),
+        terminated=terminated,
+        truncated=truncated,
+        check=check,
+        n_frames=frames.count,
+        frame_shape=frames.shape,
+        fps=None if fps is None else float(fps),
+    )
+
+
+def _replay_handle(episode: Episode, warn: bool) -> Replay:
+    """``episode.replay``; warns (for the caller of :func:`replay_episode`) when unseeded."""
     replay = episode.replay
     if replay is None:
         raise ConfigurationError(
             f"episode: episode {episode.episode_id!r} has no replay handle (episode.replay)"
         )
-    if isinstance(frame_skip, bool) or not isinstance(frame_skip, int) or frame_skip < 1:
-        raise ValueRangeError(f"frame_skip: expected an int >= 1, got {frame_skip!r}")
-    if outcome_fn is not None and not callable(outcome_fn):
-        raise ConfigurationError(f"outcome_fn: expected a callable, got {outcome_fn!r}")
     if warn and replay.seed is None and replay.initial_state is None:
         warnings.warn(
             f"episode {episode.episode_id!r}: the replay handle has neither a seed nor an "
             "initial state, so the replay starts from an arbitrary state",
             ReplayWarning,
-            stacklevel=2,
+            stacklevel=3,
         )
-    ensure_headless_gl()
-    factory = env_factory if env_factory is not None else _default_factory(replay, make_kwargs)
-    env = factory()
-    frames = 0
-    if on_env is not None:
-        on_env(env)
-    shape: tuple[int, ...] | None = None
+    return replay
 
-    def emit() -> None:
-        nonlocal frames, shape
-        frame = env.render()
+
+class _Frames:
+    """Renders ``env`` into ``callback`` (nothing without one), counting the frames."""
+
+    def __init__(
+        self, env: Any, callback: Callable[[np.ndarray], None] | None, frame_skip: int
+    ) -> None:
+        self.env = env
+        self.callback = callback
+        self.frame_skip = frame_skip
+        self.count = 0
+        self.shape: tuple[int, ...] | None = None
+
+    def after_step(self, t: int, last: bool) -> None:
+        """Render after step ``t`` (0-based) if it is a ``frame_skip``-th or the last."""
+        if (t + 1) % self.frame_skip == 0 or last:
+            self.render()
+
+    def render(self) -> None:
+        if self.callback is None:
+            return
+        frame = self.env.render()
         if frame is None:
             raise ConfigurationError(
                 "env_factory: the env rendered nothing; create it with render_mode='rgb_array'"
@@ -419,61 +579,28 @@ def replay_episode(
             raise ConfigurationError(
                 f"env_factory: expected (H, W, 3) rgb frames, got shape {frame.shape}"
             )
-        shape = frame.shape
-        frames += 1
-        assert frame_callback is not None
-        frame_callback(frame)
+        self.shape = frame.shape
+        self.count += 1
+        self.callback(frame)
 
-    try:
-        obs, info = env.reset(seed=replay.seed, options=replay.reset_options)
-        if replay.initial_state is not None:
-            (restore_state or restore_mujoco_state)(env, replay.initial_state)
-        traj = Trajectory(observations=[obs])
-        if frame_callback is not None:
-            emit()
-        terminated = truncated = False
-        actions = list(replay.actions)
-        for t, action in enumerate(actions):
-            obs, reward, terminated, truncated, info = env.step(
-                _as_action(action, env.action_space)
-            )
-            traj.observations.append(obs)
-            traj.actions.append(action)
-            traj.rewards.append(float(reward))
-            traj.infos.append(dict(info))
-            done = terminated or truncated or t == len(actions) - 1
-            if frame_callback is not None and ((t + 1) % frame_skip == 0 or done):
-                emit()
-            if terminated or truncated:
-                break
-        fps = env.metadata.get("render_fps") if hasattr(env, "metadata") else None
-    finally:
-        env.close()
-        release_gl_import_frames()  # the first render may have imported OpenGL
-    episode_return = float(np.sum(traj.rewards)) if traj.rewards else 0.0
-    check = _check(episode, traj, episode_return, outcome_fn, atol, rtol)
-    if len(traj.actions) < len(actions):
-        check = ReplayCheck(
-            check.compared,
-            False,
-            check.error,
-            f"the env ended after {len(traj.actions)} of {len(actions)} recorded actions; "
-            + check.message,
-        )
-    if warn and check.matched is False:
-        warnings.warn(f"episode {episode.episode_id!r}: {check.message}", ReplayWarning, 2)
-    return ReplayResult(
-        trajectory=traj,
-        episode_return=episode_return,
-        n_steps=len(traj.actions),
-        n_actions=len(actions),
-        terminated=bool(terminated),
-        truncated=bool(truncated),
-        check=check,
-        n_frames=frames,
-        frame_shape=shape,
-        fps=None if fps is None else float(fps),
-    )
+
+def _step_through(
+    env: Any, obs: Any, actions: list[Any], frames: _Frames
+) -> tuple[Trajectory, bool, bool]:
+    """Step ``env`` (just reset to ``obs``) through ``actions`` until they run out or it
+    ends; the trajectory and the last step's ``terminated``, ``truncated``."""
+    traj = Trajectory(observations=[obs])
+    terminated = truncated = False
+    for t, action in enumerate(actions):
+        obs, reward, terminated, truncated, info = env.step(_as_action(action, env.action_space))
+        traj.observations.append(obs)
+        traj.actions.append(action)
+        traj.rewards.append(float(reward))
+        traj.infos.append(dict(info))
+        frames.after_step(t, last=terminated or truncated or t == len(actions) - 1)
+        if terminated or truncated:
+            break
+    return traj, bool(terminated), bool(truncated)
 
 
 # --------------------------------------------------------------------- encoding
@@ -622,17 +749,11 @@ def render_episode(
     episode: Episode,
     media_dir: str | os.PathLike[str],
     *,
-    env_factory: EnvFactory | None = None,
-    outcome_fn: OutcomeFn | None = None,
-    restore_state: RestoreState | None = None,
+    options: ReplayOptions | None = None,
     formats: Sequence[str] | str = ("mp4",),
     fps: float | None = None,
-    frame_skip: int = 1,
-    make_kwargs: Mapping[str, Any] | None = None,
     filename: str | None = None,
-    atol: float = 1e-6,
-    rtol: float = 1e-6,
-    warn: bool = True,
+    **option_keywords: Unpack[ReplayKeywords],
 ) -> RenderedEpisode:
     """Replay ``episode`` in a fresh env, render it and encode the frames.
 
@@ -642,8 +763,9 @@ def render_episode(
     Args:
         episode: the episode (with a ``replay`` handle).
         media_dir: folder the video goes to (created if missing).
-        env_factory, outcome_fn, restore_state, frame_skip, make_kwargs, atol, rtol,
-            warn: as in :func:`replay_episode`.
+        options, **option_keywords: the :class:`ReplayOptions` (``env_factory``,
+            ``outcome_fn``, ``restore_state``, ``frame_skip``, ``make_kwargs``,
+            ``atol``, ``rtol``, ``warn``), as in :func:`replay_episode`.
         formats: ``"mp4"`` and/or ``"gif"`` (MP4 falls back to GIF without ffmpeg).
         fps: playback rate; default the env's ``metadata["render_fps"] /
             frame_skip`` (real time), else 30.
@@ -652,6 +774,7 @@ def render_episode(
     Returns:
         A :class:`RenderedEpisode` (paths, frame count and shape, replay check).
     """
+    opts = ReplayOptions.merged(options, option_keywords, caller="render_episode")
     fmts = _check_formats(formats)
     folder = Path(media_dir)
     folder.mkdir(parents=True, exist_ok=True)
@@ -677,22 +800,10 @@ def render_episode(
     def on_env(env: Any) -> None:
         if state["fps"] is None:
             rate = (getattr(env, "metadata", None) or {}).get("render_fps")
-            state["fps"] = float(rate) / frame_skip if rate else 30.0
+            state["fps"] = float(rate) / opts.frame_skip if rate else 30.0
 
     try:
-        result = replay_episode(
-            episode,
-            env_factory,
-            outcome_fn=outcome_fn,
-            restore_state=restore_state,
-            frame_callback=on_frame,
-            frame_skip=frame_skip,
-            make_kwargs=make_kwargs,
-            atol=atol,
-            rtol=rtol,
-            warn=warn,
-            on_env=on_env,
-        )
+        result = replay_episode(episode, options=opts, frame_callback=on_frame, on_env=on_env)
     except BaseException:
         for sink in state["sinks"] or ():
             with contextlib.suppress(Exception):
@@ -712,6 +823,19 @@ def render_episode(
     )
 
 
+class _Option:
+    """An attribute of :class:`EpisodeRenderer` that is a field of its ``options``."""
+
+    def __set_name__(self, owner: type[Any], name: str) -> None:
+        self.name = name
+
+    def __get__(self, renderer: Any, owner: type[Any] | None = None) -> Any:
+        return self if renderer is None else getattr(renderer.options, self.name)
+
+    def __set__(self, renderer: Any, value: Any) -> None:
+        renderer.options = renderer.options.replace(**{self.name: value})
+
+
 class EpisodeRenderer:
     """Renders queried episodes into one media folder, once each (lazy, cached).
 
@@ -723,41 +847,41 @@ class EpisodeRenderer:
 
     Args:
         media_dir: the run's media folder (created if missing).
-        env_factory, outcome_fn, restore_state, formats, fps, frame_skip,
-            make_kwargs, atol, rtol: as in :func:`render_episode`.
+        options, **option_keywords: the :class:`ReplayOptions` (``env_factory``,
+            ``outcome_fn``, ``restore_state``, ``frame_skip``, ``make_kwargs``,
+            ``atol``, ``rtol``, ``warn``), as in :func:`render_episode`.
+        formats, fps: as in :func:`render_episode`.
         raise_errors: re-raise rendering errors instead of logging them.
 
     Attributes:
+        options: the :class:`ReplayOptions`; each of its fields is also an attribute
+            (``renderer.frame_skip``; setting one replaces ``options``).
         results: episode id → :class:`RenderedEpisode` of every episode rendered.
     """
+
+    env_factory = _Option()
+    outcome_fn = _Option()
+    restore_state = _Option()
+    make_kwargs = _Option()
+    frame_skip = _Option()
+    atol = _Option()
+    rtol = _Option()
+    warn = _Option()
 
     def __init__(
         self,
         media_dir: str | os.PathLike[str],
         *,
-        env_factory: EnvFactory | None = None,
-        outcome_fn: OutcomeFn | None = None,
-        restore_state: RestoreState | None = None,
+        options: ReplayOptions | None = None,
         formats: Sequence[str] | str = ("mp4",),
         fps: float | None = None,
-        frame_skip: int = 1,
-        make_kwargs: Mapping[str, Any] | None = None,
-        atol: float = 1e-6,
-        rtol: float = 1e-6,
         raise_errors: bool = False,
+        **option_keywords: Unpack[ReplayKeywords],
     ) -> None:
-        if env_factory is not None and not callable(env_factory):
-            raise ConfigurationError(f"env_factory: expected a callable, got {env_factory!r}")
+        self.options = ReplayOptions.merged(options, option_keywords, caller="EpisodeRenderer")
         self.media_dir = Path(media_dir)
-        self.env_factory = env_factory
-        self.outcome_fn = outcome_fn
-        self.restore_state = restore_state
         self.formats = _check_formats(formats)
         self.fps = fps
-        self.frame_skip = frame_skip
-        self.make_kwargs = dict(make_kwargs or {})
-        self.atol = atol
-        self.rtol = rtol
         self.raise_errors = bool(raise_errors)
         self.results: dict[str, RenderedEpisode] = {}
         self._lock = threading.Lock()
@@ -774,15 +898,9 @@ class EpisodeRenderer:
                 rendered = render_episode(
                     episode,
                     self.media_dir,
-                    env_factory=self.env_factory,
-                    outcome_fn=self.outcome_fn,
-                    restore_state=self.restore_state,
+                    options=self.options,
                     formats=self.formats,
                     fps=self.fps,
-                    frame_skip=self.frame_skip,
-                    make_kwargs=self.make_kwargs,
-                    atol=self.atol,
-                    rtol=self.rtol,
                 )
             except Exception:
                 if self.raise_errors:

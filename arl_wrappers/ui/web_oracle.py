@@ -49,6 +49,7 @@ from typing import Any, Unpack
 from arl_wrappers._validation import check_range
 from arl_wrappers.episode import Episode
 from arl_wrappers.errors import ARLError, ConfigurationError, RatingRangeError, StoreError
+from arl_wrappers.oracle import ComparisonOracle, Oracle
 from arl_wrappers.store import ComparisonRecord, RatingRecord, RatingStore
 from arl_wrappers.ui._http import MEDIA_TYPES, as_store, same_text
 from arl_wrappers.ui._queries import Pending, QueryKind, Shown, parse_label, parse_rating
@@ -82,7 +83,7 @@ def _check_rater_names(raters: Any) -> list[str]:
     return names
 
 
-class WebOracle:
+class WebOracle(Oracle, ComparisonOracle):
     """People rating or comparing episodes on a local web page (blocks in :meth:`rate`).
 
     Args:

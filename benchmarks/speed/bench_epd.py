@@ -11,7 +11,7 @@ floor printed too); the script prints each target met or missed.
 ``--device cuda`` (the default where CUDA is available) runs the batched EPD and the
 floor on the GPU; the naive loop is CPU code and is skipped there.
 
-The naive loop (``arl_wrappers._reference.naive_epd``) refits per candidate and solves
+The naive loop (``benchmarks.reference.naive_epd``) refits per candidate and solves
 each REPS dual with SciPy; where it would take longer than ``--naive-budget`` seconds it
 is timed on a subset of candidates and extrapolated linearly (it is a loop over
 candidates, each costing the same), which the table marks with ``~``.
@@ -43,9 +43,9 @@ import numpy as np
 import torch
 
 from arl_wrappers import GPRewardModel
-from arl_wrappers._reference import naive_epd
 from arl_wrappers.acquisition import EPD
 from arl_wrappers.args import parse_args
+from benchmarks.reference import naive_epd
 
 
 @dataclass

@@ -1,4 +1,4 @@
-"""Slow reference implementations, for tests and benchmarks only (never used by the library).
+"""Slow reference implementations, for tests and benchmarks only (not part of the library).
 
 - :func:`scipy_reps_weights`: one episodic REPS dual per call, solved with SciPy
   (``brentq`` on the dual's gradient g'(η) = ε − KL(w_η‖u), in log η).
