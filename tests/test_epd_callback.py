@@ -167,7 +167,7 @@ def gae_by_hand(snap, gamma: float, lam: float) -> tuple[np.ndarray, np.ndarray]
 
 # ------------------------------------------------------- SB3 facts (pinned)
 def test_sb3_on_policy_hook_order_pos_and_locals():
-    """INTEGRATION.md: GAE → on_rollout_end → train; pos = the row about to be written;
+    """SB3 (docs/integrations.md): GAE → on_rollout_end → train; pos = the row about to be written;
     locals 'values' (n_envs, 1) = V(last obs), 'dones'; timeout bootstrap in rewards."""
     venv = venv_of("Pendulum-v1", 2, 6)
     model = PPO(
@@ -219,7 +219,7 @@ def test_sb3_on_policy_hook_order_pos_and_locals():
 
 
 def test_sb3_off_policy_hook_order():
-    """INTEGRATION.md: on_step → replay_buffer.add (at the pos seen in on_step) →
+    """SB3 (docs/integrations.md): on_step → replay_buffer.add (at the pos seen in on_step) →
     on_rollout_end → train, every step for SAC (train_freq=1)."""
     venv = venv_of("Pendulum-v1", 1, 5)
     model = SAC("MlpPolicy", venv, learning_starts=3, batch_size=4, seed=0, policy_kwargs=small())

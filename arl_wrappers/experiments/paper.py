@@ -245,12 +245,12 @@ def _raters_panel() -> Experiment:
     )
 
 
-def _fig8(name: str, title: str, arl: Method) -> Experiment:
-    """Fig. 8: ``arl`` vs direct BO over ω (PI), 50 queries each, five-link."""
+def _fig8(name: str, title: str, *arl: Method) -> Experiment:
+    """Fig. 8: the ``arl`` methods vs direct BO over ω (PI), 50 queries each, five-link."""
     return Experiment(
         name=name,
         title=title,
-        methods=(arl, Method("BO on omega (PI)", learner="bo", acquisition="pi", max_queries=50)),
+        methods=(*arl, Method("BO on omega (PI)", learner="bo", acquisition="pi", max_queries=50)),
         kind="queries",
         paper="BO does not converge within 50 queries; ARL significantly better "
         "after 50 queries (p < 0.05); standard error shown",
@@ -287,16 +287,24 @@ _PENDULUM = {
 
 def _paper_protocol() -> list[Experiment]:
     """The paper-protocol runs (issue 19), beside today's under the old names."""
+    pi_fl = _pi_paper("PI lambda=1.1 (paper)", 1.1)
     fl_search = tuple(_epd_paper(f"EPD kappa={k:g} (paper)", k) for k in KAPPA_SEARCH_FIVE_LINK)
+    pi_pendulum = _hireps(_pi_paper("PI lambda=1.1 (paper)", 1.1))
     pendulum_search = tuple(
         _hireps(_epd_paper(f"EPD kappa={k:g} (paper)", k)) for k in KAPPA_SEARCH_PENDULUM
     )
     paper_members = [("pi", PI_PAPER), ("ei", PI_PAPER), ("ucb", {})]
+    grasp_pi = _pi_paper(
+        "PI lambda=3 (paper)",
+        3.0,
+        learner="transfer",
+        options={"targets": ("grasp_pestle", "grasp_pestle_failing")},
+    )
     return [
         Experiment(
             name="fig10_paper",
             title="Fig. 10, paper protocol: PI (lambda=1.1) vs EPD over a kappa search, five-link",
-            methods=(_pi_paper("PI lambda=1.1 (paper)", 1.1), *fl_search),
+            methods=(pi_fl, *fl_search, _priors(pi_fl), *(_priors(m) for m in fl_search)),
             paper="similar reward, EPD fewer queries (tuned so the curves match); EPD asks "
             "early and stops after convergence (around episode 400)",
             **_FL,  # type: ignore[arg-type]
@@ -305,7 +313,12 @@ def _paper_protocol() -> list[Experiment]:
             name="fig14_paper",
             title="Fig. 14, paper protocol: PI (lambda=1.1) vs EPD over a kappa search, "
             "pendulum swing-up (HiREPS)",
-            methods=(_hireps(_pi_paper("PI lambda=1.1 (paper)", 1.1)), *pendulum_search),
+            methods=(
+                pi_pendulum,
+                *pendulum_search,
+                _priors(pi_pendulum),
+                *(_priors(m) for m in pendulum_search),
+            ),
             paper="EPD slightly better reward with less than half PI's queries",
             **_PENDULUM,  # type: ignore[arg-type]
         ),
@@ -335,6 +348,7 @@ def _paper_protocol() -> list[Experiment]:
             "fig8_paper",
             "Fig. 8, paper protocol: ARL (PI) vs direct BO over omega (PI), 50 queries",
             _pi_paper("ARL (PI, paper)", 1.1, max_queries=50),
+            _priors(_pi_paper("ARL (PI, paper)", 1.1, max_queries=50)),
         ),
         Experiment(
             name="grasp_paper",
@@ -342,12 +356,8 @@ def _paper_protocol() -> list[Experiment]:
             "10 iterations x 15 rollouts, and the transfer to the pestle",
             task="grasp_box",
             methods=(
-                _pi_paper(
-                    "PI lambda=3 (paper)",
-                    3.0,
-                    learner="transfer",
-                    options={"targets": ("grasp_pestle", "grasp_pestle_failing")},
-                ),
+                grasp_pi,
+                _priors(grasp_pi),
                 Method("naive reward (box)", acquisition="naive"),
             ),
             iterations=10,
