@@ -1,7 +1,8 @@
 """The paper's tuning protocol over a κ search (from records.csv): which EPD curve
 matches PI's learning curve, and how the queries then compare.
 
-    python scripts/paper_tuning.py results/fig10_paper --reference "PI lambda=1.1 (paper)"
+    python scripts/paper_tuning.py results/fig10_paper --reference "PI lambda=1.1 (paper)" \
+        --without "(priors)"
 
 Per method: final true reward and total queries (mean ± sample std over seeds), the
 queries asked up to episode ``--early`` and after episode ``--late`` (means), the
@@ -55,8 +56,15 @@ def main() -> None:
     parser.add_argument("--tolerance", type=float, default=5.0, help="final-reward match")
     parser.add_argument("--early", type=float, default=400.0, help="episodes (early queries)")
     parser.add_argument("--late", type=float, default=1000.0, help="episodes (late queries)")
+    parser.add_argument("--with", dest="with_", default="", help="only labels containing this")
+    parser.add_argument("--without", default=None, help="leave out labels containing this")
     args = parser.parse_args()
-    methods = _load(args.folder)
+    methods = {
+        k: v
+        for k, v in _load(args.folder).items()
+        if k == args.reference
+        or (args.with_ in k and (args.without is None or args.without not in k))
+    }
     if args.reference not in methods:
         parser.error(f"--reference: {args.reference!r} not among {sorted(methods)}")
     ref = methods[args.reference]

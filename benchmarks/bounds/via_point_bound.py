@@ -83,7 +83,7 @@ def main(argv: list[str] | None = None) -> None:
         for radius in (0.3, 0.9):
             r = simulate(k, radius, args.trials, seed=k)
             print(
-                f"{k:<3d}{radius:<8.1f}{r.mean():7.1f} ± {r.std():4.1f}"
+                f"{k:<3d}{radius:<8.1f}{r.mean():7.1f} ± {r.std(ddof=1):4.1f}"
                 f"{np.mean(r >= 995.0):12.3f}{1000.0 - cramer_rao_loss(k):14.1f}"
             )
 
