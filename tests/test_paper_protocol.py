@@ -152,3 +152,18 @@ def test_summaries_use_the_sample_std() -> None:
     np.testing.assert_allclose(mean, [2.0, 6.0])
     np.testing.assert_allclose(std, [statistics.stdev([1, 3]), statistics.stdev([4, 8])])
     np.testing.assert_array_equal(sample_std(np.ones((1, 3)), axis=0), np.zeros(3))
+
+
+def test_table2_squared_reading_reward() -> None:
+    """The squared reading of the 1-VP reward: 1000 − 100‖o‖² for the via-point offset
+    o (the task's own reward is the cone 1000 − 100‖o‖)."""
+    from arl_wrappers.experiments.paper import get_experiment
+    from arl_wrappers.experiments.runner import TASKS
+
+    offsets = np.array([[0.0, 0.0], [0.3, -0.4], [1.0, 2.0]])
+    squared = TASKS["via1_squared"].true_reward({"outcomes": offsets})
+    np.testing.assert_allclose(squared, [1000.0, 975.0, 500.0], rtol=1e-12)
+    cone = TASKS["via1"].true_reward({"outcomes": offsets})
+    np.testing.assert_allclose(cone, [1000.0, 950.0, 1000.0 - 100.0 * math.sqrt(5.0)])
+    assert get_experiment("table2_cone5").noise_std == 5.0
+    assert get_experiment("table2_squared").task == "via1_squared"

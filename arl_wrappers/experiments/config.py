@@ -106,6 +106,15 @@ def _via_reward(out: Mapping[str, Any]) -> np.ndarray:
     return np.atleast_1d(np.asarray(true_reward(np.asarray(out["outcomes"])), dtype=float))
 
 
+def _via_squared_reward(out: Mapping[str, Any]) -> np.ndarray:
+    """Table 2 under the squared reading: 1000 − 100 · Σ_v ‖y(t_v) − p_v‖² (flat at the
+    optimum; issue 19), with the same scale as the task's own reward."""
+    from arl_envs.via_points import REWARD_SCALE, via_point_distances
+
+    dist = via_point_distances(np.asarray(out["outcomes"]))
+    return np.atleast_1d(1000.0 - REWARD_SCALE * np.sum(np.square(dist), axis=-1))
+
+
 def _pendulum_env() -> Any:
     from arl_envs.pendulum import PendulumSwingUpEpisodicEnv
 
@@ -176,6 +185,7 @@ TASKS: dict[str, Task] = {
     "via2": Task(
         "via2", 4, _via_env(2), _via_reward, _zero_init(0.5), step_env_id="arl/ViaPoint2-v0"
     ),
+    "via1_squared": Task("via1_squared", 2, _via_env(1), _via_squared_reward, _zero_init(0.5)),
     "pendulum": Task("pendulum", 1, _pendulum_env, _pendulum_reward, _zero_init(2.0)),
     "grasp_box": Task(
         "grasp_box", 5, _grasp_env("box"), _grasp_reward, _grasp_init(), True, _grasp_naive

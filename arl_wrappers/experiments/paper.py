@@ -147,6 +147,27 @@ def _table2(task: str, n_vp: int, paper: str) -> Experiment:
     )
 
 
+def _table2_reading(name: str, task: str, noise_std: float, reading: str) -> Experiment:
+    """Table 2 (1 VP) under another paper-consistent reading of the unstated via-point
+    reward or noise (issue 19): ARL with PI and EPD after 5 and 10 ratings."""
+    methods = [_pi(f"ARL {k} UI", 1.1, max_queries=k) for k in (5, 10)]
+    methods += [_epd(f"ARL-EPD {k} UI", 0.02, max_queries=k) for k in (5, 10)]
+    methods += [_priors(methods[0]), _priors(methods[2])]
+    return Experiment(
+        name=name,
+        title=f"Table 2, 1 via point, {reading}: ARL (PI; EPD) after 5 and 10 ratings",
+        task=task,
+        methods=tuple(methods),
+        iterations=30,
+        samples=30,
+        quick_iterations=2,
+        quick_samples=10,
+        noise_std=noise_std,
+        kind="table",
+        paper="ARL 995+-2.48 / 999+-0.25 after 5 / 10 UIs (reward and noise not stated)",
+    )
+
+
 #: Fig. 7 substitute: the imperfect raters compared with the noisy oracle (each also
 #: adds the expert's N(0, 20²) noise). Five-link's true reward lies in [0, 1000]; the
 #: initial search distribution's rollouts score 242-984 (median 504, 25 % below 416).
@@ -508,6 +529,10 @@ EXPERIMENTS: dict[str, Experiment] = {
             "(here also from a failing start: runner.PESTLE_FAILING_PRESHAPE)",
         ),
         *_paper_protocol(),
+        _table2_reading("table2_cone5", "via1", 5.0, "the task's reward 1000 - 100 ||o||, noise 5"),
+        _table2_reading(
+            "table2_squared", "via1_squared", 20.0, "the squared reward 1000 - 100 ||o||^2"
+        ),
     ]
 }
 
