@@ -39,6 +39,7 @@ from arl_wrappers.plots import resample_by_queries
 _RANGES = {
     "five_link": (0.0, 1000.0),
     "via1": (0.0, 1000.0),
+    "via1_squared": (0.0, 1000.0),
     "via2": (0.0, 1000.0),
     "pendulum": (-500.0, 0.0),
     "grasp_box": (-1000.0, 1000.0),
