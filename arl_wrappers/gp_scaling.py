@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -75,6 +76,8 @@ class Scaling:
                 stats.merge(self._rows(self._x))
             std = stats.std
             std = np.where(std > 1e-12, std, 1.0)
+            if not self.ard:  # one scale for all: the lengthscale stays isotropic in o
+                std = np.full(d, math.sqrt(float(np.mean(std**2))))
             self._x_shift = torch.as_tensor(stats.mean, dtype=self.dtype, device=self.device)
             self._x_scale = torch.as_tensor(std, dtype=self.dtype, device=self.device)
         if self.standardize and self.n_ratings > 0:
@@ -117,6 +120,9 @@ class Scaling:
         kern = self._gp.covar_module
         with torch.no_grad():
             ls = torch.as_tensor(lengthscale, dtype=self.dtype, device=self.device)
+            if not self.ard:  # one lengthscale: the geometric mean of those given
+                ls = ls.reshape(-1)
+                ls = ls[:1] if bool((ls == ls[0]).all()) else ls.log().mean().exp()
             lo, hi = 1.0001e-3, 0.9999e3
             kern.base_kernel.lengthscale = ls.clamp(lo, hi).reshape(1, -1)
             kern.outputscale = torch.as_tensor(outputscale, dtype=self.dtype).clamp(1.0001e-6, 1e6)
@@ -143,7 +149,7 @@ class Scaling:
 
     @property
     def lengthscale(self) -> torch.Tensor:
-        """``(d,)`` ARD lengthscales θ1 in outcome units."""
+        """``(d,)`` lengthscales θ1 in outcome units (all equal with ``ard=False``)."""
         return torch.as_tensor(self._raw_hyperparameters()["lengthscale"], dtype=self.dtype)
 
     @property
@@ -182,6 +188,10 @@ class Scaling:
                 )
             if np.any(ls <= 0):
                 raise ValueRangeError(f"lengthscale: expected positive values, got {ls}")
+            if not self.ard and not np.allclose(ls, ls[0], rtol=1e-12, atol=0.0):
+                raise ValueRangeError(
+                    f"lengthscale: the model is isotropic (ard=False); expected one value, got {ls}"
+                )
             raw["lengthscale"] = np.broadcast_to(ls, (self.outcome_dim,)).copy()
         if outputscale is not None:
             raw["outputscale"] = _check_variance(outputscale, "outputscale")

@@ -54,7 +54,13 @@ _PREDICT_CHUNK = 8192
 #: how the posterior is computed (``method`` of GPRewardModel and StepRewardModel)
 METHODS = ("auto", "exact", "inducing")
 #: the scaling configuration, written to a state only where it differs from these
-_SCALING_DEFAULTS = {"method": "auto", "n_inducing": 256, "max_exact": 2000, "fit_ratings": 1000}
+_SCALING_DEFAULTS = {
+    "method": "auto",
+    "n_inducing": 256,
+    "max_exact": 2000,
+    "fit_ratings": 1000,
+    "ard": True,
+}
 
 #: Largest ``noise_floor`` (internal units). The internal outputscale is bounded by
 #: 1e6, so a floor of 1e12 already makes every rating noise 1e6 times the largest
@@ -67,7 +73,7 @@ _PRIOR_SCALE_RANGE = (1e-6, 1e6)
 
 
 class _ExactGP(gpytorch.models.ExactGP, GPyTorchModel):
-    """Zero-mean GP with a scaled ARD squared-exponential kernel.
+    """Zero-mean GP with a scaled squared-exponential kernel (ARD, or one lengthscale).
 
     The BoTorch mixin only supplies what ``fit_gpytorch_mll_scipy`` expects of a model
     (input transforms: none here).
@@ -82,12 +88,13 @@ class _ExactGP(gpytorch.models.ExactGP, GPyTorchModel):
         likelihood: gpytorch.likelihoods.GaussianLikelihood,
         dim: int,
         lengthscale_bounds: tuple[float, float],
+        ard: bool = True,
     ) -> None:
         super().__init__(train_x, train_y, likelihood)
         self.mean_module = gpytorch.means.ZeroMean()
         self.covar_module = gpytorch.kernels.ScaleKernel(
             gpytorch.kernels.RBFKernel(
-                ard_num_dims=dim,
+                ard_num_dims=dim if ard else None,
                 lengthscale_constraint=gpytorch.constraints.Interval(*lengthscale_bounds),
             ),
             outputscale_constraint=gpytorch.constraints.Interval(1e-6, 1e6),
@@ -304,6 +311,11 @@ class GPRewardModel(Scaling, Fitting, Answers):
         n_inducing: M, the largest number of inducing points.
         max_exact: with ``method="auto"``, the most ratings the exact posterior takes.
         fit_ratings: with the inducing posterior, the ratings :meth:`fit` uses.
+        ard: ``True`` (default) — one lengthscale per outcome dimension (ARD);
+            ``False`` — one lengthscale for all (isotropic in outcome units: with
+            ``scale_outcomes`` every dimension is then divided by the same scale, the
+            root mean square of the per-dimension stds). A model whose kernel has no
+            single-lengthscale form (``StepRewardModel``) refuses ``False``.
 
     Example:
         >>> import numpy as np
@@ -333,6 +345,7 @@ class GPRewardModel(Scaling, Fitting, Answers):
         n_inducing: int = 256,
         max_exact: int = 2000,
         fit_ratings: int = 1000,
+        ard: bool = True,
     ) -> None:
         if not isinstance(method, str) or method not in METHODS:
             raise ConfigurationError(f"method: expected one of {METHODS}, got {method!r}")
@@ -354,6 +367,7 @@ class GPRewardModel(Scaling, Fitting, Answers):
         if not _is_int(seed) or seed < 0:
             raise ConfigurationError(f"seed: expected an int >= 0, got {seed!r}")
         standardize = _check_flag(standardize, "standardize")
+        self.ard = _check_flag(ard, "ard")
         scale_outcomes = _check_flag(scale_outcomes, "scale_outcomes")
         if isinstance(noise_floor, str | bytes):
             raise ValueRangeError(f"noise_floor: expected a number, got {noise_floor!r}")
@@ -392,6 +406,10 @@ class GPRewardModel(Scaling, Fitting, Answers):
             noise_constraint=gpytorch.constraints.GreaterThan(self.noise_floor)
         )
         self._gp = self._make_gp(d)
+        if not self.ard and self._gp.covar_module.base_kernel.lengthscale.numel() != 1:
+            raise ConfigurationError(
+                f"ard: {type(self).__name__} has no isotropic kernel; expected True, got False"
+            )
         self._gp.to(device=self.device, dtype=self.dtype)
         self._likelihood.to(device=self.device, dtype=self.dtype)
         self.hyperpriors = hyperpriors
@@ -407,7 +425,7 @@ class GPRewardModel(Scaling, Fitting, Answers):
 
     def _make_gp(self, d: int) -> _ExactGP:
         """The GPyTorch model that :meth:`fit` optimises (a subclass may change the kernel)."""
-        return _ExactGP(None, None, self._likelihood, d, (1e-3, 1e3))
+        return _ExactGP(None, None, self._likelihood, d, (1e-3, 1e3), ard=self.ard)
 
     # ------------------------------------------------------------------ data
     @property
@@ -760,7 +778,7 @@ class GPRewardModel(Scaling, Fitting, Answers):
             "y_mean": self._y_mean,
             "y_std": self._y_std,
             "fitted": self._fitted,
-            "lengthscale": ls.cpu(),
+            "lengthscale": ls.expand(self.outcome_dim).cpu(),
             "outputscale": os_,
             "noise": noise,
         }

@@ -4,6 +4,9 @@ matches PI's learning curve, and how the queries then compare.
     python scripts/paper_tuning.py results/fig10_paper --reference "PI lambda=1.1 (paper)" \
         --without "(priors)"
 
+Several folders merge their methods (labels must differ), e.g. ``results/fig10_paper
+results/fig10_literal`` to match the κ search against the non-stalling PI.
+
 Per method: final true reward and total queries (mean ± sample std over seeds), the
 queries asked up to episode ``--early`` and after episode ``--late`` (means), the
 curve distance to the reference (mean over iterations of the absolute difference of
@@ -51,7 +54,9 @@ def _asked(rows: list[dict[str, float]], lo: float, hi: float) -> float:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("folder", type=Path, help="results/NAME (holds records.csv)")
+    parser.add_argument(
+        "folders", type=Path, nargs="+", help="results/NAME (holds records.csv); several merge"
+    )
     parser.add_argument("--reference", required=True, help="the PI method's label")
     parser.add_argument("--tolerance", type=float, default=5.0, help="final-reward match")
     parser.add_argument("--early", type=float, default=400.0, help="episodes (early queries)")
@@ -59,9 +64,15 @@ def main() -> None:
     parser.add_argument("--with", dest="with_", default="", help="only labels containing this")
     parser.add_argument("--without", default=None, help="leave out labels containing this")
     args = parser.parse_args()
+    loaded: dict[str, list[list[dict[str, float]]]] = {}
+    for folder in args.folders:
+        for k, v in _load(folder).items():
+            if k in loaded:
+                parser.error(f"folders: the label {k!r} is in more than one folder")
+            loaded[k] = v
     methods = {
         k: v
-        for k, v in _load(args.folder).items()
+        for k, v in loaded.items()
         if k == args.reference
         or (args.with_ in k and (args.without is None or args.without not in k))
     }

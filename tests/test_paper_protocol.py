@@ -167,3 +167,64 @@ def test_table2_squared_reading_reward() -> None:
     np.testing.assert_allclose(cone, [1000.0, 950.0, 1000.0 - 100.0 * math.sqrt(5.0)])
     assert get_experiment("table2_cone5").noise_std == 5.0
     assert get_experiment("table2_squared").task == "via1_squared"
+
+
+def test_table2_feature_task_gives_irl_features_and_the_cone_reward() -> None:
+    """via1_features: the GP sees MaxEnt IRL's features [|o|, o²] of the via-point
+    offset o, and the programmed expert still scores the cone 1000 − 100‖o‖."""
+    from arl_wrappers.experiments.irl import outcome_features
+    from arl_wrappers.experiments.runner import TASKS
+
+    task = TASKS["via1_features"]
+    env, raw_env = task.make_env(), TASKS["via1"].make_env()
+    omegas = np.random.default_rng(0).normal(scale=0.5, size=(6, env.action_space.shape[0]))
+    out, raw = env.rollout_batch(omegas), raw_env.rollout_batch(omegas)
+    o = raw["outcomes"]
+    np.testing.assert_array_equal(out["outcomes"], np.concatenate([np.abs(o), o**2], axis=1))
+    np.testing.assert_array_equal(out["outcomes"], outcome_features(o))
+    assert task.outcome_dim == out["outcomes"].shape[1] == 4
+    np.testing.assert_allclose(
+        task.true_reward(out), 1000.0 - 100.0 * np.linalg.norm(o, axis=1), rtol=1e-12
+    )
+    np.testing.assert_array_equal(out["rewards"], raw["rewards"])
+
+
+def test_summary_reports_the_best_rollout() -> None:
+    """best_rollout_true_reward: per run the best single rollout over its iterations,
+    then mean ± sample std over seeds (beside the best policy mean)."""
+    from arl_wrappers.experiments.paper import get_experiment
+    from arl_wrappers.experiments.runner import RunResult, summarize
+
+    exp = get_experiment("table2_kernels")
+
+    def run(seed: int, best: list[float], mean: list[float]) -> RunResult:
+        recs = [
+            {"method": "A", "seed": seed, "true_reward": m, "best_sample_true_reward": b}
+            for b, m in zip(best, mean, strict=True)
+        ]
+        return RunResult("A", seed, recs, 1.0)
+
+    out = summarize(
+        exp, [run(0, [990.0, 996.0], [950.0, 980.0]), run(1, [999.0, 985.0], [960.0, 970.0])]
+    )
+    assert out["A"]["best_rollout_true_reward"]["mean"] == pytest.approx(997.5)
+    assert out["A"]["best_rollout_true_reward"]["std"] == pytest.approx(math.sqrt(4.5))
+    assert out["A"]["best_true_reward"]["mean"] == pytest.approx(975.0)
+    legacy = summarize(
+        exp, [RunResult("B", 0, [{"method": "B", "seed": 0, "true_reward": 1.0}], 1.0)]
+    )
+    assert "best_rollout_true_reward" not in legacy["B"]
+
+
+def test_literal_pi_variants_exclude_rated_nominees() -> None:
+    """fig10_literal / fig8_literal: the paper's PI (literal incumbent, σ with β,
+    ξ = 0.01) with sparse sampling off, so a rated nominee is passed over."""
+    from arl_wrappers.experiments.paper import PI_PAPER, get_experiment
+
+    for name in ("fig10_literal", "fig8_literal"):
+        pis = [
+            m for m in get_experiment(name).methods if m.acquisition == "pi" and m.learner != "bo"
+        ]
+        assert pis and all(
+            not m.sparse and dict(m.params) == {"threshold": 1.1, **PI_PAPER} for m in pis
+        )

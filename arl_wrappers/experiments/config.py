@@ -35,6 +35,7 @@ RECORD_KEYS: tuple[str, ...] = (
     "episodes",
     "true_reward",
     "sample_true_reward",
+    "best_sample_true_reward",
     "learned_reward",
     "queries",
     "total_queries",
@@ -115,6 +116,50 @@ def _via_squared_reward(out: Mapping[str, Any]) -> np.ndarray:
     return np.atleast_1d(1000.0 - REWARD_SCALE * np.sum(np.square(dist), axis=-1))
 
 
+class _FeatureOutcomes:
+    """An episodic env whose outcomes are MaxEnt IRL's features ``[|o|, o²]`` of the
+    env's own (Table 2: ARL on the features the IRL baseline gets; issue 19)."""
+
+    def __init__(self, env: Any) -> None:
+        self.env = env
+
+    def __getattr__(self, name: str) -> Any:
+        if name == "env":  # not set yet (unpickling): no recursion
+            raise AttributeError(name)
+        return getattr(self.env, name)
+
+    def rollout_batch(self, omegas: Any, **kwargs: Any) -> dict[str, Any]:
+        """The env's rollouts with ``outcomes`` ``(B, 2d)`` = ``[|o|, o²]``."""
+        from arl_wrappers.experiments.irl import outcome_features
+
+        out = dict(self.env.rollout_batch(omegas, **kwargs))
+        out["outcomes"] = outcome_features(out["outcomes"])
+        return out
+
+    def step(self, action: Any) -> tuple[Any, ...]:
+        """The env's step with ``info["outcome"]`` ``(2d,)`` = ``[|o|, o²]``."""
+        from arl_wrappers.experiments.irl import outcome_features
+
+        *head, info = self.env.step(action)
+        if isinstance(info, dict) and "outcome" in info:
+            info = {**info, "outcome": outcome_features(np.asarray(info["outcome"])[None])[0]}
+        return (*head, info)
+
+
+def _via_features_env(k: int) -> Callable[[], Any]:
+    def make() -> Any:
+        return _FeatureOutcomes(_via_env(k)())
+
+    return make
+
+
+def _via_features_reward(out: Mapping[str, Any]) -> np.ndarray:
+    """The task's reward from the features: ``|o|`` (their first half) has the same
+    via-point distances as ``o``."""
+    f = np.atleast_2d(np.asarray(out["outcomes"], dtype=float))
+    return _via_reward({"outcomes": f[:, : f.shape[1] // 2]})
+
+
 def _pendulum_env() -> Any:
     from arl_envs.pendulum import PendulumSwingUpEpisodicEnv
 
@@ -186,6 +231,9 @@ TASKS: dict[str, Task] = {
         "via2", 4, _via_env(2), _via_reward, _zero_init(0.5), step_env_id="arl/ViaPoint2-v0"
     ),
     "via1_squared": Task("via1_squared", 2, _via_env(1), _via_squared_reward, _zero_init(0.5)),
+    "via1_features": Task(
+        "via1_features", 4, _via_features_env(1), _via_features_reward, _zero_init(0.5)
+    ),
     "pendulum": Task("pendulum", 1, _pendulum_env, _pendulum_reward, _zero_init(2.0)),
     "grasp_box": Task(
         "grasp_box", 5, _grasp_env("box"), _grasp_reward, _grasp_init(), True, _grasp_naive
@@ -228,8 +276,9 @@ class Method:
             demonstrations.
         options: extra learner options (HiREPS ``n_options``, warm-up rollouts ...;
             ``hyperpriors``: the GP's log-normal hyper-priors, see
-            :class:`~arl_wrappers.GPRewardModel`; ``"transfer"``: ``targets``, the
-            :data:`TASKS` learned with the box's ratings, default ``("grasp_pestle",)``).
+            :class:`~arl_wrappers.GPRewardModel`; ``ard``: False for one lengthscale;
+            ``"transfer"``: ``targets``, the :data:`TASKS` learned with the box's
+            ratings, default ``("grasp_pestle",)``).
         task: a key of :data:`TASKS` that replaces the experiment's task for this
             method (None: the experiment's).
     """

@@ -124,6 +124,16 @@ def _hireps(method: Method) -> Method:
     )
 
 
+#: Table 2's budget: 30 iterations x 30 rollouts (quick: 2 x 10), shown as a table
+_TABLE2 = {
+    "iterations": 30,
+    "samples": 30,
+    "quick_iterations": 2,
+    "quick_samples": 10,
+    "kind": "table",
+}
+
+
 def _table2(task: str, n_vp: int, paper: str) -> Experiment:
     methods = []
     for k in (5, 10, 20):
@@ -138,11 +148,7 @@ def _table2(task: str, n_vp: int, paper: str) -> Experiment:
         title=f"Table 2: ARL (PI; EPD) vs MaxEnt IRL, {n_vp} via point(s)",
         task=task,
         methods=tuple(methods),
-        iterations=30,
-        samples=30,
-        quick_iterations=2,
-        quick_samples=10,
-        kind="table",
+        **_TABLE2,  # type: ignore[arg-type]
         paper=paper,
     )
 
@@ -158,12 +164,44 @@ def _table2_reading(name: str, task: str, noise_std: float, reading: str) -> Exp
         title=f"Table 2, 1 via point, {reading}: ARL (PI; EPD) after 5 and 10 ratings",
         task=task,
         methods=tuple(methods),
-        iterations=30,
-        samples=30,
-        quick_iterations=2,
-        quick_samples=10,
         noise_std=noise_std,
-        kind="table",
+        **_TABLE2,  # type: ignore[arg-type]
+        paper="ARL 995+-2.48 / 999+-0.25 after 5 / 10 UIs (reward and noise not stated)",
+    )
+
+
+def _isotropic(method: Method) -> Method:
+    """``method`` with one GP lengthscale for all outcome dimensions (``ard=False``)."""
+    return replace(
+        method, label=f"{method.label} (isotropic)", options={**method.options, "ard": False}
+    )
+
+
+def _on(task: str, reading: str, method: Method) -> Method:
+    """``method`` on another task of the same experiment, its label naming the reading."""
+    return replace(method, label=f"{method.label} [{reading}]", task=task)
+
+
+def _table2_kernels() -> Experiment:
+    """Table 2 (1 VP), issue 19: ARL with the IRL baseline's features [|o|, o²]
+    (task via1_features), and an isotropic kernel under the cone and squared readings
+    (noise 20); every row also reports the best rollout (``best_rollout_true_reward``)."""
+    base = [_pi(f"ARL {k} UI", 1.1, max_queries=k) for k in (5, 10)]
+    base += [_epd(f"ARL-EPD {k} UI", 0.02, max_queries=k) for k in (5, 10)]
+    methods: list[Method] = []
+    readings = (("via1_features", "features"), ("via1", "cone"), ("via1_squared", "squared"))
+    for task, reading in readings:
+        rows = [_isotropic(m) for m in base]
+        if task == "via1_features":
+            rows = base + rows
+        rows += [_priors(rows[0]), _priors(rows[2])]
+        methods += [_on(task, reading, m) for m in rows]
+    return Experiment(
+        name="table2_kernels",
+        title="Table 2, 1 via point: ARL on IRL's features, isotropic vs ARD kernel",
+        task="via1",
+        methods=tuple(methods),
+        **_TABLE2,  # type: ignore[arg-type]
         paper="ARL 995+-2.48 / 999+-0.25 after 5 / 10 UIs (reward and noise not stated)",
     )
 
@@ -315,6 +353,8 @@ def _paper_protocol() -> list[Experiment]:
         _hireps(_epd_paper(f"EPD kappa={k:g} (paper)", k)) for k in KAPPA_SEARCH_PENDULUM
     )
     paper_members = [("pi", PI_PAPER), ("ei", PI_PAPER), ("ucb", {})]
+    # the paper's PI without its stall: a rated nominee is passed over, not a stop
+    pi_literal = replace(_pi_paper("PI lambda=1.1 (paper, rated excluded)", 1.1), sparse=False)
     grasp_pi = _pi_paper(
         "PI lambda=3 (paper)",
         3.0,
@@ -387,6 +427,22 @@ def _paper_protocol() -> list[Experiment]:
             quick_samples=8,
             paper="box learned in 3/3 real trials with 6, 12, 27 queries (PI, lambda = 3, "
             "15 samples per iteration, 10 iterations); pestle learned with box ratings only",
+        ),
+        Experiment(
+            name="fig10_literal",
+            title="Fig. 10, the paper's PI with rated outcomes excluded from the nominees "
+            "(sparse sampling off), five-link",
+            methods=(pi_literal, _priors(pi_literal)),
+            paper="similar reward to EPD with more queries (the paper's PI does not stall)",
+            **_FL,  # type: ignore[arg-type]
+        ),
+        _fig8(
+            "fig8_literal",
+            "Fig. 8: ARL (the paper's PI, rated outcomes excluded; EPD) vs direct BO over "
+            "omega, 50 queries",
+            replace(pi_literal, label="ARL (PI, paper, rated excluded)", max_queries=50),
+            _priors(replace(pi_literal, label="ARL (PI, paper, rated excluded)", max_queries=50)),
+            _priors(_epd("ARL (EPD)", 0.02, max_queries=50)),
         ),
     ]
 
@@ -533,6 +589,7 @@ EXPERIMENTS: dict[str, Experiment] = {
         _table2_reading(
             "table2_squared", "via1_squared", 20.0, "the squared reward 1000 - 100 ||o||^2"
         ),
+        _table2_kernels(),
     ]
 }
 

@@ -270,7 +270,9 @@ def _mean_std(values: Iterable[float]) -> dict[str, float]:
 def summarize(exp: Experiment, results: Sequence[RunResult]) -> dict[str, Any]:
     """Per curve, mean ± std over seeds: the final true reward of the policy, the best
     true reward its policy reached over the run (``best_true_reward``: Table 2 reports
-    "the best policy reached" after k user interactions), and total queries."""
+    "the best policy reached" after k user interactions), the best rollout's true
+    reward over the run (``best_rollout_true_reward``, where the records have it), and
+    total queries."""
     walls: dict[str, list[float]] = {}
     for r in results:
         walls.setdefault(r.method, []).append(r.wall_s)
@@ -287,6 +289,13 @@ def summarize(exp: Experiment, results: Sequence[RunResult]) -> dict[str, Any]:
             "seeds": sorted(int(rec["seed"]) for rec in last),
             "wall_s": _mean_std(walls.get(parent, [])),
         }
+        best_rollouts = [
+            max(float(r["best_sample_true_reward"]) for r in run)
+            for run in runs
+            if run and all(r.get("best_sample_true_reward") is not None for r in run)
+        ]
+        if best_rollouts:  # the best single rollout the run sampled (Table 2's other reading)
+            out[label]["best_rollout_true_reward"] = _mean_std(best_rollouts)
         if any(rec.get("grade") is not None for rec in last):
             out[label]["final_grade"] = _mean_std(rec.get("grade") for rec in last)
     return out

@@ -174,6 +174,7 @@ def make_learner(
             seed=seed,
             hyperpriors=opts.get("hyperpriors"),
             rater_model=opts.get("rater_model", "affine"),
+            ard=opts.get("ard", True),
         ),
         oracle,
         acquisition=acquisition,
@@ -287,6 +288,7 @@ def train_agent(
             else:
                 true = task.true_reward({"outcomes": batch.outcomes})
                 row["sample_true_reward"] = float(np.mean(true))
+                row["best_sample_true_reward"] = float(np.max(true))
         row.update(_hyper(learner))
         if "rater" in method.options and learner is not None and learner.logs:
             row["skipped"] = len(learner.logs[-1].skipped)  # episodes the rater passed over
