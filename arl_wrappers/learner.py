@@ -72,6 +72,25 @@ def _check_effort(effort: Any) -> dict[str, float]:
     return out
 
 
+def _check_kind_caps(caps: Any) -> dict[str, int | None] | None:
+    """``max_queries_per_iteration`` given per kind: ``{"rating": n, "comparison": m}``
+    (a missing kind or None: uncapped); None where it is not a mapping."""
+    if not isinstance(caps, Mapping):
+        return None
+    if not set(caps) <= {"rating", "comparison"}:
+        raise ConfigurationError(
+            "max_queries_per_iteration: expected an int, None or a mapping with keys "
+            f"'rating' and/or 'comparison', got {dict(caps)!r}"
+        )
+    for key, value in caps.items():
+        bad = isinstance(value, bool) or not isinstance(value, int) or value < 0
+        if value is not None and bad:
+            raise ConfigurationError(
+                f"max_queries_per_iteration[{key!r}]: expected None or an int >= 0, got {value!r}"
+            )
+    return dict(caps)
+
+
 @dataclass(frozen=True)
 class Query:
     """One rating the learner asked for and got.
@@ -169,7 +188,10 @@ class ActiveRewardLearner:
             "history limited to the last iteration", Section 6.2.2).
         sparse: stop the iteration's queries as soon as the nominee is already rated
             (Section 3.1). False: nominate the best unrated candidate instead.
-        max_queries_per_iteration: per-update query budget (None: unlimited).
+        max_queries_per_iteration: per-update query budget (None: unlimited), or per
+            kind, ``{"rating": n, "comparison": m}`` (a kind left out or None:
+            uncapped), e.g. a mix that asks ratings as a rating-only learner does and
+            comparisons under the cap a comparison-only learner needs.
         max_queries: total query budget over the run, resumed ratings included.
         refit: re-fit the GP hyper-parameters after an iteration with new ratings.
         run_id: run id in the store; ratings of this run are what ``resume`` reloads.
@@ -184,7 +206,8 @@ class ActiveRewardLearner:
         query: what to ask — ``"rating"`` (default), ``"comparison"`` (two episodes,
             chosen by ``pair_acquisition``) or ``"mixed"``: each time the one whose
             best score per unit of ``effort`` is higher (among those that pass their
-            query rule).
+            query rule; a kind that fails its rule is nominated again after an answer
+            of the other kind, so the iteration stops only when neither passes).
         pair_acquisition: a :class:`~arl_wrappers.pair_acquisition.PairAcquisition`
             or a name (``"epd"``, ``"variance"``, ``"infogain"``, ``"random"``);
             default pair-EPD.
@@ -214,7 +237,7 @@ class ActiveRewardLearner:
         store: RatingStore | str | Path | None = None,
         history: int | None = 0,
         sparse: bool = True,
-        max_queries_per_iteration: int | None = None,
+        max_queries_per_iteration: int | Mapping[str, int | None] | None = None,
         max_queries: int | None = None,
         refit: bool = True,
         run_id: str | None = None,
@@ -238,6 +261,9 @@ class ActiveRewardLearner:
         self.effort = _check_effort(effort)
         if isinstance(max_pairs, bool) or not isinstance(max_pairs, int) or max_pairs < 1:
             raise ConfigurationError(f"max_pairs: expected an int >= 1, got {max_pairs!r}")
+        kind_caps = _check_kind_caps(max_queries_per_iteration)
+        if kind_caps is not None:
+            max_queries_per_iteration = None
         for name, value in (
             ("history", history),
             ("max_queries_per_iteration", max_queries_per_iteration),
@@ -296,6 +322,9 @@ class ActiveRewardLearner:
         self.history = history
         self.sparse = bool(sparse)
         self.max_queries_per_iteration = max_queries_per_iteration
+        #: per-kind caps of one update's answers (``max_queries_per_iteration`` given as
+        #: a mapping); None: one cap, ``max_queries_per_iteration``, on all answers
+        self.kind_caps = kind_caps
         self.max_queries = max_queries
         self.refit = bool(refit)
         self.iteration = 0
@@ -571,6 +600,10 @@ class ActiveRewardLearner:
         return {(tuple(xi), yi) for xi, yi in zip(x, y, strict=True)}
 
     # ------------------------------------------------------------- the loop
+    def _kind_spent(self, kind: str, made: dict[str, int]) -> bool:
+        cap = None if self.kind_caps is None else self.kind_caps.get(kind)
+        return cap is not None and made[kind] >= cap
+
     def _budget_left(self, made: int) -> bool:
         if self.max_queries_per_iteration is not None and made >= self.max_queries_per_iteration:
             return False
@@ -626,6 +659,10 @@ class ActiveRewardLearner:
         pairs = candidate_pairs(n_pairs, self.max_pairs, seed=self.iteration)
         asked = torch.zeros(len(pairs), dtype=torch.bool)  # pairs answered/skipped now
         reasons: dict[str, str] = {}
+        made = {"rating": 0, "comparison": 0}
+        # mixed: a kind stopped by its rule is nominated again after the other kind's
+        # answer changed the posterior (the mix stops only when neither passes)
+        recheck = self.query == "mixed"
         while True:
             no_ratings = len(candidates) == 0 or not bool((~excluded).any())
             if no_ratings and not want_pairs:
@@ -636,6 +673,10 @@ class ActiveRewardLearner:
                 break
             # (kind, index, score, score per unit of effort)
             pick: tuple[str, int, float, float] | None = None
+            if want_rating and self._kind_spent("rating", made):
+                reasons["rating"], want_rating = "budget", False
+            if want_pairs and self._kind_spent("comparison", made):
+                reasons["comparison"], want_pairs = "budget", False
             if want_rating:
                 got = self._nominate(candidates, rated, excluded, policy_update, samples, log)
                 if isinstance(got, str):
@@ -665,8 +706,12 @@ class ActiveRewardLearner:
                     continue
                 query = self._record(episode, self._rating(rating), score)
                 log.queries.append(query)
+                made["rating"] += 1
                 rated[j] = True
                 self.acquisition.after_query(self.model)
+                if recheck and reasons.get("comparison") == "threshold":
+                    del reasons["comparison"]
+                    want_pairs = True
                 continue
             asked[j] = True
             ep_a, ep_b = pool[int(pairs[j, 0])], pool[int(pairs[j, 1])]
@@ -675,7 +720,11 @@ class ActiveRewardLearner:
                 log.skipped.append(f"{ep_a.episode_id}|{ep_b.episode_id}")
                 continue
             log.queries.append(self._record_comparison(ep_a, ep_b, label, score))
+            made["comparison"] += 1
             self.pair_acquisition.after_query(self.model)
+            if recheck and reasons.get("rating") in ("threshold", "rated"):
+                del reasons["rating"]
+                want_rating = True
         stop = reasons.get("rating", reasons.get("comparison", stop))
         log.stop_reason = stop
         if log.queries and self.refit:

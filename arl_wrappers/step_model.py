@@ -627,11 +627,12 @@ class StepRewardModel(GPRewardModel):
 
         It includes the prior's constant per-step reward c (see
         :meth:`_refresh_transforms`): with ``aggregate="sum"`` an episode's step means add
-        up to its predicted rating :meth:`mean`, with ``"mean"`` they average to it.
+        up to its predicted rating :meth:`mean`, with ``"mean"`` they average to it. With
+        comparisons only (no rating), it is the posterior mean the comparisons give.
         """
         steps = self._steps(features)
         out = torch.full((len(steps),), self._y_mean, dtype=self.dtype, device=self.device)
-        if self.n_ratings == 0:
+        if self.n_ratings == 0 and self.n_comparisons == 0:  # the prior: c at every step
             return out
         psi = (steps.features - self._x_shift) / self._x_scale
         points, coef = self._step_weights()

@@ -255,13 +255,17 @@ def _pairs(label: str, kind: str) -> Method:
 
 
 def _comparisons() -> Experiment:
+    # each kind under the limits it has alone: ratings uncapped per iteration (as the
+    # EPD ratings arm), comparisons PAIRS_PER_ITERATION (as the pair-EPD arms); a shared
+    # cap of 3 starved the ratings (seed 9 of the old mix: ML-II collapsed on 12
+    # answers, neither kind passed κ again, 471 after 14 answers)
     mixed = _epd(
         "mixed EPD + pair-EPD",
         0.02,
         options={
             "query": "mixed",
             "pair": {"kind": "epd", "kappa": 0.02},
-            "max_queries_per_iteration": PAIRS_PER_ITERATION,
+            "max_queries_per_iteration": {"comparison": PAIRS_PER_ITERATION},
         },
         max_queries=PAIR_BUDGET,
     )
@@ -273,7 +277,9 @@ def _comparisons() -> Experiment:
             _priors(_pairs("pair-EPD comparisons", "epd")),
             _pairs("random pairs", "random"),
             _epd("EPD ratings", 0.02),
+            _priors(_epd("EPD ratings", 0.02)),
             mixed,
+            _priors(mixed),
         ),
         paper="not in the paper (issue 17): comparisons only reach 980 with <= 100 "
         "comparisons; mixed reaches 980 with fewer interactions than either alone",

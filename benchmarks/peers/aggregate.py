@@ -378,6 +378,7 @@ STYLE = {
     "step-user": ("tab:orange", "D"),
     "step-flat": ("tab:brown", "v"),
     "sac-step-user": ("tab:pink", "*"),
+    "step-cmp": ("black", "P"),
 }
 #: plot style of the reference bands: (colour, line style)
 BANDS = {
@@ -457,7 +458,7 @@ def plot(summary: list[dict[str, Any]], path: Path) -> None:
             )
         ax.set_xscale("log")
         ax.set_xlabel(
-            "human interactions (imitation: comparisons; ours: ratings)\n"
+            "human interactions (units: see the legend, x: ...)\n"
             "ours: mean over seeds, horizontal bar: range over seeds"
         )
         ax.set_ylabel(f"true return (deterministic policy, {EVAL_EPISODES} episodes)")

@@ -325,8 +325,9 @@ def main(args: Args) -> dict[str, Any]:
     path = write_row(row, args.out, f"ours_{task.name}_{args.arm}_s{args.seed}.json")
     print(
         f"ours {task.name} {args.arm} seed {args.seed}: true return {mean:.2f} ± {std:.2f} "
-        f"({EVAL_EPISODES} episodes), {interactions} ratings, {row['env_steps']} env steps, "
-        f"{wall:.0f} s -> {path}"
+        f"({EVAL_EPISODES} episodes), {interactions} "
+        f"{'comparisons' if row['interaction_unit'] == 'comparison' else 'ratings'}, "
+        f"{row['env_steps']} env steps, {wall:.0f} s -> {path}"
     )
     return row
 
