@@ -59,10 +59,6 @@ __all__ = [
 ]
 
 _INV_SQRT_2PI = 1.0 / math.sqrt(2.0 * math.pi)
-#: elements (rows × columns) of one block of the posterior covariance EPD forms on CPU
-_COV_BLOCK_ELEMENTS = 2**20
-#: fewest columns per covariance block (bounds the number of kernel calls)
-_COV_MIN_COLUMNS = 256
 #: CPU, fused REPS path: most elements of one chunk's gain rows (16 MiB of float64)
 _GAIN_ELEMENTS = 2**21
 #: CPU, fused REPS path with worker threads: chunks per worker (for balance), and the
@@ -522,10 +518,11 @@ class EPD(Acquisition):
             return scores
         # one buffer for every chunk's gain rows (fresh pages for each would be faulted in)
         buf = torch.empty(min(chunk, n_c) * n_s, dtype=dtype, device=device)
+        gains = _GainRows(post, n_s)
         for start in range(0, n_c, chunk):
             stop = min(start + chunk, n_c)
             gain = buf[: (stop - start) * n_s].view(stop - start, n_s)
-            _gain_rows(post, n_s, offset + start, offset + stop, gain)  # (J, N_s)
+            gains.rows(offset + start, offset + stop, gain)  # (J, N_s)
             shift = units[:, None] * spread[start:stop][None, :]  # (P, J)
             kl = update.rank_one_kl(mu_s, gain, shift)
             if not isinstance(kl, torch.Tensor) or tuple(kl.shape) != (p, stop - start):
@@ -551,7 +548,7 @@ class EPD(Acquisition):
     ) -> None:
         """EPD through the fused REPS solver: ``scores`` ``(N_c,)`` filled in place.
 
-        The chunks of candidates, each its gain rows (:func:`_gain_rows`) and the one
+        The chunks of candidates, each its gain rows (:class:`_GainRows`) and the one
         exponential pass over its fantasised rows (:meth:`RankOneSolver.sums`), are
         shared on CPU among the worker threads of :mod:`arl_wrappers._parallel` (one
         torch thread each), with chunks small enough to share (about
@@ -590,8 +587,9 @@ class EPD(Acquisition):
                 raise RuntimeError("EPD: the base row's REPS solve failed")
             return made[0]
 
-        # Lazy state of the model, if any, is made here and not on several threads at once.
-        post.covariance(slice(0, 1), rows=slice(offset, offset + 1))
+        # (lazy state of the model, if any, is made here, by _GainRows's first covariance
+        # block, and not on several threads at once)
+        gains = _GainRows(post, n_s)
 
         def work(b: int, scratch: dict[str, Any]) -> None:
             start, stop = b * chunk, min((b + 1) * chunk, n_c)
@@ -602,7 +600,7 @@ class EPD(Acquisition):
                     chunk * n_s, dtype=scores.dtype, device=scores.device
                 )
             gain = buf[:n_el].view(stop - start, n_s)
-            _gain_rows(post, n_s, offset + start, offset + stop, gain)  # (J, N_s)
+            gains.rows(offset + start, offset + stop, gain)  # (J, N_s)
             fused = solver()
             if fused.start is None:  # a base row without spread: the general solver
                 kl = fused.kl(gain, steps[:, start:stop], 1)
@@ -644,23 +642,31 @@ def _fused(update: PolicyUpdate) -> bool:
     )
 
 
-def _gain_rows(post: GPPosterior, n_s: int, r0: int, r1: int, out: torch.Tensor) -> None:
-    """Rows ``r0:r1`` of EPD's gain matrix into ``out`` ``(r1 - r0, n_s)`` (contiguous).
+class _GainRows:
+    """Rows of EPD's gain matrix ``G[j, :] = C[j, samples] / (C_jj + β)`` (dimensionless).
 
-    ``G[j, :] = C[j, samples] / (C_jj + β)`` (the samples are the posterior's first
-    ``n_s`` outcomes; dimensionless, rating units per rating unit): row j is the change
-    of the sample means per unit of a fantasised rating at outcome j. On CPU the
-    covariance is formed in blocks of about ``_COV_BLOCK_ELEMENTS`` columns × rows, so
-    that the kernel's elementwise passes run in cache rather than streaming the whole
-    chunk from memory (one matrix product per block, of all the chunk's rows).
+    The samples are the posterior's first ``n_s`` outcomes; row j is the change of the
+    sample means per unit of a fantasised rating at outcome j. The posterior forms
+    them (:meth:`~arl_wrappers.reward_model.GPPosterior.divided_rows`). Making one row
+    here also makes the posterior's lazy state, on this thread rather than on several
+    worker threads at once.
+
+    Args:
+        post: the posterior over ``samples + candidates`` (or the candidates alone).
+        n_s: the number of samples (the first ``n_s`` outcomes of ``post``).
     """
-    rows = slice(r0, r1)
-    denom = (post.variance[rows] + post.noise)[:, None]
-    cpu = post.mean.device.type == "cpu"
-    step = max(_COV_MIN_COLUMNS, _COV_BLOCK_ELEMENTS // (r1 - r0)) if cpu else n_s
-    for c0 in range(0, n_s, step):
-        c1 = min(c0 + step, n_s)
-        torch.div(post.covariance(slice(c0, c1), rows=rows), denom, out=out[:, c0:c1])
+
+    def __init__(self, post: GPPosterior, n_s: int) -> None:
+        self.post, self.n_s = post, n_s
+        self.denom = post.variance + post.noise  # (N,) C_jj + β
+        r0 = n_s if len(post) > n_s else 0
+        row = torch.empty(1, n_s, dtype=self.denom.dtype, device=self.denom.device)
+        post.divided_rows(r0, r0 + 1, n_s, self.denom[r0 : r0 + 1], row)
+
+    def rows(self, r0: int, r1: int, out: torch.Tensor) -> None:
+        """Rows ``r0:r1`` (of the posterior's outcomes) into ``out`` ``(r1 - r0, n_s)``
+        (contiguous)."""
+        self.post.divided_rows(r0, r1, self.n_s, self.denom[r0:r1], out)
 
 
 def policy_divergence(

@@ -70,6 +70,14 @@ _MAX_NOISE_FLOOR = 1e12
 #: stay finite for every θ the constraints allow.
 _MAX_PRIOR_LOC = 100.0
 _PRIOR_SCALE_RANGE = (1e-6, 1e6)
+_LOG2E = 1.0 / math.log(2.0)
+#: CPU: elements (rows × columns) of one covariance block ``divided_rows`` forms through
+#: ``covariance``, and the fewest columns per block (bounds the kernel calls)
+_COV_BLOCK_ELEMENTS = 2**20
+_COV_MIN_COLUMNS = 256
+#: largest |a|²/2 (a: a scaled outcome over the lengthscales) of the three-pass gain
+#: rows: their exponent a·b − |a|²/2 − |b|²/2 then keeps an absolute error near 1e-12
+_SE_MAX_HALF = 1e4
 
 
 class _ExactGP(gpytorch.models.ExactGP, GPyTorchModel):
@@ -229,6 +237,7 @@ class GPPosterior:
             self._z, keep_factor=True, offset=model._offset(outcomes)
         )
         self.noise = model.noise
+        self._se: tuple[int, tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None] | None = None
 
     def __len__(self) -> int:
         return int(self.outcomes.shape[0])
@@ -253,6 +262,63 @@ class GPPosterior:
         if self._v is not None:
             k.addmm_(self._v[:, rows].T, self._v[:, cols], alpha=-1.0)
         return k.mul_(self._model._y_std**2)
+
+    def divided_rows(
+        self, r0: int, r1: int, n_cols: int, denom: torch.Tensor, out: torch.Tensor
+    ) -> None:
+        """``out = C[r0:r1, :n_cols] / denom[:, None]`` in place (``out`` ``(r1 − r0,
+        n_cols)`` contiguous, ``denom`` ``(r1 − r0,)`` > 0, rating units²): rows of the
+        latent covariance, each over its divisor (EPD's gain rows, with C_jj + β).
+
+        For this model's squared-exponential kernel a block takes three passes over
+        ``out``: one small product gives every entry's exponent with the divisor folded
+        in, ``log2(e)·(a_j·b_i − |a_j|²/2 − |b_i|²/2 + log(s² θ0² / denom_j))``, then
+        ``exp2`` in place and the factor product ``(V_j s² / denom_j)ᵀ V_i`` subtracted in
+        place (written by hand: :meth:`covariance` takes about eight passes, over a block
+        that leaves the cache). A subclass with another kernel forms :meth:`covariance`
+        in column blocks of about ``_COV_BLOCK_ELEMENTS`` entries instead (its
+        elementwise passes then run in cache).
+        """
+        model = self._model
+        rows = slice(r0, r1)
+        kind = type(model)
+        se = kind._kernel is GPRewardModel._kernel and (
+            kind._unit_kernel is GPRewardModel._unit_kernel
+        )
+        if not se or self._se_rows(n_cols) is None:
+            cpu = self.mean.device.type == "cpu"
+            step = max(_COV_MIN_COLUMNS, _COV_BLOCK_ELEMENTS // (r1 - r0)) if cpu else n_cols
+            for c0 in range(0, n_cols, step):
+                c1 = min(c0 + step, n_cols)
+                block = self.covariance(slice(c0, c1), rows=rows)
+                torch.div(block, denom[:, None], out=out[:, c0:c1])
+            return
+        a, half, bt = self._se_rows(n_cols)  # type: ignore[misc]
+        ys2 = float(model._y_std) ** 2
+        log_c = math.log(model._internal()[1] * ys2) - torch.log(denom)
+        one = torch.ones(r1 - r0, 1, dtype=a.dtype, device=a.device)
+        lhs = torch.cat([a[rows], (log_c - half[rows])[:, None], one], 1).mul_(_LOG2E)
+        torch.mm(lhs, bt, out=out)  # (J, n_cols) exponents, base 2
+        out.exp2_()  # (as accurate as exp, and faster in torch)
+        if self._v is not None:
+            vr = self._v[:, rows] * (ys2 / denom)  # (m, J)
+            out.addmm_(vr.T, self._v[:, :n_cols], alpha=-1.0)
+
+    def _se_rows(self, n_cols: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None:
+        """``(a (N, d), |a|²/2 (N,), [a; 1; −|a|²/2]ᵀ of the first n_cols (d + 2, n_cols))``
+        with ``a`` the scaled outcomes over the lengthscales (made once per ``n_cols``);
+        None where some |a|²/2 exceeds ``_SE_MAX_HALF`` (the exponent's three terms would
+        cancel to less than its accuracy: far outcomes take ``covariance``)."""
+        if self._se is None or self._se[0] != n_cols:
+            a = self._z / self._model._internal()[0]
+            half = 0.5 * (a * a).sum(-1)
+            if not bool((half <= _SE_MAX_HALF).all()):
+                self._se = (n_cols, None)
+            else:
+                one = torch.ones_like(half)[:, None]
+                top = torch.cat([a[:n_cols], one[:n_cols], -half[:n_cols, None]], 1)
+                self._se = (n_cols, (a, half, top.T.contiguous()))
+        return self._se[1]
 
     def covariance_pairs(self, rows: torch.Tensor, cols: torch.Tensor) -> torch.Tensor:
         """The entries ``C[rows[k], cols[k]]`` ``(K,)`` of the latent covariance (rating units²)."""

@@ -34,6 +34,9 @@ _LOG2E = 1.0 / math.log(2.0)
 _BLOCK_ELEMENTS = 2**18
 #: the same off CPU, where no cache is to be kept in and each operation costs a launch
 _GPU_BLOCK_ELEMENTS = 2**23
+#: direction entries (rows x N) that one start computation of :meth:`RankOneSolver.sums`
+#: takes at once on CPU (4 MiB of float64: its five passes over them stay in cache)
+_START_ELEMENTS = 2**19
 #: highest moment ``sum e r^k`` one pass of :func:`reps_rank_one_kl` takes (the order of
 #: the series its solve is finished on, :func:`_series_solve`; >= 2). With the
 #: second-order start, 5 certifies every row of the EPD benchmark's problems at once.
@@ -113,13 +116,19 @@ class _RankOneStart:
         self.k3 = float((self.wxx * x).sum())
         self.usable = math.isfinite(self.var) and self.var > 0.0
 
-    def of(self, directions: torch.Tensor, steps: torch.Tensor) -> torch.Tensor:
-        """Start temperatures (P, J), reward units, for directions (J, N), steps (P, J)."""
+    def of(
+        self, directions: torch.Tensor, steps: torch.Tensor, sq: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """Start temperatures (P, J), reward units, for directions (J, N), steps (P, J);
+        ``sq``: optional scratch of at least ``J N`` elements (the squared directions)."""
         V = self.var
         eg = torch.mv(directions, self.w)
         C = torch.mv(directions, self.wx)
         k_xxg = torch.mv(directions, self.wxx).sub_(eg, alpha=V)
-        sq = directions * directions
+        if sq is None:
+            sq = directions * directions
+        else:
+            sq = torch.mul(directions, directions, out=sq[: directions.numel()].view_as(directions))
         v_g = torch.mv(sq, self.w).sub_(eg * eg)
         k_xgg = torch.mv(sq, self.wx).sub_(eg * C, alpha=2.0)
         b1 = C / -V
@@ -339,26 +348,37 @@ class RankOneSolver:
         S_n = S / self.unit
         scratch = {} if scratch is None else scratch
         cols = max(1, _block_elements(dev) // (P * N))
-        for b0 in range(0, J, cols):
-            b1 = min(b0 + cols, J)
-            ie = torch.div(self.unit, start.of(G[b0:b1], S[:, b0:b1]))  # (P, jb)
-            n_el = P * (b1 - b0) * N
-            bufs = scratch.get("reps_rows")
-            if bufs is None or bufs[0].numel() < n_el or bufs[0].dtype != dt:
-                bufs = scratch["reps_rows"] = [
-                    torch.empty(n_el, dtype=dt, device=dev) for _ in "ab"
-                ]
-            rows = bufs[0][:n_el].view(P, b1 - b0, N)
-            torch.addcmul(self.mu_n, S_n[:, b0:b1, None], G[None, b0:b1, :], out=rows)
-            tb = torch.empty(K + 1, P * (b1 - b0), dtype=dt, device=dev)
-            qb = torch.empty(K, P * (b1 - b0), dtype=dt, device=dev)
-            buf = bufs[1][:n_el].view(-1, N)
-            sp = _moment_pass(rows.view(-1, N), ie.view(-1), self.ref, buf, tb, qb)
-            c = slice(j0 + b0, j0 + b1)
-            out["t"][:, :, c] = tb.view(K + 1, P, -1)
-            out["q"][:, :, c] = qb.view(K, P, -1)
-            out["inv_eta"][:, c] = ie
-            out["span"][:, c] = sp.view(P, -1)
+        # The start in groups of blocks of about _START_ELEMENTS direction entries: per
+        # block its many small operations would cost more than their arithmetic, and
+        # over a whole chunk its passes would stream the directions from memory.
+        group = max(cols, _START_ELEMENTS // (N * cols) * cols)
+        sq = scratch.get("reps_sq")
+        n_sq = min(group, J) * N
+        if sq is None or sq.numel() < n_sq or sq.dtype != dt:
+            sq = scratch["reps_sq"] = torch.empty(n_sq, dtype=dt, device=dev)
+        for g0 in range(0, J, group):
+            g1 = min(g0 + group, J)
+            ie_g = torch.div(self.unit, start.of(G[g0:g1], S[:, g0:g1], sq))  # (P, jg)
+            out["inv_eta"][:, j0 + g0 : j0 + g1] = ie_g
+            for b0 in range(g0, g1, cols):
+                b1 = min(b0 + cols, g1)
+                ie = ie_g[:, b0 - g0 : b1 - g0]  # (P, jb)
+                n_el = P * (b1 - b0) * N
+                bufs = scratch.get("reps_rows")
+                if bufs is None or bufs[0].numel() < n_el or bufs[0].dtype != dt:
+                    bufs = scratch["reps_rows"] = [
+                        torch.empty(n_el, dtype=dt, device=dev) for _ in "ab"
+                    ]
+                rows = bufs[0][:n_el].view(P, b1 - b0, N)
+                torch.addcmul(self.mu_n, S_n[:, b0:b1, None], G[None, b0:b1, :], out=rows)
+                tb = torch.empty(K + 1, P * (b1 - b0), dtype=dt, device=dev)
+                qb = torch.empty(K, P * (b1 - b0), dtype=dt, device=dev)
+                buf = bufs[1][:n_el].view(-1, N)
+                sp = _moment_pass(rows.view(-1, N), ie.reshape(-1), self.ref, buf, tb, qb)
+                c = slice(j0 + b0, j0 + b1)
+                out["t"][:, :, c] = tb.view(K + 1, P, -1)
+                out["q"][:, :, c] = qb.view(K, P, -1)
+                out["span"][:, c] = sp.view(P, -1)
 
     def finish(
         self,
