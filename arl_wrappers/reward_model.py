@@ -285,7 +285,8 @@ class GPPosterior:
         se = kind._kernel is GPRewardModel._kernel and (
             kind._unit_kernel is GPRewardModel._unit_kernel
         )
-        if not se or self._se_rows(n_cols) is None:
+        form = self._se_rows(n_cols) if se else None
+        if form is None:
             cpu = self.mean.device.type == "cpu"
             step = max(_COV_MIN_COLUMNS, _COV_BLOCK_ELEMENTS // (r1 - r0)) if cpu else n_cols
             for c0 in range(0, n_cols, step):
@@ -293,7 +294,7 @@ class GPPosterior:
                 block = self.covariance(slice(c0, c1), rows=rows)
                 torch.div(block, denom[:, None], out=out[:, c0:c1])
             return
-        a, half, bt = self._se_rows(n_cols)  # type: ignore[misc]
+        a, half, bt = form
         ys2 = float(model._y_std) ** 2
         log_c = math.log(model._internal()[1] * ys2) - torch.log(denom)
         one = torch.ones(r1 - r0, 1, dtype=a.dtype, device=a.device)

@@ -153,11 +153,16 @@ def _table2(task: str, n_vp: int, paper: str) -> Experiment:
     )
 
 
+def _arl_5_10() -> list[Method]:
+    """Table 2's ARL rows after 5 and 10 ratings: PI 5, PI 10, EPD 5, EPD 10."""
+    methods = [_pi(f"ARL {k} UI", 1.1, max_queries=k) for k in (5, 10)]
+    return methods + [_epd(f"ARL-EPD {k} UI", 0.02, max_queries=k) for k in (5, 10)]
+
+
 def _table2_reading(name: str, task: str, noise_std: float, reading: str) -> Experiment:
     """Table 2 (1 VP) under another paper-consistent reading of the unstated via-point
     reward or noise (issue 19): ARL with PI and EPD after 5 and 10 ratings."""
-    methods = [_pi(f"ARL {k} UI", 1.1, max_queries=k) for k in (5, 10)]
-    methods += [_epd(f"ARL-EPD {k} UI", 0.02, max_queries=k) for k in (5, 10)]
+    methods = _arl_5_10()
     methods += [_priors(methods[0]), _priors(methods[2])]
     return Experiment(
         name=name,
@@ -186,8 +191,7 @@ def _table2_kernels() -> Experiment:
     """Table 2 (1 VP), issue 19: ARL with the IRL baseline's features [|o|, o²]
     (task via1_features), and an isotropic kernel under the cone and squared readings
     (noise 20); every row also reports the best rollout (``best_rollout_true_reward``)."""
-    base = [_pi(f"ARL {k} UI", 1.1, max_queries=k) for k in (5, 10)]
-    base += [_epd(f"ARL-EPD {k} UI", 0.02, max_queries=k) for k in (5, 10)]
+    base = _arl_5_10()
     methods: list[Method] = []
     readings = (("via1_features", "features"), ("via1", "cone"), ("via1_squared", "squared"))
     for task, reading in readings:
