@@ -57,7 +57,8 @@ class Answers:
 
     Observations are linear functionals of the latent f: a rating of rater r observes
     s_r f(o) + o_r + ε (ε ~ N(0, β_r)); a comparison observes the sign of f(a) − f(b)
-    + ε_c with ε_c ~ N(0, 2 β_c,r) (Thurstone). With comparisons the posterior is the
+    + ε_c with ε_c ~ N(0, 2 β_c,r) (Thurstone; with ``tie_comparison_noise`` β_c,r =
+    β_r / s_r² for a rater who also rates). With comparisons the posterior is the
     Laplace approximation; with ratings of several raters only it is exact.
     """
 
@@ -110,19 +111,21 @@ class Answers:
         slot = self._reference()
         if slot is None and self.n_comparisons:  # comparisons only: the first comparer's
             slot = self._group(int(self._cr[0]))
-        value = self.comparison_noise_init if slot is None else float(self._rp["cnoise"][slot])
-        return value * self._y_std**2  # type: ignore[attr-defined]
+        if slot is None:
+            return self.comparison_noise_init * self._y_std**2  # type: ignore[attr-defined]
+        return float(self._comparison_noises()[slot]) * self._y_std**2  # type: ignore[attr-defined]
 
     def rater_parameters(self) -> dict[str, dict[str, float]]:
         """Per rater: ``noise`` β_r and ``comparison_noise`` β_c,r (rating units²),
         ``offset`` o_r (rating units) and ``scale`` s_r of their ratings."""
         y_std = self._y_std  # type: ignore[attr-defined]
+        cnoise = self._comparison_noises()
         out = {}
         for i, name in enumerate(self._rater_list):
             g = self._group(i)
             out[name] = {
                 "noise": float(self._rp["noise"][g]) * y_std**2,
-                "comparison_noise": float(self._rp["cnoise"][g]) * y_std**2,
+                "comparison_noise": float(cnoise[g]) * y_std**2,
                 "offset": float(self._rp["offset"][g]) * y_std,
                 "scale": float(self._rp["scale"][g]),
             }
@@ -315,10 +318,22 @@ class Answers:
                 [torch.ones(m, dtype=torch.bool), torch.zeros(c, dtype=torch.bool)]
             ).to(self.device),
             target=torch.cat([t, zeros]),
-            noise=torch.cat([rp["noise"][gr], 2.0 * rp["cnoise"][gc]]),
+            noise=torch.cat([rp["noise"][gr], 2.0 * self._comparison_noises(rp)[gc]]),
             label=torch.cat([t.new_zeros(m), self._cl]),
             delta=torch.cat([t.new_zeros(m), delta]),
         )
+
+    def _comparison_noises(self, rp: Mapping[str, torch.Tensor] | None = None) -> torch.Tensor:
+        """β_c of every rater slot ``(n_slots,)``, internal units: with
+        ``tie_comparison_noise`` a slot with ratings compares with the noise of its
+        ratings in latent units, β_r / s_r² (Thurstone: two perceptions, each as noisy as
+        a rating); any other slot with its own ``cnoise``."""
+        rp = self._rp if rp is None else rp
+        if not self.tie_comparison_noise or not len(self._r):  # type: ignore[attr-defined]
+            return rp["cnoise"]
+        rated = torch.zeros(len(rp["cnoise"]), dtype=torch.bool, device=self.device)
+        rated[self._groups(self._r)] = True
+        return torch.where(rated, rp["noise"] / rp["scale"] ** 2, rp["cnoise"])
 
     def _pseudo_sites(self) -> tuple[torch.Tensor, torch.Tensor]:
         """Gaussian pseudo-targets and noises of every functional (internal units)."""
@@ -388,6 +403,8 @@ class Answers:
         if self.rater_model != "affine":
             affine[:] = False
         fit_cnoise = compared & bool(self.n_ratings)  # type: ignore[attr-defined]
+        if self.tie_comparison_noise:  # type: ignore[attr-defined]
+            fit_cnoise &= ~rated  # a rater's comparisons take the noise of their ratings
         free = {
             "noise": rated.nonzero().reshape(-1),
             "cnoise": fit_cnoise.nonzero().reshape(-1),
@@ -568,8 +585,10 @@ class Answers:
 
     def _restore_answers(self, state: Mapping[str, Any] | None) -> None:
         kw = {"dtype": self.dtype, "device": self.device}
-        if state is None:
+        if state is None:  # no raters saved: every rating is the default rater's
             self._init_answers(self.rater_model, self.comparison_noise_init)
+            if self.n_ratings:  # type: ignore[attr-defined]
+                self._r = self._register_raters([""] * self.n_ratings)  # type: ignore[attr-defined]
             return
         self._rater_list = list(state["raters"])
         self._r = torch.as_tensor(state["rating_raters"]).to(device=self.device, dtype=torch.long)

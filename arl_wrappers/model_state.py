@@ -73,7 +73,16 @@ _CONFIG_KEYS = frozenset(
 
 #: configuration written only when it differs from the default
 _OPTIONAL_CONFIG_KEYS = frozenset(
-    {"rater_model", "comparison_noise", "method", "n_inducing", "max_exact", "fit_ratings", "ard"}
+    {
+        "rater_model",
+        "comparison_noise",
+        "tie_comparison_noise",
+        "method",
+        "n_inducing",
+        "max_exact",
+        "fit_ratings",
+        "ard",
+    }
 )
 
 _INT_DTYPES = (torch.int8, torch.int16, torch.int32, torch.int64, torch.uint8)

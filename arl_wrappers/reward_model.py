@@ -366,7 +366,15 @@ class GPRewardModel(Scaling, Fitting, Answers):
         comparison_noise: β_c, a comparison's noise (P(a ≻ b) = Φ(Δf/√(2β_c)), internal
             units); held fixed when there are no ratings (only its ratio to the
             outputscale is identifiable then; 1.0 is BoTorch PairwiseGP's convention),
-            fitted per rater otherwise.
+            fitted per rater otherwise (for a rater who also rates, see
+            ``tie_comparison_noise``).
+        tie_comparison_noise: ``True`` (default) — a rater who also rates compares
+            with the noise of their ratings, β_c,r = β_r / s_r² (Thurstone's two
+            perceptions, each as noisy as a rating), so it is not fitted on its own:
+            ML-II drives a free β_c to its lower bound whenever the GP orders every
+            compared pair as answered (docs/comparisons.md §3); ``False`` — each
+            comparing rater's β_c fitted on its own. A rater who only compares has
+            its own β_c either way.
         method: ``"exact"`` — the posterior on the Cholesky factor of all m ratings;
             ``"inducing"`` — the DTC posterior on ``n_inducing`` inducing points chosen
             among the rated outcomes (greedy pivoted Cholesky), O(m M²) to build and
@@ -408,6 +416,7 @@ class GPRewardModel(Scaling, Fitting, Answers):
         hyperpriors: Mapping[str, tuple[float, float]] | None = None,
         rater_model: str = "affine",
         comparison_noise: float = 1.0,
+        tie_comparison_noise: bool = True,
         method: str = "auto",
         n_inducing: int = 256,
         max_exact: int = 2000,
@@ -435,6 +444,7 @@ class GPRewardModel(Scaling, Fitting, Answers):
             raise ConfigurationError(f"seed: expected an int >= 0, got {seed!r}")
         standardize = _check_flag(standardize, "standardize")
         self.ard = _check_flag(ard, "ard")
+        self.tie_comparison_noise = _check_flag(tie_comparison_noise, "tie_comparison_noise")
         scale_outcomes = _check_flag(scale_outcomes, "scale_outcomes")
         if isinstance(noise_floor, str | bytes):
             raise ValueRangeError(f"noise_floor: expected a number, got {noise_floor!r}")
@@ -853,6 +863,8 @@ class GPRewardModel(Scaling, Fitting, Answers):
             state["config"]["rater_model"] = self.rater_model
         if self.comparison_noise_init != 1.0:
             state["config"]["comparison_noise"] = self.comparison_noise_init
+        if not self.tie_comparison_noise:
+            state["config"]["tie_comparison_noise"] = False
         for key, default in _SCALING_DEFAULTS.items():
             if getattr(self, key) != default:
                 state["config"][key] = getattr(self, key)

@@ -691,3 +691,18 @@ def test_property_save_and_load_paths(name):
             assert _same(loaded.state_dict(), model.state_dict())
         left = sorted(p.name for p in base.rglob("*") if p.name.endswith(".tmp"))
         assert left == []
+
+
+def test_a_state_without_raters_loads_as_the_default_raters():
+    """A state whose ``answers`` entry is missing (None) holds ratings of one rater:
+    it loads, and predicts as the full state does (hypothesis found the IndexError)."""
+    state = _snapshot(_BASE)
+    state["answers"] = None
+    model = _base_copy()
+    model.load_state_dict(state)
+    grid = torch.linspace(-1.0, 1.0, 12, dtype=torch.float64).reshape(6, 2)
+    mean, std = model.predict(grid)
+    ref_mean, ref_std = _base_copy().predict(grid)
+    torch.testing.assert_close(mean, ref_mean, rtol=0, atol=1e-12)
+    torch.testing.assert_close(std, ref_std, rtol=0, atol=1e-12)
+    assert model.raters == [""]

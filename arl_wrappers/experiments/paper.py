@@ -258,11 +258,19 @@ def _pairs(label: str, kind: str) -> Method:
     return Method(label, options=options, max_queries=PAIR_BUDGET)
 
 
+def _free_noise(method: Method) -> Method:
+    """``method`` with each rater's comparison noise fitted on its own."""
+    options = {**method.options, "tie_comparison_noise": False}
+    return replace(method, label=f"{method.label} (free comparison noise)", options=options)
+
+
 def _comparisons() -> Experiment:
     # each kind under the limits it has alone: ratings uncapped per iteration (as the
     # EPD ratings arm), comparisons PAIRS_PER_ITERATION (as the pair-EPD arms); a shared
     # cap of 3 starved the ratings (seed 9 of the old mix: ML-II collapsed on 12
-    # answers, neither kind passed κ again, 471 after 14 answers)
+    # answers, neither kind passed κ again, 471 after 14 answers). The arms with a free
+    # comparison noise (tie_comparison_noise=False) fit it on its own: it collapses
+    # towards its bound, and the comparisons are trusted as if nearly noiseless.
     mixed = _epd(
         "mixed EPD + pair-EPD",
         0.02,
@@ -284,6 +292,8 @@ def _comparisons() -> Experiment:
             _priors(_epd("EPD ratings", 0.02)),
             mixed,
             _priors(mixed),
+            _free_noise(mixed),
+            _free_noise(_priors(mixed)),
         ),
         paper="not in the paper (issue 17): comparisons only reach 980 with <= 100 "
         "comparisons; mixed reaches 980 with fewer interactions than either alone",

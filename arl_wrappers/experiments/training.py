@@ -175,6 +175,7 @@ def make_learner(
             hyperpriors=opts.get("hyperpriors"),
             rater_model=opts.get("rater_model", "affine"),
             ard=opts.get("ard", True),
+            tie_comparison_noise=opts.get("tie_comparison_noise", True),
         ),
         oracle,
         acquisition=acquisition,
