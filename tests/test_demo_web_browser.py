@@ -72,11 +72,15 @@ NO_BROWSER = _no_browser()
 needs_browser = pytest.mark.skipif(NO_BROWSER is not None, reason=NO_BROWSER or "")
 needs_page = pytest.mark.skipif(_missing("fastapi"), reason="needs fastapi (the ui extra)")
 
-RUN_ID = "demo-web-seed0"
+#: the run's seed: one whose later iterations ask two answers or more, so that the kill
+#: can come after an answer of the iteration in progress (seed 0 asks one per
+#: iteration after the first since comparisons take the rating noise)
+SEED = 1
+RUN_ID = f"demo-web-seed{SEED}"
 RATERS = ("ann", "bo")
 #: a small budget: 3 iterations of 8 rollouts, at most 14 answers, small videos of
 #: every 5th control step
-BUDGET = ["--iterations", "3", "--samples", "8", "--max-queries", "14"]
+BUDGET = ["--iterations", "3", "--samples", "8", "--max-queries", "14", "--seed", str(SEED)]
 BUDGET += ["--video-size", "160", "--frame-skip", "5"]
 ANSWER_TIMEOUT_S = 60.0
 
