@@ -371,8 +371,8 @@ class GPRewardModel(Scaling, Fitting, Answers):
         tie_comparison_noise: ``True`` (default) — a rater who also rates compares
             with the noise of their ratings, β_c,r = β_r / s_r² (Thurstone's two
             perceptions, each as noisy as a rating), so it is not fitted on its own:
-            ML-II drives a free β_c to its lower bound whenever the GP orders every
-            compared pair as answered (docs/comparisons.md §3); ``False`` — each
+            ML-II drives a free β_c towards its lower bound whenever the GP orders
+            every compared pair as answered (docs/comparisons.md §3); ``False`` — each
             comparing rater's β_c fitted on its own. A rater who only compares has
             its own β_c either way.
         method: ``"exact"`` — the posterior on the Cholesky factor of all m ratings;
