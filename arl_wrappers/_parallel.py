@@ -5,10 +5,10 @@ EPD (``acquisition.EPD``) and the fused REPS divergences
 of rows. With torch's own intra-op threads every one of them forks and joins a team of
 OpenMP threads, and on a machine whose other cores are busy each join waits for a
 descheduled thread (measured: 10-100x slower with 2 threads on a loaded 2-core
-machine). Here the blocks are shared instead among ``torch.get_num_threads()`` worker
-threads that each run their operations on one thread: a core works on a block from
-start to end, and a busy core only slows its own block. Torch operations release the
-GIL while they compute, so the workers run in parallel.
+machine). Here the blocks are shared instead among ``torch.get_num_threads()``
+threads (the calling thread and persistent workers) that each run their operations on
+one thread: a core works on a block from start to end, and a busy core only slows its
+own block. Torch operations release the GIL while they compute, so they run in parallel.
 """
 
 from __future__ import annotations
@@ -28,6 +28,8 @@ __all__ = [
     "in_worker",
     "n_workers",
     "run_blocks",
+    "scratch_tensor",
+    "thread_scratch",
 ]
 
 #: share blocks among worker threads on CPU (False: one block at a time on the calling
@@ -40,7 +42,8 @@ _LOCAL = threading.local()
 class _Pool:
     """Persistent daemon worker threads, each with one OpenMP/MKL thread.
 
-    Made on first use (one per worker asked for) and kept, with their scratch dicts,
+    Made on first use (one per worker asked for, besides the calling thread) and kept,
+    with their scratch dicts,
     so that a call pays neither thread start-up nor fresh pages for its buffers. A
     worker sets its own thread count to 1; the process-wide count that this changes
     is restored on the calling thread after every call (:func:`run_blocks`).
@@ -61,35 +64,70 @@ class _Pool:
         job: Callable[[dict[str, Any]], None],
         meanwhile: Callable[[], None] | None = None,
     ) -> None:
-        """Run ``job(scratch)`` on ``n`` workers at once, and ``meanwhile()`` on the
-        calling thread while they do; re-raise the first error (the caller's first)."""
+        """Run ``job(scratch)`` on ``n`` threads at once: ``n − 1`` workers and the
+        calling thread, which first runs ``meanwhile()`` (so that no more than ``n``
+        threads compute at a time); re-raise the first error (the caller's first)."""
         if self._pid != os.getpid():
             self._reset()
         with self._lock:  # one call at a time: the workers are shared
-            while len(self._tasks) < n:
+            while len(self._tasks) < n - 1:
                 tasks: queue.SimpleQueue = queue.SimpleQueue()
                 threading.Thread(target=_serve, args=(tasks,), daemon=True).start()
                 self._tasks.append(tasks)
             done: queue.SimpleQueue = queue.SimpleQueue()
-            for tasks in self._tasks[:n]:
+            for tasks in self._tasks[: n - 1]:
                 tasks.put((job, done))
             errors: list[BaseException | None] = []
-            if meanwhile is not None:
-                try:
+            try:
+                if meanwhile is not None:
                     meanwhile()
-                except BaseException as exc:  # noqa: BLE001 - re-raised below
-                    errors.append(exc)
-            errors += [done.get() for _ in range(n)]
+                _as_worker(job)
+            except BaseException as exc:  # noqa: BLE001 - re-raised below
+                errors.append(exc)
+            errors += [done.get() for _ in range(n - 1)]
         for err in errors:
             if err is not None:
                 raise err
+
+
+def thread_scratch() -> dict[str, Any]:
+    """The calling thread's own scratch dict, kept between calls: buffers there keep
+    their pages (a fresh large tensor costs a page fault per 4 KiB on first touch). A
+    worker's blocks get its dict; on any other thread, what it keeps under a key is
+    overwritten by its next use of that key."""
+    scratch = getattr(_LOCAL, "scratch", None)
+    if scratch is None:
+        scratch = _LOCAL.scratch = {}
+    return scratch
+
+
+def scratch_tensor(
+    scratch: dict[str, Any], key: str, numel: int, dtype: torch.dtype, device: torch.device
+) -> torch.Tensor:
+    """A 1-D buffer of at least ``numel`` elements kept in ``scratch[key]`` (made anew
+    where it is missing, too small, or of another dtype or device)."""
+    buf = scratch.get(key)
+    if buf is None or buf.numel() < numel or buf.dtype != dtype or buf.device != device:
+        buf = scratch[key] = torch.empty(numel, dtype=dtype, device=device)
+    return buf
+
+
+def _as_worker(job: Callable[[dict[str, Any]], None]) -> None:
+    """``job(scratch)`` on the calling thread as if it were a worker: one torch thread
+    (restored by :func:`run_blocks`), nested calls inline, its :func:`thread_scratch`."""
+    torch.set_num_threads(1)
+    _LOCAL.worker = True
+    try:
+        job(thread_scratch())
+    finally:
+        _LOCAL.worker = False
 
 
 def _serve(tasks: queue.SimpleQueue) -> None:
     """A worker's loop: run the jobs it is given, report each one's error or None."""
     torch.set_num_threads(1)  # this thread's OpenMP team and MKL only
     _LOCAL.worker = True
-    scratch: dict[str, Any] = {}
+    scratch = thread_scratch()
     while True:
         job, done = tasks.get()
         try:
@@ -149,14 +187,14 @@ def run_blocks(
 
     On CPU with several threads (``threads``, default ``torch.get_num_threads()``; not
     already on a worker) the blocks are handed out, as they come, to that many
-    workers, each running its torch operations on one thread; else they run in order
-    on the calling thread. ``scratch`` is a dict
-    that ``work`` may keep buffers in, under a key of its own: per worker and kept
-    between calls on the workers, fresh for each call on the calling thread. ``work``
-    must only write disjoint outputs per block. ``meanwhile()``, if given, runs on the
-    calling thread while the workers work (first, where there are no workers), e.g. to
-    prepare what later steps of the blocks wait for. The caller's torch thread count
-    is restored afterwards.
+    threads, each running its torch operations on one thread: ``threads − 1`` workers
+    and the calling thread, which joins them once ``meanwhile()`` (if given) is done;
+    else ``meanwhile()`` runs first and then the blocks in order on the calling thread.
+    ``meanwhile`` is for what later steps of the blocks wait for. ``scratch`` is a dict
+    that ``work`` may keep buffers in, under a key of its own: per thread and kept
+    between calls (:func:`thread_scratch`) where the blocks are shared, fresh for each
+    call where they run in order. ``work`` must only write disjoint outputs per block.
+    The caller's torch thread count is restored afterwards.
     """
     n = n_workers(on_cpu, n_blocks, threads)
     if n <= 1:

@@ -65,6 +65,12 @@ _GAIN_ELEMENTS = 2**21
 #: fewest candidates per chunk (the covariance's matrix product stays efficient)
 _CHUNKS_PER_WORKER = 2
 _MIN_CHUNK_COLUMNS = 64
+#: CPU, fused REPS path, candidates = samples: the numbers of candidates whose whole
+#: gain matrix is formed from symmetric panels (:func:`_panel_gains`; beyond the upper
+#: end it would not stay small, below the lower the saving is lost in overheads), and
+#: the panels it is formed in
+_PANEL_RANGE = (512, 2048)
+_PANELS = 8
 
 
 def _normal_pdf(z: torch.Tensor) -> torch.Tensor:
@@ -498,11 +504,14 @@ class EPD(Acquisition):
     ) -> torch.Tensor:
         """:meth:`score` on checked inputs; ``threads``: the fused path's workers."""
         n_c = len(candidates)
+        # (the fused path: the posterior's blocks on the workers, its factor in this
+        # thread's kept buffer, valid for this call)
+        scratch = None if threads is None else _parallel.thread_scratch()
         if samples is None:
-            post = model.posterior(candidates)
+            post = model.posterior(candidates, threads, scratch)
             n_s, offset = n_c, 0
         else:
-            post = model.posterior(model.concat_inputs(samples, candidates))
+            post = model.posterior(model.concat_inputs(samples, candidates), threads, scratch)
             n_s, offset = len(samples), len(samples)
         mu_s = post.mean[:n_s]
         dtype, device = mu_s.dtype, mu_s.device
@@ -555,8 +564,11 @@ class EPD(Acquisition):
         ``_CHUNKS_PER_WORKER`` per worker) and gain blocks of at most
         ``_GAIN_ELEMENTS``; each worker keeps its gain buffer between calls. The base
         row's solve (``update.rank_one_solver(mean)``) is made on this thread while the
-        workers form their first gain rows. The series solve of all rows
-        (:meth:`RankOneSolver.finish`, row scalars) then runs once on this thread.
+        workers form their first gain rows. Where the candidates are the samples and
+        number ``_PANEL_RANGE`` (CPU), the whole gain matrix is formed first instead,
+        from symmetric panels (:func:`_panel_gains`, the base row's solve beside them).
+        The series solve of all rows (:meth:`RankOneSolver.finish`, row scalars) then
+        runs once on this thread.
         """
         n_c = len(scores)
         p = units.shape[0]
@@ -587,20 +599,26 @@ class EPD(Acquisition):
                 raise RuntimeError("EPD: the base row's REPS solve failed")
             return made[0]
 
-        # (lazy state of the model, if any, is made here, by _GainRows's first covariance
-        # block, and not on several threads at once)
-        gains = _GainRows(post, n_s)
+        # The whole gain matrix at once from symmetric panels (half the covariance
+        # products) where the candidates are the samples and it is small enough to hold.
+        # (lazy state of the model, if any, is made here, by has_panels or _GainRows's
+        # first covariance block, and not on several threads at once)
+        lo, hi = _PANEL_RANGE
+        whole = None
+        if on_cpu and offset == 0 and lo <= n_c <= hi and post.has_panels():
+            whole = _panel_gains(post, threads, make)
+        gains = _GainRows(post, n_s) if whole is None else None
 
         def work(b: int, scratch: dict[str, Any]) -> None:
             start, stop = b * chunk, min((b + 1) * chunk, n_c)
-            n_el = (stop - start) * n_s
-            buf = scratch.get("epd_gain")  # kept by each worker between calls
-            if buf is None or buf.numel() < n_el or buf.dtype != scores.dtype:
-                buf = scratch["epd_gain"] = torch.empty(
-                    chunk * n_s, dtype=scores.dtype, device=scores.device
-                )
-            gain = buf[:n_el].view(stop - start, n_s)
-            gains.rows(offset + start, offset + stop, gain)  # (J, N_s)
+            if whole is not None:
+                gain = whole[start:stop]
+            else:
+                assert gains is not None
+                dt, dev = scores.dtype, scores.device  # (kept by each worker between calls)
+                buf = _parallel.scratch_tensor(scratch, "epd_gain", chunk * n_s, dt, dev)
+                gain = buf[: (stop - start) * n_s].view(stop - start, n_s)
+                gains.rows(offset + start, offset + stop, gain)  # (J, N_s)
             fused = solver()
             if fused.start is None:  # a base row without spread: the general solver
                 kl = fused.kl(gain, steps[:, start:stop], 1)
@@ -613,7 +631,8 @@ class EPD(Acquisition):
             gain = post.covariance(slice(0, n_s), rows=rows)
             return gain.div_((post.variance[rows] + post.noise)[:, None])
 
-        _parallel.run_blocks(n_chunks, work, on_cpu, threads, meanwhile=make)
+        meanwhile = make if whole is None else None  # (else made beside the panels)
+        _parallel.run_blocks(n_chunks, work, on_cpu, threads, meanwhile=meanwhile)
         fused = solver()
         if fused.start is not None:
             scores.copy_(fused.finish(sums, steps, gains_of).clamp_min(0.0).mean(0))
@@ -640,6 +659,32 @@ def _fused(update: PolicyUpdate) -> bool:
         and type(update).rank_one_kl is REPSUpdate.rank_one_kl
         and type(update).rank_one_solver is REPSUpdate.rank_one_solver
     )
+
+
+def _panel_gains(
+    post: GPPosterior, threads: int | None, meanwhile: Callable[[], None]
+) -> torch.Tensor:
+    """EPD's whole gain matrix ``G = C / (diag C + β)[:, None]`` ``(N, N)`` over the
+    posterior's N outcomes (candidates = samples), from ``_PANELS`` panels of about
+    equal area, the widest first (:meth:`GPPosterior.divided_panel`), shared among the
+    worker threads; ``meanwhile()`` runs on this thread first. The matrix lives in this
+    thread's kept buffer (:func:`arl_wrappers._parallel.thread_scratch`)."""
+    n = len(post)
+    denom = post.variance + post.noise
+    dt, dev = denom.dtype, denom.device
+    own = _parallel.thread_scratch()
+    out = _parallel.scratch_tensor(own, "epd_panels", n * n, dt, dev)[: n * n].view(n, n)
+    # (n - r_k)² = n² (1 - k / K): panel k covers about a K-th of the upper triangle
+    bounds = [round(n - n * math.sqrt(1.0 - k / _PANELS)) for k in range(_PANELS)] + [n]
+
+    def panel(b: int, scratch: dict[str, Any]) -> None:
+        r0, r1 = bounds[b], bounds[b + 1]
+        if r1 > r0:
+            buf = _parallel.scratch_tensor(scratch, "epd_panel", (r1 - r0) * (n - r0), dt, dev)
+            post.divided_panel(r0, r1, denom, out, buf)
+
+    _parallel.run_blocks(_PANELS, panel, True, threads, meanwhile=meanwhile)
+    return out
 
 
 class _GainRows:

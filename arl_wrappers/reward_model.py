@@ -19,6 +19,7 @@ import numpy as np
 import torch
 from botorch.models.gpytorch import GPyTorchModel
 
+from arl_wrappers import _parallel
 from arl_wrappers._atomic import atomic_write
 from arl_wrappers._validation import (
     as_matrix,
@@ -51,6 +52,10 @@ __all__ = [
 ]
 
 _PREDICT_CHUNK = 8192
+#: fewest outcomes per block where the posterior's blocks are shared among threads
+_PARALLEL_COLUMNS = 256
+#: largest factor (ratings x outcomes) kept in a caller's scratch between calls (32 MiB)
+_KEPT_FACTOR_ELEMENTS = 2**22
 #: how the posterior is computed (``method`` of GPRewardModel and StepRewardModel)
 METHODS = ("auto", "exact", "inducing")
 #: the scaling configuration, written to a state only where it differs from these
@@ -214,6 +219,18 @@ class _Inducing:
     posterior: LowRankPosterior
 
 
+def _squares(v: torch.Tensor, spare: torch.Tensor) -> torch.Tensor:
+    """``v * v`` with ``v``'s layout, written over ``spare`` (a contiguous tensor of as
+    many elements that is no longer needed: no fresh pages) where ``v`` is dense by rows
+    or by columns; the same values, summed in the same order, as ``v * v``."""
+    dense = v.dim() == 2 and (v.is_contiguous() or v.stride() == (1, v.shape[0]))
+    if not (dense and spare.is_contiguous() and spare.numel() == v.numel()):
+        return v * v
+    if spare.dtype != v.dtype or spare.device != v.device:
+        return v * v
+    return torch.mul(v, v, out=spare.as_strided(v.shape, v.stride()))
+
+
 class GPPosterior:
     """The latent posterior f(O) | D at N outcomes, in rating units.
 
@@ -229,12 +246,22 @@ class GPPosterior:
         noise: β, the rating-noise variance (rating units²).
     """
 
-    def __init__(self, model: GPRewardModel, outcomes: torch.Tensor) -> None:
+    def __init__(
+        self,
+        model: GPRewardModel,
+        outcomes: torch.Tensor,
+        threads: int | None = None,
+        scratch: dict[str, Any] | None = None,
+    ) -> None:
         self._model = model
         self.outcomes = outcomes
         self._z = model._scale_x(outcomes)
         self.mean, self.variance, self._v = model._latent_moments(
-            self._z, keep_factor=True, offset=model._offset(outcomes)
+            self._z,
+            keep_factor=True,
+            offset=model._offset(outcomes),
+            threads=threads,
+            scratch=scratch,
         )
         self.noise = model.noise
         self._se: tuple[int, tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None] | None = None
@@ -281,11 +308,7 @@ class GPPosterior:
         """
         model = self._model
         rows = slice(r0, r1)
-        kind = type(model)
-        se = kind._kernel is GPRewardModel._kernel and (
-            kind._unit_kernel is GPRewardModel._unit_kernel
-        )
-        form = self._se_rows(n_cols) if se else None
+        form = self._se_rows(n_cols) if self._se_kernel() else None
         if form is None:
             cpu = self.mean.device.type == "cpu"
             step = max(_COV_MIN_COLUMNS, _COV_BLOCK_ELEMENTS // (r1 - r0)) if cpu else n_cols
@@ -304,6 +327,44 @@ class GPPosterior:
         if self._v is not None:
             vr = self._v[:, rows] * (ys2 / denom)  # (m, J)
             out.addmm_(vr.T, self._v[:, :n_cols], alpha=-1.0)
+
+    def has_panels(self) -> bool:
+        """Whether :meth:`divided_panel` can form this posterior's gain matrix (this
+        model's squared-exponential kernel, no far outcomes); makes the lazy state it
+        needs, so call it on one thread before sharing panels among several."""
+        return self._se_kernel() and self._se_rows(len(self)) is not None
+
+    def divided_panel(
+        self, r0: int, r1: int, denom: torch.Tensor, out: torch.Tensor, buf: torch.Tensor
+    ) -> None:
+        """Panel ``r0:r1`` of ``out = C / denom[:, None]`` over all N outcomes (``out``
+        ``(N, N)``, ``denom`` ``(N,)`` > 0, rating units²): ``out[r0:r1, r0:]`` and its
+        mirror ``out[r1:, r0:r1]``, both from the one block ``C[r0:r1, r0:]`` (C is
+        symmetric, so panels of disjoint rows fill ``out`` with half the products of
+        :meth:`divided_rows`; written by hand: no library forms a symmetric product's
+        blocks with a kernel). ``buf``: scratch of at least ``(r1 − r0)(N − r0)``
+        elements. Only where :meth:`has_panels` (called first, on one thread)."""
+        n = len(self)
+        a, half, top = self._se_rows(n)  # type: ignore[misc]
+        ys2 = float(self._model._y_std) ** 2
+        log_c = math.log(self._model._internal()[1] * ys2)
+        one = torch.ones(r1 - r0, 1, dtype=a.dtype, device=a.device)
+        lhs = torch.cat([a[r0:r1], (log_c - half[r0:r1])[:, None], one], 1).mul_(_LOG2E)
+        block = buf[: (r1 - r0) * (n - r0)].view(r1 - r0, n - r0)
+        torch.mm(lhs, top[:, r0:], out=block)  # exponents, base 2
+        block.exp2_()
+        if self._v is not None:
+            block.addmm_((self._v[:, r0:r1] * ys2).T, self._v[:, r0:], alpha=-1.0)
+        torch.div(block, denom[r0:r1, None], out=out[r0:r1, r0:])
+        if r1 < n:
+            torch.div(block[:, r1 - r0 :].T, denom[r1:, None], out=out[r1:, r0:r1])
+
+    def _se_kernel(self) -> bool:
+        """Whether the model's kernel is GPRewardModel's own squared exponential."""
+        kind = type(self._model)
+        return kind._kernel is GPRewardModel._kernel and (
+            kind._unit_kernel is GPRewardModel._unit_kernel
+        )
 
     def _se_rows(self, n_cols: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None:
         """``(a (N, d), |a|²/2 (N,), [a; 1; −|a|²/2]ᵀ of the first n_cols (d + 2, n_cols))``
@@ -713,10 +774,18 @@ class GPRewardModel(Scaling, Fitting, Answers):
         keep_factor: bool = False,
         with_var: bool = True,
         offset: float | torch.Tensor | None = None,
+        threads: int | None = None,
+        scratch: dict[str, Any] | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
         """Latent mean/variance at scaled outcomes ``z`` (N, d), in rating units.
 
-        ``offset``: the prior mean of each input's rating (default ȳ).
+        ``offset``: the prior mean of each input's rating (default ȳ). ``threads`` > 1
+        (on CPU): blocks of at least ``_PARALLEL_COLUMNS`` outcomes are shared among
+        that many worker threads of one torch thread each (:mod:`arl_wrappers._parallel`),
+        for a caller that runs on one torch thread itself (EPD); None: one block at a
+        time with torch's own threads. ``scratch``: a dict (of the caller's) to keep the
+        exact factor's buffers in between calls (up to ``_KEPT_FACTOR_ELEMENTS``); the
+        factor returned then lives there until the next call with that dict.
         """
         offset = self._y_mean if offset is None else offset
         factor = self._factor()
@@ -734,24 +803,54 @@ class GPRewardModel(Scaling, Fitting, Answers):
             rows = None if general else self._scale_x(self._x)
         obs = self._observations() if general else None  # built once for all chunks
         scale = self._row_scale() if general else None
-        means, variances, factors = [], [], []
-        for start in range(0, n, _PREDICT_CHUNK):
-            zc = z[start : start + _PREDICT_CHUNK]
+        on_cpu = self.device.type == "cpu"
+        workers = 1
+        if threads is not None:
+            workers = _parallel.n_workers(on_cpu, n // _PARALLEL_COLUMNS, threads)
+        step = _PREDICT_CHUNK if workers <= 1 else min(_PREDICT_CHUNK, -(-n // workers))
+        n_blocks = -(-n // step)
+        v_all = None
+        m = 0 if inducing else int(chol.shape[0])
+        if keep_factor and scratch is not None and 0 < n * m <= _KEPT_FACTOR_ELEMENTS:
+            buf = _parallel.scratch_tensor(scratch, "gp_factor", n * m, self.dtype, self.device)
+            v_all = buf[: n * m].view(m, n)
+        means: list[Any] = [None] * n_blocks
+        variances: list[Any] = [None] * n_blocks
+        factors: list[Any] = [None] * n_blocks
+
+        def block(b: int, work: dict[str, Any] | None = None) -> None:
+            zc = z[b * step : (b + 1) * step]
             # (n_obs, chunk): ratings (and comparisons), or inducing points, x candidates
             kxo = self._general_cross(zc, obs, scale) if general else self._kernel(rows, zc)
-            means.append(kxo.T @ alpha)
+            means[b] = kxo.T @ alpha
             if with_var or keep_factor:
                 if inducing:
                     v = factor.posterior.root @ kxo
+                elif v_all is not None:  # in torch's own layout (by columns), kept
+                    nb = kxo.shape[1]
+                    own = scratch if work is None else work
+                    buf = _parallel.scratch_tensor(own, "gp_solve", nb * m, kxo.dtype, kxo.device)
+                    v = buf[: nb * m].view(nb, m).T
+                    torch.linalg.solve_triangular(chol, kxo, upper=False, out=v)
                 else:
                     v = torch.linalg.solve_triangular(chol, kxo, upper=False)
                 if with_var:
-                    variances.append((self._prior_variance(zc) - (v * v).sum(0)).clamp_min(0.0))
-                if keep_factor:
-                    factors.append(v)
+                    sq = _squares(v, kxo).sum(0)
+                    variances[b] = (self._prior_variance(zc) - sq).clamp_min(0.0)
+                if keep_factor and v_all is not None:  # by rows, as torch.cat leaves it
+                    v_all[:, b * step : b * step + v.shape[1]].copy_(v)
+                elif keep_factor:
+                    factors[b] = v
+
+        if workers > 1:
+            _parallel.run_blocks(n_blocks, block, on_cpu, threads)
+        else:
+            for b in range(n_blocks):
+                block(b)
         mean = torch.cat(means) * self._y_std + offset
         var = torch.cat(variances) * self._y_std**2 if with_var else None
-        v_all = torch.cat(factors, dim=1) if keep_factor else None
+        if keep_factor and v_all is None:
+            v_all = torch.cat(factors, dim=1)
         return mean, var, v_all
 
     def predict(
@@ -779,9 +878,23 @@ class GPRewardModel(Scaling, Fitting, Answers):
         x = self.as_outcomes(outcomes)
         return self._latent_moments(self._scale_x(x), with_var=False, offset=self._offset(x))[0]
 
-    def posterior(self, outcomes: Any) -> GPPosterior:
-        """Latent posterior at ``outcomes`` ``(N, d)`` with on-demand covariance columns."""
-        return GPPosterior(self, self.as_outcomes(outcomes))
+    def posterior(
+        self,
+        outcomes: Any,
+        threads: int | None = None,
+        scratch: dict[str, Any] | None = None,
+    ) -> GPPosterior:
+        """Latent posterior at ``outcomes`` ``(N, d)`` with on-demand covariance columns.
+
+        Args:
+            outcomes: ``(N, d)`` outcomes, raw units.
+            threads: worker threads to share its blocks among, for a caller on one torch
+                thread (:mod:`arl_wrappers._parallel`); None: torch's own threads.
+            scratch: a dict of the caller's to keep the posterior's factor in between
+                calls (no fresh pages per call); the posterior is then valid only until
+                the next one made with that dict. None: a factor of its own.
+        """
+        return GPPosterior(self, self.as_outcomes(outcomes), threads, scratch)
 
     # ------------------------------------------------------------- fantasies
     def condition(self, outcomes: Any, ratings: Any) -> GPRewardModel:

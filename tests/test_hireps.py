@@ -331,3 +331,39 @@ def test_mixture_kl_estimate():
 def test_mixture_bad_inputs_name_the_argument(call, exc, argument):
     with pytest.raises(exc, match=argument):
         call()
+
+
+def test_mixture_state_keeps_the_options_factors_bit_for_bit():
+    from arl_wrappers.policy_search import GaussianPolicy
+
+    rng = np.random.default_rng(4)
+    opts = []
+    for _ in range(3):
+        g = GaussianPolicy(rng.normal(size=3), np.eye(3))
+        g.fit(rng.normal(size=(25, 3)), rng.uniform(size=25))
+        opts.append(g)
+    pol = MixturePolicy(np.stack([g.mean for g in opts]), np.stack([g.cov for g in opts]))
+    for opt, g in zip(pol.options, opts, strict=True):
+        chol = g.chol  # the fitted factor, one ulp off: it comes back as saved
+        chol[1, 0] = np.nextafter(chol[1, 0], np.inf)
+        opt._chol = g._chol = chol
+    state = json.loads(
+        json.dumps(
+            {
+                k: (v.tolist() if isinstance(v, np.ndarray) else v)
+                for k, v in pol.state_dict().items()
+            }
+        )
+    )
+    back = MixturePolicy.from_state_dict(state)
+    for opt, g in zip(back.options, opts, strict=True):
+        assert np.array_equal(opt.chol, g.chol)
+    old = {k: v for k, v in state.items() if k != "chols"}
+    for opt, g in zip(MixturePolicy.from_state_dict(old).options, opts, strict=True):
+        assert np.array_equal(opt.chol, np.linalg.cholesky(g.cov))
+    with pytest.raises(ConfigurationError, match="chols"):
+        MixturePolicy.from_state_dict({**state, "chols": np.ones((2, 3, 3)).tolist()})
+    with pytest.raises(ConfigurationError, match="chols"):
+        MixturePolicy.from_state_dict(
+            {**state, "chols": (2.0 * np.asarray(state["chols"])).tolist()}
+        )

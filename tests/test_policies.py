@@ -324,3 +324,36 @@ def test_diagonal_policy_fits_only_the_variances():
     assert back.diagonal and back.copy().diagonal
     # a full covariance handed to a diagonal policy is reduced to its diagonal
     assert GaussianPolicy(np.zeros(2), [[2.0, 0.5], [0.5, 1.0]], diagonal=True).cov[0, 1] == 0.0
+
+
+def test_state_keeps_the_factor_bit_for_bit_and_checks_it():
+    """A loaded policy takes the saved factor itself, not a Cholesky of its L Lᵀ (which
+    may differ in the last bits): a saved factor one ulp off the re-factorisation comes
+    back exactly, samples included; a state without the factor (older files) factors
+    the covariance; a factor that is not the covariance's is refused."""
+    rng = np.random.default_rng(3)
+    pol = GaussianPolicy(rng.normal(size=4), random_spd(rng, 4))
+    pol.fit(rng.normal(size=(30, 4)), rng.uniform(size=30))
+    state = json.loads(json.dumps({k: np.asarray(v).tolist() for k, v in pol.state_dict().items()}))
+    state["kind"], state["diagonal"] = "GaussianPolicy", False
+    assert np.array_equal(np.asarray(state["chol"]), pol.chol)
+    nudged = pol.chol
+    nudged[2, 1] = np.nextafter(nudged[2, 1], np.inf)
+    back = GaussianPolicy.from_state_dict({**state, "chol": nudged.tolist()})
+    assert np.array_equal(back.chol, nudged)
+    pol._chol = nudged
+    a, b = (p.sample(5, np.random.default_rng(1)) for p in (pol, back))
+    assert np.array_equal(a, b)
+    old = {k: v for k, v in state.items() if k != "chol"}
+    assert np.array_equal(
+        GaussianPolicy.from_state_dict(old).chol, np.linalg.cholesky(np.asarray(state["cov"]))
+    )
+    for bad in (nudged.T, 2.0 * nudged, np.eye(3)):
+        with pytest.raises(ConfigurationError, match="chol"):
+            GaussianPolicy.from_state_dict({**state, "chol": bad})
+    lin = LinearGaussianPolicy(np.zeros(4), np.zeros((4, 2)), pol.cov)
+    lin._chol = nudged
+    back_lin = LinearGaussianPolicy.from_state_dict(lin.state_dict())
+    assert np.array_equal(back_lin._chol, nudged)
+    with pytest.raises(ConfigurationError, match="chol"):
+        LinearGaussianPolicy.from_state_dict({**lin.state_dict(), "chol": np.eye(4) * 3.0})

@@ -63,7 +63,7 @@ import torch
 
 from arl_wrappers._validation import as_matrix, as_vector, check_positive
 from arl_wrappers.errors import ConfigurationError, ShapeError, ValueRangeError
-from arl_wrappers.policy_search.policies import GaussianPolicy
+from arl_wrappers.policy_search.policies import GaussianPolicy, _saved_chol
 from arl_wrappers.policy_search.reps import (
     DEFAULT_ETA_MIN,
     _as_tensor,
@@ -880,11 +880,14 @@ class MixturePolicy:
 
     # ---------------------------------------------------------------- state
     def state_dict(self) -> dict[str, Any]:
-        """``{"kind": "MixturePolicy", "means": (O, d), "covs": (O, d, d), "gating": (O,)}``."""
+        """``{"kind": "MixturePolicy", "means": (O, d), "covs": (O, d, d), "chols": (O, d,
+        d), "gating": (O,)}`` (``chols``: the options' factors, so that a loaded mixture
+        is this one bit for bit)."""
         return {
             "kind": "MixturePolicy",
             "means": self.means,
             "covs": self.covs,
+            "chols": np.stack([opt.chol for opt in self.options]),
             "gating": self.gating,
         }
 
@@ -900,7 +903,17 @@ class MixturePolicy:
         missing = [k for k in ("means", "covs", "gating") if k not in state]
         if missing:
             raise ConfigurationError(f"state: missing keys {missing}")
-        return cls(state["means"], state["covs"], state["gating"])
+        new = cls(state["means"], state["covs"], state["gating"])
+        if "chols" in state:  # (older files: each option's factor anew from its cov)
+            chols = np.asarray(state["chols"], dtype=np.float64)
+            if chols.shape != (len(new.options), new.dim, new.dim):
+                raise ConfigurationError(
+                    f"state['chols']: expected shape {(len(new.options), new.dim, new.dim)}, "
+                    f"got {chols.shape}"
+                )
+            for opt, chol in zip(new.options, chols, strict=True):
+                opt._chol = _saved_chol({"chols": chol}, "chols", opt._chol)
+        return new
 
     def copy(self) -> MixturePolicy:
         """An independent copy."""

@@ -42,6 +42,29 @@ def _as_cov(value: Any, d: int, name: str) -> np.ndarray:
         raise ValueRangeError(f"{name}: expected a positive-definite matrix") from exc
 
 
+def _saved_chol(state: dict[str, Any], key: str, chol: np.ndarray) -> np.ndarray:
+    """The Cholesky factor a state kept beside its covariance (``state[key]``), checked
+    against ``chol`` (the one just computed from that covariance); ``chol`` itself
+    where the state has none (older files). Restoring the saved factor makes a
+    resumed run the run without the break, bit for bit: a factor recomputed from
+    ``L Lᵀ`` may differ from ``L`` in its last bits."""
+    if key not in state:
+        return chol
+    saved = np.asarray(state[key], dtype=np.float64)
+    tol = 1e-9 * max(1.0, float(np.abs(chol).max()))
+    if (
+        saved.shape != chol.shape
+        or not np.isfinite(saved).all()
+        or np.any(np.triu(saved, 1) != 0.0)
+        or np.any(np.diagonal(saved, axis1=-2, axis2=-1) <= 0.0)
+        or not np.allclose(saved, chol, rtol=1e-9, atol=tol)
+    ):
+        raise ConfigurationError(
+            f"state[{key!r}]: expected the lower Cholesky factor of the saved covariance"
+        )
+    return saved.copy()
+
+
 def _check_rng(rng: Any) -> np.random.Generator:
     if not isinstance(rng, np.random.Generator):
         raise ConfigurationError(
@@ -288,19 +311,25 @@ class GaussianPolicy:
 
     # ---------------------------------------------------------------- state
     def state_dict(self) -> dict[str, Any]:
-        """``{"kind": "GaussianPolicy", "mean": (d,), "cov": (d, d), "diagonal": bool}``."""
+        """``{"kind": "GaussianPolicy", "mean": (d,), "cov": (d, d), "chol": (d, d),
+        "diagonal": bool}`` (``chol``: the factor itself, so that a loaded policy is this
+        one bit for bit)."""
         return {
             "kind": "GaussianPolicy",
             "mean": self.mean,
             "cov": self.cov,
+            "chol": self.chol,
             "diagonal": self.diagonal,
         }
 
     @classmethod
     def from_state_dict(cls, state: dict[str, Any]) -> GaussianPolicy:
-        """Rebuild a policy from :meth:`state_dict` output (arrays or nested lists)."""
+        """Rebuild a policy from :meth:`state_dict` output (arrays or nested lists; a
+        state without ``chol`` factors ``cov`` anew)."""
         _check_state(state, "GaussianPolicy", ("mean", "cov"))
-        return cls(state["mean"], state["cov"], diagonal=bool(state.get("diagonal", False)))
+        new = cls(state["mean"], state["cov"], diagonal=bool(state.get("diagonal", False)))
+        new._chol = _saved_chol(state, "chol", new._chol)
+        return new
 
     def copy(self) -> GaussianPolicy:
         """An independent copy."""
@@ -504,8 +533,15 @@ class LinearGaussianPolicy:
 
     # ---------------------------------------------------------------- state
     def state_dict(self) -> dict[str, Any]:
-        """``{"kind": "LinearGaussianPolicy", "a": (d,), "A": (d, k), "cov": (d, d)}``."""
-        return {"kind": "LinearGaussianPolicy", "a": self.a, "A": self.A, "cov": self.cov}
+        """``{"kind": "LinearGaussianPolicy", "a": (d,), "A": (d, k), "cov": (d, d),
+        "chol": (d, d)}`` (``chol`` as in :meth:`GaussianPolicy.state_dict`)."""
+        return {
+            "kind": "LinearGaussianPolicy",
+            "a": self.a,
+            "A": self.A,
+            "cov": self.cov,
+            "chol": self._chol.copy(),
+        }
 
     @classmethod
     def from_state_dict(cls, state: dict[str, Any]) -> LinearGaussianPolicy:
@@ -514,7 +550,9 @@ class LinearGaussianPolicy:
         A = np.asarray(state["A"], dtype=np.float64)
         if A.ndim == 2 and A.shape[1] == 0:
             A = A.reshape(-1, 0)
-        return cls(state["a"], A, state["cov"])
+        new = cls(state["a"], A, state["cov"])
+        new._chol = _saved_chol(state, "chol", new._chol)
+        return new
 
     def copy(self) -> LinearGaussianPolicy:
         """An independent copy."""

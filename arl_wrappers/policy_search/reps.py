@@ -422,8 +422,6 @@ def reps_weights(
     return (w, eta) if return_eta else w
 
 
-
-
 def _eta_vector(eta: Any, B: int, device: torch.device, name: str = "eta") -> torch.Tensor:
     e = _as_tensor(eta, name, device)
     if e.ndim == 0:

@@ -58,7 +58,14 @@ class Args:
     n_ratings: list[int] = field(default_factory=lambda: [20, 200], metadata={"help": "n"})
     dim: int = field(default=5, metadata={"help": "outcome dimension d"})
     epsilon: float = field(default=0.5, metadata={"help": "REPS KL bound"})
-    repeats: int = field(default=3, metadata={"help": "repeats of the batched EPD"})
+    repeats: int = field(default=3, metadata={"help": "timed repeats of the batched EPD"})
+    warmup: int = field(
+        default=2,
+        metadata={
+            "help": "untimed calls of the batched EPD first (the worker threads and their "
+            "buffers are made once per process; the first call's time is printed apart)"
+        },
+    )
     naive_budget: float = field(
         default=20.0, metadata={"help": "seconds the naive loop may run before extrapolating"}
     )
@@ -95,16 +102,25 @@ def problem(n_ratings: int, n: int, d: int, seed: int, device: str):
     return model, cand
 
 
-def time_batched(model, cand, epsilon, repeats) -> tuple[float, torch.Tensor]:
+def time_batched(model, cand, epsilon, repeats, warmup=0) -> tuple[float, torch.Tensor, float]:
+    """``(median seconds of the timed calls, scores, seconds of the first call)``: the
+    median over ``repeats`` calls after ``warmup`` calls (the first of all timed too)."""
     acq = EPD(epsilon=epsilon)
-    times, scores = [], None
+    times, scores, first = [], None, float("nan")
+    for i in range(warmup):
+        t0 = time.perf_counter()
+        acq.score(model, cand)
+        if cand.is_cuda:
+            torch.cuda.synchronize()
+        if i == 0:
+            first = time.perf_counter() - t0
     for _ in range(repeats):
         t0 = time.perf_counter()
         scores = acq.score(model, cand)
         if cand.is_cuda:
             torch.cuda.synchronize()
         times.append(time.perf_counter() - t0)
-    return statistics.median(times), scores
+    return statistics.median(times), scores, first if warmup else times[0]
 
 
 def time_naive(model, cand, epsilon, budget) -> tuple[float, bool, np.ndarray]:
@@ -198,6 +214,7 @@ def main(args: Args) -> None:
         args.device, args.threads = "cpu", 2
         args.n_candidates, args.n_ratings = [1000], [200]
         args.large_n, args.naive_budget = 10_000, max(args.naive_budget, 900.0)
+        args.repeats = max(args.repeats, 11)
     if args.threads:
         torch.set_num_threads(args.threads)
     on_cpu = args.device == "cpu"
@@ -206,14 +223,21 @@ def main(args: Args) -> None:
         f"epsilon={args.epsilon}; load average {_load()}"
     )
     print(
+        f"batched: median of {args.repeats} calls after {args.warmup} untimed ones "
+        "(the first call of each setting is printed below the table)"
+    )
+    print(
         f"{'N':>6} {'n':>5} {'batched s':>10} {'naive s':>10} {'ratio':>9} {'max rel err':>12} "
         f"{'floor s':>9} {'/floor':>7}"
     )
-    rates, rows = [], {}
+    rates, rows, firsts = [], {}, []
     for n in args.n_candidates:
         for m in args.n_ratings:
             model, cand = problem(m, n, args.dim, args.seed, args.device)
-            t_b, scores = time_batched(model, cand, args.epsilon, args.repeats)
+            t_b, scores, t_first = time_batched(
+                model, cand, args.epsilon, args.repeats, args.warmup
+            )
+            firsts.append(f"N={n} n={m} {t_first:.4f} s")
             if on_cpu:
                 t_n, extrapolated, ref = time_naive(model, cand, args.epsilon, args.naive_budget)
             else:  # the naive loop is CPU code
@@ -234,6 +258,7 @@ def main(args: Args) -> None:
                 f"{n:>6} {m:>5} {t_b:>10.4f} {mark}{naive_s} {ratio_s} {err_s:>12} "
                 f"{floor:>9.4f} {t_b / floor:>6.1f}x"
             )
+    print("first call of each setting (untimed above): " + ", ".join(firsts))
     print(
         "floor rates (median over the settings): gemm "
         f"{statistics.median(r[0] for r in rates):.1f} GFLOP/s, exp "

@@ -105,8 +105,10 @@ def main(args: Args) -> None:
     x = rng.uniform(-1.5, 1.5, size=(args.n_ratings, d))
     y = reward(x) + 20.0 * rng.standard_normal(args.n_ratings)
     q = torch.as_tensor(rng.uniform(-1.5, 1.5, size=(args.n_predict, d)), device=args.device)
-    print(f"device={args.device} threads={torch.get_num_threads()} m={args.n_ratings} "
-          f"N={args.n_predict} d={d}")
+    print(
+        f"device={args.device} threads={torch.get_num_threads()} m={args.n_ratings} "
+        f"N={args.n_predict} d={d}"
+    )
 
     model = GPRewardModel(d, device=args.device, n_inducing=max(args.n_inducing))
     model.observe(x)
@@ -118,9 +120,11 @@ def main(args: Args) -> None:
     model._factor()
     t_build = time.perf_counter() - t0
     prior_std = math.sqrt(model.outputscale)
-    print(f"fit ({model.fit_ratings} of {model.n_ratings} ratings): {t_fit:.2f} s; "
-          f"inducing factor (M={model.n_inducing}): {t_build:.2f} s; prior std {prior_std:.2f}; "
-          f"noise std {math.sqrt(model.noise):.2f}")
+    print(
+        f"fit ({model.fit_ratings} of {model.n_ratings} ratings): {t_fit:.2f} s; "
+        f"inducing factor (M={model.n_inducing}): {t_build:.2f} s; prior std {prior_std:.2f}; "
+        f"noise std {math.sqrt(model.noise):.2f}"
+    )
 
     exact = GPRewardModel(d, device=args.device, method="exact")
     exact.load_state_dict(model.state_dict() | {"config": exact.state_dict()["config"]})
@@ -134,16 +138,33 @@ def main(args: Args) -> None:
     mark = "" if n_ex == args.n_predict else "~"
     truth = torch.as_tensor(reward(q[:n_ex].cpu().numpy()), device=mean_x.device)
 
-    rows = [("exact (Cholesky of all m)", f"{mark}{t_exact:.2f}", "1", "0", "0",
-             f"{float(((mean_x - truth) ** 2).mean().sqrt()):.2f}", f"{t_exact_build:.2f}")]
+    rows = [
+        (
+            "exact (Cholesky of all m)",
+            f"{mark}{t_exact:.2f}",
+            "1",
+            "0",
+            "0",
+            f"{float(((mean_x - truth) ** 2).mean().sqrt()):.2f}",
+            f"{t_exact_build:.2f}",
+        )
+    ]
 
     def row(name: str, t: float, mean: torch.Tensor | None, std: torch.Tensor, build: float):
         err = (std[:n_ex] - std_x).abs()
         m_err = "–" if mean is None else f"{float((mean[:n_ex] - mean_x).abs().max()):.3f}"
         rmse = "–" if mean is None else f"{float(((mean[:n_ex] - truth) ** 2).mean().sqrt()):.2f}"
-        rows.append((name, f"{t:.3f}", f"{t_exact / t:.0f}",
-                     f"{float(err.max()) / prior_std:.2e} (rel. {float((err / std_x).max()):.3f})",
-                     m_err, rmse, f"{build:.2f}"))
+        rows.append(
+            (
+                name,
+                f"{t:.3f}",
+                f"{t_exact / t:.0f}",
+                f"{float(err.max()) / prior_std:.2e} (rel. {float((err / std_x).max()):.3f})",
+                m_err,
+                rmse,
+                f"{build:.2f}",
+            )
+        )
 
     for m in args.n_inducing:
         ind = GPRewardModel(d, device=args.device, method="inducing", n_inducing=m)
@@ -154,8 +175,17 @@ def main(args: Args) -> None:
         t, (mean, std) = timed(lambda ind=ind: ind.predict(q), args.repeats)
         row(f"inducing M={m} (mean + std)", t, mean, std, build)
         t_mean, _ = timed(lambda ind=ind: ind.mean(q), args.repeats)
-        rows.append((f"inducing M={m}, mean only", f"{t_mean:.3f}", f"{t_exact / t_mean:.0f}",
-                     "–", "", "", ""))
+        rows.append(
+            (
+                f"inducing M={m}, mean only",
+                f"{t_mean:.3f}",
+                f"{t_exact / t_mean:.0f}",
+                "–",
+                "",
+                "",
+                "",
+            )
+        )
     if args.love:
         pre, t_love, std_love = love_std(exact, q)
         row("LOVE (GPyTorch fast_pred_var, exact GP)", t_love, None, std_love, pre)
@@ -163,13 +193,24 @@ def main(args: Args) -> None:
         try:
             t_k = keops_mean(exact, q)
             t_k = min(t_k, keops_mean(exact, q))  # the first call compiles
-            rows.append(("KeOps exact mean only (variance needs m solves per outcome)",
-                         f"{t_k:.3f}", f"{t_exact / t_k:.0f}", "–", "0", "", ""))
+            rows.append(
+                (
+                    "KeOps exact mean only (variance needs m solves per outcome)",
+                    f"{t_k:.3f}",
+                    f"{t_exact / t_k:.0f}",
+                    "–",
+                    "0",
+                    "",
+                    "",
+                )
+            )
         except ImportError:
             print("pykeops not installed: KeOps row skipped")
 
-    print("\n| posterior | mean + std, N outcomes (s) | × exact | max std error / prior std "
-          "(max rel. to exact std) | max mean diff. to exact | RMSE to true reward | build (s) |")
+    print(
+        "\n| posterior | mean + std, N outcomes (s) | × exact | max std error / prior std "
+        "(max rel. to exact std) | max mean diff. to exact | RMSE to true reward | build (s) |"
+    )
     print("|---|---|---|---|---|---|---|")
     for r in rows:
         print("| " + " | ".join(r) + " |")
