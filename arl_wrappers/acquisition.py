@@ -25,6 +25,7 @@ because no library computes it: it is the paper's contribution (see :class:`EPD`
 
 from __future__ import annotations
 
+import inspect
 import math
 import threading
 from collections.abc import Callable, Mapping, Sequence
@@ -729,9 +730,19 @@ def policy_divergence(
 
 
 def build_named(spec: Any, table: dict[str, type], base: type, name: str, **kwargs: Any) -> Any:
-    """``spec`` itself if it is a ``base``, else ``table[spec](**kwargs)``; an unknown
-    name raises a ConfigurationError naming ``name`` and listing the table."""
+    """``spec`` itself if it is a ``base``, else ``table[spec](**kwargs)``.
+
+    Raises:
+        ConfigurationError: (naming ``name``) an unknown name (the table is listed), a
+            keyword the named class does not take (its parameters are listed), or
+            keywords given with an object, which would be ignored.
+    """
     if isinstance(spec, base):
+        if kwargs:
+            raise ConfigurationError(
+                f"{name}: keyword arguments {sorted(kwargs)} go with a name only; the "
+                f"{type(spec).__name__} given is already built"
+            )
         return spec
     try:
         cls = table[str(spec).lower()]
@@ -739,6 +750,14 @@ def build_named(spec: Any, table: dict[str, type], base: type, name: str, **kwar
         raise ConfigurationError(
             f"{name}: expected one of {sorted(table)} or an {base.__name__}, got {spec!r}"
         ) from None
+    takes = [
+        k
+        for k, p in inspect.signature(cls).parameters.items()
+        if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)
+    ]
+    unknown = sorted(set(kwargs) - set(takes))
+    if unknown:
+        raise ConfigurationError(f"{name}: {spec!r} takes no {unknown}; it takes {takes}")
     return cls(**kwargs)
 
 

@@ -3,8 +3,9 @@
     python scripts/first_reach.py results/comparisons --threshold 980
 
 Per method: the seeds whose policy mean reaches the threshold, and at the first
-iteration that does, the interactions asked so far (ratings + comparisons) and the
-episodes; then the final reward and interactions (mean ± sample std over seeds).
+iteration that does, the interactions asked so far (ratings + comparisons), the
+iteration itself (0-based) and the episodes; then the final reward and interactions
+(mean ± sample std over seeds).
 """
 
 from __future__ import annotations
@@ -37,21 +38,23 @@ def main() -> None:
         methods[method].append(sorted(rows, key=lambda r: int(r["iteration"])))
     print(
         "| method | seeds reaching "
-        f"{args.threshold:g} | interactions at first reach | episodes at first reach | "
-        "final true reward | final interactions |"
+        f"{args.threshold:g} | interactions at first reach | iteration at first reach | "
+        "episodes at first reach | final true reward | final interactions |"
     )
-    print("|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|")
     for method, seeds in methods.items():
         hits = []
         for rows in seeds:
             first = next((r for r in rows if float(r["true_reward"]) >= args.threshold), None)
             if first is not None:
-                hits.append((float(first["total_queries"]), float(first["episodes"])))
+                hit = (first["total_queries"], first["iteration"], first["episodes"])
+                hits.append(tuple(float(v) for v in hit))
         final = [float(rows[-1]["true_reward"]) for rows in seeds]
         asked = [float(rows[-1]["total_queries"]) for rows in seeds]
         print(
             f"| {method} | {len(hits)}/{len(seeds)} | {_ms([h[0] for h in hits])} | "
-            f"{_ms([h[1] for h in hits])} | {_ms(final)} | {_ms(asked)} |"
+            f"{_ms([h[1] for h in hits])} | {_ms([h[2] for h in hits])} | {_ms(final)} | "
+            f"{_ms(asked)} |"
         )
 
 

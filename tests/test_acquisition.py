@@ -299,3 +299,11 @@ def test_make_acquisition_by_name():
     acq = EI()
     assert make_acquisition(acq) is acq
     assert issubclass(ConfigurationError, ARLError)
+    # a misspelt keyword is refused with the class's parameters, not a TypeError
+    with pytest.raises(ConfigurationError, match=r"acquisition: 'epd' takes no \['kapa'\]"):
+        make_acquisition("epd", kapa=0.1)
+    with pytest.raises(ConfigurationError, match=r"takes no \['kappa'\]; it takes \['xi'"):
+        make_acquisition("pi", kappa=0.1)
+    # keywords with a built object would be ignored: refused
+    with pytest.raises(ConfigurationError, match=r"\['threshold'\] go with a name only"):
+        make_acquisition(acq, threshold=2.0)

@@ -304,3 +304,55 @@ def test_sb3_runs_need_a_step_env() -> None:
     method = next(m for m in exp.methods if m.learner == "sb3")
     with pytest.raises(ConfigurationError, match="task: 'five_link' has no step-based env"):
         train_sb3(TASKS["five_link"], exp, method, seed=0, quick=True)
+
+
+def test_method_refuses_options_its_learner_does_not_read() -> None:
+    with pytest.raises(ConfigurationError, match=r"options: \['hyperprior'\].*'reps' learner"):
+        Method("typo", options={"hyperprior": {}})
+    with pytest.raises(ConfigurationError, match=r"options: \['n_options'\].*'bo'"):
+        Method("bo", learner="bo", options={"n_options": 3})
+    with pytest.raises(ConfigurationError, match=r"options: \['pair'\].*give 'query'"):
+        Method("pairs", options={"pair": {"kind": "epd"}})
+    with pytest.raises(ConfigurationError, match="options: expected a mapping"):
+        Method("list", options=[("ard", False)])  # type: ignore[arg-type]
+    with pytest.raises(ConfigurationError, match="learner: expected one of"):
+        Method("ppo", learner="ppo")
+    with pytest.raises(ConfigurationError, match=r"params: \['xi'\].*'bo' learner"):
+        Method("bo", learner="bo", params={"xi": 0.5})
+    with pytest.raises(ConfigurationError, match=r"params: \['kappa'\].*reads \['l2'\]"):
+        Method("irl", learner="irl", acquisition="none", params={"kappa": 0.1})
+    # every bundled experiment's methods pass (they are built at import)
+    assert sum(len(e.methods) for e in EXPERIMENTS.values()) > 100
+
+
+def test_rating_methods_keep_their_per_iteration_cap(tmp_path: Path) -> None:
+    from dataclasses import replace
+
+    from arl_wrappers.experiments import Experiment
+
+    asks = Method("asks", acquisition="epd", params={"kappa": 0.0, "n_samples": 4})
+    capped = replace(asks, label="capped", options={"max_queries_per_iteration": 2})
+    exp = Experiment("cap", "cap", "five_link", (asks, capped), quick_iterations=2)
+    res = run_experiment(exp, [0], quick=True, out=tmp_path, workers=1, progress_bar=False)
+    runs = _by_run(read_records(res["records"]))
+    free = [r["queries"] for r in runs[("asks", 0)]]
+    kept = [r["queries"] for r in runs[("capped", 0)]]
+    # the first iteration asks one rating (no model yet); later, uncapped κ = 0 asks
+    # more than the cap
+    assert free[0] == kept[0] == 1 and min(free[1:]) > 2
+    assert kept[1:] == [2] * (len(kept) - 1)
+
+
+def test_run_experiment_refuses_a_bad_acquisition_parameter_before_any_run(
+    tmp_path: Path,
+) -> None:
+    from arl_wrappers.experiments import Experiment
+
+    good = Method("good", acquisition="epd", params={"kappa": 0.02})
+    typo = Method("typo", acquisition="epd", params={"kapa": 0.02})
+    pair = Method("pair", options={"query": "comparison", "pair": {"kind": "epd", "tau": 1}})
+    for bad, name in ((typo, r"acquisition: 'epd' takes no \['kapa'\]"), (pair, "pair_acq")):
+        exp = Experiment("bad", "bad", "five_link", (good, bad))
+        with pytest.raises(ConfigurationError, match=name):
+            run_experiment(exp, [0], quick=True, out=tmp_path, workers=1, progress_bar=False)
+        assert not (tmp_path / "bad").exists()  # nothing ran, nothing was written

@@ -8,9 +8,13 @@ from typing import Any
 
 import numpy as np
 
+from arl_wrappers.errors import ConfigurationError
+
 __all__ = [
+    "LEARNERS",
     "MAX_SEED",
     "MAX_SEEDS",
+    "METHOD_OPTIONS",
     "PESTLE_FAILING_PRESHAPE",
     "RECORD_KEYS",
     "TASKS",
@@ -254,6 +258,38 @@ TASKS: dict[str, Task] = {
 
 
 # --------------------------------------------------------------------------- configs
+#: The ``Method.learner`` values (see :func:`~arl_wrappers.experiments.runner.run_method`).
+LEARNERS: tuple[str, ...] = ("reps", "hireps", "bo", "irl", "sb3", "transfer")
+
+#: what the GP reward learner reads (``make_learner``): the rater, the query kind and
+#: its pair rule, effort weights, the per-iteration caps and the GP's options
+_GP_OPTIONS = frozenset(
+    {
+        "rater",
+        "query",
+        "pair",
+        "effort",
+        "max_queries_per_iteration",
+        "hyperpriors",
+        "rater_model",
+        "ard",
+        "tie_comparison_noise",
+    }
+)
+_SEARCH_OPTIONS = frozenset({"warmup_iterations", "warmup_samples"})
+
+#: The ``Method.options`` keys each learner reads; any other key is refused, so a
+#: misspelt or misplaced option cannot be silently ignored.
+METHOD_OPTIONS: dict[str, frozenset[str]] = {
+    "reps": _GP_OPTIONS | _SEARCH_OPTIONS,
+    "hireps": _GP_OPTIONS | _SEARCH_OPTIONS | {"n_options"},
+    "bo": frozenset({"n_init", "n_candidates", "local_std"}),
+    "irl": _SEARCH_OPTIONS,
+    "sb3": _GP_OPTIONS | {"batch_size", "log_std_init"},
+    "transfer": _GP_OPTIONS | _SEARCH_OPTIONS | {"targets"},
+}
+
+
 @dataclass(frozen=True)
 class Method:
     """One curve of a figure (one row of a table).
@@ -278,9 +314,18 @@ class Method:
             ``hyperpriors``: the GP's log-normal hyper-priors, see
             :class:`~arl_wrappers.GPRewardModel`; ``ard``: False for one lengthscale;
             ``"transfer"``: ``targets``, the :data:`TASKS` learned with the box's
-            ratings, default ``("grasp_pestle",)``).
+            ratings, default ``("grasp_pestle",)``); :data:`METHOD_OPTIONS` lists
+            the keys each learner reads.
         task: a key of :data:`TASKS` that replaces the experiment's task for this
             method (None: the experiment's).
+
+    Raises:
+        ConfigurationError: (naming ``learner``) ``learner`` is not one of
+            :data:`LEARNERS`; (naming ``options``) ``options`` is not a mapping,
+            holds a key its learner does not read, or gives ``pair`` or ``effort``
+            without ``query``; (naming ``params``) a ``"bo"`` method has params
+            (its PI is BoTorch's) or an ``"irl"`` one has others than ``l2``. The
+            other learners' params are checked by the acquisition they build.
     """
 
     label: str
@@ -292,6 +337,35 @@ class Method:
     max_queries: int | None = None
     options: Mapping[str, Any] = field(default_factory=dict)
     task: str | None = None
+
+    def __post_init__(self) -> None:
+        if self.learner not in LEARNERS:
+            raise ConfigurationError(
+                f"learner: expected one of {LEARNERS}, got {self.learner!r} (method {self.label!r})"
+            )
+        if not isinstance(self.options, Mapping):
+            raise ConfigurationError(
+                f"options: expected a mapping, got {type(self.options).__name__} "
+                f"(method {self.label!r})"
+            )
+        unknown = sorted(str(k) for k in self.options if k not in METHOD_OPTIONS[self.learner])
+        if unknown:
+            raise ConfigurationError(
+                f"options: {unknown} are not read by the {self.learner!r} learner "
+                f"(method {self.label!r}); it reads {sorted(METHOD_OPTIONS[self.learner])}"
+            )
+        reads = {"bo": set(), "irl": {"l2"}}.get(self.learner)
+        if reads is not None and set(self.params) - reads:
+            raise ConfigurationError(
+                f"params: {sorted(set(self.params) - reads)} are not read by the "
+                f"{self.learner!r} learner (method {self.label!r}); it reads {sorted(reads)}"
+            )
+        orphans = sorted(k for k in ("pair", "effort") if k in self.options)
+        if orphans and "query" not in self.options:
+            raise ConfigurationError(
+                f"options: {orphans} apply to comparison queries only; give 'query' "
+                f"('comparison' or 'mixed') as well (method {self.label!r})"
+            )
 
 
 @dataclass(frozen=True)

@@ -37,6 +37,7 @@ from arl_wrappers.experiments.config import (
 )
 from arl_wrappers.experiments.training import (
     RATER_KINDS,
+    check_method,
     make_acquisition,
     make_learner,
     make_oracle,
@@ -350,8 +351,9 @@ def run_experiment(
     Raises:
         ValueRangeError: ``seeds`` (see :func:`seed_list`) or ``workers`` (an int
             >= 1) is out of range.
-        ConfigurationError: ``exp`` is not an :class:`Experiment`, or ``methods``
-            names no method of it.
+        ConfigurationError: ``exp`` is not an :class:`Experiment`, ``methods``
+            names no method of it, or a chosen method's acquisition is unknown or
+            given a parameter it does not take (:func:`check_method`).
         StoreError: ``out`` is a file or cannot be created or written.
 
     Every argument is checked before anything runs or is written. The per-run CSVs
@@ -377,8 +379,10 @@ def run_experiment(
             raise ConfigurationError(
                 f"methods: no method {unknown[0]!r} in {exp.name!r}; expected labels of {labels}"
             )
-    folder = _check_out(out) / exp.name
     chosen = [m for m in exp.methods if methods is None or m.label in methods]
+    for m in chosen:
+        check_method(m, exp)
+    folder = _check_out(out) / exp.name
     jobs = [(m, s) for m in chosen for s in seeds_]
     _make_folder(folder)
     t0 = time.perf_counter()

@@ -13,6 +13,7 @@ from arl_wrappers.experiments.config import Experiment, Method, Task
 
 __all__ = [
     "RATER_KINDS",
+    "check_method",
     "make_acquisition",
     "make_learner",
     "make_oracle",
@@ -66,6 +67,41 @@ def make_acquisition(method: Method, epsilon: float, seed: int) -> Any:
         return None
     seeded = {"epd": {"epsilon": epsilon, "seed": seed}, "hedge": {"seed": seed}}
     return build(method.acquisition, **seeded.get(method.acquisition, {}), **method.params)
+
+
+def make_pair_acquisition(method: Method, epsilon: float, seed: int) -> Any:
+    """The comparison acquisition of ``method`` (``options["pair"]``: a ``kind`` of
+    :func:`~arl_wrappers.pair_acquisition.make_pair_acquisition`, default ``"epd"``, and
+    its parameters), with the experiment's ε (pair-EPD) and the run's seed (random
+    pairs)."""
+    from arl_wrappers.pair_acquisition import make_pair_acquisition as build
+
+    pair = dict(method.options.get("pair", {"kind": "epd"}))
+    kind = pair.pop("kind", "epd")
+    if kind == "epd":
+        pair.setdefault("epsilon", epsilon)
+    if kind == "random":
+        pair.setdefault("seed", seed)
+    return build(kind, **pair)
+
+
+#: the learners whose runs build a GP reward learner (:func:`make_learner`)
+_GP_LEARNERS = ("reps", "hireps", "sb3", "transfer")
+
+
+def check_method(method: Method, exp: Experiment) -> None:
+    """Build ``method``'s acquisitions once (seed 0) and drop them, so that a parameter
+    they do not take is refused before any run starts (the runs build their own).
+
+    Raises:
+        ConfigurationError: (naming ``acquisition`` or ``pair_acquisition``) an
+            unknown name or a parameter the acquisition does not take.
+    """
+    if method.learner not in _GP_LEARNERS:
+        return
+    make_acquisition(method, exp.epsilon, 0)
+    if "query" in method.options:
+        make_pair_acquisition(method, exp.epsilon, 0)
 
 
 #: The ``Method.options["rater"]["kind"]`` values of :func:`make_oracle`.
@@ -152,22 +188,11 @@ def make_learner(
 
     oracle = make_oracle(method, exp, rate, seed)
     opts = method.options
-    extra: dict[str, Any] = {}
+    extra: dict[str, Any] = {"max_queries_per_iteration": opts.get("max_queries_per_iteration")}
     if "query" in opts:  # comparisons: options query, pair {"kind", params}, effort
-        from arl_wrappers.pair_acquisition import make_pair_acquisition
-
-        pair = dict(opts.get("pair", {"kind": "epd"}))
-        kind = pair.pop("kind", "epd")
-        if kind == "epd":
-            pair.setdefault("epsilon", exp.epsilon)
-        if kind == "random":
-            pair.setdefault("seed", seed)
-        extra = {
-            "query": opts["query"],
-            "pair_acquisition": make_pair_acquisition(kind, **pair),
-            "effort": opts.get("effort"),
-            "max_queries_per_iteration": opts.get("max_queries_per_iteration"),
-        }
+        extra["query"] = opts["query"]
+        extra["pair_acquisition"] = make_pair_acquisition(method, exp.epsilon, seed)
+        extra["effort"] = opts.get("effort")
     return ActiveRewardLearner(
         GPRewardModel(
             task.outcome_dim,
