@@ -3,19 +3,23 @@
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
 import torch
 
-from arl_wrappers.errors import ShapeError, ValueRangeError
+from arl_wrappers.errors import ConfigurationError, ShapeError, ValueRangeError
 
 __all__ = [
+    "DEFAULT_MAX_PAIRS",
     "as_matrix",
     "as_vector",
+    "check_effort",
     "check_finite_scalar",
+    "check_flag",
     "check_labels",
+    "check_max_pairs",
     "check_max_abs",
     "check_positive",
     "check_probability",
@@ -167,6 +171,56 @@ def check_probability(value: Any, name: str, open_interval: bool = True) -> floa
         rng = "(0, 1)" if open_interval else "[0, 1]"
         raise ValueRangeError(f"{name}: expected a number in {rng}, got {out}")
     return out
+
+
+def check_flag(value: Any, name: str) -> bool:
+    """``value`` as a bool: True/False (or a NumPy bool); anything else (``"no"``,
+    ``0``, None) is refused naming ``name``, not read by its truth value."""
+    if isinstance(value, bool | np.bool_):
+        return bool(value)
+    raise ConfigurationError(f"{name}: expected True or False, got {value!r}")
+
+
+#: the default ``max_pairs`` of ActiveRewardLearner (candidate pairs per query)
+DEFAULT_MAX_PAIRS = 2000
+
+
+def check_effort(effort: Any, query: str) -> dict[str, float]:
+    """``effort`` as ``{"rating": c_r, "comparison": c_c}``, both finite and > 0.
+
+    None gives 1.0 each. Only ``query="mixed"`` weighs one kind against the other, so
+    with another ``query`` a given ``effort`` would be unused and is refused.
+    """
+    out = {"rating": 1.0, "comparison": 1.0}
+    if effort is None:
+        return out
+    if query != "mixed":
+        raise ConfigurationError(
+            f"effort: applies to query='mixed' only (it weighs ratings against "
+            f"comparisons), got query={query!r}"
+        )
+    if not isinstance(effort, Mapping) or not set(effort) <= set(out):
+        raise ConfigurationError(
+            f"effort: expected a mapping with keys 'rating' and/or 'comparison', got {effort!r}"
+        )
+    for key, value in effort.items():
+        v = check_finite_scalar(value, f"effort[{key!r}]")
+        if v <= 0:
+            raise ConfigurationError(f"effort[{key!r}]: expected a number > 0, got {v}")
+        out[key] = v
+    return out
+
+
+def check_max_pairs(max_pairs: Any, query: str) -> int:
+    """``max_pairs`` as an int >= 1; with ``query="rating"`` (no pairs are scored)
+    only the default :data:`DEFAULT_MAX_PAIRS` is accepted."""
+    if isinstance(max_pairs, bool) or not isinstance(max_pairs, int) or max_pairs < 1:
+        raise ConfigurationError(f"max_pairs: expected an int >= 1, got {max_pairs!r}")
+    if query == "rating" and max_pairs != DEFAULT_MAX_PAIRS:
+        raise ConfigurationError(
+            f"max_pairs: applies to query='comparison' or 'mixed' only, got query={query!r}"
+        )
+    return max_pairs
 
 
 def check_range(rating_range: Sequence[float] | None, name: str) -> tuple[float, float] | None:

@@ -151,7 +151,10 @@ def _runs_or_error(store: Any, run_id: str) -> None:
 # ------------------------------------------------------------------ subcommands
 def _ratings(args: argparse.Namespace) -> int:
     path = _check_store_file(args.store)
+    if args.action == "list" and args.out is not None:
+        raise ConfigurationError("--out: only with export (list prints to the terminal)")
     if args.action == "export":
+        args.out = "ratings.csv" if args.out is None else args.out
         _check_csv_out(args.out, path)
     store = _open_store(path)
     try:
@@ -180,6 +183,12 @@ def _ui(args: argparse.Namespace) -> int:
         raise ConfigurationError(f"--media-dir: {args.media_dir!r} is a file, expected a folder")
     run_id = "default" if args.run_id in (None, "all") else args.run_id
     store = _open_store(path, run_id)
+    if args.run_id not in (None, "all"):
+        try:  # a run shows up once its first answer is stored
+            _runs_or_error(store, args.run_id)
+        except BaseException:
+            store.close()
+            raise
     media = media_arg if media_arg is not None else path.parent / f"{path.stem}-media"
     try:
         server = RatingServer(
@@ -323,7 +332,22 @@ def _print_summary(res: dict[str, Any]) -> None:
 
 def _reproduce(args: argparse.Namespace) -> int:
     from arl_wrappers.experiments import EXPERIMENTS, get_experiment, run_experiment
+    from arl_wrappers.experiments.training import check_method
 
+    if args.list:
+        given = [
+            flag
+            for flag, value in (
+                ("NAME", args.name),
+                ("--all", args.all),
+                ("--seeds", args.seeds),
+                ("--seed-list", args.seed_list),
+                ("--quick", args.quick),
+            )
+            if _given(value)
+        ]
+        if given:
+            raise ConfigurationError(f"--list: lists the experiments and exits; {given} do nothing")
     if args.list or not (args.name or args.all):
         for name, exp in EXPERIMENTS.items():
             methods = ", ".join(m.label for m in exp.methods)
@@ -333,6 +357,9 @@ def _reproduce(args: argparse.Namespace) -> int:
         raise ConfigurationError(f"name: give either NAME ({args.name!r}) or --all, not both")
     names = list(EXPERIMENTS) if args.all else [args.name]
     exps = [get_experiment(n) for n in names]
+    for exp in exps:  # each is checked again as it starts; a bad one fails before the first
+        for method in exp.methods:
+            check_method(method, exp)
     _check_out_folder(args.out, "--out")
     t0 = time.perf_counter()
     for exp in exps:
@@ -472,7 +499,10 @@ def build_parser() -> argparse.ArgumentParser:
         "--store", type=_text, required=True, help="path of an existing SQLite rating store"
     )
     ratings.add_argument(
-        "--out", type=_text, default="ratings.csv", help="CSV path for export (overwritten)"
+        "--out",
+        type=_text,
+        default=None,
+        help="CSV path for export (overwritten; default ratings.csv)",
     )
     ratings.add_argument(
         "--run-id", type=_text, default=None, help="only this run (default: every run)"

@@ -33,11 +33,20 @@ from typing import Any
 import numpy as np
 import torch
 
-from arl_wrappers._validation import as_matrix, as_vector, check_finite_scalar, check_labels
+from arl_wrappers._validation import (
+    DEFAULT_MAX_PAIRS,
+    as_matrix,
+    as_vector,
+    check_effort,
+    check_finite_scalar,
+    check_flag,
+    check_labels,
+    check_max_pairs,
+)
 from arl_wrappers.acquisition import EPD, Acquisition, PolicyUpdate, make_acquisition
 from arl_wrappers.episode import Episode, as_steps
 from arl_wrappers.errors import ConfigurationError, ShapeError, StoreError, ValueRangeError
-from arl_wrappers.oracle import as_oracle, can_compare, can_rate, rater_name
+from arl_wrappers.oracle import as_oracle, can_compare, can_rate, check_answer_range, rater_name
 from arl_wrappers.pair_acquisition import (
     PairAcquisition,
     PairEPD,
@@ -53,23 +62,6 @@ __all__ = ["ActiveRewardLearner", "IterationLog", "Query"]
 logger = logging.getLogger(__name__)
 
 _QUERIES = ("rating", "comparison", "mixed")
-
-
-def _check_effort(effort: Any) -> dict[str, float]:
-    """``effort`` as ``{"rating": c_r, "comparison": c_c}``, both finite and > 0."""
-    out = {"rating": 1.0, "comparison": 1.0}
-    if effort is None:
-        return out
-    if not isinstance(effort, Mapping) or not set(effort) <= set(out):
-        raise ConfigurationError(
-            f"effort: expected a mapping with keys 'rating' and/or 'comparison', got {effort!r}"
-        )
-    for key, value in effort.items():
-        v = check_finite_scalar(value, f"effort[{key!r}]")
-        if v <= 0:
-            raise ConfigurationError(f"effort[{key!r}]: expected a number > 0, got {v}")
-        out[key] = v
-    return out
 
 
 def _check_kind_caps(caps: Any) -> dict[str, int | None] | None:
@@ -212,9 +204,9 @@ class ActiveRewardLearner:
             or a name (``"epd"``, ``"variance"``, ``"infogain"``, ``"random"``);
             default pair-EPD.
         effort: ``{"rating": 1.0, "comparison": 1.0}``, the cost of one answer of
-            each kind (mixed queries divide scores by it).
+            each kind (mixed queries divide scores by it; other queries refuse it).
         max_pairs: candidate pairs scored per query (all pairs up to this many, else
-            a seeded random sample).
+            a seeded random sample); ``query="rating"`` refuses another value.
 
     Raises:
         ConfigurationError: bad or inconsistent arguments, each naming the argument:
@@ -223,7 +215,9 @@ class ActiveRewardLearner:
             naming runs that are not in the store (the message lists those that
             are); ``resume``/``seed_ratings`` asking to load ratings that ``model``
             already holds — e.g. a second learner resumed on the same model — which
-            are refused, not skipped, so no rating is counted twice.
+            are refused, not skipped, so no rating is counted twice; ``sparse``,
+            ``refit``, ``resume`` not True/False; (naming ``oracle``) an oracle whose
+            ratings may leave a store's ``rating_range`` (``check_answer_range``).
         StoreError: (naming ``store``) the store is closed or cannot be written
             (read-only file or connection); checked here, before any oracle
             question, so no rating is asked for that could not be stored.
@@ -246,7 +240,7 @@ class ActiveRewardLearner:
         query: str = "rating",
         pair_acquisition: PairAcquisition | str | None = None,
         effort: Mapping[str, float] | None = None,
-        max_pairs: int = 2000,
+        max_pairs: int = DEFAULT_MAX_PAIRS,
     ) -> None:
         if not isinstance(model, GPRewardModel):
             raise ConfigurationError(f"model: expected a GPRewardModel, got {type(model).__name__}")
@@ -256,11 +250,13 @@ class ActiveRewardLearner:
             raise ConfigurationError("oracle: expected an object with rate(episode) -> float")
         if query != "rating" and not can_compare(oracle):
             raise ConfigurationError(
-                f"oracle: query={query!r} needs an object with compare(episode_a, episode_b)"
+                f"oracle: query={query!r} needs an object with compare(episode_a, episode_b) "
+                "(a RaterPanel: each of its raters)"
             )
-        self.effort = _check_effort(effort)
-        if isinstance(max_pairs, bool) or not isinstance(max_pairs, int) or max_pairs < 1:
-            raise ConfigurationError(f"max_pairs: expected an int >= 1, got {max_pairs!r}")
+        self.effort = check_effort(effort, query)
+        self.max_pairs = check_max_pairs(max_pairs, query)
+        sparse, refit = check_flag(sparse, "sparse"), check_flag(refit, "refit")
+        resume = check_flag(resume, "resume")
         kind_caps = _check_kind_caps(max_queries_per_iteration)
         if kind_caps is not None:
             max_queries_per_iteration = None
@@ -296,7 +292,6 @@ class ActiveRewardLearner:
         self.pair_acquisition = make_pair_acquisition(
             pair_acquisition if pair_acquisition is not None else PairEPD()
         )
-        self.max_pairs = max_pairs
         opened = isinstance(store, str | Path)
         if isinstance(store, str | Path):
             try:
@@ -390,6 +385,8 @@ class ActiveRewardLearner:
                 f"outcomes of {dim} entries, but the model's outcome_dim is "
                 f"{self.model.outcome_dim}"
             )
+        if self.query != "comparison":  # a rating the store would refuse is asked in vain
+            check_answer_range(self.oracle, getattr(store, "rating_range", None))
         try:
             store.check_writable()
         except StoreError as exc:

@@ -55,6 +55,7 @@ __all__ = [
     "as_oracle",
     "can_compare",
     "can_rate",
+    "check_answer_range",
     "describe_episode",
     "rater_name",
 ]
@@ -160,8 +161,57 @@ def can_rate(oracle: Any) -> bool:
 
 
 def can_compare(oracle: Any) -> bool:
-    """Whether ``oracle`` answers comparisons: it has a callable ``compare``."""
+    """Whether ``oracle`` answers comparisons: it has a callable ``compare`` (a
+    :class:`RaterPanel`: every one of its raters has)."""
+    if isinstance(oracle, RaterPanel):
+        return all(can_compare(member) for member in oracle.raters)
     return callable(getattr(oracle, "compare", None))
+
+
+def _answer_bounds(oracle: Any) -> list[tuple[str, float, float]]:
+    """``(rater, low, high)``: the interval each rating of ``oracle`` is known to lie in.
+
+    Read from ``rating_range`` where it bounds the answers: a :class:`ConsoleOracle`'s
+    (None: any finite number), a ``WebOracle``'s or any other oracle's that is no
+    :class:`SimulatedRater` (the range of the answers it accepts from a person); a
+    simulated rater's only when it clips into it (``clip=True``) or rounds to its grid
+    (:class:`QuantizedRater`): otherwise its noisy ratings (and :class:`MistakeRater`'s
+    mirrored slips) may leave it. A :class:`RaterPanel`: each rater's. Unknown: none.
+    """
+    if isinstance(oracle, RaterPanel):
+        return [b for member in oracle.raters for b in _answer_bounds(member)]
+    if isinstance(oracle, ConsoleOracle) and oracle.rating_range is None:
+        return [(rater_name(oracle), -np.inf, np.inf)]
+    if isinstance(oracle, SimulatedRater) and not (
+        oracle.clip or isinstance(oracle, QuantizedRater)
+    ):
+        return []
+    try:
+        bounds = check_range(getattr(oracle, "rating_range", None), "rating_range")
+    except ValueRangeError:  # not a (low, high) pair: says nothing about the answers
+        return []
+    return [] if bounds is None else [(rater_name(oracle), *bounds)]
+
+
+def check_answer_range(oracle: Any, rating_range: tuple[float, float] | None) -> None:
+    """Refuse, naming ``oracle``, an oracle whose ratings may fall outside a rating
+    store's ``rating_range`` (None: no check): the store would refuse such an answer
+    after the person gave it. Which oracles' ranges are known: :func:`_answer_bounds`.
+
+    Raises:
+        ConfigurationError: (naming ``oracle``) a known answer range is not inside
+            ``rating_range``.
+    """
+    if rating_range is None:
+        return
+    low, high = rating_range
+    for who, a, b in _answer_bounds(oracle):
+        if a < low or b > high:
+            raise ConfigurationError(
+                f"oracle: {who!r} answers ratings in [{a:g}, {b:g}], not inside the rating "
+                f"store's rating_range [{low:g}, {high:g}], which would refuse the rest; "
+                "give the oracle a rating_range inside the store's"
+            )
 
 
 class _DuckOracle(OracleHooks):

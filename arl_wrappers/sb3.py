@@ -6,6 +6,7 @@ never imports SB3.
 
 from __future__ import annotations
 
+import numbers
 from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING, Any
 
@@ -16,7 +17,7 @@ from arl_wrappers.acquisition import PolicyUpdateLike
 from arl_wrappers.episode import EPISODE_KEY, Episode
 from arl_wrappers.errors import ConfigurationError
 from arl_wrappers.policy_search.reps_update import REPSUpdate
-from arl_wrappers.wrappers import STEP_KEY, finished_episodes
+from arl_wrappers.wrappers import STEP_KEY, _flag, finished_episodes
 
 with optional_imports("sb3", feature="ActiveRewardCallback"):
     import torch as th
@@ -91,6 +92,45 @@ def _targets(
     return np.concatenate(rows), np.concatenate(cols), np.concatenate(which), np.concatenate(share)
 
 
+def _check_learner(learner: Any, methods: tuple[str, ...]) -> bool:
+    """Refuse a learner lacking ``model`` or one of ``methods``; return its ``per_step``.
+
+    A learner on a StepRewardModel (``per_step``) must also have ``step_reward``.
+    """
+    per_step = bool(getattr(learner, "per_step", False))
+    if per_step:
+        methods = (*methods, "step_reward")
+    missing = [m for m in methods if not callable(getattr(learner, m, None))]
+    if missing or not hasattr(learner, "model"):
+        what = f" (no {missing[0]}())" if missing else " (no model)"
+        raise ConfigurationError(
+            f"learner: expected an ActiveRewardLearner, got {type(learner).__name__}{what}"
+        )
+    return per_step
+
+
+def _check_policy_update(policy_update: Any) -> None:
+    """None or a callable, as :class:`~arl_wrappers.ActiveRewardWrapper` accepts."""
+    if policy_update is not None and not callable(policy_update):
+        raise ConfigurationError(
+            f"policy_update: expected a callable rewards (B, N) -> weights (B, N) or "
+            f"None, got {type(policy_update).__name__}"
+        )
+
+
+def _check_info_key(info_key: Any) -> str:
+    if not isinstance(info_key, str) or not info_key:
+        raise ConfigurationError(f"info_key: expected a non-empty string, got {info_key!r}")
+    return info_key
+
+
+def _check_count(value: Any, name: str) -> int:
+    """An int >= 1 (not a bool)."""
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        raise ConfigurationError(f"{name}: expected an int >= 1, got {value!r}")
+    return value
+
+
 def _stack_obs(observations: list[Any]) -> Any:
     if isinstance(observations[0], dict):
         return {k: np.stack([o[k] for o in observations]) for k in observations[0]}
@@ -129,6 +169,14 @@ class ActiveRewardCallback(BaseCallback):
         info_key: the info key of the episode records.
         verbose: 1 prints one line per iteration.
 
+    Raises:
+        ConfigurationError: at construction, naming the argument: a ``learner`` without
+            ``update``/``reward``/``rewards_for``/``model`` (and ``step_reward`` on a
+            StepRewardModel), a ``policy_update`` that is neither None nor callable, a
+            ``bootstrap_truncated`` that is not True/False, an empty or non-string
+            ``info_key``, a ``refit_every`` that is not an int >= 1, a ``verbose`` that
+            is not an int >= 0.
+
     Attributes:
         n_episodes: episodes seen so far.
         iteration_queries: the queries of the latest iteration.
@@ -160,11 +208,7 @@ class ActiveRewardCallback(BaseCallback):
         verbose: int = 0,
     ) -> None:
         super().__init__(verbose=verbose)
-        if not callable(getattr(learner, "update", None)) or not hasattr(learner, "model"):
-            raise ConfigurationError(
-                f"learner: expected an ActiveRewardLearner, got {type(learner).__name__}"
-            )
-        per_step = bool(getattr(learner, "per_step", False))
+        per_step = _check_learner(learner, ("update", "reward", "rewards_for"))
         if reward is None:
             reward = "dense" if per_step else "sparse"
         if reward not in _REWARD_MODES:
@@ -175,13 +219,17 @@ class ActiveRewardCallback(BaseCallback):
                 f"rewards per step ('dense'); got {reward!r} with "
                 f"{type(learner.model).__name__}"
             )
-        if not isinstance(refit_every, int) or refit_every < 1:
-            raise ConfigurationError(f"refit_every: expected an int >= 1, got {refit_every!r}")
+        _check_count(refit_every, "refit_every")
+        _check_policy_update(policy_update)
+        bootstrap_truncated = _flag(bootstrap_truncated, "bootstrap_truncated")
+        _check_info_key(info_key)
+        if not isinstance(verbose, numbers.Integral) or verbose < 0:
+            raise ConfigurationError(f"verbose: expected an int >= 0, got {verbose!r}")
         self.learner = learner
         self.policy_update = policy_update if policy_update is not None else REPSUpdate()
         self.reward_mode = reward
         self.refit_every = refit_every
-        self.bootstrap_truncated = bool(bootstrap_truncated)
+        self.bootstrap_truncated = bootstrap_truncated
         self.info_key = info_key
         self.n_episodes = 0
         self.iteration_queries: list[Query] = []
@@ -443,6 +491,13 @@ class ActiveRewardVecEnvWrapper(VecEnvWrapper):
         auto_update: run the query loop from inside ``step_wait``.
         info_key: the info key of the episode records.
 
+    Raises:
+        ConfigurationError: at construction, naming the argument: a ``learner`` without
+            ``update``/``rewards_for``/``model`` (and ``step_reward`` on a
+            StepRewardModel), a ``policy_update`` that is neither None nor callable, an
+            ``auto_update`` that is not True/False, an empty or non-string ``info_key``,
+            an ``update_every`` that is not an int >= 1.
+
     Attributes:
         pending: ``(env index, Episode)`` of the iteration in progress.
         last_queries: the queries of the latest update.
@@ -457,13 +512,16 @@ class ActiveRewardVecEnvWrapper(VecEnvWrapper):
         auto_update: bool = True,
         info_key: str = EPISODE_KEY,
     ) -> None:
+        _check_learner(learner, ("update", "rewards_for"))
+        _check_count(update_every, "update_every")
+        _check_policy_update(policy_update)
+        auto_update = _flag(auto_update, "auto_update")
+        _check_info_key(info_key)
         super().__init__(venv)
-        if not isinstance(update_every, int) or update_every < 1:
-            raise ConfigurationError(f"update_every: expected an int >= 1, got {update_every!r}")
         self.learner = learner
         self.update_every = update_every
         self.policy_update = policy_update if policy_update is not None else REPSUpdate()
-        self.auto_update = bool(auto_update)
+        self.auto_update = auto_update
         self.info_key = info_key
         self.pending: list[tuple[int, Episode]] = []
         self.last_queries: list[Query] = []

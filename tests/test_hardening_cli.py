@@ -271,6 +271,13 @@ def _bad_calls(tmp: Path) -> list[tuple[list[str], str]]:
         (["ui", "--store", str(tmp / "typo.db")], "--store: no rating store"),
         (["ui", "--store", str(tmp / "r.db"), "--run-id="], "argument --run-id"),
         (["ui", "--store", str(tmp / "r.db"), "--media-dir", str(tmp / "afile")], "--media-dir"),
+        (["ui", "--store", str(tmp / "r.db"), "--run-id", "reall"], "--run-id: no run 'reall'"),
+        (
+            ["ratings", "list", "--store", str(tmp / "r.db"), "--out", str(tmp / "x.csv")],
+            "--out: only with export",
+        ),
+        (["reproduce", "--list", "fig6_sparse"], "--list: lists the experiments and exits"),
+        (["reproduce", "--list", "--seeds", "3"], "['--seeds'] do nothing"),
     ]
 
 

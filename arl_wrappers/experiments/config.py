@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
+import re
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
-from arl_wrappers.errors import ConfigurationError
+from arl_wrappers._validation import check_positive
+from arl_wrappers.errors import ConfigurationError, ValueRangeError
 
 __all__ = [
     "LEARNERS",
@@ -323,9 +325,15 @@ class Method:
         ConfigurationError: (naming ``learner``) ``learner`` is not one of
             :data:`LEARNERS`; (naming ``options``) ``options`` is not a mapping,
             holds a key its learner does not read, or gives ``pair`` or ``effort``
-            without ``query``; (naming ``params``) a ``"bo"`` method has params
-            (its PI is BoTorch's) or an ``"irl"`` one has others than ``l2``. The
-            other learners' params are checked by the acquisition they build.
+            without ``query``, or an acquisition without a reward model (``"none"``,
+            ``"naive"``) is given GP options; (naming ``task``, ``acquisition``,
+            ``max_queries`` or the option) a task not in :data:`TASKS`, another
+            acquisition than the BO / IRL baseline runs, a query budget without
+            queries, transfer ``targets`` not in :data:`TASKS`; (naming ``params``) a
+            ``"bo"`` method has params (its PI is BoTorch's) or an ``"irl"`` one has
+            others than ``l2`` (the other learners' params are checked by the
+            acquisition they build, :func:`~.training.check_method`).
+        ValueRangeError: ``warmup_iterations`` < 0 or ``warmup_samples`` < 2.
     """
 
     label: str
@@ -366,6 +374,67 @@ class Method:
                 f"options: {orphans} apply to comparison queries only; give 'query' "
                 f"('comparison' or 'mixed') as well (method {self.label!r})"
             )
+        if "effort" in self.options and self.options.get("query") != "mixed":
+            raise ConfigurationError(
+                f"options: 'effort' weighs the kinds of a mixed query only; got query "
+                f"{self.options.get('query')!r} (method {self.label!r})"
+            )
+        self._check_learner_fields()
+
+    def _check_learner_fields(self) -> None:
+        """The fields only some learners read: the baselines' acquisition, the
+        vanilla/naive methods' GP options, the warm-up and the transfer targets."""
+        where = f"(method {self.label!r})"
+        fixed = {"bo": "pi", "irl": "none"}.get(self.learner)
+        if fixed is not None and self.acquisition != fixed:
+            raise ConfigurationError(
+                f"acquisition: the {self.learner!r} learner runs {fixed!r} only, got "
+                f"{self.acquisition!r} {where}"
+            )
+        if self.task is not None and self.task not in TASKS:
+            raise ConfigurationError(
+                f"task: expected None or one of {sorted(TASKS)}, got {self.task!r} {where}"
+            )
+        if self.learner in ("reps", "hireps") and self.acquisition in ("none", "naive"):
+            unread = sorted(set(self.options) & _GP_OPTIONS)
+            if unread:
+                raise ConfigurationError(
+                    f"options: acquisition {self.acquisition!r} has no reward model, so "
+                    f"{unread} would not be read {where}"
+                )
+            if self.max_queries is not None:
+                raise ConfigurationError(
+                    f"max_queries: acquisition {self.acquisition!r} asks no queries (vanilla "
+                    f"REPS rates every sample), got {self.max_queries!r} {where}"
+                )
+        for key, least in (("warmup_iterations", 0), ("warmup_samples", 2)):
+            value = self.options.get(key, least)
+            if isinstance(value, bool) or not isinstance(value, int) or value < least:
+                raise ValueRangeError(
+                    f"options[{key!r}]: expected an int >= {least}, got {value!r} {where}"
+                )
+        targets = self.options.get("targets", ("grasp_pestle",))
+        if (
+            isinstance(targets, str)
+            or not isinstance(targets, Sequence)
+            or not targets
+            or any(t not in TASKS for t in targets)
+        ):
+            raise ConfigurationError(
+                f"options['targets']: expected a non-empty sequence of {sorted(TASKS)}, "
+                f"got {targets!r} {where}"
+            )
+
+
+#: The ``Experiment.kind`` values (the figure each draws).
+_KINDS: tuple[str, ...] = ("curves", "queries", "table")
+
+
+def method_slug(label: str) -> str:
+    """The file stem of a method's CSVs: ``label``'s letters and digits, lower-cased,
+    the runs of other characters turned into single ``_``."""
+    keep = [c.lower() if c.isalnum() else "_" for c in label]
+    return "_".join(s for s in "".join(keep).split("_") if s)
 
 
 @dataclass(frozen=True)
@@ -385,6 +454,15 @@ class Experiment:
         kind: ``"curves"`` (reward and queries vs episodes), ``"queries"`` (reward vs
             queries, standard error: Fig. 8) or ``"table"`` (Table 2).
         paper: what the paper reports (for REPRODUCTION.md and ``--list``).
+
+    Raises:
+        ConfigurationError: (naming the field) ``name`` is not a plain folder name,
+            ``task`` is not in :data:`TASKS`, ``methods`` is not a non-empty tuple of
+            :class:`Method` or two labels name the same CSV files
+            (:func:`method_slug`), ``kind`` is unknown.
+        ValueRangeError: (naming the field) a budget or ``seeds`` is not an int >= 1
+            (samples >= 2), ``epsilon`` is not > 0, ``noise_std`` not >= 0, or a
+            method's ``warmup_iterations`` is not below ``iterations``.
     """
 
     name: str
@@ -400,6 +478,59 @@ class Experiment:
     noise_std: float = 20.0
     kind: str = "curves"
     paper: str = ""
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.name, str) or not re.fullmatch(r"[A-Za-z0-9][\w.-]*", self.name):
+            raise ConfigurationError(
+                f"name: expected letters, digits, '_', '.' or '-' (a folder name under "
+                f"the results root), got {self.name!r}"
+            )
+        where = f"(experiment {self.name!r})"
+        if self.task not in TASKS:
+            raise ConfigurationError(
+                f"task: expected one of {sorted(TASKS)}, got {self.task!r} {where}"
+            )
+        if (
+            not isinstance(self.methods, tuple)
+            or not self.methods
+            or not all(isinstance(m, Method) for m in self.methods)
+        ):
+            raise ConfigurationError(
+                f"methods: expected a non-empty tuple of Method, got {self.methods!r} {where}"
+            )
+        slugs: dict[str, str] = {}
+        for m in self.methods:
+            key = method_slug(m.label)
+            if not key or key in slugs:
+                raise ConfigurationError(
+                    f"methods: the label {m.label!r} "
+                    + (f"names the same files as {slugs[key]!r}" if key else "has no letter")
+                    + f" ({key or '<empty>'}_seed*.csv); labels must differ in their "
+                    f"letters or digits {where}"
+                )
+            slugs[key] = m.label
+        for key, least in (
+            ("iterations", 1),
+            ("samples", 2),
+            ("quick_iterations", 1),
+            ("quick_samples", 2),
+            ("seeds", 1),
+        ):
+            value = getattr(self, key)
+            if isinstance(value, bool) or not isinstance(value, int) or value < least:
+                raise ValueRangeError(f"{key}: expected an int >= {least}, got {value!r} {where}")
+        check_positive(self.epsilon, "epsilon")
+        check_positive(self.noise_std, "noise_std", strict=False)
+        if self.kind not in _KINDS:
+            raise ConfigurationError(f"kind: expected one of {_KINDS}, got {self.kind!r} {where}")
+        for m in self.methods:
+            warm = m.options.get("warmup_iterations", 0)
+            if warm >= self.iterations:
+                raise ValueRangeError(
+                    f"options['warmup_iterations']: expected fewer than the experiment's "
+                    f"{self.iterations} iterations (they are part of them), got {warm} "
+                    f"(method {m.label!r}) {where}"
+                )
 
     def budget(self, quick: bool) -> tuple[int, int]:
         """``(iterations, samples)`` of the full or the quick budget."""

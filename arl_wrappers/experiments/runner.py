@@ -34,6 +34,7 @@ from arl_wrappers.experiments.config import (
     Method,
     RunResult,
     Task,
+    method_slug,
 )
 from arl_wrappers.experiments.training import (
     RATER_KINDS,
@@ -73,11 +74,6 @@ __all__ = [
 # --------------------------------------------------------------------------- one run
 
 
-def _slug(label: str) -> str:
-    keep = [c.lower() if c.isalnum() else "_" for c in label]
-    return "_".join(s for s in "".join(keep).split("_") if s)
-
-
 def run_method(exp: Experiment, method: Method, seed: int, quick: bool, out: str) -> RunResult:
     """Run one (method, seed) of ``exp`` (in a worker process); writes its CSV."""
     import torch
@@ -104,7 +100,7 @@ def run_method(exp: Experiment, method: Method, seed: int, quick: bool, out: str
         learner = make_learner(task, method, exp, seed)
         records, _ = train_agent(task, exp, method, seed, quick, learner)
     wall = time.perf_counter() - t0
-    path = Path(out) / exp.name / "runs" / f"{_slug(method.label)}_seed{seed}.csv"
+    path = Path(out) / exp.name / "runs" / f"{method_slug(method.label)}_seed{seed}.csv"
     _write_csv(path, records)
     return RunResult(method.label, seed, records, wall, extra)
 
@@ -118,7 +114,7 @@ def _run_transfer(
 
     folder = Path(out) / exp.name / "stores"
     folder.mkdir(parents=True, exist_ok=True)
-    db = folder / f"{_slug(method.label)}_seed{seed}.db"
+    db = folder / f"{method_slug(method.label)}_seed{seed}.db"
     if db.exists():
         db.unlink()
     box_run = f"box-seed{seed}"
@@ -133,7 +129,7 @@ def _run_transfer(
         target = TASKS[name]
         suffix = _TRANSFER_LABELS.get(name, name)
         store = RatingStore(
-            db, run_id=f"{_slug(suffix)}-seed{seed}", outcome_dim=target.outcome_dim
+            db, run_id=f"{method_slug(suffix)}-seed{seed}", outcome_dim=target.outcome_dim
         )
         target_method = replace(method, label=f"{method.label} {suffix}")
         learner = make_learner(

@@ -9,7 +9,7 @@ from typing import Any
 import numpy as np
 
 from arl_wrappers.errors import ConfigurationError
-from arl_wrappers.experiments.config import Experiment, Method, Task
+from arl_wrappers.experiments.config import TASKS, Experiment, Method, Task
 
 __all__ = [
     "RATER_KINDS",
@@ -90,22 +90,39 @@ _GP_LEARNERS = ("reps", "hireps", "sb3", "transfer")
 
 
 def check_method(method: Method, exp: Experiment) -> None:
-    """Build ``method``'s acquisitions once (seed 0) and drop them, so that a parameter
-    they do not take is refused before any run starts (the runs build their own).
+    """Build ``method``'s reward learner once (seed 0: its acquisitions, oracle, GP and
+    learner) and drop it, so that what they refuse is refused before any run starts
+    (each run builds its own).
 
     Raises:
-        ConfigurationError: (naming ``acquisition`` or ``pair_acquisition``) an
-            unknown name or a parameter the acquisition does not take.
+        ConfigurationError, ValueRangeError: naming the argument, e.g. ``acquisition``
+            or ``pair_acquisition`` (an unknown name or a parameter it does not take),
+            ``options['rater']`` (a key its kind lacks or does not take), or
+            ``acquisition`` ``"naive"`` on a task without a hand-coded reward.
     """
     if method.learner not in _GP_LEARNERS:
         return
-    make_acquisition(method, exp.epsilon, 0)
-    if "query" in method.options:
-        make_pair_acquisition(method, exp.epsilon, 0)
+    task = TASKS[method.task or exp.task]
+    if method.acquisition == "naive" and task.naive is None:
+        raise ConfigurationError(
+            f"acquisition: 'naive' needs a task with a hand-coded reward; "
+            f"{task.name!r} has none (method {method.label!r})"
+        )
+    make_learner(task, method, exp, 0)
 
+
+#: each rater kind's (required, optional) keys besides ``kind``
+_RATER_KEYS: dict[str, tuple[frozenset[str], frozenset[str]]] = {
+    "noisy": (frozenset(), frozenset()),
+    "skip": (frozenset({"skip_below"}), frozenset()),
+    "mistake": (frozenset({"mistake_prob", "rating_range"}), frozenset({"mode"})),
+    "quantised": (frozenset({"levels", "rating_range"}), frozenset()),
+    "biased": (frozenset(), frozenset({"scale", "offset"})),
+    "panel": (frozenset({"noise"}), frozenset()),
+}
 
 #: The ``Method.options["rater"]["kind"]`` values of :func:`make_oracle`.
-RATER_KINDS: tuple[str, ...] = ("noisy", "skip", "mistake", "quantised", "biased", "panel")
+RATER_KINDS: tuple[str, ...] = tuple(_RATER_KEYS)
 
 
 def make_oracle(method: Method, exp: Experiment, rate: Callable[[Any], float], seed: int) -> Any:
@@ -129,8 +146,24 @@ def make_oracle(method: Method, exp: Experiment, rate: Callable[[Any], float], s
     """
     from arl_wrappers import oracle as orc
 
-    spec = dict(method.options.get("rater", {"kind": "noisy"}))
+    raw = method.options.get("rater", {"kind": "noisy"})
+    if not isinstance(raw, Mapping):
+        raise ConfigurationError(
+            f"options['rater']: expected a mapping with a 'kind', got {raw!r} "
+            f"(method {method.label!r})"
+        )
+    spec = dict(raw)
     kind = spec.pop("kind", "noisy")
+    if kind not in _RATER_KEYS:
+        raise ConfigurationError(f"rater: unknown kind {kind!r}; expected one of {RATER_KINDS}")
+    required, optional = _RATER_KEYS[kind]
+    missing, unknown = sorted(required - set(spec)), sorted(set(spec) - required - optional)
+    if missing or unknown:
+        raise ConfigurationError(
+            f"options['rater']: kind {kind!r} needs {sorted(required)} and may take "
+            f"{sorted(optional)}; missing {missing}, not taken {unknown} "
+            f"(method {method.label!r})"
+        )
     common: dict[str, Any] = {"noise_std": exp.noise_std, "seed": seed, "name": f"{kind}-rater"}
     if kind == "noisy":
         return orc.NoisyOracle(rate, exp.noise_std, seed=seed, name="noisy-oracle")
@@ -156,7 +189,7 @@ def make_oracle(method: Method, exp: Experiment, rate: Callable[[Any], float], s
         return orc.BiasedRater(
             rate, float(spec.get("scale", 1.0)), float(spec.get("offset", 0.0)), **common
         )
-    raise ConfigurationError(f"rater: unknown kind {kind!r}; expected one of {RATER_KINDS}")
+    raise AssertionError(kind)  # pragma: no cover - every kind of _RATER_KEYS is built
 
 
 def make_learner(

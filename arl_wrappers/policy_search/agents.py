@@ -66,6 +66,25 @@ __all__ = [
 ]
 
 
+#: the m_steps that bound the mean step by ``mean_epsilon`` (the others ignore it)
+_MEAN_EPSILON_M_STEPS = ("decoupled", "adaptive")
+
+
+def _check_no_prior(policy: Any, init_mean: Any, init_std: Any) -> None:
+    """Refuse ``init_mean`` / ``init_std`` next to a ``policy`` (they would be ignored)."""
+    if policy is None:
+        return
+    given = [
+        name for name, v in (("init_mean", init_mean), ("init_std", init_std)) if v is not None
+    ]
+    if given:
+        raise ConfigurationError(
+            f"{given[0]}: only sets the default initial policy N(init_mean, init_std^2 I); "
+            f"with policy= given it would be ignored (leave {' and '.join(given)} out, or "
+            "build the policy with that mean and covariance)"
+        )
+
+
 # --------------------------------------------------------------------------------------
 # REPS / C-REPS
 # --------------------------------------------------------------------------------------
@@ -80,7 +99,7 @@ class REPS(_EpisodicAgent):
         n_samples: samples (episodes) per iteration, >= 2.
         policy: the initial search distribution, a :class:`GaussianPolicy` (episodic)
             or :class:`LinearGaussianPolicy` (contextual); default ``N(init_mean,
-            init_std^2 I)``.
+            init_std^2 I)`` (``init_mean`` / ``init_std`` are refused next to a policy).
         reward_learner: an :class:`~arl_wrappers.ActiveRewardLearner` (or any object with
             ``update(episodes, policy_update=...)`` and ``rewards_for(episodes)``);
             None trains on the env's reward.
@@ -98,15 +117,18 @@ class REPS(_EpisodicAgent):
             deviations from the initial mean (``benchmarks/reps_exploration.py``).
         mean_epsilon: ``m_step="adaptive"/"decoupled"``: bound (nats, > 0) on the mean
             part, ``0.5 (mu_new - mu_old)^T Sigma_old^-1 (mu_new - mu_old)`` (for C-REPS
-            averaged over the sampled contexts); None (default): the ML mean.
+            averaged over the sampled contexts); None (default): the ML mean. Refused
+            with the other m_steps (which would ignore it).
         entropy_rate: any ``m_step``: the entropy may fall by at most ``entropy_rate *
             d`` nats per iteration (MORE's entropy bound in per-dimension units: the
             geometric-mean std shrinks by at most ``exp(-entropy_rate)``), enforced by
             scaling the covariance; None (default): off.
         min_std: any ``m_step``: floor on the standard deviation along every principal
             axis of the covariance (units of ``omega``, > 0); None (default): off.
-        init_mean: (d,) mean of the default initial policy (zeros if None).
-        init_std: std of the default initial policy.
+        init_mean: (d,) mean of the default initial policy (zeros if None); only
+            without ``policy``.
+        init_std: std of the default initial policy (1.0 if None); only without
+            ``policy``.
         seed: seed of the agent's generator (samples and reset seeds).
         verbose: 1 prints the logged table every iteration.
 
@@ -140,10 +162,11 @@ class REPS(_EpisodicAgent):
         entropy_rate: float | None = None,
         min_std: float | None = None,
         init_mean: Any = None,
-        init_std: float = 1.0,
+        init_std: float | None = None,
         seed: int | None = None,
         verbose: int = 0,
     ) -> None:
+        _check_no_prior(policy, init_mean, init_std)
         super().__init__(
             env,
             epsilon=epsilon,
@@ -173,6 +196,11 @@ class REPS(_EpisodicAgent):
         if m_step not in _M_STEPS:
             raise ConfigurationError(f"m_step: expected one of {_M_STEPS}, got {m_step!r}")
         self.m_step = m_step
+        if mean_epsilon is not None and m_step not in _MEAN_EPSILON_M_STEPS:
+            raise ConfigurationError(
+                f"mean_epsilon: bounds the mean step of m_step='adaptive'/'decoupled' only; "
+                f"m_step={m_step!r} would ignore it (leave mean_epsilon out)"
+            )
         cov_eps = _positive_number(cov_epsilon, "cov_epsilon", optional=False)
         assert cov_eps is not None
         self.cov_epsilon: float = cov_eps
@@ -477,14 +505,24 @@ class REPS(_EpisodicAgent):
         """
         try:
             with open(os.fspath(path)) as fh:
-                saved_vf = json.load(fh).get("config", {}).get("value_features", "quadratic")
+                saved = json.load(fh).get("config", {})
+            saved_vf = saved.get("value_features", "quadratic")
+            saved_mean_eps, saved_m_step = saved.get("mean_epsilon"), saved.get("m_step")
         except (OSError, json.JSONDecodeError, AttributeError):
-            saved_vf = "quadratic"
+            saved_vf, saved_mean_eps, saved_m_step = "quadratic", None, None
         if saved_vf is None and "value_features" not in overrides:
             raise ConfigurationError(
                 "value_features: the agent was saved with a callable value_features; pass it "
                 "again to load()"
             )
+        if (
+            saved_mean_eps is not None
+            and "mean_epsilon" not in overrides
+            and overrides.get("m_step", saved_m_step) not in (None, *_MEAN_EPSILON_M_STEPS)
+        ):
+            # a saved mean_epsilon that this m_step ignores (a file from before it was
+            # refused, or m_step overridden): drop it rather than refuse the file
+            overrides = {**overrides, "mean_epsilon": None}
         return super().load(path, env=env, reward_learner=reward_learner, **overrides)
 
 
@@ -510,12 +548,16 @@ class HiREPS(_EpisodicAgent):
         n_samples: samples per iteration; several times ``n_options`` in the first
             iterations so that options can be estimated.
         n_options: options of the default initial mixture (means drawn from ``N(init_mean,
-            init_std^2 I)``, covariances ``option_cov_scale * init_std^2 I``).
-        policy: an initial :class:`MixturePolicy` instead.
+            init_std^2 I)``, covariances ``option_cov_scale * init_std^2 I``); None
+            (default): the policy's option count with ``policy``, else 100. With
+            ``policy`` it must equal the policy's count.
+        policy: an initial :class:`MixturePolicy` instead (``init_mean`` / ``init_std``
+            are then refused).
         reward_learner: as in :class:`REPS`.
         kappa_rel: relative overlap bound in (0, 1] (``kappa = kappa_rel * H_q``).
         kappa: a fixed absolute overlap bound (nats) instead of ``kappa_rel``.
-        p_min: prune options with gating below this (default ``0.1 / n_options``).
+        p_min: prune options with gating below this (default ``0.1 / n_options``, the
+            option count of the initial mixture).
         prune_min_ess: also prune options with fewer effective samples (None: off).
         option_min_ess: an option's covariance is re-estimated only with at least this
             many effective samples (default ``d + 2``); otherwise only its mean moves.
@@ -532,13 +574,14 @@ class HiREPS(_EpisodicAgent):
     """
 
     algorithm = "HiREPS"
+    _prior_keys = (*_EpisodicAgent._prior_keys, "n_options")
 
     def __init__(
         self,
         env: Any,
         epsilon: float = 0.5,
         n_samples: int = 100,
-        n_options: int = 100,
+        n_options: int | None = None,
         policy: MixturePolicy | None = None,
         reward_learner: Any = None,
         *,
@@ -550,11 +593,12 @@ class HiREPS(_EpisodicAgent):
         option_cov_scale: float = 0.25,
         xi_max: float = DEFAULT_XI_MAX,
         init_mean: Any = None,
-        init_std: float = 1.0,
+        init_std: float | None = None,
         seed: int | None = None,
         verbose: int = 0,
         contextual: bool | None = None,
     ) -> None:
+        _check_no_prior(policy, init_mean, init_std)
         super().__init__(
             env,
             epsilon=epsilon,
@@ -567,7 +611,16 @@ class HiREPS(_EpisodicAgent):
         )
         if contextual:
             raise ConfigurationError("contextual: HiREPS here supports non-contextual tasks only")
-        self.n_options = _check_int(n_options, "n_options", 1)
+        if n_options is not None:
+            n_options = _check_int(n_options, "n_options", 1)
+        if isinstance(policy, MixturePolicy):
+            if n_options is not None and n_options != policy.n_options:
+                raise ConfigurationError(
+                    f"n_options: expected the given policy's {policy.n_options} options, got "
+                    f"{n_options} (leave n_options out with a policy)"
+                )
+            n_options = policy.n_options
+        self.n_options: int = 100 if n_options is None else n_options
         self.kappa_rel = check_probability(kappa_rel, "kappa_rel", open_interval=False)
         if not self.kappa_rel > 0:
             raise ValueRangeError(f"kappa_rel: expected a number in (0, 1], got {kappa_rel}")
@@ -660,6 +713,11 @@ class HiREPS(_EpisodicAgent):
             xi_max=self.xi_max,
         )
         return cfg
+
+    def _restore_prior(self, saved: dict[str, Any]) -> None:
+        super()._restore_prior(saved)
+        if "n_options" in saved:  # the initial count (the saved policy may have pruned)
+            self.n_options = _check_int(saved["n_options"], "n_options", 1)
 
     def _extra_state(self) -> dict[str, Any]:
         return {"checked_context": self._checked_context}

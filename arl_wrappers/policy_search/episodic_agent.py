@@ -243,6 +243,9 @@ class _EpisodicAgent:
 
     algorithm = "episodic"
     policy: Any
+    #: saved config keys that only describe how the default initial policy is built:
+    #: :meth:`load` passes the saved policy instead and restores these afterwards
+    _prior_keys: tuple[str, ...] = ("init_mean", "init_std")
 
     def __init__(
         self,
@@ -254,7 +257,7 @@ class _EpisodicAgent:
         seed: int | None,
         verbose: int,
         init_mean: Any,
-        init_std: float,
+        init_std: float | None,
     ) -> None:
         self.env = env
         self._dim = None if env is None else _action_dim(env)
@@ -265,7 +268,7 @@ class _EpisodicAgent:
             seed = _check_int(seed, "seed", 0)
         self.seed = seed
         self.verbose = _check_int(verbose, "verbose", 0)
-        self.init_std = check_positive(init_std, "init_std")
+        self.init_std = 1.0 if init_std is None else check_positive(init_std, "init_std")
         self.init_mean = None if init_mean is None else as_vector(init_mean, "init_mean")
         self.rng = np.random.default_rng(seed)
         # episode ids are unique across agents (a fresh agent on a resumed run asks
@@ -534,6 +537,14 @@ class _EpisodicAgent:
             "init_std": self.init_std,
         }
 
+    def _restore_prior(self, saved: dict[str, Any]) -> None:
+        """Set the saved :attr:`_prior_keys` that :meth:`load` kept from the constructor."""
+        if "init_mean" in saved:
+            v = saved["init_mean"]
+            self.init_mean = None if v is None else as_vector(v, "init_mean")
+        if "init_std" in saved:
+            self.init_std = check_positive(saved["init_std"], "init_std")
+
     def _extra_state(self) -> dict[str, Any]:
         return {}
 
@@ -596,9 +607,13 @@ class _EpisodicAgent:
                 f"path: the file holds a {doc.get('algorithm')} agent, not {cls.__name__}"
             )
         config = dict(doc["config"])
+        # the saved policy replaces the default initial one: its prior settings are not
+        # constructor arguments next to it (refused there), only restored attributes
+        prior = {k: config.pop(k) for k in cls._prior_keys if k in config}
         config.update(overrides)
         policy = cls._policy_from_state(doc["policy"])
         agent = cls(env, policy=policy, reward_learner=reward_learner, **config)
+        agent._restore_prior(prior)
         counters = doc["counters"]
         agent.iteration = int(counters["iteration"])
         agent.num_episodes = int(counters["num_episodes"])

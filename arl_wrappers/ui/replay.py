@@ -115,7 +115,9 @@ class ReplayOptions:
         restore_state: ``restore_state(env, replay.initial_state)``; default
             :func:`restore_mujoco_state`.
         make_kwargs: extra ``gym.make`` keywords for the default factory (e.g.
-            ``{"width": 320, "height": 240}``, in pixels, for MuJoCo envs).
+            ``{"width": 320, "height": 240}``, in pixels, for MuJoCo envs). Not with
+            ``env_factory`` (it would be ignored): :func:`replay_episode`,
+            :func:`render_episode` and :class:`EpisodeRenderer` refuse the pair.
         frame_skip: render every ``frame_skip``-th step (an int >= 1; the reset frame
             and the last frame are always rendered).
         atol, rtol: tolerance of the replay check (``|a − b| ≤ atol + rtol·max|b|``,
@@ -198,6 +200,20 @@ class ReplayKeywords(TypedDict, total=False):
 
 
 _REPLAY_FIELDS = frozenset(f.name for f in dataclasses.fields(ReplayOptions))
+
+
+def _check_factory_options(options: ReplayOptions) -> ReplayOptions:
+    """``options``; refuses ``make_kwargs`` next to ``env_factory`` (it would be ignored).
+
+    Only the default factory (``gym.make(replay.env_id, ...)``) uses ``make_kwargs``.
+    """
+    if options.env_factory is not None and options.make_kwargs is not None:
+        raise ConfigurationError(
+            "make_kwargs: keywords of the default gym.make factory; with env_factory "
+            "given they would be ignored (pass them to the env your env_factory makes, "
+            "or leave env_factory out)"
+        )
+    return options
 
 
 def _merge_group(given: Any, cls: type[Any], name: str, keywords: Mapping[str, Any]) -> Any:
@@ -491,12 +507,13 @@ def replay_episode(
 
     Raises:
         ConfigurationError: no replay handle, no way to make the env, an env that
-            renders nothing while frames are wanted, or a field given twice.
+            renders nothing while frames are wanted, a field given twice, or
+            ``make_kwargs`` with ``env_factory``.
         TypeError: a keyword that is no field of :class:`ReplayOptions`.
     """
     if env_factory is not None:
         option_keywords["env_factory"] = env_factory
-    opts = ReplayOptions.merged(options, option_keywords)
+    opts = _check_factory_options(ReplayOptions.merged(options, option_keywords))
     replay = _replay_handle(episode, opts.warn)
     actions = list(replay.actions)
     ensure_headless_gl()
@@ -774,7 +791,9 @@ def render_episode(
     Returns:
         A :class:`RenderedEpisode` (paths, frame count and shape, replay check).
     """
-    opts = ReplayOptions.merged(options, option_keywords, caller="render_episode")
+    opts = _check_factory_options(
+        ReplayOptions.merged(options, option_keywords, caller="render_episode")
+    )
     fmts = _check_formats(formats)
     folder = Path(media_dir)
     folder.mkdir(parents=True, exist_ok=True)
@@ -885,6 +904,17 @@ class EpisodeRenderer:
         self.raise_errors = bool(raise_errors)
         self.results: dict[str, RenderedEpisode] = {}
         self._lock = threading.Lock()
+
+    @property
+    def options(self) -> ReplayOptions:
+        """The :class:`ReplayOptions` (set: checked, ``make_kwargs`` not with ``env_factory``)."""
+        return self._options
+
+    @options.setter
+    def options(self, value: ReplayOptions) -> None:
+        if not isinstance(value, ReplayOptions):
+            raise ConfigurationError(f"options: expected a ReplayOptions, got {value!r}")
+        self._options = _check_factory_options(value)
 
     def render(self, episode: Episode) -> RenderedEpisode | None:
         """Render ``episode`` (or return its earlier result); None without a replay."""

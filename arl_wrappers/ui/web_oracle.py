@@ -54,8 +54,14 @@ from arl_wrappers.store import ComparisonRecord, RatingRecord, RatingStore
 from arl_wrappers.ui._http import MEDIA_TYPES, as_store, same_text
 from arl_wrappers.ui._queries import Pending, QueryKind, Shown, parse_label, parse_rating
 from arl_wrappers.ui._queries import query_json as _query_json
-from arl_wrappers.ui.options import OracleKeywords, RendererOptions, ServerOptions, merge_options
-from arl_wrappers.ui.replay import EpisodeRenderer, RenderedEpisode
+from arl_wrappers.ui.options import (
+    _RENDER_FIELDS,
+    OracleKeywords,
+    RendererOptions,
+    ServerOptions,
+    merge_options,
+)
+from arl_wrappers.ui.replay import EpisodeRenderer, RenderedEpisode, _check_factory_options
 from arl_wrappers.ui.server import RatingServer
 
 __all__ = ["WebOracle"]
@@ -100,7 +106,9 @@ class WebOracle(Oracle, ComparisonOracle):
             :meth:`compare`, so only queried episodes are rendered.
         renderer_options: :class:`~arl_wrappers.ui.RendererOptions` of the default
             renderer (``env_factory``, ``outcome_fn``, ``make_kwargs``,
-            ``frame_skip``; see :func:`~arl_wrappers.ui.render_episode`).
+            ``frame_skip``; see :func:`~arl_wrappers.ui.render_episode`). Only without
+            ``renderer`` (these options and their keywords are refused next to it:
+            configure the renderer itself).
         server_options: :class:`~arl_wrappers.ui.ServerOptions` of the web server
             (``host``, ``port``, ``token``, ``allow_remote``, ``title``,
             ``max_body_bytes``, ``open_browser``; see :class:`RatingServer`).
@@ -113,11 +121,12 @@ class WebOracle(Oracle, ComparisonOracle):
         timeout: seconds :meth:`rate` / :meth:`compare` wait for an answer before
             skipping (logged); None waits until an answer or :meth:`close`.
         run_id: run id when ``store`` is a path.
-        name: the ``rater`` name of the single rater (without ``raters``).
+        name: the ``rater`` name of the single rater (None: ``"web"``). Not with
+            ``raters`` (refused: list every rater there).
         raters: names of several raters; each gets a token of their own (from
             ``store.add_rater(name)``: the same in every run with that store; without
             a store, a fresh one) and a URL of their own (:attr:`urls`). Not with
-            ``token``.
+            ``token`` or ``name``.
         print_fn: called with a line per rater giving the URL when the server
             starts, and one per queued query (None: silent).
         **keywords: every field of :class:`RendererOptions` and
@@ -150,12 +159,28 @@ class WebOracle(Oracle, ComparisonOracle):
         model: Any = None,
         timeout: float | None = None,
         run_id: str = "default",
-        name: str = "web",
+        name: str | None = None,
         raters: Sequence[str] | None = None,
         print_fn: Callable[[str], Any] | None = print,
         **keywords: Unpack[OracleKeywords],
     ) -> None:
         render_opts, serve_opts = merge_options(renderer_options, server_options, keywords)
+        if renderer is not None:
+            ignored = sorted(k for k in keywords if k in _RENDER_FIELDS)
+            if ignored:
+                raise ConfigurationError(
+                    f"{ignored[0]}: an option of the default EpisodeRenderer; with renderer= "
+                    f"given it would be ignored (leave {', '.join(ignored)} out and configure "
+                    "the renderer itself)"
+                )
+            if renderer_options is not None and render_opts != RendererOptions():
+                raise ConfigurationError(
+                    "renderer_options: options of the default EpisodeRenderer; with renderer= "
+                    "given they would be ignored (leave renderer_options out and configure "
+                    "the renderer itself)"
+                )
+        else:  # the default renderer's options, checked before the server starts
+            _check_factory_options(render_opts.replay_options)
         checked = check_range(rating_range, "rating_range")
         if checked is None:
             raise ConfigurationError("rating_range: the rating page needs a (low, high) range")
@@ -174,6 +199,13 @@ class WebOracle(Oracle, ComparisonOracle):
             raise ConfigurationError(f"renderer: expected a callable or None, got {renderer!r}")
         if print_fn is not None and not callable(print_fn):
             raise ConfigurationError(f"print_fn: expected a callable or None, got {print_fn!r}")
+        if name is not None and raters is not None:
+            raise ConfigurationError(
+                f"name: the single rater's name; with raters= give every rater's name there "
+                f"(e.g. raters=[{name!r}, ...]), not name={name!r}"
+            )
+        if name is None:
+            name = "web"
         if not isinstance(name, str) or not name.strip():
             raise ConfigurationError(f"name: expected a non-empty rater name, got {name!r}")
         names = _check_rater_names(raters) if raters is not None else None
