@@ -253,6 +253,11 @@ class ActiveRewardLearner:
                 f"oracle: query={query!r} needs an object with compare(episode_a, episode_b) "
                 "(a RaterPanel: each of its raters)"
             )
+        if query == "rating" and pair_acquisition is not None:
+            raise ConfigurationError(
+                "pair_acquisition: applies to query='comparison' or 'mixed' only, got "
+                "query='rating'"
+            )
         self.effort = check_effort(effort, query)
         self.max_pairs = check_max_pairs(max_pairs, query)
         sparse, refit = check_flag(sparse, "sparse"), check_flag(refit, "refit")

@@ -495,11 +495,11 @@ class GPRewardModel(Scaling, Fitting, Answers):
                 raise ConfigurationError(f"{name}: expected an int >= 1, got {value!r}")
         if not isinstance(optimizer, str) or optimizer not in ("scipy", "torch"):
             raise ConfigurationError(f"optimizer: expected 'scipy' or 'torch', got {optimizer!r}")
-        if not isinstance(outcome_dim, int | np.integer) or outcome_dim < 1:
+        if not _is_int(outcome_dim) or outcome_dim < 1:
             raise ConfigurationError(f"outcome_dim: expected an int >= 1, got {outcome_dim!r}")
-        if not isinstance(n_restarts, int | np.integer) or n_restarts < 1:
+        if not _is_int(n_restarts) or n_restarts < 1:
             raise ConfigurationError(f"n_restarts: expected an int >= 1, got {n_restarts!r}")
-        if not isinstance(max_iter, int | np.integer) or max_iter < 1:
+        if not _is_int(max_iter) or max_iter < 1:
             raise ConfigurationError(f"max_iter: expected an int >= 1, got {max_iter!r}")
         if not _is_int(seed) or seed < 0:
             raise ConfigurationError(f"seed: expected an int >= 0, got {seed!r}")

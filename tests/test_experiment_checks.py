@@ -75,6 +75,11 @@ def test_experiment_fields_are_checked_when_made(kw: dict, error: type, match: s
         ),
         ({"acquisition": "none", "max_queries": 5}, ConfigurationError, "max_queries:"),
         (
+            {"options": {"query": "rating", "pair": {"kind": "random"}}},
+            ConfigurationError,
+            r"options: \['pair'\] apply to comparison queries only",
+        ),
+        (
             {"options": {"query": "comparison", "effort": {"comparison": 2.0}}},
             ConfigurationError,
             "options: 'effort' weighs the kinds of a mixed query only",
@@ -119,6 +124,16 @@ def test_run_experiment_refuses_what_a_run_would_fail_on_before_any_run(
     with pytest.raises(ConfigurationError, match=match):
         run_experiment(exp, [0, 1], quick=True, out=tmp_path, workers=2, progress_bar=False)
     assert list(tmp_path.iterdir()) == []  # no folder, no CSV of the good method
+
+
+def test_the_gp_reward_model_refuses_bool_counts() -> None:
+    from arl_wrappers import GPRewardModel
+
+    for kw, name in (({"outcome_dim": True}, "outcome_dim"), ({"n_restarts": True}, "n_restarts")):
+        with pytest.raises(ConfigurationError, match=f"^{name}: expected an int >= 1, got True"):
+            GPRewardModel(**{"outcome_dim": 2, **kw})
+    with pytest.raises(ConfigurationError, match="^max_iter: expected an int >= 1, got False"):
+        GPRewardModel(2, max_iter=False)
 
 
 def test_bundled_experiments_pass_their_checks() -> None:

@@ -79,6 +79,7 @@ def test_real_and_numpy_booleans_are_taken():
         ({"max_pairs": 50}, "max_pairs"),
         ({"effort": {"rating": 2.0}}, "effort"),
         ({"effort": {"comparison": 2.0}, "query": "comparison"}, "effort"),
+        ({"pair_acquisition": "random"}, "pair_acquisition"),
     ],
 )
 def test_arguments_the_query_does_not_use_are_refused(kwargs, name):

@@ -369,10 +369,10 @@ class Method:
                 f"{self.learner!r} learner (method {self.label!r}); it reads {sorted(reads)}"
             )
         orphans = sorted(k for k in ("pair", "effort") if k in self.options)
-        if orphans and "query" not in self.options:
+        if orphans and self.options.get("query") not in ("comparison", "mixed"):
             raise ConfigurationError(
                 f"options: {orphans} apply to comparison queries only; give 'query' "
-                f"('comparison' or 'mixed') as well (method {self.label!r})"
+                f"'comparison' or 'mixed' (method {self.label!r})"
             )
         if "effort" in self.options and self.options.get("query") != "mixed":
             raise ConfigurationError(

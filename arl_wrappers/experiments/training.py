@@ -224,7 +224,8 @@ def make_learner(
     extra: dict[str, Any] = {"max_queries_per_iteration": opts.get("max_queries_per_iteration")}
     if "query" in opts:  # comparisons: options query, pair {"kind", params}, effort
         extra["query"] = opts["query"]
-        extra["pair_acquisition"] = make_pair_acquisition(method, exp.epsilon, seed)
+        if opts["query"] != "rating":
+            extra["pair_acquisition"] = make_pair_acquisition(method, exp.epsilon, seed)
         extra["effort"] = opts.get("effort")
     return ActiveRewardLearner(
         GPRewardModel(

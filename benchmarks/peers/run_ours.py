@@ -214,7 +214,9 @@ def _step_arm(
         EPD(kappa=args.kappa, epsilon=args.epsilon),
         max_queries=STEP_BUDGETS[(task.name, args.arm)],
         query=query,
-        pair_acquisition=PairEPD(kappa=args.kappa, epsilon=args.epsilon),
+        pair_acquisition=(
+            None if query == "rating" else PairEPD(kappa=args.kappa, epsilon=args.epsilon)
+        ),
     )
     return venv, learner
 
