@@ -13,11 +13,17 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from arl_wrappers._optional import optional_imports
+from arl_wrappers._validation import check_flag
 from arl_wrappers.acquisition import PolicyUpdateLike
 from arl_wrappers.episode import EPISODE_KEY, Episode
 from arl_wrappers.errors import ConfigurationError
 from arl_wrappers.policy_search.reps_update import REPSUpdate
-from arl_wrappers.wrappers import STEP_KEY, _flag, finished_episodes
+from arl_wrappers.wrappers import (
+    STEP_KEY,
+    _check_info_key,
+    _check_policy_update,
+    finished_episodes,
+)
 
 with optional_imports("sb3", feature="ActiveRewardCallback"):
     import torch as th
@@ -107,21 +113,6 @@ def _check_learner(learner: Any, methods: tuple[str, ...]) -> bool:
             f"learner: expected an ActiveRewardLearner, got {type(learner).__name__}{what}"
         )
     return per_step
-
-
-def _check_policy_update(policy_update: Any) -> None:
-    """None or a callable, as :class:`~arl_wrappers.ActiveRewardWrapper` accepts."""
-    if policy_update is not None and not callable(policy_update):
-        raise ConfigurationError(
-            f"policy_update: expected a callable rewards (B, N) -> weights (B, N) or "
-            f"None, got {type(policy_update).__name__}"
-        )
-
-
-def _check_info_key(info_key: Any) -> str:
-    if not isinstance(info_key, str) or not info_key:
-        raise ConfigurationError(f"info_key: expected a non-empty string, got {info_key!r}")
-    return info_key
 
 
 def _check_count(value: Any, name: str) -> int:
@@ -221,7 +212,7 @@ class ActiveRewardCallback(BaseCallback):
             )
         _check_count(refit_every, "refit_every")
         _check_policy_update(policy_update)
-        bootstrap_truncated = _flag(bootstrap_truncated, "bootstrap_truncated")
+        bootstrap_truncated = check_flag(bootstrap_truncated, "bootstrap_truncated")
         _check_info_key(info_key)
         if not isinstance(verbose, numbers.Integral) or verbose < 0:
             raise ConfigurationError(f"verbose: expected an int >= 0, got {verbose!r}")
@@ -515,7 +506,7 @@ class ActiveRewardVecEnvWrapper(VecEnvWrapper):
         _check_learner(learner, ("update", "rewards_for"))
         _check_count(update_every, "update_every")
         _check_policy_update(policy_update)
-        auto_update = _flag(auto_update, "auto_update")
+        auto_update = check_flag(auto_update, "auto_update")
         _check_info_key(info_key)
         super().__init__(venv)
         self.learner = learner

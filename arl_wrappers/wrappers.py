@@ -16,6 +16,7 @@ from typing import TYPE_CHECKING, Any, SupportsFloat
 import numpy as np
 
 from arl_wrappers._optional import GYM_EXTRAS, optional_imports
+from arl_wrappers._validation import check_flag as _flag
 
 with optional_imports(GYM_EXTRAS, feature="arl_wrappers.wrappers (the Gymnasium wrappers)"):
     import gymnasium as gym
@@ -68,11 +69,20 @@ def _simulator_state(env: gym.Env) -> dict[str, np.ndarray] | None:
     return {"qpos": np.array(qpos, copy=True), "qvel": np.array(qvel, copy=True)}
 
 
-def _flag(value: Any, name: str) -> bool:
-    """``value`` as a bool; anything but True/False (or a NumPy bool) is refused."""
-    if isinstance(value, bool | np.bool_):
-        return bool(value)
-    raise ConfigurationError(f"{name}: expected True or False, got {value!r}")
+def _check_info_key(info_key: Any) -> str:
+    """The info key of the episode records: a non-empty string."""
+    if not isinstance(info_key, str) or not info_key:
+        raise ConfigurationError(f"info_key: expected a non-empty string, got {info_key!r}")
+    return info_key
+
+
+def _check_policy_update(policy_update: Any) -> None:
+    """EPD's policy update: None (episodic REPS) or a callable."""
+    if policy_update is not None and not callable(policy_update):
+        raise ConfigurationError(
+            f"policy_update: expected a callable rewards (B, N) -> weights (B, N) or "
+            f"None, got {type(policy_update).__name__}"
+        )
 
 
 class _SharedArgs(dict):  # type: ignore[type-arg]
@@ -153,8 +163,7 @@ class _EpisodeRecorder(gym.Wrapper, gym.utils.RecordConstructorArgs):
                 f"step_features: expected a callable features(obs, action, next_obs) -> (p,), "
                 f"got {type(step_features).__name__}"
             )
-        if not isinstance(info_key, str) or not info_key:
-            raise ConfigurationError(f"info_key: expected a non-empty string, got {info_key!r}")
+        _check_info_key(info_key)
         env_reward = _flag(env_reward, "env_reward")
         keep_trajectory = _flag(keep_trajectory, "keep_trajectory")
         record_state = _flag(record_state, "record_state")
@@ -481,11 +490,7 @@ class ActiveRewardWrapper(_EpisodeRecorder):
             or update_every < 1
         ):
             raise ConfigurationError(f"update_every: expected an int >= 1, got {update_every!r}")
-        if policy_update is not None and not callable(policy_update):
-            raise ConfigurationError(
-                f"policy_update: expected a callable rewards (B, N) -> weights (B, N) or "
-                f"None, got {type(policy_update).__name__}"
-            )
+        _check_policy_update(policy_update)
         auto_update = _flag(auto_update, "auto_update")
         if not per_step and outcome_fn is None:
             raise ConfigurationError(

@@ -348,8 +348,9 @@ def run_experiment(
         ValueRangeError: ``seeds`` (see :func:`seed_list`) or ``workers`` (an int
             >= 1) is out of range.
         ConfigurationError: ``exp`` is not an :class:`Experiment`, ``methods``
-            names no method of it, or a chosen method's acquisition is unknown or
-            given a parameter it does not take (:func:`check_method`).
+            names no method of it, or what a chosen method's runs would build (its
+            acquisitions, oracle, GP and learner) refuses its configuration
+            (:func:`check_method`).
         StoreError: ``out`` is a file or cannot be created or written.
 
     Every argument is checked before anything runs or is written. The per-run CSVs
