@@ -18,11 +18,13 @@ __all__ = [
     "check_effort",
     "check_finite_scalar",
     "check_flag",
+    "check_int",
     "check_labels",
     "check_max_pairs",
     "check_max_abs",
     "check_positive",
     "check_probability",
+    "is_int",
 ]
 
 
@@ -173,6 +175,44 @@ def check_probability(value: Any, name: str, open_interval: bool = True) -> floa
     return out
 
 
+def is_int(value: Any) -> bool:
+    """Whether ``value`` is an int (NumPy's included), not a bool."""
+    return isinstance(value, int | np.integer) and not isinstance(value, bool | np.bool_)
+
+
+def check_int(
+    value: Any,
+    name: str,
+    minimum: int | None = 1,
+    maximum: int | None = None,
+    *,
+    optional: bool = False,
+    error: type[Exception] = ConfigurationError,
+) -> Any:
+    """``value`` as a Python int in ``[minimum, maximum]`` (a bound None: open).
+
+    NumPy integers pass; bools, floats (``1.0`` too) and strings are refused with
+    ``error`` naming ``name``, as is None unless ``optional`` (then None is returned).
+    """
+    if optional and value is None:
+        return None
+    low_ok = minimum is None or (is_int(value) and value >= minimum)
+    high_ok = maximum is None or (is_int(value) and value <= maximum)
+    if not (is_int(value) and low_ok and high_ok):
+        if minimum is not None and maximum is not None:
+            want = f"an int in [{minimum}, {maximum}]"
+        elif minimum is not None:
+            want = f"an int >= {minimum}"
+        elif maximum is not None:
+            want = f"an int <= {maximum}"
+        else:
+            want = "an int"
+        if optional:
+            want = f"{want} or None"
+        raise error(f"{name}: expected {want}, got {value!r}")
+    return int(value)
+
+
 def check_flag(value: Any, name: str) -> bool:
     """``value`` as a bool: True/False (or a NumPy bool); anything else (``"no"``,
     ``0``, None) is refused naming ``name``, not read by its truth value."""
@@ -214,8 +254,7 @@ def check_effort(effort: Any, query: str) -> dict[str, float]:
 def check_max_pairs(max_pairs: Any, query: str) -> int:
     """``max_pairs`` as an int >= 1; with ``query="rating"`` (no pairs are scored)
     only the default :data:`DEFAULT_MAX_PAIRS` is accepted."""
-    if isinstance(max_pairs, bool) or not isinstance(max_pairs, int) or max_pairs < 1:
-        raise ConfigurationError(f"max_pairs: expected an int >= 1, got {max_pairs!r}")
+    max_pairs = check_int(max_pairs, "max_pairs")
     if query == "rating" and max_pairs != DEFAULT_MAX_PAIRS:
         raise ConfigurationError(
             f"max_pairs: applies to query='comparison' or 'mixed' only, got query={query!r}"

@@ -266,23 +266,17 @@ def as_step_episode(episode: Any) -> Any:
 # ------------------------------------------------------------------ validation
 def _check_config(cfg: DemoConfig) -> None:
     """Refuse a bad config before anything is built or written (messages name the field)."""
+    from arl_wrappers._validation import check_int
     from arl_wrappers.errors import ConfigurationError
 
-    n = cfg.threads
-    if isinstance(n, bool) or not isinstance(n, int) or not 1 <= n <= _MAX_THREADS:
-        raise ConfigurationError(f"threads: expected an int in [1, {_MAX_THREADS}], got {n!r}")
+    check_int(cfg.threads, "threads", 1, _MAX_THREADS)
     if cfg.oracle not in _ORACLES:
         raise ConfigurationError(f"oracle: expected one of {_ORACLES}, got {cfg.oracle!r}")
     if cfg.query not in _QUERIES:
         raise ConfigurationError(f"query: expected one of {_QUERIES}, got {cfg.query!r}")
-    for name in ("iterations", "samples"):
-        value = getattr(cfg, name)
-        low = 1 if name == "iterations" else 2
-        if isinstance(value, bool) or not isinstance(value, int) or value < low:
-            raise ConfigurationError(f"{name}: expected an int >= {low}, got {value!r}")
-    m = cfg.max_queries
-    if m is not None and (isinstance(m, bool) or not isinstance(m, int) or m < 1):
-        raise ConfigurationError(f"max_queries: expected None or an int >= 1, got {m!r}")
+    check_int(cfg.iterations, "iterations")
+    check_int(cfg.samples, "samples", 2)
+    check_int(cfg.max_queries, "max_queries", optional=True)
     web = cfg.oracle == "web"
     raters = cfg.raters
     if raters is not None:
@@ -297,9 +291,7 @@ def _check_config(cfg: DemoConfig) -> None:
             raise ConfigurationError(
                 f"raters: expected a list of distinct non-empty names, got {raters!r}"
             )
-    port = cfg.port
-    if isinstance(port, bool) or not isinstance(port, int) or not 0 <= port <= 65535:
-        raise ConfigurationError(f"port: expected an int in [0, 65535], got {port!r}")
+    check_int(cfg.port, "port", 0, 65535)
     if not isinstance(cfg.host, str) or not cfg.host.strip():
         raise ConfigurationError(f"host: expected a host name or address, got {cfg.host!r}")
     if web and not cfg.allow_remote:
@@ -315,12 +307,8 @@ def _check_config(cfg: DemoConfig) -> None:
         isinstance(t, bool) or not isinstance(t, int | float) or not 0 < t < float("inf")
     ):
         raise ConfigurationError(f"timeout: expected seconds > 0 or None, got {t!r}")
-    size = cfg.video_size
-    if isinstance(size, bool) or not isinstance(size, int) or not 16 <= size <= _MAX_VIDEO:
-        raise ConfigurationError(f"video_size: expected an int in [16, {_MAX_VIDEO}], got {size!r}")
-    k = cfg.frame_skip
-    if isinstance(k, bool) or not isinstance(k, int) or not 1 <= k <= 100:
-        raise ConfigurationError(f"frame_skip: expected an int in [1, 100], got {k!r}")
+    check_int(cfg.video_size, "video_size", 16, _MAX_VIDEO)
+    check_int(cfg.frame_skip, "frame_skip", 1, 100)
 
 
 # ------------------------------------------------------------------ the person's page

@@ -40,6 +40,7 @@ from arl_wrappers._validation import (
     check_effort,
     check_finite_scalar,
     check_flag,
+    check_int,
     check_labels,
     check_max_pairs,
 )
@@ -74,13 +75,10 @@ def _check_kind_caps(caps: Any) -> dict[str, int | None] | None:
             "max_queries_per_iteration: expected an int, None or a mapping with keys "
             f"'rating' and/or 'comparison', got {dict(caps)!r}"
         )
-    for key, value in caps.items():
-        bad = isinstance(value, bool) or not isinstance(value, int) or value < 0
-        if value is not None and bad:
-            raise ConfigurationError(
-                f"max_queries_per_iteration[{key!r}]: expected None or an int >= 0, got {value!r}"
-            )
-    return dict(caps)
+    return {
+        key: check_int(value, f"max_queries_per_iteration[{key!r}]", 0, optional=True)
+        for key, value in caps.items()
+    }
 
 
 @dataclass(frozen=True)

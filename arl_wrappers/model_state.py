@@ -12,7 +12,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from arl_wrappers._validation import check_finite_scalar, check_max_abs
+from arl_wrappers._validation import check_finite_scalar, check_max_abs, is_int
 from arl_wrappers.answers import check_answers_state
 from arl_wrappers.errors import ShapeError, StoreError, ValueRangeError
 
@@ -30,11 +30,6 @@ MAX_ABS = 1e100
 MAX_VARIANCE = 1e250
 #: The standardisation falls back to y_std = 1 below this rating std (as always).
 MIN_STD = 1e-12
-
-
-def is_int(value: Any) -> bool:
-    """An int (numpy's included), not a bool."""
-    return isinstance(value, int | np.integer) and not isinstance(value, bool | np.bool_)
 
 
 _STATE_KEYS = frozenset(

@@ -28,6 +28,7 @@ import numpy as np
 from arl_wrappers._validation import (
     as_vector,
     check_finite_scalar,
+    check_int,
     check_positive,
     check_probability,
     check_range,
@@ -663,8 +664,7 @@ class QuantizedRater(SimulatedRater):
     ) -> None:
         if rating_range is None:
             raise ConfigurationError("rating_range: QuantizedRater needs a (low, high) range")
-        if isinstance(levels, bool) or not isinstance(levels, int | np.integer) or levels < 2:
-            raise ValueRangeError(f"levels: expected an int >= 2, got {levels!r}")
+        levels = check_int(levels, "levels", 2, error=ValueRangeError)
         super().__init__(reward_fn, noise_std, seed, rating_range, False, name=name)
         assert self.rating_range is not None
         self.levels = int(levels)

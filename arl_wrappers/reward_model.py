@@ -21,11 +21,7 @@ from botorch.models.gpytorch import GPyTorchModel
 
 from arl_wrappers import _parallel
 from arl_wrappers._atomic import atomic_write
-from arl_wrappers._validation import (
-    as_matrix,
-    as_vector,
-    check_positive,
-)
+from arl_wrappers._validation import as_matrix, as_vector, check_int, check_positive, is_int
 from arl_wrappers.answers import Answers, _rater_names
 from arl_wrappers.errors import (
     ARLError,
@@ -40,7 +36,6 @@ from arl_wrappers.gp_scaling import Scaling, _Stats
 from arl_wrappers.inducing import LowRankPosterior, greedy_inducing, low_rank_posterior
 from arl_wrappers.model_state import FORMAT_VERSION as _FORMAT_VERSION
 from arl_wrappers.model_state import MAX_ABS
-from arl_wrappers.model_state import is_int as _is_int
 from arl_wrappers.model_state import validate_state as _validate_state
 
 __all__ = [
@@ -191,7 +186,7 @@ def _register_prior(
 
 def _check_flag(value: Any, name: str) -> bool:
     """A bool (or 0/1); anything else (e.g. the string ``"False"``) is refused."""
-    if isinstance(value, bool | np.bool_) or (_is_int(value) and int(value) in (0, 1)):
+    if isinstance(value, bool | np.bool_) or (is_int(value) and int(value) in (0, 1)):
         return bool(value)
     raise ConfigurationError(f"{name}: expected True or False, got {value!r}")
 
@@ -486,23 +481,15 @@ class GPRewardModel(Scaling, Fitting, Answers):
     ) -> None:
         if not isinstance(method, str) or method not in METHODS:
             raise ConfigurationError(f"method: expected one of {METHODS}, got {method!r}")
-        for name, value in (
-            ("n_inducing", n_inducing),
-            ("max_exact", max_exact),
-            ("fit_ratings", fit_ratings),
-        ):
-            if not _is_int(value) or value < 1:
-                raise ConfigurationError(f"{name}: expected an int >= 1, got {value!r}")
+        n_inducing = check_int(n_inducing, "n_inducing")
+        max_exact = check_int(max_exact, "max_exact")
+        fit_ratings = check_int(fit_ratings, "fit_ratings")
         if not isinstance(optimizer, str) or optimizer not in ("scipy", "torch"):
             raise ConfigurationError(f"optimizer: expected 'scipy' or 'torch', got {optimizer!r}")
-        if not _is_int(outcome_dim) or outcome_dim < 1:
-            raise ConfigurationError(f"outcome_dim: expected an int >= 1, got {outcome_dim!r}")
-        if not _is_int(n_restarts) or n_restarts < 1:
-            raise ConfigurationError(f"n_restarts: expected an int >= 1, got {n_restarts!r}")
-        if not _is_int(max_iter) or max_iter < 1:
-            raise ConfigurationError(f"max_iter: expected an int >= 1, got {max_iter!r}")
-        if not _is_int(seed) or seed < 0:
-            raise ConfigurationError(f"seed: expected an int >= 0, got {seed!r}")
+        outcome_dim = check_int(outcome_dim, "outcome_dim")
+        n_restarts = check_int(n_restarts, "n_restarts")
+        max_iter = check_int(max_iter, "max_iter")
+        seed = check_int(seed, "seed", 0)
         standardize = _check_flag(standardize, "standardize")
         self.ard = _check_flag(ard, "ard")
         self.tie_comparison_noise = _check_flag(tie_comparison_noise, "tie_comparison_noise")

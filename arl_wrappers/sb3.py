@@ -13,7 +13,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from arl_wrappers._optional import optional_imports
-from arl_wrappers._validation import check_flag
+from arl_wrappers._validation import check_flag, check_int
 from arl_wrappers.acquisition import PolicyUpdateLike
 from arl_wrappers.episode import EPISODE_KEY, Episode
 from arl_wrappers.errors import ConfigurationError
@@ -115,13 +115,6 @@ def _check_learner(learner: Any, methods: tuple[str, ...]) -> bool:
     return per_step
 
 
-def _check_count(value: Any, name: str) -> int:
-    """An int >= 1 (not a bool)."""
-    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-        raise ConfigurationError(f"{name}: expected an int >= 1, got {value!r}")
-    return value
-
-
 def _stack_obs(observations: list[Any]) -> Any:
     if isinstance(observations[0], dict):
         return {k: np.stack([o[k] for o in observations]) for k in observations[0]}
@@ -210,7 +203,7 @@ class ActiveRewardCallback(BaseCallback):
                 f"rewards per step ('dense'); got {reward!r} with "
                 f"{type(learner.model).__name__}"
             )
-        _check_count(refit_every, "refit_every")
+        check_int(refit_every, "refit_every")
         _check_policy_update(policy_update)
         bootstrap_truncated = check_flag(bootstrap_truncated, "bootstrap_truncated")
         _check_info_key(info_key)
@@ -504,7 +497,7 @@ class ActiveRewardVecEnvWrapper(VecEnvWrapper):
         info_key: str = EPISODE_KEY,
     ) -> None:
         _check_learner(learner, ("update", "rewards_for"))
-        _check_count(update_every, "update_every")
+        check_int(update_every, "update_every")
         _check_policy_update(policy_update)
         auto_update = check_flag(auto_update, "auto_update")
         _check_info_key(info_key)

@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 
+from arl_wrappers._validation import check_int
 from arl_wrappers.episode import Trajectory
 from arl_wrappers.errors import ConfigurationError, ShapeError, ValueRangeError
 
@@ -48,10 +49,8 @@ class StepFunction(StepFeatures):
     def __init__(self, fn: Callable[[Any, Any, Any], Any], dim: int | None = None, name: str = ""):
         if not callable(fn):
             raise ConfigurationError(f"fn: expected a callable, got {type(fn).__name__}")
-        if dim is not None and (isinstance(dim, bool) or not isinstance(dim, int) or dim < 1):
-            raise ConfigurationError(f"dim: expected None or an int >= 1, got {dim!r}")
         self.fn = fn
-        self.dim = dim
+        self.dim = check_int(dim, "dim", optional=True)
         self.name = name or getattr(fn, "__name__", "step_fn")
 
     def __call__(self, obs: Any, action: Any, next_obs: Any) -> np.ndarray:

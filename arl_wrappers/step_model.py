@@ -17,7 +17,7 @@ import gpytorch
 import numpy as np
 import torch
 
-from arl_wrappers._validation import check_max_abs
+from arl_wrappers._validation import check_int, check_max_abs, is_int
 from arl_wrappers.errors import (
     ConfigurationError,
     NotFittedError,
@@ -213,14 +213,9 @@ class StepRewardModel(GPRewardModel):
         for key in ("outcome_dim", "max_exact", "fit_ratings"):
             if key in kwargs:  # GPRewardModel's, not a step model's (see fit_steps)
                 raise ConfigurationError(f"{key}: not an argument of StepRewardModel")
-        if step_dim is not None and (
-            isinstance(step_dim, bool) or not isinstance(step_dim, int | np.integer) or step_dim < 1
-        ):
-            raise ConfigurationError(f"step_dim: expected None or an int >= 1, got {step_dim!r}")
+        step_dim = check_int(step_dim, "step_dim", optional=True)
         self.aggregate = aggregate
-        if isinstance(fit_steps, bool) or not isinstance(fit_steps, int) or fit_steps < 1:
-            raise ConfigurationError(f"fit_steps: expected an int >= 1, got {fit_steps!r}")
-        self.fit_steps = int(fit_steps)
+        self.fit_steps = check_int(fit_steps, "fit_steps")
         self._kwargs = dict(kwargs, method=method, n_inducing=n_inducing)
         self._inducing: torch.Tensor | None = None  # (M, p) scaled, frozen between fits
         self._reservoir: np.ndarray | None = None  # (≤ _RESERVOIR, p) raw observed steps
@@ -791,7 +786,7 @@ def _validate_step_state(state: Any, step_dim: int | None) -> dict[str, Any]:
         raise StoreError("state: step aggregate/method not recognised")
     for key in ("n_inducing", "fit_steps"):
         n_ind = step[key]
-        if isinstance(n_ind, bool) or not isinstance(n_ind, int) or n_ind < 1:
+        if not (is_int(n_ind) and n_ind >= 1):
             raise StoreError(f"state: step {key} expected an int >= 1, got {n_ind!r}")
     lengths = step["lengths"]
     if not isinstance(lengths, torch.Tensor) or lengths.ndim != 1 or lengths.is_floating_point():
@@ -822,7 +817,7 @@ def _validate_step_state(state: Any, step_dim: int | None) -> dict[str, Any]:
         raise ShapeError(f"state: step reservoir expected (n, {d})")
     step["reservoir"] = _state_array(step, "reservoir", tuple(res.shape), max_abs=MAX_ABS)
     seen = step["reservoir_seen"]
-    if isinstance(seen, bool) or not isinstance(seen, int) or seen < 0:
+    if not (is_int(seen) and seen >= 0):
         raise StoreError(f"state: step reservoir_seen expected an int >= 0, got {seen!r}")
     clean["step"] = step
     return clean

@@ -29,7 +29,7 @@ from typing import Any
 import numpy as np
 
 from arl_wrappers._atomic import atomic_open
-from arl_wrappers._validation import as_vector, check_finite_scalar, check_range
+from arl_wrappers._validation import as_vector, check_finite_scalar, check_range, is_int
 from arl_wrappers.episode import Episode, as_steps
 from arl_wrappers.errors import (
     ConfigurationError,
@@ -429,7 +429,7 @@ class RatingStore(ComparisonsMixin):
         if row is None:
             return None
         dim = row[2]
-        if isinstance(dim, bool) or not isinstance(dim, int) or dim < 1:
+        if not (is_int(dim) and dim >= 1):
             why = f"{what} is {dim!r}, expected an int >= 1"
             if len(row) == 4:
                 raise self._corrupt_comparison(row[0], self.run_id, row[1], row[3], why)

@@ -21,6 +21,7 @@ from typing import Any
 
 import numpy as np
 
+from arl_wrappers._validation import is_int
 from arl_wrappers.errors import ValueRangeError
 
 __all__ = [
@@ -376,7 +377,7 @@ class _CorruptRow(Exception):
 
 def _parse_outcome(text: Any, dim: Any, what: str = "outcome") -> np.ndarray:
     """The stored outcome JSON ``text`` as a finite ``(dim,)`` float64 vector."""
-    if isinstance(dim, bool) or not isinstance(dim, int) or dim < 1:
+    if not (is_int(dim) and dim >= 1):
         raise _CorruptRow(f"outcome_dim is {dim!r}, expected an int >= 1")
     if not isinstance(text, str):
         raise _CorruptRow(f"{what} is a {type(text).__name__}, expected JSON text")
@@ -407,7 +408,7 @@ def _parse_steps(
     if key is None:
         return None
     for part, value in (("n_steps", n_steps), ("dim", dim)):
-        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        if not (is_int(value) and value >= 1):
             raise _CorruptRow(f"{what} {part} is {value!r}, expected an int >= 1")
     if not isinstance(data, bytes):
         raise _CorruptRow(f"{what} data is a {type(data).__name__}, expected a BLOB")

@@ -19,6 +19,7 @@ import numpy as np
 import torch
 
 from arl_wrappers._optional import optional_imports
+from arl_wrappers._validation import check_int
 
 with optional_imports("torchrl", feature="arl_wrappers.torchrl"):
     from tensordict import TensorDictBase
@@ -188,13 +189,7 @@ class ActiveRewardTransform(Transform):
             self.records_steps = True
             self._step_fn = step_features
             dim = getattr(step_features, "dim", None)
-            if dim is not None and (
-                isinstance(dim, bool) or not isinstance(dim, int | np.integer) or dim < 1
-            ):
-                raise ConfigurationError(
-                    f"step_features: its dim must be None or an int >= 1, got {dim!r}"
-                )
-            self._step_dim = None if dim is None else int(dim)
+            self._step_dim = check_int(dim, "step_features.dim", optional=True)
         else:
             raise ConfigurationError(
                 "step_features: expected a StepFeatures / callable fn(obs, action, next_obs) "

@@ -18,6 +18,7 @@ from types import ModuleType
 from typing import TYPE_CHECKING, Any
 
 from arl_wrappers._optional import require
+from arl_wrappers._validation import check_int
 from arl_wrappers.errors import ConfigurationError, DependencyNotInstalled
 from arl_wrappers.outcomes import OutcomeFn
 from arl_wrappers.torchrl import ActiveRewardTransform, EntryIndex
@@ -44,12 +45,6 @@ _RESERVED = frozenset(
 )
 #: what each remote worker reserves on its node unless ``worker_options`` says otherwise
 DEFAULT_WORKER_OPTIONS: dict[str, Any] = {"num_cpus": 1}
-
-
-def _positive_int(value: Any, name: str) -> int:
-    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-        raise ConfigurationError(f"{name}: expected an int >= 1, got {value!r}")
-    return int(value)
 
 
 class OutcomeEnvFactory:
@@ -82,8 +77,7 @@ class OutcomeEnvFactory:
         seed: int | None = None,
         **transform_kwargs: Any,
     ) -> None:
-        if seed is not None and (isinstance(seed, bool) or not isinstance(seed, int)):
-            raise ConfigurationError(f"seed: expected an int or None, got {seed!r}")
+        seed = check_int(seed, "seed", None, optional=True)
         if not callable(env_maker):
             raise ConfigurationError(
                 f"env_maker: expected a callable returning a TorchRL env, got {env_maker!r}"
@@ -191,9 +185,8 @@ def ray_collector(
     ):
         if value is not None and not isinstance(value, Mapping):
             raise ConfigurationError(f"{name}: expected a dict or None, got {value!r}")
-    if seed is not None and (isinstance(seed, bool) or not isinstance(seed, int)):
-        raise ConfigurationError(f"seed: expected an int or None, got {seed!r}")
-    num_workers = _positive_int(num_workers, "num_workers")
+    seed = check_int(seed, "seed", None, optional=True)
+    num_workers = check_int(num_workers, "num_workers")
     factories = [
         OutcomeEnvFactory(
             env_maker,
@@ -203,9 +196,9 @@ def ray_collector(
         )
         for i in range(num_workers)
     ]
-    frames_per_batch = _positive_int(frames_per_batch, "frames_per_batch")
+    frames_per_batch = check_int(frames_per_batch, "frames_per_batch")
     if total_frames is not None:
-        total_frames = _positive_int(total_frames, "total_frames")
+        total_frames = check_int(total_frames, "total_frames")
     if not isinstance(sync, bool):
         raise ConfigurationError(f"sync: expected True or False, got {sync!r}")
     if sync and frames_per_batch % num_workers:

@@ -3,11 +3,32 @@
 from __future__ import annotations
 
 import gc
+import os
+import shutil
 import sys
+import tempfile
 from collections.abc import Iterator
 
 import pytest
 import torch
+
+#: SB3's ``learn()`` makes a new folder ``SB3-<time>`` in the temp dir for its logger
+#: whenever none was configured (hundreds per test run); the tests, and the example
+#: scripts they start, share one instead, removed at the end.
+_SB3_LOGDIR: str | None = None
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    global _SB3_LOGDIR
+    if "SB3_LOGDIR" not in os.environ:
+        _SB3_LOGDIR = tempfile.mkdtemp(prefix="arl-tests-sb3-")
+        os.environ["SB3_LOGDIR"] = _SB3_LOGDIR
+
+
+def pytest_unconfigure(config: pytest.Config) -> None:
+    if _SB3_LOGDIR is not None:
+        shutil.rmtree(_SB3_LOGDIR, ignore_errors=True)
+        os.environ.pop("SB3_LOGDIR", None)
 
 
 def pytest_sessionfinish(session: pytest.Session, exitstatus: int) -> None:

@@ -291,8 +291,17 @@ def test_web_oracle_refuses_make_kwargs_with_env_factory(ui: Any, tmp_path: Path
 def test_replay_refuses_make_kwargs_with_env_factory(ui: Any, tmp_path: Path) -> None:
     from arl_wrappers.episode import Episode, Replay
 
-    opts = ui.ReplayOptions(env_factory=_factory, make_kwargs={"width": 32})
-    _refused(ConfigurationError, "make_kwargs", lambda: ui.EpisodeRenderer(tmp_path, options=opts))
+    _refused(
+        ConfigurationError,
+        "make_kwargs",
+        lambda: ui.ReplayOptions(env_factory=_factory, make_kwargs={"width": 32}),
+    )
+    opts = ui.ReplayOptions(env_factory=_factory)
+    _refused(
+        ConfigurationError,
+        "make_kwargs",
+        lambda: ui.EpisodeRenderer(tmp_path, options=opts, make_kwargs={"width": 32}),
+    )
     _refused(
         ConfigurationError,
         "make_kwargs",
@@ -320,6 +329,6 @@ def test_replay_refuses_make_kwargs_with_env_factory(ui: Any, tmp_path: Path) ->
     _refused(
         ConfigurationError,
         "make_kwargs",
-        lambda: ui.render_episode(episode, tmp_path / "m", options=opts),
+        lambda: ui.render_episode(episode, tmp_path / "m", options=opts, make_kwargs={"width": 32}),
     )
     assert made == [] and not (tmp_path / "m").exists()

@@ -194,12 +194,19 @@ def test_replace_copies_and_checks() -> None:
 
 
 def test_renderer_options_build_replay_options() -> None:
-    ro = RendererOptions(
-        env_factory=CounterEnv, outcome_fn=final_x, make_kwargs={"w": 1}, frame_skip=4
-    )
+    ro = RendererOptions(env_factory=CounterEnv, outcome_fn=final_x, frame_skip=4)
     assert ro.replay_options == ReplayOptions(
-        env_factory=CounterEnv, outcome_fn=final_x, make_kwargs={"w": 1}, frame_skip=4
+        env_factory=CounterEnv, outcome_fn=final_x, frame_skip=4
     )
+    assert RendererOptions(make_kwargs={"w": 1}).replay_options == ReplayOptions(
+        make_kwargs={"w": 1}
+    )
+    # make_kwargs are the default gym.make factory's: refused next to an env_factory
+    for cls in (RendererOptions, ReplayOptions):
+        with pytest.raises(ConfigurationError, match=r"^make_kwargs: keywords of the default"):
+            cls(env_factory=CounterEnv, make_kwargs={"w": 1})
+    with pytest.raises(ConfigurationError, match=r"^make_kwargs: keywords of the default"):
+        ReplayOptions(env_factory=CounterEnv).replace(make_kwargs={})
     render, _ = merge_options(None, None, {"frame_skip": 2, "port": 5})
     assert render.replay_options.frame_skip == 2
     with pytest.raises(

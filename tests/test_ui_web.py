@@ -571,3 +571,37 @@ def test_arl_ui_refuses_remote_hosts_and_missing_stores(
     assert main(["ui", "--store", str(tmp_path / "missing.db")]) == 2
     assert "no rating store" in capsys.readouterr().err
     assert not (tmp_path / "missing.db").exists()
+
+
+# ------------------------------------------------------------- media folder
+def test_a_temporary_media_folder_is_removed_at_close(tmp_path: Path) -> None:
+    """Without a store file the videos go to a temporary folder; close() removes it,
+    and a folder that was given, or the store's, is kept."""
+    server = RatingServer()
+    media = server.media_dir
+    assert media.is_dir() and media.name.startswith("arl-media-")
+    (media / "clip.mp4").write_bytes(b"\x00" * 8)
+    server.start()
+    server.close()
+    assert not media.exists()
+    server.close()  # a second close is harmless
+
+    oracle = WebOracle(rating_range=(0, 10), print_fn=None)
+    oracle_media = oracle.media_dir
+    assert oracle_media.is_dir()
+    oracle.close()
+    assert not oracle_media.exists()
+
+    given = RatingServer(media_dir=tmp_path / "given")
+    (tmp_path / "given").mkdir()
+    given.close()
+    assert (tmp_path / "given").is_dir()
+    store = RatingStore(tmp_path / "answers.db", run_id="r1")
+    try:
+        stored = RatingServer(store)
+        assert stored.media_dir == tmp_path / "answers-media" / "r1"
+        stored.media_dir.mkdir(parents=True)
+        stored.close()
+        assert stored.media_dir.is_dir()
+    finally:
+        store.close()

@@ -9,7 +9,7 @@ from typing import Any
 
 import numpy as np
 
-from arl_wrappers._validation import check_positive
+from arl_wrappers._validation import check_positive, is_int
 from arl_wrappers.errors import ConfigurationError, ValueRangeError
 
 __all__ = [
@@ -409,7 +409,7 @@ class Method:
                 )
         for key, least in (("warmup_iterations", 0), ("warmup_samples", 2)):
             value = self.options.get(key, least)
-            if isinstance(value, bool) or not isinstance(value, int) or value < least:
+            if not (is_int(value) and value >= least):
                 raise ValueRangeError(
                     f"options[{key!r}]: expected an int >= {least}, got {value!r} {where}"
                 )
@@ -517,7 +517,7 @@ class Experiment:
             ("seeds", 1),
         ):
             value = getattr(self, key)
-            if isinstance(value, bool) or not isinstance(value, int) or value < least:
+            if not (is_int(value) and value >= least):
                 raise ValueRangeError(f"{key}: expected an int >= {least}, got {value!r} {where}")
         check_positive(self.epsilon, "epsilon")
         check_positive(self.noise_std, "noise_std", strict=False)

@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 
 from arl_wrappers._atomic import atomic_open
+from arl_wrappers._validation import check_int, is_int
 from arl_wrappers.errors import StoreError
 from arl_wrappers.experiments.config import (
     MAX_SEED,
@@ -210,9 +211,6 @@ def seed_list(seeds: Any, name: str = "seeds") -> list[int]:
     """
     from arl_wrappers.errors import ValueRangeError
 
-    def is_int(v: Any) -> bool:
-        return isinstance(v, int | np.integer) and not isinstance(v, bool | np.bool_)
-
     if is_int(seeds):
         count = int(seeds)
         if not 1 <= count <= MAX_SEEDS:
@@ -363,8 +361,7 @@ def run_experiment(
     if not isinstance(exp, Experiment):
         raise ConfigurationError(f"exp: expected an Experiment, got {type(exp).__name__}")
     seeds_ = seed_list(exp.seeds if seeds is None else seeds)
-    if isinstance(workers, bool) or not isinstance(workers, int | np.integer) or workers < 1:
-        raise ValueRangeError(f"workers: expected an int >= 1, got {workers!r}")
+    workers = check_int(workers, "workers", error=ValueRangeError)
     labels = [m.label for m in exp.methods]
     if methods is not None:
         if isinstance(methods, str) or not all(isinstance(m, str) for m in methods):

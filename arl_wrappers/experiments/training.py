@@ -388,6 +388,7 @@ def train_sb3(
         import gymnasium as gym
         from stable_baselines3 import PPO
         from stable_baselines3.common.env_util import make_vec_env
+        from stable_baselines3.common.logger import Logger
 
     from arl_wrappers.acquisition import REPSPolicyUpdate
     from arl_wrappers.outcomes import info_final
@@ -418,6 +419,8 @@ def train_sb3(
         policy_kwargs={"log_std_init": float(opts.get("log_std_init", -1.0))},
         device="cpu",
     )
+    # no output, no folder: SB3's default logger makes /tmp/SB3-<time> at every learn()
+    model.set_logger(Logger(folder=None, output_formats=[]))
     eval_env = gym.make(env_id)
     records: list[dict[str, Any]] = []
     for it in range(iterations):

@@ -20,7 +20,13 @@ import numpy as np
 import torch
 from scipy.linalg import solve_triangular
 
-from arl_wrappers._validation import as_matrix, as_vector, check_positive, check_probability
+from arl_wrappers._validation import (
+    as_matrix,
+    as_vector,
+    check_int,
+    check_positive,
+    check_probability,
+)
 from arl_wrappers.errors import ConfigurationError, ShapeError, ValueRangeError
 from arl_wrappers.policy_search.episodic_agent import (
     _M_STEPS,
@@ -29,7 +35,6 @@ from arl_wrappers.policy_search.episodic_agent import (
     _PATH_RATE,
     _Batch,
     _bisect_nu,
-    _check_int,
     _cov_step,
     _EpisodicAgent,
     _interpolate,
@@ -612,7 +617,7 @@ class HiREPS(_EpisodicAgent):
         if contextual:
             raise ConfigurationError("contextual: HiREPS here supports non-contextual tasks only")
         if n_options is not None:
-            n_options = _check_int(n_options, "n_options", 1)
+            n_options = check_int(n_options, "n_options", 1, error=ValueRangeError)
         if isinstance(policy, MixturePolicy):
             if n_options is not None and n_options != policy.n_options:
                 raise ConfigurationError(
@@ -717,7 +722,7 @@ class HiREPS(_EpisodicAgent):
     def _restore_prior(self, saved: dict[str, Any]) -> None:
         super()._restore_prior(saved)
         if "n_options" in saved:  # the initial count (the saved policy may have pruned)
-            self.n_options = _check_int(saved["n_options"], "n_options", 1)
+            self.n_options = check_int(saved["n_options"], "n_options", 1, error=ValueRangeError)
 
     def _extra_state(self) -> dict[str, Any]:
         return {"checked_context": self._checked_context}

@@ -7,14 +7,13 @@ from typing import Any
 
 import torch
 
-from arl_wrappers._validation import check_positive
+from arl_wrappers._validation import check_int, check_positive
 from arl_wrappers.errors import ShapeError, ValueRangeError
 from arl_wrappers.policy_search.reps import (
     DEFAULT_ETA_MIN,
     _as_tensor,
     _check_eta_min,
     _check_finite,
-    _check_iter,
     _eta_vector,
     _kl_var,
     _normalise_rows,
@@ -279,7 +278,7 @@ def _creps_core(
     eps = check_positive(epsilon, "epsilon")
     eta_min_f = _check_eta_min(eta_min)
     tol_f = check_positive(tol, "tol")
-    n_iter = _check_iter(max_iter, "max_iter")
+    n_iter = check_int(max_iter, "max_iter", error=ValueRangeError)
     r, span, const = _normalise_rows(R)
     Fw, T = _whiten_features(F)
     kw = Fw.shape[1]

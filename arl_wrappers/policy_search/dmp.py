@@ -15,7 +15,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-from arl_wrappers._validation import as_matrix, as_vector, check_positive
+from arl_wrappers._validation import as_matrix, as_vector, check_positive, is_int
 from arl_wrappers.errors import ConfigurationError, ShapeError, ValueRangeError
 
 __all__ = ["DMP", "DMPTrajectory"]
@@ -41,7 +41,7 @@ class DMPTrajectory:
 
 
 def _positive_int(value: Any, name: str) -> int:
-    if isinstance(value, bool) or not isinstance(value, int | np.integer):
+    if not is_int(value):
         raise ConfigurationError(f"{name}: expected an int, got {type(value).__name__}")
     if value < 1:
         raise ValueRangeError(f"{name}: expected an int >= 1, got {value}")

@@ -17,7 +17,7 @@ from scipy.linalg import solve_triangular
 from scipy.optimize import brentq
 
 from arl_wrappers._atomic import atomic_open
-from arl_wrappers._validation import as_matrix, as_vector, check_positive
+from arl_wrappers._validation import as_matrix, as_vector, check_int, check_positive
 from arl_wrappers.episode import Episode, Replay
 from arl_wrappers.errors import ConfigurationError, ShapeError, ValueRangeError
 from arl_wrappers.policy_search.logger import make_logger
@@ -49,12 +49,6 @@ class _Batch:
     outcomes: np.ndarray | None
     rewards: np.ndarray
     seeds: list[int] | None = None
-
-
-def _check_int(value: Any, name: str, minimum: int) -> int:
-    if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < minimum:
-        raise ValueRangeError(f"{name}: expected an integer >= {minimum}, got {value!r}")
-    return int(value)
 
 
 def _positive_number(value: Any, name: str, optional: bool = True) -> float | None:
@@ -262,12 +256,12 @@ class _EpisodicAgent:
         self.env = env
         self._dim = None if env is None else _action_dim(env)
         self.epsilon = check_positive(epsilon, "epsilon")
-        self.n_samples = _check_int(n_samples, "n_samples", 2)
+        self.n_samples = check_int(n_samples, "n_samples", 2, error=ValueRangeError)
         self.reward_learner = _check_learner(reward_learner)
         if seed is not None:
-            seed = _check_int(seed, "seed", 0)
+            seed = check_int(seed, "seed", 0, error=ValueRangeError)
         self.seed = seed
-        self.verbose = _check_int(verbose, "verbose", 0)
+        self.verbose = check_int(verbose, "verbose", 0, error=ValueRangeError)
         self.init_std = 1.0 if init_std is None else check_positive(init_std, "init_std")
         self.init_mean = None if init_mean is None else as_vector(init_mean, "init_mean")
         self.rng = np.random.default_rng(seed)
@@ -500,7 +494,7 @@ class _EpisodicAgent:
         Returns:
             ``self``.
         """
-        total = _check_int(total_episodes, "total_episodes", 1)
+        total = check_int(total_episodes, "total_episodes", 1, error=ValueRangeError)
         if callback is not None and not callable(callback):
             raise ConfigurationError(
                 f"callback: expected a callable(locals) -> bool | None, got "

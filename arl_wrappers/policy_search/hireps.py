@@ -61,14 +61,13 @@ from typing import Any
 import numpy as np
 import torch
 
-from arl_wrappers._validation import as_matrix, as_vector, check_positive
+from arl_wrappers._validation import as_matrix, as_vector, check_int, check_positive
 from arl_wrappers.errors import ConfigurationError, ShapeError, ValueRangeError
 from arl_wrappers.policy_search.policies import GaussianPolicy, _saved_chol
 from arl_wrappers.policy_search.reps import (
     DEFAULT_ETA_MIN,
     _as_tensor,
     _check_finite,
-    _check_iter,
     _normalise_rows,
     _rewards_2d,
     _solve_log_eta,
@@ -423,7 +422,7 @@ def _hireps_core(
     eta_min_f = check_positive(eta_min, "eta_min")
     xi_max_f = check_positive(xi_max, "xi_max")
     tol_f = check_positive(tol, "tol")
-    n_iter = _check_iter(max_iter, "max_iter")
+    n_iter = check_int(max_iter, "max_iter", error=ValueRangeError)
     r, span, const = _normalise_rows(R)
     log_eta, xi, conv = _solve_hireps(r, L, eps, kap, math.log(eta_min_f), xi_max_f, tol_f, n_iter)
     eta = torch.exp(log_eta)
@@ -558,7 +557,7 @@ class HiREPSPolicyUpdate(PolicyUpdate):
         self.eta_min = check_positive(eta_min, "eta_min")
         self.xi_max = check_positive(xi_max, "xi_max")
         self.tol = check_positive(tol, "tol")
-        self.max_iter = _check_iter(max_iter, "max_iter")
+        self.max_iter = check_int(max_iter, "max_iter", error=ValueRangeError)
 
     @property
     def n_samples(self) -> int:
@@ -700,10 +699,7 @@ class MixturePolicy:
             rng: NumPy Generator for the means.
             option_cov_scale: c > 0, the option covariance relative to the prior.
         """
-        if isinstance(n_options, bool) or not isinstance(n_options, int | np.integer):
-            raise ValueRangeError(f"n_options: expected an integer >= 1, got {n_options!r}")
-        if n_options < 1:
-            raise ValueRangeError(f"n_options: expected an integer >= 1, got {n_options}")
+        n_options = check_int(n_options, "n_options", error=ValueRangeError)
         c = check_positive(option_cov_scale, "option_cov_scale")
         prior = GaussianPolicy(mean, cov)
         means = prior.sample(int(n_options), rng)
@@ -746,8 +742,7 @@ class MixturePolicy:
 
         With ``return_options`` also the (n,) option indices drawn.
         """
-        if isinstance(n, bool) or not isinstance(n, int | np.integer) or n < 0:
-            raise ValueRangeError(f"n: expected an integer >= 0, got {n!r}")
+        n = check_int(n, "n", 0, error=ValueRangeError)
         if not isinstance(rng, np.random.Generator):
             raise ConfigurationError(
                 f"rng: expected a numpy.random.Generator, got {type(rng).__name__}"

@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 from scipy.linalg import solve_triangular
 
-from arl_wrappers._validation import as_matrix, as_vector, check_positive
+from arl_wrappers._validation import as_matrix, as_vector, check_int, check_positive
 from arl_wrappers.errors import ConfigurationError, ShapeError, ValueRangeError
 
 __all__ = ["GaussianPolicy", "LinearGaussianPolicy", "gaussian_kl"]
@@ -72,12 +72,6 @@ def _check_rng(rng: Any) -> np.random.Generator:
             f"got {type(rng).__name__}"
         )
     return rng
-
-
-def _check_count(n: Any, name: str = "n") -> int:
-    if isinstance(n, bool) or not isinstance(n, int | np.integer) or n < 0:
-        raise ValueRangeError(f"{name}: expected an integer >= 0, got {n!r}")
-    return int(n)
 
 
 def _normalised_weights(weights: Any, n: int) -> np.ndarray:
@@ -237,7 +231,7 @@ class GaussianPolicy:
     # ---------------------------------------------------------------- distribution
     def sample(self, n: int, rng: np.random.Generator) -> np.ndarray:
         """Draw ``n`` parameter vectors, (n, d), from ``rng`` (a NumPy Generator)."""
-        n = _check_count(n)
+        n = check_int(n, "n", 0, error=ValueRangeError)
         rng = _check_rng(rng)
         z = rng.standard_normal((n, self.dim))
         return self._mean[None, :] + z @ self._chol.T

@@ -12,14 +12,13 @@ from typing import Any
 import torch
 
 from arl_wrappers import _parallel
-from arl_wrappers._validation import check_positive
+from arl_wrappers._validation import check_int, check_positive
 from arl_wrappers.errors import ShapeError, ValueRangeError
 from arl_wrappers.policy_search.reps import (
     DEFAULT_ETA_MIN,
     _as_tensor,
     _check_eta_min,
     _check_finite,
-    _check_iter,
     _normalise_rows,
     _solve_log_eta,
     reps_log_weights,
@@ -563,7 +562,7 @@ def reps_rank_one_kl(
     eps = check_positive(epsilon, "epsilon")
     eta_min_f = _check_eta_min(eta_min)
     tol_f = check_positive(tol, "tol")
-    n_iter = _check_iter(max_iter, "max_iter")
+    n_iter = check_int(max_iter, "max_iter", error=ValueRangeError)
     if S.numel() == 0:
         return torch.zeros(S.shape, dtype=mu.dtype, device=mu.device)
     with _parallel.caller_on_one_thread(mu.device.type == "cpu") as threads:
@@ -595,5 +594,5 @@ def rank_one_solver(
         eps,
         _check_eta_min(eta_min),
         check_positive(tol, "tol"),
-        _check_iter(max_iter, "max_iter"),
+        check_int(max_iter, "max_iter", error=ValueRangeError),
     )

@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from arl_wrappers._validation import check_positive
+from arl_wrappers._validation import check_int, check_positive
 from arl_wrappers.errors import ShapeError, ValueRangeError
 
 __all__ = [
@@ -101,12 +101,6 @@ def _normalise_rows(
 def _check_eta_min(eta_min: Any) -> float:
     out = check_positive(eta_min, "eta_min")
     return out
-
-
-def _check_iter(value: Any, name: str) -> int:
-    if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 1:
-        raise ValueRangeError(f"{name}: expected an integer >= 1, got {value!r}")
-    return int(value)
 
 
 # --------------------------------------------------------------------------------------
@@ -309,7 +303,7 @@ def _reps_core(
     eps = check_positive(epsilon, "epsilon")
     eta_min_f = _check_eta_min(eta_min)
     tol_f = check_positive(tol, "tol")
-    n_iter = _check_iter(max_iter, "max_iter")
+    n_iter = check_int(max_iter, "max_iter", error=ValueRangeError)
     B, N = R.shape
     r, span, const = _normalise_rows(R)
     log_eta = torch.zeros(B, dtype=R.dtype, device=R.device)

@@ -41,6 +41,7 @@ import numpy as np
 
 from arl_wrappers._gl import release_gl_import_frames
 from arl_wrappers._optional import require
+from arl_wrappers._validation import check_int
 from arl_wrappers.episode import Episode, Replay, Trajectory
 from arl_wrappers.errors import ConfigurationError, ValueRangeError
 from arl_wrappers.outcomes import OutcomeFn
@@ -116,8 +117,7 @@ class ReplayOptions:
             :func:`restore_mujoco_state`.
         make_kwargs: extra ``gym.make`` keywords for the default factory (e.g.
             ``{"width": 320, "height": 240}``, in pixels, for MuJoCo envs). Not with
-            ``env_factory`` (it would be ignored): :func:`replay_episode`,
-            :func:`render_episode` and :class:`EpisodeRenderer` refuse the pair.
+            ``env_factory`` (it would be ignored): the pair is refused.
         frame_skip: render every ``frame_skip``-th step (an int >= 1; the reset frame
             and the last frame are always rendered).
         atol, rtol: tolerance of the replay check (``|a − b| ≤ atol + rtol·max|b|``,
@@ -142,9 +142,7 @@ class ReplayOptions:
     warn: bool = True
 
     def __post_init__(self) -> None:
-        skip = self.frame_skip
-        if isinstance(skip, bool) or not isinstance(skip, int) or skip < 1:
-            raise ValueRangeError(f"frame_skip: expected an int >= 1, got {skip!r}")
+        check_int(self.frame_skip, "frame_skip", error=ValueRangeError)
         for name in ("env_factory", "outcome_fn", "restore_state"):
             value = getattr(self, name)
             if value is not None and not callable(value):
@@ -160,6 +158,12 @@ class ReplayOptions:
                     f"{self.make_kwargs!r}"
                 )
             object.__setattr__(self, "make_kwargs", dict(self.make_kwargs))  # a copy
+            if self.env_factory is not None:  # only gym.make(replay.env_id, ...) reads them
+                raise ConfigurationError(
+                    "make_kwargs: keywords of the default gym.make factory; with env_factory "
+                    "given they would be ignored (pass them to the env your env_factory "
+                    "makes, or leave env_factory out)"
+                )
 
     def replace(self, **changes: Any) -> ReplayOptions:
         """A copy with ``changes`` (field name → value), validated again."""
@@ -200,20 +204,6 @@ class ReplayKeywords(TypedDict, total=False):
 
 
 _REPLAY_FIELDS = frozenset(f.name for f in dataclasses.fields(ReplayOptions))
-
-
-def _check_factory_options(options: ReplayOptions) -> ReplayOptions:
-    """``options``; refuses ``make_kwargs`` next to ``env_factory`` (it would be ignored).
-
-    Only the default factory (``gym.make(replay.env_id, ...)``) uses ``make_kwargs``.
-    """
-    if options.env_factory is not None and options.make_kwargs is not None:
-        raise ConfigurationError(
-            "make_kwargs: keywords of the default gym.make factory; with env_factory "
-            "given they would be ignored (pass them to the env your env_factory makes, "
-            "or leave env_factory out)"
-        )
-    return options
 
 
 def _merge_group(given: Any, cls: type[Any], name: str, keywords: Mapping[str, Any]) -> Any:
@@ -513,7 +503,7 @@ def replay_episode(
     """
     if env_factory is not None:
         option_keywords["env_factory"] = env_factory
-    opts = _check_factory_options(ReplayOptions.merged(options, option_keywords))
+    opts = ReplayOptions.merged(options, option_keywords)
     replay = _replay_handle(episode, opts.warn)
     actions = list(replay.actions)
     ensure_headless_gl()
@@ -791,9 +781,7 @@ def render_episode(
     Returns:
         A :class:`RenderedEpisode` (paths, frame count and shape, replay check).
     """
-    opts = _check_factory_options(
-        ReplayOptions.merged(options, option_keywords, caller="render_episode")
-    )
+    opts = ReplayOptions.merged(options, option_keywords, caller="render_episode")
     fmts = _check_formats(formats)
     folder = Path(media_dir)
     folder.mkdir(parents=True, exist_ok=True)
@@ -907,14 +895,14 @@ class EpisodeRenderer:
 
     @property
     def options(self) -> ReplayOptions:
-        """The :class:`ReplayOptions` (set: checked, ``make_kwargs`` not with ``env_factory``)."""
+        """The :class:`ReplayOptions` (set: checked to be one)."""
         return self._options
 
     @options.setter
     def options(self, value: ReplayOptions) -> None:
         if not isinstance(value, ReplayOptions):
             raise ConfigurationError(f"options: expected a ReplayOptions, got {value!r}")
-        self._options = _check_factory_options(value)
+        self._options = value
 
     def render(self, episode: Episode) -> RenderedEpisode | None:
         """Render ``episode`` (or return its earlier result); None without a replay."""

@@ -45,16 +45,19 @@ import contextlib
 import logging
 import os
 import secrets
+import shutil
 import socket
 import tempfile
 import threading
 import time
+import weakref
 from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Protocol
 from urllib.parse import quote, urlencode
 
 from arl_wrappers._optional import optional_imports
+from arl_wrappers._validation import check_int
 from arl_wrappers.errors import ARLError, ConfigurationError
 from arl_wrappers.store import RatingRecord, RatingStore
 from arl_wrappers.ui._http import (
@@ -156,7 +159,9 @@ class RatingServer:
     Args:
         store: the :class:`RatingStore` (or None: the ratings page is empty). Read
             at each request, so the ratings of a running training process show up.
-        media_dir: the only folder the ``/media/`` route serves files from.
+        media_dir: the only folder the ``/media/`` route serves files from; default
+            ``<store folder>/<store stem>-media/<run_id>``, or, with no store file, a
+            temporary folder that :meth:`close` removes.
         host: address to bind; must be a loopback address unless ``allow_remote``.
         port: TCP port; 0 picks a free one (see :attr:`port` after :meth:`start`).
         token: the access token of a single rater (named ``"web"``); default
@@ -197,15 +202,7 @@ class RatingServer:
         max_body_bytes: int = MAX_BODY_BYTES,
         raters: Mapping[str, str] | None = None,
     ) -> None:
-        if (
-            isinstance(max_body_bytes, bool)
-            or not isinstance(max_body_bytes, int)
-            or max_body_bytes < MIN_BODY_BYTES
-        ):
-            raise ConfigurationError(
-                f"max_body_bytes: expected an int >= {MIN_BODY_BYTES} (bytes), got "
-                f"{max_body_bytes!r}"
-            )
+        max_body_bytes = check_int(max_body_bytes, "max_body_bytes", MIN_BODY_BYTES)
         if not isinstance(host, str) or not host:
             raise ConfigurationError(f"host: expected a host name or address, got {host!r}")
         self.loopback = is_loopback_host(host)
@@ -214,8 +211,7 @@ class RatingServer:
                 f"host: {host!r} is not a loopback address; the rating page listens on "
                 "127.0.0.1 only unless you pass allow_remote=True (--allow-remote)"
             )
-        if isinstance(port, bool) or not isinstance(port, int) or not 0 <= port <= 65535:
-            raise ConfigurationError(f"port: expected an int in [0, 65535], got {port!r}")
+        port = check_int(port, "port", 0, 65535)
         if raters is None:
             if token is None:
                 token = secrets.token_urlsafe(24)
@@ -229,6 +225,12 @@ class RatingServer:
             raise ConfigurationError("token: expected one of the raters' tokens (or None)")
         self.store = store
         self.media_dir = Path(media_dir) if media_dir is not None else default_media_dir(store)
+        # a temporary folder (no media_dir, no store file) is this server's to remove
+        self._temporary_media = media_dir is None and (
+            store is None or not isinstance(store.path, Path)
+        )
+        if self._temporary_media:  # also when the server is dropped without close()
+            weakref.finalize(self, shutil.rmtree, self.media_dir, True)
         self.default_run = default_run
         self.host = host
         self.port = port
@@ -321,7 +323,11 @@ class RatingServer:
         return self.url
 
     def close(self) -> None:
-        """Stop serving (waits up to a few seconds for the thread)."""
+        """Stop serving (waits up to a few seconds for the thread).
+
+        A temporary media folder (made because neither ``media_dir`` nor a store file
+        was given) is removed with its videos, as the in-memory answers go with it.
+        """
         if self._server is not None:
             self._server.should_exit = True
         if self._thread is not None:
@@ -330,6 +336,8 @@ class RatingServer:
             with contextlib.suppress(OSError):
                 self._socket.close()
         self._server = self._thread = self._socket = None
+        if self._temporary_media:
+            shutil.rmtree(self.media_dir, ignore_errors=True)
 
     def __enter__(self) -> RatingServer:
         self.start()

@@ -61,7 +61,7 @@ from arl_wrappers.ui.options import (
     ServerOptions,
     merge_options,
 )
-from arl_wrappers.ui.replay import EpisodeRenderer, RenderedEpisode, _check_factory_options
+from arl_wrappers.ui.replay import EpisodeRenderer, RenderedEpisode
 from arl_wrappers.ui.server import RatingServer
 
 __all__ = ["WebOracle"]
@@ -113,7 +113,8 @@ class WebOracle(Oracle, ComparisonOracle):
             (``host``, ``port``, ``token``, ``allow_remote``, ``title``,
             ``max_body_bytes``, ``open_browser``; see :class:`RatingServer`).
         media_dir: the run's media folder (videos are written and served only
-            here); default :func:`~arl_wrappers.ui.server.default_media_dir` of the store.
+            here); default :func:`~arl_wrappers.ui.server.default_media_dir` of the store
+            (without a store file: a temporary folder that :meth:`close` removes).
         outcome_names: names of the outcome features, shown next to their values.
         show_prediction: show the reward model's posterior mean ± latent std of
             the episode(s) (off by default: it may anchor the rater).
@@ -179,8 +180,6 @@ class WebOracle(Oracle, ComparisonOracle):
                     "given they would be ignored (leave renderer_options out and configure "
                     "the renderer itself)"
                 )
-        else:  # the default renderer's options, checked before the server starts
-            _check_factory_options(render_opts.replay_options)
         checked = check_range(rating_range, "rating_range")
         if checked is None:
             raise ConfigurationError("rating_range: the rating page needs a (low, high) range")

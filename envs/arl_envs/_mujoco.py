@@ -32,7 +32,7 @@ with optional_imports("envs", feature="arl_envs (the paper's MuJoCo tasks)"):
     from mujoco import rollout as _rollout
 
 from arl_wrappers._gl import release_gl_import_frames
-from arl_wrappers._validation import as_matrix, as_vector
+from arl_wrappers._validation import as_matrix, as_vector, check_int
 from arl_wrappers.errors import ConfigurationError, DependencyNotInstalled, ShapeError
 from arl_wrappers.policy_search.episodic import EpisodicDMPEnv
 
@@ -123,10 +123,8 @@ class BatchRollout:
     """
 
     def __init__(self, model: mujoco.MjModel, *, n_threads: int = 1, chunk: int = 1024) -> None:
-        if isinstance(n_threads, bool) or not isinstance(n_threads, int) or n_threads < 1:
-            raise ConfigurationError(f"n_threads: expected an int >= 1, got {n_threads!r}")
-        if isinstance(chunk, bool) or not isinstance(chunk, int) or chunk < 1:
-            raise ConfigurationError(f"chunk: expected an int >= 1, got {chunk!r}")
+        n_threads = check_int(n_threads, "n_threads")
+        chunk = check_int(chunk, "chunk")
         self.model = model
         self.n_threads = n_threads
         self.chunk = chunk
@@ -217,9 +215,7 @@ class OffscreenRenderer:
         height: int = 480,
         camera: str | int | None = None,
     ) -> None:
-        for name, v in (("width", width), ("height", height)):
-            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-                raise ConfigurationError(f"{name}: expected an int >= 1, got {v!r}")
+        width, height = check_int(width, "width"), check_int(height, "height")
         if width > model.vis.global_.offwidth or height > model.vis.global_.offheight:
             raise ConfigurationError(
                 f"width, height: at most {model.vis.global_.offwidth} x "

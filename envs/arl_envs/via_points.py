@@ -88,7 +88,7 @@ from arl_envs._mujoco import (
     MujocoStepEnv,
     mjcf_preamble,
 )
-from arl_wrappers._validation import as_matrix, as_vector, check_positive
+from arl_wrappers._validation import as_matrix, as_vector, check_int, check_positive
 from arl_wrappers.errors import ConfigurationError, ShapeError, ValueRangeError
 from arl_wrappers.policy_search.dmp import DMP
 
@@ -599,8 +599,7 @@ def imperfect_demonstrations(
     Raises:
         ValueRangeError: bad ``n`` / offsets; ConfigurationError: bad ``n_via_points``.
     """
-    if isinstance(n, bool) or not isinstance(n, int | np.integer) or n < 1:
-        raise ValueRangeError(f"n: expected an int >= 1, got {n!r}")
+    n = check_int(n, "n", error=ValueRangeError)
     hi = check_positive(max_offset, "max_offset")
     lo = check_positive(min_offset, "min_offset", strict=False)
     if not lo < hi:
