@@ -197,6 +197,19 @@ def test_reps_refuses_mean_epsilon_with_an_m_step_that_ignores_it(m_step: str) -
     assert REPS(_Bandit(), m_step="decoupled", mean_epsilon=0.1).mean_epsilon == 0.1
 
 
+@pytest.mark.parametrize("m_step", ["ml", "trust_region"])
+def test_reps_refuses_a_cov_epsilon_the_m_step_ignores(m_step: str) -> None:
+    env = _Bandit()
+    message = _refused(
+        ConfigurationError, "cov_epsilon", lambda: REPS(env, m_step=m_step, cov_epsilon=0.3)
+    )
+    assert repr(m_step) in message
+    assert env.steps == 0
+    assert REPS(_Bandit(), m_step=m_step, cov_epsilon=0.1).cov_epsilon == 0.1  # the default
+    for bounded in ("adaptive", "decoupled"):
+        assert REPS(_Bandit(), m_step=bounded, cov_epsilon=0.3).cov_epsilon == 0.3
+
+
 def test_saved_agents_still_load(tmp_path: Path) -> None:
     """load() passes the saved policy; the saved prior settings come back as attributes."""
     agent = HiREPS(_Bandit(), n_samples=20, n_options=6, init_std=2.0, p_min=0.2, seed=0)
@@ -218,8 +231,19 @@ def test_saved_agents_still_load(tmp_path: Path) -> None:
     ml.save(tmp_path / "ml.json")
     doc = json.loads((tmp_path / "ml.json").read_text())
     doc["config"]["mean_epsilon"] = 0.3
+    doc["config"]["cov_epsilon"] = 0.25  # and a cov_epsilon it ignored
     (tmp_path / "ml.json").write_text(json.dumps(doc))
-    assert REPS.load(tmp_path / "ml.json").m_step == "ml"
+    back_ml = REPS.load(tmp_path / "ml.json")
+    assert (back_ml.m_step, back_ml.mean_epsilon, back_ml.cov_epsilon) == ("ml", None, 0.1)
+    # an adaptive file loaded with m_step="ml": its bounds are dropped, not refused
+    bounded = REPS(_Bandit(), n_samples=10, cov_epsilon=0.25, mean_epsilon=0.3, seed=0)
+    bounded.save(tmp_path / "ad.json")
+    as_ml = REPS.load(tmp_path / "ad.json", m_step="ml")
+    assert (as_ml.m_step, as_ml.mean_epsilon, as_ml.cov_epsilon) == ("ml", None, 0.1)
+    kept = REPS.load(tmp_path / "ad.json")
+    assert (kept.m_step, kept.mean_epsilon, kept.cov_epsilon) == ("adaptive", 0.3, 0.25)
+    with pytest.raises(ConfigurationError, match="^cov_epsilon:"):
+        REPS.load(tmp_path / "ad.json", m_step="ml", cov_epsilon=0.25)  # given: refused
 
 
 # --------------------------------------------------------------------------------------

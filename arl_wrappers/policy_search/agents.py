@@ -71,8 +71,11 @@ __all__ = [
 ]
 
 
-#: the m_steps that bound the mean step by ``mean_epsilon`` (the others ignore it)
-_MEAN_EPSILON_M_STEPS = ("decoupled", "adaptive")
+#: the m_steps that bound the mean step by ``mean_epsilon`` and the covariance step by
+#: ``cov_epsilon`` (the others ignore both)
+_BOUNDED_M_STEPS = ("decoupled", "adaptive")
+#: the default ``cov_epsilon`` (nats)
+_DEFAULT_COV_EPSILON = 0.1
 
 
 def _check_no_prior(policy: Any, init_mean: Any, init_std: Any) -> None:
@@ -120,6 +123,7 @@ class REPS(_EpisodicAgent):
             covariance part of the step, ``KL(N(mu, Sigma_new) || N(mu, Sigma_old))``.
             The default 0.1 keeps REPS exploring when the optimum lies many standard
             deviations from the initial mean (``benchmarks/reps_exploration.py``).
+            Another value is refused with the other m_steps (which would ignore it).
         mean_epsilon: ``m_step="adaptive"/"decoupled"``: bound (nats, > 0) on the mean
             part, ``0.5 (mu_new - mu_old)^T Sigma_old^-1 (mu_new - mu_old)`` (for C-REPS
             averaged over the sampled contexts); None (default): the ML mean. Refused
@@ -162,7 +166,7 @@ class REPS(_EpisodicAgent):
         contextual: bool | None = None,
         value_features: str | Callable[[Any], Any] = "quadratic",
         m_step: str = "adaptive",
-        cov_epsilon: float = 0.1,
+        cov_epsilon: float = _DEFAULT_COV_EPSILON,
         mean_epsilon: float | None = None,
         entropy_rate: float | None = None,
         min_std: float | None = None,
@@ -201,13 +205,18 @@ class REPS(_EpisodicAgent):
         if m_step not in _M_STEPS:
             raise ConfigurationError(f"m_step: expected one of {_M_STEPS}, got {m_step!r}")
         self.m_step = m_step
-        if mean_epsilon is not None and m_step not in _MEAN_EPSILON_M_STEPS:
+        if mean_epsilon is not None and m_step not in _BOUNDED_M_STEPS:
             raise ConfigurationError(
                 f"mean_epsilon: bounds the mean step of m_step='adaptive'/'decoupled' only; "
                 f"m_step={m_step!r} would ignore it (leave mean_epsilon out)"
             )
         cov_eps = _positive_number(cov_epsilon, "cov_epsilon", optional=False)
         assert cov_eps is not None
+        if cov_eps != _DEFAULT_COV_EPSILON and m_step not in _BOUNDED_M_STEPS:
+            raise ConfigurationError(
+                f"cov_epsilon: bounds the covariance step of m_step='adaptive'/'decoupled' "
+                f"only; m_step={m_step!r} would ignore it (leave cov_epsilon out)"
+            )
         self.cov_epsilon: float = cov_eps
         self.mean_epsilon = _positive_number(mean_epsilon, "mean_epsilon")
         self.entropy_rate = _positive_number(entropy_rate, "entropy_rate")
@@ -512,22 +521,23 @@ class REPS(_EpisodicAgent):
             with open(os.fspath(path)) as fh:
                 saved = json.load(fh).get("config", {})
             saved_vf = saved.get("value_features", "quadratic")
-            saved_mean_eps, saved_m_step = saved.get("mean_epsilon"), saved.get("m_step")
+            saved_m_step = saved.get("m_step")
+            saved_eps = {key: saved.get(key) for key in ("mean_epsilon", "cov_epsilon")}
         except (OSError, json.JSONDecodeError, AttributeError):
-            saved_vf, saved_mean_eps, saved_m_step = "quadratic", None, None
+            saved_vf, saved_m_step, saved_eps = "quadratic", None, {}
         if saved_vf is None and "value_features" not in overrides:
             raise ConfigurationError(
                 "value_features: the agent was saved with a callable value_features; pass it "
                 "again to load()"
             )
-        if (
-            saved_mean_eps is not None
-            and "mean_epsilon" not in overrides
-            and overrides.get("m_step", saved_m_step) not in (None, *_MEAN_EPSILON_M_STEPS)
-        ):
-            # a saved mean_epsilon that this m_step ignores (a file from before it was
-            # refused, or m_step overridden): drop it rather than refuse the file
-            overrides = {**overrides, "mean_epsilon": None}
+        if overrides.get("m_step", saved_m_step) not in (None, *_BOUNDED_M_STEPS):
+            # a saved mean_epsilon / cov_epsilon that this m_step ignores (a file from
+            # before they were refused, or m_step overridden): drop them, not the file
+            unused = {"mean_epsilon": None, "cov_epsilon": _DEFAULT_COV_EPSILON}
+            for key, default in unused.items():
+                value = saved_eps.get(key)
+                if value is not None and value != default and key not in overrides:
+                    overrides = {**overrides, key: default}
         return super().load(path, env=env, reward_learner=reward_learner, **overrides)
 
 
