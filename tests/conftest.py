@@ -12,23 +12,26 @@ from collections.abc import Iterator
 import pytest
 import torch
 
-#: SB3's ``learn()`` makes a new folder ``SB3-<time>`` in the temp dir for its logger
-#: whenever none was configured (hundreds per test run); the tests, and the example
-#: scripts they start, share one instead, removed at the end.
-_SB3_LOGDIR: str | None = None
+#: One temporary folder for what libraries write to /tmp by default, removed at the end:
+#: SB3's ``learn()`` makes a new folder ``SB3-<time>`` for its logger whenever none was
+#: configured (hundreds per test run), and a local Ray keeps every session under
+#: ``/tmp/ray``. The tests, and the example scripts they start, use this one instead.
+_TEST_TMP: str | None = None
 
 
 def pytest_configure(config: pytest.Config) -> None:
-    global _SB3_LOGDIR
-    if "SB3_LOGDIR" not in os.environ:
-        _SB3_LOGDIR = tempfile.mkdtemp(prefix="arl-tests-sb3-")
-        os.environ["SB3_LOGDIR"] = _SB3_LOGDIR
+    global _TEST_TMP
+    _TEST_TMP = tempfile.mkdtemp(prefix="arl-tests-")  # short: Ray's socket paths fit
+    os.environ.setdefault("SB3_LOGDIR", os.path.join(_TEST_TMP, "sb3"))
+    os.environ.setdefault("RAY_TMPDIR", _TEST_TMP)
 
 
 def pytest_unconfigure(config: pytest.Config) -> None:
-    if _SB3_LOGDIR is not None:
-        shutil.rmtree(_SB3_LOGDIR, ignore_errors=True)
-        os.environ.pop("SB3_LOGDIR", None)
+    if _TEST_TMP is not None:
+        for key in ("SB3_LOGDIR", "RAY_TMPDIR"):
+            if os.environ.get(key, "").startswith(_TEST_TMP):
+                del os.environ[key]
+        shutil.rmtree(_TEST_TMP, ignore_errors=True)
 
 
 def pytest_sessionfinish(session: pytest.Session, exitstatus: int) -> None:

@@ -4,10 +4,8 @@ workers, trainer-side relabel with a live learner and its store, policy weights 
 from __future__ import annotations
 
 import functools
-import shutil
 import subprocess
 import sys
-import tempfile
 import warnings
 from collections.abc import Iterator
 from pathlib import Path
@@ -42,23 +40,17 @@ PENDULUM = functools.partial(GymEnv, "Pendulum-v1", max_episode_steps=HORIZON)
 
 @pytest.fixture(scope="module")
 def ray_cluster() -> Iterator[object]:
-    """A local Ray instance with 2 CPUs for this module's tests.
-
-    Its session files go to a short temporary folder removed afterwards (Ray's default,
-    /tmp/ray, keeps every session; a short path keeps its sockets' names in bounds).
-    """
+    """A local Ray instance with 2 CPUs for this module's tests."""
     ray = pytest.importorskip(
         "ray", reason="ray is not installed (pip install -e '.[ray]'): no Ray cluster to test"
     )
     if ray.is_initialized():  # pragma: no cover - another module's leftover
         ray.shutdown()
-    temp = tempfile.mkdtemp(prefix="arl-ray-")
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, _temp_dir=temp)
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
     try:
         yield ray
     finally:
         ray.shutdown()
-        shutil.rmtree(temp, ignore_errors=True)
 
 
 def _pendulum_return(obs: torch.Tensor, action: torch.Tensor) -> float:
