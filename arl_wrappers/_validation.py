@@ -196,9 +196,11 @@ def check_int(
     """
     if optional and value is None:
         return None
-    low_ok = minimum is None or (is_int(value) and value >= minimum)
-    high_ok = maximum is None or (is_int(value) and value <= maximum)
-    if not (is_int(value) and low_ok and high_ok):
+    if not (
+        is_int(value)
+        and (minimum is None or value >= minimum)
+        and (maximum is None or value <= maximum)
+    ):
         if minimum is not None and maximum is not None:
             want = f"an int in [{minimum}, {maximum}]"
         elif minimum is not None:

@@ -667,7 +667,7 @@ class QuantizedRater(SimulatedRater):
         levels = check_int(levels, "levels", 2, error=ValueRangeError)
         super().__init__(reward_fn, noise_std, seed, rating_range, False, name=name)
         assert self.rating_range is not None
-        self.levels = int(levels)
+        self.levels = levels
         self.grid = np.linspace(*self.rating_range, self.levels)
 
     def _finish(self, value: float) -> float:

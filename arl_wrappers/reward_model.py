@@ -504,17 +504,17 @@ class GPRewardModel(Scaling, Fitting, Answers):
         self.device = _check_device(device)
         hyperpriors = _check_hyperpriors(hyperpriors)
         self.optimizer = optimizer
-        self.outcome_dim = int(outcome_dim)
+        self.outcome_dim = outcome_dim
         self.standardize = standardize
         self.scale_outcomes = scale_outcomes
         self.noise_floor = noise_floor
-        self.n_restarts = int(n_restarts)
-        self.max_iter = int(max_iter)
-        self.seed = int(seed)
+        self.n_restarts = n_restarts
+        self.max_iter = max_iter
+        self.seed = seed
         self.method = method
-        self.n_inducing = int(n_inducing)
-        self.max_exact = int(max_exact)
-        self.fit_ratings = int(fit_ratings)
+        self.n_inducing = n_inducing
+        self.max_exact = max_exact
+        self.fit_ratings = fit_ratings
         self.dtype = torch.float64
 
         d = self.outcome_dim
