@@ -158,12 +158,15 @@ class Answers:
         lab = check_labels(labels, "labels", length=len(a))
         names = _rater_names(raters, len(a), "raters")
         self._check_inducing(names, comparisons=True)  # type: ignore[attr-defined]
-        if observe:
+        from arl_wrappers._validation import check_flag  # (as GPRewardModel.add)
+
+        if check_flag(observe, "observe"):
             self._stats.merge(self._rows(a))  # type: ignore[attr-defined]
             self._stats.merge(self._rows(b))  # type: ignore[attr-defined]
         idx = self._register_raters(names)
-        self._ca = a if self._ca is None else self.concat_inputs(self._ca, a)  # type: ignore[attr-defined]
-        self._cb = b if self._cb is None else self.concat_inputs(self._cb, b)  # type: ignore[attr-defined]
+        # a copy: as_outcomes may return the caller's own tensor
+        self._ca = a.clone() if self._ca is None else self.concat_inputs(self._ca, a)  # type: ignore[attr-defined]
+        self._cb = b.clone() if self._cb is None else self.concat_inputs(self._cb, b)  # type: ignore[attr-defined]
         self._cl = torch.cat([self._cl, torch.as_tensor(lab, dtype=self.dtype, device=self.device)])
         self._cr = torch.cat([self._cr, idx])
         if not self._fitted:  # type: ignore[attr-defined]
@@ -193,8 +196,10 @@ class Answers:
         )
         targets, noises = self._pseudo_sites()
         new = self._copy()  # type: ignore[attr-defined]
-        new._ca = a if self._ca is None else self.concat_inputs(self._ca, a)  # type: ignore[attr-defined]
-        new._cb = b if self._cb is None else self.concat_inputs(self._cb, b)  # type: ignore[attr-defined]
+        if not new._rater_list:  # no answers yet: the new comparisons are the default rater's
+            new._register_raters([_DEFAULT_RATER])
+        new._ca = a.clone() if self._ca is None else self.concat_inputs(self._ca, a)  # type: ignore[attr-defined]
+        new._cb = b.clone() if self._cb is None else self.concat_inputs(self._cb, b)  # type: ignore[attr-defined]
         new._cl = torch.cat([self._cl, lab])
         ref = self._reference()
         new._cr = torch.cat([self._cr, self._cr.new_full((len(a),), 0 if ref is None else ref)])
@@ -206,9 +211,22 @@ class Answers:
 
     def difference_moments(self, outcomes_a: Any, outcomes_b: Any) -> tuple[torch.Tensor, ...]:
         """Posterior mean and latent variance of f(a) − f(b) ``(c,)`` (rating units), and
-        the comparison noise β_c (rating units²) of the reference rater."""
-        n = len(outcomes_a)
-        post = self.posterior(self.concat_inputs(outcomes_a, outcomes_b))  # type: ignore[attr-defined]
+        the comparison noise β_c (rating units²) of the reference rater.
+
+        Args:
+            outcomes_a, outcomes_b: ``(c, d)`` outcomes (a step model: c episodes each),
+                checked as every method taking outcomes does.
+
+        Raises:
+            ShapeError, ValueRangeError: naming ``outcomes_a`` or ``outcomes_b`` (also
+                when their numbers of rows differ).
+        """
+        a = self.as_outcomes(outcomes_a, "outcomes_a")  # type: ignore[attr-defined]
+        b = self.as_outcomes(outcomes_b, "outcomes_b")  # type: ignore[attr-defined]
+        if len(a) != len(b):
+            raise ShapeError(f"outcomes_b: expected {len(a)} rows like outcomes_a, got {len(b)}")
+        n = len(a)
+        post = self.posterior(self.concat_inputs(a, b))  # type: ignore[attr-defined]
         idx = torch.arange(n, device=self.device)
         cov_ab = post.covariance_pairs(idx, idx + n)
         mean = post.mean[:n] - post.mean[n:]
@@ -232,6 +250,22 @@ class Answers:
                     self._rp[key] = torch.cat([self._rp[key], v])
         lookup = {n: i for i, n in enumerate(self._rater_list)}
         return torch.tensor([lookup[n] for n in names], dtype=torch.long, device=self.device)
+
+    def _sync_reference_noise(self) -> None:
+        """Give the reference rater's slot the likelihood's noise (called whenever that
+        noise is set outside the general fit: the simple fit, ``set_hyperparameters``,
+        a restored state). Without it the slot kept the noise of the moment the rater
+        was first seen, and the first comparison, a second rater's first answer, or a
+        fantasised comparison changed the posterior of every rating."""
+        if not hasattr(self, "_rp") or not len(self._r):
+            return
+        ref = self._group(int(self._r[0]))
+        noise = self._rp["noise"]
+        if ref >= len(noise):  # raters not restored yet (a state being applied)
+            return
+        value = self._likelihood.noise.detach().reshape(1).to(noise)  # type: ignore[attr-defined]
+        index = torch.tensor([ref], device=noise.device)
+        self._rp = {**self._rp, "noise": noise.index_put((index,), value)}
 
     def _group(self, rater: int) -> int:
         """The parameter slot of a rater (all share slot 0 when pooled)."""
@@ -602,6 +636,8 @@ class Answers:
             None if frozen is None else tuple(torch.as_tensor(t).to(**kw) for t in frozen)
         )  # type: ignore[assignment]
         self._mode = None
+        if not self._general():  # states saved before the sync may hold a stale slot
+            self._sync_reference_noise()
 
 
 def _detach_sites(sites: laplace.Sites) -> laplace.Sites:
@@ -614,8 +650,30 @@ def _detach_sites(sites: laplace.Sites) -> laplace.Sites:
     )
 
 
-def check_answers_state(state: Any, n_ratings: int, dim: int) -> dict[str, Any] | None:
-    """Check the ``answers`` entry of a model state (None when absent)."""
+def check_answers_state(
+    state: Any, n_ratings: int, dim: int, *, episodes: bool = False
+) -> dict[str, Any] | None:
+    """Check the ``answers`` entry of a model state (None when absent).
+
+    Args:
+        state: the entry, from :meth:`Answers._answers_state` (or a file).
+        n_ratings: m, the ratings of the state (``rating_raters`` has m entries).
+        dim: d, the outcome (a step model: step-feature) dimension.
+        episodes: a step model's state: ``comp_a``/``comp_b`` hold ``features``
+            ``(S, d)`` and ``lengths`` ``(c,)`` (ints >= 1 adding up to S); else
+            ``features`` ``(c, d)`` only.
+
+    With c comparisons (``labels`` ``(c,)``): ``comp_a``/``comp_b`` have c rows
+    (episodes) of finite values with ``|value| <= MAX_ABS``, and ``frozen`` is None or
+    two finite ``(c,)`` float tensors (site targets, site noises > 0).
+
+    Raises:
+        StoreError, ShapeError, ValueRangeError: each message starting with ``state``.
+    """
+    from arl_wrappers._validation import check_max_abs
+    from arl_wrappers.errors import ValueRangeError
+    from arl_wrappers.model_state import MAX_ABS
+
     if state is None:
         return None
     keys = {
@@ -636,6 +694,8 @@ def check_answers_state(state: Any, n_ratings: int, dim: int) -> dict[str, Any] 
     raters = state["raters"]
     if not isinstance(raters, list) or not all(isinstance(r, str) for r in raters):
         raise StoreError("state: answers raters expected a list of names")
+    if len(set(raters)) != len(raters):
+        raise StoreError(f"state: answers raters expected distinct names, got {raters!r}")
     n_r = len(raters)
     rr = state["rating_raters"]
     if not isinstance(rr, torch.Tensor) or rr.shape != (n_ratings,) or rr.is_floating_point():
@@ -662,15 +722,79 @@ def check_answers_state(state: Any, n_ratings: int, dim: int) -> dict[str, Any] 
             raise ShapeError(f"state: answers {key} expected ({n_r},) finite values")
         if key != "rater_offset" and bool((v <= 0).any()):
             raise StoreError(f"state: answers {key} expected values > 0")
+    packed_keys = {"features", "lengths"} if episodes else {"features"}
     for key in ("comp_a", "comp_b"):
         packed = state[key]
         if c == 0:
             if packed is not None:
                 raise StoreError(f"state: answers {key} expected None without comparisons")
             continue
-        if not isinstance(packed, Mapping) or not isinstance(packed.get("features"), torch.Tensor):
-            raise StoreError(f"state: answers {key} expected packed inputs")
+        if (
+            not isinstance(packed, Mapping)
+            or set(packed) != packed_keys
+            or not isinstance(packed["features"], torch.Tensor)
+        ):
+            raise StoreError(
+                f"state: answers {key} expected packed inputs with the keys "
+                + ", ".join(sorted(packed_keys))
+            )
         f = packed["features"]
-        if f.ndim != 2 or f.shape[1] != dim or not bool(torch.isfinite(f).all()):
-            raise ShapeError(f"state: answers {key} expected finite (·, {dim}) features")
+        if not f.is_floating_point():
+            raise StoreError(f"state: answers {key} features expected floats, got {f.dtype}")
+        rows = c
+        if episodes:
+            lengths = packed["lengths"]
+            if (
+                not isinstance(lengths, torch.Tensor)
+                or lengths.is_floating_point()
+                or lengths.is_complex()
+                or lengths.dtype == torch.bool
+            ):
+                raise StoreError(f"state: answers {key} lengths expected an integer tensor")
+            if tuple(lengths.shape) != (c,):
+                raise ShapeError(
+                    f"state: answers {key} lengths expected shape ({c},), "
+                    f"got {tuple(lengths.shape)}"
+                )
+            if bool((lengths < 1).any()):
+                raise ValueRangeError(
+                    f"state: answers {key} lengths expected values >= 1, got {int(lengths.min())}"
+                )
+            rows = int(lengths.sum())
+        if tuple(f.shape) != (rows, dim):
+            what = f"{rows} rows (the steps its lengths add up to)" if episodes else f"{rows} rows"
+            raise ShapeError(
+                f"state: answers {key} features expected shape ({rows}, {dim}), {what}, "
+                f"got {tuple(f.shape)}"
+            )
+        if not bool(torch.isfinite(f).all()):
+            raise ValueRangeError(
+                f"state: answers {key} features expected finite values, got NaN/inf entries"
+            )
+        check_max_abs(f.detach().cpu().numpy(), f"state: answers {key} features", MAX_ABS)
+    frozen = state["frozen"]
+    if frozen is not None:
+        if (
+            not isinstance(frozen, list | tuple)
+            or len(frozen) != 2
+            or not all(isinstance(t, torch.Tensor) for t in frozen)
+        ):
+            raise StoreError(
+                "state: answers frozen expected None or two tensors (site targets, site "
+                f"noises), got {type(frozen).__name__}"
+            )
+        for part, t in zip(("targets", "noises"), frozen, strict=True):
+            if not t.is_floating_point() or tuple(t.shape) != (c,):
+                raise ShapeError(
+                    f"state: answers frozen {part} expected ({c},) floats, got "
+                    f"{t.dtype} of shape {tuple(t.shape)}"
+                )
+            if not bool(torch.isfinite(t).all()):
+                raise ValueRangeError(
+                    f"state: answers frozen {part} expected finite values, got NaN/inf entries"
+                )
+        if c and bool((frozen[1] <= 0).any()):
+            raise ValueRangeError(
+                f"state: answers frozen noises expected values > 0, got {float(frozen[1].min()):g}"
+            )
     return dict(state)

@@ -128,6 +128,7 @@ class Scaling:
             kern.outputscale = torch.as_tensor(outputscale, dtype=self.dtype).clamp(1.0001e-6, 1e6)
             floor = self.noise_floor * 1.0001
             self._likelihood.noise = torch.as_tensor(max(float(noise), floor), dtype=self.dtype)
+        self._sync_reference_noise()  # type: ignore[attr-defined]
         self._cache = None
 
     def _internal(self) -> tuple[torch.Tensor, float, float]:

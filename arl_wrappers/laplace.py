@@ -190,20 +190,23 @@ _GH_POINTS = 64
 def moment_matched_site(
     mean: torch.Tensor,
     var: torch.Tensor,
-    noise: torch.Tensor,
+    noise: torch.Tensor | float,
     label: torch.Tensor,
     delta: torch.Tensor | float = 0.0,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """The Gaussian site of one comparison answer given the predictive N(mean, var) of u.
 
     Matches the first two moments of N(u; mean, var) · p(label | u) (assumed-density
-    filtering, one EP step); closed form for labels 0 and 1, Gauss–Hermite for 0.5.
+    filtering, one EP step); closed form for labels 0 and 1, adaptive Gauss–Hermite for
+    0.5 (:func:`_tie_moments`). ``noise`` and ``delta``: ``(n,)`` or scalars.
 
     Returns:
         ``(target, site_noise, new_mean)``, each ``(n,)``: a Gaussian observation
         ``target`` of u with variance ``site_noise`` moves u's mean to ``new_mean``.
     """
-    delta = torch.as_tensor(delta, dtype=mean.dtype, device=mean.device)
+    kw = {"dtype": mean.dtype, "device": mean.device}
+    delta = torch.as_tensor(delta, **kw).expand_as(mean)
+    noise = torch.as_tensor(noise, **kw).expand_as(mean)
     s = (noise + var).sqrt()
     z = (mean + delta) / s
     _, grad, curv = probit_terms(z, label)
@@ -211,14 +214,7 @@ def moment_matched_site(
     new_var = var - var * var * curv / (s * s)
     half = label == 0.5
     if bool(half.any()):
-        x, wts = _hermite(mean.dtype, mean.device)
-        pts = mean[:, None] + var.sqrt()[:, None] * x[None, :]  # (n, G)
-        zz = (pts + delta.expand_as(mean)[:, None]) / noise.sqrt()[:, None]
-        logp, _, _ = probit_terms(zz, label[:, None].expand_as(zz))
-        lw = logp + torch.log(wts)[None, :]
-        p = torch.softmax(lw, dim=1)
-        m1 = (p * pts).sum(1)
-        m2 = (p * (pts - m1[:, None]) ** 2).sum(1)
+        m1, m2 = _tie_moments(mean, var, noise, delta)
         new_mean = torch.where(half, m1, new_mean)
         new_var = torch.where(half, m2, new_var)
     new_var = torch.minimum(new_var, var * (1.0 - 1e-12)).clamp_min(var * 1e-12)
@@ -226,6 +222,41 @@ def moment_matched_site(
     site_noise = 1.0 / tau
     target = (new_mean / new_var - mean / var) / tau
     return target, site_noise, new_mean
+
+
+def _tie_moments(
+    mean: torch.Tensor, var: torch.Tensor, noise: torch.Tensor, delta: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Mean and variance ``(n,), (n,)`` of N(u; mean, var) · √(Φ(z) Φ(−z)), z = (u + δ)/√noise.
+
+    No closed form: Gauss–Hermite centred on the tilted density's mode and scaled by
+    its curvature there (adaptive quadrature). Nodes spread over the prior N(mean, var)
+    miss the tilted mass when √noise ≪ √var (its width is about √noise).
+    """
+    half = torch.full_like(mean, 0.5)
+    c = noise.sqrt()
+    # start: N(mean, var) times the tie likelihood's Gaussian fit at its peak u = −δ
+    # (curvature 2/(π noise) there); the log density is concave, Newton converges
+    w_peak = 2.0 / (math.pi * noise)
+    u = (mean / var - delta * w_peak) / (1.0 / var + w_peak)
+    for _ in range(50):
+        _, g, h = probit_terms((u + delta) / c, half)
+        step = (g / c - (u - mean) / var) / (1.0 / var + h / noise)
+        u = u + step
+        if bool((step.abs() <= 1e-13 * (1.0 + u.abs())).all()):
+            break
+    _, _, h = probit_terms((u + delta) / c, half)
+    sd = (1.0 / var + h / noise).rsqrt()
+    x, wts = _hermite(mean.dtype, mean.device)
+    pts = u[:, None] + sd[:, None] * x[None, :]  # (n, G)
+    zz = (pts + delta[:, None]) / c[:, None]
+    logp, _, _ = probit_terms(zz, torch.full_like(zz, 0.5))
+    # density / N(x; 0, 1) at the nodes, as log weights
+    lw = logp - 0.5 * (pts - mean[:, None]) ** 2 / var[:, None] + 0.5 * x[None, :] ** 2
+    p = torch.softmax(lw + torch.log(wts)[None, :], dim=1)
+    m1 = (p * pts).sum(1)
+    m2 = (p * (pts - m1[:, None]) ** 2).sum(1)
+    return m1, m2
 
 
 def _hermite(dtype: torch.dtype, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:

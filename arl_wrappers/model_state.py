@@ -134,10 +134,14 @@ def _state_number(state: Mapping[str, Any], key: str) -> float:
     return check_finite_scalar(value, f"state: {key}")
 
 
-def validate_state(state: Any, outcome_dim: int | None) -> dict[str, Any]:
+def validate_state(
+    state: Any, outcome_dim: int | None, *, episodes: bool = False
+) -> dict[str, Any]:
     """Check a :meth:`GPRewardModel.state_dict` completely; return it with clean values.
 
-    ``outcome_dim`` None takes it from ``state["config"]``. Raises StoreError (format,
+    ``outcome_dim`` None takes it from ``state["config"]``; ``episodes``: a step
+    model's state, whose compared inputs are episodes (see
+    :func:`~arl_wrappers.answers.check_answers_state`). Raises StoreError (format,
     keys, types), ShapeError (shapes against ``outcome_dim``) or ValueRangeError
     (NaN/inf, ranges), each message starting with ``state``.
     """
@@ -208,7 +212,7 @@ def validate_state(state: Any, outcome_dim: int | None) -> dict[str, Any]:
             )
         out[key] = v
     m_ratings = int(out["train_y"].shape[0])
-    answers = check_answers_state(state.get("answers"), m_ratings, d)
+    answers = check_answers_state(state.get("answers"), m_ratings, d, episodes=episodes)
     if answers is not None:
         out["answers"] = answers
     return out

@@ -164,7 +164,7 @@ class RandomPairs(PairAcquisition):
         return f"RandomPairs(threshold={self.threshold}, seed={self.seed})"
 
 
-_GH = np.polynomial.hermite_e.hermegauss(32)
+_GH = np.polynomial.hermite_e.hermegauss(64)
 
 
 def _entropy(p: torch.Tensor) -> torch.Tensor:
@@ -173,19 +173,36 @@ def _entropy(p: torch.Tensor) -> torch.Tensor:
     return -(p * q.log() + (1.0 - p) * r.log())
 
 
+def _answer_entropy(z: torch.Tensor) -> torch.Tensor:
+    """H(Φ(z)) in nats, accurate in the tails (through Φ(−|z|); H is even in z)."""
+    p = torch.special.ndtr(-z.abs()).clamp_min(1e-300)
+    return -(p * p.log() + (1.0 - p) * torch.log1p(-p))
+
+
 class PairInfoGain(PairAcquisition):
     """Expected information gain of the answer about f (mutual information, as APReL).
 
-    I = H(Φ(μ_h/√(2β_c + v))) − E_h H(Φ(h/√(2β_c))) with h ~ N(μ_h, v), the
-    expectation by 32-point Gauss–Hermite quadrature; nats.
+    I = H(Φ(μ_h/√(2β_c + v))) − E_h H(Φ(h/√(2β_c))) with h ~ N(μ_h, v), nats. The
+    expectation by 64-point Gauss–Hermite over whichever factor is narrower: h's
+    normal when √v ≤ √(2β_c), else the answer's entropy, a bump of width √(2β_c)
+    at h = 0 (nodes spread over h's normal step over it when v is large).
     """
 
     def _score(self, mean: torch.Tensor, var: torch.Tensor, noise: float) -> torch.Tensor:
-        x = torch.as_tensor(_GH[0], dtype=mean.dtype, device=mean.device)
-        w = torch.as_tensor(_GH[1] / _GH[1].sum(), dtype=mean.dtype, device=mean.device)
+        kw = {"dtype": mean.dtype, "device": mean.device}
+        x = torch.as_tensor(_GH[0], **kw)
+        w = torch.as_tensor(_GH[1] / _GH[1].sum(), **kw)
+        c = math.sqrt(noise)
+        sd = var.sqrt()
         marginal = torch.special.ndtr(mean / (noise + var).sqrt())
-        h = mean[:, None] + var.sqrt()[:, None] * x[None, :]
-        cond = _entropy(torch.special.ndtr(h / math.sqrt(noise))) @ w
+        h = mean[:, None] + sd[:, None] * x[None, :]
+        over_h = _answer_entropy(h / c) @ w
+        # ∫ N(cz; μ, v) H(Φ(z)) c dz = E_{z~N(0,1)}[H(Φ(z)) (c/√v) e^{z²/2 − (cz − μ)²/(2v)}]
+        v = var.clamp_min(1e-300)[:, None]
+        log_ratio = 0.5 * x[None, :] ** 2 - (c * x[None, :] - mean[:, None]) ** 2 / (2.0 * v)
+        ratio = torch.exp(log_ratio + math.log(c) - 0.5 * v.log())
+        over_bump = (_answer_entropy(x)[None, :] * ratio) @ w
+        cond = torch.where(sd <= c, over_h, over_bump)
         return (_entropy(marginal) - cond).clamp_min(0.0)
 
     def __repr__(self) -> str:

@@ -21,7 +21,14 @@ from botorch.models.gpytorch import GPyTorchModel
 
 from arl_wrappers import _parallel
 from arl_wrappers._atomic import atomic_write
-from arl_wrappers._validation import as_matrix, as_vector, check_int, check_positive, is_int
+from arl_wrappers._validation import (
+    as_matrix,
+    as_vector,
+    check_flag,
+    check_int,
+    check_positive,
+    is_int,
+)
 from arl_wrappers.answers import Answers, _rater_names
 from arl_wrappers.errors import (
     ARLError,
@@ -61,6 +68,37 @@ _SCALING_DEFAULTS = {
     "fit_ratings": 1000,
     "ard": True,
 }
+#: the configuration a state's numbers depend on: a state saved under another is refused
+#: by load_state_dict (the scaling of outcomes and ratings, the noise floor, one or d
+#: lengthscales, how raters' parameters and comparison noises are slotted)
+_STATE_CONFIG = (
+    "standardize",
+    "scale_outcomes",
+    "noise_floor",
+    "ard",
+    "rater_model",
+    "tie_comparison_noise",
+)
+#: every configuration a state writes only where it differs from these defaults
+_OPTIONAL_CONFIG = {
+    "rater_model": "affine",
+    "comparison_noise": 1.0,
+    "tie_comparison_noise": True,
+    **_SCALING_DEFAULTS,
+}
+
+
+def _plain(value: Any) -> Any:
+    """A configuration value with tuples as lists and NumPy scalars as Python ones
+    (to compare a state's config, as saved and read back, with a model's)."""
+    if isinstance(value, Mapping):
+        return {str(k): _plain(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_plain(v) for v in value]
+    if isinstance(value, np.generic):
+        return value.item()
+    return value
+
 
 #: Largest ``noise_floor`` (internal units). The internal outputscale is bounded by
 #: 1e6, so a floor of 1e12 already makes every rating noise 1e6 times the largest
@@ -655,12 +693,13 @@ class GPRewardModel(Scaling, Fitting, Answers):
         Raises:
             ShapeError, ValueRangeError: naming ``outcomes`` or ``ratings``, before
                 anything (data, statistics, transforms) is changed.
+            ConfigurationError: naming ``raters`` or ``observe`` (True or False only).
         """
         x = self.as_outcomes(outcomes)
         y = self._as_ratings(ratings, x.shape[0])
         names = _rater_names(raters, len(y), "raters")
         self._check_inducing(names)
-        if observe:
+        if check_flag(observe, "observe"):
             self._stats.merge(self._rows(x))
         self._r = torch.cat([self._r, self._register_raters(names)])
         self._x = self.concat_inputs(self._x, x)
@@ -934,17 +973,7 @@ class GPRewardModel(Scaling, Fitting, Answers):
         ls, os_, noise = self._internal()
         state: dict[str, Any] = {
             "format_version": _FORMAT_VERSION,
-            "config": {
-                "outcome_dim": self.outcome_dim,
-                "standardize": self.standardize,
-                "scale_outcomes": self.scale_outcomes,
-                "noise_floor": self.noise_floor,
-                "n_restarts": self.n_restarts,
-                "max_iter": self.max_iter,
-                "seed": self.seed,
-                "optimizer": self.optimizer,
-                "hyperpriors": {k: list(v) for k, v in self.hyperpriors.items()} or None,
-            },
+            "config": self._config(),
             "train_x": self._train_x_state(),
             "train_y": self._y.cpu(),
             "stats_count": self._stats.count,
@@ -959,39 +988,78 @@ class GPRewardModel(Scaling, Fitting, Answers):
             "outputscale": os_,
             "noise": noise,
         }
-        if self.rater_model != "affine":
-            state["config"]["rater_model"] = self.rater_model
-        if self.comparison_noise_init != 1.0:
-            state["config"]["comparison_noise"] = self.comparison_noise_init
-        if not self.tie_comparison_noise:
-            state["config"]["tie_comparison_noise"] = False
-        for key, default in _SCALING_DEFAULTS.items():
-            if getattr(self, key) != default:
-                state["config"][key] = getattr(self, key)
         answers = self._answers_state()
         if answers is not None:
             state["answers"] = answers
         return state
+
+    def _config(self) -> dict[str, Any]:
+        """The constructor arguments a state records (``state["config"]``); the keys
+        of :data:`_OPTIONAL_CONFIG` only when they differ from their defaults."""
+        config: dict[str, Any] = {
+            "outcome_dim": self.outcome_dim,
+            "standardize": self.standardize,
+            "scale_outcomes": self.scale_outcomes,
+            "noise_floor": self.noise_floor,
+            "n_restarts": self.n_restarts,
+            "max_iter": self.max_iter,
+            "seed": self.seed,
+            "optimizer": self.optimizer,
+            "hyperpriors": {k: list(v) for k, v in self.hyperpriors.items()} or None,
+        }
+        own = {
+            "rater_model": self.rater_model,
+            "comparison_noise": self.comparison_noise_init,
+            "tie_comparison_noise": self.tie_comparison_noise,
+            **{key: getattr(self, key) for key in _SCALING_DEFAULTS},
+        }
+        for key, value in own.items():
+            if value != _OPTIONAL_CONFIG[key]:
+                config[key] = value
+        return config
+
+    def _check_config(self, state: Mapping[str, Any]) -> None:
+        """Refuse a (checked) state saved under a configuration that changes what its
+        numbers mean (:data:`_STATE_CONFIG`: internal units, the kernel's lengthscales,
+        the raters' parameters). Settings of later fits and of the posterior's
+        computation (seed, restarts, hyper-priors, method, ...) may differ.
+
+        Raises:
+            StoreError: naming the first differing key, e.g. ``state: config
+                standardize is False, the model's is True``.
+        """
+        theirs, mine = dict(state["config"]), self._config()
+        for key in _STATE_CONFIG:
+            value = theirs.get(key, _OPTIONAL_CONFIG.get(key))
+            own = mine.get(key, _OPTIONAL_CONFIG.get(key))
+            if _plain(value) != _plain(own):
+                raise StoreError(f"state: config {key} is {value!r}, the model's is {own!r}")
 
     def _train_x_state(self) -> torch.Tensor:
         """The rated inputs as one CPU tensor of the state (the outcomes here)."""
         return self._x.cpu()
 
     def load_state_dict(self, state: Mapping[str, Any]) -> None:
-        """Restore from :meth:`state_dict` (its ``config`` must match ``outcome_dim``).
+        """Restore from :meth:`state_dict` of a model of this configuration.
 
         The whole state is checked before anything is replaced: format version, keys,
         shapes against ``outcome_dim``, finite values within ``MAX_ABS``, positive
-        scales and hyper-parameters, a non-negative count.
+        scales and hyper-parameters, a non-negative count, and a ``config`` whose
+        entries that the numbers depend on (``standardize``, ``scale_outcomes``,
+        ``noise_floor``, ``ard``, ``rater_model``, ``tie_comparison_noise``) equal this
+        model's (:meth:`load` builds the model from the state's own config).
 
         Raises:
-            StoreError: not a state of this format (type, version, keys).
+            StoreError: not a state of this format (type, version, keys), or one saved
+                under another configuration (naming the differing key).
             ShapeError: arrays whose shapes do not fit ``outcome_dim``.
             ValueRangeError: NaN/inf, out-of-range or non-positive values.
 
         Every message starts with ``state``; the model is unchanged then.
         """
-        self._restore(_validate_state(state, self.outcome_dim))
+        clean = _validate_state(state, self.outcome_dim)
+        self._check_config(clean)
+        self._restore(clean)
 
     def _restore(self, state: Mapping[str, Any]) -> None:
         """Apply a state (from :meth:`state_dict` or checked by ``_validate_state``)."""

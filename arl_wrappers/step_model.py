@@ -10,14 +10,14 @@ on it unchanged; the per-step reward is the posterior mean of f at ψ_t.
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from typing import Any
 
 import gpytorch
 import numpy as np
 import torch
 
-from arl_wrappers._validation import check_int, check_max_abs, is_int
+from arl_wrappers._validation import _to_numpy, check_int, check_max_abs, is_int
 from arl_wrappers.errors import (
     ConfigurationError,
     NotFittedError,
@@ -31,6 +31,7 @@ from arl_wrappers.reward_model import (
     _SCALING_DEFAULTS,
     MAX_ABS,
     METHODS,
+    GPPosterior,
     GPRewardModel,
     _ExactGP,
 )
@@ -221,6 +222,7 @@ class StepRewardModel(GPRewardModel):
         self._reservoir: np.ndarray | None = None  # (≤ _RESERVOIR, p) raw observed steps
         self._reservoir_seen = 0
         self._step_cache: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None
+        self._prior_model: StepRewardModel | None = None  # answers queries while p is unknown
         self.outcome_dim = None  # type: ignore[assignment]
         if step_dim is not None:
             self._build(int(step_dim))
@@ -240,6 +242,7 @@ class StepRewardModel(GPRewardModel):
         self._inducing = None
         self._reservoir = np.empty((0, p))
         self._reservoir_seen = 0
+        self._prior_model = None
 
     @property
     def step_dim(self) -> int | None:
@@ -263,13 +266,121 @@ class StepRewardModel(GPRewardModel):
     def _make_gp(self, d: int) -> _ExactGP:
         return _StepGP(self._likelihood, d, (1e-3, 1e3))
 
+    # ------------------------------------------------- p from the first episodes
+    def _twin(self, p: int) -> StepRewardModel:
+        """A fresh model of this configuration built for step dimension ``p``."""
+        return type(self)(p, aggregate=self.aggregate, fit_steps=self.fit_steps, **self._kwargs)
+
+    def _fix_dim(self, outcomes: Any, name: str, call: Callable[[StepRewardModel], None]) -> None:
+        """With p unknown, build the model for the p of ``outcomes`` once ``call`` passed.
+
+        ``call`` (the whole add/observe) runs first on a fresh model of this
+        configuration built for p, so every check of it (each naming its argument) has
+        passed before this model is built; a refused call leaves p unknown.
+        """
+        if self.outcome_dim is not None:
+            return
+        p = int(self.as_outcomes(outcomes, name).features.shape[1])
+        call(self._twin(p))
+        self._build(p)
+
+    def _prior(self, inputs: Any, name: str, steps: bool = False) -> StepRewardModel:
+        """What answers a query while p is unknown: this model as it would be once
+        built for the p of ``inputs`` (checked here, naming ``name``), without data and
+        with the default hyper-parameters (so the prior, as GPRewardModel answers before
+        any data). This model stays unbuilt: a query does not fix p. Cached per p."""
+        batch = self._steps(inputs, name) if steps else self.as_outcomes(inputs, name)
+        p = int(batch.features.shape[1])
+        if self._prior_model is None or self._prior_model.outcome_dim != p:
+            self._prior_model = self._twin(p)
+        return self._prior_model
+
+    def add(self, outcomes: Any, ratings: Any, observe: bool = True, raters: Any = None) -> None:
+        """As :meth:`GPRewardModel.add`; with ``step_dim`` None the first accepted
+        episodes fix p (a refused call leaves it unknown)."""
+        self._fix_dim(outcomes, "outcomes", lambda m: m.add(outcomes, ratings, observe, raters))
+        super().add(outcomes, ratings, observe, raters)
+
+    def add_comparisons(
+        self,
+        outcomes_a: Any,
+        outcomes_b: Any,
+        labels: Any,
+        raters: Any = None,
+        observe: bool = True,
+    ) -> None:
+        """As :meth:`GPRewardModel.add_comparisons` (episodes); with ``step_dim`` None
+        the first accepted episodes fix p (a refused call leaves it unknown)."""
+        self._fix_dim(
+            outcomes_a,
+            "outcomes_a",
+            lambda m: m.add_comparisons(outcomes_a, outcomes_b, labels, raters, observe),
+        )
+        super().add_comparisons(outcomes_a, outcomes_b, labels, raters, observe)
+
+    def observe(self, outcomes: Any) -> None:
+        """As :meth:`GPRewardModel.observe` (episodes); with ``step_dim`` None the first
+        accepted episodes fix p (a refused call leaves it unknown)."""
+        self._fix_dim(outcomes, "outcomes", lambda m: m.observe(outcomes))
+        super().observe(outcomes)
+
+    def predict(
+        self, outcomes: Any, observation_noise: bool = False
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """As :meth:`GPRewardModel.predict`: ``(mean, std)``, two ``(N,)`` tensors for N
+        episodes (the prior while p is unknown; the model stays unbuilt)."""
+        if self.outcome_dim is None:
+            return self._prior(outcomes, "outcomes").predict(outcomes, observation_noise)
+        return super().predict(outcomes, observation_noise)
+
+    def mean(self, outcomes: Any) -> torch.Tensor:
+        """As :meth:`GPRewardModel.mean` ``(N,)`` (the prior while p is unknown)."""
+        if self.outcome_dim is None:
+            return self._prior(outcomes, "outcomes").mean(outcomes)
+        return super().mean(outcomes)
+
+    def posterior(
+        self,
+        outcomes: Any,
+        threads: int | None = None,
+        scratch: dict[str, Any] | None = None,
+    ) -> GPPosterior:
+        """As :meth:`GPRewardModel.posterior` (the prior while p is unknown)."""
+        if self.outcome_dim is None:
+            return self._prior(outcomes, "outcomes").posterior(outcomes, threads, scratch)
+        return super().posterior(outcomes, threads, scratch)
+
+    def condition(self, outcomes: Any, ratings: Any) -> GPRewardModel:
+        """As :meth:`GPRewardModel.condition` (while p is unknown: the prior conditioned,
+        a new model built for p; this one stays unbuilt)."""
+        if self.outcome_dim is None:
+            return self._prior(outcomes, "outcomes").condition(outcomes, ratings)
+        return super().condition(outcomes, ratings)
+
+    def condition_comparisons(self, outcomes_a: Any, outcomes_b: Any, labels: Any) -> Any:
+        """As :meth:`GPRewardModel.condition_comparisons` (while p is unknown: the prior
+        conditioned, a new model built for p; this one stays unbuilt)."""
+        if self.outcome_dim is None:
+            prior = self._prior(outcomes_a, "outcomes_a")
+            return prior.condition_comparisons(outcomes_a, outcomes_b, labels)
+        return super().condition_comparisons(outcomes_a, outcomes_b, labels)
+
+    def difference_moments(self, outcomes_a: Any, outcomes_b: Any) -> tuple[torch.Tensor, ...]:
+        """As :meth:`GPRewardModel.difference_moments` ``(c,)`` (the prior's while p is
+        unknown)."""
+        if self.outcome_dim is None:
+            return self._prior(outcomes_a, "outcomes_a").difference_moments(outcomes_a, outcomes_b)
+        return super().difference_moments(outcomes_a, outcomes_b)
+
     # ------------------------------------------------------------------ inputs
     def as_outcomes(self, outcomes: Any, name: str = "outcomes") -> StepBatch:  # type: ignore[override]
         """Check ``outcomes`` as episodes of step features; return a :class:`StepBatch`.
 
         Accepts a :class:`StepBatch`, a list of ``(T_i, p)`` arrays, one ``(T, p)`` array
-        (one episode) or a ``(N, T, p)`` array. Builds the model on the first input
-        when ``step_dim`` was None.
+        (one episode) or a ``(N, T, p)`` array, of real numbers (strings, complex
+        numbers and None are refused as in GPRewardModel). It never builds the model:
+        with ``step_dim`` None any p >= 1 passes here, and :meth:`add`,
+        :meth:`add_comparisons` and :meth:`observe` fix p once all their checks pass.
 
         Raises:
             ShapeError, ValueRangeError: naming ``name``.
@@ -278,6 +389,10 @@ class StepRewardModel(GPRewardModel):
             batch = outcomes
             if batch.features.ndim != 2 or len(batch) == 0:
                 raise ValueRangeError(f"{name}: expected at least one episode")
+            if batch.features.is_complex():
+                raise ValueRangeError(
+                    f"{name}: expected real numbers, got {batch.features.dtype} step features"
+                )
             feats = batch.features.detach().to(device=self.device, dtype=self.dtype)
             self._check_features(feats, name)
             lengths = batch.lengths.to(device=self.device, dtype=torch.long)
@@ -302,12 +417,7 @@ class StepRewardModel(GPRewardModel):
             raise ValueRangeError(f"{name}: expected at least one episode, got none")
         parts = []
         for i, ep in enumerate(episodes):
-            if isinstance(ep, torch.Tensor):
-                ep = ep.detach().cpu().numpy()
-            try:
-                a = np.asarray(ep, dtype=np.float64)
-            except (TypeError, ValueError) as exc:
-                raise ValueRangeError(f"{name}: episode {i} is not numeric: {exc}") from exc
+            a = _to_numpy(ep, f"{name}: episode {i}")  # refuses strings, complex, None
             if a.ndim != 2 or a.shape[0] < 1:
                 raise ShapeError(f"{name}: episode {i} expected shape (T >= 1, p), got {a.shape}")
             parts.append(a)
@@ -320,12 +430,12 @@ class StepRewardModel(GPRewardModel):
         return self._weighted(StepBatch(feats, lengths))
 
     def _check_features(self, feats: torch.Tensor, name: str) -> None:
+        """Check ``(S, p)`` step features: p (any p >= 1 while unknown), finite, bounded."""
         p = int(feats.shape[1])
         if self.outcome_dim is None:
             if p < 1:
                 raise ShapeError(f"{name}: expected step features of at least one entry")
-            self._build(p)
-        if p != self.outcome_dim:
+        elif p != self.outcome_dim:
             raise ShapeError(
                 f"{name}: expected step features of {self.outcome_dim} entries, got {p}"
             )
@@ -346,12 +456,7 @@ class StepRewardModel(GPRewardModel):
         """``(S, p)`` steps as S one-step episodes of weight 1 (f itself)."""
         if isinstance(features, StepBatch):
             features = features.features
-        if isinstance(features, torch.Tensor):
-            features = features.detach().cpu().numpy()
-        try:
-            arr = torch.as_tensor(np.asarray(features, dtype=np.float64), dtype=self.dtype)
-        except (TypeError, ValueError) as exc:
-            raise ValueRangeError(f"{name}: expected numeric step features: {exc}") from exc
+        arr = torch.as_tensor(_to_numpy(features, name), dtype=self.dtype)
         if arr.ndim == 1:
             arr = arr[None, :]
         if arr.ndim != 2 or arr.shape[0] == 0:
@@ -624,7 +729,12 @@ class StepRewardModel(GPRewardModel):
         :meth:`_refresh_transforms`): with ``aggregate="sum"`` an episode's step means add
         up to its predicted rating :meth:`mean`, with ``"mean"`` they average to it. With
         comparisons only (no rating), it is the posterior mean the comparisons give.
+
+        While p is unknown it is the prior's (c = 0 at every step); the model stays
+        unbuilt.
         """
+        if self.outcome_dim is None:
+            return self._prior(features, "features", steps=True).step_mean(features)
         steps = self._steps(features)
         out = torch.full((len(steps),), self._y_mean, dtype=self.dtype, device=self.device)
         if self.n_ratings == 0 and self.n_comparisons == 0:  # the prior: c at every step
@@ -683,7 +793,11 @@ class StepRewardModel(GPRewardModel):
             One ``(T_i,)`` float64 array per episode. With ``aggregate="sum"`` each adds
             up to the episode's predicted rating :meth:`mean`; with ``"mean"`` their
             average is.
+
+        While p is unknown they are the prior's; the model stays unbuilt.
         """
+        if self.outcome_dim is None:
+            return self._prior(episodes, "episodes").step_rewards(episodes)
         batch = self.as_outcomes(episodes, "episodes")
         r = self.step_mean(batch.features).cpu().numpy()
         out = [part.copy() for part in np.split(r, np.cumsum(batch.lengths.tolist())[:-1])]
@@ -715,8 +829,6 @@ class StepRewardModel(GPRewardModel):
         if self.outcome_dim is None:
             raise NotFittedError("state_dict: the model has seen no episodes yet")
         state = super().state_dict()
-        for key in _SCALING_DEFAULTS:  # kept in the step part
-            state["config"].pop(key, None)
         state["step"] = {
             "aggregate": self.aggregate,
             "method": self.method,
@@ -729,8 +841,25 @@ class StepRewardModel(GPRewardModel):
         }
         return state
 
+    def _config(self) -> dict[str, Any]:
+        """GPRewardModel's config without the scaling keys (``method`` and
+        ``n_inducing`` are kept in the state's ``step`` part, with ``fit_steps``)."""
+        config = super()._config()
+        for key in _SCALING_DEFAULTS:
+            config.pop(key, None)
+        return config
+
     def load_state_dict(self, state: Mapping[str, Any]) -> None:
-        self._restore(_validate_step_state(state, self.outcome_dim))
+        """Restore from :meth:`state_dict` of a model of this configuration (checked as
+        :meth:`GPRewardModel.load_state_dict`; a model with ``step_dim`` None takes the
+        state's). The model is unchanged when it raises.
+
+        Raises:
+            StoreError, ShapeError, ValueRangeError: each message starting with ``state``.
+        """
+        clean = _validate_step_state(state, self.outcome_dim)
+        self._check_config(clean)
+        self._restore(clean)
 
     def _restore(self, state: Mapping[str, Any]) -> None:
         step = state["step"]
@@ -784,6 +913,12 @@ def _validate_step_state(state: Any, step_dim: int | None) -> dict[str, Any]:
         )
     if step["aggregate"] not in _AGGREGATES or step["method"] not in METHODS:
         raise StoreError("state: step aggregate/method not recognised")
+    cfg = state.get("config")
+    if isinstance(cfg, Mapping) and any(key in cfg for key in _SCALING_DEFAULTS):
+        raise StoreError(
+            "state: config expected none of the keys "
+            f"{sorted(_SCALING_DEFAULTS)} (a step model keeps method and n_inducing in step)"
+        )
     for key in ("n_inducing", "fit_steps"):
         n_ind = step[key]
         if not (is_int(n_ind) and n_ind >= 1):
@@ -803,7 +938,7 @@ def _validate_step_state(state: Any, step_dim: int | None) -> dict[str, Any]:
     # the base checks see one row per rating: the episodes' first steps
     probe = dict(rest)
     probe["train_x"] = x[:0] if x.shape[0] == 0 else x[torch.cumsum(lengths, 0) - lengths]
-    clean = _validate_state(probe, step_dim)
+    clean = _validate_state(probe, step_dim, episodes=True)
     d = int(clean["config"]["outcome_dim"])
     clean["train_x"] = _state_array(rest, "train_x", (int(x.shape[0]), d), max_abs=MAX_ABS)
     for key in ("inducing",):

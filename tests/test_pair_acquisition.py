@@ -62,6 +62,28 @@ def test_batched_pair_epd_equals_the_naive_loop(step):
     assert float(naive.max()) > 1e-3  # the scores carry signal
 
 
+def _h2(p):
+    p = min(max(p, 1e-300), 1 - 1e-16)
+    return -(p * math.log(p) + (1 - p) * math.log(1 - p))
+
+
+def _info_gain_by_quad(mu: float, sd: float, noise: float) -> float:
+    """I(mu, sd; 2β_c = noise) by adaptive quadrature, breakpoints at the two peaks."""
+    c = math.sqrt(noise)
+    marg = _h2(stats.norm.cdf(mu / math.sqrt(noise + sd**2)))
+    lo, hi = min(mu - 12 * sd, -12 * c), max(mu + 12 * sd, 12 * c)
+    cond, _ = integrate.quad(
+        lambda h: stats.norm.pdf(h, mu, sd) * _h2(stats.norm.cdf(h / c)),
+        lo,
+        hi,
+        points=sorted({0.0, mu}),
+        limit=1000,
+        epsabs=1e-15,
+        epsrel=1e-13,
+    )
+    return marg - cond
+
+
 def test_info_gain_equals_numerical_integration():
     model, cands = _model()
     pairs = candidate_pairs(len(cands))[:20]
@@ -69,22 +91,20 @@ def test_info_gain_equals_numerical_integration():
     mom_a = model.as_outcomes(cands[pairs[:, 0].numpy()])
     mom_b = model.as_outcomes(cands[pairs[:, 1].numpy()])
     mean, var, noise = model.difference_moments(mom_a, mom_b)
-
-    def h2(p):
-        p = min(max(p, 1e-300), 1 - 1e-16)
-        return -(p * math.log(p) + (1 - p) * math.log(1 - p))
-
     for k in range(len(pairs)):
-        mu, sd = float(mean[k]), math.sqrt(float(var[k]))
-        marg = h2(stats.norm.cdf(mu / math.sqrt(2 * noise + sd**2)))
-        cond, _ = integrate.quad(
-            lambda h, mu=mu, sd=sd: (
-                stats.norm.pdf(h, mu, sd) * h2(stats.norm.cdf(h / math.sqrt(2 * noise)))
-            ),
-            mu - 10 * sd,
-            mu + 10 * sd,
-        )
-        assert abs(float(got[k]) - (marg - cond)) < 1e-6
+        ref = _info_gain_by_quad(float(mean[k]), math.sqrt(float(var[k])), 2 * noise)
+        assert abs(float(got[k]) - ref) < 1e-9
+
+
+@pytest.mark.filterwarnings("ignore::scipy.integrate.IntegrationWarning")
+def test_info_gain_is_accurate_when_the_difference_is_far_less_or_more_certain_than_the_answer():
+    # sd / √(2β_c) from 0.01 to 100: nodes over h's normal alone were off by 5e-4 at 3
+    cases = [(mu, sd) for mu in (0.0, 0.7, -2.5, 6.0) for sd in (0.01, 0.5, 1.0, 3.0, 10.0, 100.0)]
+    mean = torch.tensor([m for m, _ in cases], dtype=torch.float64)
+    var = torch.tensor([s * s for _, s in cases], dtype=torch.float64)
+    got = PairInfoGain()._score(mean, var, 1.0)
+    for k, (mu, sd) in enumerate(cases):
+        assert float(got[k]) == pytest.approx(_info_gain_by_quad(mu, sd, 1.0), abs=1e-10)
 
 
 def test_pair_variance_and_threshold_rule():

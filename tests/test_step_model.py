@@ -434,15 +434,8 @@ def test_save_load_round_trip(tmp_path, method):
     rng = np.random.default_rng(0)
     X, Q = walks(rng, 10, 3, lengths=(1, 9)), walks(rng, 5, 3, lengths=(1, 9))
     aggregate = "mean" if method == "exact" else "sum"
-    model = StepRewardModel(
-        3,
-        aggregate=aggregate,
-        method=method,
-        n_inducing=6,
-        fit_steps=30,
-        n_restarts=1,
-        max_iter=30,
-    )
+    config = {"method": method, "n_inducing": 6, "fit_steps": 30, "n_restarts": 1, "max_iter": 30}
+    model = StepRewardModel(3, aggregate=aggregate, **config)
     model.observe(Q)
     model.add(X, ratings(X, aggregate, rng))
     model.fit()
@@ -461,9 +454,9 @@ def test_save_load_round_trip(tmp_path, method):
     torch.testing.assert_close(
         EPD().score(model, Q), EPD().score(loaded, Q), rtol=1e-10, atol=1e-12
     )
-    # state_dict into a model that has not seen the dimension, and into one of the
-    # other aggregate (the state's aggregate and weights win)
-    for other in (StepRewardModel(method=method), StepRewardModel(3, aggregate="sum")):
+    # state_dict into a model of this configuration that has not seen the dimension,
+    # and into one of the other aggregate (the state's aggregate and weights win)
+    for other in (StepRewardModel(**config), StepRewardModel(3, aggregate="sum", **config)):
         other.load_state_dict(model.state_dict())
         assert other.aggregate == aggregate
         torch.testing.assert_close(other.predict(Q)[0], model.predict(Q)[0], rtol=1e-12, atol=1e-12)
