@@ -527,7 +527,6 @@ def run_demo(cfg: DemoConfig, print_fn: Any = _say) -> dict[str, Any]:
         if web and checkpoint.exists():
             agent = _resumed_agent(cfg, checkpoint, env, learner)
             resumed_at = agent.iteration
-            learner.iteration = agent.iteration  # the answers' metadata, the pair samples
         else:
             d = env.action_space.shape[0]
             policy = GaussianPolicy(np.zeros(d), np.eye(d), diagonal=True)
@@ -543,6 +542,10 @@ def run_demo(cfg: DemoConfig, print_fn: Any = _say) -> dict[str, Any]:
             if web:  # the same episode ids in a run restarted before its first checkpoint
                 agent.episode_prefix = f"seed{cfg.seed}-"
         if web:
+            # the agent's iteration, not the learner's (the last stored answer's + 1):
+            # the answers' metadata and the pair samples follow the agent, also when it
+            # re-runs iterations after the last checkpoint or asked nothing in some
+            learner.iteration = agent.iteration
             _check_checkpoint(store, agent.iteration, checkpoint)
             if resumed_at is not None:
                 print_fn(

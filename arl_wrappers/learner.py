@@ -21,8 +21,8 @@ sample-based, sparse, thresholded query loop over a policy learner's own outcome
 
 from __future__ import annotations
 
-import hashlib
 import logging
+import os
 import time
 from collections import deque
 from collections.abc import Iterable, Mapping
@@ -33,6 +33,8 @@ from typing import Any
 import numpy as np
 import torch
 
+from arl_wrappers._resume import digest as _digest
+from arl_wrappers._resume import load_runs
 from arl_wrappers._validation import (
     DEFAULT_MAX_PAIRS,
     as_matrix,
@@ -189,10 +191,14 @@ class ActiveRewardLearner:
             ``"default"``. With a store *object* it must equal ``store.run_id`` (a
             store writes to one run, so a different ``run_id`` is refused rather
             than ignored); with a store *path* the store is opened on this run.
-        resume: load this run's ratings from the store into the model at start (an
-            empty or new run loads nothing).
-        seed_ratings: also load ratings of these other runs (reward transfer); each
-            must be a run present in the store, of the model's outcome_dim.
+        resume: load this run's ratings and comparisons from the store into the
+            model at start (an empty or new run loads nothing); ``total_queries`` counts
+            them and ``iteration`` continues after the highest stored
+            ``metadata["iteration"]``.
+        seed_ratings: also load ratings (and comparisons) of these other runs (reward
+            transfer); each must be a run present in the store, of the model's
+            outcome_dim. They are loaded before this run's answers, as in a fresh run,
+            so the reference rater is the same after a resume.
         query: what to ask — ``"rating"`` (default), ``"comparison"`` (two episodes,
             chosen by ``pair_acquisition``) or ``"mixed"``: each time the one whose
             best score per unit of ``effort`` is higher (among those that pass their
@@ -211,9 +217,12 @@ class ActiveRewardLearner:
             ``run_id`` differing from the store object's run; a ``store`` holding
             outcomes of another length than ``model.outcome_dim``; ``seed_ratings``
             naming runs that are not in the store (the message lists those that
-            are); ``resume``/``seed_ratings`` asking to load ratings that ``model``
-            already holds — e.g. a second learner resumed on the same model — which
-            are refused, not skipped, so no rating is counted twice; ``sparse``,
+            are); ``resume``/``seed_ratings`` asking to load ratings or comparisons
+            that ``model`` already holds — e.g. a second learner resumed on the same
+            model — which are refused, not skipped, so no answer is counted twice;
+            ``resume``/``seed_ratings`` runs holding answers of another outcome length
+            (a step model: without step features or of another step_dim), refused
+            before the model changes; ``sparse``,
             ``refit``, ``resume`` not True/False; (naming ``oracle``) an oracle whose
             ratings may leave a store's ``rating_range`` (``check_answer_range``).
         StoreError: (naming ``store``) the store is closed or cannot be written
@@ -334,7 +343,7 @@ class ActiveRewardLearner:
         self._past: deque[list[Episode]] = deque(maxlen=history)
         if resume or seed_runs:
             try:
-                self._load_ratings(bool(resume), seed_runs)
+                load_runs(self, bool(resume), seed_runs)
             except BaseException:
                 if opened and store is not None:
                     store.close()
@@ -478,127 +487,6 @@ class ActiveRewardLearner:
             return self.model.as_outcomes([ep.steps for ep in episodes], "episodes")
         return np.stack([ep.outcome for ep in episodes])
 
-    # ----------------------------------------------------------------- resume
-    def _load_ratings(self, resume: bool, seed_runs: list[str]) -> None:
-        """Load this run's ratings (``resume``) and ``seed_runs``' into the model.
-
-        Everything is checked before the model changes: unknown runs, another d,
-        and ratings the model already holds (a second resume into the same model)
-        raise :class:`ConfigurationError` and leave the model as it was.
-        """
-        if self.store is None:
-            raise ConfigurationError("store: resume/seed_ratings need a RatingStore")
-        present = self.store.runs()
-        unknown = [run for run in seed_runs if run not in present]
-        if unknown:
-            raise ConfigurationError(
-                f"seed_ratings: no run {', '.join(map(repr, unknown))} in the rating store "
-                f"{str(self.store.path)!r}; runs there: {present}"
-            )
-        runs: list[str] = []
-        for run in ([self.run_id] if resume else []) + seed_runs:
-            if run not in runs:  # the same run named twice is loaded once
-                runs.append(run)
-        batches: list[tuple[str, list[RatingRecord]]] = []
-        for run in runs:
-            records = self.store.records(run)
-            name = "resume" if run == self.run_id and resume else "seed_ratings"
-            if self.per_step:
-                self._check_record_steps(records, name, run)
-            bad = (
-                []
-                if self.per_step
-                else [r for r in records if r.outcome_dim != self.model.outcome_dim]
-            )
-            if bad:
-                raise ConfigurationError(
-                    f"{name}: run {run!r} holds outcomes of {bad[0].outcome_dim} entries "
-                    f"(episode_id {bad[0].episode_id!r}), but the model's outcome_dim is "
-                    f"{self.model.outcome_dim}"
-                )
-            held = self._held_ratings()
-            dup = [r for r in records if (self._key(r), r.rating) in held]
-            if dup:
-                raise ConfigurationError(
-                    f"{name}: the model already holds {len(dup)} of the {len(records)} "
-                    f"ratings of run {run!r} (e.g. episode_id {dup[0].episode_id!r}); "
-                    "loading them again would count them twice. Build the learner on a "
-                    "fresh GPRewardModel (or pass resume=False / drop the run from "
-                    "seed_ratings)"
-                )
-            batches.append((run, records))
-        loaded = self._load_comparisons(runs)
-        for run, records in batches:
-            if not records:
-                continue
-            if self.per_step:
-                x: Any = [r.steps for r in records]
-            else:
-                x = np.stack([r.outcome for r in records])
-            y = np.array([r.rating for r in records])
-            self.model.add(x, y, raters=[r.rater for r in records])
-            loaded += len(records)
-            if run == self.run_id:
-                for r in records:
-                    self._rated_ids.setdefault(r.episode_id, set()).add(self._key(r))
-                self.total_queries += len(records)
-        if loaded:
-            self.model.fit()
-            logger.info("loaded %d ratings from %s (runs %s)", loaded, self.store.path, runs)
-
-    def _load_comparisons(self, runs: list[str]) -> int:
-        """Add the stored comparisons of ``runs`` to the model; how many."""
-        store = self.store
-        assert store is not None
-        if not hasattr(store, "comparisons"):
-            return 0
-        n = 0
-        for run in runs:
-            recs = store.comparisons(run)
-            if not recs:
-                continue
-            if self.per_step:
-                xa: Any = [r.steps_a for r in recs]
-                xb: Any = [r.steps_b for r in recs]
-                if any(v is None for v in xa + xb):
-                    raise ConfigurationError(
-                        f"resume: run {run!r} holds a comparison without step features; a "
-                        "StepRewardModel cannot be rebuilt from outcomes"
-                    )
-            else:
-                xa = np.stack([r.outcome_a for r in recs])
-                xb = np.stack([r.outcome_b for r in recs])
-            labels = np.array([r.label for r in recs])
-            self.model.add_comparisons(xa, xb, labels, raters=[r.rater for r in recs])
-            if run == self.run_id:
-                self.total_queries += len(recs)
-            n += len(recs)
-        return n
-
-    def _check_record_steps(self, records: list[RatingRecord], name: str, run: str) -> None:
-        p = self.model.outcome_dim
-        for r in records:
-            steps = r.steps
-            if steps is None:
-                raise ConfigurationError(
-                    f"{name}: run {run!r} holds a rating without step features (episode_id "
-                    f"{r.episode_id!r}); a StepRewardModel cannot be rebuilt from outcomes"
-                )
-            if p is not None and steps.shape[1] != p:
-                raise ConfigurationError(
-                    f"{name}: run {run!r} holds step features of {steps.shape[1]} entries "
-                    f"(episode_id {r.episode_id!r}), but the model's step_dim is {p}"
-                )
-
-    def _held_ratings(self) -> set[tuple[Any, float]]:
-        """``(input key, rating)`` pairs of the model's training set, exact floats."""
-        y = self.model.train_ratings.detach().cpu().numpy().tolist()
-        if self.per_step:
-            eps = self.model.train_outcomes.split()
-            return {(_digest(e.cpu().numpy()), yi) for e, yi in zip(eps, y, strict=True)}
-        x = self.model.train_outcomes.detach().cpu().numpy().tolist()
-        return {(tuple(xi), yi) for xi, yi in zip(x, y, strict=True)}
-
     # ------------------------------------------------------------- the loop
     def _kind_spent(self, kind: str, made: dict[str, int]) -> bool:
         cap = None if self.kind_caps is None else self.kind_caps.get(kind)
@@ -629,28 +517,37 @@ class ActiveRewardLearner:
                 ``true_return`` is not None/finite; ids repeat within the update; or an
                 ``episode_id`` already rated (this run, resumed ratings included) comes
                 back with another outcome.
+            ConfigurationError: (naming ``policy_update``, before the model or the
+                oracle sees anything) ``policy_update`` is not None, a
+                :class:`PolicyUpdate` or a callable, or (when an acquisition in use
+                scores through it) its ``n_samples`` is not the number of episodes.
             ValueRangeError: (naming ``rating``) the oracle's answer is not a finite
                 number or None; nothing is stored or added to the model for it.
         """
         t0 = time.perf_counter()
         current = self._episodes(episodes)
+        uses_update = self._uses_policy_update()
+        self._check_policy_update(policy_update, len(current), uses_update)
         log = IterationLog(self.iteration, len(current), 0)
-        if current:
-            self.model.observe(self._inputs(current))
         pool: list[Episode] = list(current)
         seen = {ep.episode_id for ep in pool}
-        for past in self._past:
-            pool.extend(ep for ep in past if ep.episode_id not in seen)
+        for past in self._past:  # newest first: an episode handed in twice enters once
+            for ep in past:
+                if ep.episode_id not in seen:
+                    seen.add(ep.episode_id)
+                    pool.append(ep)
         n_pool = len(pool)
+        if current:
+            self.model.observe(self._inputs(current))
         candidates = self._candidates(pool)
         rated = torch.zeros(len(candidates), dtype=torch.bool)
         rated[n_pool:] = True
         for i, ep in enumerate(pool):
             rated[i] = ep.episode_id in self._rated_ids
         excluded = torch.zeros_like(rated)  # skipped by the oracle this iteration
-        samples = (
-            candidates[: len(current)] if self.acquisition.uses_policy_update and current else None
-        )
+        # the policy samples the update weighs: this iteration's episodes (for the
+        # rating and/or the pair acquisition, whichever scores through the update)
+        samples = candidates[: len(current)] if uses_update and current else None
         log.n_candidates = len(candidates)
         stop = "no candidates"
         want_rating = self.query != "comparison"
@@ -678,7 +575,14 @@ class ActiveRewardLearner:
             if want_pairs and self._kind_spent("comparison", made):
                 reasons["comparison"], want_pairs = "budget", False
             if want_rating:
-                got = self._nominate(candidates, rated, excluded, policy_update, samples, log)
+                got = self._nominate(
+                    candidates,
+                    rated,
+                    excluded,
+                    policy_update,
+                    samples if self.acquisition.uses_policy_update else None,
+                    log,
+                )
                 if isinstance(got, str):
                     reasons["rating"], want_rating = got, False
                 else:
@@ -740,6 +644,42 @@ class ActiveRewardLearner:
         self.logs.append(log)
         self.iteration += 1
         return log.queries
+
+    def _uses_policy_update(self) -> bool:
+        """Whether an acquisition this learner scores with weighs the policy update."""
+        rating = self.query != "comparison" and self.acquisition.uses_policy_update
+        pairs = self.query != "rating" and self.pair_acquisition.uses_policy_update
+        return bool(rating or pairs)
+
+    @staticmethod
+    def _check_policy_update(policy_update: Any, n_episodes: int, used: bool) -> None:
+        """Refuse a ``policy_update`` that scoring would fail on, before anything changes.
+
+        Args:
+            policy_update: :meth:`update`'s argument.
+            n_episodes: the iteration's episodes (the samples the update weighs).
+            used: whether an acquisition scores through it (only then is its
+                ``n_samples`` checked).
+
+        Raises:
+            ConfigurationError: (naming ``policy_update``) neither None, a
+                :class:`PolicyUpdate` nor a callable; or its ``n_samples`` differs from
+                the number of episodes.
+        """
+        if policy_update is None:
+            return
+        if not isinstance(policy_update, PolicyUpdate) and not callable(policy_update):
+            raise ConfigurationError(
+                "policy_update: expected None, a PolicyUpdate or a callable rewards (B, N) "
+                f"-> weights (B, N), got {policy_update!r}"
+            )
+        n = getattr(policy_update, "n_samples", None)
+        counted = isinstance(n, int) and not isinstance(n, bool)
+        if used and n_episodes and counted and n != n_episodes:
+            raise ConfigurationError(
+                f"policy_update: weighs n_samples={n} samples, but update() got "
+                f"{n_episodes} episodes (the samples it weighs)"
+            )
 
     def _nominate(
         self,
@@ -864,14 +804,17 @@ class ActiveRewardLearner:
         An oracle with ``stores_ratings = True`` (``stores_comparisons``; e.g. the web
         page's ``WebOracle``) writes the answer to its ``store`` before it returns it;
         when that is this learner's store (or the learner has none) the learner must
-        not write it again.
+        not write it again. Two store objects are the same store when they are one
+        object, or when they open the same file (resolved path) on the same run — e.g.
+        ``WebOracle("r.db", run_id="r")`` with a learner given ``store="r.db",
+        run_id="r"``; an in-memory store only when it is the same object.
         """
         stores = (
             self._oracle.stores_ratings if what == "ratings" else self._oracle.stores_comparisons
         )
         if not stores:
             return False
-        return self.store is None or self._oracle.store is self.store
+        return self.store is None or _same_store(self._oracle.store, self.store)
 
     def _rating(self, rating: Any) -> float:
         """The oracle's answer as a float; a non-number raises naming ``rating``."""
@@ -974,7 +917,20 @@ class ActiveRewardLearner:
         )
 
 
-def _digest(steps: Any) -> str:
-    """A key of an episode's exact step features (shape and float64 bytes)."""
-    arr = np.ascontiguousarray(np.asarray(steps, dtype=np.float64))
-    return f"{arr.shape}:" + hashlib.sha1(arr.tobytes()).hexdigest()
+def _same_store(a: Any, b: Any) -> bool:
+    """Whether two rating stores write the same rows: one object, or the same file
+    (resolved path) and run id; an in-memory store (``":memory:"``) only itself."""
+    if a is b:
+        return True
+    if a is None or b is None:
+        return False
+    run_a, run_b = getattr(a, "run_id", None), getattr(b, "run_id", None)
+    path_a, path_b = getattr(a, "path", None), getattr(b, "path", None)
+    if run_a is None or run_a != run_b or path_a is None or path_b is None:
+        return False
+    if str(path_a) == ":memory:" or str(path_b) == ":memory:":
+        return False
+    try:
+        return os.path.realpath(path_a) == os.path.realpath(path_b)
+    except (TypeError, ValueError, OSError):
+        return False

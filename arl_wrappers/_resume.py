@@ -1,0 +1,242 @@
+"""Loading stored answers into a learner's model: ``resume`` and ``seed_ratings``.
+
+:class:`~arl_wrappers.learner.ActiveRewardLearner` calls :func:`load_runs` once, at
+construction. The runs are loaded in the order a fresh run adds them — the
+``seed_ratings`` runs first (a fresh learner loads them at start), then the learner's
+own run (whose answers a fresh run adds as it asks them) — so the reference rater
+(the first who rated) is the same after a resume. Every run is checked before the
+model changes: unknown runs, answers of another outcome length (or, for a step model,
+without step features) and answers the model already holds raise
+:class:`~arl_wrappers.errors.ConfigurationError` and leave the model as it was.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from arl_wrappers.errors import ConfigurationError
+
+if TYPE_CHECKING:
+    from arl_wrappers.learner import ActiveRewardLearner
+    from arl_wrappers.store import ComparisonRecord, RatingRecord
+
+__all__ = ["digest", "load_runs"]
+
+logger = logging.getLogger("arl_wrappers.learner")
+
+
+def digest(steps: Any) -> str:
+    """A key of an episode's exact step features (shape and float64 bytes)."""
+    arr = np.ascontiguousarray(np.asarray(steps, dtype=np.float64))
+    return f"{arr.shape}:" + hashlib.sha1(arr.tobytes()).hexdigest()
+
+
+@dataclass
+class _RunAnswers:
+    """One run's stored answers, checked, and the argument that asked for them."""
+
+    run: str
+    #: "resume" (the learner's own run) or "seed_ratings": what errors name
+    name: str
+    ratings: list[RatingRecord] = field(default_factory=list)
+    comparisons: list[ComparisonRecord] = field(default_factory=list)
+
+
+def load_runs(learner: ActiveRewardLearner, resume: bool, seed_runs: list[str]) -> None:
+    """Load ``seed_runs``' answers, then the learner's own run's (``resume``).
+
+    Ratings and comparisons of each run go to ``learner.model`` (one re-fit at the
+    end); the own run's also set ``learner.total_queries``, the rated episode ids and
+    ``learner.iteration`` (the highest stored ``metadata["iteration"]`` + 1).
+
+    Raises:
+        ConfigurationError: (naming ``store``) there is no store; (``seed_ratings``)
+            a run not in the store; (``resume`` for the own run, ``seed_ratings`` for
+            the others) answers of another outcome length or step-feature length,
+            answers without step features for a step model, or ratings or
+            comparisons the model already holds (they would count twice). Raised
+            before the model or the learner changes.
+    """
+    store = learner.store
+    if store is None:
+        raise ConfigurationError("store: resume/seed_ratings need a RatingStore")
+    present = store.runs()
+    unknown = [run for run in seed_runs if run not in present]
+    if unknown:
+        raise ConfigurationError(
+            f"seed_ratings: no run {', '.join(map(repr, unknown))} in the rating store "
+            f"{str(store.path)!r}; runs there: {present}"
+        )
+    runs: list[str] = []
+    for run in [*seed_runs, *([learner.run_id] if resume else [])]:
+        if run not in runs:  # the same run named twice is loaded once
+            runs.append(run)
+    batches = [_checked_run(learner, run, resume) for run in runs]
+    _refuse_held(learner, batches)
+    model = learner.model
+    loaded = 0
+    for batch in batches:
+        recs = batch.comparisons
+        if recs:
+            xa, xb = _comparison_inputs(learner, recs)
+            labels = np.array([r.label for r in recs])
+            model.add_comparisons(xa, xb, labels, raters=[r.rater for r in recs])
+        records = batch.ratings
+        if records:
+            x: Any
+            if learner.per_step:
+                x = [r.steps for r in records]
+            else:
+                x = np.stack([r.outcome for r in records])
+            y = np.array([r.rating for r in records])
+            model.add(x, y, raters=[r.rater for r in records])
+        loaded += len(recs) + len(records)
+        if batch.run == learner.run_id:
+            for r in records:
+                learner._rated_ids.setdefault(r.episode_id, set()).add(learner._key(r))
+            learner.total_queries += len(recs) + len(records)
+            last = _last_iteration(records, recs)
+            if last is not None:
+                learner.iteration = max(learner.iteration, last + 1)
+    if loaded:
+        model.fit()
+        logger.info("loaded %d answers from %s (runs %s)", loaded, store.path, runs)
+
+
+def _checked_run(learner: ActiveRewardLearner, run: str, resume: bool) -> _RunAnswers:
+    """``run``'s answers, refused (naming ``resume``/``seed_ratings``) where they do
+    not fit the model."""
+    store = learner.store
+    assert store is not None
+    name = "resume" if resume and run == learner.run_id else "seed_ratings"
+    batch = _RunAnswers(run, name, store.records(run))
+    if hasattr(store, "comparisons"):
+        batch.comparisons = store.comparisons(run)
+    if learner.per_step:
+        _check_steps(learner, batch)
+        return batch
+    d = learner.model.outcome_dim
+    for r in batch.ratings:
+        if r.outcome_dim != d:
+            raise ConfigurationError(
+                f"{name}: run {run!r} holds outcomes of {r.outcome_dim} entries "
+                f"(episode_id {r.episode_id!r}), but the model's outcome_dim is {d}"
+            )
+    for c in batch.comparisons:
+        for ep_id, outcome in ((c.episode_a, c.outcome_a), (c.episode_b, c.outcome_b)):
+            shape = np.shape(outcome)
+            if shape != (d,):
+                n = shape[-1] if shape else 0
+                raise ConfigurationError(
+                    f"{name}: run {run!r} holds a comparison with outcomes of {n} entries "
+                    f"(episode {ep_id!r}, comparison id {c.id}), but the model's "
+                    f"outcome_dim is {d}"
+                )
+    return batch
+
+
+def _check_steps(learner: ActiveRewardLearner, batch: _RunAnswers) -> None:
+    """A step model is rebuilt from step features of the model's step_dim only."""
+    p = learner.model.outcome_dim
+    name, run = batch.name, batch.run
+    items: list[tuple[str, Any]] = [
+        (f"a rating (episode_id {r.episode_id!r})", r.steps) for r in batch.ratings
+    ]
+    for c in batch.comparisons:
+        what = f"a comparison (episodes {c.episode_a!r}, {c.episode_b!r}, comparison id {c.id})"
+        items += [(what, c.steps_a), (what, c.steps_b)]
+    for what, steps in items:
+        if steps is None:
+            raise ConfigurationError(
+                f"{name}: run {run!r} holds {what} without step features; a "
+                "StepRewardModel cannot be rebuilt from outcomes"
+            )
+        if p is not None and steps.shape[1] != p:
+            raise ConfigurationError(
+                f"{name}: run {run!r} holds {what} with step features of {steps.shape[1]} "
+                f"entries, but the model's step_dim is {p}"
+            )
+
+
+def _refuse_held(learner: ActiveRewardLearner, batches: list[_RunAnswers]) -> None:
+    """Refuse runs whose ratings or comparisons the model already holds (e.g. a second
+    learner resumed on the same model): loading them would count them twice."""
+    held_ratings = _held_ratings(learner)
+    held_comparisons = _held_comparisons(learner)
+    fix = (
+        "loading them again would count them twice. Build the learner on a fresh "
+        "GPRewardModel (or pass resume=False / drop the run from seed_ratings)"
+    )
+    for batch in batches:
+        records = batch.ratings
+        dup = [r for r in records if (learner._key(r), r.rating) in held_ratings]
+        if dup:
+            raise ConfigurationError(
+                f"{batch.name}: the model already holds {len(dup)} of the {len(records)} "
+                f"ratings of run {batch.run!r} (e.g. episode_id {dup[0].episode_id!r}); {fix}"
+            )
+        recs = batch.comparisons
+        dupc = [c for c in recs if _comparison_key(learner, c) in held_comparisons]
+        if dupc:
+            c = dupc[0]
+            raise ConfigurationError(
+                f"{batch.name}: the model already holds {len(dupc)} of the {len(recs)} "
+                f"comparisons of run {batch.run!r} (e.g. episodes {c.episode_a!r}, "
+                f"{c.episode_b!r}); {fix}"
+            )
+
+
+def _held_ratings(learner: ActiveRewardLearner) -> set[tuple[Any, float]]:
+    """``(input key, rating)`` pairs of the model's training set, exact floats."""
+    model = learner.model
+    if not model.n_ratings:
+        return set()
+    y = model.train_ratings.detach().cpu().numpy().tolist()
+    return set(zip(_input_keys(learner, model.train_outcomes), y, strict=True))
+
+
+def _held_comparisons(learner: ActiveRewardLearner) -> set[tuple[Any, Any, float]]:
+    """``(key a, key b, label)`` of the model's comparisons, exact floats."""
+    model = learner.model
+    if not getattr(model, "n_comparisons", 0):
+        return set()
+    ca, cb, labels = model.train_comparisons
+    keys_a, keys_b = _input_keys(learner, ca), _input_keys(learner, cb)
+    lab = labels.detach().cpu().numpy().tolist()
+    return set(zip(keys_a, keys_b, lab, strict=True))
+
+
+def _input_keys(learner: ActiveRewardLearner, inputs: Any) -> list[Any]:
+    """The :meth:`ActiveRewardLearner._key` of each of the model's inputs."""
+    if learner.per_step:
+        return [digest(e.cpu().numpy()) for e in inputs.split()]
+    return [tuple(row) for row in inputs.detach().cpu().numpy().tolist()]
+
+
+def _comparison_key(learner: ActiveRewardLearner, c: ComparisonRecord) -> tuple[Any, Any, float]:
+    if learner.per_step:
+        return digest(c.steps_a), digest(c.steps_b), float(c.label)
+    a = tuple(np.asarray(c.outcome_a, dtype=np.float64).tolist())
+    b = tuple(np.asarray(c.outcome_b, dtype=np.float64).tolist())
+    return a, b, float(c.label)
+
+
+def _comparison_inputs(
+    learner: ActiveRewardLearner, recs: list[ComparisonRecord]
+) -> tuple[Any, Any]:
+    if learner.per_step:
+        return [r.steps_a for r in recs], [r.steps_b for r in recs]
+    return np.stack([r.outcome_a for r in recs]), np.stack([r.outcome_b for r in recs])
+
+
+def _last_iteration(ratings: list[RatingRecord], comparisons: list[ComparisonRecord]) -> int | None:
+    """The highest ``metadata["iteration"]`` (an int >= 0) of the answers, or None."""
+    values = [r.metadata.get("iteration") for r in ratings]
+    values += [c.metadata.get("iteration") for c in comparisons]
+    its = [v for v in values if isinstance(v, int) and not isinstance(v, bool) and v >= 0]
+    return max(its, default=None)
