@@ -254,6 +254,11 @@ def _count(n: int, noun: str) -> str:
     return f"{n} {noun}" if n == 1 else f"{n} {noun}s"
 
 
+#: ``arl reproduce`` defaults of ``--out`` and ``--workers``
+_REPRODUCE_OUT = "results"
+_REPRODUCE_WORKERS = 2
+
+
 def _given(value: Any) -> bool:
     """A flag with default None (or a ``store_true`` one) was given."""
     return value is not None and value is not False
@@ -343,6 +348,9 @@ def _reproduce(args: argparse.Namespace) -> int:
                 ("--seeds", args.seeds),
                 ("--seed-list", args.seed_list),
                 ("--quick", args.quick),
+                ("--out", args.out),
+                ("--workers", args.workers),
+                ("--no-progress", args.no_progress),
             )
             if _given(value)
         ]
@@ -360,7 +368,9 @@ def _reproduce(args: argparse.Namespace) -> int:
     for exp in exps:  # each is checked again as it starts; a bad one fails before the first
         for method in exp.methods:
             check_method(method, exp)
-    _check_out_folder(args.out, "--out")
+    out = args.out if args.out is not None else _REPRODUCE_OUT
+    workers = args.workers if args.workers is not None else _REPRODUCE_WORKERS
+    _check_out_folder(out, "--out")
     t0 = time.perf_counter()
     for exp in exps:
         seeds: int | list[int] = args.seeds if args.seeds is not None else exp.seeds
@@ -374,14 +384,14 @@ def _reproduce(args: argparse.Namespace) -> int:
             exp,
             seeds,
             quick=args.quick,
-            out=args.out,
-            workers=args.workers,
+            out=out,
+            workers=workers,
             progress_bar=not args.no_progress,
         )
         _print_summary(res)
     if args.all:
         wall = time.perf_counter() - t0
-        print(f"{len(exps)} experiments in {wall:.0f} s under {args.out}")
+        print(f"{len(exps)} experiments in {wall:.0f} s under {out}")
     return 0
 
 
@@ -487,9 +497,15 @@ def build_parser() -> argparse.ArgumentParser:
         "--seed-list", type=_seed_list, default=None, help="explicit distinct seeds, e.g. 3,4,5"
     )
     rep.add_argument("--quick", action="store_true", help="reduced budget (smoke test)")
-    rep.add_argument("--out", type=_text, default="results", help="results root folder")
+    # defaults None (filled in by _reproduce) so that --list can refuse them when given
     rep.add_argument(
-        "--workers", type=_int_type(1), default=2, help="worker processes (spawn), >= 1"
+        "--out", type=_text, default=None, help=f"results root folder ({_REPRODUCE_OUT})"
+    )
+    rep.add_argument(
+        "--workers",
+        type=_int_type(1),
+        default=None,
+        help=f"worker processes (spawn), >= 1 ({_REPRODUCE_WORKERS})",
     )
     rep.add_argument("--no-progress", action="store_true", help="no progress bar")
     rep.set_defaults(func=_reproduce)

@@ -11,7 +11,7 @@ recorded :class:`Trajectory`).
 from __future__ import annotations
 
 import itertools
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields, is_dataclass
 from typing import Any
 
 import numpy as np
@@ -94,6 +94,14 @@ class Episode:
         info: free-form metadata (iteration, env index, ...).
         steps: ``(T, p)`` float64 per-step features ψ_t (what a
             :class:`~arl_wrappers.StepRewardModel` is rated on), or None.
+
+    Equality (``==``) compares the content, not the label: two records of the same
+    class are equal when every field but ``episode_id`` is equal (arrays element-wise
+    and exactly, NaN equal to NaN; the trajectory, replay and info recursively). So a
+    seeded re-run of an episode equals the first run although each record gets a new
+    id (Gymnasium's ``check_env`` compares the step infos of two seeded runs). Code
+    that needs *the same* episode compares ids (the learner and the stores do) or
+    ``is``. Records stay unhashable, as dataclasses with ``eq``.
     """
 
     outcome: np.ndarray
@@ -117,7 +125,48 @@ class Episode:
         if self.true_return is not None:
             self.true_return = check_finite_scalar(self.true_return, "true_return")
 
+    def __eq__(self, other: object) -> bool:
+        """Same class and equal content, ``episode_id`` aside (see the class docstring)."""
+        if other.__class__ is not self.__class__:
+            return NotImplemented
+        assert isinstance(other, Episode)
+        return all(
+            _same(getattr(self, f.name), getattr(other, f.name))
+            for f in fields(self)
+            if f.name != "episode_id"
+        )
+
     @property
     def outcome_dim(self) -> int:
         """Length d of the outcome vector."""
         return int(self.outcome.shape[0])
+
+
+def _same(a: Any, b: Any) -> bool:
+    """Exact equality of record content: arrays element-wise (NaN == NaN), dicts,
+    lists, tuples and dataclasses (Trajectory, Replay) recursively, anything else by
+    ``==`` (an ``==`` that raises or gives no single truth value counts as unequal)."""
+    if a is b:
+        return True
+    if isinstance(a, np.ndarray) or isinstance(b, np.ndarray):
+        if not (isinstance(a, np.ndarray) and isinstance(b, np.ndarray)):
+            return False
+        if a.shape != b.shape or a.dtype != b.dtype:
+            return False
+        if a.dtype == object:
+            return all(_same(x, y) for x, y in zip(a.ravel(), b.ravel(), strict=True))
+        return bool(np.array_equal(a, b, equal_nan=a.dtype.kind in "fc"))
+    containers = (dict, list, tuple)
+    if isinstance(a, containers) or isinstance(b, containers) or is_dataclass(a):
+        if type(a) is not type(b):
+            return False
+        if isinstance(a, dict):
+            return a.keys() == b.keys() and all(_same(a[k], b[k]) for k in a)
+        if isinstance(a, list | tuple):
+            return len(a) == len(b) and all(_same(x, y) for x, y in zip(a, b, strict=True))
+        if not isinstance(a, type):  # a dataclass instance: field by field
+            return all(_same(getattr(a, f.name), getattr(b, f.name)) for f in fields(a))
+    try:
+        return bool(a == b)
+    except (TypeError, ValueError):
+        return False

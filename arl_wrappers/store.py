@@ -84,6 +84,51 @@ _MIGRATIONS: dict[int, Callable[[sqlite3.Connection], None]] = {0: _create_v1}
 _SIDE_FILES = ("-wal", "-shm", "-journal")
 
 
+def _looks_foreign(app_id: int, n_tables: int) -> bool:
+    """Whether a file's header marks it as another application's SQLite database."""
+    return app_id not in (0, APPLICATION_ID) or (app_id == 0 and n_tables > 0)
+
+
+def _read_header(conn: sqlite3.Connection) -> tuple[int, int, int]:
+    """``(application_id, user_version, number of tables)`` read in one transaction.
+
+    Another process creating the store commits its tables and its application_id in
+    one transaction; reading them in one snapshot too means a new store is never
+    seen with its tables but without its application_id (and refused as foreign).
+    """
+    conn.execute("BEGIN")
+    try:
+        # The first SELECT starts the read transaction (and reads the header: a
+        # non-SQLite file fails here, before anything is written to it).
+        n_tables = conn.execute(
+            "SELECT count(*) FROM sqlite_master WHERE type = 'table'"
+        ).fetchone()[0]
+        app_id = conn.execute("PRAGMA application_id").fetchone()[0]
+        version = conn.execute("PRAGMA user_version").fetchone()[0]
+    finally:
+        if conn.in_transaction:
+            conn.execute("ROLLBACK")
+    return int(app_id), int(version), int(n_tables)
+
+
+def _set_wal(conn: sqlite3.Connection) -> str:
+    """Switch ``conn`` to WAL and return the journal mode SQLite reports.
+
+    SQLite takes the exclusive lock of a rollback-to-WAL switch without calling the
+    busy handler, so a process opening a brand-new file while another one reads it
+    gets "database is locked" at once; retry for up to :data:`BUSY_TIMEOUT_S`.
+    """
+    deadline = _time.monotonic() + BUSY_TIMEOUT_S
+    while True:
+        try:
+            return str(conn.execute("PRAGMA journal_mode = WAL").fetchone()[0])
+        except sqlite3.OperationalError as exc:
+            busy = "locked" in str(exc) or "busy" in str(exc)
+            if not busy or _time.monotonic() >= deadline:
+                raise
+            _time.sleep(0.01)
+
+
 class RatingStore(ComparisonsMixin):
     """An SQLite file of ratings (and comparisons, raters), written durably before
     any answer is used.
@@ -178,14 +223,11 @@ class RatingStore(ComparisonsMixin):
 
     def _setup(self, conn: sqlite3.Connection) -> None:
         # Reading the header first makes a non-SQLite file fail here ("file is not a
-        # database"), before anything is written to it.
-        app_id = conn.execute("PRAGMA application_id").fetchone()[0]
-        version = conn.execute("PRAGMA user_version").fetchone()[0]
-        n_tables = conn.execute(
-            "SELECT count(*) FROM sqlite_master WHERE type = 'table'"
-        ).fetchone()[0]
+        # database"), before anything is written to it; in one transaction, so that
+        # another process creating the store is seen before or after, not halfway.
+        app_id, version, n_tables = _read_header(conn)
         where = f"{str(self.path)!r}"
-        if app_id not in (0, APPLICATION_ID) or (app_id == 0 and n_tables > 0):
+        if _looks_foreign(app_id, n_tables):
             raise StoreError(
                 f"path: {where} is an SQLite database but not an arl_wrappers rating store"
             )
@@ -195,7 +237,7 @@ class RatingStore(ComparisonsMixin):
                 f"the version {SCHEMA_VERSION} this arl_wrappers understands; upgrade "
                 "arl_wrappers to read it"
             )
-        mode = conn.execute("PRAGMA journal_mode = WAL").fetchone()[0]
+        mode = _set_wal(conn)
         if not self._in_memory and str(mode).lower() != "wal":
             warnings.warn(
                 f"path: WAL journal mode is not available for {where} (got {mode!r}); "
@@ -294,6 +336,17 @@ class RatingStore(ComparisonsMixin):
                 f"outcome_dim: declared {self._declared_dim}, but run {self.run_id!r} in "
                 f"{str(self.path)!r} already holds outcomes of {stored} entries"
             )
+
+    @staticmethod
+    def check_metadata(metadata: Any) -> None:
+        """Apply the check :meth:`add` (:meth:`add_comparison`, ...) applies to
+        ``metadata`` without storing anything: a mapping (or None) of JSON values.
+
+        Raises:
+            ValueRangeError: (naming ``metadata``) not a mapping, or a value JSON
+                cannot hold (NaN or infinity, a ``Path``, an object).
+        """
+        _metadata_json(metadata)
 
     # ------------------------------------------------------------------ plumbing
 
@@ -914,8 +967,16 @@ class RatingStore(ComparisonsMixin):
             raise ValueRangeError(f"token: expected a string, got {type(token).__name__}")
         if not token or "raters" not in self._tables:
             return None
-        rows = self._query("SELECT name FROM raters WHERE token = ?", (token,))
-        return str(rows[0][0]) if rows else None
+        # compared in constant time over every rater (as the web server compares
+        # tokens), not with SQL ``=``, whose time depends on the matching prefix
+        given = token.encode("utf-8", errors="surrogatepass")
+        found: str | None = None
+        for name, stored in self._query("SELECT name, token FROM raters"):
+            if isinstance(stored, str) and secrets.compare_digest(
+                given, stored.encode("utf-8", errors="surrogatepass")
+            ):
+                found = str(name)
+        return found
 
     def raters(self) -> list[str]:
         """Names of the registered raters, in the order they were added."""

@@ -319,6 +319,9 @@ class OutcomeWrapper(_EpisodeRecorder):
 
     The constructor arguments are recorded (the outcome function by reference, not
     copied), so ``env.spec.make()`` re-creates the wrapped env (``check_env`` does).
+    Records compare by content, not by id (:class:`~arl_wrappers.Episode`), so the
+    infos of two seeded runs are equal also when an episode ends at the first step
+    (``check_env``'s determinism check; the arl/*Episodic envs).
 
     Attributes:
         outcome_dim: d when known before the first episode (from ``outcome_fn`` and
@@ -574,21 +577,41 @@ def _step_features(step_features: Any, env: Any) -> Any:
     return step_features
 
 
+def _masked_episodes(infos: dict[str, Any], info_key: str) -> list[tuple[int, Episode]]:
+    """``(index, Episode)`` from one level of Gymnasium's vector infos (``_key`` masks)."""
+    values, mask = infos.get(info_key), infos.get(f"_{info_key}")
+    if values is None:
+        return []
+    return [
+        (i, ep)
+        for i, ep in enumerate(values)
+        if (mask is None or mask[i]) and isinstance(ep, Episode)
+    ]
+
+
 def finished_episodes(infos: Any, info_key: str = EPISODE_KEY) -> list[tuple[int, Episode]]:
     """``(env index, Episode)`` of every episode that ended in a vector-env step.
 
-    Reads both layouts: SB3 VecEnvs (a list of per-env info dicts) and Gymnasium
-    vector envs (a dict of arrays with ``_key`` masks).
+    Reads both layouts, ordered by env index: SB3 VecEnvs (a list of per-env info
+    dicts) and Gymnasium vector envs (a dict of arrays with ``_key`` masks), in each
+    ``autoreset_mode``: ``NEXT_STEP`` and ``DISABLED`` put the last step's info, and so
+    the record, at the top level (``infos[info_key]``); ``SAME_STEP`` resets the
+    sub-env in the same step and moves the last step's info to
+    ``infos["final_info"]`` (mask ``infos["_final_info"]``), the record to
+    ``infos["final_info"][info_key]``.
     """
-    out: list[tuple[int, Episode]] = []
     if isinstance(infos, dict):
-        values, mask = infos.get(info_key), infos.get(f"_{info_key}")
-        if values is None:
-            return out
-        for i, ep in enumerate(values):
-            if (mask is None or mask[i]) and isinstance(ep, Episode):
-                out.append((i, ep))
+        out = _masked_episodes(infos, info_key)
+        final, final_mask = infos.get("final_info"), infos.get("_final_info")
+        if isinstance(final, dict):
+            out += [
+                (i, ep)
+                for i, ep in _masked_episodes(final, info_key)
+                if final_mask is None or final_mask[i]
+            ]
+            out.sort(key=lambda item: item[0])
         return out
+    out = []
     for i, info in enumerate(infos):
         ep = info.get(info_key)
         if isinstance(ep, Episode):

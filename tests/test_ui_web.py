@@ -377,8 +377,9 @@ def test_videos_are_rendered_lazily_and_replay_mismatches_shown(tmp_path: Path) 
         o.renderer = lambda ep: outside
         job = Rating(o, Episode(outcome=[0.0, 1.0], episode_id="custom"))
         q = wait_for_query(o)
-        assert q["video"] == {"url": "/media/x.gif", "kind": "image"}
-        assert request(port, "/media/x.gif", token=token)[:2] == (200, b"GIF89a")
+        # (named after the episode: renderers that reuse one file name do not clash)
+        assert q["video"] == {"url": "/media/custom.gif", "kind": "image"}
+        assert request(port, "/media/custom.gif", token=token)[:2] == (200, b"GIF89a")
         api(port, "/api/skip", token, {"query_id": q["id"]})
         job.value()
     finally:

@@ -229,8 +229,9 @@ class RatingServer:
         self._temporary_media = media_dir is None and (
             store is None or not isinstance(store.path, Path)
         )
+        self._cleanup: weakref.finalize | None = None
         if self._temporary_media:  # also when the server is dropped without close()
-            weakref.finalize(self, shutil.rmtree, self.media_dir, True)
+            self._cleanup = weakref.finalize(self, shutil.rmtree, self.media_dir, True)
         self.default_run = default_run
         self.host = host
         self.port = port
@@ -339,6 +340,30 @@ class RatingServer:
         if self._temporary_media:
             shutil.rmtree(self.media_dir, ignore_errors=True)
 
+    def use_store(self, store: RatingStore) -> None:
+        """Serve ``store`` (a :class:`WebOracle` attached to a learner's store).
+
+        A server with a temporary media folder (no ``media_dir``, no store file)
+        moves to the store's :func:`default_media_dir`, which :meth:`close` keeps:
+        the stored answers name the videos in it. Videos already in the temporary
+        folder are moved along (an existing file of the same name is kept).
+        """
+        self.store = store
+        if not self._temporary_media or not isinstance(store.path, Path):
+            return
+        old = self.media_dir
+        new = default_media_dir(store)
+        new.mkdir(parents=True, exist_ok=True)
+        if old.is_dir():
+            for item in old.iterdir():
+                if item.is_file() and not (new / item.name).exists():
+                    shutil.move(str(item), new / item.name)
+        self.media_dir = new
+        self._temporary_media = False
+        if self._cleanup is not None:
+            self._cleanup()  # removes the temporary folder now, and not again
+            self._cleanup = None
+
     def __enter__(self) -> RatingServer:
         self.start()
         return self
@@ -357,11 +382,24 @@ class RatingServer:
             return None
         return "/media/" + quote(target.relative_to(root).as_posix())
 
+    def _video_url(self, run_id: str, video: str) -> str | None:
+        """URL of the video ``video`` of a rating of run ``run_id``, or None.
+
+        With a session (a :class:`WebOracle`) the media folder is that of the store's
+        run only: another run's rating gets no link (a video of the same name there
+        is this run's, not its own). Browsing (``arl ui``), the folder holds one
+        subfolder per run: ``<run_id>/<video>`` first, then ``<video>`` itself.
+        """
+        if self.session is not None:
+            own = self.store is not None and run_id == self.store.run_id
+            return self.media_url(video) if own else None
+        return self.media_url(Path(run_id) / video) or self.media_url(video)
+
     def _record_json(self, record: RatingRecord) -> dict[str, Any]:
         video = record.metadata.get("video") if isinstance(record.metadata, dict) else None
         url = None
         if isinstance(video, str) and video:
-            url = self.media_url(video) or self.media_url(Path(record.run_id) / video)
+            url = self._video_url(record.run_id, video)
         return {
             "id": record.id,
             "run_id": record.run_id,

@@ -34,6 +34,7 @@ Example (not run: it waits for a human)::
 from __future__ import annotations
 
 import contextlib
+import filecmp
 import logging
 import math
 import os
@@ -46,6 +47,7 @@ from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any, Unpack
 
+from arl_wrappers._atomic import atomic_open
 from arl_wrappers._validation import check_range
 from arl_wrappers.episode import Episode
 from arl_wrappers.errors import ARLError, ConfigurationError, RatingRangeError, StoreError
@@ -61,7 +63,7 @@ from arl_wrappers.ui.options import (
     ServerOptions,
     merge_options,
 )
-from arl_wrappers.ui.replay import EpisodeRenderer, RenderedEpisode
+from arl_wrappers.ui.replay import EpisodeRenderer, RenderedEpisode, video_filename
 from arl_wrappers.ui.server import RatingServer
 
 __all__ = ["WebOracle"]
@@ -114,7 +116,8 @@ class WebOracle(Oracle, ComparisonOracle):
             ``max_body_bytes``, ``open_browser``; see :class:`RatingServer`).
         media_dir: the run's media folder (videos are written and served only
             here); default :func:`~arl_wrappers.ui.server.default_media_dir` of the store
-            (without a store file: a temporary folder that :meth:`close` removes).
+            (without a store file: a temporary folder that :meth:`close` removes,
+            until :meth:`attach` gives the oracle a store file's folder).
         outcome_names: names of the outcome features, shown next to their values.
         show_prediction: show the reward model's posterior mean ± latent std of
             the episode(s) (off by default: it may anchor the rater).
@@ -249,6 +252,8 @@ class WebOracle(Oracle, ComparisonOracle):
                 self.store.close()  # opened here from a path: not left open
             raise
         self.media_dir = self.server.media_dir
+        #: the renderer is the default one over :attr:`media_dir` (moved by attach)
+        self._default_renderer = renderer is None
         if renderer is None:
             renderer = EpisodeRenderer(
                 self.media_dir,
@@ -325,12 +330,20 @@ class WebOracle(Oracle, ComparisonOracle):
 
         Duck-typed: reads ``learner.store``, ``learner.model``, ``learner.iteration``.
         Returns ``self``. (Raters' tokens stay those made at construction.)
+
+        An oracle made without a store and without ``media_dir`` takes the learner's
+        store's media folder (:func:`~arl_wrappers.ui.server.default_media_dir`)
+        instead of its temporary one, so the videos that stored answers name are kept
+        after :meth:`close`.
         """
         self._learner = learner
         learner_store = getattr(learner, "store", None)
         if self.store is None and isinstance(learner_store, RatingStore):
             self.store = learner_store
-            self.server.store = learner_store
+            self.server.use_store(learner_store)
+            self.media_dir = self.server.media_dir
+            if self._default_renderer and isinstance(self.renderer, EpisodeRenderer):
+                self.renderer.media_dir = self.media_dir
         if self.model is None:
             self.model = getattr(learner, "model", None)
         return self
@@ -439,6 +452,9 @@ class WebOracle(Oracle, ComparisonOracle):
         line: str,
     ) -> float | None:
         """Put one query on the page and block until it is answered (or not)."""
+        # the store would refuse this metadata with every answer (a 500 each time and
+        # the query lost): refuse it here, before a person is asked
+        RatingStore.check_metadata(metadata)
         with self._rate_lock:
             self.start()
             with self._lock:
@@ -534,11 +550,16 @@ class WebOracle(Oracle, ComparisonOracle):
         if video is not None and url is None and video.is_file():
             if video.suffix.lower() in MEDIA_TYPES:
                 # a custom renderer wrote elsewhere: only the media folder is served
-                self.media_dir.mkdir(parents=True, exist_ok=True)
-                copy = self.media_dir / video.name
-                shutil.copy2(video, copy)
-                video = copy.resolve()
-                url = self.server.media_url(video)
+                try:
+                    video = self._media_copy(episode, video)
+                except (OSError, ARLError):
+                    logger.exception(
+                        "episode %s: cannot copy %s into the media folder; asking without a video",
+                        episode.episode_id,
+                        video,
+                    )
+                    video = None
+                url = self.server.media_url(video) if video is not None else None
             else:
                 logger.warning("episode %s: %s is not a video file", episode.episode_id, video)
         kind = None
@@ -555,6 +576,29 @@ class WebOracle(Oracle, ComparisonOracle):
             replay_ok=matched,
             prediction=self._predict(episode),
         )
+
+    def _media_copy(self, episode: Episode, video: Path) -> Path:
+        """Copy ``video`` (written outside the media folder) into it, named after the
+        episode (:func:`~arl_wrappers.ui.replay.video_filename` and the file's suffix),
+        so that renderers reusing one file name do not overwrite each other's videos.
+
+        A file of that name with other content (a video a stored answer names) is
+        kept: the copy then gets ``-2``, ``-3``, ... Returns the copy's resolved path.
+        """
+        self.media_dir.mkdir(parents=True, exist_ok=True)
+        stem = video_filename(str(episode.episode_id))
+        suffix = video.suffix.lower()
+        n = 1
+        while True:
+            target = self.media_dir / (f"{stem}{suffix}" if n == 1 else f"{stem}-{n}{suffix}")
+            if not target.exists():
+                break
+            if target.is_file() and filecmp.cmp(video, target, shallow=False):
+                return target.resolve()  # the same video is there already
+            n += 1
+        with atomic_open(target, "wb", name="renderer") as out, video.open("rb") as src:
+            shutil.copyfileobj(src, out)
+        return target.resolve()
 
     def _prepare(
         self, kind: QueryKind, episodes: tuple[Episode, ...], metadata: dict[str, Any]
@@ -586,7 +630,9 @@ class WebOracle(Oracle, ComparisonOracle):
         }
 
     def state(self, rater: str | None = None) -> dict[str, Any]:
-        """The page's view (JSON-ready): status, the waiting query and its ``kind``, progress.
+        """The page's view (JSON-ready): status, the waiting query and its ``kind``,
+        progress, and ``last``: who answered (or skipped) the last finished query
+        (``{"rater", "skipped", "kind"}``; None before any and after a timeout).
 
         Args:
             rater: the rater asking (their own count is ``progress.you``).
@@ -601,6 +647,7 @@ class WebOracle(Oracle, ComparisonOracle):
             rendering = self._rendering
             rendering_kind = self._rendering_kind if rendering is not None else None
             you = self.answers_by_rater.get(self._rater(rater), 0)
+            last = self._last_answer()
         stored = compared = None
         if self.store is not None:
             with contextlib.suppress(StoreError):
@@ -619,6 +666,7 @@ class WebOracle(Oracle, ComparisonOracle):
             "rater": self._rater(rater),
             "raters": len(self.server.raters),
             "query": query,
+            "last": last,
             "progress": {
                 "run_id": self.store.run_id if self.store is not None else None,
                 "stored": stored,
@@ -631,6 +679,16 @@ class WebOracle(Oracle, ComparisonOracle):
             },
             "config": self.config(),
         }
+
+    def _last_answer(self) -> dict[str, Any] | None:
+        """Who finished the last query and how (caller holds the lock), for the page:
+        ``{"rater", "skipped", "kind"}``; None before any, or after a timeout/close."""
+        done = self._last_done
+        if done is None or done.rater is None:
+            return None
+        if done.reason not in ("rated", "compared", "skipped"):
+            return None
+        return {"rater": done.rater, "skipped": done.reason == "skipped", "kind": done.kind}
 
     def _gone(self, query_id: str) -> tuple[int, dict[str, Any]]:
         """The 409 for an answer to a query that no longer waits (caller holds the lock)."""

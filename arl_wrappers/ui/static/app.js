@@ -227,8 +227,16 @@
       const what = state.rendering_kind === "comparison" ? "episodes " : "episode ";
       waitingText.textContent = "Rendering " + what + state.rendering + "…";
     } else {
-      waitingText.textContent = "Waiting for the learner to pick an episode to rate…";
+      waitingText.textContent = lastText(state) + "Waiting for the learner to pick an episode to rate…";
     }
+  }
+
+  // With several raters: who finished the last query ("ann answered the last query.").
+  function lastText(state) {
+    const last = state.last;
+    if (!last || state.raters < 2) return "";
+    const who = last.rater === state.rater ? "You" : last.rater;
+    return who + (last.skipped ? " skipped" : " answered") + " the last query. ";
   }
 
   async function poll() {
