@@ -696,6 +696,7 @@ class ActiveRewardLearner:
         scores = self.acquisition.score(
             self.model, candidates, policy_update=policy_update, samples=samples
         ).to("cpu")
+        _refuse_nan(scores, self.acquisition, "acquisition")
         scores = scores.masked_fill(excluded, -torch.inf)
         if not self.sparse:
             scores = scores.masked_fill(rated, -torch.inf)
@@ -726,6 +727,7 @@ class ActiveRewardLearner:
         if acq.uses_policy_update:
             kwargs = {"policy_update": policy_update, "samples": samples}
         scores = acq.score(self.model, candidates, pairs, **kwargs).to("cpu")
+        _refuse_nan(scores, acq, "pair_acquisition")
         scores = scores.masked_fill(asked, -torch.inf)
         j = int(scores.argmax())
         if not torch.isfinite(scores[j]):
@@ -914,6 +916,17 @@ class ActiveRewardLearner:
         return (
             f"ActiveRewardLearner(acquisition={self.acquisition!r}, history={self.history}, "
             f"sparse={self.sparse}, total_queries={self.total_queries})"
+        )
+
+
+def _refuse_nan(scores: torch.Tensor, acquisition: Any, name: str) -> None:
+    """A NaN score would be taken as the best (``argmax``) and end the loop as if
+    everything were rated: refuse it, naming the acquisition."""
+    bad = torch.isnan(scores)
+    if bool(bad.any()):
+        raise ValueRangeError(
+            f"{name}: {acquisition!r}.score returned NaN for {int(bad.sum())} of "
+            f"{len(scores)} candidates; check the model and the acquisition"
         )
 
 

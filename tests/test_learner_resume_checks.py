@@ -340,3 +340,49 @@ def test_store_of_another_run_or_in_memory_is_not_the_learners(tmp_path: Path) -
     memory_oracle = StoringOracle(RatingStore(":memory:", run_id="r"))
     learner = _rate_once(memory_oracle, RatingStore(":memory:", run_id="r"), None)
     assert len(learner.store.records()) == 1 and len(memory_oracle.store.records()) == 1
+
+
+# ------------------------------------------------------- a NaN acquisition score
+class _NaNAt(arl.acquisition.Acquisition):
+    """Scores every candidate 1.0 but one, NaN (torch's argmax would pick the NaN)."""
+
+    def score(self, model, candidates, policy_update=None, samples=None):
+        out = torch.ones(len(candidates), dtype=torch.float64)
+        out[1] = float("nan")
+        return out
+
+    def wants_query(self, score, model, outcome):
+        return True
+
+
+class _NaNPairs(arl.pair_acquisition.PairAcquisition):
+    def __init__(self) -> None:
+        super().__init__(None)
+
+    def _score(self, mean, var, noise):
+        out = torch.ones_like(mean)
+        out[0] = float("nan")
+        return out
+
+
+@pytest.mark.parametrize("query", ["rating", "comparison"])
+def test_a_nan_score_is_refused_before_anyone_is_asked(query: str) -> None:
+    asked: list[Any] = []
+
+    class Counting(Teacher):
+        def rate(self, episode: Episode) -> float:
+            asked.append(episode)
+            return super().rate(episode)
+
+        def compare(self, a: Episode, b: Episode) -> float:
+            asked.append((a, b))
+            return super().compare(a, b)
+
+    kwargs: dict[str, Any] = {"query": query}
+    if query == "comparison":
+        kwargs["pair_acquisition"] = _NaNPairs()
+    learner = ActiveRewardLearner(model(), Counting(), acquisition=_NaNAt(), **kwargs)
+    name = "acquisition" if query == "rating" else "pair_acquisition"
+    with pytest.raises(arl.errors.ValueRangeError, match=f"^{name}: .*NaN for 1 of"):
+        learner.update(episodes(np.random.default_rng(3), "e", 4))
+    assert asked == [] and learner.total_queries == 0
