@@ -181,6 +181,7 @@ class Answers:
         answer under the current posterior (one assumed-density step); the existing
         answers keep their sites. EPD's batched rank-one update is this, exactly.
         """
+        self._check_inducing(comparisons=True)  # type: ignore[attr-defined]
         a = self.as_outcomes(outcomes_a, "outcomes_a")  # type: ignore[attr-defined]
         b = self.as_outcomes(outcomes_b, "outcomes_b")  # type: ignore[attr-defined]
         lab = torch.as_tensor(check_labels(labels, "labels", length=len(a)), dtype=self.dtype)

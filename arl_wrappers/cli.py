@@ -8,8 +8,9 @@ Subcommands:
                                                           one of the paper's experiments
     arl reproduce --all [--seeds K] [--quick]             every experiment (--quick: 1 seed)
     arl reproduce --list                                  the experiments
-    arl ratings list   --store ratings.db                 runs and rating counts
+    arl ratings list   --store ratings.db                 runs, rating and comparison counts
     arl ratings export --store ratings.db --out r.csv     one CSV row per rating
+                       [--what comparisons]               (or per comparison)
     arl ui --store ratings.db [--run-id RUN]              browse/export on a local web page
     arl --version
 
@@ -153,8 +154,11 @@ def _ratings(args: argparse.Namespace) -> int:
     path = _check_store_file(args.store)
     if args.action == "list" and args.out is not None:
         raise ConfigurationError("--out: only with export (list prints to the terminal)")
+    if args.action == "list" and args.what is not None:
+        raise ConfigurationError("--what: only with export (list counts both)")
+    what = "ratings" if args.what is None else args.what
     if args.action == "export":
-        args.out = "ratings.csv" if args.out is None else args.out
+        args.out = f"{what}.csv" if args.out is None else args.out
         _check_csv_out(args.out, path)
     store = _open_store(path)
     try:
@@ -162,13 +166,15 @@ def _ratings(args: argparse.Namespace) -> int:
             if args.run_id is not None:
                 _runs_or_error(store, args.run_id)
             for run in store.runs() if args.run_id is None else [args.run_id]:
-                print(f"{run}\t{len(store.records(run))} ratings")
+                n_r, n_c = len(store.records(run)), store.n_comparisons(run)
+                print(f"{run}\t{n_r} ratings, {n_c} comparisons")
         else:
             run = "all" if args.run_id is None else args.run_id
             if run != "all":
                 _runs_or_error(store, run)
-            n = store.export_csv(args.out, run_id=run)
-            print(f"wrote {n} ratings to {args.out}")
+            export = store.export_csv if what == "ratings" else store.export_comparisons_csv
+            n = export(args.out, run_id=run)
+            print(f"wrote {n} {what} to {args.out}")
     finally:
         store.close()
     return 0
@@ -518,7 +524,13 @@ def build_parser() -> argparse.ArgumentParser:
         "--out",
         type=_text,
         default=None,
-        help="CSV path for export (overwritten; default ratings.csv)",
+        help="CSV path for export (overwritten; default ratings.csv or comparisons.csv)",
+    )
+    ratings.add_argument(
+        "--what",
+        choices=["ratings", "comparisons"],
+        default=None,
+        help="what export writes: one row per rating (default) or per comparison",
     )
     ratings.add_argument(
         "--run-id", type=_text, default=None, help="only this run (default: every run)"

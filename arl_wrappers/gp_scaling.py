@@ -171,6 +171,11 @@ class Scaling:
     ) -> None:
         """Set hyper-parameters in user units (see the class attributes); None keeps one.
 
+        Values are accepted as below, then held to the fit's bounds in internal units
+        (docs/algorithms.md §2.2): each lengthscale into [1e-3, 1e3] scaled-outcome
+        units, θ0² into [1e-6, 1e6] standardised-rating units², β up to at least the
+        noise floor. Read the properties back to see the values in use.
+
         Args:
             lengthscale: a scalar or ``(d,)`` lengthscales in outcome units, > 0.
             outputscale: θ0², rating units², in (0, 1e250].

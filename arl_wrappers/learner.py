@@ -586,13 +586,17 @@ class ActiveRewardLearner:
                 if isinstance(got, str):
                     reasons["rating"], want_rating = got, False
                 else:
+                    self._check_mixed_score(got[1], self.acquisition, "acquisition")
                     pick = ("rating", got[0], got[1], got[1] / self.effort["rating"])
             if want_pairs:
                 got = self._nominate_pair(candidates, pairs, asked, policy_update, samples, log)
                 if isinstance(got, str):
                     reasons["comparison"], want_pairs = got, False
-                elif pick is None or got[1] / self.effort["comparison"] > pick[3]:
-                    pick = ("comparison", got[0], got[1], got[1] / self.effort["comparison"])
+                else:
+                    self._check_mixed_score(got[1], self.pair_acquisition, "pair_acquisition")
+                    per_effort = got[1] / self.effort["comparison"]
+                    if pick is None or per_effort > pick[3]:
+                        pick = ("comparison", got[0], got[1], per_effort)
             if pick is None:
                 break
             kind, j, score, _ = pick
@@ -644,6 +648,17 @@ class ActiveRewardLearner:
         self.logs.append(log)
         self.iteration += 1
         return log.queries
+
+    def _check_mixed_score(self, score: float, acquisition: Any, name: str) -> None:
+        """With ``query="mixed"`` a nominee's score is weighed per unit of effort, a
+        value per cost: a negative one (UCB's μ + βσ) would favour the costlier kind.
+        Refuse it, before the person is asked."""
+        if self.query == "mixed" and score < 0.0:
+            raise ValueRangeError(
+                f"{name}: query='mixed' weighs each kind's best score per unit of effort, "
+                f"which needs scores >= 0; {acquisition!r} gave {score:.6g} (use EPD with "
+                "pair-EPD, or PI / EI / variance-type scores)"
+            )
 
     def _uses_policy_update(self) -> bool:
         """Whether an acquisition this learner scores with weighs the policy update."""

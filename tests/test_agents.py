@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+import warnings
 
 import gymnasium as gym
 import numpy as np
@@ -543,3 +544,29 @@ def test_importing_policy_search_stays_light():
         "assert 'arl_wrappers.learner' not in sys.modules"
     )
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def test_a_diagonal_policy_made_contextual_is_announced():
+    """The diagonal flag does not carry over to LinearGaussianPolicy: say so."""
+    A = np.array([[1.0, -0.5], [0.3, 0.8], [-1.0, 0.2]])
+    policy = GaussianPolicy(np.zeros(3), np.eye(3), diagonal=True)
+    agent = REPS(ContextualBandit(A, np.zeros(3)), epsilon=0.5, n_samples=20, seed=1, policy=policy)
+    with pytest.warns(UserWarning, match="^policy: the contexts vary"):
+        agent.learn(20)
+    assert agent.contextual is True and isinstance(agent.policy, LinearGaussianPolicy)
+    quiet = REPS(
+        ContextualBandit(A, np.zeros(3)),
+        epsilon=0.5,
+        n_samples=20,
+        seed=1,
+        policy=GaussianPolicy(np.zeros(3), np.eye(3)),
+    )
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", UserWarning)
+        quiet.learn(20)
+
+
+@pytest.mark.parametrize("flag", ["no", 1, None])
+def test_gaussian_policy_diagonal_must_be_a_bool(flag):
+    with pytest.raises(ConfigurationError, match="^diagonal: expected True or False"):
+        GaussianPolicy(np.zeros(2), np.eye(2), diagonal=flag)

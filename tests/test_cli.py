@@ -18,7 +18,10 @@ def test_ratings_list_and_export(tmp_path, capsys):
     with RatingStore(db, run_id="b") as store:
         store.add([1.0, 2.0], 7.0, episode_id="e2", rater="t")
     assert main(["ratings", "list", "--store", str(db)]) == 0
-    assert capsys.readouterr().out.splitlines() == ["a\t2 ratings", "b\t1 ratings"]
+    assert capsys.readouterr().out.splitlines() == [
+        "a\t2 ratings, 0 comparisons",
+        "b\t1 ratings, 0 comparisons",
+    ]
     out = tmp_path / "r.csv"
     assert main(["ratings", "export", "--store", str(db), "--out", str(out), "--run-id", "a"]) == 0
     rows = list(csv.DictReader(out.open()))

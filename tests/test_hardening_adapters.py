@@ -10,6 +10,7 @@ import importlib
 import importlib.abc
 import json
 import math
+import re
 import socket
 import sys
 import threading
@@ -280,14 +281,14 @@ def _req(**fields: Any) -> dict[str, Any]:
 
 
 def _expected_rating(raw: Any, low: float = 0.0, high: float = 10.0) -> float | None:
-    """The value the page documents it accepts: a finite number (or numeric text) in range."""
+    """The value the page documents it accepts: a finite number (or decimal text) in range."""
     if raw is _MISSING or raw is None or isinstance(raw, bool):
         return None
-    if isinstance(raw, str):
-        try:
-            value = float(raw.strip())
-        except ValueError:
+    if isinstance(raw, str):  # plain ASCII decimal text only (not "1_0", "1e3", "inf")
+        text = raw.strip()
+        if not re.fullmatch(r"[+-]?([0-9]+(\.[0-9]*)?|\.[0-9]+)", text):
             return None
+        value = float(text)
     elif isinstance(raw, int | float):
         try:
             value = float(raw)

@@ -351,7 +351,7 @@ def test_ratings_run_id_filters_list_and_all_exports_every_run(tmp_path: Path) -
     db = tmp_path / "r.db"
     _store(db, {"a": 1, "b": 2})
     code, out, _ = _call(["ratings", "list", "--store", str(db), "--run-id", "b"])
-    assert code == 0 and out.splitlines() == ["b\t2 ratings"]
+    assert code == 0 and out.splitlines() == ["b\t2 ratings, 0 comparisons"]
     csv_path = tmp_path / "all.csv"
     code, out, err = _call(
         ["ratings", "export", "--store", str(db), "--run-id", "all", "--out", str(csv_path)]

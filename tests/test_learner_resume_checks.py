@@ -386,3 +386,27 @@ def test_a_nan_score_is_refused_before_anyone_is_asked(query: str) -> None:
     with pytest.raises(arl.errors.ValueRangeError, match=f"^{name}: .*NaN for 1 of"):
         learner.update(episodes(np.random.default_rng(3), "e", 4))
     assert asked == [] and learner.total_queries == 0
+
+
+def test_mixed_queries_refuse_a_negative_score_before_anyone_is_asked() -> None:
+    asked: list[Any] = []
+
+    class Counting(Teacher):
+        def rate(self, episode: Episode) -> float:
+            asked.append(episode)
+            return super().rate(episode)
+
+    rng = np.random.default_rng(5)
+    m = model()
+    m.add(rng.normal(size=(6, 2)), -1000.0 + rng.normal(size=6))  # UCB's μ + βσ < 0
+    m.fit()
+    ucb = arl.acquisition.UCB(threshold=None)  # asks whatever its score
+    learner = ActiveRewardLearner(m, Counting(), acquisition=ucb, query="mixed")
+    with pytest.raises(arl.errors.ValueRangeError, match="^acquisition: query='mixed' weighs"):
+        learner.update(episodes(rng, "e", 4))
+    assert asked == [] and learner.total_queries == 0
+    # the same scores are fine when only ratings are asked (nothing is weighed)
+    rated = ActiveRewardLearner(m, Counting(), acquisition=ucb, max_queries=1)
+    far = [Episode(outcome=np.array([8.0, 8.0 + k]), episode_id=f"f{k}") for k in range(3)]
+    rated.update(far)  # far from the rated outcomes: the largest σ, the best UCB
+    assert len(asked) == 1 and rated.last_log.max_score < 0

@@ -193,3 +193,12 @@ def test_add_comparisons_keeps_its_own_copy_of_the_inputs():
     stored_a, stored_b, _ = model.train_comparisons
     assert stored_a.tolist() == [[0.0, 0.0]]
     assert stored_b.tolist() == [[1.0, 1.0]]
+
+
+def test_a_comparison_fantasy_is_refused_by_the_inducing_posterior():
+    rng = np.random.default_rng(7)
+    model = arl.GPRewardModel(2, method="inducing", n_inducing=4)
+    model.add(rng.normal(size=(6, 2)), rng.normal(size=6))
+    a, b = model.as_outcomes([[0.0, 0.0]]), model.as_outcomes([[1.0, 0.0]])
+    with pytest.raises(arl.errors.ConfigurationError, match="^method: 'inducing' takes"):
+        model.condition_comparisons(a, b, [1.0])

@@ -13,6 +13,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import warnings
 from collections.abc import Callable
 from typing import Any
 
@@ -287,6 +288,14 @@ class REPS(_EpisodicAgent):
         if varies:
             pol = self.policy
             assert isinstance(pol, GaussianPolicy)
+            if pol.diagonal:
+                warnings.warn(
+                    "policy: the contexts vary, so the diagonal GaussianPolicy becomes a "
+                    "LinearGaussianPolicy, whose covariance is full (pass contextual=False "
+                    "to keep the context-free diagonal policy)",
+                    UserWarning,
+                    stacklevel=4,
+                )
             self.policy = LinearGaussianPolicy(pol.mean, np.zeros((pol.dim, S.shape[1])), pol.cov)
         else:
             batch.contexts = None

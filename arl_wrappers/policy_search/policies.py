@@ -14,7 +14,13 @@ from typing import Any
 import numpy as np
 from scipy.linalg import solve_triangular
 
-from arl_wrappers._validation import as_matrix, as_vector, check_int, check_positive
+from arl_wrappers._validation import (
+    as_matrix,
+    as_vector,
+    check_flag,
+    check_int,
+    check_positive,
+)
 from arl_wrappers.errors import ConfigurationError, ShapeError, ValueRangeError
 
 __all__ = ["GaussianPolicy", "LinearGaussianPolicy", "gaussian_kl"]
@@ -197,7 +203,7 @@ class GaussianPolicy:
 
     def __init__(self, mean: Any, cov: Any, diagonal: bool = False) -> None:
         self._mean = as_vector(mean, "mean").copy()
-        self.diagonal = bool(diagonal)
+        self.diagonal = check_flag(diagonal, "diagonal")
         cov_m = np.asarray(cov, dtype=np.float64)
         if self.diagonal and cov_m.ndim == 2 and cov_m.shape[0] == cov_m.shape[1]:
             cov_m = np.diag(np.diag(cov_m))

@@ -10,6 +10,7 @@ an answer as it arrives over HTTP (nothing is trusted from the browser);
 from __future__ import annotations
 
 import math
+import re
 import threading
 import time
 from collections.abc import Sequence
@@ -31,6 +32,10 @@ __all__ = [
     "parse_rating",
     "query_json",
 ]
+
+#: the rating text accepted (besides JSON numbers): plain ASCII decimal, e.g. ``"7.5"``;
+#: not ``float()``'s other forms (``"5_0"``, ``"1e3"``, ``"inf"``, non-ASCII digits)
+_DECIMAL_TEXT = re.compile(r"[+-]?(?:[0-9]+(?:\.[0-9]*)?|\.[0-9]+)")
 
 #: what a query asks: a rating of one episode, or a comparison of two
 QueryKind = Literal["rating", "comparison"]
@@ -99,16 +104,22 @@ class Pending:
 
 
 def parse_rating(raw: Any, rating_range: tuple[float, float]) -> tuple[float | None, str | None]:
-    """``(rating, None)`` for a finite number (or numeric text) in range, else ``(None, why)``."""
+    """``(rating, None)`` for a finite number in range, else ``(None, why)``.
+
+    The page sends a JSON number; text is accepted too when it is a plain decimal
+    (``"7"``, ``" 7.5 "``, ``"-0.5"``: ASCII digits, optional sign and point,
+    surrounding whitespace ignored). Other text that ``float()`` would read
+    (``"5_0"``, ``"1e3"``, ``"inf"``, ``"0x5"``, non-ASCII digits) is refused.
+    """
     low, high = rating_range
     expected = f"a number in [{low:g}, {high:g}]"
     if isinstance(raw, bool) or raw is None:
         return None, f"rating: expected {expected}, got {raw!r}"
     if isinstance(raw, str):
-        try:
-            value = float(raw.strip())
-        except ValueError:
-            return None, f"rating: expected {expected}, got {raw!r} (not a number)"
+        text = raw.strip()
+        if _DECIMAL_TEXT.fullmatch(text) is None:
+            return None, f"rating: expected {expected}, got {raw!r} (not a decimal number)"
+        value = float(text)
     elif isinstance(raw, int | float):
         try:
             value = float(raw)

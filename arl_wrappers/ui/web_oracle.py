@@ -50,9 +50,16 @@ from typing import Any, Unpack
 from arl_wrappers._atomic import atomic_open
 from arl_wrappers._validation import check_range
 from arl_wrappers.episode import Episode
-from arl_wrappers.errors import ARLError, ConfigurationError, RatingRangeError, StoreError
+from arl_wrappers.errors import (
+    ARLError,
+    ConfigurationError,
+    RatingRangeError,
+    StoreError,
+    ValueRangeError,
+)
 from arl_wrappers.oracle import ComparisonOracle, Oracle
 from arl_wrappers.store import ComparisonRecord, RatingRecord, RatingStore
+from arl_wrappers.store_records import _check_rater_name
 from arl_wrappers.ui._http import MEDIA_TYPES, as_store, same_text
 from arl_wrappers.ui._queries import Pending, QueryKind, Shown, parse_label, parse_rating
 from arl_wrappers.ui._queries import query_json as _query_json
@@ -76,6 +83,13 @@ Renderer = Callable[[Episode], str | os.PathLike[str] | None]
 
 
 def _check_rater_names(raters: Any) -> list[str]:
+    """``raters`` as a list of distinct names :meth:`RatingStore.add_rater` accepts.
+
+    Raises:
+        ConfigurationError: (naming ``raters``) not a sequence of names, empty, a
+            name the store refuses (blank, control characters, over 200 characters,
+            unencodable), or a repeated name; raised with or without a store.
+    """
     if isinstance(raters, str) or not isinstance(raters, Sequence):
         raise ConfigurationError(
             f"raters: expected a sequence of rater names (e.g. ['ann', 'bo']), got {raters!r}"
@@ -86,6 +100,10 @@ def _check_rater_names(raters: Any) -> list[str]:
     for name in names:
         if not isinstance(name, str) or not name.strip():
             raise ConfigurationError(f"raters: expected non-empty names, got {name!r}")
+        try:
+            _check_rater_name(name, "raters")  # the store's rule (add_rater's)
+        except ValueRangeError as exc:
+            raise ConfigurationError(str(exc)) from exc
     if len(set(names)) != len(names):
         raise ConfigurationError(f"raters: expected distinct names, got {names!r}")
     return names
