@@ -13,6 +13,7 @@ from arl_wrappers.errors import ConfigurationError, ShapeError, ValueRangeError
 
 __all__ = [
     "DEFAULT_MAX_PAIRS",
+    "MAX_ABS",
     "as_matrix",
     "as_vector",
     "check_effort",
@@ -27,6 +28,11 @@ __all__ = [
     "is_int",
 ]
 
+#: Largest |outcome| and |rating| accepted (see the reward model's docstring): squares
+#: stay <= 1e200, so sums of squares over many rows and their products with the
+#: hyper-parameters stay finite in float64. Defined here, below ``answers`` and
+#: ``model_state`` (which re-exports it), so that neither imports the other for it.
+MAX_ABS = 1e100
 
 _NUMERIC_KINDS = frozenset("biuf")  # bool, signed/unsigned int, float
 

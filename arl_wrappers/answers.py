@@ -16,8 +16,14 @@ import numpy as np
 import torch
 
 from arl_wrappers import laplace
-from arl_wrappers._validation import check_labels, check_positive
-from arl_wrappers.errors import ConfigurationError, NotFittedError, ShapeError, StoreError
+from arl_wrappers._validation import MAX_ABS, check_labels, check_max_abs, check_positive
+from arl_wrappers.errors import (
+    ConfigurationError,
+    NotFittedError,
+    ShapeError,
+    StoreError,
+    ValueRangeError,
+)
 from arl_wrappers.step_batch import StepBatch
 
 __all__ = ["RATER_MODELS", "Answers"]
@@ -671,10 +677,6 @@ def check_answers_state(
     Raises:
         StoreError, ShapeError, ValueRangeError: each message starting with ``state``.
     """
-    from arl_wrappers._validation import check_max_abs
-    from arl_wrappers.errors import ValueRangeError
-    from arl_wrappers.model_state import MAX_ABS
-
     if state is None:
         return None
     keys = {

@@ -12,7 +12,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from arl_wrappers._validation import check_finite_scalar, check_max_abs, is_int
+from arl_wrappers._validation import MAX_ABS, check_finite_scalar, check_max_abs, is_int
 from arl_wrappers.answers import check_answers_state
 from arl_wrappers.errors import ShapeError, StoreError, ValueRangeError
 
@@ -20,10 +20,8 @@ __all__ = ["FORMAT_VERSION", "MAX_ABS", "MAX_VARIANCE", "MIN_STD", "is_int", "va
 
 #: version of the state format
 FORMAT_VERSION = 1
-#: Largest |outcome| and |rating| accepted (see the reward model's docstring): squares
-#: stay <= 1e200, so sums of squares over many rows and their products with the
-#: hyper-parameters stay finite in float64.
-MAX_ABS = 1e100
+# MAX_ABS (largest |outcome| and |rating| accepted, 1e100) is defined in _validation
+# and re-exported here (``__all__``).
 #: Largest variance hyper-parameter (outputscale θ0², noise β) in rating units²:
 #: ratings within ±MAX_ABS have variances <= 2e200; 1e250 leaves room while
 #: β / y_std² (y_std >= 1e-12) and kernel diagonals K + βI stay finite.

@@ -20,6 +20,7 @@ from arl_wrappers.errors import ConfigurationError
 from arl_wrappers.policy_search.reps_update import REPSUpdate
 from arl_wrappers.wrappers import (
     STEP_KEY,
+    ActiveRewardWrapper,
     _check_info_key,
     _check_policy_update,
     finished_episodes,
@@ -31,7 +32,7 @@ with optional_imports("sb3", feature="ActiveRewardCallback"):
     from stable_baselines3.common.callbacks import BaseCallback
     from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
     from stable_baselines3.common.on_policy_algorithm import OnPolicyAlgorithm
-    from stable_baselines3.common.vec_env import VecEnvWrapper
+    from stable_baselines3.common.vec_env import VecEnvWrapper, VecNormalize, unwrap_vec_wrapper
 
 if TYPE_CHECKING:
     from arl_wrappers.learner import ActiveRewardLearner, Query
@@ -159,7 +160,11 @@ class ActiveRewardCallback(BaseCallback):
             StepRewardModel), a ``policy_update`` that is neither None nor callable, a
             ``bootstrap_truncated`` that is not True/False, an empty or non-string
             ``info_key``, a ``refit_every`` that is not an int >= 1, a ``verbose`` that
-            is not an int >= 0.
+            is not an int >= 0; when ``learn`` starts (naming ``model`` or ``env``): an
+            algorithm or buffer it cannot relabel (HER), ``VecNormalize(norm_reward=True)``,
+            sub-envs that are ``ActiveRewardWrapper(auto_update=True)``, an off-policy
+            replay buffer already holding transitions this callback did not record (pass
+            the same callback to every ``learn`` of a model).
 
     Attributes:
         n_episodes: episodes seen so far.
@@ -225,8 +230,8 @@ class ActiveRewardCallback(BaseCallback):
         self._stored: list[EpisodeEnd] = []  # off-policy: ends still in the replay buffer
         self._truncated: list[tuple[int, int, Any]] = []  # on-policy: (pos, env, obs)
         self._psi: np.ndarray | None = None  # dense: (buffer rows, n_envs, p) step features
-        self._filled = 0  # dense off-policy: rows of the replay buffer written so far
         self._written = 0  # dense off-policy: self._n_steps at the last reward write
+        self._buffer: Any = None  # off-policy: the replay buffer it records (once seen)
 
     # -------------------------------------------------------------- SB3 hooks
     def _init_callback(self) -> None:
@@ -245,6 +250,7 @@ class ActiveRewardCallback(BaseCallback):
                     "model: ActiveRewardCallback relabels a ReplayBuffer/DictReplayBuffer; "
                     f"got {type(buffer).__name__} (HER recomputes rewards itself)"
                 )
+            self._check_buffer(buffer)
         else:
             raise ConfigurationError(
                 f"model: expected an SB3 on- or off-policy algorithm, got {type(self.model)}"
@@ -254,6 +260,39 @@ class ActiveRewardCallback(BaseCallback):
             raise ConfigurationError(
                 "env: VecNormalize(norm_reward=True) would normalise the learned rewards "
                 "with statistics of the env's zero rewards; use norm_reward=False"
+            )
+        self._refuse_auto_update()
+
+    def _check_buffer(self, buffer: ReplayBuffer) -> None:
+        """Refuse a replay buffer this callback cannot relabel whole.
+
+        The callback finds a transition's row (and, dense, its ψ) from the steps it
+        saw, counted from an empty buffer; rows written before it (another callback's
+        ``learn``, ``load_replay_buffer``) would keep stale rewards, and the dense rows
+        would be rewritten from features it never recorded.
+        """
+        if self._buffer is buffer:  # the same callback again (learn() continued)
+            return
+        if self._buffer is not None or buffer.full or int(buffer.pos) > 0:
+            held = buffer.buffer_size if buffer.full else int(buffer.pos)
+            raise ConfigurationError(
+                f"model: its replay buffer already holds {held} transitions this "
+                "ActiveRewardCallback did not record (a learn() with another callback, "
+                "load_replay_buffer, or another model), so their rewards could not be "
+                "relabelled after a refit; pass the same callback to every learn() of "
+                "a model, or start from an empty buffer (model.replay_buffer.reset())"
+            )
+        self._buffer = buffer
+
+    def _refuse_auto_update(self) -> None:
+        """Refuse sub-envs whose ActiveRewardWrapper runs its own iterations."""
+        env = self.training_env
+        wrapped = [i for i, w in enumerate(env.env_is_wrapped(ActiveRewardWrapper)) if w]
+        if wrapped and any(env.get_attr("auto_update", wrapped)):
+            raise ConfigurationError(
+                "env: its sub-envs are ActiveRewardWrapper(auto_update=True), which run "
+                "the learner's iterations themselves, so every iteration would run twice; "
+                "give them auto_update=False (or wrap them with OutcomeWrapper)"
             )
 
     def _on_rollout_start(self) -> None:
@@ -464,7 +503,9 @@ class ActiveRewardVecEnvWrapper(VecEnvWrapper):
     The rewards are computed when the step happens; rewards already stored in an
     agent's buffer are not revisited (that is what
     :class:`~arl_wrappers.ActiveRewardCallback` does). Place it below ``VecNormalize``
-    so that normalisation sees μ(o).
+    (``VecNormalize(ActiveRewardVecEnvWrapper(venv, ...))``) so that normalisation sees
+    μ(o); above it, SB3's off-policy algorithms would store ``VecNormalize``'s original
+    rewards, the sub-envs' zeros, so it refuses a ``venv`` that contains one.
 
     Args:
         venv: the SB3 VecEnv (its sub-envs wrapped with :class:`OutcomeWrapper`).
@@ -480,7 +521,8 @@ class ActiveRewardVecEnvWrapper(VecEnvWrapper):
             ``update``/``rewards_for``/``model`` (and ``step_reward`` on a
             StepRewardModel), a ``policy_update`` that is neither None nor callable, an
             ``auto_update`` that is not True/False, an empty or non-string ``info_key``,
-            an ``update_every`` that is not an int >= 1.
+            an ``update_every`` that is not an int >= 1, a ``venv`` that wraps a
+            ``VecNormalize``.
 
     Attributes:
         pending: ``(env index, Episode)`` of the iteration in progress.
@@ -501,6 +543,13 @@ class ActiveRewardVecEnvWrapper(VecEnvWrapper):
         _check_policy_update(policy_update)
         auto_update = check_flag(auto_update, "auto_update")
         _check_info_key(info_key)
+        if unwrap_vec_wrapper(venv, VecNormalize) is not None:
+            raise ConfigurationError(
+                "venv: wraps a VecNormalize; put ActiveRewardVecEnvWrapper below it, "
+                "VecNormalize(ActiveRewardVecEnvWrapper(venv, ...)): above it, SB3's "
+                "off-policy algorithms store VecNormalize's original rewards (the "
+                "sub-envs' zeros), not μ"
+            )
         super().__init__(venv)
         self.learner = learner
         self.update_every = update_every

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 import uuid
+import warnings
 from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -712,7 +713,8 @@ class RelabelResult:
         step_rewards: with a step model, the ``batch.batch_size`` float64 rewards
             written at every step (before the cast to the reward's dtype); else None.
         partial: with a step model, the episodes ending in the batch that began
-            before it (rewarded per step, but not handed to the learner); else 0.
+            before it and could not be completed from ``carry`` (rewarded per step,
+            but not handed to the learner); else 0.
     """
 
     episodes: list[Episode]
@@ -739,6 +741,7 @@ def relabel(
     id_prefix: str | None = None,
     step_key: NestedKey = ("next", STEP_KEY),
     step_count_key: NestedKey | None = ("next", STEP_COUNT_KEY),
+    carry: dict[Any, np.ndarray] | None = None,
 ) -> RelabelResult:
     """Trainer-side relabelling of a collected batch (in place).
 
@@ -761,14 +764,27 @@ def relabel(
         step_count_key: with a step model, the steps' numbers within their episodes
             (where each finished episode began); None or absent: an episode begins
             after the previous done step of its row, or at the batch's first step.
+        carry: with a step model, one dict passed to every call over a collector
+            (``carry = {}`` before the loop): the step features of episodes still
+            running at a batch's end are kept there, and an episode that began in an
+            earlier batch is handed to the learner whole when it ends. Keyed by the
+            collector's trajectory id (``("collector", "traj_ids")``) where the batch
+            has one, else by batch row (the same env in every batch). None: such
+            episodes are rewarded per step but not handed to the learner (``partial``;
+            a warning says so).
 
     Episodes that have not ended inside the batch get no reward here (their steps
     are 0); their end, and μ, falls into a later batch.
 
     With a step model every step's reward is rewritten — μ_f(ψ_t), all steps in one
     batched ``learner.step_reward`` call, plus ``learner.model.episode_offset`` at done
-    steps — and the learner is updated with the episodes wholly inside the batch
-    (those that began in an earlier batch are counted in ``partial``).
+    steps — and the learner is updated with the episodes wholly inside the batch, and
+    with ``carry`` also those that began in an earlier batch (without it, or when the
+    carried steps do not add up to the episode's step count, they are counted in
+    ``partial``).
+
+    Raises:
+        ConfigurationError: (naming ``carry``) ``carry`` is not None or a dict.
     """
     if getattr(learner, "per_step", False):
         return _relabel_steps(
@@ -783,6 +799,7 @@ def relabel(
             id_prefix=id_prefix,
             step_key=step_key,
             step_count_key=step_count_key,
+            carry=carry,
         )
     done = batch.get(_key(done_key))
     mask = done.reshape(*batch.batch_size, -1).any(-1)
@@ -831,8 +848,13 @@ def _relabel_steps(
     id_prefix: str | None,
     step_key: NestedKey,
     step_count_key: NestedKey | None,
+    carry: dict[Any, np.ndarray] | None,
 ) -> RelabelResult:
     """:func:`relabel` for a step-model learner: a reward at every step."""
+    if carry is not None and not isinstance(carry, dict):
+        raise ConfigurationError(
+            f"carry: expected None or a dict kept across calls, got {type(carry).__name__}"
+        )
     keys = batch.keys(True, True)
     if _key(step_key) not in keys:
         raise ConfigurationError(
@@ -857,32 +879,58 @@ def _relabel_steps(
     counts = None
     if step_count_key is not None and _key(step_count_key) in keys:
         counts = batch.get(_key(step_count_key)).detach().cpu().reshape(rows, horizon)
+    traj = None
+    if carry is not None and ("collector", "traj_ids") in keys:
+        traj = batch.get(("collector", "traj_ids")).detach().cpu().reshape(rows, horizon)
+
+    def slot(r: int, t: int) -> Any:  # carry's key of the episode at (r, t)
+        return ("traj", int(traj[r, t])) if traj is not None else ("row", r)
+
     prefix = id_prefix if id_prefix is not None else f"trl-{uuid.uuid4().hex[:8]}"
     positions = torch.nonzero(mask).tolist()  # row-major, as (row, t) below
     episodes: list[Episode] = []
     spans: list[tuple[int, int, int]] = []
+    earlier: list[np.ndarray] = []  # per episode: its steps from earlier batches
     partial = 0
     k = 0
     for r in range(rows):
         begin = 0
         for t in torch.nonzero(done[r]).flatten().tolist():
             start = t - int(counts[r, t]) + 1 if counts is not None else begin
+            head = np.zeros((0, p))
+            if begin == 0 and carry is not None:  # began in an earlier batch?
+                head = carry.pop(slot(r, 0), head)
+                if counts is None:
+                    start = -len(head)
             begin = t + 1
-            if start < 0 or start > t:
+            if start > t or (start < 0 and len(head) != -start):
                 partial += 1
                 k += 1
                 continue
+            steps = feats[r, max(start, 0) : t + 1].numpy()
             episodes.append(
                 Episode(
                     outcome=outcomes[r, t].numpy(),
                     episode_id=f"{prefix}-{k}",
                     true_return=float(returns[r, t]) if returns is not None else None,
                     info={"index": tuple(positions[k])},
-                    steps=feats[r, start : t + 1].numpy(),
+                    steps=np.concatenate([head, steps]) if start < 0 else steps,
                 )
             )
-            spans.append((r, start, t))
+            spans.append((r, max(start, 0), t))
+            earlier.append(head if start < 0 else np.zeros((0, p)))
             k += 1
+        if carry is not None and begin < horizon:  # an episode still running
+            head = carry.pop(slot(r, begin), np.zeros((0, p))) if begin == 0 else None
+            tail = feats[r, begin:].numpy()
+            carry[slot(r, begin)] = tail if head is None else np.concatenate([head, tail])
+    if partial and carry is None:
+        warnings.warn(
+            f"relabel: {partial} episode(s) began in an earlier batch and were not handed "
+            "to the learner; pass carry={} (one dict for every batch of the collector) to "
+            "hand them over whole",
+            stacklevel=3,
+        )
     queries: list[Query] = []
     if update and episodes:
         queries = learner.update(episodes, policy_update=policy_update)
@@ -894,6 +942,9 @@ def _relabel_steps(
     rewards = torch.tensor(
         [float(step_r[r, s : t + 1].sum()) for r, s, t in spans], dtype=torch.float64
     )
+    for j, head in enumerate(earlier):  # the steps of earlier batches, as now rewarded
+        if len(head):
+            rewards[j] += float(np.sum(learner.step_reward(head)))
     old = batch.get(_key(reward_key))
     written = step_r.reshape(shape)
     new = written.to(old).reshape(*shape, *([1] * (old.ndim - len(shape)))).expand_as(old)

@@ -10,6 +10,7 @@ import itertools
 import numbers
 import os
 import uuid
+import weakref
 from collections.abc import Callable
 from typing import TYPE_CHECKING, Any, SupportsFloat
 
@@ -380,8 +381,10 @@ class OutcomeWrapper(_EpisodeRecorder):
 class ActiveRewardWrapper(_EpisodeRecorder):
     """The one line: outcomes, the query loop and the learned reward μ(o) in one env.
 
-    For a single in-process env (or the sub-envs of a Gymnasium ``SyncVectorEnv``:
-    they share the learner object). The step reward is
+    For a single in-process env (or the sub-envs of a Gymnasium ``SyncVectorEnv`` or
+    an SB3 ``DummyVecEnv``: they share the learner object, and with it one iteration
+    in progress, so ``update_every`` counts the episodes all of them finish). The step
+    reward is
 
     - μ(o_episode), the reward model's posterior mean at the episode's outcome, at the
       episode's last step (terminated or truncated), and
@@ -407,8 +410,13 @@ class ActiveRewardWrapper(_EpisodeRecorder):
     so ``env.spec.make()`` (``gym.make(env.spec)``, what ``check_env`` does) wraps a
     fresh inner env around *the same* learner and policy update (the reward μ(o) is
     the learner's: a re-created env must not hold a stale copy of it). The re-created
-    env has its own :attr:`pending` episodes. The spec cannot be written to JSON
+    env shares the learner's :attr:`pending` episodes. The spec cannot be written to JSON
     (``env.spec.to_json()``): the learner is a live object, not a setting.
+
+    The rewards are computed when the step happens: an off-policy agent's replay
+    buffer keeps the ones it stored before a refit. For SAC/TD3/DQN, wrap the env
+    with :class:`OutcomeWrapper` and train with :class:`~arl_wrappers.
+    ActiveRewardCallback`, which relabels the replay buffer after every refit.
 
     Do not use it in subprocess vector envs (``SubprocVecEnv``, ``AsyncVectorEnv``):
     each worker would hold its own stale copy of the learner. Wrap the sub-envs with
@@ -437,7 +445,8 @@ class ActiveRewardWrapper(_EpisodeRecorder):
             learner's model expects.
 
     Attributes:
-        pending: the finished episodes of the iteration in progress.
+        pending: the finished episodes of the learner's iteration in progress (one
+            list for every ActiveRewardWrapper on the same learner).
         last_queries: the queries of the latest update.
 
     Example:
@@ -524,6 +533,8 @@ class ActiveRewardWrapper(_EpisodeRecorder):
                 )
             kwargs["step_features"] = step_fn
         super().__init__(env, outcome_fn, env_reward=False, **kwargs)
+        if per_step and model_dim is not None and self.step_dim is None:
+            self.step_dim = int(model_dim)  # the first step's ψ is checked against it
         if not per_step:
             model_dim = int(model_dim)
             if self.outcome_dim is not None and self.outcome_dim != model_dim:
@@ -537,12 +548,22 @@ class ActiveRewardWrapper(_EpisodeRecorder):
         self.update_every = int(update_every)
         self.policy_update = policy_update if policy_update is not None else REPSUpdate()
         self.auto_update = auto_update
-        self.pending: list[Episode] = []
         self.last_queries: list[Query] = []
+        try:  # one iteration in progress per learner, however many envs it rewards
+            self._pending = _PENDING.setdefault(learner, [])
+        except TypeError:  # a learner that cannot be a weak key: this env's own list
+            self._pending = []
+
+    @property
+    def pending(self) -> list[Episode]:
+        """The finished episodes of the learner's iteration in progress."""
+        return self._pending
 
     def update(self) -> list[Query]:
-        """Run the learner's query loop over the pending episodes now; clears them."""
-        episodes, self.pending = self.pending, []
+        """Run the learner's query loop over the pending episodes now; clears them
+        (for every ActiveRewardWrapper on this learner)."""
+        episodes = list(self._pending)
+        self._pending.clear()
         if episodes:
             self.last_queries = self.learner.update(episodes, policy_update=self.policy_update)
         return self.last_queries
@@ -564,6 +585,11 @@ class ActiveRewardWrapper(_EpisodeRecorder):
             if isinstance(episode, Episode):
                 reward += self.learner.model.episode_offset
         return obs, reward, terminated, truncated, info
+
+
+#: each learner's finished episodes not yet handed to ``learner.update``, shared by
+#: the ActiveRewardWrappers on it (the sub-envs of one in-process vector env)
+_PENDING: weakref.WeakKeyDictionary[Any, list[Episode]] = weakref.WeakKeyDictionary()
 
 
 def _step_features(step_features: Any, env: Any) -> Any:
