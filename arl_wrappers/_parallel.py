@@ -66,7 +66,13 @@ class _Pool:
     ) -> None:
         """Run ``job(scratch)`` on ``n`` threads at once: ``n − 1`` workers and the
         calling thread, which first runs ``meanwhile()`` (so that no more than ``n``
-        threads compute at a time); re-raise the first error (the caller's first)."""
+        threads compute at a time); re-raise the first error (the caller's first).
+
+        ``meanwhile()`` runs with the calling thread marked (:func:`_in_meanwhile`) so
+        that a :func:`run_blocks` inside it runs its blocks inline, as on a worker,
+        instead of waiting for this lock, which this call holds until its workers are
+        done; it is not made a worker otherwise (:func:`in_worker` stays False, its
+        torch thread count is left as it is)."""
         if self._pid != os.getpid():
             self._reset()
         with self._lock:  # one call at a time: the workers are shared
@@ -80,7 +86,7 @@ class _Pool:
             errors: list[BaseException | None] = []
             try:
                 if meanwhile is not None:
-                    meanwhile()
+                    _run_meanwhile(meanwhile)
                 _as_worker(job)
             except BaseException as exc:  # noqa: BLE001 - re-raised below
                 errors.append(exc)
@@ -110,6 +116,23 @@ def scratch_tensor(
     if buf is None or buf.numel() < numel or buf.dtype != dtype or buf.device != device:
         buf = scratch[key] = torch.empty(numel, dtype=dtype, device=device)
     return buf
+
+
+def _run_meanwhile(fn: Callable[[], None]) -> None:
+    """``fn()`` on the calling thread marked as inside a ``meanwhile`` (so that
+    :func:`run_blocks` inside it runs its blocks inline, as on a worker: the workers
+    and the pool's lock are this call's), the mark reset afterwards, an error too."""
+    before = _in_meanwhile()
+    _LOCAL.meanwhile = True
+    try:
+        fn()
+    finally:
+        _LOCAL.meanwhile = before
+
+
+def _in_meanwhile() -> bool:
+    """True while the calling thread runs the ``meanwhile`` of a shared call."""
+    return getattr(_LOCAL, "meanwhile", False)
 
 
 def _as_worker(job: Callable[[dict[str, Any]], None]) -> None:
@@ -148,8 +171,9 @@ def in_worker() -> bool:
 
 def n_workers(on_cpu: bool, n_blocks: int, threads: int | None = None) -> int:
     """How many workers :func:`run_blocks` would use for ``n_blocks`` blocks (>= 1);
-    ``threads``: the threads to share them among (default ``torch.get_num_threads()``)."""
-    if not (on_cpu and THREADED) or in_worker():
+    ``threads``: the threads to share them among (default ``torch.get_num_threads()``).
+    1 on a worker and inside the ``meanwhile`` of a call whose blocks are shared."""
+    if not (on_cpu and THREADED) or in_worker() or _in_meanwhile():
         return 1
     threads = torch.get_num_threads() if threads is None else threads
     return max(1, min(threads, n_blocks))
@@ -190,11 +214,13 @@ def run_blocks(
     threads, each running its torch operations on one thread: ``threads − 1`` workers
     and the calling thread, which joins them once ``meanwhile()`` (if given) is done;
     else ``meanwhile()`` runs first and then the blocks in order on the calling thread.
-    ``meanwhile`` is for what later steps of the blocks wait for. ``scratch`` is a dict
-    that ``work`` may keep buffers in, under a key of its own: per thread and kept
-    between calls (:func:`thread_scratch`) where the blocks are shared, fresh for each
-    call where they run in order. ``work`` must only write disjoint outputs per block.
-    The caller's torch thread count is restored afterwards.
+    ``meanwhile`` is for what later steps of the blocks wait for; where the blocks are
+    shared, a ``run_blocks`` call inside it runs its blocks in order on the calling
+    thread, as on a worker (the workers are busy with this call's blocks).
+    ``scratch`` is a dict that ``work`` may keep buffers in, under a key of its own:
+    per thread and kept between calls (:func:`thread_scratch`) where the blocks are
+    shared, fresh for each call where they run in order. ``work`` must only write
+    disjoint outputs per block. The caller's torch thread count is restored afterwards.
     """
     n = n_workers(on_cpu, n_blocks, threads)
     if n <= 1:

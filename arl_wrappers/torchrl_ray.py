@@ -12,14 +12,17 @@ each batch with :func:`arl_wrappers.torchrl.relabel`. Set-up and rationale:
 
 from __future__ import annotations
 
+import math
 import sys
 from collections.abc import Callable, Mapping
 from types import ModuleType
 from typing import TYPE_CHECKING, Any
 
+import numpy as np
+
 from arl_wrappers._optional import require
-from arl_wrappers._validation import check_int
-from arl_wrappers.errors import ConfigurationError, DependencyNotInstalled
+from arl_wrappers._validation import check_flag, check_int
+from arl_wrappers.errors import ARLError, ConfigurationError, DependencyNotInstalled
 from arl_wrappers.outcomes import OutcomeFn
 from arl_wrappers.torchrl import ActiveRewardTransform, EntryIndex
 
@@ -47,6 +50,86 @@ _RESERVED = frozenset(
 DEFAULT_WORKER_OPTIONS: dict[str, Any] = {"num_cpus": 1}
 
 
+def _max_seed() -> int:
+    """The largest seed the library accepts (:data:`arl_wrappers.experiments.config.MAX_SEED`,
+    imported here, in the trainer, and not when a worker unpickles a factory)."""
+    from arl_wrappers.experiments.config import MAX_SEED
+
+    return MAX_SEED
+
+
+def _check_seed(seed: Any) -> int | None:
+    """``seed`` as an int in ``[0, MAX_SEED]`` or None (ConfigurationError naming it)."""
+    return check_int(seed, "seed", 0, _max_seed(), optional=True)
+
+
+def _check_index(index: EntryIndex, key: Any, observation_spec: Any) -> None:
+    """Refuse an outcome index that selects nothing of, or reaches past, the flattened
+    final observation ``key`` of ``observation_spec`` (what a worker would find only at
+    its first reset or episode end, as an IndexError)."""
+    if key not in observation_spec.keys(True, True):
+        return  # ActiveRewardTransform names observation_keys for this one
+    shape = tuple(observation_spec[key].shape[len(observation_spec.shape) :])
+    size = math.prod(shape)
+    try:
+        picked = int(np.arange(size)[index].size)
+    except IndexError as exc:
+        raise ConfigurationError(
+            f"outcome_fn: index {index!r} is out of range for the final observation "
+            f"{key!r} of env_maker()'s env, which has {size} entries (shape {shape})"
+        ) from exc
+    if picked == 0:
+        raise ConfigurationError(
+            f"outcome_fn: index {index!r} selects no entries of the final observation "
+            f"{key!r} of env_maker()'s env, which has {size} entries (shape {shape})"
+        )
+
+
+def _check_against_env(
+    env_maker: Callable[[], EnvBase],
+    outcome_fn: OutcomeFn | EntryIndex | None,
+    transform_kwargs: Mapping[str, Any],
+) -> None:
+    """Build one env with ``env_maker()`` in the trainer, resolve a fresh transform's
+    specs on it as each worker will (the outcome length d, the step features' p), and
+    close it: an outcome that does not fit the env fails here, with an ARLError naming
+    the argument, not in a remote worker."""
+    from torchrl.envs import EnvBase, TransformedEnv
+
+    try:
+        base = env_maker()
+    except Exception as exc:
+        raise ConfigurationError(
+            f"env_maker: building one env in the trainer (to check outcome_fn against its "
+            f"observation spec) failed with {type(exc).__name__}: {exc}; pass "
+            "check_env=False if the env can only be built on the workers"
+        ) from exc
+    try:
+        if not isinstance(base, EnvBase):
+            raise ConfigurationError(
+                f"env_maker: expected a callable returning a TorchRL env, it returned {base!r}"
+            )
+        transform = ActiveRewardTransform(outcome_fn, **transform_kwargs)
+        if transform.final_index is not None:
+            _check_index(
+                transform.final_index, transform.observation_keys[0], base.observation_spec
+            )
+        env = TransformedEnv(base, transform)
+        try:
+            env.observation_spec  # noqa: B018 - resolves d (and p) as a worker does
+        except ARLError:
+            raise
+        except Exception as exc:
+            raise ConfigurationError(
+                f"outcome_fn: {outcome_fn!r} does not fit the observation spec of "
+                f"env_maker()'s env ({type(exc).__name__}: {exc})"
+            ) from exc
+    finally:
+        close = getattr(base, "close", None)
+        if callable(close):
+            close()
+
+
 class OutcomeEnvFactory:
     """A picklable env maker for collector workers: ``env_maker()`` inside a
     ``TransformedEnv`` with an outcome-only :class:`~arl_wrappers.torchrl.ActiveRewardTransform`.
@@ -59,14 +142,28 @@ class OutcomeEnvFactory:
         outcome_fn: the transform's outcome function ``fn(traj) -> (d,)``, an index into
             the final observation, or None (outcome = the mean step features; needs
             ``step_features``).
-        seed: ``env.set_seed(seed)`` on each new env, before anything resets it; None:
-            the env's own seeding.
+        seed: ``env.set_seed(seed)`` on each new env, before anything resets it: an int
+            in ``[0, MAX_SEED]`` (``2**32 - 1``, as the library's other seeds); None: the
+            env's own seeding.
+        check_env: build one env with ``env_maker()`` here, in the trainer, to check the
+            outcome against its observation spec (then close it); False where the env
+            can only be built on the workers (then only the arguments themselves are
+            checked here).
         **transform_kwargs: further :class:`~arl_wrappers.torchrl.ActiveRewardTransform`
             arguments (``outcome_dim``, ``observation_keys``, ``step_features=True``, ...);
             ``learner`` is refused: the reward model lives in the trainer.
 
     The transform is built once here, so that bad arguments fail in the trainer and not
-    in a remote worker; each call builds a fresh env and a fresh transform.
+    in a remote worker; with ``check_env`` also one env, so that an outcome index past
+    the observation's end (or selecting nothing), an observation key the env lacks, or
+    an outcome function whose stated length (``dim`` / ``output_dim``) does not fit it
+    fails here too. What a callable outcome function returns is checked only where it
+    runs, at each episode end in the worker. Each call builds a fresh env and a fresh
+    transform.
+
+    Raises:
+        ConfigurationError: an argument is invalid (the message names it).
+        ShapeError: the outcome lengths disagree (``outcome_dim`` and the function's).
     """
 
     def __init__(
@@ -75,9 +172,11 @@ class OutcomeEnvFactory:
         outcome_fn: OutcomeFn | EntryIndex | None = None,
         *,
         seed: int | None = None,
+        check_env: bool = True,
         **transform_kwargs: Any,
     ) -> None:
-        seed = check_int(seed, "seed", None, optional=True)
+        seed = _check_seed(seed)
+        check_env = check_flag(check_env, "check_env")
         if not callable(env_maker):
             raise ConfigurationError(
                 f"env_maker: expected a callable returning a TorchRL env, got {env_maker!r}"
@@ -89,6 +188,8 @@ class OutcomeEnvFactory:
                 "arl_wrappers.torchrl.relabel on each batch)"
             )
         ActiveRewardTransform(outcome_fn, **transform_kwargs)  # checks the arguments
+        if check_env:
+            _check_against_env(env_maker, outcome_fn, transform_kwargs)
         self.env_maker = env_maker
         self.outcome_fn = outcome_fn
         self.seed = seed
@@ -134,6 +235,7 @@ def ray_collector(
     worker_options: Mapping[str, Any] | None = None,
     sync: bool = True,
     seed: int | None = None,
+    check_env: bool = True,
     **kwargs: Any,
 ) -> RayCollector:
     """A ``torchrl.collectors.distributed.RayCollector`` whose remote envs compute outcomes.
@@ -164,7 +266,12 @@ def ray_collector(
             worker's ``(frames_per_batch,)``, first ready first served.
         seed: worker i's env is seeded with ``seed + i`` when it is built, before the
             worker's first reset (``collector.set_seed`` later would re-seed under the
-            running collector: see ``docs/ray.md``).
+            running collector: see ``docs/ray.md``): an int >= 0 with
+            ``seed + num_workers - 1 <= MAX_SEED`` (``2**32 - 1``), or None.
+        check_env: build one env with ``env_maker()`` in the trainer (before any worker
+            starts) to check the outcome against its observation spec, then close it
+            (see :class:`OutcomeEnvFactory`); False where the env can only be built on
+            the workers.
         **kwargs: passed on to ``RayCollector`` (``exploration_type``,
             ``max_frames_per_traj``, ``collector_kwargs`` of the workers' inner collectors,
             ...).
@@ -176,6 +283,7 @@ def ray_collector(
 
     Raises:
         ConfigurationError: an argument is invalid (the message names it).
+        ShapeError: the outcome lengths disagree (``outcome_dim`` and the function's).
         DependencyNotInstalled: Ray (or TorchRL) is not installed.
     """
     for name, value in (
@@ -185,13 +293,21 @@ def ray_collector(
     ):
         if value is not None and not isinstance(value, Mapping):
             raise ConfigurationError(f"{name}: expected a dict or None, got {value!r}")
-    seed = check_int(seed, "seed", None, optional=True)
     num_workers = check_int(num_workers, "num_workers")
-    factories = [
+    seed = _check_seed(seed)
+    if seed is not None and seed + num_workers - 1 > _max_seed():
+        raise ConfigurationError(
+            f"seed: worker i's env is seeded with seed + i, so with num_workers="
+            f"{num_workers} expected an int in [0, {_max_seed() - num_workers + 1}] (the "
+            f"largest seed is {_max_seed()}), got {seed}"
+        )
+    check_env = check_flag(check_env, "check_env")
+    factories = [  # (the env check runs once, below, after the cheap checks)
         OutcomeEnvFactory(
             env_maker,
             outcome_fn,
             seed=None if seed is None else seed + i,
+            check_env=False,
             **dict(transform_kwargs or {}),
         )
         for i in range(num_workers)
@@ -230,6 +346,8 @@ def ray_collector(
             "be ignored; leave them None (the collector uses the running Ray) or call "
             "ray.shutdown() first"
         )
+    if check_env:
+        _check_against_env(env_maker, outcome_fn, dict(transform_kwargs or {}))
     from torchrl.collectors.distributed import RayCollector
 
     collector = RayCollector(
