@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import re
 from collections.abc import Mapping, Sequence
 from typing import Any
 
@@ -12,8 +13,10 @@ import torch
 from arl_wrappers.errors import ConfigurationError, ShapeError, ValueRangeError
 
 __all__ = [
+    "DECIMAL_TEXT",
     "DEFAULT_MAX_PAIRS",
     "MAX_ABS",
+    "MAX_SEED",
     "as_matrix",
     "as_vector",
     "check_effort",
@@ -23,9 +26,11 @@ __all__ = [
     "check_labels",
     "check_max_pairs",
     "check_max_abs",
+    "check_name",
     "check_positive",
     "check_probability",
     "is_int",
+    "parse_decimal",
 ]
 
 #: Largest |outcome| and |rating| accepted (see the reward model's docstring): squares
@@ -33,6 +38,9 @@ __all__ = [
 #: hyper-parameters stay finite in float64. Defined here, below ``answers`` and
 #: ``model_state`` (which re-exports it), so that neither imports the other for it.
 MAX_ABS = 1e100
+#: The largest seed value (every seeded component, SB3's ``np.random.seed`` included,
+#: accepts 0 .. 2**32 - 1).
+MAX_SEED: int = 2**32 - 1
 
 _NUMERIC_KINDS = frozenset("biuf")  # bool, signed/unsigned int, float
 
@@ -227,6 +235,34 @@ def check_flag(value: Any, name: str) -> bool:
     if isinstance(value, bool | np.bool_):
         return bool(value)
     raise ConfigurationError(f"{name}: expected True or False, got {value!r}")
+
+
+def check_name(value: Any, name: str = "name") -> str | None:
+    """``value`` as a rater label: a non-empty string, or None (then the owner's default).
+
+    Anything else (``5``, ``["a"]``, ``""``) is refused with a ConfigurationError naming
+    ``name``: a label that is not a string would be dropped silently by
+    :func:`~arl_wrappers.oracle.rater_name` (which falls back to the class name).
+    """
+    if value is not None and (not isinstance(value, str) or not value):
+        raise ConfigurationError(f"{name}: expected a non-empty string or None, got {value!r}")
+    return value
+
+
+#: the rating text a person may type (the web page, the console): a plain ASCII
+#: decimal, e.g. ``"7"``, ``"-0.5"``, ``"7."``, ``".5"``; not ``float()``'s other forms
+#: (``"5_0"``, ``"1e3"``, ``"inf"``, ``"0x5"``, non-ASCII digits)
+DECIMAL_TEXT = re.compile(r"[+-]?(?:[0-9]+(?:\.[0-9]*)?|\.[0-9]+)")
+
+
+def parse_decimal(text: str) -> float | None:
+    """``text`` (surrounding whitespace ignored) as a float when it is a plain ASCII
+    decimal (:data:`DECIMAL_TEXT`), else None. The result is finite unless the digits
+    overflow the float range (``float("1" * 400)`` is inf): callers check finiteness."""
+    stripped = text.strip()
+    if DECIMAL_TEXT.fullmatch(stripped) is None:
+        return None
+    return float(stripped)
 
 
 #: the default ``max_pairs`` of ActiveRewardLearner (candidate pairs per query)

@@ -4,7 +4,7 @@ Subcommands:
     arl demo [--out results/demo] [--seed 0] [--quick]    REPS + EPD on five-link reaching
     arl demo --oracle web [--query comparison] [--raters ann,bo]
                                                           ... with people on a web page
-    arl reproduce NAME [--seeds K] [--quick] [--out results] [--workers 2]
+    arl reproduce NAME [--seeds K] [--quick] [--out results] [--workers 2] [--overwrite]
                                                           one of the paper's experiments
     arl reproduce --all [--seeds K] [--quick]             every experiment (--quick: 1 seed)
     arl reproduce --list                                  the experiments
@@ -341,27 +341,44 @@ def _print_summary(res: dict[str, Any]) -> None:
     print(f"wrote {res['records']} and {res['figure']} in {res['wall_s']:.0f} s", flush=True)
 
 
+def _reproduce_seeds(args: argparse.Namespace, exp: Any) -> int | list[int]:
+    """The seeds ``arl reproduce`` runs ``exp`` with (``--quick``: 1 unless given)."""
+    seeds: int | list[int] = args.seeds if args.seeds is not None else exp.seeds
+    if args.seed_list is not None:
+        seeds = args.seed_list
+    if args.quick and args.seeds is None and args.seed_list is None:
+        seeds = 1
+    return seeds
+
+
 def _reproduce(args: argparse.Namespace) -> int:
     from arl_wrappers.experiments import EXPERIMENTS, get_experiment, run_experiment
+    from arl_wrappers.experiments.runner import check_previous_results
     from arl_wrappers.experiments.training import check_method
 
+    run_flags = [
+        flag
+        for flag, value in (
+            ("--seeds", args.seeds),
+            ("--seed-list", args.seed_list),
+            ("--quick", args.quick),
+            ("--out", args.out),
+            ("--workers", args.workers),
+            ("--no-progress", args.no_progress),
+            ("--overwrite", args.overwrite),
+        )
+        if _given(value)
+    ]
     if args.list:
-        given = [
-            flag
-            for flag, value in (
-                ("NAME", args.name),
-                ("--all", args.all),
-                ("--seeds", args.seeds),
-                ("--seed-list", args.seed_list),
-                ("--quick", args.quick),
-                ("--out", args.out),
-                ("--workers", args.workers),
-                ("--no-progress", args.no_progress),
+        given = [flag for flag, v in (("NAME", args.name), ("--all", args.all)) if _given(v)]
+        if given + run_flags:
+            raise ConfigurationError(
+                f"--list: lists the experiments and exits; {given + run_flags} do nothing"
             )
-            if _given(value)
-        ]
-        if given:
-            raise ConfigurationError(f"--list: lists the experiments and exits; {given} do nothing")
+    if not (args.name or args.all) and run_flags:
+        raise ConfigurationError(
+            f"name: give NAME or --all; see --list (got {run_flags} without an experiment)"
+        )
     if args.list or not (args.name or args.all):
         for name, exp in EXPERIMENTS.items():
             methods = ", ".join(m.label for m in exp.methods)
@@ -377,22 +394,28 @@ def _reproduce(args: argparse.Namespace) -> int:
     out = args.out if args.out is not None else _REPRODUCE_OUT
     workers = args.workers if args.workers is not None else _REPRODUCE_WORKERS
     _check_out_folder(out, "--out")
+    if not args.overwrite:  # another run's results under OUT/NAME: refused before the first
+        for exp in exps:
+            check_previous_results(
+                exp,
+                _reproduce_seeds(args, exp),
+                quick=args.quick,
+                out=out,
+                name="--out",
+                hint="--overwrite",
+            )
     t0 = time.perf_counter()
     for exp in exps:
-        seeds: int | list[int] = args.seeds if args.seeds is not None else exp.seeds
-        if args.seed_list is not None:
-            seeds = args.seed_list
-        if args.quick and args.seeds is None and args.seed_list is None:
-            seeds = 1
         if args.all:
             print(f"== {exp.name}: {exp.title}", flush=True)
         res = run_experiment(
             exp,
-            seeds,
+            _reproduce_seeds(args, exp),
             quick=args.quick,
             out=out,
             workers=workers,
             progress_bar=not args.no_progress,
+            overwrite=args.overwrite,
         )
         _print_summary(res)
     if args.all:
@@ -487,7 +510,10 @@ def build_parser() -> argparse.ArgumentParser:
         help="run one of the paper's experiments (see --list)",
         description="Run a paper experiment (or --all of them) over seeds in parallel "
         "processes; writes per-iteration CSVs, summary.json and the figure under OUT/NAME/. "
-        "--quick: a tiny budget and 1 seed unless --seeds/--seed-list say otherwise.",
+        "--quick: a tiny budget and 1 seed unless --seeds/--seed-list say otherwise. "
+        "OUT/NAME is replaced as a whole once every run has finished; one that holds "
+        "another run (another --quick, seeds, methods or budget) is refused unless "
+        "--overwrite.",
     )
     rep.add_argument("name", nargs="?", default=None, help="experiment name (see --list)")
     rep.add_argument("--list", action="store_true", help="list the experiments and exit")
@@ -514,6 +540,12 @@ def build_parser() -> argparse.ArgumentParser:
         help=f"worker processes (spawn), >= 1 ({_REPRODUCE_WORKERS})",
     )
     rep.add_argument("--no-progress", action="store_true", help="no progress bar")
+    rep.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="replace OUT/NAME even when it holds another run (another --quick, seeds, "
+        "methods or budget); the same run again replaces it without this",
+    )
     rep.set_defaults(func=_reproduce)
     ratings = sub.add_parser("ratings", help="inspect or export a rating store")
     ratings.add_argument("action", choices=["list", "export"])

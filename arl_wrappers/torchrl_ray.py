@@ -21,7 +21,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from arl_wrappers._optional import require
-from arl_wrappers._validation import check_flag, check_int
+from arl_wrappers._validation import MAX_SEED, check_flag, check_int
 from arl_wrappers.errors import ARLError, ConfigurationError, DependencyNotInstalled
 from arl_wrappers.outcomes import OutcomeFn
 from arl_wrappers.torchrl import ActiveRewardTransform, EntryIndex
@@ -50,17 +50,9 @@ _RESERVED = frozenset(
 DEFAULT_WORKER_OPTIONS: dict[str, Any] = {"num_cpus": 1}
 
 
-def _max_seed() -> int:
-    """The largest seed the library accepts (:data:`arl_wrappers.experiments.config.MAX_SEED`,
-    imported here, in the trainer, and not when a worker unpickles a factory)."""
-    from arl_wrappers.experiments.config import MAX_SEED
-
-    return MAX_SEED
-
-
 def _check_seed(seed: Any) -> int | None:
     """``seed`` as an int in ``[0, MAX_SEED]`` or None (ConfigurationError naming it)."""
-    return check_int(seed, "seed", 0, _max_seed(), optional=True)
+    return check_int(seed, "seed", 0, MAX_SEED, optional=True)
 
 
 def _check_index(index: EntryIndex, key: Any, observation_spec: Any) -> None:
@@ -295,11 +287,11 @@ def ray_collector(
             raise ConfigurationError(f"{name}: expected a dict or None, got {value!r}")
     num_workers = check_int(num_workers, "num_workers")
     seed = _check_seed(seed)
-    if seed is not None and seed + num_workers - 1 > _max_seed():
+    if seed is not None and seed + num_workers - 1 > MAX_SEED:
         raise ConfigurationError(
             f"seed: worker i's env is seeded with seed + i, so with num_workers="
-            f"{num_workers} expected an int in [0, {_max_seed() - num_workers + 1}] (the "
-            f"largest seed is {_max_seed()}), got {seed}"
+            f"{num_workers} expected an int in [0, {MAX_SEED - num_workers + 1}] (the "
+            f"largest seed is {MAX_SEED}), got {seed}"
         )
     check_env = check_flag(check_env, "check_env")
     factories = [  # (the env check runs once, below, after the cheap checks)

@@ -26,10 +26,15 @@ __all__ = ["run_bo"]
 
 
 def run_bo(task: Any, exp: Any, method: Any, seed: int, quick: bool) -> list[dict[str, Any]]:
-    """Run direct BO for ``method.max_queries`` queries; one record per query.
+    """Run direct BO for ``method.max_queries`` queries (None: 50; ``--quick``: at
+    most 8); one record per query.
 
-    Options (``method.options``): ``n_init`` (random initial queries, counted in the
-    budget; 5), ``n_candidates`` (1000), ``local_std`` (0.3).
+    Options (``method.options``, checked when the :class:`Method` is made): ``n_init``
+    (random initial queries, counted in the budget; 5), ``n_candidates`` (1000),
+    ``local_std`` (0.3).
+
+    Raises:
+        ValueRangeError: ``max_queries`` is not None or an int >= 1.
     """
     import torch
     from botorch.acquisition.analytic import ProbabilityOfImprovement
@@ -38,8 +43,16 @@ def run_bo(task: Any, exp: Any, method: Any, seed: int, quick: bool) -> list[dic
     from botorch.models.transforms.outcome import Standardize
     from gpytorch.mlls import ExactMarginalLogLikelihood
 
+    from arl_wrappers._validation import check_int
+    from arl_wrappers.errors import ValueRangeError
+
     opts = dict(method.options)
-    budget = int(method.max_queries or 50)
+    # None: the default budget; 0 or less is refused (it is not "the default")
+    budget = check_int(
+        50 if method.max_queries is None else method.max_queries,
+        "max_queries",
+        error=ValueRangeError,
+    )
     if quick:
         budget = min(budget, 8)
     n_init = min(int(opts.get("n_init", 5)), budget)

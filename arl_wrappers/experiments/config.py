@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import re
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -9,7 +10,7 @@ from typing import Any
 
 import numpy as np
 
-from arl_wrappers._validation import check_positive, is_int
+from arl_wrappers._validation import MAX_SEED, check_positive, is_int
 from arl_wrappers.errors import ConfigurationError, ValueRangeError
 
 __all__ = [
@@ -26,9 +27,6 @@ __all__ = [
     "Task",
 ]
 
-#: The largest seed value (every seeded component, SB3's ``np.random.seed`` included,
-#: accepts 0 .. 2**32 - 1).
-MAX_SEED: int = 2**32 - 1
 
 #: The most seeds one :func:`run_experiment` call runs (the paper uses 10).
 MAX_SEEDS: int = 10_000
@@ -333,7 +331,13 @@ class Method:
             ``"bo"`` method has params (its PI is BoTorch's) or an ``"irl"`` one has
             others than ``l2`` (the other learners' params are checked by the
             acquisition they build, :func:`~.training.check_method`).
-        ValueRangeError: ``warmup_iterations`` < 0 or ``warmup_samples`` < 2.
+        ValueRangeError: ``warmup_iterations`` < 0 or ``warmup_samples`` < 2; a
+            count the learner reads is not an int >= 1 (hireps ``n_options``, bo
+            ``n_init`` / ``n_candidates``, sb3 ``batch_size``, and ``max_queries`` of
+            a ``"bo"`` or ``"irl"`` method: its queries / demonstrations); bo
+            ``local_std`` is not a finite number > 0, sb3 ``log_std_init`` not a
+            finite number, irl ``params['l2']`` not a finite number >= 0 (each
+            named ``options['n_init']`` ..., bools refused).
     """
 
     label: str
@@ -413,6 +417,7 @@ class Method:
                 raise ValueRangeError(
                     f"options[{key!r}]: expected an int >= {least}, got {value!r} {where}"
                 )
+        self._check_learner_options(where)
         targets = self.options.get("targets", ("grasp_pestle",))
         if (
             isinstance(targets, str)
@@ -424,6 +429,54 @@ class Method:
                 f"options['targets']: expected a non-empty sequence of {sorted(TASKS)}, "
                 f"got {targets!r} {where}"
             )
+
+    def _check_learner_options(self, where: str) -> None:
+        """The counts, scales and budgets the ``hireps``, ``bo``, ``irl`` and ``sb3``
+        learners read outside the GP reward learner (:func:`~.training.check_method`
+        builds that one): refused here, when the method is made, not inside a run."""
+        counts = {
+            "hireps": ("n_options",),
+            "bo": ("n_init", "n_candidates"),
+            "sb3": ("batch_size",),
+        }
+        for key in counts.get(self.learner, ()):
+            if key in self.options:
+                _check_count(self.options[key], f"options[{key!r}]", where)
+        if self.learner == "bo" and "local_std" in self.options:
+            _check_real(self.options["local_std"], "options['local_std']", where, least=0.0)
+        if self.learner == "sb3" and "log_std_init" in self.options:
+            _check_real(self.options["log_std_init"], "options['log_std_init']", where)
+        if self.learner == "irl" and "l2" in self.params:
+            _check_real(self.params["l2"], "params['l2']", where, least=0.0, strict=False)
+        if self.learner in ("bo", "irl") and self.max_queries is not None:
+            what = "BO queries" if self.learner == "bo" else "demonstrations"
+            _check_count(self.max_queries, "max_queries", f"({what}) {where}")
+
+
+def _check_count(value: Any, name: str, where: str) -> int:
+    """``value`` as an int >= 1 (bools and floats refused), else a ValueRangeError
+    naming ``name``."""
+    if not (is_int(value) and value >= 1):
+        raise ValueRangeError(f"{name}: expected an int >= 1, got {value!r} {where}")
+    return int(value)
+
+
+def _check_real(
+    value: Any, name: str, where: str, least: float | None = None, strict: bool = True
+) -> float:
+    """``value`` as a finite real number (bools and strings refused), ``> least``
+    (``>= least`` when not ``strict``) where ``least`` is given, else a
+    ValueRangeError naming ``name``."""
+    ok = isinstance(value, int | float | np.integer | np.floating) and not isinstance(
+        value, bool | np.bool_
+    )
+    number = float(value) if ok else float("nan")
+    if ok and least is not None:
+        ok = number > least if strict else number >= least
+    if not (ok and math.isfinite(number)):
+        bound = "" if least is None else f" {'>' if strict else '>='} {least:g}"
+        raise ValueRangeError(f"{name}: expected a finite number{bound}, got {value!r} {where}")
+    return number
 
 
 #: The ``Experiment.kind`` values (the figure each draws).

@@ -101,14 +101,26 @@ class MaxEntIRL:
 
 
 def run_irl(task: Any, exp: Any, method: Any, seed: int, quick: bool) -> list[dict[str, Any]]:
-    """MaxEnt IRL from ``method.max_queries`` demonstrations, then REPS on its reward."""
+    """MaxEnt IRL from ``method.max_queries`` demonstrations (None: 10), then REPS on
+    its reward.
+
+    Raises:
+        ValueRangeError: ``max_queries`` is not None or an int >= 1.
+    """
     from arl_envs.via_points import imperfect_demonstrations
+    from arl_wrappers._validation import check_int
+    from arl_wrappers.errors import ValueRangeError
     from arl_wrappers.experiments.training import train_agent
     from arl_wrappers.policy_search import GaussianPolicy
 
     env = task.make_env()
     k = int(env.n_via_points)
-    n_demos = int(method.max_queries or 10)
+    # None: the default; 0 or less is refused (it is not "the default")
+    n_demos = check_int(
+        10 if method.max_queries is None else method.max_queries,
+        "max_queries",
+        error=ValueRangeError,
+    )
     demos = imperfect_demonstrations(n_demos, k, seed=seed, env=env)
     d = env.action_space.shape[0]
     mean, std = task.init(d)

@@ -9,13 +9,17 @@ Rationale and details: docs/experiments.md §1.
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import json
 import math
 import os
+import shutil
+import tempfile
 import time
-from collections.abc import Iterable, Mapping, Sequence
-from concurrent.futures import Future, ProcessPoolExecutor
+import warnings
+from collections.abc import Iterable, Iterator, Mapping, Sequence
+from concurrent.futures import Future, ProcessPoolExecutor, as_completed
 from dataclasses import asdict, replace
 from pathlib import Path
 from typing import Any
@@ -59,6 +63,7 @@ __all__ = [
     "Method",
     "RunResult",
     "Task",
+    "check_previous_results",
     "make_acquisition",
     "make_learner",
     "make_oracle",
@@ -76,12 +81,25 @@ __all__ = [
 
 
 def run_method(exp: Experiment, method: Method, seed: int, quick: bool, out: str) -> RunResult:
-    """Run one (method, seed) of ``exp`` (in a worker process); writes its CSV."""
+    """Run one (method, seed) of ``exp`` (in a worker process); writes its CSV.
+
+    The run computes on one torch thread; the caller's thread count is restored
+    afterwards (``workers=1`` runs this in the caller's process).
+    """
     import torch
 
     import arl_envs  # noqa: F401  (registers the ids)
 
+    threads = torch.get_num_threads()
     torch.set_num_threads(1)
+    try:
+        return _run_method(exp, method, seed, quick, out)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _run_method(exp: Experiment, method: Method, seed: int, quick: bool, out: str) -> RunResult:
+    """:func:`run_method` without the thread handling."""
     t0 = time.perf_counter()
     task = TASKS[method.task or exp.task]
     extra: dict[str, Any] = {}
@@ -268,13 +286,15 @@ def summarize(exp: Experiment, results: Sequence[RunResult]) -> dict[str, Any]:
     "the best policy reached" after k user interactions), the best rollout's true
     reward over the run (``best_rollout_true_reward``, where the records have it), and
     total queries."""
+    # each curve's wall times: those of the runs whose records carry its exact label
+    # (a transfer run's "T box" and "T pestle" curves are both run "T"'s)
     walls: dict[str, list[float]] = {}
     for r in results:
-        walls.setdefault(r.method, []).append(r.wall_s)
+        for label in dict.fromkeys(str(rec.get("method", r.method)) for rec in r.records):
+            walls.setdefault(label, []).append(r.wall_s)
     out: dict[str, Any] = {}
     for label, runs in _groups(results).items():
         last = [run[-1] for run in runs if run]
-        parent = label if label in walls else next((m for m in walls if label.startswith(m)), label)
         out[label] = {
             "final_true_reward": _mean_std(rec["true_reward"] for rec in last),
             "best_true_reward": _mean_std(
@@ -282,7 +302,7 @@ def summarize(exp: Experiment, results: Sequence[RunResult]) -> dict[str, Any]:
             ),
             "total_queries": _mean_std(float(rec.get("total_queries") or 0.0) for rec in last),
             "seeds": sorted(int(rec["seed"]) for rec in last),
-            "wall_s": _mean_std(walls.get(parent, [])),
+            "wall_s": _mean_std(walls.get(label, [])),
         }
         best_rollouts = [
             max(float(r["best_sample_true_reward"]) for r in run)
@@ -318,50 +338,11 @@ def plot_experiment(exp: Experiment, results: Sequence[RunResult], path: str | P
     return plots.plot_learning_curves(groups, path, title=exp.title)
 
 
-def run_experiment(
-    exp: Experiment,
-    seeds: int | Sequence[int] | None = None,
-    *,
-    quick: bool = False,
-    out: str | Path = "results",
-    workers: int = 2,
-    progress_bar: bool = True,
-    methods: Sequence[str] | None = None,
-) -> dict[str, Any]:
-    """Run every (method, seed) of ``exp`` in parallel and write CSVs, figure, summary.
+def _chosen_methods(exp: Experiment, methods: Sequence[str] | None) -> list[Method]:
+    """The methods of ``exp`` that ``methods`` (labels; None: all) selects, in the
+    experiment's order; a ConfigurationError naming ``methods`` for anything else."""
+    from arl_wrappers.errors import ConfigurationError
 
-    Args:
-        exp: the experiment.
-        seeds: a count (seeds ``0..K-1``) or explicit seeds; default ``exp.seeds``.
-        quick: the reduced ``--quick`` budget.
-        out: results root; files go to ``out/exp.name/``.
-        workers: worker processes (``spawn``); 1 runs in this process.
-        progress_bar: a tqdm bar over runs.
-        methods: only these method labels (default all).
-
-    Returns:
-        ``{"summary": ..., "figure": path, "records": path, "wall_s": ...}``.
-
-    Raises:
-        ValueRangeError: ``seeds`` (see :func:`seed_list`) or ``workers`` (an int
-            >= 1) is out of range.
-        ConfigurationError: ``exp`` is not an :class:`Experiment`, ``methods``
-            names no method of it, or what a chosen method's runs would build (its
-            acquisitions, oracle, GP and learner) refuses its configuration
-            (:func:`check_method`).
-        StoreError: ``out`` is a file or cannot be created or written.
-
-    Every argument is checked before anything runs or is written. The per-run CSVs
-    are written as their runs finish; ``records.csv``, the figure and
-    ``summary.json`` only once every run has finished, each atomically (a failure
-    leaves the previous file as it was).
-    """
-    from arl_wrappers.errors import ConfigurationError, ValueRangeError
-
-    if not isinstance(exp, Experiment):
-        raise ConfigurationError(f"exp: expected an Experiment, got {type(exp).__name__}")
-    seeds_ = seed_list(exp.seeds if seeds is None else seeds)
-    workers = check_int(workers, "workers", error=ValueRangeError)
     labels = [m.label for m in exp.methods]
     if methods is not None:
         if isinstance(methods, str) or not all(isinstance(m, str) for m in methods):
@@ -373,63 +354,357 @@ def run_experiment(
             raise ConfigurationError(
                 f"methods: no method {unknown[0]!r} in {exp.name!r}; expected labels of {labels}"
             )
-    chosen = [m for m in exp.methods if methods is None or m.label in methods]
+    return [m for m in exp.methods if methods is None or m.label in methods]
+
+
+def _curve_methods(curves: Iterable[str], labels: Sequence[str]) -> list[str]:
+    """The method labels behind a summary's curves: a curve's own label where it is
+    one, else the longest label it extends by a space (a transfer run's "T (priors)
+    box" is method "T (priors)", not "T")."""
+    found: list[str] = []
+    for curve in curves:
+        parents = [m for m in labels if curve == m or curve.startswith(m + " ")]
+        label = max(parents, key=len) if parents else curve
+        if label not in found:
+            found.append(label)
+    return found
+
+
+def _seeds_text(seeds: Sequence[int]) -> str:
+    """Sorted seeds, shortened beyond 12 of them."""
+    s = sorted(seeds)
+    return str(s) if len(s) <= 12 else f"{len(s)} seeds {s[0]}..{s[-1]}"
+
+
+def _check_previous(
+    exp: Experiment,
+    folder: Path,
+    quick: bool,
+    seeds: Sequence[int],
+    labels: Sequence[str],
+    name: str,
+    hint: str,
+) -> None:
+    """Refuse (naming ``name``) to replace ``folder`` when its ``summary.json`` says
+    it holds another run of ``exp``: another quick flag, seed set, method set or
+    budget. A summary that cannot be read, or lacks a field, is not known to differ
+    in it."""
+    summary = folder / "summary.json"
+    try:
+        doc = json.loads(summary.read_text(encoding="utf-8"))
+    except (OSError, ValueError):  # none there, or not one the runner wrote
+        return
+    if not isinstance(doc, dict):
+        return
+    iterations, samples = exp.budget(quick)
+    budget = {"iterations": iterations, "samples": samples}
+    diffs: list[str] = []
+    if "quick" in doc and bool(doc["quick"]) != bool(quick):
+        diffs.append(f"quick={bool(doc['quick'])} there, quick={bool(quick)} here")
+    old_seeds = doc.get("seeds")
+    if isinstance(old_seeds, list) and sorted(map(str, old_seeds)) != sorted(map(str, seeds)):
+        try:
+            there = _seeds_text([int(v) for v in old_seeds])
+        except (TypeError, ValueError):
+            there = repr(old_seeds)
+        diffs.append(f"seeds {there} there, {_seeds_text(seeds)} here")
+    if isinstance(doc.get("methods"), dict):
+        old_methods = _curve_methods(map(str, doc["methods"]), [m.label for m in exp.methods])
+        if sorted(old_methods) != sorted(labels):
+            diffs.append(f"methods {sorted(old_methods)} there, {sorted(labels)} here")
+    if "budget" in doc and doc["budget"] != budget:
+        diffs.append(f"budget {doc['budget']} there, {budget} here")
+    if diffs:
+        raise StoreError(
+            f"{name}: {str(folder)!r} holds another run of {exp.name!r} ({'; '.join(diffs)}); "
+            f"give another {name} folder, or {hint} to replace it"
+        )
+
+
+def check_previous_results(
+    exp: Experiment,
+    seeds: int | Sequence[int] | None = None,
+    *,
+    quick: bool = False,
+    out: str | Path = "results",
+    methods: Sequence[str] | None = None,
+    name: str = "out",
+    hint: str = "overwrite=True",
+) -> None:
+    """Refuse to replace the results of another run of ``exp`` under ``out``.
+
+    What :func:`run_experiment` checks before its first run unless ``overwrite``:
+    ``out/exp.name/summary.json``, where there is one, must record the same quick
+    flag, seed set, method set and budget as this run (re-running the same
+    configuration to refresh its results is allowed).
+
+    Args:
+        exp, seeds, quick, out, methods: as for :func:`run_experiment`.
+        name: the argument named in the error (``--out`` for the command line).
+        hint: how the caller overwrites (``--overwrite`` for the command line).
+
+    Raises:
+        StoreError: (naming ``name``) the folder holds another run; the message says
+            which settings differ and how to overwrite. ``seeds``, ``methods`` and
+            ``out`` are refused as by :func:`run_experiment`.
+    """
+    from arl_wrappers.errors import ConfigurationError
+
+    if not isinstance(exp, Experiment):
+        raise ConfigurationError(f"exp: expected an Experiment, got {type(exp).__name__}")
+    seeds_ = seed_list(exp.seeds if seeds is None else seeds)
+    labels = [m.label for m in _chosen_methods(exp, methods)]
+    folder = _check_out(out) / exp.name
+    _check_previous(exp, folder, quick, seeds_, labels, name, hint)
+
+
+@contextlib.contextmanager
+def _one_omp_thread_while_starting() -> Iterator[None]:
+    """``OMP_NUM_THREADS=1`` (unless the caller set it) while the worker processes
+    are started (they inherit it); the caller's environment is restored after."""
+    previous = os.environ.get("OMP_NUM_THREADS")
+    if previous is None:
+        os.environ["OMP_NUM_THREADS"] = "1"
+    try:
+        yield
+    finally:
+        if previous is None:
+            os.environ.pop("OMP_NUM_THREADS", None)
+
+
+def _stop(pool: ProcessPoolExecutor) -> None:
+    """Cancel the queued runs of ``pool`` and end the running ones (a run has
+    failed: they are not waited for, and write nothing after the caller cleans up)."""
+    processes = list((getattr(pool, "_processes", None) or {}).values())
+    pool.shutdown(wait=False, cancel_futures=True)
+    for proc in processes:
+        with contextlib.suppress(Exception):
+            proc.terminate()
+    for proc in processes:
+        with contextlib.suppress(Exception):
+            proc.join(timeout=10)
+
+
+def _run_jobs(
+    exp: Experiment,
+    jobs: Sequence[tuple[Method, int]],
+    quick: bool,
+    out: str,
+    workers: int,
+    bar: Any,
+) -> list[RunResult]:
+    """Every (method, seed) of ``jobs`` (``workers`` > 1: in spawned processes); their
+    results in the order of ``jobs``. The first failure is raised at once, with a note
+    naming its run; the other runs are cancelled."""
+    if workers <= 1:
+        done: list[RunResult] = []
+        for m, s in jobs:
+            try:
+                done.append(run_method(exp, m, s, quick, out))
+            except Exception as exc:
+                exc.add_note(f"in run {m.label!r} seed {s}")
+                raise
+            if bar is not None:
+                bar.update(1)
+        return done
+    import multiprocessing as mp
+
+    results: list[RunResult | None] = [None] * len(jobs)
+    pool = ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"))
+    try:
+        with _one_omp_thread_while_starting():  # the workers start as runs are submitted
+            futures: dict[Future[RunResult], int] = {
+                pool.submit(run_method, exp, m, s, quick, out): i for i, (m, s) in enumerate(jobs)
+            }
+        for f in as_completed(futures):
+            i = futures[f]
+            try:
+                results[i] = f.result()
+            except Exception as exc:
+                exc.add_note(f"in run {jobs[i][0].label!r} seed {jobs[i][1]}")
+                raise
+            if bar is not None:
+                bar.update(1)
+    except BaseException:
+        _stop(pool)
+        raise
+    pool.shutdown(wait=True)
+    return [r for r in results if r is not None]
+
+
+def _replace_folder(new: Path, folder: Path, scratch: Path) -> None:
+    """Put the finished ``new`` folder in the place of ``folder``: the previous one
+    (if any) is renamed into ``scratch`` first (and removed with it), and put back if
+    ``new`` cannot be moved in."""
+    old = None
+    if folder.exists():
+        old = scratch / f"{folder.name}.previous"
+        try:
+            os.replace(folder, old)
+        except OSError as exc:
+            raise StoreError(
+                f"out: cannot move {str(folder)!r} aside to replace it: {exc}"
+            ) from exc
+    try:
+        os.replace(new, folder)
+    except OSError as exc:
+        if old is not None:
+            with contextlib.suppress(OSError):
+                os.replace(old, folder)
+        raise StoreError(f"out: cannot move the new results to {str(folder)!r}: {exc}") from exc
+
+
+def _keep_finished_runs(exc: BaseException, scratch: Path, runs: Path) -> None:
+    """After a failure: keep ``scratch`` if runs finished there (hours of compute,
+    named in a note on ``exc``), else remove it."""
+    finished = sorted(runs.glob("*.csv")) if runs.is_dir() else []
+    if finished:
+        exc.add_note(
+            f"the {len(finished)} runs that finished are kept in {str(runs)!r} (remove "
+            f"{str(scratch)!r} when done with them)"
+        )
+    else:
+        shutil.rmtree(scratch, ignore_errors=True)
+
+
+def run_experiment(
+    exp: Experiment,
+    seeds: int | Sequence[int] | None = None,
+    *,
+    quick: bool = False,
+    out: str | Path = "results",
+    workers: int = 2,
+    progress_bar: bool = True,
+    methods: Sequence[str] | None = None,
+    overwrite: bool = False,
+) -> dict[str, Any]:
+    """Run every (method, seed) of ``exp`` in parallel and write CSVs, figure, summary.
+
+    Args:
+        exp: the experiment.
+        seeds: a count (seeds ``0..K-1``) or explicit seeds; default ``exp.seeds``.
+        quick: the reduced ``--quick`` budget.
+        out: results root; files go to ``out/exp.name/``.
+        workers: worker processes (``spawn``); 1 runs in this process.
+        progress_bar: a tqdm bar over runs.
+        methods: only these method labels (default all).
+        overwrite: replace ``out/exp.name/`` even when its ``summary.json`` records
+            another run (another quick flag, seed set, method set or budget; see
+            :func:`check_previous_results`). A re-run of the same configuration
+            replaces it without this.
+
+    Returns:
+        ``{"summary": ..., "figure": path, "records": path, "wall_s": ...}``.
+
+    Raises:
+        ValueRangeError: ``seeds`` (see :func:`seed_list`) or ``workers`` (an int
+            >= 1) is out of range.
+        ConfigurationError: ``exp`` is not an :class:`Experiment`, ``methods``
+            names no method of it, ``overwrite`` is not a bool, or what a chosen
+            method's runs would build (its acquisitions, oracle, GP and learner)
+            refuses its configuration (:func:`check_method`).
+        StoreError: ``out`` is a file or cannot be created or written, or (naming
+            ``out``) ``out/exp.name`` holds another run and ``overwrite`` is False.
+        Exception: the first run that fails, re-raised at once (the other runs are
+            cancelled) with a note ``in run 'LABEL' seed K``.
+
+    Every argument is checked before anything runs or is written. The experiment is
+    written into a scratch folder beside ``out/exp.name`` (``out/.NAME.tmp-*``) that
+    replaces ``out/exp.name`` only once every run, ``records.csv``, the figure and
+    ``summary.json`` are written, so the folder's ``runs/`` always match its
+    ``records.csv``; a failure (or Ctrl-C) leaves the previous folder as it was, and
+    keeps the scratch folder only if runs finished there (a note on the error names
+    it). ``summary.json``'s ``code_sha256`` is the code's
+    digest (:func:`code_digest`) when the runs started; if the code changed before
+    they ended, a warning names both and ``code_sha256_end`` holds the later one.
+    """
+    from arl_wrappers._validation import check_flag
+    from arl_wrappers.errors import ConfigurationError, ValueRangeError
+
+    if not isinstance(exp, Experiment):
+        raise ConfigurationError(f"exp: expected an Experiment, got {type(exp).__name__}")
+    seeds_ = seed_list(exp.seeds if seeds is None else seeds)
+    workers = check_int(workers, "workers", error=ValueRangeError)
+    overwrite = check_flag(overwrite, "overwrite")
+    chosen = _chosen_methods(exp, methods)
     for m in chosen:
         check_method(m, exp)
-    folder = _check_out(out) / exp.name
+    root = _check_out(out)
+    folder = root / exp.name
+    if folder.is_symlink():  # replace the folder it points to, not the link
+        folder = folder.resolve()
+    if folder.exists() and not folder.is_dir():
+        raise StoreError(f"out: {str(folder)!r} is a file, expected the experiment's folder")
+    if not overwrite:
+        _check_previous(
+            exp, folder, quick, seeds_, [m.label for m in chosen], "out", "overwrite=True"
+        )
     jobs = [(m, s) for m in chosen for s in seeds_]
-    _make_folder(folder)
-    t0 = time.perf_counter()
-    results: list[RunResult] = []
-    bar = None
-    if progress_bar:
-        from tqdm.auto import tqdm
-
-        bar = tqdm(total=len(jobs), unit="run", desc=exp.name)
+    digest = code_digest()
+    _make_folder(folder.parent)
     try:
-        if workers <= 1:
-            for m, s in jobs:
-                results.append(run_method(exp, m, s, quick, str(out)))
-                if bar is not None:
-                    bar.update(1)
-        else:
-            import multiprocessing as mp
+        scratch = Path(tempfile.mkdtemp(prefix=f".{exp.name}.tmp-", dir=folder.parent))
+    except OSError as exc:
+        raise StoreError(f"out: cannot create a folder in {str(folder.parent)!r}: {exc}") from exc
+    try:
+        work = scratch / exp.name  # run_method writes to OUT/NAME/runs: OUT is scratch here
+        _make_folder(work)
+        t0 = time.perf_counter()
+        bar = None
+        if progress_bar:
+            from tqdm.auto import tqdm
 
-            os.environ.setdefault("OMP_NUM_THREADS", "1")
-            with ProcessPoolExecutor(
-                max_workers=workers, mp_context=mp.get_context("spawn")
-            ) as pool:
-                futures: list[Future[RunResult]] = [
-                    pool.submit(run_method, exp, m, s, quick, str(out)) for m, s in jobs
-                ]
-                for f in futures:
-                    results.append(f.result())
-                    if bar is not None:
-                        bar.update(1)
-    finally:
-        if bar is not None:
-            bar.close()
-    wall = time.perf_counter() - t0
-    all_records = [rec for r in results for rec in r.records]
-    # summary and figure first: a failure there leaves records.csv as it was
-    summary = summarize(exp, results)
-    figure = plot_experiment(exp, results, folder / f"{exp.name}.png")
-    records_path = _write_csv(folder / "records.csv", all_records)
-    doc = {
-        "experiment": exp.name,
-        "title": exp.title,
-        "quick": quick,
-        "seeds": seeds_,
-        "budget": dict(zip(("iterations", "samples"), exp.budget(quick), strict=True)),
+            bar = tqdm(total=len(jobs), unit="run", desc=exp.name)
+        try:
+            results = _run_jobs(exp, jobs, quick, str(scratch), workers, bar)
+        finally:
+            if bar is not None:
+                bar.close()
+        wall = time.perf_counter() - t0
+        for r in results:  # a transfer run's store: its path once the folder is in place
+            store = r.extra.get("store")
+            if isinstance(store, str) and Path(store).is_relative_to(work):
+                r.extra["store"] = str(root / exp.name / Path(store).relative_to(work))
+        all_records = [rec for r in results for rec in r.records]
+        summary = summarize(exp, results)
+        figure = Path(plot_experiment(exp, results, work / f"{exp.name}.png"))
+        _write_csv(work / "records.csv", all_records)
+        doc = {
+            "experiment": exp.name,
+            "title": exp.title,
+            "quick": quick,
+            "seeds": seeds_,
+            "budget": dict(zip(("iterations", "samples"), exp.budget(quick), strict=True)),
+            "wall_s": wall,
+            "methods": summary,
+            "extra": {f"{r.method}/seed{r.seed}": r.extra for r in results if r.extra},
+            "config": _config_doc(exp),
+            "code_sha256": digest,
+        }
+        digest_end = code_digest()
+        if digest_end != digest:
+            warnings.warn(
+                f"code_sha256: the code changed while {exp.name!r} ran (digest {digest} at "
+                f"the start, {digest_end} at the end); summary.json keeps the start's as "
+                "code_sha256 and the end's as code_sha256_end",
+                RuntimeWarning,
+                stacklevel=2,
+            )
+            doc["code_sha256_end"] = digest_end
+        with atomic_open(work / "summary.json", "w", name="out") as fh:
+            json.dump(doc, fh, indent=2, default=str)
+        _replace_folder(work, folder, scratch)
+    except BaseException as exc:
+        _keep_finished_runs(exc, scratch, work / "runs")
+        raise
+    shutil.rmtree(scratch, ignore_errors=True)
+    final = root / exp.name
+    return {
+        "summary": summary,
+        "figure": final / figure.relative_to(work) if figure.is_relative_to(work) else figure,
+        "records": final / "records.csv",
         "wall_s": wall,
-        "methods": summary,
-        "extra": {f"{r.method}/seed{r.seed}": r.extra for r in results if r.extra},
-        "config": _config_doc(exp),
-        "code_sha256": code_digest(),
     }
-    with atomic_open(folder / "summary.json", "w", name="out") as fh:
-        json.dump(doc, fh, indent=2, default=str)
-    return {"summary": summary, "figure": figure, "records": records_path, "wall_s": wall}
 
 
 def code_digest(root: str | Path | None = None) -> str:

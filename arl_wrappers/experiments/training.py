@@ -92,7 +92,9 @@ _GP_LEARNERS = ("reps", "hireps", "sb3", "transfer")
 def check_method(method: Method, exp: Experiment) -> None:
     """Build ``method``'s reward learner once (seed 0: its acquisitions, oracle, GP and
     learner) and drop it, so that what they refuse is refused before any run starts
-    (each run builds its own).
+    (each run builds its own). The ``bo`` and ``irl`` learners build none: their
+    options, ``params['l2']`` and ``max_queries`` are checked when the
+    :class:`Method` is made, as are HiREPS ``n_options`` and the SB3 options.
 
     Raises:
         ConfigurationError, ValueRangeError: naming the argument, e.g. ``acquisition``
