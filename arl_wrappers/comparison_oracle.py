@@ -12,7 +12,12 @@ import math
 from collections.abc import Callable
 from typing import Any
 
-from arl_wrappers._validation import check_finite_scalar, check_positive, check_probability
+from arl_wrappers._validation import (
+    check_finite_scalar,
+    check_name,
+    check_positive,
+    check_probability,
+)
 from arl_wrappers.episode import Episode
 from arl_wrappers.errors import ConfigurationError, ValueRangeError
 from arl_wrappers.oracle import (
@@ -132,8 +137,7 @@ class PreferenceTeacher(ComparisonOracle):
             else check_finite_scalar(skip_threshold, "skip_threshold")
         )
         self.equal_threshold = check_positive(equal_threshold, "equal_threshold", strict=False)
-        if name is not None and (not isinstance(name, str) or not name):
-            raise ConfigurationError(f"name: expected a non-empty string or None, got {name!r}")
+        check_name(name)
         self.reward_fn = reward_fn
         self.step_reward_fn = step_reward_fn
         self.rng = _make_rng(seed)

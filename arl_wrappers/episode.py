@@ -86,7 +86,7 @@ class Episode:
     """One finished episode as the reward learner sees it.
 
     Attributes:
-        outcome: ``(d,)`` float64 outcome vector o = φ(τ).
+        outcome: ``(d,)`` float64 outcome vector o = φ(τ) (a copy of the array given).
         episode_id: unique id (a string); generated when not given.
         true_return: the env's own return (monitoring only), or None.
         trajectory: the recorded :class:`Trajectory`, or None.
@@ -113,7 +113,9 @@ class Episode:
     steps: np.ndarray | None = None
 
     def __post_init__(self) -> None:
-        self.outcome = as_vector(self.outcome, "outcome")
+        # a copy (as ``steps``): the record must not share memory with the caller's
+        # array (a reused buffer would rewrite earlier episodes)
+        self.outcome = as_vector(self.outcome, "outcome").copy()
         if self.steps is not None:
             self.steps = as_steps(self.steps, "steps")
         if self.episode_id is None:

@@ -348,7 +348,12 @@ class ActiveRewardLearner:
                 if opened and store is not None:
                     store.close()
                 raise
-        self._oracle.attach(self)  # e.g. WebOracle: share this learner's store and model
+        try:
+            self._oracle.attach(self)  # e.g. WebOracle: share this learner's store and model
+        except BaseException:  # e.g. a RaterPanel refusing a rater that stores
+            if opened and store is not None:
+                store.close()
+            raise
         own_store = self._oracle.store
         if (
             (self._oracle.stores_ratings or self._oracle.stores_comparisons)

@@ -29,12 +29,14 @@ from arl_wrappers._validation import (
     as_vector,
     check_finite_scalar,
     check_int,
+    check_name,
     check_positive,
     check_probability,
     check_range,
+    parse_decimal,
 )
 from arl_wrappers.episode import Episode
-from arl_wrappers.errors import ConfigurationError, ValueRangeError
+from arl_wrappers.errors import ConfigurationError, ShapeError, ValueRangeError
 
 if TYPE_CHECKING:
     from arl_wrappers.store import RatingStore
@@ -326,9 +328,21 @@ def _step_rewards(
     episode: Episode, step_reward_fn: Callable[[Episode], Any] | None, owner: str
 ) -> np.ndarray:
     """Per-step rewards ``(T >= 1,)`` of ``episode``: ``step_reward_fn(episode)``, or
-    ``episode.trajectory.rewards`` when it is None; ``owner`` names the caller."""
+    ``episode.trajectory.rewards`` when it is None; ``owner`` names the caller.
+
+    Raises:
+        ShapeError: (naming ``step_reward_fn``) it returned a single number (0-d), e.g.
+            an episode's return, not the ``(T,)`` per-step rewards.
+    """
     if step_reward_fn is not None:
         raw = step_reward_fn(episode)
+        as_vector(raw, "step rewards", allow_empty=True)  # numbers (not None, not text)
+        if np.ndim(raw) == 0:
+            raise ShapeError(
+                f"step_reward_fn: expected (T,) per-step rewards from step_reward_fn(episode), "
+                f"got a single number {raw!r} (for {owner}; a return per episode is a "
+                "reward_fn, not a step_reward_fn)"
+            )
     else:
         if episode.trajectory is None:
             raise ValueRangeError(
@@ -381,11 +395,11 @@ class SimulatedRater(Oracle, ComparisonOracle):
             ratings outside the range are returned as they are — a
             :class:`~arl_wrappers.store.RatingStore` with the same range would then
             reject them.
-        name: the ``rater`` label; defaults to the class name.
+        name: the ``rater`` label, a non-empty string; None: the class name.
 
     Raises:
-        ConfigurationError: ``reward_fn`` not callable, bad ``seed``, or ``clip``
-            without ``rating_range``.
+        ConfigurationError: ``reward_fn`` not callable, bad ``seed``, ``clip``
+            without ``rating_range``, or ``name`` not a non-empty string or None.
         ValueRangeError: ``noise_std`` negative or not finite, bad ``rating_range``.
     """
 
@@ -411,7 +425,7 @@ class SimulatedRater(Oracle, ComparisonOracle):
             raise ConfigurationError("clip: clip=True needs a rating_range")
         self.clip = bool(clip)
         self.rng = _make_rng(seed)
-        self.name = name if name else type(self).__name__
+        self.name = check_name(name) or type(self).__name__
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}(name={self.name!r}, noise_std={self.noise_std})"
@@ -704,6 +718,20 @@ class BiasedRater(SimulatedRater):
         return self.scale * super().perceive(episode) + self.offset
 
 
+def _refuse_self_storing(members: Sequence[Any]) -> None:
+    """Refuse, naming ``raters``, a panel member that stores its own answers (see
+    :class:`RaterPanel`: the learner stores each of the panel's answers)."""
+    for member in members:
+        hooks = as_oracle(member)
+        if hooks.stores_ratings or hooks.stores_comparisons:
+            raise ConfigurationError(
+                f"raters: {rater_name(member)!r} stores its own answers (stores_ratings / "
+                "stores_comparisons, e.g. a WebOracle with a store); in a RaterPanel the "
+                "learner stores every answer, so they would be stored twice. For several "
+                "people on the web page use one WebOracle(raters=[...]) instead of a panel"
+            )
+
+
 class RaterPanel(Oracle, ComparisonOracle):
     """Several raters answering in turn, as a team sharing one rating queue.
 
@@ -711,11 +739,24 @@ class RaterPanel(Oracle, ComparisonOracle):
     a seeded random one with ``order="random"``); :attr:`last_rater` names who
     answered, so the learner stores and models the answer under that rater.
 
+    The learner stores every answer the panel gives (the panel keeps
+    ``store = None``, ``stores_ratings = stores_comparisons = False``), so that each
+    answer is stored exactly once, under the rater who gave it. Hence a rater that
+    stores its own answers (``stores_ratings`` or ``stores_comparisons`` true, e.g. a
+    ``WebOracle`` with a store, or one that adopts the learner's store when
+    attached) is refused: its answers would be stored twice. Several people on the
+    web page are one ``WebOracle(raters=[...])``, not a panel. :meth:`attach` passes
+    the learner on to each rater (``attach(learner)``), then checks this again.
+
     Args:
-        raters: the raters, each with ``rate`` (and ``compare`` for comparisons) and
-            a distinct ``name``.
+        raters: the raters, each with ``rate`` (and ``compare`` for comparisons), a
+            distinct ``name``, and not storing its own answers.
         order: ``"round"`` (default) or ``"random"``.
         seed: seed of the random order.
+
+    Raises:
+        ConfigurationError: (naming ``raters``) no raters, names not distinct, a rater
+            without ``rate``, or a rater that stores its own answers.
 
     Example:
         >>> panel = RaterPanel([NoisyOracle(lambda e: 1.0, 5.0, seed=0, name="a"),
@@ -734,6 +775,7 @@ class RaterPanel(Oracle, ComparisonOracle):
         for r in members:
             if not can_rate(r):
                 raise ConfigurationError(f"raters: {r!r} has no rate(episode)")
+        _refuse_self_storing(members)
         if order not in ("round", "random"):
             raise ConfigurationError(f"order: expected 'round' or 'random', got {order!r}")
         self.raters = members
@@ -742,6 +784,14 @@ class RaterPanel(Oracle, ComparisonOracle):
         self.last_rater: str | None = None
         self._rng = _make_rng(seed)
         self._turn = 0
+
+    def attach(self, learner: Any) -> None:
+        """Pass ``learner`` on to each rater's ``attach`` (in order), then refuse, naming
+        ``raters``, a rater that now stores its own answers (e.g. a ``WebOracle`` that
+        adopted the learner's store): the learner stores the panel's answers."""
+        for member in self.raters:
+            as_oracle(member).attach(learner)
+        _refuse_self_storing(self.raters)
 
     def _next(self) -> Any:
         if self.order == "random":
@@ -788,7 +838,12 @@ class ConsoleOracle(Oracle):
             renderer writing an mp4, such as ``arl_wrappers.ui.EpisodeRenderer``,
             which renders only the episodes asked about); a returned path is shown
             to the rater.
-        name: the ``rater`` label.
+        name: the ``rater`` label, a non-empty string (None: the class name).
+
+    An answer is read as a number only when it is a plain ASCII decimal (``"7"``,
+    ``" -0.5 "``), as on the web page (:func:`~arl_wrappers._validation.parse_decimal`):
+    ``float()``'s other forms (``"5_0"``, ``"1e2"``, ``"inf"``, full-width digits) are
+    invalid answers.
     """
 
     def __init__(
@@ -799,7 +854,7 @@ class ConsoleOracle(Oracle):
         max_attempts: int | None = None,
         video_path_fn: Callable[[Episode], str | Path | None] | None = None,
         *,
-        name: str = "console",
+        name: str | None = "console",
     ) -> None:
         self.rating_range: tuple[float, float] | None = check_range(rating_range, "rating_range")
         for arg, fn in (("input_fn", input_fn), ("print_fn", print_fn)):
@@ -821,7 +876,7 @@ class ConsoleOracle(Oracle):
         self.print_fn = print_fn
         self.max_attempts = None if max_attempts is None else int(max_attempts)
         self.video_path_fn = video_path_fn
-        self.name = name
+        self.name = check_name(name)
 
     def _expected(self) -> str:
         if self.rating_range is None:
@@ -831,10 +886,14 @@ class ConsoleOracle(Oracle):
 
     def _parse(self, answer: str) -> tuple[float | None, str | None]:
         """``(rating, None)`` for a valid answer, else ``(None, message)``."""
-        try:
-            value = float(answer)
-        except ValueError:
-            return None, f"{answer!r} is not a number; expected {self._expected()}."
+        value = parse_decimal(answer)
+        if value is None:
+            if answer.strip().lower().lstrip("+-") in ("inf", "infinity", "nan"):
+                return None, f"{answer!r} is not a finite number; expected {self._expected()}."
+            return None, (
+                f"{answer!r} is not a number (a plain decimal such as 7 or -0.5); "
+                f"expected {self._expected()}."
+            )
         if not np.isfinite(value):
             return None, f"{answer!r} is not a finite number; expected {self._expected()}."
         if self.rating_range is not None:

@@ -5,24 +5,31 @@ extractors here know their ``dim`` where they can and combine with :class:`Conca
 
 Rationale and details: docs/integrations.md, "Outcome functions".
 
+An observation extractor's ``dim`` assumes a flat (1-D) observation; the wrappers
+resolve the exact length with the env's observation space (:func:`outcome_dim`), since
+NumPy indexing of a ``(4, 3)`` observation with ``index=0`` picks a row of 3.
+
 Example:
     >>> import numpy as np
+    >>> from gymnasium.spaces import Box
     >>> from arl_wrappers import Trajectory
     >>> traj = Trajectory(
     ...     observations=[np.array([0.0, 1.0, 2.0]), np.array([3.0, 4.0, 5.0])],
     ...     actions=[np.array([0.5])], rewards=[-1.0], infos=[{"dist": 0.25}])
     >>> fn = Concat(FinalObservation(index=slice(1, 3)), info_sum("dist"), EpisodeLength())
-    >>> fn.dim, fn(traj).tolist()
-    (4, [4.0, 5.0, 0.25, 1.0])
+    >>> fn.dim, outcome_dim(fn, Box(-10, 10, (3,))), fn(traj).tolist()
+    (4, 4, [4.0, 5.0, 0.25, 1.0])
 """
 
 from __future__ import annotations
 
+import reprlib
 from collections.abc import Callable, Sequence
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
+from arl_wrappers._validation import _check_kind, check_int, is_int
 from arl_wrappers.episode import Trajectory
 from arl_wrappers.errors import ConfigurationError, ShapeError, ValueRangeError
 
@@ -59,32 +66,64 @@ class OutcomeFn(Protocol):
 
 
 def _index_dim(index: Index, shape: tuple[int, ...] | None) -> int | None:
-    """Length of ``np.zeros(shape)[index].ravel()`` — from ``index`` alone when possible."""
+    """Length of ``np.zeros(shape)[index].ravel()``; without ``shape``, the length on a
+    flat (1-D) observation long enough for ``index`` where ``index`` alone tells it,
+    else None.
+
+    Only ``shape`` makes it exact: NumPy indexing picks whole rows of a
+    multi-dimensional observation (``index=0`` on a ``(4, 3)`` observation gives 3
+    numbers), and a slice is cut at the end of a shorter one.
+    """
     if shape is not None:
         probe = np.zeros(shape)
         return int(probe.size if index is None else np.asarray(probe[index]).size)
     if index is None:
         return None
-    if isinstance(index, int | np.integer):
+    if is_int(index):
         return 1
     if isinstance(index, slice):
         start, stop, step = index.start, index.stop, index.step
-        if stop is None or stop < 0 or (start is not None and start < 0):
+        if stop is None or stop < 0 or (start is not None and start < 0) or (step or 1) < 0:
             return None  # depends on the length of the observation
         return len(range(start or 0, stop, step or 1))
     return len(index)
 
 
 def _check_index(index: Index, name: str) -> Index:
-    if index is None or isinstance(index, int | np.integer | slice):
+    """``index`` checked: None, an int, a slice of int/None bounds with a step other
+    than 0, or a sequence of ints (returned as a list).
+
+    Bools and floats are refused (a mask ``[True, False, True]`` read as positions
+    ``[1, 0, 1]``, or ``2.2`` truncated to 2, would pick other entries than NumPy's
+    boolean or integer indexing), as are nested sequences, naming ``name``.
+    """
+    want = "None, an int, a slice or a sequence of ints"
+    if index is None or is_int(index):
         return index
+    if isinstance(index, slice):
+        for part in ("start", "stop", "step"):
+            bound = getattr(index, part)
+            if bound is not None and not is_int(bound):
+                raise ConfigurationError(
+                    f"{name}: expected a slice of ints or None, got {part} {bound!r} in {index!r}"
+                )
+        if index.step == 0:
+            raise ConfigurationError(f"{name}: a slice step must not be zero, got {index!r}")
+        return index
+    if isinstance(index, str | bytes | bool | np.bool_ | float | np.floating):
+        raise ConfigurationError(f"{name}: expected {want}, got {index!r}")
     try:
-        values = [int(i) for i in index]
-    except (TypeError, ValueError) as exc:
-        raise ConfigurationError(
-            f"{name}: expected None, an int, a slice or a sequence of ints, got {index!r}"
-        ) from exc
-    return values
+        entries = list(index)  # type: ignore[arg-type]
+    except TypeError as exc:
+        raise ConfigurationError(f"{name}: expected {want}, got {index!r}") from exc
+    for entry in entries:
+        if not is_int(entry):
+            raise ConfigurationError(
+                f"{name}: expected a sequence of ints (positions), got the entry {entry!r} "
+                f"in {index!r} (booleans and floats are not positions; for a boolean mask "
+                "pass np.flatnonzero(mask))"
+            )
+    return [int(i) for i in entries]
 
 
 def _subspace_shape(observation_space: Any, key: str | None) -> tuple[int, ...] | None:
@@ -147,7 +186,13 @@ class ObservationStatistic(Extractor):
             (the reset observation), ``"mean"``, ``"sum"``, ``"min"`` or ``"max"``
             over the T+1 observations.
 
-    Output: ``(d,)`` with d the size of ``obs[index]``.
+    Output: ``(d,)`` with d the size of ``obs[index]`` (a new array, not a view of the
+    observation). ``dim`` is d on a flat (1-D) observation where ``index`` tells it
+    (None otherwise); :meth:`output_dim` with the env's observation space is exact.
+
+    Raises:
+        ConfigurationError: (naming ``index``) bool or float entries, a slice step of
+            0, or another kind of index; (naming ``statistic``) an unknown statistic.
     """
 
     def __init__(self, index: Index = None, key: str | None = None, statistic: str = "final"):
@@ -156,7 +201,7 @@ class ObservationStatistic(Extractor):
         self.index = _check_index(index, "index")
         self.key = key
         self.statistic = statistic
-        self.dim = _index_dim(self.index, None)
+        self.dim = _index_dim(self.index, None)  # on a flat observation; see output_dim
 
     def output_dim(self, observation_space: Any = None) -> int | None:
         shape = _subspace_shape(observation_space, self.key)
@@ -165,10 +210,11 @@ class ObservationStatistic(Extractor):
         return _index_dim(self.index, shape)
 
     def _take(self, obs: Any) -> np.ndarray:
+        """``obs[index]`` flattened, ``(d,)`` float64: a copy, never a view of ``obs``."""
         arr = np.asarray(_select(obs, self.key, "observation"), dtype=np.float64)
         if self.index is not None:
             arr = np.asarray(arr[self.index])
-        return arr.reshape(-1)
+        return arr.reshape(-1).copy()
 
     def __call__(self, traj: Trajectory) -> np.ndarray:
         observations = traj.observations
@@ -248,9 +294,14 @@ class InfoStatistic(Extractor):
         key: the info key (its value a number or a fixed-size array).
         statistic: ``"sum"``, ``"mean"``, ``"final"``, ``"initial"``, ``"min"`` or
             ``"max"`` over the T steps.
-        dim: the value's size when it is not a scalar (default 1: a number).
+        dim: the value's size when it is not a scalar (default 1: a number); an int
+            >= 1 (not a bool).
 
     Output: ``(dim,)``.
+
+    Raises:
+        ShapeError: (when called, naming ``dim``) the info value does not have ``dim``
+            numbers (e.g. a 3-vector with the default ``dim=1``).
 
     Example:
         >>> from arl_wrappers import Trajectory
@@ -262,11 +313,9 @@ class InfoStatistic(Extractor):
     def __init__(self, key: str, statistic: str = "sum", dim: int = 1) -> None:
         if statistic not in _STATISTICS:
             raise ConfigurationError(f"statistic: expected one of {_STATISTICS}, got {statistic!r}")
-        if not isinstance(dim, int) or dim < 1:
-            raise ConfigurationError(f"dim: expected an int >= 1, got {dim!r}")
         self.key = key
         self.statistic = statistic
-        self.dim = dim
+        self.dim = check_int(dim, "dim")
 
     def _values(self, infos: list[dict[str, Any]]) -> np.ndarray:
         """``(len(infos), dim)`` values of the key."""
@@ -277,7 +326,13 @@ class InfoStatistic(Extractor):
             raise ConfigurationError(
                 f"key: info key {self.key!r} missing from a step info (keys {keys})"
             ) from None
-        return np.asarray(raw, dtype=np.float64).reshape(len(infos), -1)
+        values = np.asarray(raw, dtype=np.float64).reshape(len(infos), -1)
+        if values.shape[1] != self.dim:
+            raise ShapeError(
+                f"dim: {self!r} declares {self.dim} number(s) but info key {self.key!r} "
+                f"holds {values.shape[1]}; pass dim={values.shape[1]}"
+            )
+        return values
 
     def __call__(self, traj: Trajectory) -> np.ndarray:
         if not traj.infos:
@@ -411,10 +466,17 @@ def compute_outcome(
 
     Raises:
         ShapeError: the output is not a vector of length ``dim``.
-        ValueRangeError: the output holds NaN/inf or is not numeric.
+        ValueRangeError: the output holds NaN/inf or is not numeric (strings such as
+            ``"2.5"`` and None included).
     """
     label = name or getattr(outcome_fn, "__name__", None) or repr(outcome_fn)
     value = outcome_fn(traj)
+    try:  # text ("2.5") would parse, None become NaN, complex lose its imaginary part
+        _check_kind(value, "outcome_fn")
+    except ValueRangeError as exc:
+        raise ValueRangeError(
+            f"outcome_fn: {label} returned {reprlib.repr(value)}, expected numbers"
+        ) from exc
     try:
         out = np.asarray(value, dtype=np.float64)
     except (TypeError, ValueError) as exc:

@@ -232,8 +232,12 @@ class ActiveRewardTransform(Transform):
                 if learner is not None and not self.step_reward
                 else None
             ),
+            # an extractor whose length depends on the observation space (output_dim)
+            # is checked against the spec instead (_resolve_dim)
             "outcome_fn.dim": (
-                _outcome_fn_dim(self.outcome_fn) if self.outcome_fn is not None else None
+                _outcome_fn_dim(self.outcome_fn)
+                if self.outcome_fn is not None and not hasattr(self.outcome_fn, "output_dim")
+                else None
             ),
             "the step features' p (the outcome is their mean)": (
                 self._step_dim if self.outcome_from_steps else None

@@ -215,7 +215,7 @@ def test_console_oracle_range_bounds_inf_and_none() -> None:
     _, input_fn = scripted(["-inf", "10.5", "10"])
     oracle = ConsoleOracle((0, 10), input_fn=input_fn, print_fn=lambda s: None)
     assert oracle.rate(Episode(outcome=[1.0])) == 10.0  # inclusive upper bound
-    _, input_fn = scripted(["-1e6"])
+    _, input_fn = scripted(["-1000000"])
     free = ConsoleOracle(None, input_fn=input_fn, print_fn=lambda s: None)
     assert free.rate(Episode(outcome=[1.0])) == -1e6
 

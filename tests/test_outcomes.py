@@ -86,6 +86,9 @@ def test_dims_known_in_advance_or_from_the_space():
     assert FinalObservation(index=slice(8, 10)).dim == 2
     assert FinalObservation(index=[1, 2, 3]).dim == 3
     assert FinalObservation(index=4).dim == 1
+    assert outcome_dim(FinalObservation(index=slice(8, 10)), space) == 2
+    assert outcome_dim(FinalObservation(index=[1, 2, 3]), space) == 3
+    assert outcome_dim(FinalObservation(index=4), space) == 1
     assert FinalObservation().dim is None  # needs the space
     assert FinalObservation().output_dim(space) == 10
     assert FinalObservation(index=slice(-3, None)).dim is None
@@ -94,6 +97,7 @@ def test_dims_known_in_advance_or_from_the_space():
     assert EpisodeLength().dim == 1
     assert info_sum("x").dim == 1 and InfoStatistic("v", dim=3).dim == 3
     assert Concat(FinalObservation(index=[0]), EpisodeLength()).dim == 2
+    assert outcome_dim(Concat(FinalObservation(index=[0]), EpisodeLength()), space) == 2
     assert Concat(FinalObservation(), EpisodeLength()).output_dim(space) == 11
     assert outcome_dim(lambda t: [0.0]) is None
 
@@ -180,7 +184,7 @@ def test_final_observation_matches_numpy_indexing(n, t, data):
     obs = [rng.normal(size=n) for _ in range(t + 1)]
     idx = data.draw(st.lists(st.integers(0, n - 1), min_size=1, max_size=n))
     fn = FinalObservation(index=idx)
-    assert fn.dim == len(idx)
+    assert fn.dim == len(idx) == outcome_dim(fn, gym.spaces.Box(-1e9, 1e9, (n,)))
     np.testing.assert_array_equal(fn(Trajectory(observations=obs)), obs[-1][idx])
 
 

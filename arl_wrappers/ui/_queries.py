@@ -10,7 +10,6 @@ an answer as it arrives over HTTP (nothing is trusted from the browser);
 from __future__ import annotations
 
 import math
-import re
 import threading
 import time
 from collections.abc import Sequence
@@ -19,7 +18,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-from arl_wrappers._validation import check_labels
+from arl_wrappers._validation import check_labels, parse_decimal
 from arl_wrappers.episode import Episode
 from arl_wrappers.errors import ARLError
 
@@ -32,10 +31,6 @@ __all__ = [
     "parse_rating",
     "query_json",
 ]
-
-#: the rating text accepted (besides JSON numbers): plain ASCII decimal, e.g. ``"7.5"``;
-#: not ``float()``'s other forms (``"5_0"``, ``"1e3"``, ``"inf"``, non-ASCII digits)
-_DECIMAL_TEXT = re.compile(r"[+-]?(?:[0-9]+(?:\.[0-9]*)?|\.[0-9]+)")
 
 #: what a query asks: a rating of one episode, or a comparison of two
 QueryKind = Literal["rating", "comparison"]
@@ -116,10 +111,10 @@ def parse_rating(raw: Any, rating_range: tuple[float, float]) -> tuple[float | N
     if isinstance(raw, bool) or raw is None:
         return None, f"rating: expected {expected}, got {raw!r}"
     if isinstance(raw, str):
-        text = raw.strip()
-        if _DECIMAL_TEXT.fullmatch(text) is None:
+        parsed = parse_decimal(raw)  # the console's check too (ConsoleOracle)
+        if parsed is None:
             return None, f"rating: expected {expected}, got {raw!r} (not a decimal number)"
-        value = float(text)
+        value = parsed
     elif isinstance(raw, int | float):
         try:
             value = float(raw)
