@@ -135,6 +135,9 @@ def main(args: Args) -> None:
     t0 = time.perf_counter()
     mean_x, std_x = exact.predict(q[:n_ex])
     t_exact = (time.perf_counter() - t0) * args.n_predict / n_ex
+    t0 = time.perf_counter()
+    exact.mean(q[:n_ex])  # the like-for-like reference of the "mean only" rows
+    t_exact_mean = (time.perf_counter() - t0) * args.n_predict / n_ex
     mark = "" if n_ex == args.n_predict else "~"
     truth = torch.as_tensor(reward(q[:n_ex].cpu().numpy()), device=mean_x.device)
 
@@ -147,7 +150,8 @@ def main(args: Args) -> None:
             "0",
             f"{float(((mean_x - truth) ** 2).mean().sqrt()):.2f}",
             f"{t_exact_build:.2f}",
-        )
+        ),
+        ("exact, mean only", f"{mark}{t_exact_mean:.2f}", "1", "–", "", "", ""),
     ]
 
     def row(name: str, t: float, mean: torch.Tensor | None, std: torch.Tensor, build: float):
@@ -177,9 +181,9 @@ def main(args: Args) -> None:
         t_mean, _ = timed(lambda ind=ind: ind.mean(q), args.repeats)
         rows.append(
             (
-                f"inducing M={m}, mean only",
+                f"inducing M={m}, mean only (× the exact mean only)",
                 f"{t_mean:.3f}",
-                f"{t_exact / t_mean:.0f}",
+                f"{t_exact_mean / t_mean:.0f}",
                 "–",
                 "",
                 "",
@@ -195,9 +199,9 @@ def main(args: Args) -> None:
             t_k = min(t_k, keops_mean(exact, q))  # the first call compiles
             rows.append(
                 (
-                    "KeOps exact mean only (variance needs m solves per outcome)",
+                    "KeOps exact mean only (× the exact mean only; variance needs m solves)",
                     f"{t_k:.3f}",
-                    f"{t_exact / t_k:.0f}",
+                    f"{t_exact_mean / t_k:.0f}",
                     "–",
                     "0",
                     "",
