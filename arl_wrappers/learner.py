@@ -335,6 +335,9 @@ class ActiveRewardLearner:
         self.max_queries = max_queries
         self.refit = bool(refit)
         self.iteration = 0
+        # the process that built it: a copy unpickled elsewhere (a subprocess vector
+        # env's worker) keeps this pid, so the env wrappers can tell a copy (wrappers.py)
+        self._pid = os.getpid()
         self.total_queries = 0
         self.logs: list[IterationLog] = []
         # rated episode ids -> the outcomes they were rated with (exact float tuples)

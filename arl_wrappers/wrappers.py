@@ -10,6 +10,7 @@ import itertools
 import numbers
 import os
 import uuid
+import warnings
 import weakref
 from collections.abc import Callable
 from typing import TYPE_CHECKING, Any, SupportsFloat
@@ -419,7 +420,8 @@ class ActiveRewardWrapper(_EpisodeRecorder):
     ActiveRewardCallback`, which relabels the replay buffer after every refit.
 
     Do not use it in subprocess vector envs (``SubprocVecEnv``, ``AsyncVectorEnv``):
-    each worker would hold its own stale copy of the learner. Wrap the sub-envs with
+    each worker would hold its own stale copy of the learner (a wrapper built in
+    another process than its learner warns). Wrap the sub-envs with
     :class:`OutcomeWrapper` and relabel on the trainer side instead.
 
     Args:
@@ -504,6 +506,18 @@ class ActiveRewardWrapper(_EpisodeRecorder):
             raise ConfigurationError(f"update_every: expected an int >= 1, got {update_every!r}")
         _check_policy_update(policy_update)
         auto_update = _flag(auto_update, "auto_update")
+        origin = getattr(learner, "_pid", None)
+        if isinstance(origin, int) and origin != os.getpid():
+            warnings.warn(
+                f"learner: this ActiveRewardWrapper runs in process {os.getpid()}, but its "
+                f"learner was built in process {origin}: it holds a copy (e.g. in a "
+                "SubprocVecEnv or AsyncVectorEnv worker), whose rewards, queries and "
+                "refits the trainer never sees. Wrap the sub-envs with OutcomeWrapper "
+                "and relabel in the trainer (ActiveRewardCallback, "
+                "ActiveRewardVecEnvWrapper)",
+                UserWarning,
+                stacklevel=2,
+            )
         if not per_step and outcome_fn is None:
             raise ConfigurationError(
                 "outcome_fn: the learner's GPRewardModel rates outcomes: pass "

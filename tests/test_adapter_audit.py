@@ -9,6 +9,7 @@
 
 from __future__ import annotations
 
+import os
 import warnings
 from typing import Any
 
@@ -333,3 +334,31 @@ def test_relabel_without_carry_warns_and_counts_the_split_episodes():
     assert any("carry={}" in str(w.message) for w in caught)
     with pytest.raises(ConfigurationError, match=r"^carry: expected None or a dict"):
         relabel(_collect(7, 7)[0], learner, carry=[])
+
+
+# ------------------------------------------------ a copy of the learner elsewhere
+def _true_return(episode: Any) -> float:
+    return float(episode.true_return)
+
+
+def _wrap_here(learner: arl.ActiveRewardLearner) -> list[str]:
+    """Build an ActiveRewardWrapper around ``learner`` in this process: the warnings."""
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        ActiveRewardWrapper(gym.make("CartPole-v1"), EpisodeLength(), learner)
+    return [str(w.message) for w in caught if issubclass(w.category, UserWarning)]
+
+
+def test_a_wrapper_in_another_process_than_its_learner_warns():
+    import multiprocessing
+
+    learner = arl.ActiveRewardLearner(
+        arl.GPRewardModel(1, seed=0), arl.NoisyOracle(_true_return, noise_std=1.0, seed=0)
+    )
+    assert _wrap_here(learner) == []  # the trainer's own process: no warning
+    # what a SubprocVecEnv/AsyncVectorEnv worker does: unpickle a copy, wrap an env
+    with multiprocessing.get_context("spawn").Pool(1) as pool:
+        messages = pool.apply(_wrap_here, (learner,))
+    assert len(messages) == 1
+    assert messages[0].startswith("learner: this ActiveRewardWrapper runs in process ")
+    assert f"its learner was built in process {os.getpid()}: it holds a copy" in messages[0]
