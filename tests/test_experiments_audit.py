@@ -519,7 +519,15 @@ def test_the_callers_threads_and_environment_are_left_as_they_were(
     assert "OMP_NUM_THREADS" not in os.environ
     # the runs computed the same numbers in the caller's process and in the workers
     assert _rows(one["records"]) == _rows(two["records"])
-    monkeypatch.setenv("OMP_NUM_THREADS", "1")
-    with mock.patch.object(runner, "ProcessPoolExecutor", _ThreadPool):
+    # the workers start with one BLAS thread whatever the caller set; its value is kept
+    seen: list[str | None] = []
+
+    class _Recording(_ThreadPool):
+        def submit(self, *args: Any, **kwargs: Any) -> Any:
+            seen.append(os.environ.get("OMP_NUM_THREADS"))
+            return super().submit(*args, **kwargs)
+
+    monkeypatch.setenv("OMP_NUM_THREADS", "3")
+    with mock.patch.object(runner, "ProcessPoolExecutor", _Recording):
         run_experiment(_EXP, [0], out=tmp_path / "w3", workers=2, progress_bar=False)
-    assert os.environ["OMP_NUM_THREADS"] == "1"
+    assert seen == ["1", "1"] and os.environ["OMP_NUM_THREADS"] == "3"

@@ -10,7 +10,7 @@ from typing import Any
 
 import numpy as np
 
-from arl_wrappers._validation import MAX_SEED, check_positive, is_int
+from arl_wrappers._validation import MAX_SEED, check_int, check_positive, is_int
 from arl_wrappers.errors import ConfigurationError, ValueRangeError
 
 __all__ = [
@@ -455,10 +455,11 @@ class Method:
 
 def _check_count(value: Any, name: str, where: str) -> int:
     """``value`` as an int >= 1 (bools and floats refused), else a ValueRangeError
-    naming ``name``."""
-    if not (is_int(value) and value >= 1):
-        raise ValueRangeError(f"{name}: expected an int >= 1, got {value!r} {where}")
-    return int(value)
+    naming ``name`` (and ``where``)."""
+    try:
+        return int(check_int(value, name, 1, error=ValueRangeError))
+    except ValueRangeError as exc:
+        raise ValueRangeError(f"{exc} {where}") from None
 
 
 def _check_real(

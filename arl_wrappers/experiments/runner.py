@@ -460,16 +460,18 @@ def check_previous_results(
 
 @contextlib.contextmanager
 def _one_omp_thread_while_starting() -> Iterator[None]:
-    """``OMP_NUM_THREADS=1`` (unless the caller set it) while the worker processes
-    are started (they inherit it); the caller's environment is restored after."""
+    """``OMP_NUM_THREADS=1`` while the worker processes are started (they inherit it:
+    one BLAS thread, whatever the caller's setting, so that records do not depend on
+    it); the caller's value, or its absence, is restored after."""
     previous = os.environ.get("OMP_NUM_THREADS")
-    if previous is None:
-        os.environ["OMP_NUM_THREADS"] = "1"
+    os.environ["OMP_NUM_THREADS"] = "1"
     try:
         yield
     finally:
         if previous is None:
             os.environ.pop("OMP_NUM_THREADS", None)
+        else:
+            os.environ["OMP_NUM_THREADS"] = previous
 
 
 def _stop(pool: ProcessPoolExecutor) -> None:
