@@ -109,6 +109,24 @@ def confirmation(page: Any) -> str:
     return page.text_content("#confirm") or ""
 
 
+def hold_polls(page: Any) -> list[Any]:
+    """Hold ``page``'s state polls (``/api/state``) until :func:`release_polls`, so
+    that the page keeps showing its query while two raters answer it back to back:
+    under load a poll could otherwise move the slower rater's page on (to the next
+    query) before its answer is sent, where a person would still see the query."""
+    held: list[Any] = []
+    page.route("**/api/state", held.append)
+    return held
+
+
+def release_polls(page: Any, held: list[Any]) -> None:
+    """Send the held polls on, then stop holding (``unroute`` lets the ones that
+    arrived meanwhile through)."""
+    for route in held:
+        route.continue_()
+    page.unroute("**/api/state")
+
+
 def act(page: Any, action: tuple[str, str]) -> None:
     how, what = action
     if how == "key":
@@ -194,9 +212,12 @@ def test_two_raters_answer_comparisons_at_once(tmp_path: Path) -> None:
                 acting = [(r, act_) for r, act_ in zip(("ann", "bo"), actions, strict=True) if act_]
                 for rater, _ in acting:
                     clear_confirm(pages[rater])
+                held = {rater: hold_polls(pages[rater]) for rater, _ in acting}
                 for rater, action in acting:  # back to back: both requests race
                     act(pages[rater], action)
                 outcomes.append({rater: confirmation(pages[rater]) for rater, _ in acting})
+                for rater, routes in held.items():
+                    release_polls(pages[rater], routes)
                 if k == 3:
                     # the rating view, for both raters; bo rates with the slider + Enter
                     for page in pages.values():
