@@ -657,6 +657,12 @@ def _detach_sites(sites: laplace.Sites) -> laplace.Sites:
     )
 
 
+def _check_finite(t: torch.Tensor, what: str) -> None:
+    """Refuse NaN/inf entries of a saved tensor (ValueRangeError starting with ``what``)."""
+    if not bool(torch.isfinite(t).all()):
+        raise ValueRangeError(f"{what} expected finite values, got NaN/inf entries")
+
+
 def check_answers_state(
     state: Any, n_ratings: int, dim: int, *, episodes: bool = False
 ) -> dict[str, Any] | None:
@@ -770,10 +776,7 @@ def check_answers_state(
                 f"state: answers {key} features expected shape ({rows}, {dim}), {what}, "
                 f"got {tuple(f.shape)}"
             )
-        if not bool(torch.isfinite(f).all()):
-            raise ValueRangeError(
-                f"state: answers {key} features expected finite values, got NaN/inf entries"
-            )
+        _check_finite(f, f"state: answers {key} features")
         check_max_abs(f.detach().cpu().numpy(), f"state: answers {key} features", MAX_ABS)
     frozen = state["frozen"]
     if frozen is not None:
@@ -792,10 +795,7 @@ def check_answers_state(
                     f"state: answers frozen {part} expected ({c},) floats, got "
                     f"{t.dtype} of shape {tuple(t.shape)}"
                 )
-            if not bool(torch.isfinite(t).all()):
-                raise ValueRangeError(
-                    f"state: answers frozen {part} expected finite values, got NaN/inf entries"
-                )
+            _check_finite(t, f"state: answers frozen {part}")
         if c and bool((frozen[1] <= 0).any()):
             raise ValueRangeError(
                 f"state: answers frozen noises expected values > 0, got {float(frozen[1].min()):g}"

@@ -82,3 +82,12 @@ else:
     _hypothesis_settings.register_profile("ci", derandomize=True, print_blob=True)
     if _os.environ.get("CI"):
         _hypothesis_settings.load_profile("ci")
+
+
+@pytest.fixture
+def two_threads() -> Iterator[None]:
+    """Two torch threads for the test (shared blocks need more than one), restored after."""
+    old = torch.get_num_threads()
+    torch.set_num_threads(2)
+    yield
+    torch.set_num_threads(old)

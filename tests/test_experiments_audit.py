@@ -15,8 +15,6 @@ from __future__ import annotations
 
 import contextlib
 import csv
-import hashlib
-import io
 import json
 import os
 import shutil
@@ -32,9 +30,10 @@ from unittest import mock
 
 import numpy as np
 import pytest
+from _cli import call_cli as _call
+from _cli import snapshot as _snapshot
 
 import arl_wrappers.experiments.runner as runner
-from arl_wrappers.cli import main
 from arl_wrappers.errors import ConfigurationError, StoreError, ValueRangeError
 from arl_wrappers.experiments import EXPERIMENTS, Experiment, Method, run_experiment
 from arl_wrappers.experiments.config import TASKS, RunResult, method_slug
@@ -55,26 +54,6 @@ _EXP = Experiment(
 
 
 # ------------------------------------------------------------------ helpers
-def _call(argv: list[str]) -> tuple[int, str, str]:
-    """``main(argv)``: ``(exit status, stdout, stderr)`` (argparse exits give theirs)."""
-    out, err = io.StringIO(), io.StringIO()
-    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-        try:
-            code = main(argv)
-        except SystemExit as exc:
-            code = exc.code if isinstance(exc.code, int) else 1
-    return code, out.getvalue(), err.getvalue()
-
-
-def _snapshot(folder: Path) -> dict[str, str]:
-    """``{relative path: sha256}`` of every file under ``folder``."""
-    return {
-        str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest()
-        for p in sorted(folder.rglob("*"))
-        if p.is_file()
-    }
-
-
 def _rows(path: Path) -> list[dict[str, str]]:
     """A CSV's rows without the (timing) ``seconds`` column."""
     with path.open(newline="") as fh:

@@ -9,8 +9,6 @@ from __future__ import annotations
 
 import contextlib
 import csv
-import hashlib
-import io
 import subprocess
 import sys
 import tempfile
@@ -21,12 +19,13 @@ from unittest import mock
 
 import numpy as np
 import pytest
+from _cli import call_cli as _call
+from _cli import snapshot as _snapshot
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 import arl_wrappers.experiments as experiments
 import arl_wrappers.experiments.runner as runner
-from arl_wrappers.cli import main
 from arl_wrappers.errors import ARLError, ConfigurationError, StoreError, ValueRangeError
 from arl_wrappers.experiments import EXPERIMENTS, run_experiment
 from arl_wrappers.store import RatingStore
@@ -38,30 +37,6 @@ _EXP = EXPERIMENTS["fig6_sparse"]  # two methods on five-link
 
 
 # ------------------------------------------------------------------ helpers
-def _call(argv: list[str]) -> tuple[int, str, str]:
-    """``main(argv)`` as the console script runs it: ``(exit status, stdout, stderr)``.
-
-    argparse's usage errors (``SystemExit``) give their status; any other exception
-    (a traceback for the user) propagates and fails the test.
-    """
-    out, err = io.StringIO(), io.StringIO()
-    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-        try:
-            code = main(argv)
-        except SystemExit as exc:
-            code = exc.code if isinstance(exc.code, int) else 1
-    return code, out.getvalue(), err.getvalue()
-
-
-def _snapshot(folder: Path) -> dict[str, str]:
-    """``{relative path: sha256}`` of every file under ``folder``."""
-    return {
-        str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest()
-        for p in sorted(folder.rglob("*"))
-        if p.is_file()
-    }
-
-
 def _old_results(root: Path, name: str = "fig6_sparse") -> dict[str, str]:
     """Committed-looking results under ``root/name``; returns their snapshot."""
     folder = root / name

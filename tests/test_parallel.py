@@ -10,14 +10,6 @@ import torch
 from arl_wrappers import _parallel
 
 
-@pytest.fixture
-def two_threads():
-    old = torch.get_num_threads()
-    torch.set_num_threads(2)
-    yield
-    torch.set_num_threads(old)
-
-
 def test_every_block_runs_once_on_at_most_n_threads_the_caller_among_them(two_threads) -> None:
     seen: list[tuple[int, int, int, bool]] = []
     lock = threading.Lock()

@@ -231,14 +231,6 @@ def test_ray_collector_checks_the_outcome_once_before_any_worker(no_ray) -> None
 
 
 # ------------------------------------------- 3. run_blocks inside a meanwhile
-@pytest.fixture
-def two_threads():
-    old = torch.get_num_threads()
-    torch.set_num_threads(2)
-    yield
-    torch.set_num_threads(old)
-
-
 def test_run_blocks_inside_meanwhile_runs_inline_without_deadlock(two_threads) -> None:
     lock = threading.Lock()
     outer: list[int] = []
