@@ -8,7 +8,6 @@ on a 2-core machine. Prints medians over ``--repeats`` runs.
 from __future__ import annotations
 
 import statistics
-import time
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -16,6 +15,7 @@ import torch
 
 from arl_wrappers import GPRewardModel
 from arl_wrappers.args import parse_args
+from benchmarks.speed._timing import clock
 
 
 @dataclass
@@ -63,9 +63,9 @@ def main(args: Args) -> None:
                 )
                 model.observe(x)
                 model.add(x, y, observe=False)
-                t0 = time.perf_counter()
+                t0 = clock()
                 out = model.fit()
-                times.append(time.perf_counter() - t0)
+                times.append(clock() - t0)
                 mlls.append(out["mll"])
             print(
                 f"{m:>6} {optimizer:>9} {statistics.median(times):>15.3f} "
@@ -79,12 +79,12 @@ def main(args: Args) -> None:
             q = torch.as_tensor(rng.uniform(-1.5, 1.5, size=(n, args.dim)))
             tp, tm = [], []
             for _ in range(args.repeats):
-                t0 = time.perf_counter()
+                t0 = clock()
                 model.predict(q)
-                tp.append(time.perf_counter() - t0)
-                t0 = time.perf_counter()
+                tp.append(clock() - t0)
+                t0 = clock()
                 model.mean(q)
-                tm.append(time.perf_counter() - t0)
+                tm.append(clock() - t0)
             print(f"{m:>6} {n:>8} {statistics.median(tp):>10.3f} {statistics.median(tm):>12.3f}")
 
 

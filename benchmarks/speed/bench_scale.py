@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import math
 import statistics
-import time
 from dataclasses import dataclass, field
 
 import gpytorch
@@ -21,6 +20,7 @@ import torch
 
 from arl_wrappers import GPRewardModel
 from arl_wrappers.args import parse_args
+from benchmarks.speed._timing import clock
 
 
 @dataclass
@@ -56,13 +56,9 @@ def timed(fn, repeats: int) -> tuple[float, object]:
     """Median seconds of ``repeats`` calls of ``fn`` and its last result."""
     times, out = [], None
     for _ in range(repeats):
-        if torch.cuda.is_available():
-            torch.cuda.synchronize()
-        t0 = time.perf_counter()
+        t0 = clock()
         out = fn()
-        if torch.cuda.is_available():
-            torch.cuda.synchronize()
-        times.append(time.perf_counter() - t0)
+        times.append(clock() - t0)
     return statistics.median(times), out
 
 
@@ -75,12 +71,12 @@ def love_std(model: GPRewardModel, q: torch.Tensor) -> tuple[float, float, torch
     z = model._scale_x(q)
     stds = []
     with torch.no_grad(), gpytorch.settings.fast_pred_var(), gpytorch.settings.max_cholesky_size(0):
-        t0 = time.perf_counter()
+        t0 = clock()
         _ = gp(z[:10]).variance  # builds the mean and LOVE caches
-        t1 = time.perf_counter()
+        t1 = clock()
         for lo in range(0, len(z), 8192):
             stds.append(gp(z[lo : lo + 8192]).variance.clamp_min(0).sqrt())
-        t2 = time.perf_counter()
+        t2 = clock()
     return t1 - t0, t2 - t1, torch.cat(stds) * model.rating_scale
 
 
@@ -93,9 +89,9 @@ def keops_mean(model: GPRewardModel, q: torch.Tensor) -> float:
     a = LazyTensor((model._scale_x(q) / ls)[:, None, :].contiguous())
     b = LazyTensor((model._scale_x(model._x) / ls)[None, :, :].contiguous())
     w = LazyTensor(alpha[None, :, None].contiguous())
-    t0 = time.perf_counter()
+    t0 = clock()
     (((-0.5 * ((a - b) ** 2).sum(-1)).exp() * w).sum(1) * os_)
-    return time.perf_counter() - t0
+    return clock() - t0
 
 
 def main(args: Args) -> None:
@@ -113,31 +109,32 @@ def main(args: Args) -> None:
     model = GPRewardModel(d, device=args.device, n_inducing=max(args.n_inducing))
     model.observe(x)
     model.add(x, y, observe=False)
-    t0 = time.perf_counter()
+    t0 = clock()
     model.fit()
-    t_fit = time.perf_counter() - t0
-    t0 = time.perf_counter()
+    t_fit = clock() - t0
+    t0 = clock()
     model._factor()
-    t_build = time.perf_counter() - t0
+    t_build = clock() - t0
     prior_std = math.sqrt(model.outputscale)
+    fitted = min(model.fit_ratings, model.n_ratings)
     print(
-        f"fit ({model.fit_ratings} of {model.n_ratings} ratings): {t_fit:.2f} s; "
+        f"fit ({fitted} of {model.n_ratings} ratings): {t_fit:.2f} s; "
         f"inducing factor (M={model.n_inducing}): {t_build:.2f} s; prior std {prior_std:.2f}; "
         f"noise std {math.sqrt(model.noise):.2f}"
     )
 
     exact = GPRewardModel(d, device=args.device, method="exact")
     exact.load_state_dict(model.state_dict() | {"config": exact.state_dict()["config"]})
-    t0 = time.perf_counter()
+    t0 = clock()
     exact._factor()
-    t_exact_build = time.perf_counter() - t0
+    t_exact_build = clock() - t0
     n_ex = args.exact_outcomes or args.n_predict
-    t0 = time.perf_counter()
+    t0 = clock()
     mean_x, std_x = exact.predict(q[:n_ex])
-    t_exact = (time.perf_counter() - t0) * args.n_predict / n_ex
-    t0 = time.perf_counter()
+    t_exact = (clock() - t0) * args.n_predict / n_ex
+    t0 = clock()
     exact.mean(q[:n_ex])  # the like-for-like reference of the "mean only" rows
-    t_exact_mean = (time.perf_counter() - t0) * args.n_predict / n_ex
+    t_exact_mean = (clock() - t0) * args.n_predict / n_ex
     mark = "" if n_ex == args.n_predict else "~"
     truth = torch.as_tensor(reward(q[:n_ex].cpu().numpy()), device=mean_x.device)
 
@@ -173,9 +170,9 @@ def main(args: Args) -> None:
     for m in args.n_inducing:
         ind = GPRewardModel(d, device=args.device, method="inducing", n_inducing=m)
         ind.load_state_dict(model.state_dict() | {"config": ind.state_dict()["config"]})
-        t0 = time.perf_counter()
+        t0 = clock()
         ind._factor()
-        build = time.perf_counter() - t0
+        build = clock() - t0
         t, (mean, std) = timed(lambda ind=ind: ind.predict(q), args.repeats)
         row(f"inducing M={m} (mean + std)", t, mean, std, build)
         t_mean, _ = timed(lambda ind=ind: ind.mean(q), args.repeats)

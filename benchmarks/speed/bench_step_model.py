@@ -40,7 +40,6 @@ import statistics
 import subprocess
 import sys
 import tempfile
-import time
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -49,6 +48,7 @@ import torch
 from arl_wrappers.acquisition import EPD
 from arl_wrappers.args import parse_args
 from arl_wrappers.step_model import StepRewardModel
+from benchmarks.speed._timing import clock
 
 TARGETS = {"fit": 10.0, "step": 0.5, "epd": 2.0}
 
@@ -117,9 +117,9 @@ def _peak_kib() -> int:
 def _median(fn, repeats: int) -> tuple[float, object]:
     times, out = [], None
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0 = clock()
         out = fn()
-        times.append(time.perf_counter() - t0)
+        times.append(clock() - t0)
     return statistics.median(times), out
 
 
@@ -181,9 +181,9 @@ def error_check(args: Args) -> dict[str, object]:
     x, y = rated(rng, args.err_episodes, args.err_steps, args.dim)
     q = trajectories(rng, args.err_episodes, args.err_steps, args.dim)
     exact = new_model(args, x, y, method="exact")
-    t0 = time.perf_counter()
+    t0 = clock()
     exact.fit()
-    t_exact = time.perf_counter() - t0
+    t_exact = clock() - t0
     me, se = exact.predict(q)
     prior = exact._prior_variance(exact._scale_x(exact.as_outcomes(q))).sqrt() * exact.rating_scale
     rows = {}
