@@ -804,14 +804,23 @@ class RaterPanel(Oracle, ComparisonOracle):
 
     def rate(self, episode: Episode) -> float | None:
         """The next rater's rating of ``episode`` (None: skipped)."""
-        return self._next().rate(episode)
+        member = self._next()
+        return self._answered(member, member.rate(episode))
 
     def compare(self, episode_a: Episode, episode_b: Episode) -> float | None:
         """The next rater's comparison (that rater must be able to compare)."""
         member = self._next()
         if not can_compare(member):
             raise ConfigurationError(f"raters: {self.last_rater!r} cannot compare episodes")
-        return member.compare(episode_a, episode_b)
+        return self._answered(member, member.compare(episode_a, episode_b))
+
+    def _answered(self, member: Any, answer: float | None) -> float | None:
+        """A member that speaks for several raters (a panel of its own) names who
+        answered in its ``last_rater``; the answer is labelled with that name."""
+        who = getattr(member, "last_rater", None)
+        if isinstance(who, str) and who:
+            self.last_rater = who
+        return answer
 
     def __repr__(self) -> str:
         return f"RaterPanel({[rater_name(r) for r in self.raters]}, order={self.order!r})"

@@ -47,6 +47,24 @@ def _exp(**kw: Any) -> Experiment:
             ValueRangeError,
             r"options\['warmup_iterations'\]: expected fewer than the experiment's 3",
         ),
+        (
+            {"task": "five_link", "methods": (Method("P", learner="sb3"),)},
+            ConfigurationError,
+            r"methods: learner 'sb3' needs a task with a step-based env .*'five_link' has none",
+        ),
+        (
+            {"task": "via1_features", "methods": (Method("I", learner="irl", acquisition="none"),)},
+            ConfigurationError,
+            r"methods: learner 'irl' needs a task with demonstrations .*'via1_features'",
+        ),
+        (
+            {
+                "task": "grasp_box",
+                "methods": (Method("T", learner="transfer", options={"targets": ("via2",)}),),
+            },
+            ConfigurationError,
+            r"options\['targets'\]: a transfer learns the box's 5-d outcomes.*\['via2'\]",
+        ),
     ],
 )
 def test_experiment_fields_are_checked_when_made(kw: dict, error: type, match: str) -> None:

@@ -195,6 +195,31 @@ def test_a_failing_or_interrupted_run_leaves_the_previous_folder_as_it_was(
         shutil.rmtree(scratch)
 
 
+def test_a_scratch_folder_a_killed_run_left_is_named_and_kept(tmp_path: Path) -> None:
+    """A SIGKILL leaves ``.NAME.tmp-*`` behind (no handler runs): the next run names it
+    in a warning and leaves it and its CSVs alone; another experiment's is not named."""
+    left = tmp_path / ".audit.tmp-killed" / "audit" / "runs"
+    left.mkdir(parents=True)
+    (left / "vanilla_seed0.csv").write_text("kept\n")
+    (tmp_path / ".other.tmp-x").mkdir()
+    with (
+        mock.patch.object(runner, "run_method", _fake_run()),
+        pytest.warns(
+            RuntimeWarning, match=r"1 scratch folder\(s\) of an earlier run of 'audit'"
+        ) as got,
+    ):
+        run_experiment(_EXP, [0], out=tmp_path, workers=1, progress_bar=False)
+    (message,) = [str(w.message) for w in got if "scratch" in str(w.message)]
+    assert ".audit.tmp-killed" in message and ".other" not in message
+    assert (left / "vanilla_seed0.csv").read_text() == "kept\n"
+    _consistent(tmp_path / "audit")
+    with warnings.catch_warnings():  # once removed, the next run says nothing
+        warnings.simplefilter("error")
+        shutil.rmtree(tmp_path / ".audit.tmp-killed")
+        with mock.patch.object(runner, "run_method", _fake_run()):
+            run_experiment(_EXP, [0], out=tmp_path, workers=1, progress_bar=False)
+
+
 def test_a_transfer_runs_store_path_is_the_final_folders(tmp_path: Path) -> None:
     def transfer_like(exp: Any, method: Any, seed: int, quick: bool, out: str) -> RunResult:
         result = _fake_run()(exp, method, seed, quick, out)

@@ -62,3 +62,29 @@ def test_learner_stores_and_models_each_answer_under_its_rater(tmp_path):
     assert stored == [["rater-5", "rater-20", "rater-60"][i % 3] for i in range(30)]
     noise = {k: v["noise"] for k, v in model.rater_parameters().items()}
     assert noise["rater-5"] < noise["rater-60"]
+
+
+def test_a_member_speaking_for_several_raters_labels_each_answer_with_its_rater(tmp_path):
+    """A panel inside a panel: the stored rater is the inner member who answered, not
+    the inner panel's name (its ``last_rater``), for ratings and comparisons."""
+    inner = arl.RaterPanel([arl.NoisyOracle(_truth, 5, seed=k, name=n) for k, n in enumerate("ab")])
+    outer = arl.RaterPanel([inner, arl.NoisyOracle(_truth, 60, seed=2, name="c")])
+    ep = arl.Episode(outcome=np.zeros(2), episode_id="e")
+    got = []
+    for _ in range(4):
+        outer.rate(ep)
+        got.append(outer.last_rater)
+    assert got == ["a", "c", "b", "c"]
+    learner = arl.ActiveRewardLearner(
+        arl.GPRewardModel(2, rater_model="noise", seed=0),
+        outer,
+        acquisition=arl.acquisition.EPD(kappa=0.0),
+        store=tmp_path / "s.db",
+        sparse=False,
+        max_queries_per_iteration=4,
+    )
+    rng = np.random.default_rng(1)
+    learner.update([arl.Episode(rng.uniform(-1, 1, 2), episode_id=f"e{i}") for i in range(8)])
+    with RatingStore(tmp_path / "s.db") as store:
+        assert [r.rater for r in store.records()] == ["a", "c", "b", "c"]
+    assert sorted(learner.model.raters) == ["a", "b", "c"]

@@ -72,6 +72,8 @@ class Task:
         step_env_id: the registered Gymnasium id of the task's *step-based* env (for
             the SB3 PPO runs, :func:`~arl_wrappers.experiments.training.train_sb3`),
             or None where the task has none.
+        demonstrations: the task's env gives the imperfect demonstrations of the
+            ``"irl"`` baseline (the via-point tasks on raw outcomes).
     """
 
     name: str
@@ -82,6 +84,7 @@ class Task:
     expert_in_env: bool = False
     naive: Callable[[Mapping[str, Any]], np.ndarray] | None = None
     step_env_id: str | None = None
+    demonstrations: bool = False
 
 
 def _five_link_env() -> Any:
@@ -229,12 +232,26 @@ PESTLE_FAILING_PRESHAPE = (0.0, 0.3, 0.5)
 TASKS: dict[str, Task] = {
     "five_link": Task("five_link", 5, _five_link_env, _five_link_reward, _zero_init(1.0)),
     "via1": Task(
-        "via1", 2, _via_env(1), _via_reward, _zero_init(0.5), step_env_id="arl/ViaPoint1-v0"
+        "via1",
+        2,
+        _via_env(1),
+        _via_reward,
+        _zero_init(0.5),
+        step_env_id="arl/ViaPoint1-v0",
+        demonstrations=True,
     ),
     "via2": Task(
-        "via2", 4, _via_env(2), _via_reward, _zero_init(0.5), step_env_id="arl/ViaPoint2-v0"
+        "via2",
+        4,
+        _via_env(2),
+        _via_reward,
+        _zero_init(0.5),
+        step_env_id="arl/ViaPoint2-v0",
+        demonstrations=True,
     ),
-    "via1_squared": Task("via1_squared", 2, _via_env(1), _via_squared_reward, _zero_init(0.5)),
+    "via1_squared": Task(
+        "via1_squared", 2, _via_env(1), _via_squared_reward, _zero_init(0.5), demonstrations=True
+    ),
     "via1_features": Task(
         "via1_features", 4, _via_features_env(1), _via_features_reward, _zero_init(0.5)
     ),
@@ -577,6 +594,7 @@ class Experiment:
         check_positive(self.noise_std, "noise_std", strict=False)
         if self.kind not in _KINDS:
             raise ConfigurationError(f"kind: expected one of {_KINDS}, got {self.kind!r} {where}")
+        self._check_methods_fit_task(where)
         for m in self.methods:
             warm = m.options.get("warmup_iterations", 0)
             if warm >= self.iterations:
@@ -585,6 +603,30 @@ class Experiment:
                     f"{self.iterations} iterations (they are part of them), got {warm} "
                     f"(method {m.label!r}) {where}"
                 )
+
+    def _check_methods_fit_task(self, where: str) -> None:
+        """Learners that need something of the task: refused here, not inside a run."""
+        task = TASKS[self.task]
+        box = TASKS["grasp_box"].outcome_dim
+        for m in self.methods:
+            which = f"(method {m.label!r}) {where}"
+            if m.learner == "sb3" and task.step_env_id is None:
+                raise ConfigurationError(
+                    f"methods: learner 'sb3' needs a task with a step-based env "
+                    f"(Task.step_env_id); task {self.task!r} has none {which}"
+                )
+            if m.learner == "irl" and not task.demonstrations:
+                raise ConfigurationError(
+                    f"methods: learner 'irl' needs a task with demonstrations (the "
+                    f"via-point tasks); task {self.task!r} has none {which}"
+                )
+            if m.learner == "transfer":
+                bad = [t for t in m.options.get("targets", ()) if TASKS[t].outcome_dim != box]
+                if bad:
+                    raise ConfigurationError(
+                        f"options['targets']: a transfer learns the box's {box}-d "
+                        f"outcomes, so targets need outcome_dim {box}; {bad} differ {which}"
+                    )
 
     def budget(self, quick: bool) -> tuple[int, int]:
         """``(iterations, samples)`` of the full or the quick budget."""

@@ -556,6 +556,21 @@ def _replace_folder(new: Path, folder: Path, scratch: Path) -> None:
         raise StoreError(f"out: cannot move the new results to {str(folder)!r}: {exc}") from exc
 
 
+def _warn_left_scratch(folder: Path) -> None:
+    """Warn about scratch folders of ``folder``'s experiment that a killed run (SIGKILL,
+    power loss) left behind: they may hold its finished runs' CSVs, so they are named,
+    not removed."""
+    left = sorted(p.name for p in folder.parent.glob(f".{folder.name}.tmp-*") if p.is_dir())
+    if left:
+        warnings.warn(
+            f"out: {str(folder.parent)!r} holds {len(left)} scratch folder(s) of an earlier "
+            f"run of {folder.name!r} that did not finish ({', '.join(left)}); they keep "
+            "that run's finished CSVs, if any; remove them when done with them",
+            RuntimeWarning,
+            stacklevel=3,
+        )
+
+
 def _keep_finished_runs(exc: BaseException, scratch: Path, runs: Path) -> None:
     """After a failure: keep ``scratch`` if runs finished there (hours of compute,
     named in a note on ``exc``), else remove it."""
@@ -616,7 +631,8 @@ def run_experiment(
     ``summary.json`` are written, so the folder's ``runs/`` always match its
     ``records.csv``; a failure (or Ctrl-C) leaves the previous folder as it was, and
     keeps the scratch folder only if runs finished there (a note on the error names
-    it). ``summary.json``'s ``code_sha256`` is the code's
+    it). A scratch folder that a killed process left behind is named in a warning at
+    the next run, not removed. ``summary.json``'s ``code_sha256`` is the code's
     digest (:func:`code_digest`) when the runs started; if the code changed before
     they ended, a warning names both and ``code_sha256_end`` holds the later one.
     """
@@ -644,6 +660,7 @@ def run_experiment(
     jobs = [(m, s) for m in chosen for s in seeds_]
     digest = code_digest()
     _make_folder(folder.parent)
+    _warn_left_scratch(folder)
     try:
         scratch = Path(tempfile.mkdtemp(prefix=f".{exp.name}.tmp-", dir=folder.parent))
     except OSError as exc:
