@@ -19,7 +19,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from arl_wrappers.errors import ConfigurationError
+from arl_wrappers.errors import ConfigurationError, ShapeError, ValueRangeError
 
 if TYPE_CHECKING:
     from arl_wrappers.learner import ActiveRewardLearner
@@ -45,6 +45,8 @@ class _RunAnswers:
     name: str
     ratings: list[RatingRecord] = field(default_factory=list)
     comparisons: list[ComparisonRecord] = field(default_factory=list)
+    #: the own run's progress record: (iterations begun, checked observation state)
+    progress: tuple[int, dict[str, np.ndarray]] | None = None
 
 
 def load_runs(learner: ActiveRewardLearner, resume: bool, seed_runs: list[str]) -> None:
@@ -52,14 +54,20 @@ def load_runs(learner: ActiveRewardLearner, resume: bool, seed_runs: list[str]) 
 
     Ratings and comparisons of each run go to ``learner.model`` (one re-fit at the
     end); the own run's also set ``learner.total_queries``, the rated episode ids and
-    ``learner.iteration`` (the highest stored ``metadata["iteration"]`` + 1).
+    ``learner.iteration`` (the highest stored ``metadata["iteration"]`` + 1, or
+    more). Where the own run has a progress record (``RatingStore.progress``, written
+    as each iteration ends), the model's observation statistics are replaced by the
+    recorded ones (which include the seed runs' answers, as in the run that recorded
+    them) and ``iteration`` is at least the iterations it finished; otherwise the
+    statistics are those of the loaded answers.
 
     Raises:
         ConfigurationError: (naming ``store``) there is no store; (``seed_ratings``)
             a run not in the store; (``resume`` for the own run, ``seed_ratings`` for
             the others) answers of another outcome length or step-feature length,
-            answers without step features for a step model, or ratings or
-            comparisons the model already holds (they would count twice). Raised
+            answers without step features for a step model, ratings or
+            comparisons the model already holds (they would count twice), or
+            (``resume``) a progress record that does not fit the model. Raised
             before the model or the learner changes.
     """
     store = learner.store
@@ -103,6 +111,10 @@ def load_runs(learner: ActiveRewardLearner, resume: bool, seed_runs: list[str]) 
             last = _last_iteration(records, recs)
             if last is not None:
                 learner.iteration = max(learner.iteration, last + 1)
+            if batch.progress is not None:
+                iterations, state = batch.progress
+                model.load_observation_state(state)
+                learner.iteration = max(learner.iteration, iterations)
     if loaded:
         model.fit()
         logger.info("loaded %d answers from %s (runs %s)", loaded, store.path, runs)
@@ -117,6 +129,8 @@ def _checked_run(learner: ActiveRewardLearner, run: str, resume: bool) -> _RunAn
     batch = _RunAnswers(run, name, store.records(run))
     if hasattr(store, "comparisons"):
         batch.comparisons = store.comparisons(run)
+    if name == "resume":
+        batch.progress = _checked_progress(learner, run)
     if learner.per_step:
         _check_steps(learner, batch)
         return batch
@@ -138,6 +152,28 @@ def _checked_run(learner: ActiveRewardLearner, run: str, resume: bool) -> _RunAn
                     f"outcome_dim is {d}"
                 )
     return batch
+
+
+def _checked_progress(
+    learner: ActiveRewardLearner, run: str
+) -> tuple[int, dict[str, np.ndarray]] | None:
+    """The own run's progress record with its state checked against the model, or
+    None (no record, or a model without observation state)."""
+    store, model = learner.store, learner.model
+    progress = getattr(store, "progress", None)
+    check = getattr(model, "check_observation_state", None)
+    if progress is None or check is None:
+        return None
+    record = progress(run)
+    if record is None:
+        return None
+    iterations, state = record
+    try:
+        return iterations, check(state)
+    except (ShapeError, ValueRangeError) as exc:
+        raise ConfigurationError(
+            f"resume: the progress record of run {run!r} does not fit the model ({exc})"
+        ) from None
 
 
 def _check_steps(learner: ActiveRewardLearner, batch: _RunAnswers) -> None:

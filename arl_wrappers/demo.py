@@ -41,9 +41,10 @@ as a video, with the outcome as "joint k angle (rad)". Every answer is committed
 remaining iterations. The restored generator gives the same episodes (same ids, same
 outcomes) after the checkpoint, so an episode rated or a pair compared before the
 crash is not asked about again: its stored answer is already in the model. (The
-reward model itself is rebuilt from the stored answers: re-fitted, with outcome-scaling
-statistics of the rated outcomes only, so a resumed run is not bit for bit the run
-that was never stopped.)
+reward model itself is rebuilt from the stored answers, with the outcome-scaling
+statistics of the last finished iteration (the store's progress record), and re-fitted
+from its defaults, so its hyper-parameters may differ slightly from those of the run
+that was never stopped, whose refits each started from the last.)
 """
 
 from __future__ import annotations

@@ -193,8 +193,14 @@ class ActiveRewardLearner:
             than ignored); with a store *path* the store is opened on this run.
         resume: load this run's ratings and comparisons from the store into the
             model at start (an empty or new run loads nothing); ``total_queries`` counts
-            them and ``iteration`` continues after the highest stored
-            ``metadata["iteration"]``.
+            them. The run's progress record (``RatingStore.progress``, written at the
+            end of each iteration) restores the model's outcome-scaling statistics,
+            unrated outcomes included, as they were after the last finished
+            iteration; ``iteration`` continues after it, or after the highest stored
+            ``metadata["iteration"]`` if answers of a later, interrupted iteration
+            were stored. A run stored without a record (an older version) rebuilds
+            the statistics from the answers. The history window starts empty:
+            unrated episodes are not stored.
         seed_ratings: also load ratings (and comparisons) of these other runs (reward
             transfer); each must be a run present in the store, of the model's
             outcome_dim. They are loaded before this run's answers, as in a fresh run,
@@ -654,8 +660,21 @@ class ActiveRewardLearner:
         }
         log.seconds = time.perf_counter() - t0
         self.logs.append(log)
+        self._save_progress()
         self.iteration += 1
         return log.queries
+
+    def _save_progress(self) -> None:
+        """Record in the store that this iteration is done, with the model's
+        observation statistics: a resumed run continues from here. (An agent that
+        checkpoints after each iteration and replays the interrupted one, as the web
+        demo does, then observes that iteration's episodes once, as without a stop.)"""
+        state = getattr(self.model, "observation_state", None)
+        if self.store is None or state is None or not hasattr(self.store, "save_progress"):
+            return
+        if getattr(self.model, "outcome_dim", 0) is None:  # a step model before any episode
+            return
+        self.store.save_progress(self.iteration + 1, state())
 
     def _check_mixed_score(self, score: float, acquisition: Any, name: str) -> None:
         """With ``query="mixed"`` a nominee's score is weighed per unit of effort, a

@@ -664,6 +664,36 @@ class GPRewardModel(Scaling, Fitting, Answers):
         """The rows of checked inputs that feed the scaling statistics, ``(n, d)`` numpy."""
         return x.detach().cpu().numpy()
 
+    def observation_state(self) -> dict[str, np.ndarray]:
+        """What :meth:`observe` (and ``add(..., observe=True)``) accumulated, as copies:
+        ``count`` (0-d int), ``mean`` and ``m2`` ``(d,)`` (raw units; Welford's sums).
+
+        A learner with a store records it each iteration (``RatingStore.save_progress``)
+        so that a resumed run scales outcomes as the run that never stopped: the
+        unrated outcomes that fed the statistics are not stored.
+        """
+        st = self._stats
+        return {"count": np.asarray(st.count), "mean": st.mean.copy(), "m2": st.m2.copy()}
+
+    def check_observation_state(self, state: Any) -> dict[str, np.ndarray]:
+        """``state`` checked as :meth:`observation_state` of a model like this one.
+
+        Raises:
+            ShapeError, ValueRangeError: naming ``state`` (missing or unknown keys,
+                shapes that do not fit ``outcome_dim``, a negative count, negative or
+                non-finite sums); nothing changes.
+        """
+        return _check_observation(state, self.outcome_dim, ())
+
+    def load_observation_state(self, state: Any) -> None:
+        """Replace the observation statistics by ``state`` (checked as
+        :meth:`check_observation_state`). As after :meth:`observe`, the transforms
+        follow at the next :meth:`add` or :meth:`fit`."""
+        self._load_observation(self.check_observation_state(state))
+
+    def _load_observation(self, clean: Mapping[str, np.ndarray]) -> None:
+        self._stats = _Stats(int(clean["count"]), clean["mean"].copy(), clean["m2"].copy())
+
     def concat_inputs(self, *inputs: Any) -> Any:
         """Checked inputs (from :meth:`as_outcomes`) joined in order (``torch.cat`` here)."""
         return torch.cat(list(inputs))
@@ -1135,3 +1165,30 @@ class GPRewardModel(Scaling, Fitting, Answers):
             f"GPRewardModel(outcome_dim={self.outcome_dim}, n_ratings={self.n_ratings}, "
             f"lengthscale=[{ls}], outputscale={self.outputscale:.4g}, noise={self.noise:.4g})"
         )
+
+
+def _check_observation(state: Any, d: int | None, extra: tuple[str, ...]) -> dict[str, np.ndarray]:
+    """An observation state's arrays checked (``count``, ``mean``, ``m2`` and the
+    ``extra`` keys, which the caller checks); ``d`` None: taken from ``mean``."""
+    keys = {"count", "mean", "m2", *extra}
+    if not isinstance(state, Mapping) or set(state) != keys:
+        got = sorted(state) if isinstance(state, Mapping) else type(state).__name__
+        raise ValueRangeError(f"state: expected the keys {sorted(keys)}, got {got}")
+    clean = {k: np.asarray(v) for k, v in state.items()}
+    count = clean["count"]
+    if count.shape != () or count.dtype.kind not in "iu" or int(count) < 0:
+        raise ValueRangeError(f"state: 'count' expected an int >= 0, got {count!r}")
+    mean = clean["mean"]
+    d = mean.shape[0] if d is None and mean.ndim == 1 else d
+    for key in ("mean", "m2"):
+        arr = clean[key]
+        if arr.shape != (d,):
+            raise ShapeError(f"state: {key!r} expected shape ({d},), got {arr.shape}")
+        if arr.dtype.kind not in "iuf" or not np.isfinite(arr).all():
+            raise ValueRangeError(f"state: {key!r} expected finite numbers")
+        if float(np.abs(arr).max(initial=0.0)) > MAX_ABS:
+            raise ValueRangeError(f"state: {key!r} expected |values| <= {MAX_ABS:.3g}")
+        clean[key] = arr.astype(np.float64)
+    if (clean["m2"] < 0).any():
+        raise ValueRangeError("state: 'm2' expected sums of squares >= 0")
+    return clean

@@ -33,6 +33,7 @@ from arl_wrappers.reward_model import (
     METHODS,
     GPPosterior,
     GPRewardModel,
+    _check_observation,
     _ExactGP,
 )
 from arl_wrappers.step_batch import StepBatch
@@ -524,6 +525,52 @@ class StepRewardModel(GPRewardModel):
         if self._reservoir is not None and x is not self._x:
             self._sample_reservoir(feats)
         return feats
+
+    def observation_state(self) -> dict[str, np.ndarray]:
+        """As :meth:`GPRewardModel.observation_state` (statistics of the observed
+        steps), with ``reservoir`` ``(n, p)`` and ``reservoir_seen`` (0-d int), the
+        sample of observed steps the inducing points are chosen from.
+
+        Raises:
+            NotFittedError: the model has seen no episodes yet (p unknown).
+        """
+        if self.outcome_dim is None:
+            raise NotFittedError("observation_state: the model has seen no episodes yet")
+        state = super().observation_state()
+        assert self._reservoir is not None
+        state["reservoir"] = self._reservoir.copy()
+        state["reservoir_seen"] = np.asarray(self._reservoir_seen)
+        return state
+
+    def check_observation_state(self, state: Any) -> dict[str, np.ndarray]:
+        """As :meth:`GPRewardModel.check_observation_state`; with ``step_dim`` None
+        the state's p is taken (and checked the same way)."""
+        clean = _check_observation(state, self.outcome_dim, ("reservoir", "reservoir_seen"))
+        p = clean["mean"].shape[0]
+        res, seen = clean["reservoir"], clean["reservoir_seen"]
+        if res.ndim != 2 or res.shape[1] != p or res.shape[0] > _RESERVOIR:
+            raise ShapeError(
+                f"state: 'reservoir' expected shape (n <= {_RESERVOIR}, {p}), got {res.shape}"
+            )
+        if res.dtype.kind not in "iuf" or not np.isfinite(res).all():
+            raise ValueRangeError("state: 'reservoir' expected finite numbers")
+        if seen.shape != () or seen.dtype.kind not in "iu" or int(seen) < res.shape[0]:
+            raise ValueRangeError(
+                f"state: 'reservoir_seen' expected an int >= the reservoir's {res.shape[0]} "
+                f"rows, got {seen!r}"
+            )
+        clean["reservoir"] = res.astype(np.float64)
+        return clean
+
+    def load_observation_state(self, state: Any) -> None:
+        """As :meth:`GPRewardModel.load_observation_state`, the reservoir too; with
+        ``step_dim`` None the model is built for the state's p."""
+        clean = self.check_observation_state(state)
+        if self.outcome_dim is None:
+            self._build(int(clean["mean"].shape[0]))
+        self._load_observation(clean)
+        self._reservoir = clean["reservoir"].copy()
+        self._reservoir_seen = int(clean["reservoir_seen"])
 
     def _sample_reservoir(self, feats: np.ndarray) -> None:
         """Keep a uniform sample of every observed step (inducing-point candidates)."""

@@ -14,6 +14,7 @@ Example:
 from __future__ import annotations
 
 import csv
+import io
 import json
 import os
 import secrets
@@ -21,6 +22,7 @@ import sqlite3
 import threading
 import time as _time
 import warnings
+import zipfile
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from pathlib import Path
 from types import TracebackType
@@ -983,3 +985,106 @@ class RatingStore(ComparisonsMixin):
         if "raters" not in self._tables:
             return []
         return [str(r[0]) for r in self._query("SELECT name FROM raters ORDER BY rowid")]
+
+    # ------------------------------------------------------------------ progress
+
+    def save_progress(self, iterations: int, state: Mapping[str, Any]) -> None:
+        """Record this run's progress, replacing the previous record, committed
+        before this returns.
+
+        The learner calls it once per iteration, after the model has observed the
+        iteration's episodes, so that a resumed run continues at the same iteration
+        with the same outcome-scaling statistics (see docs/store.md).
+
+        Args:
+            iterations: the iterations begun so far (the next one's number), an int >= 0.
+            state: the model's observation state, names to finite numeric arrays
+                (``GPRewardModel.observation_state``).
+
+        Raises:
+            ValueRangeError: (naming ``iterations``/``state``) a bad count, or a state
+                that is not a mapping of names to finite int/float arrays.
+            StoreError: the database cannot be written, or is a read-only file that
+                predates the ``progress`` table.
+        """
+        if not is_int(iterations) or iterations < 0:
+            raise ValueRangeError(f"iterations: expected an int >= 0, got {iterations!r}")
+        blob = _pack_state(state)
+        where = f"{str(self.path)!r}"
+        with self._lock:
+            conn = self._connection()
+            if "progress" not in self._tables:
+                raise StoreError(
+                    f"path: cannot record progress in {where}: the file predates the "
+                    "'progress' table and could not be upgraded (read-only)"
+                )
+            try:
+                conn.execute("BEGIN IMMEDIATE")
+                try:
+                    conn.execute(
+                        "INSERT OR REPLACE INTO progress (run_id, iterations, state, time) "
+                        "VALUES (?, ?, ?, ?)",
+                        (self.run_id, int(iterations), blob, _time.time()),
+                    )
+                    conn.execute("COMMIT")
+                except BaseException:
+                    if conn.in_transaction:
+                        conn.execute("ROLLBACK")
+                    raise
+            except sqlite3.Error as exc:
+                raise StoreError(f"path: cannot write to {where}: {exc}") from exc
+
+    def progress(self, run_id: str | None = None) -> tuple[int, dict[str, np.ndarray]] | None:
+        """A run's last :meth:`save_progress`: ``(iterations, state)``, or None where
+        the run has none (e.g. it was written before the ``progress`` table existed).
+
+        Raises:
+            ValueRangeError: (naming ``run_id``) not a non-empty string.
+            StoreError: (naming ``path``) the stored record is corrupt.
+        """
+        run = self.run_id if run_id is None else _check_text(run_id, "run_id")
+        if "progress" not in self._tables:
+            return None
+        rows = self._query("SELECT iterations, state FROM progress WHERE run_id = ?", (run,))
+        if not rows:
+            return None
+        iterations, blob = rows[0]
+        try:
+            if not is_int(iterations) or iterations < 0:
+                raise ValueError(f"iterations {iterations!r}")
+            return int(iterations), _unpack_state(blob)
+        except (ValueError, TypeError, KeyError, OSError, EOFError, zipfile.BadZipFile) as exc:
+            raise StoreError(
+                f"path: {str(self.path)!r} holds a corrupt progress record of run {run!r}: {exc}"
+            ) from None
+
+
+def _pack_state(state: Any) -> bytes:
+    """``state`` (names to finite int/float arrays) as the bytes of an ``.npz`` file."""
+    if not isinstance(state, Mapping) or not state:
+        raise ValueRangeError(f"state: expected a non-empty mapping, got {type(state).__name__}")
+    arrays: dict[str, np.ndarray] = {}
+    for key, value in state.items():
+        if not isinstance(key, str) or not key.isidentifier():
+            raise ValueRangeError(f"state: expected identifier keys, got {key!r}")
+        arr = np.asarray(value)
+        if arr.dtype.kind not in "iuf" or not np.isfinite(arr).all():
+            raise ValueRangeError(
+                f"state[{key!r}]: expected finite int or float values, got dtype {arr.dtype}"
+            )
+        arrays[key] = arr
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)
+    return buf.getvalue()
+
+
+def _unpack_state(blob: Any) -> dict[str, np.ndarray]:
+    """The arrays of :func:`_pack_state`'s bytes (no pickles)."""
+    if not isinstance(blob, bytes):
+        raise ValueError(f"state is {type(blob).__name__}, not bytes")
+    with np.load(io.BytesIO(blob), allow_pickle=False) as npz:
+        out = {key: npz[key] for key in npz.files}
+    for key, arr in out.items():
+        if arr.dtype.kind not in "iuf" or not np.isfinite(arr).all():
+            raise ValueError(f"state[{key!r}] is not finite numbers")
+    return out

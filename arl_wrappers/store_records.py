@@ -147,6 +147,23 @@ _ADDITIVE_TABLES = (
             ("metadata", "TEXT", 1, 0),
         ),
     ),
+    (
+        "progress",
+        (
+            """CREATE TABLE progress (
+    run_id     TEXT    NOT NULL PRIMARY KEY,
+    iterations INTEGER NOT NULL,
+    state      BLOB    NOT NULL,
+    time       REAL    NOT NULL
+)""",
+        ),
+        (
+            ("run_id", "TEXT", 1, 1),
+            ("iterations", "INTEGER", 1, 0),
+            ("state", "BLOB", 1, 0),
+            ("time", "REAL", 1, 0),
+        ),
+    ),
 )
 
 #: ``(name, declared type, NOT NULL, primary-key position)`` of each column of the

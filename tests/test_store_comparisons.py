@@ -79,7 +79,7 @@ COMPARISON_STEPS_COLUMNS = [
     ("dim", "INTEGER", 1, 0),
     ("data", "BLOB", 1, 0),
 ]
-NEW_TABLES = {"steps", "comparisons", "comparison_steps", "raters"}
+NEW_TABLES = {"steps", "comparisons", "comparison_steps", "raters", "progress"}
 
 
 def _raw(path: Path, *sql: str) -> None:
@@ -504,6 +504,9 @@ def test_a_read_only_old_file_opens_without_the_tables(
             store.add_comparison([1.0, 2.0], [3.0, 4.0], 1.0)
         with pytest.raises(StoreError, match=r"^path: cannot add raters to .*read-only"):
             store.add_rater("alice")
+        assert store.progress() is None
+        with pytest.raises(StoreError, match=r"^path: cannot record progress in .*read-only"):
+            store.save_progress(1, {"count": 0})
         assert store.export_comparisons_csv(tmp_path / "c.csv") == 0
         assert store.export_csv(tmp_path / "r.csv") == 2
     monkeypatch.undo()

@@ -548,8 +548,16 @@ def test_a_step_learner_killed_after_storing_a_rating_resumes_exactly(tmp_path: 
             assert _bits(block.detach().cpu().numpy()) == _bits(r.steps)
         assert model.train_ratings.detach().cpu().numpy().tolist() == [r.rating for r in records]
 
+        # the reference: the killed run's model after the iterations it finished (0
+        # and 1; their progress record restores these statistics, unrated steps too)
         fresh = StepRewardModel(seed=0)
-        fresh.add([r.steps for r in records], np.array([r.rating for r in records]))
+        for it in ("it0", "it1"):
+            fresh.observe([v for k, v in generated.items() if k.startswith(f"{it}-")])
+        assert model.n_observed == fresh.n_observed
+        assert fresh.n_observed == sum(len(v) for k, v in generated.items() if k < "it2")
+        assert resumed.iteration == 3  # after the interrupted iteration 2's stored answers
+        ratings = np.array([r.rating for r in records])
+        fresh.add([r.steps for r in records], ratings, observe=False)
         fresh.fit()
         rng = np.random.default_rng(99)
         test = [rng.normal(size=(t, 2)) for t in (1, 3, 6, 2)]

@@ -1,0 +1,195 @@
+"""A run's progress record (``RatingStore.save_progress``): a resumed learner scales
+outcomes with every outcome the stopped run observed (rated or not) and continues at
+the iteration it stopped in. References: the same run without a stop."""
+
+from __future__ import annotations
+
+import sqlite3
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import arl_wrappers as arl
+from arl_wrappers.errors import ConfigurationError, StoreError, ValueRangeError
+from arl_wrappers.store import RatingStore
+
+HYPERPRIORS = {"lengthscale": (0.0, 0.5), "outputscale": (0.0, 0.5), "noise": (-2.0, 0.5)}
+TEST = np.array([[-1.0, 2.0], [0.0, 1.0], [1.0, 1.0], [2.0, 0.0], [-2.0, 3.0]])
+
+
+def _truth(ep: arl.Episode) -> float:
+    """A rating without random state (so nothing but the model can differ on resume)."""
+    jitter = (sum(map(ord, ep.episode_id)) % 17) / 17.0 - 0.5
+    return float(-10.0 * np.sum((ep.outcome - 1.0) ** 2) + jitter)
+
+
+class _Rater(arl.NoisyOracle):
+    def __init__(self) -> None:
+        super().__init__(_truth, 0.0, seed=0, name="det")
+
+
+def _episodes(it: int, step: bool) -> list[arl.Episode]:
+    """Outcomes that drift (so the unrated ones move the scaling statistics)."""
+    rng = np.random.default_rng(1000 + it)
+    centre = np.array([-2.0, 3.0]) + 0.35 * it
+    out = []
+    for j in range(10):
+        o = centre + 1.5 * rng.normal(0, 1.0 / (1 + 0.2 * it), 2)
+        steps = None
+        if step:
+            steps = o[None, :] / 5 + rng.normal(0, 0.05, (5, 2))
+            o = steps.sum(0)
+        out.append(arl.Episode(outcome=o, episode_id=f"it{it}-ep{j}", steps=steps))
+    return out
+
+
+def _learner(step: bool, path: Path, resume: bool = False) -> arl.ActiveRewardLearner:
+    kw = {"n_restarts": 1, "max_iter": 60, "hyperpriors": HYPERPRIORS}
+    model = arl.StepRewardModel(step_dim=2, **kw) if step else arl.GPRewardModel(2, **kw)
+    return arl.ActiveRewardLearner(
+        model, _Rater(), store=path, resume=resume, max_queries_per_iteration=3
+    )
+
+
+def _test_inputs(step: bool):
+    return [np.repeat(t[None, :] / 5, 5, axis=0) for t in TEST] if step else TEST
+
+
+@pytest.mark.parametrize("step", [False, True])
+def test_a_resumed_run_equals_the_run_that_never_stopped(tmp_path: Path, step: bool) -> None:
+    n, stop = (6, 3) if step else (8, 4)
+    whole = _learner(step, tmp_path / "a.db")
+    asked_whole = [[q.episode_id for q in whole.update(_episodes(it, step))] for it in range(n)]
+    part = _learner(step, tmp_path / "b.db")
+    asked = [[q.episode_id for q in part.update(_episodes(it, step))] for it in range(stop)]
+    observed = part.model.observation_state()
+    part.store.close()
+
+    resumed = _learner(step, tmp_path / "b.db", resume=True)
+    assert resumed.iteration == stop
+    state = resumed.model.observation_state()
+    assert state.keys() == observed.keys()
+    for key, value in observed.items():  # bit for bit: the unrated outcomes are in it
+        np.testing.assert_array_equal(state[key], value)
+    assert resumed.model.n_observed == stop * 10 * (5 if step else 1)
+    asked += [[q.episode_id for q in resumed.update(_episodes(it, step))] for it in range(stop, n)]
+    assert asked == asked_whole
+    test = _test_inputs(step)
+    np.testing.assert_allclose(
+        resumed.model.mean(test).numpy(), whole.model.mean(test).numpy(), rtol=0, atol=1e-9
+    )
+    # without the record (a store of an older version) the statistics are the rated
+    # outcomes' only: the model differs, which is what the record is for
+    part.store.close()
+    conn = sqlite3.connect(tmp_path / "b.db")
+    with conn:
+        conn.execute("DELETE FROM progress")
+    conn.close()
+    old = _learner(step, tmp_path / "b.db", resume=True)
+    assert old.model.n_observed < resumed.model.n_observed
+    gap = np.abs(old.model.mean(test).numpy() - resumed.model.mean(test).numpy()).max()
+    assert gap > 1.0  # rating units (ratings about -100 ± 90)
+    whole.store.close()
+    resumed.store.close()
+    old.store.close()
+
+
+def test_iterations_that_asked_nothing_count_after_a_resume(tmp_path: Path) -> None:
+    """The next iteration's number follows the iterations begun, not the last answer."""
+    learner = arl.ActiveRewardLearner(
+        arl.GPRewardModel(2),
+        _Rater(),
+        acquisition=arl.acquisition.EPD(kappa=0.0),
+        store=tmp_path / "s.db",
+        max_queries_per_iteration=1,
+    )
+    learner.update(_episodes(0, False))
+    learner.acquisition.kappa = 1e9  # no query passes from here on
+    for it in (1, 2, 3):
+        assert learner.update(_episodes(it, False)) == []
+    assert learner.iteration == 4
+    learner.store.close()
+    again = arl.ActiveRewardLearner(
+        arl.GPRewardModel(2), _Rater(), store=tmp_path / "s.db", resume=True
+    )
+    assert again.iteration == 4 and again.total_queries == 1
+    (q,) = again.update(_episodes(4, False))
+    with RatingStore(tmp_path / "s.db") as store:
+        assert [r.metadata["iteration"] for r in store.records()] == [0, 4]
+        assert store.progress()[0] == 5
+    assert q.episode_id.startswith("it4-")
+
+
+def test_a_progress_record_that_does_not_fit_the_model_is_refused(tmp_path: Path) -> None:
+    path = tmp_path / "s.db"
+    with RatingStore(path, run_id="r") as store:
+        store.save_progress(2, {"count": 3, "mean": np.zeros(3), "m2": np.ones(3)})
+    model = arl.GPRewardModel(2)
+    with pytest.raises(ConfigurationError, match=r"^resume: the progress record of run 'r'"):
+        arl.ActiveRewardLearner(model, _Rater(), store=path, run_id="r", resume=True)
+    assert model.n_observed == 0
+    with RatingStore(path, run_id="r") as store:
+        store.save_progress(2, {"count": -1, "mean": np.zeros(2), "m2": np.ones(2)})
+    with pytest.raises(ConfigurationError, match=r"'count' expected an int >= 0"):
+        arl.ActiveRewardLearner(model, _Rater(), store=path, run_id="r", resume=True)
+
+
+def test_the_store_keeps_one_exact_record_per_run(tmp_path: Path) -> None:
+    path = tmp_path / "s.db"
+    state = {"count": np.asarray(7), "mean": np.array([0.1, 1 / 3]), "m2": np.array([2.0, 1e-300])}
+    with RatingStore(path, run_id="a") as store:
+        assert store.progress() is None
+        store.save_progress(1, {"count": 1, "mean": np.zeros(2), "m2": np.zeros(2)})
+        store.save_progress(3, state)
+    with RatingStore(path, run_id="b") as store:
+        assert store.progress() is None
+        iterations, got = store.progress("a")
+    assert iterations == 3 and got.keys() == state.keys()
+    for key in state:
+        assert got[key].dtype == state[key].dtype
+        np.testing.assert_array_equal(got[key], state[key])
+    with RatingStore(path, run_id="a") as store:
+        for bad, match in [
+            ((-1, state), "^iterations: expected an int >= 0"),
+            ((True, state), "^iterations: expected an int >= 0"),
+            ((1, {}), "^state: expected a non-empty mapping"),
+            ((1, {"x": np.array([np.nan])}), r"^state\['x'\]: expected finite"),
+            ((1, {"x": np.array(["a"])}), r"^state\['x'\]: expected finite int or float"),
+            ((1, {"not a name": 1}), "^state: expected identifier keys"),
+        ]:
+            with pytest.raises(ValueRangeError, match=match):
+                store.save_progress(*bad)
+        assert store.progress()[0] == 3  # refused calls changed nothing
+    conn = sqlite3.connect(path)
+    with conn:
+        conn.execute("UPDATE progress SET state = ? WHERE run_id = 'a'", (b"not an npz",))
+    conn.close()
+    with (
+        RatingStore(path, run_id="a") as store,
+        pytest.raises(StoreError, match="corrupt progress record of run 'a'"),
+    ):
+        store.progress()
+
+
+def test_a_step_model_restores_its_reservoir_and_its_step_dim() -> None:
+    model = arl.StepRewardModel(seed=3)
+    rng = np.random.default_rng(0)
+    model.observe([rng.normal(size=(int(rng.integers(1, 9)), 3)) for _ in range(1200)])
+    state = model.observation_state()
+    assert state["reservoir"].shape == (4096, 3) and int(state["reservoir_seen"]) > 4096
+    copy = arl.StepRewardModel(seed=3)
+    copy.load_observation_state(state)
+    assert copy.step_dim == 3
+    for key, value in copy.observation_state().items():
+        np.testing.assert_array_equal(value, state[key])
+    more = [rng.normal(size=(4, 3)) for _ in range(20)]
+    model.observe(more)
+    copy.observe(more)  # the reservoir's sampling goes on the same way
+    np.testing.assert_array_equal(
+        copy.observation_state()["reservoir"], model.observation_state()["reservoir"]
+    )
+    with pytest.raises(ValueRangeError, match="reservoir_seen"):
+        arl.StepRewardModel().load_observation_state(state | {"reservoir_seen": np.asarray(1)})
+    with pytest.raises(ValueRangeError, match="state: expected the keys"):
+        arl.GPRewardModel(3).load_observation_state(state)
