@@ -15,7 +15,7 @@ from typing import IO, Any
 
 from arl_wrappers.errors import StoreError
 
-__all__ = ["atomic_open", "atomic_write"]
+__all__ = ["atomic_open", "atomic_write", "default_permissions", "fsync_folder"]
 
 
 def _check_folder(path: Path, name: str) -> None:
@@ -60,10 +60,7 @@ def atomic_open(
             yield fh
             fh.flush()
             os.fsync(fh.fileno())
-        # mkstemp creates 0600; give the file the permissions a plain open() would
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)
+        default_permissions(tmp)
         os.replace(tmp, target)
     except BaseException as exc:
         with contextlib.suppress(OSError):
@@ -71,8 +68,21 @@ def atomic_open(
         if isinstance(exc, OSError):
             raise StoreError(f"{name}: cannot write {str(target)!r}: {exc}") from exc
         raise
-    with contextlib.suppress(OSError):  # make the rename itself durable
-        dfd = os.open(target.parent, os.O_RDONLY)
+    fsync_folder(target.parent)
+
+
+def default_permissions(path: str | os.PathLike[str]) -> None:
+    """Give ``path`` the permissions a plain ``open()`` would (``mkstemp`` creates 0600)."""
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(path, 0o666 & ~umask)
+
+
+def fsync_folder(folder: str | os.PathLike[str]) -> None:
+    """fsync ``folder``, making a rename into it durable (best effort: some file
+    systems refuse to open or sync a folder)."""
+    with contextlib.suppress(OSError):
+        dfd = os.open(folder, os.O_RDONLY)
         try:
             os.fsync(dfd)
         finally:

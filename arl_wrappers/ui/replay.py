@@ -29,6 +29,7 @@ import logging
 import math
 import os
 import re
+import tempfile
 import threading
 import warnings
 from collections.abc import Callable, Mapping, Sequence
@@ -39,6 +40,7 @@ from typing import Any, TypedDict, Unpack
 
 import numpy as np
 
+from arl_wrappers._atomic import default_permissions, fsync_folder
 from arl_wrappers._gl import release_gl_import_frames
 from arl_wrappers._optional import require
 from arl_wrappers._validation import check_int
@@ -623,33 +625,107 @@ def _even(frame: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(frame)
 
 
-class _Mp4Sink:
+def _temp_beside(path: Path) -> Path:
+    """Create an empty temp file ``.{stem}.tmp-XXXXXXXX{suffix}`` in ``path``'s folder.
+
+    It keeps ``path``'s suffix (the encoders pick the format from it) and lives on the
+    same file system, so :func:`_publish` can rename it onto ``path`` atomically.
+    """
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.tmp-", suffix=path.suffix, dir=path.parent)
+    os.close(fd)
+    return Path(tmp)
+
+
+def _publish(tmp: Path, target: Path) -> None:
+    """Make ``tmp`` durable and atomically replace ``target`` with it.
+
+    As :func:`arl_wrappers._atomic.atomic_open` does: fsync the file, give it the
+    permissions a plain ``open()`` would, ``os.replace`` it onto ``target``, then
+    fsync the folder so that the rename itself is durable. (The encoders need a path
+    to write to, not the file object ``atomic_open`` gives.)
+    """
+    fd = os.open(tmp, os.O_RDWR)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+    default_permissions(tmp)
+    os.replace(tmp, target)
+    fsync_folder(target.parent)
+
+
+class _Sink:
+    """A video encoder that writes to a temp file beside ``path`` (its final name).
+
+    :meth:`close` finishes the video and moves it onto ``path``; :meth:`discard`
+    drops it. Either way the temp file is gone afterwards, and until a successful
+    :meth:`close` an earlier video at ``path`` is left as it was.
+    """
+
+    path: Path
+    _tmp: Path
+    _n_frames: int
+
+    def _finish(self) -> None:
+        """Flush the encoder into the temp file (subclasses)."""
+        raise NotImplementedError
+
+    def close(self) -> None:
+        """Finish the video and atomically replace ``path`` with it.
+
+        With no frames appended nothing is written (an earlier file stays). On an
+        error the temp file is removed and the error re-raised.
+        """
+        try:
+            self._finish()
+            if self._n_frames:
+                _publish(self._tmp, self.path)
+        finally:
+            self._tmp.unlink(missing_ok=True)  # gone already after a publish
+
+    def discard(self) -> None:
+        """Stop encoding and remove the temp file; ``path`` is not touched."""
+        try:
+            with contextlib.suppress(Exception):
+                self._finish()
+        finally:
+            self._tmp.unlink(missing_ok=True)
+
+
+class _Mp4Sink(_Sink):
     """Streams frames into an H.264 MP4 (yuv420p, faststart) through imageio-ffmpeg."""
 
     def __init__(self, path: Path, fps: float) -> None:
         iio = require("imageio.v2", "ui", feature="MP4 encoding")
         require("imageio_ffmpeg", "ui", feature="MP4 encoding")  # the ffmpeg binary
         self.path = path
-        self._writer = iio.get_writer(
-            str(path),
-            format="FFMPEG",
-            mode="I",
-            fps=fps,
-            codec="libx264",
-            pixelformat="yuv420p",
-            macro_block_size=2,
-            ffmpeg_log_level="error",
-            output_params=["-movflags", "+faststart"],
-        )
+        self._n_frames = 0
+        self._tmp = _temp_beside(path)
+        try:
+            self._writer = iio.get_writer(
+                str(self._tmp),
+                format="FFMPEG",
+                mode="I",
+                fps=fps,
+                codec="libx264",
+                pixelformat="yuv420p",
+                macro_block_size=2,
+                ffmpeg_log_level="error",
+                output_params=["-movflags", "+faststart"],
+            )
+        except BaseException:
+            self._tmp.unlink(missing_ok=True)
+            raise
 
     def append(self, frame: np.ndarray) -> None:
         self._writer.append_data(frame)
+        self._n_frames += 1
 
-    def close(self) -> None:
+    def _finish(self) -> None:
         self._writer.close()
 
 
-class _GifSink:
+class _GifSink(_Sink):
     """Collects frames and writes a looping GIF (Pillow) on close."""
 
     def __init__(self, path: Path, fps: float) -> None:
@@ -657,34 +733,60 @@ class _GifSink:
         self.path = path
         self.fps = fps
         self._frames: list[np.ndarray] = []
+        self._n_frames = 0
+        self._tmp = _temp_beside(path)
 
     def append(self, frame: np.ndarray) -> None:
         self._frames.append(frame)
+        self._n_frames += 1
 
-    def close(self) -> None:
-        if self._frames:
+    def _finish(self) -> None:
+        frames, self._frames = self._frames, []  # a second call writes nothing
+        if frames:
             self._iio.imwrite(
-                self.path,
-                np.stack(self._frames),
+                self._tmp,
+                np.stack(frames),
                 plugin="pillow",
                 duration=1000.0 / self.fps,
                 loop=0,
             )
 
 
-def _open_sinks(base: Path, formats: Sequence[str], fps: float) -> list[_Mp4Sink | _GifSink]:
-    sinks: list[_Mp4Sink | _GifSink] = []
-    for fmt in formats:
-        if fmt == "mp4":
-            try:
-                sinks.append(_Mp4Sink(base.with_suffix(".mp4"), fps))
-            except Exception as exc:  # no ffmpeg: fall back to a GIF
-                logger.warning("MP4 encoding unavailable (%s); writing a GIF instead", exc)
-                if "gif" not in formats:
-                    sinks.append(_GifSink(base.with_suffix(".gif"), fps))
-        else:
-            sinks.append(_GifSink(base.with_suffix(".gif"), fps))
+def _open_sinks(base: Path, formats: Sequence[str], fps: float) -> list[_Sink]:
+    """One sink per format (MP4 falls back to a GIF); on an error none is left open."""
+    sinks: list[_Sink] = []
+    try:
+        for fmt in formats:
+            if fmt == "mp4":
+                try:
+                    sinks.append(_Mp4Sink(base.with_suffix(".mp4"), fps))
+                except Exception as exc:  # no ffmpeg: fall back to a GIF
+                    logger.warning("MP4 encoding unavailable (%s); writing a GIF instead", exc)
+                    if "gif" not in formats:
+                        sinks.append(_GifSink(base.with_suffix(".gif"), fps))
+            else:
+                sinks.append(_GifSink(base.with_suffix(".gif"), fps))
+    except BaseException:
+        _discard_sinks(sinks)
+        raise
     return sinks
+
+
+def _close_sinks(sinks: Sequence[_Sink]) -> None:
+    """Close (publish) every sink; if one fails, discard the rest and re-raise."""
+    for i, sink in enumerate(sinks):
+        try:
+            sink.close()
+        except BaseException:
+            _discard_sinks(sinks[i + 1 :])
+            raise
+
+
+def _discard_sinks(sinks: Sequence[_Sink]) -> None:
+    """Discard every sink: their temp files go, earlier videos stay."""
+    for sink in sinks:
+        with contextlib.suppress(Exception):
+            sink.discard()
 
 
 def _check_formats(formats: Sequence[str] | str) -> tuple[str, ...]:
@@ -713,7 +815,8 @@ def encode_video(
             unavailable) and/or ``"gif"``.
 
     Returns:
-        Format → path written.
+        Format → path written. Each file is replaced atomically once complete; on an
+        error an earlier file at the path is kept.
     """
     fmts = _check_formats(formats)
     if not fps or not math.isfinite(fps) or fps <= 0:
@@ -728,9 +831,10 @@ def encode_video(
             even = _even(frame)
             for sink in sinks:
                 sink.append(even)
-    finally:
-        for sink in sinks:
-            sink.close()
+    except BaseException:
+        _discard_sinks(sinks)  # an earlier video at the path is kept
+        raise
+    _close_sinks(sinks)
     return {s.path.suffix[1:]: s.path for s in sinks}
 
 
@@ -765,7 +869,9 @@ def render_episode(
     """Replay ``episode`` in a fresh env, render it and encode the frames.
 
     Frames stream to the encoder as they are rendered (an MP4 never holds the whole
-    episode in memory; a GIF does).
+    episode in memory; a GIF does). Each video goes to a temp file beside its target
+    and replaces it only once complete: a failed or interrupted render keeps an
+    earlier video of the same name.
 
     Args:
         episode: the episode (with a ``replay`` handle).
@@ -812,14 +918,11 @@ def render_episode(
     try:
         result = replay_episode(episode, options=opts, frame_callback=on_frame, on_env=on_env)
     except BaseException:
-        for sink in state["sinks"] or ():
-            with contextlib.suppress(Exception):
-                sink.close()
-            sink.path.unlink(missing_ok=True)  # no half-written video
+        # no half-written video; an earlier one at the same path is kept
+        _discard_sinks(state["sinks"] or ())
         raise
     sinks = state["sinks"] or []
-    for sink in sinks:
-        sink.close()
+    _close_sinks(sinks)
     return RenderedEpisode(
         episode_id=str(episode.episode_id),
         paths={s.path.suffix[1:]: s.path for s in sinks},
