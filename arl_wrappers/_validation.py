@@ -31,6 +31,7 @@ __all__ = [
     "check_probability",
     "is_int",
     "parse_decimal",
+    "refuse_non_real",
 ]
 
 #: Largest |outcome| and |rating| accepted (see the reward model's docstring): squares
@@ -159,8 +160,36 @@ def as_vector(
     return arr
 
 
+def refuse_non_real(value: Any, name: str) -> None:
+    """Refuse scalars that ``float()`` would read but that are not real numbers.
+
+    Strings (``"0.5"`` would parse), bools (``True`` would be 1.0) and complex numbers
+    (the imaginary part would be dropped), as Python, NumPy or torch values, and NumPy
+    arrays of any other kind than int/float, are refused naming ``name``; real NumPy
+    scalars, real 0-d arrays and real tensors are left to ``float()``.
+    """
+    if isinstance(value, str | bytes):
+        raise ValueRangeError(f"{name}: expected a number, got {value!r}")
+    if isinstance(value, bool | np.bool_):
+        raise ValueRangeError(f"{name}: expected a number, got a bool {value!r}")
+    if isinstance(value, complex | np.complexfloating):
+        raise ValueRangeError(f"{name}: expected a real number, got a complex {value!r}")
+    if isinstance(value, np.generic) and not isinstance(value, np.integer | np.floating):
+        raise ValueRangeError(f"{name}: expected a number, got a {type(value).__name__}")
+    if isinstance(value, np.ndarray) and value.dtype.kind not in "iuf":
+        raise ValueRangeError(f"{name}: expected a number, got an array of dtype {value.dtype}")
+    if isinstance(value, torch.Tensor) and (value.is_complex() or value.dtype == torch.bool):
+        raise ValueRangeError(f"{name}: expected a number, got a {value.dtype} tensor")
+
+
 def check_finite_scalar(value: Any, name: str) -> float:
-    """Return ``value`` as a finite float."""
+    """Return ``value`` as a finite float.
+
+    Strings, bools and complex numbers (Python, NumPy or torch) are refused with a
+    ValueRangeError naming ``name``, not read as numbers; real NumPy scalars, real
+    0-d arrays and real 0-d tensors are accepted.
+    """
+    refuse_non_real(value, name)
     try:
         out = float(value)
     except (TypeError, ValueError, OverflowError) as exc:

@@ -35,8 +35,14 @@ import numpy as np
 import torch
 
 from arl_wrappers import _parallel
-from arl_wrappers._validation import check_positive, check_probability
-from arl_wrappers.errors import ConfigurationError, ShapeError
+from arl_wrappers._validation import (
+    MAX_SEED,
+    check_flag,
+    check_int,
+    check_positive,
+    check_probability,
+)
+from arl_wrappers.errors import ConfigurationError, ShapeError, ValueRangeError
 from arl_wrappers.policy_search.rank_one import RankOneSolver
 from arl_wrappers.policy_search.reps_update import REPSUpdate
 from arl_wrappers.policy_search.update import PolicyUpdate, PolicyUpdateLike, as_policy_update
@@ -76,6 +82,68 @@ _PANELS = 8
 
 def _normal_pdf(z: torch.Tensor) -> torch.Tensor:
     return torch.exp(-0.5 * z * z) * _INV_SQRT_2PI
+
+
+def _check_model(model: Any) -> None:
+    """Refuse a ``model`` that is not a reward model (``score`` reads its posterior).
+
+    Raises:
+        ConfigurationError: (naming ``model``) not a
+            :class:`~arl_wrappers.reward_model.GPRewardModel` (or a subclass such as
+            the step reward model).
+    """
+    from arl_wrappers.reward_model import GPRewardModel
+
+    if not isinstance(model, GPRewardModel):
+        raise ConfigurationError(f"model: expected a GPRewardModel, got {type(model).__name__}")
+
+
+def _check_seed(seed: Any) -> int | None:
+    """An acquisition's ``seed``: None or an int in [0, MAX_SEED] (NumPy ints pass)."""
+    return check_int(seed, "seed", 0, MAX_SEED, optional=True)
+
+
+def _checked_policy_update(policy_update: Any, default: PolicyUpdate) -> PolicyUpdate:
+    """``policy_update`` (``default`` for None) as a :class:`PolicyUpdate`.
+
+    Raises:
+        ConfigurationError: (naming ``policy_update``) neither None, a
+            :class:`PolicyUpdate` nor a callable.
+    """
+    if policy_update is None:
+        return default
+    if not isinstance(policy_update, PolicyUpdate) and not callable(policy_update):
+        raise ConfigurationError(
+            "policy_update: expected None, a PolicyUpdate or a callable rewards (B, N) "
+            f"-> weights (B, N), got {policy_update!r}"
+        )
+    return as_policy_update(policy_update)
+
+
+def _refuse_nan_divergence(update: PolicyUpdate, mean: torch.Tensor, kl: torch.Tensor) -> None:
+    """Refuse NaN divergences of a policy update (the generic path's output check).
+
+    The generic divergence is NaN where the update's weights are NaN or negative (their
+    log is NaN); only then is the update called once more, on the base rewards
+    ``mean`` ``(N,)``, to say which.
+
+    Raises:
+        ValueRangeError: (naming ``policy_update``) ``kl`` has NaN entries.
+    """
+    if not bool(torch.isnan(kl).any()):
+        return
+    why = "its weights must be finite and >= 0 (exact zeros: give log_weights)"
+    try:
+        w = update(mean[None, :])
+    except Exception:  # the call itself failing is not what is reported here
+        w = None
+    if isinstance(w, torch.Tensor) and w.numel() > 0 and not w.is_complex():
+        w = w.detach().to(torch.float64)
+        if bool(torch.isnan(w).any()):
+            why = "expected finite weights, got NaN weights"
+        elif bool((w < 0).any()):
+            why = f"expected weights >= 0, got {float(w.min()):g}"
+    raise ValueRangeError(f"policy_update: gave NaN divergences; {why}")
 
 
 #: The episodic REPS policy update, γ ∝ exp(R/η*) with KL(γ‖uniform) = ε, for any N
@@ -193,6 +261,7 @@ class PI(_NoiseThresholded):
         return f"xi={self.xi}, threshold={self.threshold}{extra}"
 
     def score(self, model, candidates, policy_update=None, samples=None) -> torch.Tensor:
+        _check_model(model)
         _, _, z = self._z(model, candidates)
         return torch.special.log_ndtr(z).exp()  # accurate far in the lower tail
 
@@ -207,6 +276,7 @@ class EI(PI):
     """
 
     def score(self, model, candidates, policy_update=None, samples=None) -> torch.Tensor:
+        _check_model(model)
         improvement, std, z = self._z(model, candidates)
         return improvement * torch.special.log_ndtr(z).exp() + std * _normal_pdf(z)
 
@@ -246,6 +316,7 @@ class UCB(_NoiseThresholded):
         return math.sqrt(self.v * gp_ucb_beta(model.n_ratings + 1, model.outcome_dim, self.delta))
 
     def score(self, model, candidates, policy_update=None, samples=None) -> torch.Tensor:
+        _check_model(model)
         mean, std = model.predict(model.as_outcomes(candidates, "candidates"))
         return mean + self.sign * self.kappa(model) * std
 
@@ -269,9 +340,11 @@ class Random(_NoiseThresholded):
 
     def __init__(self, threshold: float | None = 1.1, seed: int | None = None) -> None:
         super().__init__(threshold)
-        self._gen = torch.Generator().manual_seed(0 if seed is None else int(seed))
+        seed = _check_seed(seed)
+        self._gen = torch.Generator().manual_seed(0 if seed is None else seed)
 
     def score(self, model, candidates, policy_update=None, samples=None) -> torch.Tensor:
+        _check_model(model)
         n = len(model.as_outcomes(candidates, "candidates"))
         return torch.rand(n, generator=self._gen, dtype=torch.float64)
 
@@ -311,15 +384,11 @@ class Hedge(_NoiseThresholded):
         if update not in ("all", "selected"):
             raise ConfigurationError(f"update: expected 'all' or 'selected', got {update!r}")
         self.update = update
-        members = [_member(m) for m in portfolio] if portfolio is not None else [PI(), EI(), UCB()]
-        if not members or not all(isinstance(m, Acquisition) for m in members):
-            raise ConfigurationError("portfolio: expected a non-empty list of Acquisition objects")
-        if any(m.uses_policy_update for m in members):
-            raise ConfigurationError("portfolio: EPD cannot be a GP-Hedge member")
+        members = _portfolio(portfolio) if portfolio is not None else [PI(), EI(), UCB()]
         self.portfolio = members
         self.eta = check_positive(eta, "eta")
         self.gains = np.zeros(len(members))
-        self._rng = np.random.default_rng(seed)
+        self._rng = np.random.default_rng(_check_seed(seed))
         self._nominees: torch.Tensor | None = None
         self.last_choice: int | None = None
 
@@ -330,6 +399,7 @@ class Hedge(_NoiseThresholded):
         return p / p.sum()
 
     def score(self, model, candidates, policy_update=None, samples=None) -> torch.Tensor:
+        _check_model(model)
         candidates = model.as_outcomes(candidates, "candidates")
         all_scores = [m.score(model, candidates) for m in self.portfolio]
         best = torch.tensor([int(s.argmax()) for s in all_scores])
@@ -422,12 +492,11 @@ class EPD(Acquisition):
         self.kappa = check_positive(kappa, "kappa", strict=False)
         if strategy not in _STRATEGIES:
             raise ConfigurationError(f"strategy: expected one of {_STRATEGIES}, got {strategy!r}")
-        if not isinstance(n_samples, int) or n_samples < 1:
-            raise ConfigurationError(f"n_samples: expected an int >= 1, got {n_samples!r}")
-        if not isinstance(max_elements, int) or max_elements < 1:
-            raise ConfigurationError(f"max_elements: expected an int >= 1, got {max_elements!r}")
+        n_samples = check_int(n_samples, "n_samples")
+        max_elements = check_int(max_elements, "max_elements")
+        seed = _check_seed(seed)
         self.strategy = strategy
-        self.remove_human_noise = bool(remove_human_noise)
+        self.remove_human_noise = check_flag(remove_human_noise, "remove_human_noise")
         self.n_samples = n_samples
         self.default_update = REPSUpdate(epsilon)
         self.max_elements = max_elements
@@ -435,7 +504,7 @@ class EPD(Acquisition):
         if not isinstance(fresh_draws, bool):
             raise ConfigurationError(f"fresh_draws: expected a bool, got {fresh_draws!r}")
         self.fresh_draws = fresh_draws
-        self._draws = torch.Generator().manual_seed(0 if seed is None else int(seed))
+        self._draws = torch.Generator().manual_seed(0 if seed is None else seed)
 
     def _unit_offsets(self, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
         """``(P,)`` offsets in units of the spread: ±1, +1, −1 or standard normal draws."""
@@ -478,12 +547,11 @@ class EPD(Acquisition):
             samples: ``(N_s, d)`` outcomes of the policy samples the update weighs;
                 default: the candidates themselves.
         """
+        _check_model(model)
+        update = _checked_policy_update(policy_update, self.default_update)
         candidates = model.as_outcomes(candidates, "candidates")
         if samples is not None:
             samples = model.as_outcomes(samples, "samples")
-        update = as_policy_update(
-            policy_update if policy_update is not None else self.default_update
-        )
         if _fused(update):
             # The worker threads do the parallel work; this thread's own operations (the
             # posterior, row scalars) run on one torch thread meanwhile: with a team of
@@ -540,6 +608,7 @@ class EPD(Acquisition):
                 raise ShapeError(
                     f"policy_update.rank_one_kl: expected shape {(p, stop - start)}, got {got}"
                 )
+            _refuse_nan_divergence(update, mu_s, kl)
             scores[start:stop] = kl.clamp_min(0.0).mean(0)
         return scores
 
@@ -768,6 +837,45 @@ def _member(spec: Any) -> Any:
     if isinstance(spec, str):
         return make_acquisition(spec)
     return spec
+
+
+def _portfolio(portfolio: Any) -> list[Acquisition]:
+    """GP-Hedge's members from ``portfolio``, a non-empty iterable of member specs.
+
+    Raises:
+        ConfigurationError: (naming ``portfolio``) a string (its characters are not
+            members), not iterable, or empty; (naming ``portfolio[i]``) a member that is
+            not an Acquisition, a name or a ``(name, kwargs)`` pair, or is EPD. A
+            member's own construction error is re-raised with ``portfolio[i]:`` in front.
+    """
+    if isinstance(portfolio, str | bytes):
+        raise ConfigurationError(
+            f"portfolio: expected a list of acquisitions (objects, names or (name, kwargs) "
+            f"pairs), got the string {portfolio!r}; for one member write [{portfolio!r}]"
+        )
+    try:
+        specs = list(portfolio)
+    except TypeError:
+        raise ConfigurationError(
+            f"portfolio: expected a list of acquisitions, got {type(portfolio).__name__}"
+        ) from None
+    if not specs:
+        raise ConfigurationError("portfolio: expected a non-empty list of Acquisition objects")
+    members: list[Acquisition] = []
+    for i, spec in enumerate(specs):
+        try:
+            member = _member(spec)
+        except (ConfigurationError, ValueRangeError, ShapeError) as exc:
+            raise type(exc)(f"portfolio[{i}]: {exc}") from exc
+        if not isinstance(member, Acquisition):
+            raise ConfigurationError(
+                f"portfolio[{i}]: expected an Acquisition, a name or a (name, kwargs) pair, "
+                f"got {spec!r}"
+            )
+        if member.uses_policy_update:
+            raise ConfigurationError(f"portfolio[{i}]: EPD cannot be a GP-Hedge member")
+        members.append(member)
+    return members
 
 
 def make_acquisition(spec: str | Acquisition, **kwargs: Any) -> Acquisition:

@@ -17,6 +17,7 @@ from arl_wrappers._validation import (
     check_name,
     check_positive,
     check_probability,
+    refuse_non_real,
 )
 from arl_wrappers.episode import Episode
 from arl_wrappers.errors import ConfigurationError, ValueRangeError
@@ -43,6 +44,7 @@ def _logistic(z: float) -> float:
 
 
 def _check_beta(beta: Any) -> float:
+    refuse_non_real(beta, "beta")
     try:
         value = float(beta)
     except (TypeError, ValueError, OverflowError) as exc:

@@ -28,6 +28,7 @@ import numpy as np
 from arl_wrappers._validation import (
     as_vector,
     check_finite_scalar,
+    check_flag,
     check_int,
     check_name,
     check_positive,
@@ -421,9 +422,10 @@ class SimulatedRater(Oracle, ComparisonOracle):
         self.reward_fn = reward_fn
         self.noise_std = check_positive(noise_std, "noise_std", strict=False)
         self.rating_range: tuple[float, float] | None = check_range(rating_range, "rating_range")
+        clip = check_flag(clip, "clip")
         if clip and self.rating_range is None:
             raise ConfigurationError("clip: clip=True needs a rating_range")
-        self.clip = bool(clip)
+        self.clip = clip
         self.rng = _make_rng(seed)
         self.name = check_name(name) or type(self).__name__
 
@@ -547,7 +549,7 @@ class MyopicRater(SimulatedRater):
             raise ValueRangeError(f"gamma: expected a number in (0, 1], got {gamma}")
         self.gamma = gamma
         self.step_reward_fn = step_reward_fn
-        self.normalize = bool(normalize)
+        self.normalize = check_flag(normalize, "normalize")
         super().__init__(self._discounted_return, noise_std, seed, rating_range, clip, name=name)
 
     def step_rewards(self, episode: Episode) -> np.ndarray:

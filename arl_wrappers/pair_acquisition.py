@@ -12,8 +12,15 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import torch
 
-from arl_wrappers._validation import check_positive
-from arl_wrappers.acquisition import PolicyUpdateLike, build_named, policy_divergence
+from arl_wrappers._validation import check_int, check_positive
+from arl_wrappers.acquisition import (
+    PolicyUpdateLike,
+    _check_model,
+    _check_seed,
+    _checked_policy_update,
+    build_named,
+    policy_divergence,
+)
 from arl_wrappers.errors import ConfigurationError, ShapeError
 from arl_wrappers.laplace import probit_terms
 from arl_wrappers.policy_search.reps_update import REPSUpdate
@@ -109,7 +116,12 @@ class PairAcquisition:
         policy_update: PolicyUpdateLike | None = None,
         samples: Any | None = None,
     ) -> torch.Tensor:
-        """Scores ``(P,)`` of ``pairs`` (indices into ``candidates``); higher is better."""
+        """Scores ``(P,)`` of ``pairs`` (indices into ``candidates``); higher is better.
+
+        Raises:
+            ConfigurationError: (naming ``model``) not a reward model.
+        """
+        _check_model(model)
         candidates = model.as_outcomes(candidates, "candidates")
         pairs = _check_pairs(pairs, len(candidates))
         moments = _Moments(model, candidates, None)
@@ -153,8 +165,9 @@ class RandomPairs(PairAcquisition):
 
     def __init__(self, threshold: float | None = 1.1, seed: int | None = None) -> None:
         super().__init__(threshold)
+        seed = _check_seed(seed)
         self._gen = torch.Generator()
-        self._gen.manual_seed(0 if seed is None else int(seed))
+        self._gen.manual_seed(0 if seed is None else seed)
         self.seed = seed
 
     def _score(self, mean: torch.Tensor, var: torch.Tensor, noise: float) -> torch.Tensor:
@@ -231,10 +244,8 @@ class PairEPD(PairAcquisition):
     def __init__(self, kappa: float = 0.02, epsilon: float = 0.5, max_elements: int = 2**24):
         super().__init__(None)
         self.kappa = check_positive(kappa, "kappa", strict=False)
-        if not isinstance(max_elements, int) or max_elements < 1:
-            raise ConfigurationError(f"max_elements: expected an int >= 1, got {max_elements!r}")
+        self.max_elements = check_int(max_elements, "max_elements", error=ConfigurationError)
         self.default_update = REPSUpdate(epsilon)
-        self.max_elements = max_elements
 
     def score(
         self,
@@ -245,7 +256,15 @@ class PairEPD(PairAcquisition):
         samples: Any | None = None,
     ) -> torch.Tensor:
         """EPD of every pair, ``(P,)`` nats (≥ 0); ``samples`` as in EPD (default: the
-        candidates)."""
+        candidates).
+
+        Raises:
+            ConfigurationError: (naming ``model``/``policy_update``) not a reward model;
+                an update that is neither None, a PolicyUpdate nor a callable.
+        """
+        _check_model(model)
+        if policy_update is not None:
+            _checked_policy_update(policy_update, self.default_update)
         candidates = model.as_outcomes(candidates, "candidates")
         pairs = _check_pairs(pairs, len(candidates))
         if samples is not None:

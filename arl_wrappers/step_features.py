@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from arl_wrappers._validation import check_int
+from arl_wrappers._validation import check_flag, check_int
 from arl_wrappers.episode import Trajectory
 from arl_wrappers.errors import ConfigurationError, ShapeError, ValueRangeError
 
@@ -89,7 +89,7 @@ class FlatStepFeatures(StepFeatures):
                 raise ConfigurationError(f"{name}: cannot be flattened: {exc}") from exc
         self.observation_space = observation_space
         self.action_space = action_space
-        self.next_observation = bool(next_observation)
+        self.next_observation = check_flag(next_observation, "next_observation")
         n_obs = spaces.flatdim(observation_space)
         self.dim = n_obs * (2 if self.next_observation else 1) + spaces.flatdim(action_space)
 

@@ -19,13 +19,14 @@ import numpy as np
 
 from arl_wrappers._optional import GYM_EXTRAS, optional_imports
 from arl_wrappers._validation import check_flag as _flag
+from arl_wrappers._validation import is_int
 
 with optional_imports(GYM_EXTRAS, feature="arl_wrappers.wrappers (the Gymnasium wrappers)"):
     import gymnasium as gym
 
 from arl_wrappers.acquisition import PolicyUpdateLike
 from arl_wrappers.episode import EPISODE_KEY, Episode, Replay, Trajectory
-from arl_wrappers.errors import ConfigurationError, ShapeError
+from arl_wrappers.errors import ConfigurationError, ShapeError, ValueRangeError
 from arl_wrappers.outcomes import compute_outcome, outcome_dim
 from arl_wrappers.policy_search.reps_update import REPSUpdate
 from arl_wrappers.step_features import FlatStepFeatures, compute_step
@@ -69,6 +70,31 @@ def _simulator_state(env: gym.Env) -> dict[str, np.ndarray] | None:
     if qpos is None or qvel is None:
         return None
     return {"qpos": np.array(qpos, copy=True), "qvel": np.array(qvel, copy=True)}
+
+
+class _ResetSeedError(ValueRangeError, gym.error.Error):
+    """A bad ``reset(seed=...)``: both the project's ValueRangeError and the
+    ``gymnasium.error.Error`` that plain Gymnasium raises for it."""
+
+
+def _check_reset_seed(seed: Any) -> int | None:
+    """``reset``'s ``seed`` as a Python int >= 0, or None.
+
+    Refused as Gymnasium refuses it (a bool, a float, ``"3"``, a NumPy float, a
+    negative int), with :class:`_ResetSeedError` naming ``seed``; a NumPy int passes.
+    """
+    if seed is None:
+        return None
+    if not is_int(seed):
+        raise _ResetSeedError(
+            f"seed: expected a python int >= 0 or None (Gymnasium's reset seed), got "
+            f"{seed!r} of type {type(seed).__name__}"
+        )
+    if seed < 0:
+        raise _ResetSeedError(
+            f"seed: expected a python int >= 0 or None (Gymnasium's reset seed), got {seed!r}"
+        )
+    return int(seed)
 
 
 def _check_info_key(info_key: Any) -> str:
@@ -203,11 +229,12 @@ class _EpisodeRecorder(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[Any, dict[str, Any]]:
         """Reset the env (with a recorded seed) and start recording an episode."""
+        seed = _check_reset_seed(seed)
         if self._traj is not None and len(self._traj) > 0:
             self.n_dropped += 1
         if seed is not None:
-            self._seed_rng = np.random.default_rng([int(seed), _SEED_SALT])
-            episode_seed: int | None = int(seed)
+            self._seed_rng = np.random.default_rng([seed, _SEED_SALT])
+            episode_seed: int | None = seed
         elif self.reseed:
             if self._seed_rng is None:
                 self._seed_rng = np.random.default_rng()

@@ -158,3 +158,32 @@ def test_step_pair_kernel_is_the_diagonal_of_the_episode_kernel(method):
     z = model._scale_x(model.as_outcomes(eps[8:]))
     za, zb = z[torch.arange(0, 11)], z[torch.arange(11, 22)]
     assert torch.allclose(model._pair_kernel(za, zb), model._kernel(za, zb).diagonal(), rtol=1e-12)
+
+
+def test_pair_acquisitions_check_model_seed_update_and_block_size() -> None:
+    """As the rating acquisitions: a bad model, seed, policy update or block size is
+    refused naming it (they reached an AttributeError, int('x') or a TypeError)."""
+    import re
+
+    from arl_wrappers.errors import ConfigurationError
+    from arl_wrappers.pair_acquisition import PairEPD, PairVariance, RandomPairs
+
+    model = arl.GPRewardModel(2)
+    cand = np.zeros((3, 2))
+    pairs = np.array([[0, 1], [1, 2]])
+    for acq in (PairVariance(), RandomPairs(seed=0), PairEPD()):
+        with pytest.raises(ConfigurationError, match="^model: expected a GPRewardModel"):
+            acq.score(None, cand, pairs)
+    with pytest.raises(ConfigurationError, match="^policy_update: expected None, a PolicyUpdate"):
+        PairEPD().score(model, cand, pairs, policy_update="reps")
+    for seed in (2.5, "3", True, -1, 2**32):
+        with pytest.raises(ConfigurationError, match=re.escape("seed:")):
+            RandomPairs(seed=seed)
+    np.testing.assert_array_equal(
+        RandomPairs(seed=np.int64(3)).score(model, cand, pairs).numpy(),
+        RandomPairs(seed=3).score(model, cand, pairs).numpy(),
+    )
+    for bad in (True, 0, 1.5):
+        with pytest.raises(ConfigurationError, match="^max_elements:"):
+            PairEPD(max_elements=bad)
+    assert PairEPD(max_elements=np.int64(64)).max_elements == 64

@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from arl_wrappers._validation import check_int, check_positive
+from arl_wrappers._validation import _check_kind, check_int, check_positive
 from arl_wrappers.errors import ShapeError, ValueRangeError
 
 __all__ = [
@@ -43,6 +43,7 @@ def _as_tensor(value: Any, name: str, device: torch.device | None = None) -> tor
             raise ValueRangeError(f"{name}: expected real numbers, got a complex tensor")
         out = value.detach().to(dtype=torch.float64)
     else:
+        _check_kind(value, name)  # strings, complex numbers, None: not numbers here
         try:
             arr = np.asarray(value, dtype=np.float64)
         except (TypeError, ValueError) as exc:
@@ -64,8 +65,31 @@ def _check_finite(t: torch.Tensor, name: str) -> None:
         raise ValueRangeError(f"{name}: expected finite values, got {bad} NaN/inf entries")
 
 
+def _refuse_bool_rewards(rewards: Any, name: str) -> None:
+    """Refuse boolean rewards: a bool tensor, array or scalar, or a list of bools."""
+    if isinstance(rewards, torch.Tensor):
+        is_bool = rewards.dtype == torch.bool
+    elif isinstance(rewards, list | tuple):
+        is_bool = any(isinstance(v, bool | np.bool_) for v in rewards)
+        if not is_bool:
+            try:
+                is_bool = np.asarray(rewards).dtype.kind == "b"
+            except (TypeError, ValueError):  # ragged: the float64 conversion reports it
+                is_bool = False
+    else:
+        is_bool = isinstance(rewards, bool | np.bool_) or (
+            isinstance(rewards, np.ndarray) and rewards.dtype.kind == "b"
+        )
+    if is_bool:
+        raise ValueRangeError(f"{name}: expected numbers, got booleans")
+
+
 def _rewards_2d(rewards: Any, name: str = "rewards") -> tuple[torch.Tensor, bool]:
-    """Validate ``rewards`` (B, N) or (N,); return a (B, N) float64 tensor and 1-D flag."""
+    """Validate ``rewards`` (B, N) or (N,); return a (B, N) float64 tensor and 1-D flag.
+
+    Strings, complex numbers and booleans (True is no reward of 1) are refused.
+    """
+    _refuse_bool_rewards(rewards, name)
     r = _as_tensor(rewards, name)
     if r.ndim not in (1, 2):
         raise ShapeError(f"{name}: expected shape (B, N) or (N,), got {tuple(r.shape)}")
@@ -87,14 +111,42 @@ def _normalise_rows(
     """Return ``r = (R - max) / span`` in [-1, 0], ``span`` (B,), and ``const`` mask (B,).
 
     Constant rows (``span == 0``) get ``r = 0``. The row maximum maps to exactly 0.
-    ``inplace``: overwrite ``R`` with ``r`` (saves an allocation).
+    ``inplace``: overwrite ``R`` with ``r`` (saves an allocation). Rows of finite
+    rewards whose span overflows float64 (``max - min > 1.8e308``, e.g. ``[1e308,
+    -1e308]``) are normalised from halves, ``(R/2 - max/2) / (max/2 - min/2)``, and
+    their ``span`` is ``inf``; every other row is computed as above, unchanged.
     """
     rmax = R.amax(dim=-1)
-    span = rmax - R.amin(dim=-1)
+    rmin = R.amin(dim=-1)
+    span = rmax - rmin
     const = span <= 0
+    over = torch.isinf(span)
+    if bool(over.any()):  # finite rewards (checked) whose span overflows
+        return _normalise_overflowing(R, rmax, rmin, span, const, over, inplace)
     safe = torch.where(const, torch.ones_like(span), span)
     r = R.sub_(rmax[:, None]) if inplace else torch.sub(R, rmax[:, None])
     r.div_(safe[:, None])  # constant rows: exactly 0
+    return r, span, const
+
+
+def _normalise_overflowing(
+    R: torch.Tensor,
+    rmax: torch.Tensor,
+    rmin: torch.Tensor,
+    span: torch.Tensor,
+    const: torch.Tensor,
+    over: torch.Tensor,
+    inplace: bool,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """:func:`_normalise_rows` where some rows' span overflows (``over`` (B,)): those
+    rows from halves (each half difference is finite), the others as usual."""
+    safe = torch.where(const, torch.ones_like(span), span)
+    big = R[over]
+    half_span = rmax[over] / 2 - rmin[over] / 2
+    big_r = (big / 2 - (rmax[over] / 2)[:, None]) / half_span[:, None]
+    r = R.sub_(rmax[:, None]) if inplace else torch.sub(R, rmax[:, None])
+    r.div_(safe[:, None])  # constant rows: exactly 0
+    r[over] = big_r
     return r, span, const
 
 
@@ -323,6 +375,11 @@ def _reps_core(
     s = e.sum(dim=-1, keepdim=True)
     out = z.sub_(torch.log(s)) if want_log else e.div_(s)
     eta_raw = torch.where(const, torch.full_like(span, math.inf), torch.exp(log_eta) * span)
+    over = torch.isinf(span)  # finite rewards whose span overflows: eta from half the span
+    if bool(over.any()):
+        big = R[over]
+        half = big.amax(dim=-1) / 2 - big.amin(dim=-1) / 2
+        eta_raw[over] = torch.exp(log_eta[over]) * half * 2
     return out, eta_raw, one_d
 
 
