@@ -37,6 +37,9 @@ _OFFSET_BOUND = 10.0  # internal units (standardised ratings)
 _SCALE_BOUNDS = (0.05, 20.0)
 _NOISE_CEIL = 1e4
 _CNOISE_BOUNDS = (1e-4, 1e4)
+#: relative slack of the load-time bound checks (:func:`check_bounds`): a value the
+#: fit's own clamping or the constraints' transforms produce may sit a few ulps outside
+_BOUND_RTOL = 1e-6
 
 
 def _rater_names(raters: Any, n: int, name: str) -> list[str]:
@@ -663,8 +666,43 @@ def _check_finite(t: torch.Tensor, what: str) -> None:
         raise ValueRangeError(f"{what} expected finite values, got NaN/inf entries")
 
 
+def check_bounds(values: Any, what: str, low: float | None, high: float | None, why: str) -> None:
+    """Refuse, with a ValueRangeError starting with ``what``, entries of ``values`` (a
+    tensor or a number) outside ``[low, high]`` (a bound None: open), with a relative
+    slack of :data:`_BOUND_RTOL` for values the bounds' own clamping produces.
+
+    Args:
+        values: the checked (finite) tensor or number.
+        what: the message's start, e.g. ``"state: answers rater_offset"``.
+        low, high: the bounds.
+        why: where the bounds come from, for the message.
+    """
+    t = torch.as_tensor(values, dtype=torch.float64).reshape(-1)
+    if t.numel() == 0:
+        return
+    smallest, largest = float(t.min()), float(t.max())
+    lo_ok = low is None or smallest >= low - _BOUND_RTOL * abs(low)
+    hi_ok = high is None or largest <= high + _BOUND_RTOL * abs(high)
+    if lo_ok and hi_ok:
+        return
+    if low is None:
+        want = f"<= {high:g}"
+    elif high is None:
+        want = f">= {low:g}"
+    else:
+        want = f"in [{low:g}, {high:g}]"
+    got = largest if lo_ok else smallest
+    raise ValueRangeError(f"{what} expected values {want} ({why}), got {got:g}")
+
+
 def check_answers_state(
-    state: Any, n_ratings: int, dim: int, *, episodes: bool = False
+    state: Any,
+    n_ratings: int,
+    dim: int,
+    *,
+    episodes: bool = False,
+    noise_floor: float | None = None,
+    max_noise: float | None = None,
 ) -> dict[str, Any] | None:
     """Check the ``answers`` entry of a model state (None when absent).
 
@@ -675,6 +713,16 @@ def check_answers_state(
         episodes: a step model's state: ``comp_a``/``comp_b`` hold ``features``
             ``(S, d)`` and ``lengths`` ``(c,)`` (ints >= 1 adding up to S); else
             ``features`` ``(c, d)`` only.
+        noise_floor: the model's noise floor (internal units), the least rater noise
+            a model holds; None: not checked.
+        max_noise: the largest rater noise in internal units (``MAX_VARIANCE /
+            y_std²``); None: not checked.
+
+    The raters' parameters must lie within the bounds :meth:`Answers.fit` keeps them
+    in (internal units): ``|rater_offset| <= 10``, ``rater_scale`` in [0.05, 20],
+    ``rater_noise`` in [``noise_floor``, ``max_noise``]; a model never holds others
+    (an offset of 1e300 would serve rewards beyond ``MAX_ABS``, a huge scale fails
+    every prediction).
 
     With c comparisons (``labels`` ``(c,)``): ``comp_a``/``comp_b`` have c rows
     (episodes) of finite values with ``|value| <= MAX_ABS``, and ``frozen`` is None or
@@ -731,6 +779,22 @@ def check_answers_state(
             raise ShapeError(f"state: answers {key} expected ({n_r},) finite values")
         if key != "rater_offset" and bool((v <= 0).any()):
             raise StoreError(f"state: answers {key} expected values > 0")
+    fit_bounds = "internal units, the bounds fit keeps"
+    check_bounds(
+        state["rater_offset"],
+        "state: answers rater_offset",
+        -_OFFSET_BOUND,
+        _OFFSET_BOUND,
+        fit_bounds,
+    )
+    check_bounds(state["rater_scale"], "state: answers rater_scale", *_SCALE_BOUNDS, fit_bounds)
+    check_bounds(
+        state["rater_noise"],
+        "state: answers rater_noise",
+        noise_floor,
+        max_noise,
+        "internal units: the noise floor to the largest variance",
+    )
     packed_keys = {"features", "lengths"} if episodes else {"features"}
     for key in ("comp_a", "comp_b"):
         packed = state[key]

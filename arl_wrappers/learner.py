@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import logging
 import os
+import sys
 import time
 from collections import deque
 from collections.abc import Iterable, Mapping
@@ -44,12 +45,27 @@ from arl_wrappers._validation import (
     check_flag,
     check_int,
     check_labels,
+    check_max_abs,
     check_max_pairs,
+    refuse_non_real,
 )
 from arl_wrappers.acquisition import EPD, Acquisition, PolicyUpdate, make_acquisition
 from arl_wrappers.episode import Episode, as_steps
-from arl_wrappers.errors import ConfigurationError, ShapeError, StoreError, ValueRangeError
-from arl_wrappers.oracle import as_oracle, can_compare, can_rate, check_answer_range, rater_name
+from arl_wrappers.errors import (
+    ARLError,
+    ConfigurationError,
+    ShapeError,
+    StoreError,
+    ValueRangeError,
+)
+from arl_wrappers.oracle import (
+    RaterPanel,
+    as_oracle,
+    can_compare,
+    can_rate,
+    check_answer_range,
+    rater_name,
+)
 from arl_wrappers.pair_acquisition import (
     PairAcquisition,
     PairEPD,
@@ -59,12 +75,15 @@ from arl_wrappers.pair_acquisition import (
 from arl_wrappers.reward_model import MAX_ABS, GPRewardModel
 from arl_wrappers.step_model import StepRewardModel
 from arl_wrappers.store import RatingRecord, RatingStore
+from arl_wrappers.store_records import _check_str, _check_text
 
 __all__ = ["ActiveRewardLearner", "IterationLog", "Query"]
 
 logger = logging.getLogger(__name__)
 
 _QUERIES = ("rating", "comparison", "mixed")
+#: the observation snapshot of a step model whose step dimension is not known yet
+_UNBUILT = object()
 
 
 def _check_kind_caps(caps: Any) -> dict[str, int | None] | None:
@@ -229,8 +248,14 @@ class ActiveRewardLearner:
             ``resume``/``seed_ratings`` runs holding answers of another outcome length
             (a step model: without step features or of another step_dim), refused
             before the model changes; ``sparse``,
-            ``refit``, ``resume`` not True/False; (naming ``oracle``) an oracle whose
-            ratings may leave a store's ``rating_range`` (``check_answer_range``).
+            ``refit``, ``resume`` not True/False; ``history``,
+            ``max_queries_per_iteration``, ``max_queries`` not None or an int >= 0
+            (NumPy ints pass, bools do not; ``history`` at most ``sys.maxsize``);
+            (naming ``oracle``) an oracle whose ratings may leave a store's
+            ``rating_range`` (``check_answer_range``).
+        ValueRangeError: (naming ``oracle``) the oracle's rater name (a
+            :class:`~arl_wrappers.oracle.RaterPanel`'s members' too) is not text a
+            store can keep (not valid Unicode, e.g. a lone surrogate).
         StoreError: (naming ``store``) the store is closed or cannot be written
             (read-only file or connection); checked here, before any oracle
             question, so no rating is asked for that could not be stored.
@@ -278,13 +303,13 @@ class ActiveRewardLearner:
         kind_caps = _check_kind_caps(max_queries_per_iteration)
         if kind_caps is not None:
             max_queries_per_iteration = None
-        for name, value in (
-            ("history", history),
-            ("max_queries_per_iteration", max_queries_per_iteration),
-            ("max_queries", max_queries),
-        ):
-            if value is not None and (not isinstance(value, int) or value < 0):
-                raise ConfigurationError(f"{name}: expected None or an int >= 0, got {value!r}")
+        # ints (NumPy's too), not bools; a history beyond sys.maxsize is no deque length
+        history = check_int(history, "history", 0, sys.maxsize, optional=True)
+        max_queries_per_iteration = check_int(
+            max_queries_per_iteration, "max_queries_per_iteration", 0, optional=True
+        )
+        max_queries = check_int(max_queries, "max_queries", 0, optional=True)
+        self._check_rater_names(oracle)
         if run_id is not None and (not isinstance(run_id, str) or not run_id or run_id == "all"):
             raise ConfigurationError(
                 f"run_id: expected None or a non-empty string other than 'all', got {run_id!r}"
@@ -389,6 +414,18 @@ class ActiveRewardLearner:
                 )
         return runs
 
+    @staticmethod
+    def _check_rater_names(oracle: Any) -> None:
+        """Refuse, naming ``oracle``, a rater name the store could not keep (text that is
+        not valid Unicode, e.g. a lone surrogate from ``os.fsdecode``): the answer would
+        be asked for, then refused by the store and lost. The oracle's own name, and a
+        :class:`~arl_wrappers.oracle.RaterPanel`'s members' names."""
+        names = [rater_name(oracle)]
+        if isinstance(oracle, RaterPanel):
+            names += [rater_name(member) for member in oracle.raters]
+        for name in names:
+            _check_text(name, "oracle: rater name")
+
     def _check_store(self, store: RatingStore, name: str) -> None:
         """Refuse a store this learner could not write its ratings to.
 
@@ -439,10 +476,14 @@ class ActiveRewardLearner:
                     f"episodes: item {i} has episode_id {ep.episode_id!r}, expected a "
                     "non-empty string"
                 )
+            # the store's check: text it can keep (not a lone surrogate), checked here
+            # before the oracle is asked about an answer the store would refuse
+            _check_str(ep.episode_id, f"episodes: item {i} episode_id")
             if self.per_step:
                 self._check_steps(ep, i)
             try:
-                vec = as_vector(ep.outcome, f"episodes: item {i} outcome")
+                # |values| <= MAX_ABS: what the model (and the store) take
+                vec = as_vector(ep.outcome, f"episodes: item {i} outcome", max_abs=MAX_ABS)
             except ShapeError as exc:
                 raise ShapeError(f"{exc} (expected {d} entries)") from exc
             ep.outcome = vec  # as Episode() stores it, also if it was changed since
@@ -475,6 +516,7 @@ class ActiveRewardLearner:
                 "ActiveRewardWrapper/OutcomeWrapper(step_features=...) or set Episode.steps"
             )
         ep.steps = as_steps(ep.steps, f"episodes: item {i} steps")
+        check_max_abs(ep.steps, f"episodes: item {i} steps", MAX_ABS)
         p = self.model.outcome_dim
         if p is None and self.store is not None:
             p = self.store.step_dim
@@ -527,16 +569,23 @@ class ActiveRewardLearner:
             ConfigurationError, ShapeError, ValueRangeError: (naming ``episodes``,
                 before the model or the oracle sees anything) ``episodes`` is not an
                 Episode or an iterable of Episodes; an item's outcome is not a finite
-                ``(d,)`` vector, its ``episode_id`` is not a non-empty string, or its
-                ``true_return`` is not None/finite; ids repeat within the update; or an
-                ``episode_id`` already rated (this run, resumed ratings included) comes
-                back with another outcome.
+                ``(d,)`` vector with ``|values| <= MAX_ABS``, its ``episode_id`` is not
+                a non-empty string of valid Unicode text (what the store keeps), or
+                its ``true_return`` is not None/finite; ids repeat within the update;
+                or an ``episode_id`` already rated (this run, resumed ratings
+                included) comes back with another outcome.
             ConfigurationError: (naming ``policy_update``, before the model or the
                 oracle sees anything) ``policy_update`` is not None, a
                 :class:`PolicyUpdate` or a callable, or (when an acquisition in use
                 scores through it) its ``n_samples`` is not the number of episodes.
             ValueRangeError: (naming ``rating``) the oracle's answer is not a finite
-                number or None; nothing is stored or added to the model for it.
+                real number (text, bools and complex numbers are refused) or None, or
+                ``|rating| > MAX_ABS``; (naming ``oracle``) its ``last_rater`` is not
+                valid Unicode text; nothing is stored or added to the model for it.
+
+        A call that raises before an answer was stored leaves the model's
+        outcome-scaling statistics (``observation_state``) as they were, so a retry
+        with the same episodes observes them once.
         """
         t0 = time.perf_counter()
         current = self._episodes(episodes)
@@ -550,6 +599,43 @@ class ActiveRewardLearner:
                 if ep.episode_id not in seen:
                     seen.add(ep.episode_id)
                     pool.append(ep)
+        snapshot = self._observation_snapshot() if current else None
+        answered = self.total_queries
+        try:
+            stop = self._ask(current, pool, policy_update, uses_update, log)
+        except BaseException:
+            # a refused update leaves the model's scaling statistics as they were, so
+            # a retry does not merge this iteration's episodes twice; once an answer
+            # is stored and in the model the observation stays (the answer needs it)
+            if snapshot is not None and self.total_queries == answered:
+                self._restore_observation(snapshot)
+            raise
+        log.stop_reason = stop
+        if log.queries and self.refit:
+            self.model.fit()
+        self._past.appendleft(current)
+        log.total_queries = self.total_queries
+        log.hyperparameters = {
+            "lengthscale": self.model.lengthscale.tolist(),
+            "outputscale": self.model.outputscale,
+            "noise": self.model.noise,
+        }
+        log.seconds = time.perf_counter() - t0
+        self.logs.append(log)
+        self._save_progress()
+        self.iteration += 1
+        return log.queries
+
+    def _ask(
+        self,
+        current: list[Episode],
+        pool: list[Episode],
+        policy_update: PolicyUpdate | None,
+        uses_update: bool,
+        log: IterationLog,
+    ) -> str:
+        """Observe ``current``, then nominate, ask, store and add until a stop; the
+        stop reason (:meth:`update` step 1 to 3)."""
         n_pool = len(pool)
         if current:
             self.model.observe(self._inputs(current))
@@ -648,21 +734,40 @@ class ActiveRewardLearner:
                 del reasons["rating"]
                 want_rating = True
         stop = reasons.get("rating", reasons.get("comparison", stop))
-        log.stop_reason = stop
-        if log.queries and self.refit:
-            self.model.fit()
-        self._past.appendleft(current)
-        log.total_queries = self.total_queries
-        log.hyperparameters = {
-            "lengthscale": self.model.lengthscale.tolist(),
-            "outputscale": self.model.outputscale,
-            "noise": self.model.noise,
-        }
-        log.seconds = time.perf_counter() - t0
-        self.logs.append(log)
-        self._save_progress()
-        self.iteration += 1
-        return log.queries
+        return stop
+
+    def _observation_snapshot(self) -> Any:
+        """The model's observation statistics before :meth:`update` observes: its
+        ``observation_state()`` (None: a model without ``observation_state`` /
+        ``load_observation_state``, nothing to restore; :data:`_UNBUILT`: a step model
+        whose step dimension the first episodes are about to fix)."""
+        state = getattr(self.model, "observation_state", None)
+        if state is None or getattr(self.model, "load_observation_state", None) is None:
+            return None
+        if getattr(self.model, "outcome_dim", 0) is None:
+            return _UNBUILT
+        try:
+            return state()
+        except ARLError:  # a model that cannot tell: its statistics stay as observe leaves them
+            return None
+
+    def _restore_observation(self, snapshot: Any) -> None:
+        """Put back the statistics of :meth:`_observation_snapshot` after a refused
+        update (the transforms follow the statistics only at an add or fit, so they
+        are as before too)."""
+        model = self.model
+        if snapshot is _UNBUILT:
+            if getattr(model, "outcome_dim", None) is None:
+                return  # nothing was observed
+            # the episodes fixed the step dimension: the statistics of none observed
+            snapshot = {
+                key: np.zeros_like(value) if value.ndim < 2 else value[:0]
+                for key, value in model.observation_state().items()
+            }
+        try:
+            model.load_observation_state(snapshot)
+        except ARLError:  # pragma: no cover - a state the model itself gave
+            logger.warning("update: could not restore the observation statistics", exc_info=True)
 
     def _save_progress(self) -> None:
         """Record in the store that this iteration is done, with the model's
@@ -827,7 +932,9 @@ class ActiveRewardLearner:
         """Who gave the last answer: the oracle's ``last_rater`` (a page with several
         raters) or its name."""
         last = self._oracle.last_rater
-        return last if isinstance(last, str) and last else rater_name(self.oracle)
+        if isinstance(last, str) and last:  # checked before the answer is stored
+            return _check_str(last, "oracle: last_rater")
+        return rater_name(self.oracle)
 
     def _candidates(self, pool: list[Episode]) -> Any:
         """The pool's model inputs followed by the rated ones (``(N, d)`` or a StepBatch)."""
@@ -861,7 +968,20 @@ class ActiveRewardLearner:
         return self.store is None or _same_store(self._oracle.store, self.store)
 
     def _rating(self, rating: Any) -> float:
-        """The oracle's answer as a float; a non-number raises naming ``rating``."""
+        """The oracle's answer as a float; a non-number raises naming ``rating``.
+
+        Only real numbers: text (``"5_0"``, ``"1e3"``, ``" 7 "`` would parse), bools
+        and complex numbers are refused, as a comparison answer ``True`` is, before
+        anything is stored (a person's typed rating is parsed by the page or console,
+        which accept plain decimals only).
+        """
+        try:
+            refuse_non_real(rating, "rating")
+        except ValueRangeError:
+            raise ValueRangeError(
+                f"rating: the oracle returned {rating!r} ({type(rating).__name__}), expected "
+                "a real number or None"
+            ) from None
         try:
             value = float(rating)
         except (TypeError, ValueError, OverflowError) as exc:

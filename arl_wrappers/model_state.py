@@ -6,6 +6,7 @@ each message starting with ``state``, before anything is restored.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from typing import Any
 
@@ -13,7 +14,7 @@ import numpy as np
 import torch
 
 from arl_wrappers._validation import MAX_ABS, check_finite_scalar, check_max_abs, is_int
-from arl_wrappers.answers import check_answers_state
+from arl_wrappers.answers import check_answers_state, check_bounds
 from arl_wrappers.errors import ShapeError, StoreError, ValueRangeError
 
 __all__ = ["FORMAT_VERSION", "MAX_ABS", "MAX_VARIANCE", "MIN_STD", "is_int", "validate_state"]
@@ -28,6 +29,12 @@ FORMAT_VERSION = 1
 MAX_VARIANCE = 1e250
 #: The standardisation falls back to y_std = 1 below this rating std (as always).
 MIN_STD = 1e-12
+#: Bounds of the internal lengthscales (scaled-outcome units) and outputscale
+#: (standardised-rating units²) that the kernel's constraints, and so fit and
+#: ``_set_internal``, keep (``_ExactGP``, ``_StepGP``): a saved state outside them was
+#: not written by ``save`` and would be clamped silently on load.
+LENGTHSCALE_BOUNDS = (1e-3, 1e3)
+OUTPUTSCALE_BOUNDS = (1e-6, 1e6)
 
 
 _STATE_KEYS = frozenset(
@@ -132,6 +139,16 @@ def _state_number(state: Mapping[str, Any], key: str) -> float:
     return check_finite_scalar(value, f"state: {key}")
 
 
+def _noise_floor(cfg: Mapping[str, Any]) -> float | None:
+    """The config's ``noise_floor`` when it is a finite number > 0 (else None: the
+    model's constructor refuses it, naming ``noise_floor``)."""
+    floor = cfg.get("noise_floor")
+    if isinstance(floor, bool | np.bool_) or not isinstance(floor, int | float | np.floating):
+        return None
+    floor = float(floor)
+    return floor if math.isfinite(floor) and floor > 0 else None
+
+
 def validate_state(
     state: Any, outcome_dim: int | None, *, episodes: bool = False
 ) -> dict[str, Any]:
@@ -141,7 +158,11 @@ def validate_state(
     model's state, whose compared inputs are episodes (see
     :func:`~arl_wrappers.answers.check_answers_state`). Raises StoreError (format,
     keys, types), ShapeError (shapes against ``outcome_dim``) or ValueRangeError
-    (NaN/inf, ranges), each message starting with ``state``.
+    (NaN/inf, ranges), each message starting with ``state``. Ranges include the
+    bounds fit keeps (internal units): lengthscales within :data:`LENGTHSCALE_BOUNDS`,
+    the outputscale within :data:`OUTPUTSCALE_BOUNDS`, the noise at or above the
+    config's ``noise_floor``, and the raters' parameters (``check_answers_state``);
+    a model never holds others, and ``_set_internal`` would clamp them silently.
     """
     if not isinstance(state, Mapping):
         raise StoreError(
@@ -200,6 +221,8 @@ def validate_state(
         raise StoreError(f"state: fitted expected True or False, got {fitted!r}")
     out["fitted"] = bool(fitted)
     out["lengthscale"] = _state_array(state, "lengthscale", (d,), low=0.0, low_strict=True)
+    kept = "internal units, the bounds fit keeps"
+    check_bounds(out["lengthscale"], "state: lengthscale", *LENGTHSCALE_BOUNDS, kept)
     y_var = out["y_std"] ** 2
     for key in ("outputscale", "noise"):
         v = _state_number(state, key)
@@ -209,8 +232,18 @@ def validate_state(
                 f"{v:g} (internal units, rating std {out['y_std']:g})"
             )
         out[key] = v
+    check_bounds(out["outputscale"], "state: outputscale", *OUTPUTSCALE_BOUNDS, kept)
+    floor = _noise_floor(cfg)
+    check_bounds(out["noise"], "state: noise", floor, None, "internal units, the noise floor")
     m_ratings = int(out["train_y"].shape[0])
-    answers = check_answers_state(state.get("answers"), m_ratings, d, episodes=episodes)
+    answers = check_answers_state(
+        state.get("answers"),
+        m_ratings,
+        d,
+        episodes=episodes,
+        noise_floor=floor,
+        max_noise=MAX_VARIANCE / y_var,
+    )
     if answers is not None:
         out["answers"] = answers
     return out

@@ -104,6 +104,10 @@ def _plain(value: Any) -> Any:
 #: 1e6, so a floor of 1e12 already makes every rating noise 1e6 times the largest
 #: signal; far larger floors (>= ~3e38, float32's range) break the optimiser's bounds.
 _MAX_NOISE_FLOOR = 1e12
+#: Largest ``outcome_dim`` (a step model's step_dim too): far above any outcome or
+#: step-feature vector the kernel is meant for, and it keeps the (d,) statistics and
+#: lengthscales allocatable (``10**30`` failed inside torch, naming no argument).
+_MAX_OUTCOME_DIM = 10**6
 #: Bounds of a hyperprior's log-normal (loc, scale): exp(loc) and ((log θ − loc)/scale)²
 #: stay finite for every θ the constraints allow.
 _MAX_PRIOR_LOC = 100.0
@@ -432,7 +436,7 @@ class GPRewardModel(Scaling, Fitting, Answers):
     """GP reward model p(R | o, D) over d-dimensional outcomes, from ratings and comparisons.
 
     Args:
-        outcome_dim: d, the length of an outcome vector.
+        outcome_dim: d, the length of an outcome vector (an int in [1, 10**6]).
         standardize: standardise ratings internally (zero mean, unit variance of the
             ratings at fit time). ``False``: a raw zero-mean GP on the ratings.
         scale_outcomes: scale outcomes by the mean/std of all observed outcomes.
@@ -524,7 +528,7 @@ class GPRewardModel(Scaling, Fitting, Answers):
         fit_ratings = check_int(fit_ratings, "fit_ratings")
         if not isinstance(optimizer, str) or optimizer not in ("scipy", "torch"):
             raise ConfigurationError(f"optimizer: expected 'scipy' or 'torch', got {optimizer!r}")
-        outcome_dim = check_int(outcome_dim, "outcome_dim")
+        outcome_dim = check_int(outcome_dim, "outcome_dim", 1, _MAX_OUTCOME_DIM)
         n_restarts = check_int(n_restarts, "n_restarts")
         max_iter = check_int(max_iter, "max_iter")
         seed = check_int(seed, "seed", 0)
@@ -918,10 +922,17 @@ class GPRewardModel(Scaling, Fitting, Answers):
             outcomes: ``(N, d)`` outcomes, raw units.
             observation_noise: include β, i.e. the std of a *rating*:
                 σ² = k(o,o) − kᵀK⁻¹k + β (paper Section 2.1). False: latent std.
+                True or False (a NumPy bool too); anything else (``"no"``, 0) is
+                refused, not read by its truth value.
 
         Returns:
             ``(mean, std)``, two ``(N,)`` float64 tensors in rating units.
+
+        Raises:
+            ConfigurationError: (naming ``observation_noise``) not True/False.
+            ShapeError, ValueRangeError: naming ``outcomes``.
         """
+        observation_noise = check_flag(observation_noise, "observation_noise")
         x = self.as_outcomes(outcomes)
         mean, var, _ = self._latent_moments(self._scale_x(x), offset=self._offset(x))
         assert var is not None

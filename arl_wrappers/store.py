@@ -31,7 +31,7 @@ from typing import Any
 import numpy as np
 
 from arl_wrappers._atomic import atomic_open
-from arl_wrappers._validation import as_vector, check_finite_scalar, check_range, is_int
+from arl_wrappers._validation import MAX_ABS, as_vector, check_finite_scalar, check_max_abs, is_int
 from arl_wrappers.episode import Episode, as_steps
 from arl_wrappers.errors import (
     ConfigurationError,
@@ -50,6 +50,8 @@ from arl_wrappers.store_records import (
     ComparisonRecord,
     RatingRecord,
     _check_rater_name,
+    _check_rating,
+    _check_rating_range,
     _check_text,
     _CorruptRow,
     _create_table,
@@ -141,8 +143,9 @@ class RatingStore(ComparisonsMixin):
             journal mode is ``memory``, not WAL).
         run_id: the run this store writes to and, by default, reads from. Must be a
             non-empty string other than ``"all"`` (reserved for "every run").
-        rating_range: optional ``(low, high)``; :meth:`add` rejects ratings outside
-            ``[low, high]`` with :class:`~arl_wrappers.errors.RatingRangeError`.
+        rating_range: optional ``(low, high)``, ``low < high``, each within ±1e100
+            (``MAX_ABS``); :meth:`add` rejects ratings outside ``[low, high]`` with
+            :class:`~arl_wrappers.errors.RatingRangeError`.
         outcome_dim: optional d declared up front. Without it, d is fixed by the
             first rating or comparison of the run; with it, mismatching outcomes are rejected even
             in an empty run and :meth:`load` of an empty run gives shape ``(0, d)``.
@@ -186,7 +189,7 @@ class RatingStore(ComparisonsMixin):
         self.run_id = _check_text(run_id, "run_id")
         if run_id == _ALL_RUNS:
             raise ValueRangeError(f"run_id: {_ALL_RUNS!r} is reserved for 'every run'")
-        self.rating_range: tuple[float, float] | None = check_range(rating_range, "rating_range")
+        self.rating_range: tuple[float, float] | None = _check_rating_range(rating_range)
         if outcome_dim is not None and (
             isinstance(outcome_dim, bool)
             or not isinstance(outcome_dim, int | np.integer)
@@ -541,35 +544,38 @@ class RatingStore(ComparisonsMixin):
         process, and no crash leaves a rating without its steps or steps without it.
 
         Args:
-            outcome: ``(d,)`` finite outcome vector of the rated episode; d must
+            outcome: ``(d,)`` finite outcome vector of the rated episode, entries
+                ``|value| <= MAX_ABS`` (1e100, what the reward model takes); d must
                 match the run's earlier ratings (and the declared ``outcome_dim``).
-            rating: finite rating, inside ``rating_range`` when one is set.
+            rating: finite rating with ``|rating| <= MAX_ABS``, inside
+                ``rating_range`` when one is set.
             episode_id: non-empty id of the rated episode.
             rater: non-empty name of who rated it.
             metadata: optional JSON-serialisable mapping (numpy scalars/arrays are
                 converted to Python numbers/lists; NaN/inf are rejected).
             time: unix seconds; defaults to now.
             steps: optional ``(T, p)`` finite per-step features of the episode (what a
-                :class:`~arl_wrappers.StepRewardModel` is rated on), stored bit-exact
-                as float64; p must match the run's earlier step features. The
-                outcome is still stored (a step model's episodes carry a summary
-                vector of one length throughout the run).
+                :class:`~arl_wrappers.StepRewardModel` is rated on), ``|value| <=
+                MAX_ABS``, stored bit-exact as float64; p must match the run's
+                earlier step features. The outcome is still stored (a step model's
+                episodes carry a summary vector of one length throughout the run).
 
         Returns:
             The :class:`RatingRecord` as stored, with its row ``id``.
 
         Raises:
             ValueRangeError: non-finite/empty ``outcome``, non-finite ``rating`` or
-                ``time``, empty ``episode_id``/``rater``, bad ``metadata``,
-                non-numeric or non-finite ``steps``.
+                ``time``, ``outcome``/``rating``/``steps`` beyond ``MAX_ABS`` (a row
+                the model would refuse on resume), empty ``episode_id``/``rater``, bad
+                ``metadata``, non-numeric or non-finite ``steps``.
             RatingRangeError: ``rating`` outside ``rating_range``.
             ShapeError: ``outcome`` not 1-D or of another d than the run's; ``steps``
                 not ``(T >= 1, p >= 1)`` or of another p than the run's.
             StoreError: the database cannot be written (or, with ``steps``, is a
                 read-only file without the ``steps`` table).
         """
-        vec = as_vector(outcome, "outcome")
-        value = check_finite_scalar(rating, "rating")
+        vec = as_vector(outcome, "outcome", max_abs=MAX_ABS)
+        value = _check_rating(rating, "rating")
         if self.rating_range is not None:
             low, high = self.rating_range
             if not low <= value <= high:
@@ -586,6 +592,8 @@ class RatingStore(ComparisonsMixin):
             )
         outcome_json = json.dumps(vec.tolist())
         arr = None if steps is None else as_steps(steps, "steps")
+        if arr is not None:
+            check_max_abs(arr, "steps", MAX_ABS)
         blob = None if arr is None else arr.astype(_STEPS_DTYPE).tobytes()
         with self._lock:
             conn = self._connection()

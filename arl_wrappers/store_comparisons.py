@@ -24,7 +24,13 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from arl_wrappers._atomic import atomic_open
-from arl_wrappers._validation import as_vector, check_finite_scalar, check_labels
+from arl_wrappers._validation import (
+    MAX_ABS,
+    as_vector,
+    check_finite_scalar,
+    check_labels,
+    check_max_abs,
+)
 from arl_wrappers.episode import Episode, as_steps
 from arl_wrappers.errors import ConfigurationError, ShapeError, StoreError, ValueRangeError
 from arl_wrappers.store_records import (
@@ -92,17 +98,19 @@ class ComparisonsMixin:
         :meth:`~arl_wrappers.store.RatingStore.add`.
 
         Args:
-            outcome_a: ``(d,)`` finite outcome vector of episode a; d must match the
+            outcome_a: ``(d,)`` finite outcome vector of episode a, entries ``|value|
+                <= MAX_ABS`` (1e100, what the reward model takes); d must match the
                 run's earlier ratings and comparisons (and a declared ``outcome_dim``).
-            outcome_b: ``(d,)`` finite outcome vector of episode b.
+            outcome_b: ``(d,)`` finite outcome vector of episode b (as outcome_a).
             label: 1.0 (a preferred), 0.0 (b preferred) or 0.5 (equal); a number.
             episode_a: id of episode a (may be empty).
             episode_b: id of episode b (may be empty).
             rater: who answered (may be empty).
             metadata: optional JSON-serialisable mapping.
-            steps_a: optional ``(T_a, p)`` finite per-step features of episode a,
-                stored bit-exact as float64; p must match ``steps_b`` and the run's
-                earlier step features (of ratings and comparisons).
+            steps_a: optional ``(T_a, p)`` finite per-step features of episode a
+                (``|value| <= MAX_ABS``), stored bit-exact as float64; p must match
+                ``steps_b`` and the run's earlier step features (of ratings and
+                comparisons).
             steps_b: ``(T_b, p)`` per-step features of episode b; give both or neither.
             time: unix seconds; defaults to now.
 
@@ -111,15 +119,16 @@ class ComparisonsMixin:
 
         Raises:
             ValueRangeError: a label other than 0.0/0.5/1.0 (or not a number),
-                non-finite outcomes, steps or ``time``, non-string ids/rater, bad
+                non-finite outcomes, steps or ``time``, outcomes or steps beyond
+                ``MAX_ABS`` (a row the model would refuse on resume), non-string ids/rater, bad
                 ``metadata``, only one of ``steps_a``/``steps_b``.
             ShapeError: outcomes not 1-D, of different lengths or of another d than the
                 run's; steps not ``(T >= 1, p >= 1)`` or of another p.
             StoreError: the database cannot be written, or is a read-only file that
                 predates the ``comparisons`` table.
         """
-        vec_a = as_vector(outcome_a, "outcome_a")
-        vec_b = as_vector(outcome_b, "outcome_b")
+        vec_a = as_vector(outcome_a, "outcome_a", max_abs=MAX_ABS)
+        vec_b = as_vector(outcome_b, "outcome_b", max_abs=MAX_ABS)
         dim = int(vec_a.shape[0])
         if vec_b.shape[0] != dim:
             raise ShapeError(
@@ -145,6 +154,9 @@ class ComparisonsMixin:
             )
         arr_a = None if steps_a is None else as_steps(steps_a, "steps_a")
         arr_b = None if steps_b is None else as_steps(steps_b, "steps_b")
+        for side, arr in (("steps_a", arr_a), ("steps_b", arr_b)):
+            if arr is not None:
+                check_max_abs(arr, side, MAX_ABS)
         if arr_a is not None and arr_b is not None and arr_a.shape[1] != arr_b.shape[1]:
             raise ShapeError(
                 f"steps_b: expected step features of {arr_a.shape[1]} entries (as steps_a), "

@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from arl_wrappers._validation import is_int
+from arl_wrappers._validation import MAX_ABS, check_finite_scalar, check_range, is_int
 from arl_wrappers.errors import ValueRangeError
 
 __all__ = [
@@ -367,6 +367,32 @@ def _check_text(value: Any, name: str) -> str:
     if not isinstance(value, str) or not value:
         raise ValueRangeError(f"{name}: expected a non-empty string, got {value!r}")
     return _check_str(value, name)
+
+
+def _check_rating(value: Any, name: str = "rating") -> float:
+    """A rating as a finite float with ``|value| <= MAX_ABS`` (1e100): the reward model
+    refuses larger ones, so a store holding one could never be resumed."""
+    out = check_finite_scalar(value, name)
+    if abs(out) > MAX_ABS:
+        raise ValueRangeError(f"{name}: expected |rating| <= {MAX_ABS:.3g}, got {out:.6g}")
+    return out
+
+
+def _check_rating_range(
+    rating_range: Any, name: str = "rating_range"
+) -> tuple[float, float] | None:
+    """An optional ``(low, high)`` rating range, ``low < high``, both bounds finite with
+    ``|bound| <= MAX_ABS`` (a rating beyond it would be stored, then refused by the
+    reward model)."""
+    checked = check_range(rating_range, name)
+    if checked is not None:
+        low, high = checked
+        if max(abs(low), abs(high)) > MAX_ABS:
+            raise ValueRangeError(
+                f"{name}: expected bounds with |value| <= {MAX_ABS:.3g} (the largest "
+                f"|rating| the reward model takes), got ({low:g}, {high:g})"
+            )
+    return checked
 
 
 def _check_rater_name(value: Any, name: str = "name") -> str:

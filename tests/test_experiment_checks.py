@@ -147,8 +147,11 @@ def test_run_experiment_refuses_what_a_run_would_fail_on_before_any_run(
 def test_the_gp_reward_model_refuses_bool_counts() -> None:
     from arl_wrappers import GPRewardModel
 
-    for kw, name in (({"outcome_dim": True}, "outcome_dim"), ({"n_restarts": True}, "n_restarts")):
-        with pytest.raises(ConfigurationError, match=f"^{name}: expected an int >= 1, got True"):
+    for kw, name, bound in (
+        ({"outcome_dim": True}, "outcome_dim", r"in \[1, 1000000\]"),
+        ({"n_restarts": True}, "n_restarts", ">= 1"),
+    ):
+        with pytest.raises(ConfigurationError, match=f"^{name}: expected an int {bound}, got True"):
             GPRewardModel(**{"outcome_dim": 2, **kw})
     with pytest.raises(ConfigurationError, match="^max_iter: expected an int >= 1, got False"):
         GPRewardModel(2, max_iter=False)

@@ -177,7 +177,8 @@ def _read_only(monkeypatch: pytest.MonkeyPatch) -> None:
 def test_round_trip_without_steps_several_runs(tmp_path: Path) -> None:
     path = tmp_path / "c.db"
     a = np.array([[0.1, -2.5, 1e-12], [3.0, -0.0, -7.25], [np.pi, np.e, 1 / 3]])
-    b = np.array([[1e300, 5e-324, 2.0], [0.0, 1.0, 2.0], [-1.0, -2.0, 0.1 + 0.2]])
+    # 1e100: the largest |value| the store keeps (MAX_ABS)
+    b = np.array([[1e100, 5e-324, 2.0], [0.0, 1.0, 2.0], [-1.0, -2.0, 0.1 + 0.2]])
     labels = [1.0, 0.0, 0.5]
     with RatingStore(path, run_id="r1") as store:
         added = [
@@ -231,7 +232,7 @@ def test_round_trip_without_steps_several_runs(tmp_path: Path) -> None:
 def test_round_trip_with_steps_bit_identical_and_ragged(tmp_path: Path) -> None:
     path = tmp_path / "c.db"
     rng = np.random.default_rng(0)
-    special = np.array([[0.0, -0.0, 5e-324], [1e300, -1e-300, np.pi]])
+    special = np.array([[0.0, -0.0, 5e-324], [1e100, -1e-300, np.pi]])  # 1e100: MAX_ABS
     pairs = [
         (special, rng.normal(size=(5, 3))),
         (rng.normal(size=(1, 3)) * 1e6, rng.normal(size=(1, 3))),

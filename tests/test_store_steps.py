@@ -113,7 +113,8 @@ def _make_old_store(path: Path) -> None:
 def test_steps_round_trip_bit_identical_ragged_several_runs(tmp_path: Path) -> None:
     path = tmp_path / "s.db"
     rng = np.random.default_rng(0)
-    special = np.array([[0.0, -0.0, 5e-324], [1e300, -1e-300, np.pi]])  # -0, subnormal, huge
+    # -0, subnormal, huge (1e100: the largest |value| the store keeps, MAX_ABS)
+    special = np.array([[0.0, -0.0, 5e-324], [1e100, -1e-300, np.pi]])
     episodes = {
         "a": [special, rng.normal(size=(1, 3)), rng.normal(size=(7, 3)) * 1e6],
         "b": [rng.normal(size=(4, 1)), rng.normal(size=(2, 1))],

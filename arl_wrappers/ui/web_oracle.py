@@ -48,7 +48,6 @@ from pathlib import Path
 from typing import Any, Unpack
 
 from arl_wrappers._atomic import atomic_open
-from arl_wrappers._validation import check_range
 from arl_wrappers.episode import Episode
 from arl_wrappers.errors import (
     ARLError,
@@ -59,7 +58,7 @@ from arl_wrappers.errors import (
 )
 from arl_wrappers.oracle import ComparisonOracle, Oracle
 from arl_wrappers.store import ComparisonRecord, RatingRecord, RatingStore
-from arl_wrappers.store_records import _check_rater_name
+from arl_wrappers.store_records import _check_rater_name, _check_rating_range
 from arl_wrappers.ui._http import MEDIA_TYPES, as_store, same_text
 from arl_wrappers.ui._queries import Pending, QueryKind, Shown, parse_label, parse_rating
 from arl_wrappers.ui._queries import query_json as _query_json
@@ -118,7 +117,9 @@ class WebOracle(Oracle, ComparisonOracle):
             takes the learner's store on :meth:`attach` (without any store the page
             confirms answers that only the caller can save).
         rating_range: ``(low, high)`` of the slider and of accepted ratings
-            (inclusive, validated server-side).
+            (inclusive, validated server-side); both bounds within ±1e100
+            (``MAX_ABS``, the largest |rating| the reward model takes), else a
+            ValueRangeError naming ``rating_range`` before anyone is asked.
         rating_step: slider step; None: ``(high − low) / 100``.
         renderer: ``renderer(episode) -> video path | None``, e.g. an
             :class:`~arl_wrappers.ui.EpisodeRenderer`; default an ``EpisodeRenderer``
@@ -201,7 +202,7 @@ class WebOracle(Oracle, ComparisonOracle):
                     "given they would be ignored (leave renderer_options out and configure "
                     "the renderer itself)"
                 )
-        checked = check_range(rating_range, "rating_range")
+        checked = _check_rating_range(rating_range, "rating_range")
         if checked is None:
             raise ConfigurationError("rating_range: the rating page needs a (low, high) range")
         self.rating_range: tuple[float, float] = checked
