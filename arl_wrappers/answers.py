@@ -7,6 +7,7 @@ rest of the model uses (the Laplace posterior as Gaussian sites, :mod:`laplace`)
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import warnings
 from collections.abc import Mapping, Sequence
@@ -430,6 +431,8 @@ class Answers:
         self._refresh_transforms()  # type: ignore[attr-defined]
         self._frozen = None
         obs = self._observations()
+        keep = self._fit_subset(len(obs))
+        fit_obs = obs if keep is None else obs[keep]
         gp = self._gp  # type: ignore[attr-defined]
         kern = gp.covar_module
         raw = [kern.base_kernel.raw_lengthscale, kern.raw_outputscale]
@@ -462,8 +465,9 @@ class Answers:
             "offset": (-_OFFSET_BOUND, _OFFSET_BOUND),
             "scale": tuple(math.log(b) for b in _SCALE_BOUNDS),
         }
-        n_obs = len(obs)
+        n_obs = len(fit_obs)
         priors = self.hyperpriors  # type: ignore[attr-defined]
+        fit_mode: list[torch.Tensor | None] = [None]  # the subset's Laplace mode (warm start)
 
         def unpack(theta: torch.Tensor) -> dict[str, torch.Tensor]:
             rp = {k: v.detach().clone() for k, v in self._rp.items()}
@@ -488,16 +492,22 @@ class Answers:
                 p.grad = None
             rp = unpack(theta)
             self._rp = rp
-            k = self._fit_gram(obs)
+            k = self._fit_gram(fit_obs)
             k = 0.5 * (k + k.T)
             groups = self._groups(self._r)
             s = torch.cat([rp["scale"][groups], k.new_ones(self.n_comparisons)])
-            k = k * s[:, None] * s[None, :]
             sites = self._sites(rp)
+            if keep is not None:
+                s, sites = s[keep], _select_sites(sites, keep)
+            k = k * s[:, None] * s[None, :]
             try:
                 with torch.no_grad():
-                    mode = laplace.laplace_mode(k.detach(), _detach_sites(sites), self._mode)
-                self._mode = mode
+                    warm = self._mode if keep is None else fit_mode[0]
+                    mode = laplace.laplace_mode(k.detach(), _detach_sites(sites), warm)
+                if keep is None:
+                    self._mode = mode
+                else:
+                    fit_mode[0] = mode
                 value = laplace.evidence(k, sites, mode)
                 value = value + self._log_prior(kern, rp, free, priors)
                 loss = -value / n_obs
@@ -535,6 +545,7 @@ class Answers:
         for ls, os_, noise in starts:
             self._set_internal(ls, os_, noise)  # type: ignore[attr-defined]
             self._mode = None
+            fit_mode[0] = None
             vec = [p.detach().reshape(-1) for p in raw]
             bounds: list[tuple[float | None, float | None]] = [(None, None)] * sum(sizes)
             for key in ("noise", "cnoise", "offset", "scale"):
@@ -569,6 +580,7 @@ class Answers:
         if best is None:  # pragma: no cover - all restarts failed
             raise NotFittedError("fit: every L-BFGS restart failed; check the answers")
         self._mode = None
+        fit_mode[0] = None
         loss_and_grad(best[1])
         with torch.no_grad():
             self._rp = {k: v.detach().clone() for k, v in self._rp.items()}
@@ -583,6 +595,41 @@ class Answers:
         out["mll"] = -best[0]
         out["raters"] = self.rater_parameters()
         return out
+
+    #: whether :meth:`_fit_general` may fit on a subset of the functionals (a model
+    #: whose ``_fit_gram`` builds the Gram matrix of the functionals it is given)
+    _fit_by_subset = True
+
+    def _fit_subset(self, n_obs: int) -> torch.Tensor | None:
+        """The functionals (indices, sorted) the hyper-parameters are fitted on, or
+        None for all of them.
+
+        As the one-rater path above ``max_exact`` ratings: with ``method`` other than
+        ``"exact"`` and more than ``max_exact`` functionals (ratings and comparisons),
+        ``fit_ratings`` of them drawn at random, within each rater's ratings and
+        each rater's comparisons in proportion (at least two of each group, or all
+        it has), so every rater's parameters stay fitted. The posterior then
+        conditions on all of them.
+        """
+        method = self.method  # type: ignore[attr-defined]
+        budget = self.fit_ratings  # type: ignore[attr-defined]
+        if not self._fit_by_subset or method == "exact" or n_obs <= self.max_exact:  # type: ignore[attr-defined]
+            return None
+        if n_obs <= budget:
+            return None
+        m = self.n_ratings  # type: ignore[attr-defined]
+        rng = np.random.default_rng([self.seed, m, self.n_comparisons])  # type: ignore[attr-defined]
+        groups = [
+            (0, self._groups(self._r).cpu().numpy()),
+            (m, self._groups(self._cr).cpu().numpy()),
+        ]
+        chosen = []
+        for start, labels in groups:
+            for g in np.unique(labels):
+                idx = np.flatnonzero(labels == g) + start
+                quota = max(min(len(idx), 2), round(len(idx) * budget / n_obs))
+                chosen.append(rng.choice(idx, min(quota, len(idx)), replace=False))
+        return torch.as_tensor(np.sort(np.concatenate(chosen)), device=self.device)  # type: ignore[attr-defined]
 
     def _log_prior(
         self,
@@ -648,6 +695,11 @@ class Answers:
         self._mode = None
         if not self._general():  # states saved before the sync may hold a stale slot
             self._sync_reference_noise()
+
+
+def _select_sites(sites: laplace.Sites, keep: torch.Tensor) -> laplace.Sites:
+    """The sites of the functionals ``keep`` (indices)."""
+    return laplace.Sites(*(getattr(sites, f.name)[keep] for f in dataclasses.fields(sites)))
 
 
 def _detach_sites(sites: laplace.Sites) -> laplace.Sites:

@@ -7,6 +7,7 @@ never imports SB3.
 from __future__ import annotations
 
 import numbers
+from collections import deque
 from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING, Any
 
@@ -227,7 +228,8 @@ class ActiveRewardCallback(BaseCallback):
         self._rollout_start = 0
         self._new: list[EpisodeEnd] = []  # ended since the last on_rollout_end
         self._iteration: list[EpisodeEnd] = []  # off-policy: the iteration in progress
-        self._stored: list[EpisodeEnd] = []  # off-policy: ends still in the replay buffer
+        # off-policy: ends still in the replay buffer, in step order (pruned from the left)
+        self._stored: deque[EpisodeEnd] = deque()
         self._truncated: list[tuple[int, int, Any]] = []  # on-policy: (pos, env, obs)
         self._psi: np.ndarray | None = None  # dense: (buffer rows, n_envs, p) step features
         self._written = 0  # dense off-policy: self._n_steps at the last reward write
@@ -416,25 +418,43 @@ class ActiveRewardCallback(BaseCallback):
         if len(self._iteration) >= self.refit_every:
             iteration, self._iteration = self._iteration, []
             self._update([e.episode for e in iteration])
-            self._stored = [e for e in self._stored if e.step >= oldest]
-            self._write_replay(self._stored, oldest)
+            self._prune_stored(oldest)
+            self._write_replay(list(self._stored), oldest)
         else:
             self._write_replay(new, oldest)
 
+    def _prune_stored(self, oldest: int) -> None:
+        """Drop the stored ends whose rows were overwritten (global step < ``oldest``).
+
+        The ends are kept in step order, so those are at the left: the work is the
+        number of ends dropped.
+        """
+        stored = self._stored
+        while stored and stored[0].step < oldest:
+            stored.popleft()
+
     def _relabel_replay_dense(self) -> None:
-        """Write μ_f(ψ) into the new replay rows; after a refit, into every stored row."""
+        """Write μ_f(ψ) into the new replay rows; after a refit, into every stored row.
+
+        Between refits the work is that of the rows written since the last call and the
+        episodes that ended on them (constant per env step for SAC/TD3 with
+        ``train_freq=1``): an older end's row still holds its own, older step, and a new
+        end whose row was overwritten within the same call (``step < oldest``) is
+        skipped. A refit relabels every stored row and adds the offset at every stored
+        end.
+        """
         buffer = self.model.replay_buffer
         new, self._new = self._new, []
         self._iteration.extend(new)
-        oldest = self._n_steps - buffer.buffer_size
-        self._stored.extend(replace(e, episode=_light(e.episode)) for e in new)
-        self._stored = [e for e in self._stored if e.step >= oldest]
         size = buffer.buffer_size
-        filled = min(self._n_steps, size)
-        if len(self._iteration) >= self.refit_every:
+        oldest = self._n_steps - size
+        self._stored.extend(replace(e, episode=_light(e.episode)) for e in new)
+        self._prune_stored(oldest)
+        refit = len(self._iteration) >= self.refit_every
+        if refit:
             iteration, self._iteration = self._iteration, []
             self._update([e.episode for e in iteration])
-            rows = np.arange(filled)
+            rows = np.arange(min(self._n_steps, size))
         else:  # the rows written since the last call (a ring buffer)
             count = min(self._n_steps - self._written, size)
             rows = (np.arange(self._n_steps - count, self._n_steps)) % size
@@ -443,12 +463,17 @@ class ActiveRewardCallback(BaseCallback):
             return
         psi = self._psi[rows]
         r = self.learner.step_reward(psi.reshape(-1, psi.shape[-1])).reshape(psi.shape[:2])
-        where = {int(row): k for k, row in enumerate(rows)}
         offset = self.learner.model.episode_offset
-        for e in self._stored:
-            k = where.get(int(e.pos))
-            if k is not None:
-                r[k, e.env] += offset
+        if refit:  # rows = 0..filled-1: an end's row is its index
+            for e in self._stored:
+                if e.pos < rows.size:
+                    r[e.pos, e.env] += offset
+        else:
+            where = {int(row): k for k, row in enumerate(rows)}
+            for e in new:
+                k = where.get(int(e.pos))
+                if k is not None and e.step >= oldest:
+                    r[k, e.env] += offset
         buffer.rewards[rows] = r.astype(buffer.rewards.dtype)
 
     def _write_replay(self, ends: list[EpisodeEnd], oldest: int) -> None:

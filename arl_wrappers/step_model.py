@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Mapping
-from typing import Any
+from typing import Any, NamedTuple
 
 import gpytorch
 import numpy as np
@@ -47,6 +47,26 @@ _BLOCK = 2**22
 _JITTER = 1e-6
 #: capacity of the reservoir of observed steps the inducing points are chosen from
 _RESERVOIR = 4096
+
+
+class _StepTerms(NamedTuple):
+    """What :meth:`StepRewardModel.step_mean` reuses between two changes of the posterior.
+
+    Made from the posterior factor ``key`` (``factor[1]``, compared by identity: the
+    base model makes a new factor at every add, fit, set_hyperparameters and load), so
+    that a small ``step_mean`` does not re-read the hyper-parameters through GPyTorch's
+    constraint transforms nor rescale the points at each call. ``b``, ``b_sq`` and
+    ``b_t`` are the terms of ``GPRewardModel._unit_kernel`` on the points side,
+    computed by the same operations (the kernel values are bit for bit the same).
+    """
+
+    key: Any
+    points: torch.Tensor  # (P, p) scaled points
+    coef: torch.Tensor  # (P,) their coefficients
+    ls: torch.Tensor  # (p,) internal lengthscales
+    b: torch.Tensor  # points / ls
+    b_sq: torch.Tensor  # (1, P) ‖b‖²
+    b_t: torch.Tensor  # bᵀ (a view, as in _unit_kernel)
 
 
 def _thin(batch: StepBatch, budget: int) -> StepBatch:
@@ -146,6 +166,17 @@ def _se(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     return torch.exp(-0.5 * sq.clamp_min(0.0))
 
 
+def _cached_unit_kernel(z: torch.Tensor, terms: _StepTerms) -> torch.Tensor:
+    """``GPRewardModel._unit_kernel(z, terms.points)`` with the points' terms cached.
+
+    The same operations in the same order (only those on the points side are done
+    once per posterior), so the values are the same bit for bit.
+    """
+    a = z / terms.ls
+    out = torch.addmm(terms.b_sq, a, terms.b_t, beta=1.0, alpha=-2.0)
+    return out.add_((a * a).sum(-1)[:, None]).clamp_(min=0.0).mul_(-0.5).exp_()
+
+
 class _StepGP(_ExactGP):
     """GPRewardModel's GP with the episode kernel (inputs: episode indices)."""
 
@@ -201,6 +232,10 @@ class StepRewardModel(GPRewardModel):
         array([ 1., -1.])
     """
 
+    #: the answers' fit keeps every episode (its steps are thinned to ``fit_steps``
+    #: instead; ``_fit_gram`` builds the functionals itself)
+    _fit_by_subset = False
+
     def __init__(
         self,
         step_dim: int | None = None,
@@ -222,7 +257,7 @@ class StepRewardModel(GPRewardModel):
         self._inducing: torch.Tensor | None = None  # (M, p) scaled, frozen between fits
         self._reservoir: np.ndarray | None = None  # (≤ _RESERVOIR, p) raw observed steps
         self._reservoir_seen = 0
-        self._step_cache: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None
+        self._step_cache: _StepTerms | None = None  # see _step_terms
         self._prior_model: StepRewardModel | None = None  # answers queries while p is unknown
         self.outcome_dim = None  # type: ignore[assignment]
         if step_dim is not None:
@@ -787,11 +822,13 @@ class StepRewardModel(GPRewardModel):
         if self.n_ratings == 0 and self.n_comparisons == 0:  # the prior: c at every step
             return out
         psi = (steps.features - self._x_shift) / self._x_scale
-        points, coef = self._step_weights()
-        per = max(1, _BLOCK // points.shape[0])
+        terms = self._step_terms()
+        own = type(self)._unit_kernel is GPRewardModel._unit_kernel
+        per = max(1, _BLOCK // terms.points.shape[0])
         for start in range(0, psi.shape[0], per):
-            k = self._unit_kernel(psi[start : start + per], points)
-            out[start : start + per] += (k @ coef) * self._y_std
+            part = psi[start : start + per]
+            k = _cached_unit_kernel(part, terms) if own else self._unit_kernel(part, terms.points)
+            out[start : start + per] += (k @ terms.coef) * self._y_std
         return out
 
     def _step_weights(self) -> tuple[torch.Tensor, torch.Tensor]:
@@ -799,10 +836,16 @@ class StepRewardModel(GPRewardModel):
 
         Exact: the rated steps, c = os · w_t α_episode. Inducing: Z, c = os · L_ZZ⁻ᵀ Φ̃ᵀ α.
         """
+        terms = self._step_terms()
+        return terms.points, terms.coef
+
+    def _step_terms(self) -> _StepTerms:
+        """The cached :class:`_StepTerms` of the current posterior (remade when its
+        factor changes)."""
         factor = self._factor()
         assert factor is not None
-        if self._step_cache is not None and self._step_cache[0] is factor[1]:
-            return self._step_cache[1], self._step_cache[2]
+        if self._step_cache is not None and self._step_cache.key is factor[1]:
+            return self._step_cache
         alpha = factor[1]
         os_ = self._internal()[1]
         obs = self._x
@@ -817,8 +860,10 @@ class StepRewardModel(GPRewardModel):
             chol = self._inducing_factor()
             coef = torch.linalg.solve_triangular(chol.T, (emb.T @ alpha)[:, None], upper=True)
             points, coef = self._inducing, coef[:, 0] * os_
-        self._step_cache = (alpha, points, coef)
-        return points, coef
+        ls = self._internal()[0]
+        b = points / ls
+        self._step_cache = _StepTerms(alpha, points, coef, ls, b, (b * b).sum(-1)[None, :], b.T)
+        return self._step_cache
 
     @property
     def episode_offset(self) -> float:
