@@ -166,7 +166,7 @@ def _ratings(args: argparse.Namespace) -> int:
             if args.run_id is not None:
                 _runs_or_error(store, args.run_id)
             for run in store.runs() if args.run_id is None else [args.run_id]:
-                n_r, n_c = len(store.records(run)), store.n_comparisons(run)
+                n_r, n_c = store.n_ratings(run), store.n_comparisons(run)
                 print(f"{run}\t{n_r} ratings, {n_c} comparisons")
         else:
             run = "all" if args.run_id is None else args.run_id

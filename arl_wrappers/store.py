@@ -31,7 +31,14 @@ from typing import Any
 import numpy as np
 
 from arl_wrappers._atomic import atomic_open
-from arl_wrappers._validation import MAX_ABS, as_vector, check_finite_scalar, check_max_abs, is_int
+from arl_wrappers._validation import (
+    MAX_ABS,
+    as_vector,
+    check_finite_scalar,
+    check_flag,
+    check_max_abs,
+    is_int,
+)
 from arl_wrappers.episode import Episode, as_steps
 from arl_wrappers.errors import (
     ConfigurationError,
@@ -703,10 +710,11 @@ class RatingStore(ComparisonsMixin):
 
     # ------------------------------------------------------------------ reading
 
-    def _iter_rows(self, run_id: str | None) -> Iterator[tuple[Any, ...]]:
-        """Rows of ``ratings`` with their ``steps`` row (NULLs: none), one query."""
+    def _iter_rows(self, run_id: str | None, with_steps: bool = True) -> Iterator[tuple[Any, ...]]:
+        """Rows of ``ratings`` with their ``steps`` row (NULLs: none or not asked for),
+        one query."""
         where, params = self._run_filter(run_id, "r.run_id")
-        if "steps" in self._tables:
+        if with_steps and "steps" in self._tables:
             steps_cols = "s.rating_id, s.n_steps, s.dim, s.data"
             join = "LEFT JOIN steps s ON s.rating_id = r.id"
         else:  # a read-only file from before the steps table
@@ -742,11 +750,14 @@ class RatingStore(ComparisonsMixin):
             steps.setflags(write=False)
         return record
 
-    def records(self, run_id: str | None = None) -> list[RatingRecord]:
+    def records(self, run_id: str | None = None, *, with_steps: bool = True) -> list[RatingRecord]:
         """All stored ratings of a run, in insertion order.
 
         Args:
             run_id: None for this store's run, a run id, or ``"all"`` for every run.
+            with_steps: also read each rating's step features; False leaves
+                ``steps`` None without reading them (listings and exports, which do
+                not show them: a store of long episodes is mostly step features).
 
         Raises:
             StoreError: (naming ``path`` and the row's id, episode_id and run_id) a
@@ -755,7 +766,13 @@ class RatingStore(ComparisonsMixin):
                 step features whose byte length is not ``n_steps * dim * 8`` or
                 whose ``n_steps``/``dim`` are not ints >= 1.
         """
-        return [self._record(row) for row in self._iter_rows(run_id)]
+        with_steps = check_flag(with_steps, "with_steps")
+        return [self._record(row) for row in self._iter_rows(run_id, with_steps)]
+
+    def n_ratings(self, run_id: str | None = None) -> int:
+        """Number of stored ratings of a run (None: this run; ``"all"``: every run)."""
+        where, params = self._run_filter(run_id)
+        return int(self._query(f"SELECT count(*) FROM ratings {where}", params)[0][0])
 
     def load(self, run_id: str | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Outcomes and ratings of a run, ready for ``GPRewardModel.add``.
@@ -854,7 +871,7 @@ class RatingStore(ComparisonsMixin):
                 message lists the runs there); a stored row does not parse.
         """
         self._check_export(path, run_id)
-        records = self.records(run_id)
+        records = self.records(run_id, with_steps=False)
         dim = max((r.outcome_dim for r in records), default=self.outcome_dim or 0)
         header = ["id", "run_id", "episode_id", "rating", "rater", "time"]
         header += [f"o_{i}" for i in range(dim)] + ["metadata"]

@@ -28,6 +28,7 @@ from arl_wrappers._validation import (
     MAX_ABS,
     as_vector,
     check_finite_scalar,
+    check_flag,
     check_labels,
     check_max_abs,
 )
@@ -302,8 +303,11 @@ class ComparisonsMixin:
             f"(episodes {episode_a!r} vs {episode_b!r}, run_id {run_id!r}): {why}"
         )
 
-    def _comparison_rows(self, run_id: str | None) -> list[tuple[Any, ...]]:
-        """Rows of ``comparisons`` with their two ``comparison_steps`` rows (NULLs: none)."""
+    def _comparison_rows(
+        self, run_id: str | None, with_steps: bool = True
+    ) -> list[tuple[Any, ...]]:
+        """Rows of ``comparisons`` with their two ``comparison_steps`` rows (NULLs: none
+        or not asked for)."""
         if "comparisons" not in self._tables:  # a read-only file from before the table
             self._run_filter(run_id)  # still validates run_id
             return []
@@ -311,7 +315,7 @@ class ComparisonsMixin:
         cols = "c.id, c.run_id, c.episode_a, c.episode_b, c.outcome_a, c.outcome_b, "
         cols += "c.outcome_dim, c.label, c.rater, c.time, c.metadata"
         join = ""
-        if "comparison_steps" in self._tables:
+        if with_steps and "comparison_steps" in self._tables:
             for s in "ab":
                 cols += f", s{s}.comparison_id, s{s}.n_steps, s{s}.dim, s{s}.data"
                 join += (
@@ -356,11 +360,15 @@ class ComparisonsMixin:
                 arr.setflags(write=False)
         return record
 
-    def comparisons(self, run_id: str | None = None) -> list[ComparisonRecord]:
+    def comparisons(
+        self, run_id: str | None = None, *, with_steps: bool = True
+    ) -> list[ComparisonRecord]:
         """All stored comparisons of a run, in insertion order.
 
         Args:
             run_id: None for this store's run, a run id, or ``"all"`` for every run.
+            with_steps: also read both sides' step features; False leaves them None
+                without reading them (as :meth:`~arl_wrappers.store.RatingStore.records`).
 
         Raises:
             StoreError: (naming ``path`` and the row's id, episodes and run_id) a
@@ -368,7 +376,9 @@ class ComparisonsMixin:
                 ``outcome_dim``, NaN/inf values, a label other than 0.0/0.5/1.0, step
                 features of one side only or of a bad byte length.
         """
-        return [self._comparison_record(row) for row in self._comparison_rows(run_id)]
+        with_steps = check_flag(with_steps, "with_steps")
+        rows = self._comparison_rows(run_id, with_steps)
+        return [self._comparison_record(row) for row in rows]
 
     def load_comparisons(
         self, run_id: str | None = None
@@ -453,7 +463,7 @@ class ComparisonsMixin:
                 row does not parse.
         """
         self._check_export(path, run_id)
-        records = self.comparisons(run_id)
+        records = self.comparisons(run_id, with_steps=False)
         dim = max((r.outcome_dim for r in records), default=self.outcome_dim or 0)
         header = ["id", "run_id", "episode_a", "episode_b", "label", "rater", "time"]
         header += [f"a_{i}" for i in range(dim)] + [f"b_{i}" for i in range(dim)]

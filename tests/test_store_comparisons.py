@@ -580,9 +580,12 @@ def test_corrupt_rows_raise_store_error_naming_the_row(
         with pytest.raises(StoreError, match=row):
             store.comparisons("all")
         out = tmp_path / "out.csv"
-        with pytest.raises(StoreError, match=row):
-            store.export_comparisons_csv(out)
-        assert not out.exists()
+        if table == "comparison_steps":  # the CSV holds no step features: not read
+            assert store.export_comparisons_csv(out) == 2
+        else:
+            with pytest.raises(StoreError, match=row):
+                store.export_comparisons_csv(out)
+            assert not out.exists()
         if in_load:
             with pytest.raises(StoreError, match=row + re.escape(why)):
                 store.load_comparisons()

@@ -345,10 +345,10 @@ def test_corrupt_steps_rows_raise_store_error_naming_the_row(
             store.records()
         with pytest.raises(StoreError, match=row):
             store.records("all")
-        out = tmp_path / "out.csv"
-        with pytest.raises(StoreError, match=row):
-            store.export_csv(out)
-        assert not out.exists()
+        # the CSV holds no step features, so the export does not read them: a damaged
+        # steps row does not keep the ratings from being exported
+        assert store.export_csv(tmp_path / "out.csv") == 2
+        assert [r.steps for r in store.records(with_steps=False)] == [None, None]
         x, y = store.load()  # load() reads the outcomes only
         assert y.tolist() == [1.0, 7.0]
 

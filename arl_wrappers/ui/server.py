@@ -561,7 +561,7 @@ class RatingServer:
         """
         if self.store is None:
             return []
-        records = self.store.records(self._selected_run(run))
+        records = self.store.records(self._selected_run(run), with_steps=False)
         links = _MediaLinks(self.media_dir)
         return [self._record_json(r, links) for r in records]
 
