@@ -64,6 +64,7 @@ from arl_wrappers.store_records import (
     _create_table,
     _create_v1,
     _has_table,
+    _immediate,
     _is_read_only,
     _metadata_json,
     _parse_metadata,
@@ -610,8 +611,7 @@ class RatingStore(ComparisonsMixin):
                     "predates the 'steps' table and could not be upgraded (read-only)"
                 )
             try:
-                conn.execute("BEGIN IMMEDIATE")
-                try:
+                with _immediate(conn):
                     stored = self._stored_dim(conn)
                     if stored is not None and stored != dim:
                         raise ShapeError(
@@ -644,11 +644,6 @@ class RatingStore(ComparisonsMixin):
                             "INSERT INTO steps (rating_id, n_steps, dim, data) VALUES (?, ?, ?, ?)",
                             (row_id, int(arr.shape[0]), int(arr.shape[1]), blob),
                         )
-                    conn.execute("COMMIT")
-                except BaseException:
-                    if conn.in_transaction:
-                        conn.execute("ROLLBACK")
-                    raise
             except sqlite3.Error as exc:
                 raise StoreError(f"path: cannot write to {str(self.path)!r}: {exc}") from exc
         out = vec.copy()
@@ -947,8 +942,7 @@ class RatingStore(ComparisonsMixin):
                 row = conn.execute("SELECT token FROM raters WHERE name = ?", (name,)).fetchone()
                 if row is not None:  # known: no write (a read-only file answers too)
                     return self._token(row[0], name)
-                conn.execute("BEGIN IMMEDIATE")
-                try:
+                with _immediate(conn):
                     # Re-read under the write lock: another process may have added it.
                     row = conn.execute(
                         "SELECT token FROM raters WHERE name = ?", (name,)
@@ -965,11 +959,6 @@ class RatingStore(ComparisonsMixin):
                         )
                     else:
                         token = row[0]
-                    conn.execute("COMMIT")
-                except BaseException:
-                    if conn.in_transaction:
-                        conn.execute("ROLLBACK")
-                    raise
             except sqlite3.Error as exc:
                 raise StoreError(f"path: cannot write to {where}: {exc}") from exc
         return self._token(token, name)
@@ -1044,18 +1033,12 @@ class RatingStore(ComparisonsMixin):
                     "'progress' table and could not be upgraded (read-only)"
                 )
             try:
-                conn.execute("BEGIN IMMEDIATE")
-                try:
+                with _immediate(conn):
                     conn.execute(
                         "INSERT OR REPLACE INTO progress (run_id, iterations, state, time) "
                         "VALUES (?, ?, ?, ?)",
                         (self.run_id, int(iterations), blob, _time.time()),
                     )
-                    conn.execute("COMMIT")
-                except BaseException:
-                    if conn.in_transaction:
-                        conn.execute("ROLLBACK")
-                    raise
             except sqlite3.Error as exc:
                 raise StoreError(f"path: cannot write to {where}: {exc}") from exc
 

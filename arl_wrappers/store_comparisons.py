@@ -39,6 +39,7 @@ from arl_wrappers.store_records import (
     ComparisonRecord,
     _check_str,
     _CorruptRow,
+    _immediate,
     _metadata_json,
     _parse_label,
     _parse_metadata,
@@ -174,8 +175,7 @@ class ComparisonsMixin:
                     "(read-only)"
                 )
             try:
-                conn.execute("BEGIN IMMEDIATE")
-                try:
+                with _immediate(conn):
                     stored = self._stored_dim(conn)
                     if stored is not None and stored != dim:
                         raise ShapeError(
@@ -214,11 +214,6 @@ class ComparisonsMixin:
                                 "dim, data) VALUES (?, ?, ?, ?, ?)",
                                 (row_id, side, *arr.shape, arr.astype(_STEPS_DTYPE).tobytes()),
                             )
-                    conn.execute("COMMIT")
-                except BaseException:
-                    if conn.in_transaction:
-                        conn.execute("ROLLBACK")
-                    raise
             except sqlite3.Error as exc:
                 raise StoreError(f"path: cannot write to {where}: {exc}") from exc
         out_a, out_b = vec_a.copy(), vec_b.copy()  # as_vector may return the caller's

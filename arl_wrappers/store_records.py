@@ -11,11 +11,12 @@ value or raise :class:`_CorruptRow` (the store names the row).
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import sqlite3
 import unicodedata
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -199,6 +200,21 @@ def _create_v1(conn: sqlite3.Connection) -> None:
             conn.execute(statement)
     for name, _, _ in _ADDITIVE_TABLES:
         _create_table(conn, name)
+
+
+@contextlib.contextmanager
+def _immediate(conn: sqlite3.Connection) -> Iterator[None]:
+    """One write transaction: ``BEGIN IMMEDIATE`` (the write lock, so checks and
+    INSERTs inside are atomic across processes), COMMIT on success, ROLLBACK on any
+    exception (re-raised)."""
+    conn.execute("BEGIN IMMEDIATE")
+    try:
+        yield
+        conn.execute("COMMIT")
+    except BaseException:
+        if conn.in_transaction:
+            conn.execute("ROLLBACK")
+        raise
 
 
 def _has_table(conn: sqlite3.Connection, name: str) -> bool:
