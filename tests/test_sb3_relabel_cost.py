@@ -20,6 +20,7 @@ import pytest
 import torch
 from stable_baselines3 import SAC
 from stable_baselines3.common.env_util import make_vec_env
+from test_dense_rewards import fitted_pendulum_model as _fitted
 
 import arl_wrappers as arl
 import arl_wrappers.sb3 as sb3_module
@@ -46,20 +47,9 @@ class OffsetStepModel(arl.StepRewardModel):
 
 
 def fitted_pendulum_model() -> arl.StepRewardModel:
-    """An OffsetStepModel (p = 4: cos θ, sin θ, θ̇, torque) fitted on hand-made episodes
-    rated with Pendulum's return, so that its per-step reward has structure."""
-    rng = np.random.default_rng(0)
-    episodes, ratings = [], []
-    for t_len in (4, 7, 5, 9, 6, 8, 5, 6):
-        theta = rng.uniform(-np.pi, np.pi, t_len)
-        dtheta = rng.uniform(-8, 8, t_len)
-        torque = rng.uniform(-2, 2, t_len)
-        episodes.append(np.stack([np.cos(theta), np.sin(theta), dtheta, torque], axis=1))
-        ratings.append(float(np.sum(-(theta**2 + 0.1 * dtheta**2 + 0.001 * torque**2))))
-    model = OffsetStepModel(seed=0, n_restarts=1, max_iter=30)
-    model.add(episodes, np.array(ratings))
-    model.fit()
-    return model
+    """An OffsetStepModel fitted on test_dense_rewards' hand-made Pendulum episodes, so
+    that its per-step reward has structure."""
+    return _fitted(OffsetStepModel, n_restarts=1, max_iter=30)
 
 
 def pendulum_venv(n_envs: int, max_steps: int = 10) -> Any:
