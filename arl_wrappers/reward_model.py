@@ -42,7 +42,7 @@ from arl_wrappers.gp_fit import robust_cholesky as _robust_cholesky
 from arl_wrappers.gp_scaling import Scaling, _Stats
 from arl_wrappers.inducing import LowRankPosterior, greedy_inducing, low_rank_posterior
 from arl_wrappers.model_state import FORMAT_VERSION as _FORMAT_VERSION
-from arl_wrappers.model_state import MAX_ABS
+from arl_wrappers.model_state import LENGTHSCALE_BOUNDS, MAX_ABS, OUTPUTSCALE_BOUNDS
 from arl_wrappers.model_state import validate_state as _validate_state
 
 __all__ = [
@@ -147,7 +147,7 @@ class _ExactGP(gpytorch.models.ExactGP, GPyTorchModel):
                 ard_num_dims=dim if ard else None,
                 lengthscale_constraint=gpytorch.constraints.Interval(*lengthscale_bounds),
             ),
-            outputscale_constraint=gpytorch.constraints.Interval(1e-6, 1e6),
+            outputscale_constraint=gpytorch.constraints.Interval(*OUTPUTSCALE_BOUNDS),
         )
 
     def forward(self, x: torch.Tensor) -> gpytorch.distributions.MultivariateNormal:
@@ -592,7 +592,7 @@ class GPRewardModel(Scaling, Fitting, Answers):
 
     def _make_gp(self, d: int) -> _ExactGP:
         """The GPyTorch model that :meth:`fit` optimises (a subclass may change the kernel)."""
-        return _ExactGP(None, None, self._likelihood, d, (1e-3, 1e3), ard=self.ard)
+        return _ExactGP(None, None, self._likelihood, d, LENGTHSCALE_BOUNDS, ard=self.ard)
 
     # ------------------------------------------------------------------ data
     @property

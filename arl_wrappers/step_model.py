@@ -25,7 +25,7 @@ from arl_wrappers.errors import (
     StoreError,
     ValueRangeError,
 )
-from arl_wrappers.model_state import _state_array
+from arl_wrappers.model_state import LENGTHSCALE_BOUNDS, OUTPUTSCALE_BOUNDS, _state_array
 from arl_wrappers.model_state import validate_state as _validate_state
 from arl_wrappers.reward_model import (
     _SCALING_DEFAULTS,
@@ -192,7 +192,7 @@ class _StepGP(_ExactGP):
                 ard_num_dims=dim,
                 lengthscale_constraint=gpytorch.constraints.Interval(*lengthscale_bounds),
             ),
-            outputscale_constraint=gpytorch.constraints.Interval(1e-6, 1e6),
+            outputscale_constraint=gpytorch.constraints.Interval(*OUTPUTSCALE_BOUNDS),
         )
 
 
@@ -300,7 +300,7 @@ class StepRewardModel(GPRewardModel):
         super().set_hyperparameters(lengthscale, outputscale, noise)
 
     def _make_gp(self, d: int) -> _ExactGP:
-        return _StepGP(self._likelihood, d, (1e-3, 1e3))
+        return _StepGP(self._likelihood, d, LENGTHSCALE_BOUNDS)
 
     # ------------------------------------------------- p from the first episodes
     def _twin(self, p: int) -> StepRewardModel:

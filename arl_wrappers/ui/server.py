@@ -50,7 +50,6 @@ import socket
 import tempfile
 import threading
 import time
-import unicodedata
 import weakref
 from collections.abc import Callable, Mapping
 from pathlib import Path
@@ -111,130 +110,6 @@ def _media_url_of(root: Path, path: str | os.PathLike[str]) -> str | None:
     if target is None or target.suffix.lower() not in MEDIA_TYPES:
         return None
     return "/media/" + quote(target.relative_to(root).as_posix())
-
-
-_SEPARATORS = tuple(sep for sep in (os.sep, os.altsep) if sep)
-
-
-def _plain(segment: str) -> bool:
-    """Whether ``segment`` is one path component as it is (no separator, ``.``, ``..``, drive)."""
-    return (
-        segment not in ("", ".", "..")
-        and not any(sep in segment for sep in _SEPARATORS)
-        and (os.name != "nt" or ":" not in segment)
-    )
-
-
-def _suffix(name: str) -> str:
-    """``PurePath(name).suffix`` of a plain file name, without building a path."""
-    i = name.rfind(".")
-    return name[i:] if 0 < i < len(name) - 1 else ""
-
-
-def _fold(name: str) -> str:
-    """``name`` as a case- and normalisation-insensitive file system may match it."""
-    return unicodedata.normalize("NFD", unicodedata.normalize("NFD", name).casefold())
-
-
-class _Folder:
-    """One folder under the media root, resolved and listed once (see :class:`_MediaLinks`).
-
-    Attributes:
-        prefix: the resolved folder relative to the root, ``""`` or ending in ``/``.
-        inside: whether the resolved folder is inside the root.
-        files: names of the regular files in it (not symlinks); None: not listed.
-        names: every listed name.
-        folded: the listed names, case- and normalisation-folded (:func:`_fold`).
-    """
-
-    __slots__ = ("files", "folded", "inside", "names", "prefix")
-
-    def __init__(self, root: Path, folder: Path) -> None:
-        self.inside = folder.is_relative_to(root)
-        rel = folder.relative_to(root).as_posix() if self.inside else "."
-        self.prefix = "" if rel == "." else rel + "/"
-        self.files: set[str] | None = set()
-        self.names: set[str] = set()
-        try:
-            with os.scandir(folder) as entries:
-                for entry in entries:
-                    self.names.add(entry.name)
-                    if entry.is_file(follow_symlinks=False):
-                        self.files.add(entry.name)
-        except (FileNotFoundError, NotADirectoryError):
-            self.files = set()  # nothing can resolve under a missing folder
-            self.names = set()
-        except OSError:  # e.g. not readable (but searchable): ask for each name
-            self.files = None
-        self.folded = {_fold(name) for name in self.names}
-
-
-class _MediaLinks:
-    """The media links of one listing: the root resolved once, each folder listed once.
-
-    :func:`_media_url_of` on every row resolves the root and the full path of each
-    candidate video, one ``lstat`` per path component, again for every row (twice per
-    row browsing: ``<run_id>/<video>``, then ``<video>``). Here the root is resolved
-    once per listing, each folder under it is resolved strictly and listed once
-    (:func:`os.scandir`), and a plain name is looked up in the listing:
-
-    - a regular file (not a symlink) there *is* its resolved path: it is a file and it
-      is inside the root exactly when its (resolved) folder is, which is all
-      :func:`_media_url_of` checks;
-    - a name not listed (nor one equal to it up to case and Unicode normalisation, which
-      a case-insensitive file system would find) does not exist: no link;
-    - anything else (a symlink, which may point outside the folder, a subfolder, a
-      case variant, an absolute path or one with ``..``, an unlistable folder) goes
-      through :func:`_media_url_of` itself, strict resolution and the
-      ``is_relative_to`` check included.
-
-    The links are the same as :func:`_media_url_of`'s, as of the listing's start.
-    """
-
-    def __init__(self, media_dir: Path) -> None:
-        self.root = media_dir.resolve()
-        self._folders: dict[tuple[str, ...], _Folder | None] = {}
-
-    def _folder(self, parts: tuple[str, ...]) -> _Folder | None:
-        """The folder ``root / parts`` resolved and listed (cached); None: it does not resolve."""
-        if parts not in self._folders:
-            folder: _Folder | None
-            try:
-                resolved = self.root.joinpath(*parts).resolve(strict=True) if parts else self.root
-            except (OSError, RuntimeError, ValueError):
-                folder = None  # then no path under it resolves either
-            else:
-                folder = _Folder(self.root, resolved)
-            self._folders[parts] = folder
-        return self._folders[parts]
-
-    def url(self, *segments: str | os.PathLike[str]) -> str | None:
-        """URL (without token) of the file ``Path(*segments)`` in the media folder, or None.
-
-        Plain text segments (one path component each, the usual ``<run_id>``,
-        ``<video>``) are looked up as they are, without building a path.
-        """
-        if not segments:  # the folder itself: no file
-            return None
-        parts = tuple(seg for seg in segments if isinstance(seg, str) and _plain(seg))
-        if len(parts) != len(segments):
-            rel = Path(*segments)
-            parts = rel.parts
-            if rel.anchor or not parts or ".." in parts:
-                return _media_url_of(self.root, rel)
-        folder = self._folder(parts[:-1])
-        if folder is None:
-            return None
-        name = parts[-1]
-        if folder.files is None:
-            return _media_url_of(self.root, Path(*parts))
-        if name in folder.files:
-            if not folder.inside or _suffix(name).lower() not in MEDIA_TYPES:
-                return None
-            return "/media/" + quote(folder.prefix + name)
-        if name in folder.names or _fold(name) in folder.folded:
-            return _media_url_of(self.root, Path(*parts))
-        return None
 
 
 class _Session(Protocol):
@@ -515,25 +390,25 @@ class RatingServer:
             return None
         return _media_url_of(self.media_dir.resolve(), path)  # relative paths: inside root
 
-    def _video_url(self, run_id: str, video: str, links: _MediaLinks) -> str | None:
+    def _video_url(self, run_id: str, video: str, root: Path) -> str | None:
         """URL of the video ``video`` of a rating of run ``run_id``, or None.
 
         With a session (a :class:`WebOracle`) the media folder is that of the store's
         run only: another run's rating gets no link (a video of the same name there
         is this run's, not its own). Browsing (``arl ui``), the folder holds one
         subfolder per run: ``<run_id>/<video>`` first, then ``<video>`` itself.
-        ``links``: the listing's view of the media folder (resolved once per request).
+        ``root``: the media folder, resolved once per listing.
         """
         if self.session is not None:
             own = self.store is not None and run_id == self.store.run_id
-            return links.url(video) if own else None
-        return links.url(run_id, video) or links.url(video)
+            return _media_url_of(root, video) if own else None
+        return _media_url_of(root, Path(run_id) / video) or _media_url_of(root, video)
 
-    def _record_json(self, record: RatingRecord, links: _MediaLinks) -> dict[str, Any]:
+    def _record_json(self, record: RatingRecord, root: Path) -> dict[str, Any]:
         video = record.metadata.get("video") if isinstance(record.metadata, dict) else None
         url = None
         if isinstance(video, str) and video:
-            url = self._video_url(record.run_id, video, links)
+            url = self._video_url(record.run_id, video, root)
         return {
             "id": record.id,
             "run_id": record.run_id,
@@ -557,13 +432,13 @@ class RatingServer:
     def _ratings(self, run: str | None) -> list[dict[str, Any]]:
         """The rows of the ratings listing (``/api/ratings``, ``/ratings``) of ``run``.
 
-        The media folder is resolved once here, not once per row (see :class:`_MediaLinks`).
+        The media folder is resolved once here, not once per row and candidate.
         """
         if self.store is None:
             return []
         records = self.store.records(self._selected_run(run), with_steps=False)
-        links = _MediaLinks(self.media_dir)
-        return [self._record_json(r, links) for r in records]
+        root = self.media_dir.resolve()
+        return [self._record_json(r, root) for r in records]
 
     @staticmethod
     def _supplied_token(request: Request) -> str:
