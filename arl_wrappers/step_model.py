@@ -28,6 +28,7 @@ from arl_wrappers.errors import (
 from arl_wrappers.model_state import LENGTHSCALE_BOUNDS, OUTPUTSCALE_BOUNDS, _state_array
 from arl_wrappers.model_state import validate_state as _validate_state
 from arl_wrappers.reward_model import (
+    _MAX_OUTCOME_DIM,
     _SCALING_DEFAULTS,
     MAX_ABS,
     METHODS,
@@ -250,7 +251,7 @@ class StepRewardModel(GPRewardModel):
         for key in ("outcome_dim", "max_exact", "fit_ratings"):
             if key in kwargs:  # GPRewardModel's, not a step model's (see fit_steps)
                 raise ConfigurationError(f"{key}: not an argument of StepRewardModel")
-        step_dim = check_int(step_dim, "step_dim", optional=True)
+        step_dim = check_int(step_dim, "step_dim", 1, _MAX_OUTCOME_DIM, optional=True)
         self.aggregate = aggregate
         self.fit_steps = check_int(fit_steps, "fit_steps")
         self._kwargs = dict(kwargs, method=method, n_inducing=n_inducing)

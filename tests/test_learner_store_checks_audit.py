@@ -275,6 +275,8 @@ def test_outcome_dim_too_large_names_it() -> None:
         arl.GPRewardModel(10**30)
     with pytest.raises(ConfigurationError, match="^outcome_dim: "):
         arl.GPRewardModel(10**6 + 1)
+    with pytest.raises(ConfigurationError, match=r"^step_dim: expected an int in \[1, 1000000\]"):
+        arl.StepRewardModel(step_dim=10**30)  # it named outcome_dim, not an argument here
 
 
 def test_episode_outcome_beyond_max_abs_names_the_item() -> None:
