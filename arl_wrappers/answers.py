@@ -501,13 +501,15 @@ class Answers:
                 s, sites = s[keep], _select_sites(sites, keep)
             k = k * s[:, None] * s[None, :]
             try:
-                with torch.no_grad():
-                    warm = self._mode if keep is None else fit_mode[0]
-                    mode = laplace.laplace_mode(k.detach(), _detach_sites(sites), warm)
-                if keep is None:
-                    self._mode = mode
-                else:
-                    fit_mode[0] = mode
+                mode = None  # ratings only: the evidence is Gaussian, no mode needed
+                if not bool(sites.is_rating.all()):
+                    with torch.no_grad():
+                        warm = self._mode if keep is None else fit_mode[0]
+                        mode = laplace.laplace_mode(k.detach(), _detach_sites(sites), warm)
+                    if keep is None:
+                        self._mode = mode
+                    else:
+                        fit_mode[0] = mode
                 value = laplace.evidence(k, sites, mode)
                 value = value + self._log_prior(kern, rp, free, priors)
                 loss = -value / n_obs

@@ -105,6 +105,13 @@ def _newton(
     return k @ a, a, chol
 
 
+def _gaussian_alpha(k: torch.Tensor, sites: Sites) -> tuple[torch.Tensor, torch.Tensor]:
+    """``((K + diag β)⁻¹ t (n,), its Cholesky factor (n, n))`` for ratings-only sites."""
+    chol = torch.linalg.cholesky(k + torch.diag_embed(sites.noise))
+    alpha = torch.cholesky_solve(sites.target[:, None], chol)[:, 0]
+    return alpha, chol
+
+
 def _objective(u: torch.Tensor, a: torch.Tensor, sites: Sites) -> torch.Tensor:
     """Ψ(u) = log p(y | u) − ½ uᵀK⁻¹u with K⁻¹u = a."""
     logp, _, _ = log_likelihood(u, sites)
@@ -125,6 +132,8 @@ def laplace_mode(
     """
     with torch.no_grad():
         n = k.shape[0]
+        if n and bool(sites.is_rating.all()):  # Gaussian: the mode is the posterior mean
+            return k @ _gaussian_alpha(k, sites)[0]
         warm = start is not None and start.shape == (n,)  # a stale start (other n): cold
         u = start.clone() if warm else torch.zeros(n, dtype=k.dtype, device=k.device)
         # Ψ at u needs a = K⁻¹u; track (u, a) pairs produced by Newton steps
@@ -152,18 +161,29 @@ def laplace_mode(
         return best_u
 
 
-def evidence(k: torch.Tensor, sites: Sites, mode: torch.Tensor) -> torch.Tensor:
+def evidence(k: torch.Tensor, sites: Sites, mode: torch.Tensor | None) -> torch.Tensor:
     """The Laplace approximation of log p(y | θ) (R&W Eq. 3.32), differentiable in θ.
 
-    ``k`` and ``sites`` carry θ's graph; ``mode`` is û (detached). One Newton step from
+    ``k`` and ``sites`` carry θ's graph; ``mode`` is û (detached; unused, and may be
+    None, when every site is a rating). One Newton step from
     û gives the mode's derivative in θ exactly (Newton's map has zero Jacobian at its
     fixed point), so the gradient includes the implicit term of log|B| through W(û).
-    For ratings only it is the exact log marginal likelihood.
+    For ratings only it is the exact log marginal likelihood, computed as such (one
+    Cholesky factor of K + diag(β) instead of a Newton step and two factors).
     """
+    n = k.shape[0]
+    if n and bool(sites.is_rating.all()):
+        alpha, chol = _gaussian_alpha(k, sites)
+        return (
+            -0.5 * (sites.target * alpha).sum()
+            - torch.log(chol.diagonal()).sum()
+            - 0.5 * n * _LOG_2PI
+        )
+    if mode is None:
+        raise ValueError("evidence: comparisons need the Laplace mode")
     u, a, _ = _newton(k, sites, mode.detach())
     logp, _, w = log_likelihood(u, sites)
     sw = w.clamp_min(_MIN_W).sqrt()
-    n = k.shape[0]
     b_mat = torch.eye(n, dtype=k.dtype, device=k.device) + sw[:, None] * k * sw[None, :]
     chol = torch.linalg.cholesky(b_mat)
     return logp.sum() - 0.5 * (a * u).sum() - torch.log(chol.diagonal()).sum()

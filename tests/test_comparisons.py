@@ -117,6 +117,40 @@ def test_ratings_of_several_raters_with_equal_parameters_are_the_exact_gp():
     assert abs(float(ev) - ref) < 1e-8
 
 
+def test_ratings_only_evidence_and_its_gradient_are_the_gaussian_marginal_likelihoods():
+    # ratings only: evidence() takes the Gaussian shortcut (no Laplace mode); its value
+    # and gradient in the kernel's parameters are those of log N(t; 0, K + diag β)
+    rng = np.random.default_rng(5)
+    x = torch.as_tensor(rng.normal(size=(12, 2)))
+    t = torch.as_tensor(rng.normal(size=12))
+    beta = torch.as_tensor(rng.uniform(0.05, 0.5, size=12))
+    d2 = ((x[:, None, :] - x[None, :, :]) ** 2).sum(-1)
+    sites = laplace.Sites(
+        torch.ones(12, dtype=torch.bool), t, beta, torch.zeros(12), torch.zeros(12)
+    )
+    grads = []
+    values = []
+    for kind in ("evidence", "reference"):
+        ls = torch.tensor(0.7, dtype=torch.float64, requires_grad=True)
+        scale = torch.tensor(1.3, dtype=torch.float64, requires_grad=True)
+        k = scale * torch.exp(-0.5 * d2 / ls**2)
+        if kind == "evidence":
+            value = laplace.evidence(k, sites, None)
+        else:
+            cov = k + torch.diag(beta)
+            value = torch.distributions.MultivariateNormal(torch.zeros(12), cov).log_prob(t)
+        values.append(float(value.detach()))
+        grads.append(torch.stack(torch.autograd.grad(value, [ls, scale])))
+    assert abs(values[0] - values[1]) < 1e-10
+    assert torch.allclose(grads[0], grads[1], atol=1e-10)
+    # the mode of Gaussian sites is the posterior mean K (K + diag β)⁻¹ t
+    k = 1.3 * torch.exp(-0.5 * d2 / 0.7**2)
+    mean = k @ torch.linalg.solve(k + torch.diag(beta), t)
+    assert torch.allclose(laplace.laplace_mode(k, sites), mean, atol=1e-10)
+    with pytest.raises(ValueError, match="mode"):
+        laplace.evidence(k, laplace.Sites(sites.is_rating & False, t, beta, t * 0, t * 0), None)
+
+
 def test_three_raters_noise_ranks_and_the_reward_is_at_least_the_pooled_models():
     rng = np.random.default_rng(3)
 
