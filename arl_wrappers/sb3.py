@@ -132,7 +132,8 @@ class ActiveRewardCallback(BaseCallback):
     raises a :class:`~arl_wrappers.errors.ConfigurationError` naming the problem at the
     first episode end without ``info["arl_episode"]``. An
     :class:`~arl_wrappers.ActiveRewardWrapper` env also emits the records; give it
-    ``auto_update=False`` so that only the callback runs the learner's iterations.
+    ``auto_update=False`` so that only the callback runs the learner's iterations (the
+    same for an :class:`ActiveRewardVecEnvWrapper` around the training env).
 
     Args:
         learner: the :class:`~arl_wrappers.ActiveRewardLearner` (trainer process).
@@ -163,7 +164,8 @@ class ActiveRewardCallback(BaseCallback):
             ``info_key``, a ``refit_every`` that is not an int >= 1, a ``verbose`` that
             is not an int >= 0; when ``learn`` starts (naming ``model`` or ``env``): an
             algorithm or buffer it cannot relabel (HER), ``VecNormalize(norm_reward=True)``,
-            sub-envs that are ``ActiveRewardWrapper(auto_update=True)``, an off-policy
+            sub-envs that are ``ActiveRewardWrapper(auto_update=True)``, a VecEnv
+            wrapped in ``ActiveRewardVecEnvWrapper(auto_update=True)``, an off-policy
             replay buffer already holding transitions this callback did not record (pass
             the same callback to every ``learn`` of a model).
 
@@ -253,6 +255,7 @@ class ActiveRewardCallback(BaseCallback):
                     f"got {type(buffer).__name__} (HER recomputes rewards itself)"
                 )
             self._check_buffer(buffer)
+            self._match_buffer(buffer)
         else:
             raise ConfigurationError(
                 f"model: expected an SB3 on- or off-policy algorithm, got {type(self.model)}"
@@ -286,8 +289,36 @@ class ActiveRewardCallback(BaseCallback):
             )
         self._buffer = buffer
 
+    def _match_buffer(self, buffer: ReplayBuffer) -> None:
+        """Forget the steps it counted whose transitions the buffer never stored.
+
+        SB3 returns from ``collect_rollouts`` before storing the transition of a step
+        at which a callback stopped training (``StopTrainingOnMaxEpisodes`` & co.): this
+        callback has already counted that step and recorded its episode end at
+        ``buffer.pos``, the row the next ``learn()`` writes its first transition to. The
+        step count is set back to the steps the buffer holds, and the ends recorded
+        at the steps never stored are dropped (their episodes are not rated: their
+        last transition is not in the buffer); a ``learn()`` that ran to its end
+        leaves nothing to forget.
+        """
+        size = int(buffer.buffer_size)
+        pos = int(buffer.pos)
+        held = self._n_steps - (self._n_steps - pos) % size if buffer.full else pos
+        if held >= self._n_steps:
+            return
+        self._n_steps = held
+        self._written = min(self._written, held)
+        self._new = [e for e in self._new if e.step < held]
+        while self._stored and self._stored[-1].step >= held:
+            self._stored.pop()
+
     def _refuse_auto_update(self) -> None:
-        """Refuse sub-envs whose ActiveRewardWrapper runs its own iterations."""
+        """Refuse env wrappers that run the learner's iterations themselves.
+
+        Sub-envs wrapped in ``ActiveRewardWrapper(auto_update=True)`` and an
+        ``ActiveRewardVecEnvWrapper(auto_update=True)`` around the VecEnv would each
+        run every iteration a second time (the same episodes handed to ``update``).
+        """
         env = self.training_env
         wrapped = [i for i, w in enumerate(env.env_is_wrapped(ActiveRewardWrapper)) if w]
         if wrapped and any(env.get_attr("auto_update", wrapped)):
@@ -296,6 +327,16 @@ class ActiveRewardCallback(BaseCallback):
                 "the learner's iterations themselves, so every iteration would run twice; "
                 "give them auto_update=False (or wrap them with OutcomeWrapper)"
             )
+        venv: Any = env
+        while isinstance(venv, VecEnvWrapper):
+            if isinstance(venv, ActiveRewardVecEnvWrapper) and venv.auto_update:
+                raise ConfigurationError(
+                    "env: is wrapped in ActiveRewardVecEnvWrapper(auto_update=True), which "
+                    "runs the learner's iterations itself, so every iteration would run "
+                    "twice; give it auto_update=False (or leave it out: the callback "
+                    "writes μ into the agent's buffer)"
+                )
+            venv = venv.venv
 
     def _on_rollout_start(self) -> None:
         if self._on_policy:
@@ -523,7 +564,9 @@ class ActiveRewardVecEnvWrapper(VecEnvWrapper):
     model never travels to ``SubprocVecEnv`` workers). Every ``update_every``
     episodes finished across all sub-envs form an iteration: ``learner.update(...)``
     runs before the rewards of that step are computed. With ``auto_update=False`` the
-    model is only read (updates left to the caller or a callback).
+    model is only read (updates left to the caller or a callback: an
+    :class:`~arl_wrappers.ActiveRewardCallback` refuses a training env wrapped with
+    ``auto_update=True``; an evaluation env needs ``auto_update=False`` too).
 
     The rewards are computed when the step happens; rewards already stored in an
     agent's buffer are not revisited (that is what

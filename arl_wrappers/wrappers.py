@@ -6,6 +6,7 @@ one line for an in-process env); the SB3 VecEnv wrapper is in :mod:`arl_wrappers
 
 from __future__ import annotations
 
+import copy
 import itertools
 import numbers
 import os
@@ -55,6 +56,9 @@ _RECORDER_KWARGS = frozenset(
 
 _ids = itertools.count()
 _SEED_SALT = 0x41524C  # decorrelates the per-episode seeds from the env's own stream
+#: episodes abandoned by ``reset()`` (none having ended through the wrapper) before it
+#: warns that something outside ends them (Gymnasium's ``check_env`` abandons 4)
+_DROPS_BEFORE_WARNING = 10
 
 
 def _copy_obs(obs: Any) -> Any:
@@ -110,6 +114,26 @@ def _check_policy_update(policy_update: Any) -> None:
         raise ConfigurationError(
             f"policy_update: expected a callable rewards (B, N) -> weights (B, N) or "
             f"None, got {type(policy_update).__name__}"
+        )
+
+
+def _warn_if_copied_learner(learner: Any, stacklevel: int) -> None:
+    """Warn when ``learner`` was built in another process (this one holds a copy).
+
+    The learner records its process id when it is built; an unpickled copy (a
+    ``SubprocVecEnv`` or ``AsyncVectorEnv`` worker) keeps it.
+    """
+    origin = getattr(learner, "_pid", None)
+    if isinstance(origin, int) and origin != os.getpid():
+        warnings.warn(
+            f"learner: this ActiveRewardWrapper runs in process {os.getpid()}, but its "
+            f"learner was built in process {origin}: it holds a copy (e.g. in a "
+            "SubprocVecEnv or AsyncVectorEnv worker), whose rewards, queries and "
+            "refits the trainer never sees. Wrap the sub-envs with OutcomeWrapper "
+            "and relabel in the trainer (ActiveRewardCallback, "
+            "ActiveRewardVecEnvWrapper)",
+            UserWarning,
+            stacklevel=stacklevel + 1,
         )
 
 
@@ -219,6 +243,7 @@ class _EpisodeRecorder(gym.Wrapper, gym.utils.RecordConstructorArgs):
         )
         self.n_episodes = 0
         self.n_dropped = 0
+        self._warned_drops = False
         self._seed_rng: np.random.Generator | None = None
         self._traj: Trajectory | None = None
         self._replay: Replay | None = None
@@ -232,6 +257,8 @@ class _EpisodeRecorder(gym.Wrapper, gym.utils.RecordConstructorArgs):
         seed = _check_reset_seed(seed)
         if self._traj is not None and len(self._traj) > 0:
             self.n_dropped += 1
+            if self.n_episodes == 0 and self.n_dropped >= _DROPS_BEFORE_WARNING:
+                self._warn_dropped()
         if seed is not None:
             self._seed_rng = np.random.default_rng([seed, _SEED_SALT])
             episode_seed: int | None = seed
@@ -281,6 +308,24 @@ class _EpisodeRecorder(gym.Wrapper, gym.utils.RecordConstructorArgs):
         return obs, (env_reward if self.env_reward else 0.0), terminated, truncated, info
 
     # ---------------------------------------------------------------- internals
+    def _warn_dropped(self) -> None:
+        """Warn (once) that episodes keep being abandoned before the wrapper sees an end."""
+        if getattr(self, "_warned_drops", False):
+            return
+        self._warned_drops = True
+        name = type(self).__name__
+        warnings.warn(
+            f"env: {self.n_dropped} episodes were abandoned by reset() before their end "
+            f"and none has ended through this {name}: it never sees terminated/truncated, "
+            "so no episode record is emitted (and no learned reward is given). A wrapper "
+            "that ends episodes (TimeLimit, or one that terminates them) probably sits "
+            f"outside it: put time limits and other wrappers that end episodes inside the "
+            f"{name} ({name}(TimeLimit(env, ...)); gym.make(..., max_episode_steps=...) "
+            "puts the TimeLimit inside)",
+            UserWarning,
+            stacklevel=3,
+        )
+
     def _finish(self, terminated: bool, truncated: bool) -> Episode:
         traj, replay = self._traj, self._replay
         assert traj is not None and replay is not None
@@ -356,7 +401,9 @@ class OutcomeWrapper(_EpisodeRecorder):
         outcome_dim: d when known before the first episode (from ``outcome_fn`` and
             the observation space), else None until the first episode ends.
         n_episodes: episodes finished so far.
-        n_dropped: episodes abandoned by a ``reset()`` before their end.
+        n_dropped: episodes abandoned by a ``reset()`` before their end (the 10th while
+            none has ended through the wrapper warns, once: a wrapper outside it, e.g.
+            a ``TimeLimit``, ends the episodes it should see end).
 
     Example:
         >>> import gymnasium as gym
@@ -439,7 +486,9 @@ class ActiveRewardWrapper(_EpisodeRecorder):
     fresh inner env around *the same* learner and policy update (the reward μ(o) is
     the learner's: a re-created env must not hold a stale copy of it). The re-created
     env shares the learner's :attr:`pending` episodes. The spec cannot be written to JSON
-    (``env.spec.to_json()``): the learner is a live object, not a setting.
+    (``env.spec.to_json()``): the learner is a live object, not a setting. Likewise
+    ``copy.deepcopy(env)`` copies the env but shares the learner, the policy update, the
+    outcome function and :attr:`pending`.
 
     The rewards are computed when the step happens: an off-policy agent's replay
     buffer keeps the ones it stored before a refit. For SAC/TD3/DQN, wrap the env
@@ -448,8 +497,21 @@ class ActiveRewardWrapper(_EpisodeRecorder):
 
     Do not use it in subprocess vector envs (``SubprocVecEnv``, ``AsyncVectorEnv``):
     each worker would hold its own stale copy of the learner (a wrapper built in
-    another process than its learner warns). Wrap the sub-envs with
-    :class:`OutcomeWrapper` and relabel on the trainer side instead.
+    another process than its learner warns, and so does one built in the trainer and
+    handed to the workers, e.g. ``lambda: env``, at its first ``reset()`` there). Wrap
+    the sub-envs with :class:`OutcomeWrapper` and relabel on the trainer side instead.
+
+    Evaluation envs (SB3's ``EvalCallback``, a test loop): an eval env built the same
+    way would hand its evaluation episodes (e.g. deterministic ones) to the learner's
+    iteration in progress, as training samples. Build it with ``auto_update=False``:
+    it serves the same learned reward μ(o) but never adds its episodes to
+    :attr:`pending` (do not call its :meth:`update`: that runs the training envs'
+    pending iteration). To evaluate on the env's own reward, use the bare env or
+    ``OutcomeWrapper(env, outcome_fn, env_reward=True)``.
+
+    Other wrappers that end episodes (``TimeLimit`` & co.) belong inside it: one outside
+    ends episodes it never sees, so none is recorded (it warns when the 10th episode is
+    abandoned by ``reset()`` while none has ended through it).
 
     Args:
         env: the env to wrap.
@@ -533,18 +595,7 @@ class ActiveRewardWrapper(_EpisodeRecorder):
             raise ConfigurationError(f"update_every: expected an int >= 1, got {update_every!r}")
         _check_policy_update(policy_update)
         auto_update = _flag(auto_update, "auto_update")
-        origin = getattr(learner, "_pid", None)
-        if isinstance(origin, int) and origin != os.getpid():
-            warnings.warn(
-                f"learner: this ActiveRewardWrapper runs in process {os.getpid()}, but its "
-                f"learner was built in process {origin}: it holds a copy (e.g. in a "
-                "SubprocVecEnv or AsyncVectorEnv worker), whose rewards, queries and "
-                "refits the trainer never sees. Wrap the sub-envs with OutcomeWrapper "
-                "and relabel in the trainer (ActiveRewardCallback, "
-                "ActiveRewardVecEnvWrapper)",
-                UserWarning,
-                stacklevel=2,
-            )
+        _warn_if_copied_learner(learner, stacklevel=2)
         if not per_step and outcome_fn is None:
             raise ConfigurationError(
                 "outcome_fn: the learner's GPRewardModel rates outcomes: pass "
@@ -594,11 +645,42 @@ class ActiveRewardWrapper(_EpisodeRecorder):
             self._pending = _PENDING.setdefault(learner, [])
         except TypeError:  # a learner that cannot be a weak key: this env's own list
             self._pending = []
+        # the process this wrapper last checked its learner in: a wrapper that reaches
+        # another one (unpickled or forked into a vector env's worker) checks at reset
+        self._process = os.getpid()
+
+    def __deepcopy__(self, memo: dict[int, Any]) -> ActiveRewardWrapper:
+        """A copy of the wrapper and its inner env around *the same* learner.
+
+        The learner, the policy update, the outcome function and the learner's
+        :attr:`pending` episodes are shared, not copied (a copied learner would be a
+        stale second learner, as in :class:`_SharedArgs`); the env and the episode in
+        progress are copied.
+        """
+        for shared in (self.learner, self.policy_update, self.outcome_fn, self._pending):
+            if shared is not None:
+                memo.setdefault(id(shared), shared)
+        cls = type(self)
+        new = cls.__new__(cls)
+        memo[id(self)] = new
+        for key, value in self.__dict__.items():
+            new.__dict__[key] = copy.deepcopy(value, memo)
+        return new
 
     @property
     def pending(self) -> list[Episode]:
         """The finished episodes of the learner's iteration in progress."""
         return self._pending
+
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[Any, dict[str, Any]]:
+        """Reset (see :class:`OutcomeWrapper`); warns once when it runs in another process
+        than its learner was built in (a copy unpickled or forked into a worker)."""
+        if self._process != os.getpid():
+            self._process = os.getpid()
+            _warn_if_copied_learner(self.learner, stacklevel=2)
+        return super().reset(seed=seed, options=options)
 
     def update(self) -> list[Query]:
         """Run the learner's query loop over the pending episodes now; clears them
