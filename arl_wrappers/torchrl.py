@@ -8,7 +8,10 @@ Rationale and details: docs/integrations.md, "The TorchRL transform and relabell
 
 from __future__ import annotations
 
+import copy
 import math
+import multiprocessing
+import os
 import uuid
 import warnings
 from collections import deque
@@ -25,6 +28,7 @@ from arl_wrappers._validation import check_int
 with optional_imports("torchrl", feature="arl_wrappers.torchrl"):
     from tensordict import TensorDictBase
     from torchrl.data import (
+        Categorical,
         Composite,
         Unbounded,
     )
@@ -47,6 +51,7 @@ if TYPE_CHECKING:
     from arl_wrappers.learner import ActiveRewardLearner, Query
 
 __all__ = [
+    "END_KEY",
     "OUTCOME_KEY",
     "RETURN_KEY",
     "STEP_COUNT_KEY",
@@ -65,6 +70,10 @@ STEP_KEY = "arl_step"
 STEP_COUNT_KEY = "arl_step_count"
 """Observation entry ``(*batch, 1)`` int64: the step's number within its episode (1 … T; 0
 after a reset); :func:`relabel` finds where an episode began with it."""
+END_KEY = "arl_episode_end"
+"""Observation entry ``(*batch, 1)`` bool: True at the steps where the transform saw the
+episode end (its ``done_key``) and wrote the outcome; :func:`relabel` refuses done steps
+without it (a transform after this one ended the episode, e.g. a ``StepCounter``)."""
 
 #: entries of an observation key that make the outcome (never None: see outcomes.Index)
 EntryIndex = int | slice | Sequence[int]
@@ -99,6 +108,7 @@ class _Record:
     ret: float = 0.0
     steps: list[np.ndarray] = field(default_factory=list)
     prev_obs: Any = None
+    n: int = 0  # steps recorded
 
 
 class ActiveRewardTransform(Transform):
@@ -134,17 +144,25 @@ class ActiveRewardTransform(Transform):
         keep_episodes: how many of the latest finished episodes :meth:`pop_episodes`
             keeps (older ones are dropped).
 
-    The learner is used in place (never copied; :meth:`clone` shares it): updates the
-    trainer makes to it apply from the next episode end (step model: the next step)
-    on. Inside a ``SerialEnv``/``ParallelEnv`` worker a transform holding a learner is
-    refused (:class:`~arl_wrappers.errors.ConfigurationError`): use the outcome-only
-    mode there and :func:`relabel` in the trainer.
+    The learner is used in place (never copied; :meth:`clone` and ``copy.deepcopy``
+    share it): updates the trainer makes to it apply from the next episode end (step
+    model: the next step) on. A transform holding a learner refuses to run
+    (:class:`~arl_wrappers.errors.ConfigurationError`) inside a ``SerialEnv`` /
+    ``ParallelEnv`` worker and in any process other than its learner's (a
+    ``MultiSyncCollector`` / ``MultiaSyncCollector`` worker holds a copy of the learner
+    that the trainer never updates): use the outcome-only mode there and
+    :func:`relabel` in the trainer.
+
+    Order inside a ``Compose``: put transforms that end episodes (``StepCounter(max_steps)``,
+    other time limits) before this one; an episode end it does not see gets no outcome
+    (:data:`END_KEY` stays False there, :func:`relabel` refuses such done steps and a
+    reset of an episode whose end it missed warns).
 
     Writes into each step's ``"next"`` data: ``reward_key`` ``(*batch, 1)``,
     :data:`OUTCOME_KEY` ``(*batch, d)`` float64 and :data:`RETURN_KEY`
-    ``(*batch, 1)`` float64 (the env's own return, monitoring only); with step
-    features also :data:`STEP_KEY` ``(*batch, p)`` float64 and :data:`STEP_COUNT_KEY`
-    ``(*batch, 1)`` int64.
+    ``(*batch, 1)`` float64 (the env's own return, monitoring only), :data:`END_KEY`
+    ``(*batch, 1)`` bool; with step features also :data:`STEP_KEY` ``(*batch, p)``
+    float64 and :data:`STEP_COUNT_KEY` ``(*batch, 1)`` int64.
     """
 
     def __init__(
@@ -174,6 +192,10 @@ class ActiveRewardTransform(Transform):
         if learner is not None and not callable(getattr(learner, "reward", None)):
             raise ConfigurationError("learner: expected an ActiveRewardLearner (or None)")
         self.learner = learner
+        #: the process this transform got its learner in: it refuses to run in another
+        #: (a pickled copy in a worker process holds a copy of the learner)
+        self._learner_pid: int | None = os.getpid() if learner is not None else None
+        self._checked_pid: int | None = None  # the process last found to be the learner's
         #: the reward at each step is the learner's μ_f(ψ_t) (a StepRewardModel learner)
         self.step_reward = learner is not None and bool(getattr(learner, "per_step", False))
         if self.step_reward and not callable(getattr(learner, "step_reward", None)):
@@ -430,9 +452,9 @@ class ActiveRewardTransform(Transform):
         return self._dim
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
-        """Adds :data:`OUTCOME_KEY` ``(*batch, d)`` and :data:`RETURN_KEY` ``(*batch, 1)``
-        (with step features also :data:`STEP_KEY` ``(*batch, p)`` and
-        :data:`STEP_COUNT_KEY` ``(*batch, 1)``)."""
+        """Adds :data:`OUTCOME_KEY` ``(*batch, d)``, :data:`RETURN_KEY` ``(*batch, 1)`` and
+        :data:`END_KEY` ``(*batch, 1)`` bool (with step features also :data:`STEP_KEY`
+        ``(*batch, p)`` and :data:`STEP_COUNT_KEY` ``(*batch, 1)``)."""
         dim = self._resolve_dim(observation_spec)
         batch = tuple(observation_spec.shape)
         device = observation_spec.device
@@ -441,6 +463,9 @@ class ActiveRewardTransform(Transform):
         )
         observation_spec[RETURN_KEY] = Unbounded(
             shape=(*batch, 1), dtype=torch.float64, device=device
+        )
+        observation_spec[END_KEY] = Categorical(
+            2, shape=(*batch, 1), dtype=torch.bool, device=device
         )
         if self.records_steps:
             observation_spec[STEP_KEY] = Unbounded(
@@ -469,11 +494,56 @@ class ActiveRewardTransform(Transform):
                 "batch, or put the transform with a learner outside the batched env"
             )
 
+    def _check_process(self) -> None:
+        """Refuses to run with a learner in another process than the learner's.
+
+        Two signs of a copy: the transform got its learner in another process (it was
+        pickled to this one), or — in a ``multiprocessing`` child — the learner says it
+        was built in another process (``learner._pid``; e.g. an env factory given the
+        trainer's learner and called in a ``MultiSyncCollector`` worker).
+        """
+        if self.learner is None:
+            return
+        pid = os.getpid()
+        if pid == self._checked_pid:
+            return
+        origin = self._learner_pid
+        built = getattr(self.learner, "_pid", None)
+        if (
+            isinstance(built, int)
+            and not isinstance(built, bool)
+            and built != pid
+            and multiprocessing.parent_process() is not None
+        ):
+            origin = built
+        if origin is not None and origin != pid:
+            raise ConfigurationError(
+                f"ActiveRewardTransform: this transform runs in process {pid}, but its "
+                f"learner belongs to process {origin}: it holds a copy (e.g. in a "
+                "MultiSyncCollector / MultiaSyncCollector worker) whose rewards and "
+                "updates the trainer never sees. Use learner=None in the workers' envs and "
+                "arl_wrappers.torchrl.relabel on the collected batch in the trainer"
+            )
+        self._checked_pid = pid
+
     def clone(self) -> ActiveRewardTransform:
         """A copy sharing the learner, with fresh per-episode state."""
         out = super().clone()
         out._records = None
         out._new_episodes()
+        return out
+
+    def __deepcopy__(self, memo: dict[int, Any]) -> ActiveRewardTransform:
+        """A deep copy sharing the learner (as :meth:`clone` does); the rest (records,
+        kept episodes) is copied, and the copy's new episodes get their own ids."""
+        if self.learner is not None:
+            memo[id(self.learner)] = self.learner
+        cls = type(self)
+        out = cls.__new__(cls)
+        memo[id(self)] = out
+        out.__setstate__(copy.deepcopy(self.__getstate__(), memo))
+        out._id_prefix = f"trl-{uuid.uuid4().hex[:8]}"
+        out._n_episodes = 0
         return out
 
     def pop_episodes(self) -> list[Episode]:
@@ -514,7 +584,15 @@ class ActiveRewardTransform(Transform):
     def _reset(
         self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase
     ) -> TensorDictBase:
-        """Starts a new record for each reset env; outcome/return (/step) entries are 0."""
+        """Starts a new record for each reset env; outcome/return (/step) entries are 0.
+
+        Warns when a reset mask (TorchRL's ``"_reset"``, set from the done flags by the
+        auto-reset of rollouts and collectors) resets an episode whose end this transform
+        did not see: something after it (a later transform in the ``Compose``, e.g.
+        ``StepCounter``, or a collector's ``max_frames_per_traj``) ended it, and it gets
+        no outcome.
+        """
+        self._check_process()
         batch = tensordict_reset.batch_size
         n = math.prod(batch)
         records = self._ensure_records(n)
@@ -525,7 +603,10 @@ class ActiveRewardTransform(Transform):
         else:
             flat = mask.reshape(n, -1).any(-1).cpu()
         dim = self._current_dim()
+        missed = 0
         for i in torch.nonzero(flat).flatten().tolist():
+            if mask is not None and records[i].n:
+                missed += 1
             records[i] = _Record()
             if self.outcome_fn is not None or self.records_steps:
                 obs = self._observation(tensordict_reset, n, i)
@@ -539,6 +620,7 @@ class ActiveRewardTransform(Transform):
         tensordict_reset.set(
             RETURN_KEY, torch.zeros((*batch, 1), dtype=torch.float64, device=device)
         )
+        tensordict_reset.set(END_KEY, torch.zeros((*batch, 1), dtype=torch.bool, device=device))
         if self.records_steps:
             tensordict_reset.set(
                 STEP_KEY,
@@ -546,6 +628,15 @@ class ActiveRewardTransform(Transform):
             )
             tensordict_reset.set(
                 STEP_COUNT_KEY, torch.zeros((*batch, 1), dtype=torch.int64, device=device)
+            )
+        if missed:
+            warnings.warn(
+                f"ActiveRewardTransform: {missed} episode(s) were reset before this transform "
+                f"saw them end ({self.done_key!r}), so they got no outcome and no reward: "
+                "something after it ended them. Put transforms that end episodes "
+                "(StepCounter(max_steps), time limits) before ActiveRewardTransform in the "
+                "Compose, and use them rather than a collector's max_frames_per_traj",
+                stacklevel=3,
             )
         return tensordict_reset
 
@@ -585,6 +676,7 @@ class ActiveRewardTransform(Transform):
         (batch ``(*batch,)``; reward and done ``(*batch, 1)``). With step features it
         also writes ψ_t (and, with a step-model learner, μ_f(ψ_t) as the reward).
         """
+        self._check_process()
         batch = next_tensordict.batch_size
         n = math.prod(batch)
         records = self._ensure_records(n)
@@ -606,6 +698,7 @@ class ActiveRewardTransform(Transform):
         for i in range(n):
             record = records[i]
             record.ret += float(env_reward[i])
+            record.n += 1
             act_i = (
                 _numpy(action.reshape(n, *action.shape[len(batch) :])[i])
                 if action is not None
@@ -651,6 +744,7 @@ class ActiveRewardTransform(Transform):
         next_tensordict.set(self.reward_key, new_reward)
         next_tensordict.set(OUTCOME_KEY, outcomes.reshape(*batch, dim).to(device))
         next_tensordict.set(RETURN_KEY, returns.reshape(*batch, 1).to(device))
+        next_tensordict.set(END_KEY, done.reshape(*batch, 1).to(device))
         if self.records_steps:
             next_tensordict.set(STEP_KEY, torch.from_numpy(psi).reshape(*batch, p).to(device))
             next_tensordict.set(STEP_COUNT_KEY, counts.reshape(*batch, 1).to(device))
@@ -675,17 +769,39 @@ class ActiveRewardTransform(Transform):
         """Batch / replay-buffer use: rewrite ``("next", reward)`` from stored outcomes
         (with a step model: from the stored step features).
 
-        Needs a learner; does not update it (see :func:`relabel` for that).
+        Needs a learner; does not update it (see :func:`relabel` for that). The steps
+        of ``tensordict`` need not be whole episodes (a replay buffer's sample, any
+        order): with a step model each step's reward is μ_f(ψ_t) (+ the episode offset
+        at done steps), and no episodes are built. A done step the transform that
+        recorded it did not see end (:data:`END_KEY` False) is refused, as in
+        :func:`relabel`.
         """
         if self.learner is None:
             raise ConfigurationError("forward: this transform has no learner to compute μ(o)")
-        relabel(
-            tensordict,
-            self.learner,
-            update=False,
-            reward_key=("next", *_key(self.reward_key)),
-            done_key=("next", *_key(self.done_key)),
-        )
+        reward_key = ("next", *_key(self.reward_key))
+        done_key = ("next", *_key(self.done_key))
+        if getattr(self.learner, "per_step", False):
+            # rewards only: a sample's steps need not be episodes (no carry, no warning)
+            _relabel_steps(
+                tensordict,
+                self.learner,
+                update=False,
+                policy_update=None,
+                reward_key=reward_key,
+                done_key=done_key,
+                outcome_key=("next", OUTCOME_KEY),
+                return_key=("next", RETURN_KEY),
+                id_prefix=None,
+                step_key=("next", STEP_KEY),
+                step_count_key=("next", STEP_COUNT_KEY),
+                carry=None,
+                end_key=("next", END_KEY),
+                build_episodes=False,
+            )
+        else:
+            relabel(
+                tensordict, self.learner, update=False, reward_key=reward_key, done_key=done_key
+            )
         return tensordict
 
     def __repr__(self) -> str:
@@ -746,6 +862,7 @@ def relabel(
     step_key: NestedKey = ("next", STEP_KEY),
     step_count_key: NestedKey | None = ("next", STEP_COUNT_KEY),
     carry: dict[Any, np.ndarray] | None = None,
+    end_key: NestedKey | None = ("next", END_KEY),
 ) -> RelabelResult:
     """Trainer-side relabelling of a collected batch (in place).
 
@@ -754,6 +871,10 @@ def relabel(
             ``SyncDataCollector`` over one env, ``(n_envs, T)`` over a batched env),
             with ``done_key`` ``(*B, T, 1)`` bool and ``outcome_key`` ``(*B, T, d)``
             written by an :class:`ActiveRewardTransform` (outcome-only mode is fine).
+            A step model also reads flat ``(frames,)`` batches of several workers
+            (``MultiSyncCollector(cat_results=0)``) and ``split_trajs=True`` batches
+            (rows padded, ``("collector", "mask")`` False at the padding): where the
+            batch has ``("collector", "traj_ids")`` the steps are grouped by trajectory.
         learner: the trainer's :class:`~arl_wrappers.ActiveRewardLearner`.
         update: run ``learner.update(episodes, policy_update)`` once over the batch's
             finished episodes before computing μ (skipped when there are none).
@@ -775,7 +896,9 @@ def relabel(
             collector's trajectory id (``("collector", "traj_ids")``) where the batch
             has one, else by batch row (the same env in every batch). None: such
             episodes are rewarded per step but not handed to the learner (``partial``;
-            a warning says so).
+            a warning says so, as it does when ``carry`` lacks an episode's earlier steps).
+        end_key: the transform's :data:`END_KEY` (True where it saw an episode end);
+            a done step without it is refused. None or absent: not checked.
 
     Episodes that have not ended inside the batch get no reward here (their steps
     are 0); their end, and μ, falls into a later batch.
@@ -788,7 +911,11 @@ def relabel(
     ``partial``).
 
     Raises:
-        ConfigurationError: (naming ``carry``) ``carry`` is not None or a dict.
+        ConfigurationError: (naming ``carry``) ``carry`` is not None or a dict; a done
+            step the transform did not see end an episode (no outcome there: a
+            transform after it, such as ``StepCounter``, ended it); with a step model, a
+            batch row without trajectory ids whose step counts jump mid-episode (it is
+            not one env's timeline).
     """
     if getattr(learner, "per_step", False):
         return _relabel_steps(
@@ -804,9 +931,11 @@ def relabel(
             step_key=step_key,
             step_count_key=step_count_key,
             carry=carry,
+            end_key=end_key,
         )
     done = batch.get(_key(done_key))
     mask = done.reshape(*batch.batch_size, -1).any(-1)
+    _check_ends(batch, mask, end_key, done_key)
     outcomes = batch.get(_key(outcome_key))[mask].detach().cpu().double()
     returns = None
     if return_key is not None and _key(return_key) in batch.keys(True, True):
@@ -839,6 +968,24 @@ def relabel(
     return RelabelResult(episodes=episodes, queries=queries, rewards=rewards)
 
 
+def _check_ends(
+    batch: TensorDictBase, mask: torch.Tensor, end_key: NestedKey | None, done_key: NestedKey
+) -> None:
+    """Refuses done steps (``mask``, the batch's shape) the transform did not mark ended."""
+    if end_key is None or _key(end_key) not in batch.keys(True, True):
+        return
+    ended = batch.get(_key(end_key)).reshape(*batch.batch_size, -1).any(-1)
+    missed = int((mask & ~ended.to(mask.device)).sum())
+    if missed:
+        raise ConfigurationError(
+            f"batch: {missed} done step(s) ({done_key!r}) are episode ends the "
+            f"ActiveRewardTransform did not see ({end_key!r} is False there), so it wrote no "
+            "outcome for them: a transform after it ended those episodes. Put transforms "
+            "that end episodes, like StepCounter(max_steps), before ActiveRewardTransform in "
+            "the Compose (or pass relabel the transform's own done_key)"
+        )
+
+
 def _relabel_steps(
     batch: TensorDictBase,
     learner: ActiveRewardLearner,
@@ -853,8 +1000,14 @@ def _relabel_steps(
     step_key: NestedKey,
     step_count_key: NestedKey | None,
     carry: dict[Any, np.ndarray] | None,
+    end_key: NestedKey | None,
+    build_episodes: bool = True,
 ) -> RelabelResult:
-    """:func:`relabel` for a step-model learner: a reward at every step."""
+    """:func:`relabel` for a step-model learner: a reward at every step.
+
+    ``build_episodes=False`` (:meth:`ActiveRewardTransform.forward`, replay-buffer
+    samples): the rewards only, no episodes (and no warning about them).
+    """
     if carry is not None and not isinstance(carry, dict):
         raise ConfigurationError(
             f"carry: expected None or a dict kept across calls, got {type(carry).__name__}"
@@ -872,80 +1025,55 @@ def _relabel_steps(
     rows, horizon = math.prod(shape[:-1]), shape[-1]
     feats = batch.get(_key(step_key)).detach().cpu().double()
     p = int(feats.shape[-1])
-    feats = feats.reshape(rows, horizon, p)
-    mask = batch.get(_key(done_key)).reshape(*shape, -1).any(-1).cpu()
-    done = mask.reshape(rows, horizon)
-    outcomes = batch.get(_key(outcome_key)).detach().cpu().double()
-    outcomes = outcomes.reshape(rows, horizon, -1)
-    returns = None
-    if return_key is not None and _key(return_key) in keys:
-        returns = batch.get(_key(return_key)).detach().cpu().double().reshape(rows, horizon)
-    counts = None
-    if step_count_key is not None and _key(step_count_key) in keys:
-        counts = batch.get(_key(step_count_key)).detach().cpu().reshape(rows, horizon)
-    traj = None
-    if carry is not None and ("collector", "traj_ids") in keys:
-        traj = batch.get(("collector", "traj_ids")).detach().cpu().reshape(rows, horizon)
-
-    def slot(r: int, t: int) -> Any:  # carry's key of the episode at (r, t)
-        return ("traj", int(traj[r, t])) if traj is not None else ("row", r)
-
-    prefix = id_prefix if id_prefix is not None else f"trl-{uuid.uuid4().hex[:8]}"
-    positions = torch.nonzero(mask).tolist()  # row-major, as (row, t) below
-    episodes: list[Episode] = []
-    spans: list[tuple[int, int, int]] = []
-    earlier: list[np.ndarray] = []  # per episode: its steps from earlier batches
-    partial = 0
-    k = 0
-    for r in range(rows):
-        begin = 0
-        for t in torch.nonzero(done[r]).flatten().tolist():
-            start = t - int(counts[r, t]) + 1 if counts is not None else begin
-            head = np.zeros((0, p))
-            if begin == 0 and carry is not None:  # began in an earlier batch?
-                head = carry.pop(slot(r, 0), head)
-                if counts is None:
-                    start = -len(head)
-            begin = t + 1
-            if start > t or (start < 0 and len(head) != -start):
-                partial += 1
-                k += 1
-                continue
-            steps = feats[r, max(start, 0) : t + 1].numpy()
-            episodes.append(
-                Episode(
-                    outcome=outcomes[r, t].numpy(),
-                    episode_id=f"{prefix}-{k}",
-                    true_return=float(returns[r, t]) if returns is not None else None,
-                    info={"index": tuple(positions[k])},
-                    steps=np.concatenate([head, steps]) if start < 0 else steps,
-                )
-            )
-            spans.append((r, max(start, 0), t))
-            earlier.append(head if start < 0 else np.zeros((0, p)))
-            k += 1
-        if carry is not None and begin < horizon:  # an episode still running
-            head = carry.pop(slot(r, begin), np.zeros((0, p))) if begin == 0 else None
-            tail = feats[r, begin:].numpy()
-            carry[slot(r, begin)] = tail if head is None else np.concatenate([head, tail])
-    if partial and carry is None:
-        warnings.warn(
-            f"relabel: {partial} episode(s) began in an earlier batch and were not handed "
-            "to the learner; pass carry={} (one dict for every batch of the collector) to "
-            "hand them over whole",
-            stacklevel=3,
-        )
-    queries: list[Query] = []
-    if update and episodes:
-        queries = learner.update(episodes, policy_update=policy_update)
     flat = feats.reshape(rows * horizon, p)
+    mask = batch.get(_key(done_key)).reshape(*shape, -1).any(-1).cpu()
+    valid = None  # split_trajs=True batches: False at the padding
+    if ("collector", "mask") in keys:
+        valid = batch.get(("collector", "mask")).reshape(*shape, -1).all(-1).cpu().bool()
+        mask = mask & valid
+    _check_ends(batch, mask, end_key, done_key)
+    episodes: list[Episode] = []
+    spans: list[Any] = []
+    earlier: list[np.ndarray] = []
+    queries: list[Query] = []
+    partial = 0
+    if build_episodes:
+        episodes, spans, earlier, partial = _step_episodes(
+            batch,
+            flat,
+            mask,
+            valid,
+            carry,
+            outcome_key=outcome_key,
+            return_key=return_key,
+            step_count_key=step_count_key,
+            id_prefix=id_prefix,
+        )
+        if partial and carry is None:
+            warnings.warn(
+                f"relabel: {partial} episode(s) began in an earlier batch and were not "
+                "handed to the learner; pass carry={} (one dict for every batch of the "
+                "collector) to hand them over whole",
+                stacklevel=3,
+            )
+        elif partial:
+            warnings.warn(
+                f"relabel: {partial} episode(s) ending in this batch were not handed to the "
+                "learner: their earlier steps are not in carry (carry began mid-episode, a "
+                "batch was skipped, or the steps are not one trajectory's)",
+                stacklevel=3,
+            )
+        if update and episodes:
+            queries = learner.update(episodes, policy_update=policy_update)
+    done = mask.reshape(rows, horizon)
     step_r = torch.as_tensor(
         np.asarray(learner.step_reward(flat.numpy()), dtype=np.float64)
     ).reshape(rows, horizon)
     step_r[done] += float(learner.model.episode_offset)
-    rewards = torch.tensor(
-        [float(step_r[r, s : t + 1].sum()) for r, s, t in spans], dtype=torch.float64
-    )
+    if valid is not None:
+        step_r[~valid.reshape(rows, horizon)] = 0.0
+    flat_r = step_r.reshape(rows * horizon)
+    rewards = torch.tensor([float(flat_r[sel].sum()) for sel in spans], dtype=torch.float64)
     for j, head in enumerate(earlier):  # the steps of earlier batches, as now rewarded
         if len(head):
             rewards[j] += float(np.sum(learner.step_reward(head)))
@@ -960,3 +1088,131 @@ def _relabel_steps(
         step_rewards=written,
         partial=partial,
     )
+
+
+def _step_episodes(
+    batch: TensorDictBase,
+    flat: torch.Tensor,
+    mask: torch.Tensor,
+    valid: torch.Tensor | None,
+    carry: dict[Any, np.ndarray] | None,
+    *,
+    outcome_key: NestedKey,
+    return_key: NestedKey | None,
+    step_count_key: NestedKey | None,
+    id_prefix: str | None,
+) -> tuple[list[Episode], list[Any], list[np.ndarray], int]:
+    """The episodes ending in a step-model batch, each with exactly its own steps.
+
+    The batch's N steps (``flat`` ``(N, p)`` float64, row-major) are grouped by
+    trajectory — by ``("collector", "traj_ids")`` where the batch has them (a flat batch
+    of several workers, ``split_trajs`` rows), else by row — with the padding (``valid``
+    False) left out, each group in row-major (= time) order. An episode is the run of
+    its group's steps up to a done step (``mask``, the batch's shape) from the previous
+    done step, the group's first step or (with step counts) a break in the counts; one
+    from its group's first step is completed from ``carry`` when the counts say so.
+
+    Returns:
+        the episodes (in row-major order of their done steps); per episode the index
+        of its steps into ``flat`` (a slice where contiguous) and its steps from earlier
+        batches ``(h, p)``; the number of episodes dropped as partial.
+
+    Raises:
+        ConfigurationError: (naming ``batch``) without trajectory ids, a row whose step
+            counts jump mid-episode.
+    """
+    keys = batch.keys(True, True)
+    shape = tuple(batch.batch_size)
+    n_steps, p = int(flat.shape[0]), int(flat.shape[1])
+    feats = flat.numpy()
+    done_f = mask.reshape(n_steps).numpy()
+    ok = valid.reshape(n_steps).numpy() if valid is not None else np.ones(n_steps, dtype=bool)
+    idx = np.flatnonzero(ok)
+    if ("collector", "traj_ids") in keys:
+        kind = "traj"
+        tid = batch.get(("collector", "traj_ids")).detach().cpu().reshape(n_steps).numpy()[idx]
+        order = np.argsort(tid, kind="stable")
+        seq, group = idx[order], tid[order]
+    else:
+        kind = "row"
+        seq, group = idx, idx // shape[-1]
+    m = len(seq)
+    first = np.ones(m, dtype=bool)  # a group's first step
+    first[1:] = group[1:] != group[:-1]
+    d = done_f[seq]
+    cut = first.copy()  # a run of steps (an episode's) starts here
+    cut[1:] |= d[:-1]
+    cnt = None
+    if step_count_key is not None and _key(step_count_key) in keys:
+        cnt = batch.get(_key(step_count_key)).detach().cpu().reshape(n_steps).numpy()[seq]
+        jump = np.zeros(m, dtype=bool)
+        jump[1:] = (cnt[1:] != cnt[:-1] + 1) & ~cut[1:]
+        bad = np.flatnonzero(jump & (cnt != 1))
+        if kind == "row" and len(bad):
+            at = np.unravel_index(int(seq[bad[0]]), shape)
+            raise ConfigurationError(
+                f"batch: the step counts of row {tuple(int(i) for i in at[:-1])} jump from "
+                f"{int(cnt[bad[0] - 1])} to {int(cnt[bad[0]])} at step {int(at[-1])} without "
+                "an episode end: the row is not one env's timeline (e.g. a flat batch of "
+                "several workers, MultiSyncCollector(cat_results=0)); keep the collector's "
+                "('collector', 'traj_ids') in the batch (relabel then groups the steps by "
+                "trajectory), or relabel each env's steps as one row"
+            )
+        cut |= jump
+    run_start = np.maximum.accumulate(np.where(cut, np.arange(m), 0)) if m else cut
+    where = np.empty(n_steps, dtype=np.int64)  # flat index -> position in seq
+    where[seq] = np.arange(m)
+
+    def steps_of(a: int, b: int) -> tuple[Any, np.ndarray]:
+        """seq[a : b + 1]: its index into ``flat`` and its steps ``(b - a + 1, p)``."""
+        lo, hi = int(seq[a]), int(seq[b])
+        if hi - lo == b - a:  # contiguous in the batch
+            return slice(lo, hi + 1), feats[lo : hi + 1]
+        sel = seq[a : b + 1]
+        return torch.from_numpy(sel), feats[sel]
+
+    outcomes = batch.get(_key(outcome_key)).detach().cpu().double().reshape(n_steps, -1)
+    returns = None
+    if return_key is not None and _key(return_key) in keys:
+        returns = batch.get(_key(return_key)).detach().cpu().double().reshape(n_steps)
+    prefix = id_prefix if id_prefix is not None else f"trl-{uuid.uuid4().hex[:8]}"
+    episodes: list[Episode] = []
+    spans: list[Any] = []
+    earlier: list[np.ndarray] = []
+    partial = 0
+    for k, f in enumerate(np.flatnonzero(done_f).tolist()):  # row-major
+        j = int(where[f])
+        a = int(run_start[j])
+        length = j - a + 1
+        head = np.zeros((0, p))
+        if first[a] and carry is not None:  # began in an earlier batch?
+            head = carry.pop((kind, int(group[j])), head)
+        if cnt is not None:
+            c = int(cnt[j])
+            if c == length:
+                head = np.zeros((0, p))
+            elif not (first[a] and len(head) and c == len(head) + length):
+                partial += 1
+                continue
+        sel, steps = steps_of(a, j)
+        episodes.append(
+            Episode(
+                outcome=outcomes[f].numpy(),
+                episode_id=f"{prefix}-{k}",
+                true_return=float(returns[f]) if returns is not None else None,
+                info={"index": tuple(int(i) for i in np.unravel_index(f, shape))},
+                steps=np.concatenate([head, steps]) if len(head) else steps,
+            )
+        )
+        spans.append(sel)
+        earlier.append(head)
+    if carry is not None and m:  # the episodes still running at the batch's end
+        for e in np.flatnonzero(np.append(first[1:], True)).tolist():  # each group's last
+            if d[e]:
+                continue
+            a = int(run_start[e])
+            tail = steps_of(a, e)[1]
+            slot = (kind, int(group[e]))
+            head = carry.pop(slot, None) if first[a] else None
+            carry[slot] = tail if head is None else np.concatenate([head, tail])
+    return episodes, spans, earlier, partial
