@@ -72,7 +72,11 @@ class _Pool:
         that a :func:`run_blocks` inside it runs its blocks inline, as on a worker,
         instead of waiting for this lock, which this call holds until its workers are
         done; it is not made a worker otherwise (:func:`in_worker` stays False, its
-        torch thread count is left as it is)."""
+        torch thread count is left as it is).
+
+        The workers run ``job`` in the calling thread's inference mode (a thread-local
+        setting): inside ``torch.inference_mode()`` the caller's outputs are inference
+        tensors, which a worker outside it could not write."""
         if self._pid != os.getpid():
             self._reset()
         with self._lock:  # one call at a time: the workers are shared
@@ -81,8 +85,9 @@ class _Pool:
                 threading.Thread(target=_serve, args=(tasks,), daemon=True).start()
                 self._tasks.append(tasks)
             done: queue.SimpleQueue = queue.SimpleQueue()
+            inference = torch.is_inference_mode_enabled()
             for tasks in self._tasks[: n - 1]:
-                tasks.put((job, done))
+                tasks.put((job, done, inference))
             errors: list[BaseException | None] = []
             try:
                 if meanwhile is not None:
@@ -100,20 +105,52 @@ def thread_scratch() -> dict[str, Any]:
     """The calling thread's own scratch dict, kept between calls: buffers there keep
     their pages (a fresh large tensor costs a page fault per 4 KiB on first touch). A
     worker's blocks get its dict; on any other thread, what it keeps under a key is
-    overwritten by its next use of that key."""
+    overwritten by its next use of that key. Outside ``torch.inference_mode()`` the
+    entries made inside it are dropped first (see :func:`_forget_inference`)."""
     scratch = getattr(_LOCAL, "scratch", None)
     if scratch is None:
         scratch = _LOCAL.scratch = {}
+    _forget_inference(scratch)
     return scratch
+
+
+def _holds_inference(value: Any) -> bool:
+    """Whether a scratch entry (a tensor, or a list/tuple of them) has an inference tensor."""
+    if isinstance(value, torch.Tensor):
+        return value.is_inference()
+    if isinstance(value, list | tuple):
+        return any(_holds_inference(v) for v in value)
+    return False
+
+
+def _forget_inference(scratch: dict[str, Any]) -> None:
+    """Before the calling thread uses its kept scratch dict: inside inference mode, note
+    that it may get inference tensors (buffers made there); outside, after such a use,
+    forget the entries holding them (they cannot be written in place outside inference
+    mode, so they are made anew at their next use)."""
+    if torch.is_inference_mode_enabled():
+        _LOCAL.inference_scratch = True
+    elif getattr(_LOCAL, "inference_scratch", False):
+        _LOCAL.inference_scratch = False
+        for key in [k for k, v in scratch.items() if _holds_inference(v)]:
+            del scratch[key]
 
 
 def scratch_tensor(
     scratch: dict[str, Any], key: str, numel: int, dtype: torch.dtype, device: torch.device
 ) -> torch.Tensor:
     """A 1-D buffer of at least ``numel`` elements kept in ``scratch[key]`` (made anew
-    where it is missing, too small, or of another dtype or device)."""
+    where it is missing, too small, or of another dtype or device, and where it was made
+    inside ``torch.inference_mode()`` and is now asked for outside it: an inference
+    tensor cannot be written there; one made outside serves inside too)."""
     buf = scratch.get(key)
-    if buf is None or buf.numel() < numel or buf.dtype != dtype or buf.device != device:
+    if (
+        buf is None
+        or buf.numel() < numel
+        or buf.dtype != dtype
+        or buf.device != device
+        or (buf.is_inference() and not torch.is_inference_mode_enabled())
+    ):
         buf = scratch[key] = torch.empty(numel, dtype=dtype, device=device)
     return buf
 
@@ -152,9 +189,15 @@ def _serve(tasks: queue.SimpleQueue) -> None:
     _LOCAL.worker = True
     scratch = thread_scratch()
     while True:
-        job, done = tasks.get()
+        job, done, inference = tasks.get()
         try:
-            job(scratch)
+            if inference:  # the caller's mode (a thread-local setting)
+                with torch.inference_mode():
+                    _forget_inference(scratch)
+                    job(scratch)
+            else:
+                _forget_inference(scratch)
+                job(scratch)
         except BaseException as exc:  # noqa: BLE001 - re-raised on the caller's thread
             done.put(exc)
         else:

@@ -76,16 +76,38 @@ def _check_kind(value: Any, name: str) -> None:
     raise ValueRangeError(f"{name}: expected numbers, got an array of dtype {arr.dtype}")
 
 
+#: the floating tensor dtypes NumPy holds (others, e.g. bfloat16, go through float64)
+_NUMPY_FLOATS = (torch.float16, torch.float32, torch.float64)
+
+
+def _tensor_numpy(value: torch.Tensor) -> np.ndarray:
+    """A tensor's values as a CPU NumPy array (detached); floating dtypes NumPy has no
+    type for (bfloat16, float8) are cast to float64 first, exactly."""
+    value = value.detach()
+    if value.is_floating_point() and value.dtype not in _NUMPY_FLOATS:
+        value = value.to(torch.float64)
+    return value.cpu().numpy()
+
+
 def _to_numpy(value: Any, name: str) -> np.ndarray:
+    """``value`` as a float64 array (kinds checked, see :func:`_check_kind`).
+
+    A floating tensor of a dtype NumPy has no type for (bfloat16, float8) is read
+    exactly as float64. The array may be the caller's own float64 array, but never a
+    read-only one (``np.frombuffer``, a ``mode="r"`` memmap, ``flags.writeable=False``):
+    that is copied, as torch would warn about wrapping it.
+    """
     if isinstance(value, torch.Tensor):
         if value.is_complex():
             raise ValueRangeError(f"{name}: expected real numbers, got a {value.dtype} tensor")
-        value = value.detach().cpu().numpy()
+        value = _tensor_numpy(value)
     _check_kind(value, name)
     try:
         arr = np.asarray(value, dtype=np.float64)
     except (TypeError, ValueError, OverflowError) as exc:
         raise ValueRangeError(f"{name}: expected numbers, got {type(value).__name__}") from exc
+    if not arr.flags.writeable:
+        arr = arr.copy()
     return arr
 
 

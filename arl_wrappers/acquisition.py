@@ -365,7 +365,8 @@ class Hedge(_NoiseThresholded):
             ``(name, keyword arguments)`` pairs for :func:`make_acquisition`.
         eta: η > 0, the softmax temperature.
         threshold: λ of the query rule.
-        seed: seed of the member draws.
+        seed: seed of the member draws (None: 0, as for :class:`Random` and EPD's
+            ``"mc"`` draws, so that a run repeats).
         update: whose gain grows after a query — ``"all"``: every member's, by the
             mean at its own nominee (Hoffman et al.'s GP-Hedge); ``"selected"``: only
             the picked member's (the paper's Section 5.4: g^j += μ(o^j), the others
@@ -388,7 +389,8 @@ class Hedge(_NoiseThresholded):
         self.portfolio = members
         self.eta = check_positive(eta, "eta")
         self.gains = np.zeros(len(members))
-        self._rng = np.random.default_rng(_check_seed(seed))
+        seed = _check_seed(seed)
+        self._rng = np.random.default_rng(0 if seed is None else seed)
         self._nominees: torch.Tensor | None = None
         self.last_choice: int | None = None
 

@@ -657,21 +657,23 @@ class Answers:
 
     # -------------------------------------------------------- save/load
     def _answers_state(self) -> dict[str, Any] | None:
+        """The ``answers`` entry of :meth:`state_dict` (CPU copies, never the model's
+        own tensors), or None with no raters and no comparisons."""
         if not self._rater_list and self._ca is None:
             return None
         return {
             "raters": list(self._rater_list),
-            "rating_raters": self._r.cpu(),
+            "rating_raters": _cpu_copy(self._r),
             "comp_a": None if self._ca is None else self._pack(self._ca),
             "comp_b": None if self._cb is None else self._pack(self._cb),
-            "labels": self._cl.cpu(),
-            "comp_raters": self._cr.cpu(),
-            **{f"rater_{k}": v.cpu() for k, v in self._rp.items()},
-            "frozen": None if self._frozen is None else [t.cpu() for t in self._frozen],
+            "labels": _cpu_copy(self._cl),
+            "comp_raters": _cpu_copy(self._cr),
+            **{f"rater_{k}": _cpu_copy(v) for k, v in self._rp.items()},
+            "frozen": None if self._frozen is None else [_cpu_copy(t) for t in self._frozen],
         }
 
     def _pack(self, x: Any) -> dict[str, Any]:
-        return {"features": x.cpu()}
+        return {"features": _cpu_copy(x)}
 
     def _unpack(self, packed: Mapping[str, Any]) -> Any:
         return torch.as_tensor(packed["features"]).to(dtype=self.dtype, device=self.device)
@@ -747,6 +749,12 @@ def check_bounds(values: Any, what: str, low: float | None, high: float | None, 
         want = f"in [{low:g}, {high:g}]"
     got = largest if lo_ok else smallest
     raise ValueRangeError(f"{what} expected values {want} ({why}), got {got:g}")
+
+
+def _cpu_copy(t: torch.Tensor) -> torch.Tensor:
+    """A detached CPU copy of ``t`` for a state: never ``t`` itself (``.cpu()`` of a CPU
+    tensor is the same tensor, so editing the state would edit the model)."""
+    return t.detach().to("cpu", copy=True)
 
 
 def check_answers_state(
@@ -918,4 +926,13 @@ def check_answers_state(
             raise ValueRangeError(
                 f"state: answers frozen noises expected values > 0, got {float(frozen[1].min()):g}"
             )
-    return dict(state)
+    out = dict(state)  # tensors copied: the model restored from it never holds the caller's
+    rater_keys = ("rater_noise", "rater_offset", "rater_scale", "rater_cnoise")
+    for key in ("rating_raters", "labels", "comp_raters", *rater_keys):
+        out[key] = _cpu_copy(state[key])
+    for key in ("comp_a", "comp_b"):
+        if state[key] is not None:
+            out[key] = {k: _cpu_copy(v) for k, v in state[key].items()}
+    if frozen is not None:
+        out["frozen"] = [_cpu_copy(t) for t in frozen]
+    return out

@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import copy
 import math
 import warnings
+from collections import OrderedDict
 from typing import Any
 
 import gpytorch
@@ -11,6 +13,7 @@ import numpy as np
 import torch
 
 from arl_wrappers.errors import NotFittedError, ValueRangeError
+from arl_wrappers.step_batch import StepBatch
 
 __all__ = ["DegenerateRatingsWarning", "Fitting", "NumericalWarning", "robust_cholesky"]
 
@@ -49,13 +52,35 @@ class Fitting:
         at defaults (see :meth:`_fit_degenerate`) and a :class:`DegenerateRatingsWarning`
         is issued, so the posterior keeps honest uncertainty away from the data.
 
+        The fit computes gradients whatever the caller's mode: inside
+        ``torch.no_grad()`` or ``torch.inference_mode()`` (e.g. an RL loop's rollout)
+        it gives the same result as outside, also with answers added in inference mode.
+        A fit that raises (every restart failed, an interrupt) leaves the model as it
+        was before the call: data, transforms, hyper-parameters and raters' parameters.
+
         Raises:
-            NotFittedError: with no ratings.
+            NotFittedError: with no ratings, or when every L-BFGS restart failed.
         """
+        with torch.inference_mode(False), torch.enable_grad():
+            before = _ModelState(self)
+            try:
+                _leave_inference(self)
+                self._prepare_fit()
+                if self._general():
+                    return self._fit_general()
+                return self._fit_ratings()
+            except BaseException:
+                before.restore()
+                raise
+
+    def _prepare_fit(self) -> None:
+        """What a subclass does before the fit proper (inside :meth:`fit`'s grad mode;
+        what it changes is undone when the fit raises). Nothing here."""
+
+    def _fit_ratings(self) -> dict[str, Any]:
+        """:meth:`fit` with ratings of one rater only (the GPyTorch ML-II/MAP fit)."""
         from botorch.optim.fit import fit_gpytorch_mll_scipy
 
-        if self._general():
-            return self._fit_general()
         if self.n_ratings == 0:
             raise NotFittedError("fit: the model has no ratings; add(outcomes, ratings) first")
         self._refresh_transforms()
@@ -157,7 +182,7 @@ class Fitting:
             "certainty everywhere, so default hyper-parameters are kept "
             f"(outputscale {self.outputscale:.3g}, noise {self.noise:.3g} rating units²)",
             DegenerateRatingsWarning,
-            stacklevel=3,
+            stacklevel=4,  # the caller of fit (fit -> _fit_ratings -> here)
         )
         out = {k: v for k, v in self._raw_hyperparameters().items()}
         out["mll"] = value
@@ -194,6 +219,97 @@ class Fitting:
 
     def _load_state(self, state: dict[str, torch.Tensor]) -> None:
         self._set_internal(state["lengthscale"], float(state["outputscale"]), float(state["noise"]))
+
+
+def _model_modules(model: Any) -> list[torch.nn.Module]:
+    """The torch modules a model holds (its GP, likelihood and their submodules), once each."""
+    seen: dict[int, torch.nn.Module] = {}
+    for value in vars(model).values():
+        if isinstance(value, torch.nn.Module):
+            for module in value.modules():
+                seen.setdefault(id(module), module)
+    return list(seen.values())
+
+
+class _ModelState:
+    """What :meth:`Fitting.fit` may change in a model, kept to put back when it raises.
+
+    The model's and its modules' attributes by reference (a fit replaces tensors, the
+    raters' parameters, caches and transforms rather than editing them) and copies of
+    the values of the modules' parameters and buffers (the optimisers edit those in
+    place). Taking it copies only the hyper-parameters; it changes nothing.
+    """
+
+    def __init__(self, model: Any) -> None:
+        self._model = model
+        self._attrs = dict(vars(model))
+        self._modules = [(m, dict(vars(m))) for m in _model_modules(model)]
+        self._values = [
+            (t, t.detach().clone())
+            for m in self._modules
+            for t in (*m[0]._parameters.values(), *m[0]._buffers.values())
+            if t is not None and not t.is_inference()  # an inference tensor is never edited
+        ]
+
+    def restore(self) -> None:
+        """Put the model back as it was when this was taken."""
+        for obj, attrs in [(self._model, self._attrs), *self._modules]:
+            held = vars(obj)
+            for key in [k for k in held if k not in attrs]:
+                del held[key]
+            held.update(attrs)
+        with torch.no_grad():
+            for tensor, value in self._values:
+                tensor.copy_(value)
+
+
+def _normal(value: Any) -> Any:
+    """``value`` with each inference tensor in it replaced by a normal copy.
+
+    Tensors made inside ``torch.inference_mode()`` (answers added there, a model built
+    there) cannot take part in autograd. Walks tuples, lists, dicts and
+    :class:`StepBatch`; returns ``value`` itself where it holds no inference tensor
+    (always on the usual path) and new containers otherwise, never editing one. Call
+    it outside inference mode (the copies would be inference tensors again).
+    """
+    if isinstance(value, torch.Tensor):
+        if not value.is_inference():
+            return value
+        out = value.detach().clone()
+        if isinstance(value, torch.nn.Parameter):
+            return torch.nn.Parameter(out, requires_grad=value.requires_grad)
+        return out
+    if type(value) in (tuple, list):
+        items = [_normal(v) for v in value]
+        if all(a is b for a, b in zip(items, value, strict=True)):
+            return value
+        return type(value)(items)
+    if type(value) in (dict, OrderedDict):
+        entries = {k: _normal(v) for k, v in value.items()}
+        if all(entries[k] is v for k, v in value.items()):
+            return value
+        return type(value)(entries)
+    if isinstance(value, StepBatch):
+        attrs = {k: _normal(v) for k, v in vars(value).items()}
+        if all(attrs[k] is v for k, v in vars(value).items()):
+            return value
+        out = copy.copy(value)
+        vars(out).update(attrs)
+        return out
+    return value
+
+
+def _leave_inference(model: Any) -> None:
+    """Replace the inference tensors a model holds (in its attributes, and in its
+    modules' parameters, buffers and attributes) by normal copies (see :func:`_normal`)."""
+    for obj in [model, *_model_modules(model)]:
+        held = vars(obj)
+        for key, value in list(held.items()):
+            if isinstance(value, torch.nn.Module):
+                continue
+            new = _normal(value)
+            if new is not value:
+                held[key] = new
 
 
 def robust_cholesky(k: torch.Tensor, max_tries: int = 8) -> torch.Tensor:

@@ -96,10 +96,13 @@ def _state_array(
     low: float | None = None,
     low_strict: bool = False,
 ) -> torch.Tensor:
-    """``state[key]`` as a float64 CPU tensor of ``shape`` with checked values."""
+    """``state[key]`` as a float64 CPU tensor of ``shape`` with checked values (a copy:
+    the model restored from it never holds the caller's tensor)."""
     value = state[key]
     if not isinstance(value, torch.Tensor | np.ndarray):
         raise StoreError(f"state: {key} expected a tensor, got {type(value).__name__}")
+    if isinstance(value, np.ndarray) and not value.flags.writeable:
+        value = value.copy()  # (torch warns about wrapping read-only memory)
     try:
         t = torch.as_tensor(value)
     except (TypeError, ValueError, RuntimeError) as exc:
@@ -108,7 +111,7 @@ def _state_array(
         raise StoreError(f"state: {key} expected a real-valued tensor, got dtype {t.dtype}")
     if tuple(t.shape) != shape:
         raise ShapeError(f"state: {key} expected shape {shape}, got {tuple(t.shape)}")
-    t = t.detach().to(device="cpu", dtype=torch.float64)
+    t = t.detach().to(device="cpu", dtype=torch.float64, copy=True)
     if not bool(torch.isfinite(t).all()):
         raise ValueRangeError(f"state: {key} expected finite values, got NaN/inf entries")
     if max_abs is not None:

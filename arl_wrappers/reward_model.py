@@ -29,7 +29,7 @@ from arl_wrappers._validation import (
     check_positive,
     is_int,
 )
-from arl_wrappers.answers import Answers, _rater_names
+from arl_wrappers.answers import Answers, _cpu_copy, _rater_names
 from arl_wrappers.errors import (
     ARLError,
     ConfigurationError,
@@ -291,7 +291,7 @@ class GPPosterior:
         scratch: dict[str, Any] | None = None,
     ) -> None:
         self._model = model
-        self.outcomes = outcomes
+        self.outcomes = outcomes.clone()  # the caller's own array/tensor stays theirs
         self._z = model._scale_x(outcomes)
         self.mean, self.variance, self._v = model._latent_moments(
             self._z,
@@ -1010,18 +1010,20 @@ class GPRewardModel(Scaling, Fitting, Answers):
 
     # ------------------------------------------------------------ save/load
     def state_dict(self) -> dict[str, Any]:
-        """Everything needed to rebuild the model (tensors on CPU, plain types)."""
+        """Everything needed to rebuild the model (tensors on CPU, plain types).
+
+        The tensors are copies: editing them leaves the model as it is."""
         ls, os_, noise = self._internal()
         state: dict[str, Any] = {
             "format_version": _FORMAT_VERSION,
             "config": self._config(),
             "train_x": self._train_x_state(),
-            "train_y": self._y.cpu(),
+            "train_y": _cpu_copy(self._y),
             "stats_count": self._stats.count,
-            "stats_mean": torch.as_tensor(self._stats.mean),
-            "stats_m2": torch.as_tensor(self._stats.m2),
-            "x_shift": self._x_shift.cpu(),
-            "x_scale": self._x_scale.cpu(),
+            "stats_mean": torch.tensor(self._stats.mean),
+            "stats_m2": torch.tensor(self._stats.m2),
+            "x_shift": _cpu_copy(self._x_shift),
+            "x_scale": _cpu_copy(self._x_scale),
             "y_mean": self._y_mean,
             "y_std": self._y_std,
             "fitted": self._fitted,
@@ -1077,8 +1079,8 @@ class GPRewardModel(Scaling, Fitting, Answers):
                 raise StoreError(f"state: config {key} is {value!r}, the model's is {own!r}")
 
     def _train_x_state(self) -> torch.Tensor:
-        """The rated inputs as one CPU tensor of the state (the outcomes here)."""
-        return self._x.cpu()
+        """The rated inputs as one CPU tensor of the state (the outcomes here), a copy."""
+        return _cpu_copy(self._x)
 
     def load_state_dict(self, state: Mapping[str, Any]) -> None:
         """Restore from :meth:`state_dict` of a model of this configuration.

@@ -17,7 +17,14 @@ import gpytorch
 import numpy as np
 import torch
 
-from arl_wrappers._validation import _to_numpy, check_int, check_max_abs, is_int
+from arl_wrappers._validation import (
+    _tensor_numpy,
+    _to_numpy,
+    check_int,
+    check_max_abs,
+    is_int,
+)
+from arl_wrappers.answers import _cpu_copy
 from arl_wrappers.errors import (
     ConfigurationError,
     NotFittedError,
@@ -439,9 +446,7 @@ class StepRewardModel(GPRewardModel):
                 )
             return self._weighted(StepBatch(feats, lengths))
         if isinstance(outcomes, torch.Tensor | np.ndarray) and outcomes.ndim in (2, 3):
-            arr = (
-                outcomes.detach().cpu().numpy() if isinstance(outcomes, torch.Tensor) else outcomes
-            )
+            arr = _tensor_numpy(outcomes) if isinstance(outcomes, torch.Tensor) else outcomes
             episodes = [arr] if arr.ndim == 2 else list(arr)
         elif isinstance(outcomes, list | tuple):
             episodes = list(outcomes)
@@ -506,7 +511,7 @@ class StepRewardModel(GPRewardModel):
         return StepBatch(arr, torch.ones(n, dtype=torch.long, device=self.device))
 
     def _train_x_state(self) -> torch.Tensor:
-        return self._x.features.cpu()
+        return _cpu_copy(self._x.features)
 
     # ------------------------------------------------ comparisons (Answers)
     def _empty_inputs(self) -> StepBatch:
@@ -548,7 +553,7 @@ class StepRewardModel(GPRewardModel):
         return self._gp.covar_module(idx, idx).to_dense()
 
     def _pack(self, x: StepBatch) -> dict[str, Any]:
-        return {"features": x.features.cpu(), "lengths": x.lengths.cpu()}
+        return {"features": _cpu_copy(x.features), "lengths": _cpu_copy(x.lengths)}
 
     def _unpack(self, packed: Mapping[str, Any]) -> StepBatch:
         kw = {"dtype": self.dtype, "device": self.device}
@@ -786,13 +791,19 @@ class StepRewardModel(GPRewardModel):
 
         Chooses the construction first (exact, or new inducing points when the rated
         steps exceed ``n_inducing`` with ``method="auto"``); both stay frozen until the
-        next fit, as the transforms do.
+        next fit, as the transforms do. As GPRewardModel's, it computes gradients inside
+        ``torch.no_grad()`` / ``torch.inference_mode()`` too, and a fit that raises
+        leaves the model as it was (the construction included).
         """
+        return super().fit()
+
+    def _prepare_fit(self) -> None:
+        """Refresh the transforms and choose the construction (inside :meth:`fit`'s
+        grad mode, undone when the fit raises)."""
         if self.n_ratings == 0 and self.n_comparisons == 0:
             raise NotFittedError("fit: the model has no ratings; add(outcomes, ratings) first")
         self._refresh_transforms()
         self._inducing = self._choose_inducing() if self._use_inducing() else None
-        return super().fit()
 
     def _fit_inputs(self) -> torch.Tensor:
         kern = self._gp.covar_module.base_kernel
@@ -927,9 +938,9 @@ class StepRewardModel(GPRewardModel):
             "method": self.method,
             "n_inducing": self.n_inducing,
             "fit_steps": self.fit_steps,
-            "lengths": self._x.lengths.cpu(),
-            "inducing": None if self._inducing is None else self._inducing.cpu(),
-            "reservoir": torch.as_tensor(self._reservoir),
+            "lengths": _cpu_copy(self._x.lengths),
+            "inducing": None if self._inducing is None else _cpu_copy(self._inducing),
+            "reservoir": torch.tensor(self._reservoir),
             "reservoir_seen": self._reservoir_seen,
         }
         return state
@@ -1021,6 +1032,7 @@ def _validate_step_state(state: Any, step_dim: int | None) -> dict[str, Any]:
         raise StoreError("state: step lengths expected a 1-D integer tensor")
     if bool((lengths < 1).any()):
         raise ValueRangeError("state: step lengths expected values >= 1")
+    step["lengths"] = _cpu_copy(lengths)  # the model restored from it never holds the caller's
     rest = {k: v for k, v in state.items() if k != "step"}
     x = rest.get("train_x")
     y = rest.get("train_y")
