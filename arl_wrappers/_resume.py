@@ -8,24 +8,37 @@ own run (whose answers a fresh run adds as it asks them) — so the reference ra
 model changes: unknown runs, answers of another outcome length (or, for a step model,
 without step features) and answers the model already holds raise
 :class:`~arl_wrappers.errors.ConfigurationError` and leave the model as it was.
+
+The progress record also holds the *query state* of the learner's acquisition, pair
+acquisition and oracle (their ``state()``: random generators, Hedge's gains, a panel's
+turn), under the keys ``acquisition/...``, ``pair_acquisition/...`` and ``oracle/...``
+(:func:`query_state`); the model's own keys have no ``/``. :func:`load_runs` restores
+it (:func:`restore_query_state`). The ``state`` / ``load_state`` methods are written
+with the helpers of :mod:`arl_wrappers._state`.
 """
 
 from __future__ import annotations
 
 import hashlib
 import logging
+import warnings
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from arl_wrappers.errors import ConfigurationError, ShapeError, ValueRangeError
+from arl_wrappers._state import nested_state, sub_state
+from arl_wrappers.errors import ARLError, ConfigurationError, ShapeError, ValueRangeError
 
 if TYPE_CHECKING:
     from arl_wrappers.learner import ActiveRewardLearner
     from arl_wrappers.store import ComparisonRecord, RatingRecord
 
-__all__ = ["digest", "load_runs"]
+__all__ = ["digest", "load_runs", "query_state", "restore_query_state"]
+
+#: the key (under a part's prefix) naming the class whose state it is
+_TYPE_KEY = "__type__"
 
 logger = logging.getLogger("arl_wrappers.learner")
 
@@ -45,8 +58,9 @@ class _RunAnswers:
     name: str
     ratings: list[RatingRecord] = field(default_factory=list)
     comparisons: list[ComparisonRecord] = field(default_factory=list)
-    #: the own run's progress record: (iterations begun, checked observation state)
-    progress: tuple[int, dict[str, np.ndarray]] | None = None
+    #: the own run's progress record: (iterations begun, checked observation state,
+    #: query state: the ``acquisition/...``, ``pair_acquisition/...``, ``oracle/...`` keys)
+    progress: tuple[int, dict[str, np.ndarray], dict[str, np.ndarray]] | None = None
 
 
 def load_runs(learner: ActiveRewardLearner, resume: bool, seed_runs: list[str]) -> None:
@@ -59,7 +73,10 @@ def load_runs(learner: ActiveRewardLearner, resume: bool, seed_runs: list[str]) 
     as each iteration ends), the model's observation statistics are replaced by the
     recorded ones (which include the seed runs' answers, as in the run that recorded
     them) and ``iteration`` is at least the iterations it finished; otherwise the
-    statistics are those of the loaded answers.
+    statistics are those of the loaded answers. The record's query state, where it
+    has one, is restored into the learner's acquisition, pair acquisition and oracle
+    (:func:`restore_query_state`: a part it does not fit keeps its fresh state, with a
+    ``RuntimeWarning``).
 
     Raises:
         ConfigurationError: (naming ``store``) there is no store; (``seed_ratings``)
@@ -112,9 +129,10 @@ def load_runs(learner: ActiveRewardLearner, resume: bool, seed_runs: list[str]) 
             if last is not None:
                 learner.iteration = max(learner.iteration, last + 1)
             if batch.progress is not None:
-                iterations, state = batch.progress
+                iterations, state, query = batch.progress
                 model.load_observation_state(state)
                 learner.iteration = max(learner.iteration, iterations)
+                restore_query_state(learner, batch.run, query)
     if loaded:
         model.fit()
         logger.info("loaded %d answers from %s (runs %s)", loaded, store.path, runs)
@@ -156,9 +174,11 @@ def _checked_run(learner: ActiveRewardLearner, run: str, resume: bool) -> _RunAn
 
 def _checked_progress(
     learner: ActiveRewardLearner, run: str
-) -> tuple[int, dict[str, np.ndarray]] | None:
-    """The own run's progress record with its state checked against the model, or
-    None (no record, or a model without observation state)."""
+) -> tuple[int, dict[str, np.ndarray], dict[str, np.ndarray]] | None:
+    """The own run's progress record — iterations, its model part (the keys without
+    ``/``) checked against the model, its query part (unchecked: see
+    :func:`restore_query_state`) — or None (no record, or a model without
+    observation state)."""
     store, model = learner.store, learner.model
     progress = getattr(store, "progress", None)
     check = getattr(model, "check_observation_state", None)
@@ -168,8 +188,10 @@ def _checked_progress(
     if record is None:
         return None
     iterations, state = record
+    observed = {key: value for key, value in state.items() if "/" not in key}
+    query = {key: value for key, value in state.items() if "/" in key}
     try:
-        return iterations, check(state)
+        return iterations, check(observed), query
     except (ShapeError, ValueRangeError) as exc:
         raise ConfigurationError(
             f"resume: the progress record of run {run!r} does not fit the model ({exc})"
@@ -276,3 +298,83 @@ def _last_iteration(ratings: list[RatingRecord], comparisons: list[ComparisonRec
     values += [c.metadata.get("iteration") for c in comparisons]
     its = [v for v in values if isinstance(v, int) and not isinstance(v, bool) and v >= 0]
     return max(its, default=None)
+
+
+# ------------------------------------------------------------------ query state
+
+
+def _query_parts(learner: ActiveRewardLearner) -> list[tuple[str, Any, type]]:
+    """``(key prefix, object, class whose state it is)`` of each part with a state."""
+    return [
+        ("acquisition", learner.acquisition, type(learner.acquisition)),
+        ("pair_acquisition", learner.pair_acquisition, type(learner.pair_acquisition)),
+        ("oracle", learner._oracle, type(learner.oracle)),
+    ]
+
+
+def _type_name(klass: type) -> str:
+    return f"{klass.__module__}.{klass.__qualname__}"
+
+
+def _text(name: str) -> np.ndarray:
+    return np.frombuffer(name.encode("utf-8"), dtype=np.uint8).copy()
+
+
+def query_state(learner: ActiveRewardLearner) -> dict[str, np.ndarray]:
+    """The learner's query state for its progress record: each part's ``state()``
+    under ``<part>/`` (a part with an empty state adds nothing), with the part's
+    class name (``<part>/__type__``, UTF-8 bytes). Read without drawing."""
+    out: dict[str, np.ndarray] = {}
+    for prefix, part, klass in _query_parts(learner):
+        state = nested_state(part, prefix)
+        if state:
+            out[f"{prefix}/{_TYPE_KEY}"] = _text(_type_name(klass))
+            out.update(state)
+    return out
+
+
+def restore_query_state(
+    learner: ActiveRewardLearner, run: str, state: Mapping[str, np.ndarray]
+) -> None:
+    """Restore the query state of a progress record (:func:`query_state`).
+
+    A record without query state (written by an older version) changes nothing. A
+    part whose recorded state does not fit it — another class, other keys, values
+    its ``load_state`` refuses — keeps its fresh state, with a ``RuntimeWarning``
+    naming ``resume`` (the answers and the model are restored all the same; the
+    questions may then differ from those of the run that never stopped). Keys of
+    other prefixes (a later version's) are ignored.
+    """
+    if not state:
+        logger.info("resume: run %r has no query state recorded (an older store)", run)
+        return
+    for prefix, part, klass in _query_parts(learner):
+        recorded = sub_state(state, prefix)
+        stored_type = recorded.pop(_TYPE_KEY, None)
+        get = getattr(part, "state", None)
+        fresh = dict(get()) if callable(get) else {}
+        if not recorded and not fresh:
+            continue
+        problem = None
+        if stored_type is None or not recorded:
+            problem = "no state of it"
+        elif np.asarray(stored_type).tobytes() != _text(_type_name(klass)).tobytes():
+            other = np.asarray(stored_type).astype(np.uint8).tobytes().decode("utf-8", "replace")
+            problem = f"the state of a {other}"
+        elif sorted(recorded) != sorted(fresh):
+            problem = f"the keys {sorted(recorded)}, not {sorted(fresh)}"
+        else:
+            try:
+                part.load_state(recorded)
+            except ARLError as exc:
+                part.load_state(fresh)  # each load_state checks before it changes a field
+                problem = str(exc)
+        if problem is not None:
+            warnings.warn(
+                f"resume: the progress record of run {run!r} holds {problem} for the "
+                f"{prefix} ({_type_name(klass)}); it keeps its fresh state (the answers "
+                "and the model are restored, but the questions may differ from those "
+                "of the run that never stopped)",
+                RuntimeWarning,
+                stacklevel=4,
+            )

@@ -7,7 +7,11 @@ An acquisition function is a small class with
 - ``wants_query(score, model, outcome) -> bool``: whether the learner should ask the
   oracle about the nominee (the argmax of the scores);
 - ``after_query(model)``: called after a rating was added to the model (GP-Hedge
-  updates its gains there; a no-op otherwise).
+  updates its gains there; a no-op otherwise);
+- ``state() -> dict[str, np.ndarray]`` and ``load_state(state)``: the running state
+  (random generators, GP-Hedge's gains) that the learner's progress record keeps, so
+  that a resumed run asks the questions the run that never stopped would have asked
+  (default: none, ``{}`` and a no-op).
 
 The classic functions (PI, EI, GP-UCB, LCB, GP-Hedge, Random) use the paper's noise
 threshold: query only if σ(o)/√β > λ, where σ²(o) = k(o,o) − kᵀK⁻¹k + β is the
@@ -35,6 +39,15 @@ import numpy as np
 import torch
 
 from arl_wrappers import _parallel
+from arl_wrappers._state import (
+    check_state_keys,
+    load_nested,
+    load_numpy_rng,
+    load_torch_generator,
+    nested_state,
+    numpy_rng_state,
+    torch_generator_state,
+)
 from arl_wrappers._validation import (
     MAX_SEED,
     check_flag,
@@ -42,7 +55,7 @@ from arl_wrappers._validation import (
     check_positive,
     check_probability,
 )
-from arl_wrappers.errors import ConfigurationError, ShapeError, ValueRangeError
+from arl_wrappers.errors import ARLError, ConfigurationError, ShapeError, ValueRangeError
 from arl_wrappers.policy_search.rank_one import RankOneSolver
 from arl_wrappers.policy_search.reps_update import REPSUpdate
 from arl_wrappers.policy_search.update import PolicyUpdate, PolicyUpdateLike, as_policy_update
@@ -176,6 +189,21 @@ class Acquisition:
 
     def after_query(self, model: GPRewardModel) -> None:  # noqa: B027 - optional hook
         """Called after a rating has been added to ``model``."""
+
+    def state(self) -> dict[str, np.ndarray]:
+        """The running state a resumed run needs to go on as this one: names
+        (identifiers, or identifiers joined by ``/`` for a nested part) to numeric
+        arrays, read without drawing from a generator. The learner keeps it in the
+        store's progress record (under ``acquisition/``). Default: ``{}``, nothing."""
+        return {}
+
+    def load_state(self, state: Mapping[str, np.ndarray]) -> None:  # noqa: B027 - optional hook
+        """Restore a :meth:`state` of an acquisition like this one (checked first:
+        a refused state changes nothing of this object). Default: nothing to do.
+
+        Raises:
+            ValueRangeError: (naming ``state``) keys or values that do not fit.
+        """
 
 
 class _NoiseThresholded(Acquisition):
@@ -348,6 +376,14 @@ class Random(_NoiseThresholded):
         n = len(model.as_outcomes(candidates, "candidates"))
         return torch.rand(n, generator=self._gen, dtype=torch.float64)
 
+    def state(self) -> dict[str, np.ndarray]:
+        """``{"gen": (n,) uint8}``: the generator's state."""
+        return {"gen": torch_generator_state(self._gen)}
+
+    def load_state(self, state: Mapping[str, np.ndarray]) -> None:
+        check_state_keys(state, ["gen"])
+        load_torch_generator(self._gen, state["gen"], "state['gen']")
+
     def __repr__(self) -> str:
         return f"Random(threshold={self.threshold})"
 
@@ -419,6 +455,39 @@ class Hedge(_NoiseThresholded):
             gain = picked
         self.gains = self.gains + gain
         self._nominees = None
+
+    def state(self) -> dict[str, np.ndarray]:
+        """``gains`` ``(J,)``, ``rng`` (the member draws' generator, ``(n,)`` uint8)
+        and each member's own state under ``member<j>/``."""
+        out = {"gains": self.gains.copy(), "rng": numpy_rng_state(self._rng)}
+        for j, member in enumerate(self.portfolio):
+            out.update(nested_state(member, f"member{j}"))
+        return out
+
+    def load_state(self, state: Mapping[str, np.ndarray]) -> None:
+        check_state_keys(state, self.state())
+        before = self.state()
+        try:
+            self._load_state(state)
+        except ARLError:  # a member refused its part: all as it was
+            self._load_state(before)
+            raise
+
+    def _load_state(self, state: Mapping[str, np.ndarray]) -> None:
+        gains = np.asarray(state["gains"])
+        if (
+            gains.shape != self.gains.shape
+            or gains.dtype.kind not in "iuf"
+            or not np.isfinite(gains).all()
+        ):
+            raise ValueRangeError(
+                f"state['gains']: expected {self.gains.shape} finite numbers, got "
+                f"{gains.dtype} {gains.shape}"
+            )
+        load_numpy_rng(self._rng, state["rng"], "state['rng']")
+        self.gains = gains.astype(np.float64)
+        for j, member in enumerate(self.portfolio):
+            load_nested(member, state, f"member{j}", "state")
 
     def __repr__(self) -> str:
         extra = "" if self.update == "all" else f", update={self.update!r}"
@@ -522,6 +591,18 @@ class EPD(Acquisition):
             gen = torch.Generator().manual_seed(0 if self.seed is None else int(self.seed))
         draws = torch.randn(self.n_samples, generator=gen, dtype=dtype)
         return draws.to(device)
+
+    def state(self) -> dict[str, np.ndarray]:
+        """``{"draws": (n,) uint8}`` (the ``"mc"`` generator) where the draws go on
+        from call to call (``fresh_draws``); else ``{}`` (re-seeded on every call)."""
+        if self.strategy == "mc" and self.fresh_draws:
+            return {"draws": torch_generator_state(self._draws)}
+        return {}
+
+    def load_state(self, state: Mapping[str, np.ndarray]) -> None:
+        check_state_keys(state, self.state())
+        if "draws" in state:
+            load_torch_generator(self._draws, state["draws"], "state['draws']")
 
     def _spread(self, latent_var: torch.Tensor, noise: float) -> torch.Tensor:
         """Per-candidate spread of the fantasised rating, ``(N_c,)``."""

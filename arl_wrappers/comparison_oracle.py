@@ -9,9 +9,12 @@ the Bradley-Terry teacher with a temperature.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from typing import Any
 
+import numpy as np
+
+from arl_wrappers._state import check_state_keys, load_numpy_rng, numpy_rng_state
 from arl_wrappers._validation import (
     check_finite_scalar,
     check_name,
@@ -184,6 +187,15 @@ class PreferenceTeacher(ComparisonOracle):
         if self.eps_mistake > 0 and self.rng.random() < self.eps_mistake:
             label = 1.0 - label
         return label
+
+    def state(self) -> dict[str, np.ndarray]:
+        """``{"rng": (n,) uint8}``: the state of :attr:`rng` (a shared generator
+        given as ``seed`` is saved, and restored, all the same)."""
+        return {"rng": numpy_rng_state(self.rng)}
+
+    def load_state(self, state: Mapping[str, np.ndarray]) -> None:
+        check_state_keys(state, ["rng"])
+        load_numpy_rng(self.rng, state["rng"], "state['rng']")
 
 
 class BoltzmannOracle(PreferenceTeacher):

@@ -35,7 +35,7 @@ import numpy as np
 import torch
 
 from arl_wrappers._resume import digest as _digest
-from arl_wrappers._resume import load_runs
+from arl_wrappers._resume import load_runs, query_state
 from arl_wrappers._validation import (
     DEFAULT_MAX_PAIRS,
     as_matrix,
@@ -217,9 +217,14 @@ class ActiveRewardLearner:
             unrated outcomes included, as they were after the last finished
             iteration; ``iteration`` continues after it, or after the highest stored
             ``metadata["iteration"]`` if answers of a later, interrupted iteration
-            were stored. A run stored without a record (an older version) rebuilds
-            the statistics from the answers. The history window starts empty:
-            unrated episodes are not stored.
+            were stored. The record also restores the query state of the
+            acquisition, pair acquisition and oracle (their ``state()``: random
+            generators, Hedge's gains, a panel's turn), so the resumed run asks and
+            is answered as the unstopped one; a part it does not fit (another class,
+            other keys) keeps its fresh state, with a ``RuntimeWarning``. A run
+            stored without a record (an older version) rebuilds the statistics from
+            the answers. The history window starts empty: unrated episodes are not
+            stored.
         seed_ratings: also load ratings (and comparisons) of these other runs (reward
             transfer); each must be a run present in the store, of the model's
             outcome_dim. They are loaded before this run's answers, as in a fresh run,
@@ -771,7 +776,9 @@ class ActiveRewardLearner:
 
     def _save_progress(self) -> None:
         """Record in the store that this iteration is done, with the model's
-        observation statistics: a resumed run continues from here. (An agent that
+        observation statistics and the query state of its acquisition, pair
+        acquisition and oracle (``state()``, :func:`~arl_wrappers._resume.query_state`):
+        a resumed run continues from here. (An agent that
         checkpoints after each iteration and replays the interrupted one, as the web
         demo does, then observes that iteration's episodes once, as without a stop.)"""
         state = getattr(self.model, "observation_state", None)
@@ -779,7 +786,8 @@ class ActiveRewardLearner:
             return
         if getattr(self.model, "outcome_dim", 0) is None:  # a step model before any episode
             return
-        self.store.save_progress(self.iteration + 1, state())
+        # the query state (read without drawing) beside it, under '/'-joined keys
+        self.store.save_progress(self.iteration + 1, {**state(), **query_state(self)})
 
     def _check_mixed_score(self, score: float, acquisition: Any, name: str) -> None:
         """With ``query="mixed"`` a nominee's score is weighed per unit of effort, a

@@ -18,13 +18,20 @@ Example:
 from __future__ import annotations
 
 from abc import ABCMeta, abstractmethod
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from types import NotImplementedType
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from arl_wrappers._state import (
+    check_state_keys,
+    load_nested,
+    load_numpy_rng,
+    nested_state,
+    numpy_rng_state,
+)
 from arl_wrappers._validation import (
     as_vector,
     check_finite_scalar,
@@ -37,7 +44,7 @@ from arl_wrappers._validation import (
     parse_decimal,
 )
 from arl_wrappers.episode import Episode
-from arl_wrappers.errors import ConfigurationError, ShapeError, ValueRangeError
+from arl_wrappers.errors import ARLError, ConfigurationError, ShapeError, ValueRangeError
 
 if TYPE_CHECKING:
     from arl_wrappers.store import RatingStore
@@ -87,6 +94,11 @@ class OracleHooks:
         stores_comparisons: the same for ``compare`` (default False).
         last_rater: the name of whoever gave the latest answer, when several people
             answer through one oracle; None (default): :func:`rater_name`.
+
+    :meth:`state` / :meth:`load_state` carry the oracle's running state (a simulated
+    rater's random generator, a panel's turn) that the learner keeps in the store's
+    progress record, so that a resumed run gets the answers the run that never
+    stopped would have got; a person (``ConsoleOracle``, ``WebOracle``) has none.
     """
 
     name: str | None = None
@@ -98,6 +110,21 @@ class OracleHooks:
     def attach(self, learner: Any) -> None:
         """Called once by the learner at its construction, with the learner itself
         (e.g. to share its store and model). Does nothing by default."""
+        return None
+
+    def state(self) -> dict[str, np.ndarray]:
+        """The running state a resumed run needs to go on as this one: names
+        (identifiers, or identifiers joined by ``/``) to numeric arrays, read without
+        drawing. Kept under ``oracle/`` in the progress record. Default: ``{}``."""
+        return {}
+
+    def load_state(self, state: Mapping[str, np.ndarray]) -> None:
+        """Restore a :meth:`state` of an oracle like this one (checked first: a refused
+        state changes nothing). Does nothing by default.
+
+        Raises:
+            ValueRangeError: (naming ``state``) keys or values that do not fit.
+        """
         return None
 
 
@@ -254,6 +281,17 @@ class _DuckOracle(OracleHooks):
         attach = getattr(self.oracle, "attach", None)
         if callable(attach):
             attach(learner)
+
+    def state(self) -> dict[str, np.ndarray]:
+        get = getattr(self.oracle, "state", None)
+        return dict(get()) if callable(get) else {}
+
+    def load_state(self, state: Mapping[str, np.ndarray]) -> None:
+        load = getattr(self.oracle, "load_state", None)
+        if callable(load):
+            load(state)
+        elif state:
+            raise ValueRangeError(f"state: the oracle keeps no state, got the keys {sorted(state)}")
 
     def rate(self, episode: Episode, **kwargs: Any) -> float | None:
         return self.oracle.rate(episode, **kwargs)
@@ -472,6 +510,15 @@ class SimulatedRater(Oracle, ComparisonOracle):
     def _respond(self, value: float) -> float | None:
         """Turn the perceived value into the rating given (default: noise, clip)."""
         return self._finish(self._noisy(value))
+
+    def state(self) -> dict[str, np.ndarray]:
+        """``{"rng": (n,) uint8}``: the state of :attr:`rng` (a generator given as
+        ``seed`` and shared with others is saved, and restored, all the same)."""
+        return {"rng": numpy_rng_state(self.rng)}
+
+    def load_state(self, state: Mapping[str, np.ndarray]) -> None:
+        check_state_keys(state, ["rng"])
+        load_numpy_rng(self.rng, state["rng"], "state['rng']")
 
 
 class NoisyOracle(SimulatedRater):
@@ -794,6 +841,32 @@ class RaterPanel(Oracle, ComparisonOracle):
         for member in self.raters:
             as_oracle(member).attach(learner)
         _refuse_self_storing(self.raters)
+
+    def state(self) -> dict[str, np.ndarray]:
+        """``turn`` (the round-robin counter, 0-d int64), ``rng`` (the random order's
+        generator, ``(n,)`` uint8) and each rater's own state under ``member<j>/``."""
+        out = {"turn": np.asarray(self._turn, dtype=np.int64), "rng": numpy_rng_state(self._rng)}
+        for j, member in enumerate(self.raters):
+            out.update(nested_state(as_oracle(member), f"member{j}"))
+        return out
+
+    def load_state(self, state: Mapping[str, np.ndarray]) -> None:
+        check_state_keys(state, self.state())
+        before = self.state()
+        try:
+            self._load_state(state)
+        except ARLError:  # a rater refused its part: all as it was
+            self._load_state(before)
+            raise
+
+    def _load_state(self, state: Mapping[str, np.ndarray]) -> None:
+        turn = np.asarray(state["turn"])
+        if turn.shape != () or turn.dtype.kind not in "iu" or int(turn) < 0:
+            raise ValueRangeError(f"state['turn']: expected an int >= 0, got {turn!r}")
+        load_numpy_rng(self._rng, state["rng"], "state['rng']")
+        self._turn = int(turn)
+        for j, member in enumerate(self.raters):
+            load_nested(as_oracle(member), state, f"member{j}", "state")
 
     def _next(self) -> Any:
         if self.order == "random":

@@ -7,11 +7,13 @@ says whether the best pair is worth asking about; docs/comparisons.md has the ma
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
 
+from arl_wrappers._state import check_state_keys, load_torch_generator, torch_generator_state
 from arl_wrappers._validation import check_int, check_positive
 from arl_wrappers.acquisition import (
     PolicyUpdateLike,
@@ -100,7 +102,9 @@ class PairAcquisition:
     rule is the comparison form of the paper's noise threshold: ask only when
     σ_h/√(2β_c) > λ with σ_h² = Var(f_a − f_b) + 2β_c (the std of a comparison's
     latent judgement over its noise), so a pair the model already tells apart is
-    not shown.
+    not shown. ``state()`` / ``load_state(state)`` carry the running state (random
+    generators) that the learner's progress record keeps, as for
+    :class:`~arl_wrappers.acquisition.Acquisition` (default: none).
     """
 
     uses_policy_update = False
@@ -149,6 +153,21 @@ class PairAcquisition:
     def after_query(self, model: GPRewardModel) -> None:  # noqa: B027 - optional hook
         """Called after a comparison was added to ``model``."""
 
+    def state(self) -> dict[str, np.ndarray]:
+        """The running state a resumed run needs to go on as this one: names
+        (identifiers, or identifiers joined by ``/``) to numeric arrays, read without
+        drawing. The learner keeps it in the store's progress record (under
+        ``pair_acquisition/``). Default: ``{}``, nothing."""
+        return {}
+
+    def load_state(self, state: Mapping[str, np.ndarray]) -> None:  # noqa: B027 - optional hook
+        """Restore a :meth:`state` of a pair acquisition like this one (checked first:
+        a refused state changes nothing). Default: nothing to do.
+
+        Raises:
+            ValueRangeError: (naming ``state``) keys or values that do not fit.
+        """
+
 
 class PairVariance(PairAcquisition):
     """The largest latent variance of the predicted difference, Var(f_a − f_b)."""
@@ -172,6 +191,14 @@ class RandomPairs(PairAcquisition):
 
     def _score(self, mean: torch.Tensor, var: torch.Tensor, noise: float) -> torch.Tensor:
         return torch.rand(len(mean), generator=self._gen, dtype=mean.dtype).to(mean.device)
+
+    def state(self) -> dict[str, np.ndarray]:
+        """``{"gen": (n,) uint8}``: the generator's state."""
+        return {"gen": torch_generator_state(self._gen)}
+
+    def load_state(self, state: Mapping[str, np.ndarray]) -> None:
+        check_state_keys(state, ["gen"])
+        load_torch_generator(self._gen, state["gen"], "state['gen']")
 
     def __repr__(self) -> str:
         return f"RandomPairs(threshold={self.threshold}, seed={self.seed})"

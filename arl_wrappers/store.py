@@ -1012,8 +1012,11 @@ class RatingStore(ComparisonsMixin):
 
         Args:
             iterations: the iterations begun so far (the next one's number), an int >= 0.
-            state: the model's observation state, names to finite numeric arrays
-                (``GPRewardModel.observation_state``).
+            state: names to finite numeric arrays: the model's observation state
+                (``GPRewardModel.observation_state``, identifier keys) and the query
+                state of the learner's acquisition, pair acquisition and oracle (keys
+                ``acquisition/...``, ``pair_acquisition/...``, ``oracle/...``: names
+                joined by ``/``).
 
         Raises:
             ValueRangeError: (naming ``iterations``/``state``) a bad count, or a state
@@ -1068,13 +1071,16 @@ class RatingStore(ComparisonsMixin):
 
 
 def _pack_state(state: Any) -> bytes:
-    """``state`` (names to finite int/float arrays) as the bytes of an ``.npz`` file."""
+    """``state`` (names — identifiers, or identifiers joined by ``/`` — to finite
+    int/float arrays) as the bytes of an ``.npz`` file."""
     if not isinstance(state, Mapping) or not state:
         raise ValueRangeError(f"state: expected a non-empty mapping, got {type(state).__name__}")
     arrays: dict[str, np.ndarray] = {}
     for key, value in state.items():
-        if not isinstance(key, str) or not key.isidentifier():
-            raise ValueRangeError(f"state: expected identifier keys, got {key!r}")
+        if not isinstance(key, str) or not all(part.isidentifier() for part in key.split("/")):
+            raise ValueRangeError(
+                f"state: expected identifier keys (or '/'-joined identifiers), got {key!r}"
+            )
         arr = np.asarray(value)
         if arr.dtype.kind not in "iuf" or not np.isfinite(arr).all():
             raise ValueRangeError(
