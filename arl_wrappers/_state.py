@@ -13,10 +13,11 @@ from typing import Any
 import numpy as np
 import torch
 
-from arl_wrappers.errors import ValueRangeError
+from arl_wrappers.errors import ARLError, ValueRangeError
 
 __all__ = [
     "check_state_keys",
+    "load_all_or_nothing",
     "load_nested",
     "load_numpy_rng",
     "load_torch_generator",
@@ -140,3 +141,16 @@ def load_nested(part: Any, state: Mapping[str, Any], prefix: str, name: str) -> 
         load(sub)
     elif sub:
         raise ValueRangeError(f"{name}: {prefix} keeps no state, got the keys {sorted(sub)}")
+
+
+def load_all_or_nothing(part: Any, state: Mapping[str, Any]) -> None:
+    """``part._load_state(state)`` after a key check against ``part.state()``; a part
+    with members (GP-Hedge, a rater panel) is put back as it was when one of them
+    refuses its share (the error is raised again)."""
+    check_state_keys(state, part.state())
+    before = part.state()
+    try:
+        part._load_state(state)
+    except ARLError:
+        part._load_state(before)
+        raise

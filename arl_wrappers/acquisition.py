@@ -41,6 +41,7 @@ import torch
 from arl_wrappers import _parallel
 from arl_wrappers._state import (
     check_state_keys,
+    load_all_or_nothing,
     load_nested,
     load_numpy_rng,
     load_torch_generator,
@@ -55,7 +56,7 @@ from arl_wrappers._validation import (
     check_positive,
     check_probability,
 )
-from arl_wrappers.errors import ARLError, ConfigurationError, ShapeError, ValueRangeError
+from arl_wrappers.errors import ConfigurationError, ShapeError, ValueRangeError
 from arl_wrappers.policy_search.rank_one import RankOneSolver
 from arl_wrappers.policy_search.reps_update import REPSUpdate
 from arl_wrappers.policy_search.update import PolicyUpdate, PolicyUpdateLike, as_policy_update
@@ -465,13 +466,7 @@ class Hedge(_NoiseThresholded):
         return out
 
     def load_state(self, state: Mapping[str, np.ndarray]) -> None:
-        check_state_keys(state, self.state())
-        before = self.state()
-        try:
-            self._load_state(state)
-        except ARLError:  # a member refused its part: all as it was
-            self._load_state(before)
-            raise
+        load_all_or_nothing(self, state)
 
     def _load_state(self, state: Mapping[str, np.ndarray]) -> None:
         gains = np.asarray(state["gains"])

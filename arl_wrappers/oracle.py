@@ -27,6 +27,7 @@ import numpy as np
 
 from arl_wrappers._state import (
     check_state_keys,
+    load_all_or_nothing,
     load_nested,
     load_numpy_rng,
     nested_state,
@@ -44,7 +45,7 @@ from arl_wrappers._validation import (
     parse_decimal,
 )
 from arl_wrappers.episode import Episode
-from arl_wrappers.errors import ARLError, ConfigurationError, ShapeError, ValueRangeError
+from arl_wrappers.errors import ConfigurationError, ShapeError, ValueRangeError
 
 if TYPE_CHECKING:
     from arl_wrappers.store import RatingStore
@@ -851,13 +852,7 @@ class RaterPanel(Oracle, ComparisonOracle):
         return out
 
     def load_state(self, state: Mapping[str, np.ndarray]) -> None:
-        check_state_keys(state, self.state())
-        before = self.state()
-        try:
-            self._load_state(state)
-        except ARLError:  # a rater refused its part: all as it was
-            self._load_state(before)
-            raise
+        load_all_or_nothing(self, state)
 
     def _load_state(self, state: Mapping[str, np.ndarray]) -> None:
         turn = np.asarray(state["turn"])

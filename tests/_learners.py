@@ -22,3 +22,23 @@ def live_learner(dim: int, seed: int = 0) -> arl.ActiveRewardLearner:
     """A learner that queries a noisy oracle (σ = 1) of the episode's true return."""
     oracle = arl.NoisyOracle(lambda ep: ep.true_return, noise_std=1.0, seed=seed)
     return arl.ActiveRewardLearner(arl.GPRewardModel(dim, n_restarts=1, max_iter=50), oracle)
+
+
+class SpyLearner:
+    """Wraps a learner and records every update call's episodes."""
+
+    def __init__(self, learner: arl.ActiveRewardLearner) -> None:
+        self.inner = learner
+        self.model = learner.model
+        self.per_step = learner.per_step
+        self.calls: list[list[arl.Episode]] = []
+
+    def update(self, episodes, policy_update=None):
+        self.calls.append(list(episodes))
+        return self.inner.update(episodes, policy_update=policy_update)
+
+    def reward(self, outcomes):
+        return self.inner.reward(outcomes)
+
+    def step_reward(self, features):
+        return self.inner.step_reward(features)

@@ -13,7 +13,6 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 import pytest
-import torch
 from _learners import frozen_learner
 from gymnasium.utils.env_checker import check_env
 from gymnasium.wrappers import TimeLimit
@@ -35,13 +34,7 @@ COPY_WARNING = "learner: this ActiveRewardWrapper runs in process "
 DROP_WARNING = r"episodes were abandoned by reset\(\) before their end"
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_torch_thread():
-    # tiny GPs and networks on a busy 2-core machine: one thread is faster and steadier
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_thread")  # tiny GPs on a busy 2-core machine
 
 
 def _true_return(episode: Any) -> float:

@@ -16,7 +16,7 @@ import torch
 
 pytest.importorskip("torchrl")
 
-from _learners import frozen_learner  # noqa: E402
+from _learners import SpyLearner, frozen_learner  # noqa: E402
 from tensordict import TensorDict  # noqa: E402
 from torchrl.collectors import Collector  # noqa: E402
 from torchrl.data import (  # noqa: E402
@@ -57,26 +57,6 @@ def step_learner() -> arl.ActiveRewardLearner:
     model.set_hyperparameters(lengthscale=1.0, outputscale=1.0, noise=0.01)
     oracle = arl.NoisyOracle(lambda ep: 0.0, noise_std=0.0, seed=0)
     return arl.ActiveRewardLearner(model, oracle, max_queries=0, refit=False)
-
-
-class SpyLearner:
-    """Wraps a learner and records every update call's episodes."""
-
-    def __init__(self, learner: arl.ActiveRewardLearner) -> None:
-        self.inner = learner
-        self.model = learner.model
-        self.per_step = learner.per_step
-        self.calls: list[list[arl.Episode]] = []
-
-    def update(self, episodes, policy_update=None):
-        self.calls.append(list(episodes))
-        return self.inner.update(episodes, policy_update=policy_update)
-
-    def reward(self, outcomes):
-        return self.inner.reward(outcomes)
-
-    def step_reward(self, features):
-        return self.inner.step_reward(features)
 
 
 def random_policy(seed: int):

@@ -13,13 +13,12 @@ import torch
 
 pytest.importorskip("torchrl")
 
-from _learners import frozen_learner, live_learner  # noqa: E402
+from _learners import SpyLearner, frozen_learner, live_learner  # noqa: E402
 from torchrl.collectors import Collector, MultiSyncCollector  # noqa: E402
 from torchrl.data import Unbounded  # noqa: E402
 from torchrl.envs import GymEnv, ParallelEnv, SerialEnv, TransformedEnv  # noqa: E402
 from torchrl.envs.utils import check_env_specs  # noqa: E402
 
-import arl_wrappers as arl  # noqa: E402
 from arl_wrappers.errors import ConfigurationError, ShapeError  # noqa: E402
 from arl_wrappers.outcomes import FinalObservation, OutcomeFunction  # noqa: E402
 from arl_wrappers.torchrl import (  # noqa: E402
@@ -44,22 +43,6 @@ def make_worker_env() -> TransformedEnv:
 def zero_policy(td):
     td.set("action", torch.zeros(*td.batch_size, 1))
     return td
-
-
-class SpyLearner:
-    """Wraps a learner and records every update call's episodes."""
-
-    def __init__(self, learner: arl.ActiveRewardLearner) -> None:
-        self.inner = learner
-        self.model = learner.model
-        self.calls: list[list[arl.Episode]] = []
-
-    def update(self, episodes, policy_update=None):
-        self.calls.append(list(episodes))
-        return self.inner.update(episodes, policy_update=policy_update)
-
-    def reward(self, outcomes):
-        return self.inner.reward(outcomes)
 
 
 # ----------------------------------------------------------------- imports

@@ -11,7 +11,7 @@ import torch
 pytest.importorskip("torchrl")
 
 import gymnasium as gym  # noqa: E402
-from _learners import frozen_learner  # noqa: E402
+from _learners import SpyLearner, frozen_learner  # noqa: E402
 from torchrl.collectors import Collector  # noqa: E402
 from torchrl.envs import (  # noqa: E402
     Compose,
@@ -92,26 +92,6 @@ def random_policy(seed: int = 0):
 def zero_policy(td):
     td.set("action", torch.zeros(*td.batch_size, 1))
     return td
-
-
-class SpyLearner:
-    """Wraps a learner and records every update call's episodes."""
-
-    def __init__(self, learner: arl.ActiveRewardLearner) -> None:
-        self.inner = learner
-        self.model = learner.model
-        self.per_step = learner.per_step
-        self.calls: list[list[arl.Episode]] = []
-
-    def update(self, episodes, policy_update=None):
-        self.calls.append(list(episodes))
-        return self.inner.update(episodes, policy_update=policy_update)
-
-    def reward(self, outcomes):
-        return self.inner.reward(outcomes)
-
-    def step_reward(self, features):
-        return self.inner.step_reward(features)
 
 
 def expected_rewards(learner, roll) -> np.ndarray:
