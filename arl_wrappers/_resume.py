@@ -10,10 +10,10 @@ without step features) and answers the model already holds raise
 :class:`~arl_wrappers.errors.ConfigurationError` and leave the model as it was.
 
 The progress record also holds the *query state* of the learner's acquisition, pair
-acquisition and oracle (their ``state()``: random generators, Hedge's gains, a panel's
+acquisition and oracle (their ``resume_state()``: random generators, Hedge's gains, a panel's
 turn), under the keys ``acquisition/...``, ``pair_acquisition/...`` and ``oracle/...``
 (:func:`query_state`); the model's own keys have no ``/``. :func:`load_runs` restores
-it (:func:`restore_query_state`). The ``state`` / ``load_state`` methods are written
+it (:func:`restore_query_state`). The ``resume_state`` / ``load_resume_state`` methods are written
 with the helpers of :mod:`arl_wrappers._state`.
 """
 
@@ -321,7 +321,7 @@ def _text(name: str) -> np.ndarray:
 
 
 def query_state(learner: ActiveRewardLearner) -> dict[str, np.ndarray]:
-    """The learner's query state for its progress record: each part's ``state()``
+    """The learner's query state for its progress record: each part's ``resume_state()``
     under ``<part>/`` (a part with an empty state adds nothing), with the part's
     class name (``<part>/__type__``, UTF-8 bytes). Read without drawing."""
     out: dict[str, np.ndarray] = {}
@@ -340,7 +340,7 @@ def restore_query_state(
 
     A record without query state (written by an older version) changes nothing. A
     part whose recorded state does not fit it — another class, other keys, values
-    its ``load_state`` refuses — keeps its fresh state, with a ``RuntimeWarning``
+    its ``load_resume_state`` refuses — keeps its fresh state, with a ``RuntimeWarning``
     naming ``resume`` (the answers and the model are restored all the same; the
     questions may then differ from those of the run that never stopped). Keys of
     other prefixes (a later version's) are ignored.
@@ -351,7 +351,7 @@ def restore_query_state(
     for prefix, part, klass in _query_parts(learner):
         recorded = sub_state(state, prefix)
         stored_type = recorded.pop(_TYPE_KEY, None)
-        get = getattr(part, "state", None)
+        get = getattr(part, "resume_state", None)
         fresh = dict(get()) if callable(get) else {}
         if not recorded and not fresh:
             continue
@@ -365,9 +365,9 @@ def restore_query_state(
             problem = f"the keys {sorted(recorded)}, not {sorted(fresh)}"
         else:
             try:
-                part.load_state(recorded)
+                part.load_resume_state(recorded)
             except ARLError as exc:
-                part.load_state(fresh)  # each load_state checks before it changes a field
+                part.load_resume_state(fresh)  # a refused state changed nothing
                 problem = str(exc)
         if problem is not None:
             warnings.warn(

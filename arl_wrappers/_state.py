@@ -1,7 +1,7 @@
-"""Running state of acquisitions and oracles (``state()`` / ``load_state``): the helpers.
+"""Running state of acquisitions and oracles (``resume_state`` / ``load_resume_state``).
 
 Generators' states as numeric arrays (what a store's progress record holds), read
-without drawing, and the key checks and nesting the ``load_state`` methods share.
+without drawing, and the key checks and nesting the ``load_resume_state`` methods share.
 """
 
 from __future__ import annotations
@@ -119,8 +119,8 @@ def check_state_keys(state: Any, expected: Any, name: str = "state") -> None:
 
 
 def nested_state(part: Any, prefix: str) -> dict[str, np.ndarray]:
-    """``part.state()`` under ``prefix/`` (nothing where it has no ``state``)."""
-    get = getattr(part, "state", None)
+    """``part.resume_state()`` under ``prefix/`` (nothing where it has no ``resume_state``)."""
+    get = getattr(part, "resume_state", None)
     if not callable(get):
         return {}
     return {f"{prefix}/{key}": np.asarray(value) for key, value in get().items()}
@@ -133,10 +133,10 @@ def sub_state(state: Mapping[str, Any], prefix: str) -> dict[str, Any]:
 
 
 def load_nested(part: Any, state: Mapping[str, Any], prefix: str, name: str) -> None:
-    """``part.load_state`` with the entries of ``state`` under ``prefix/`` (a part
-    without ``load_state`` takes none)."""
+    """``part.load_resume_state`` with the entries of ``state`` under ``prefix/`` (a part
+    without ``load_resume_state`` takes none)."""
     sub = sub_state(state, prefix)
-    load = getattr(part, "load_state", None)
+    load = getattr(part, "load_resume_state", None)
     if callable(load):
         load(sub)
     elif sub:
@@ -144,13 +144,13 @@ def load_nested(part: Any, state: Mapping[str, Any], prefix: str, name: str) -> 
 
 
 def load_all_or_nothing(part: Any, state: Mapping[str, Any]) -> None:
-    """``part._load_state(state)`` after a key check against ``part.state()``; a part
+    """``part._load_resume_state(state)`` after a key check against ``part.resume_state()``; a part
     with members (GP-Hedge, a rater panel) is put back as it was when one of them
     refuses its share (the error is raised again)."""
-    check_state_keys(state, part.state())
-    before = part.state()
+    check_state_keys(state, part.resume_state())
+    before = part.resume_state()
     try:
-        part._load_state(state)
+        part._load_resume_state(state)
     except ARLError:
-        part._load_state(before)
+        part._load_resume_state(before)
         raise

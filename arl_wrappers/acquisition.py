@@ -8,7 +8,7 @@ An acquisition function is a small class with
   oracle about the nominee (the argmax of the scores);
 - ``after_query(model)``: called after a rating was added to the model (GP-Hedge
   updates its gains there; a no-op otherwise);
-- ``state() -> dict[str, np.ndarray]`` and ``load_state(state)``: the running state
+- ``resume_state() -> dict[str, np.ndarray]`` and ``load_resume_state(state)``: the running state
   (random generators, GP-Hedge's gains) that the learner's progress record keeps, so
   that a resumed run asks the questions the run that never stopped would have asked
   (default: none, ``{}`` and a no-op).
@@ -191,15 +191,15 @@ class Acquisition:
     def after_query(self, model: GPRewardModel) -> None:  # noqa: B027 - optional hook
         """Called after a rating has been added to ``model``."""
 
-    def state(self) -> dict[str, np.ndarray]:
+    def resume_state(self) -> dict[str, np.ndarray]:
         """The running state a resumed run needs to go on as this one: names
         (identifiers, or identifiers joined by ``/`` for a nested part) to numeric
         arrays, read without drawing from a generator. The learner keeps it in the
         store's progress record (under ``acquisition/``). Default: ``{}``, nothing."""
         return {}
 
-    def load_state(self, state: Mapping[str, np.ndarray]) -> None:  # noqa: B027 - optional hook
-        """Restore a :meth:`state` of an acquisition like this one (checked first:
+    def load_resume_state(self, state: Mapping[str, np.ndarray]) -> None:  # noqa: B027 - optional hook
+        """Restore a :meth:`resume_state` of an acquisition like this one (checked first:
         a refused state changes nothing of this object). Default: nothing to do.
 
         Raises:
@@ -377,11 +377,11 @@ class Random(_NoiseThresholded):
         n = len(model.as_outcomes(candidates, "candidates"))
         return torch.rand(n, generator=self._gen, dtype=torch.float64)
 
-    def state(self) -> dict[str, np.ndarray]:
+    def resume_state(self) -> dict[str, np.ndarray]:
         """``{"gen": (n,) uint8}``: the generator's state."""
         return {"gen": torch_generator_state(self._gen)}
 
-    def load_state(self, state: Mapping[str, np.ndarray]) -> None:
+    def load_resume_state(self, state: Mapping[str, np.ndarray]) -> None:
         check_state_keys(state, ["gen"])
         load_torch_generator(self._gen, state["gen"], "state['gen']")
 
@@ -457,7 +457,7 @@ class Hedge(_NoiseThresholded):
         self.gains = self.gains + gain
         self._nominees = None
 
-    def state(self) -> dict[str, np.ndarray]:
+    def resume_state(self) -> dict[str, np.ndarray]:
         """``gains`` ``(J,)``, ``rng`` (the member draws' generator, ``(n,)`` uint8)
         and each member's own state under ``member<j>/``."""
         out = {"gains": self.gains.copy(), "rng": numpy_rng_state(self._rng)}
@@ -465,10 +465,10 @@ class Hedge(_NoiseThresholded):
             out.update(nested_state(member, f"member{j}"))
         return out
 
-    def load_state(self, state: Mapping[str, np.ndarray]) -> None:
+    def load_resume_state(self, state: Mapping[str, np.ndarray]) -> None:
         load_all_or_nothing(self, state)
 
-    def _load_state(self, state: Mapping[str, np.ndarray]) -> None:
+    def _load_resume_state(self, state: Mapping[str, np.ndarray]) -> None:
         gains = np.asarray(state["gains"])
         if (
             gains.shape != self.gains.shape
@@ -587,15 +587,15 @@ class EPD(Acquisition):
         draws = torch.randn(self.n_samples, generator=gen, dtype=dtype)
         return draws.to(device)
 
-    def state(self) -> dict[str, np.ndarray]:
+    def resume_state(self) -> dict[str, np.ndarray]:
         """``{"draws": (n,) uint8}`` (the ``"mc"`` generator) where the draws go on
         from call to call (``fresh_draws``); else ``{}`` (re-seeded on every call)."""
         if self.strategy == "mc" and self.fresh_draws:
             return {"draws": torch_generator_state(self._draws)}
         return {}
 
-    def load_state(self, state: Mapping[str, np.ndarray]) -> None:
-        check_state_keys(state, self.state())
+    def load_resume_state(self, state: Mapping[str, np.ndarray]) -> None:
+        check_state_keys(state, self.resume_state())
         if "draws" in state:
             load_torch_generator(self._draws, state["draws"], "state['draws']")
 

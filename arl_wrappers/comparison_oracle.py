@@ -188,12 +188,12 @@ class PreferenceTeacher(ComparisonOracle):
             label = 1.0 - label
         return label
 
-    def state(self) -> dict[str, np.ndarray]:
+    def resume_state(self) -> dict[str, np.ndarray]:
         """``{"rng": (n,) uint8}``: the state of :attr:`rng` (a shared generator
         given as ``seed`` is saved, and restored, all the same)."""
         return {"rng": numpy_rng_state(self.rng)}
 
-    def load_state(self, state: Mapping[str, np.ndarray]) -> None:
+    def load_resume_state(self, state: Mapping[str, np.ndarray]) -> None:
         check_state_keys(state, ["rng"])
         load_numpy_rng(self.rng, state["rng"], "state['rng']")
 

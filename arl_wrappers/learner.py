@@ -218,7 +218,7 @@ class ActiveRewardLearner:
             iteration; ``iteration`` continues after it, or after the highest stored
             ``metadata["iteration"]`` if answers of a later, interrupted iteration
             were stored. The record also restores the query state of the
-            acquisition, pair acquisition and oracle (their ``state()``: random
+            acquisition, pair acquisition and oracle (their ``resume_state()``: random
             generators, Hedge's gains, a panel's turn), so the resumed run asks and
             is answered as the unstopped one; a part it does not fit (another class,
             other keys) keeps its fresh state, with a ``RuntimeWarning``. A run
@@ -777,7 +777,7 @@ class ActiveRewardLearner:
     def _save_progress(self) -> None:
         """Record in the store that this iteration is done, with the model's
         observation statistics and the query state of its acquisition, pair
-        acquisition and oracle (``state()``, :func:`~arl_wrappers._resume.query_state`):
+        acquisition and oracle (``resume_state()``, :func:`~arl_wrappers._resume.query_state`):
         a resumed run continues from here. (An agent that
         checkpoints after each iteration and replays the interrupted one, as the web
         demo does, then observes that iteration's episodes once, as without a stop.)"""

@@ -96,7 +96,7 @@ class OracleHooks:
         last_rater: the name of whoever gave the latest answer, when several people
             answer through one oracle; None (default): :func:`rater_name`.
 
-    :meth:`state` / :meth:`load_state` carry the oracle's running state (a simulated
+    :meth:`resume_state` / :meth:`load_resume_state` carry the oracle's running state (a simulated
     rater's random generator, a panel's turn) that the learner keeps in the store's
     progress record, so that a resumed run gets the answers the run that never
     stopped would have got; a person (``ConsoleOracle``, ``WebOracle``) has none.
@@ -113,14 +113,14 @@ class OracleHooks:
         (e.g. to share its store and model). Does nothing by default."""
         return None
 
-    def state(self) -> dict[str, np.ndarray]:
+    def resume_state(self) -> dict[str, np.ndarray]:
         """The running state a resumed run needs to go on as this one: names
         (identifiers, or identifiers joined by ``/``) to numeric arrays, read without
         drawing. Kept under ``oracle/`` in the progress record. Default: ``{}``."""
         return {}
 
-    def load_state(self, state: Mapping[str, np.ndarray]) -> None:
-        """Restore a :meth:`state` of an oracle like this one (checked first: a refused
+    def load_resume_state(self, state: Mapping[str, np.ndarray]) -> None:
+        """Restore a :meth:`resume_state` of an oracle like this one (checked first: a refused
         state changes nothing). Does nothing by default.
 
         Raises:
@@ -283,12 +283,12 @@ class _DuckOracle(OracleHooks):
         if callable(attach):
             attach(learner)
 
-    def state(self) -> dict[str, np.ndarray]:
-        get = getattr(self.oracle, "state", None)
+    def resume_state(self) -> dict[str, np.ndarray]:
+        get = getattr(self.oracle, "resume_state", None)
         return dict(get()) if callable(get) else {}
 
-    def load_state(self, state: Mapping[str, np.ndarray]) -> None:
-        load = getattr(self.oracle, "load_state", None)
+    def load_resume_state(self, state: Mapping[str, np.ndarray]) -> None:
+        load = getattr(self.oracle, "load_resume_state", None)
         if callable(load):
             load(state)
         elif state:
@@ -512,12 +512,12 @@ class SimulatedRater(Oracle, ComparisonOracle):
         """Turn the perceived value into the rating given (default: noise, clip)."""
         return self._finish(self._noisy(value))
 
-    def state(self) -> dict[str, np.ndarray]:
+    def resume_state(self) -> dict[str, np.ndarray]:
         """``{"rng": (n,) uint8}``: the state of :attr:`rng` (a generator given as
         ``seed`` and shared with others is saved, and restored, all the same)."""
         return {"rng": numpy_rng_state(self.rng)}
 
-    def load_state(self, state: Mapping[str, np.ndarray]) -> None:
+    def load_resume_state(self, state: Mapping[str, np.ndarray]) -> None:
         check_state_keys(state, ["rng"])
         load_numpy_rng(self.rng, state["rng"], "state['rng']")
 
@@ -843,7 +843,7 @@ class RaterPanel(Oracle, ComparisonOracle):
             as_oracle(member).attach(learner)
         _refuse_self_storing(self.raters)
 
-    def state(self) -> dict[str, np.ndarray]:
+    def resume_state(self) -> dict[str, np.ndarray]:
         """``turn`` (the round-robin counter, 0-d int64), ``rng`` (the random order's
         generator, ``(n,)`` uint8) and each rater's own state under ``member<j>/``."""
         out = {"turn": np.asarray(self._turn, dtype=np.int64), "rng": numpy_rng_state(self._rng)}
@@ -851,10 +851,10 @@ class RaterPanel(Oracle, ComparisonOracle):
             out.update(nested_state(as_oracle(member), f"member{j}"))
         return out
 
-    def load_state(self, state: Mapping[str, np.ndarray]) -> None:
+    def load_resume_state(self, state: Mapping[str, np.ndarray]) -> None:
         load_all_or_nothing(self, state)
 
-    def _load_state(self, state: Mapping[str, np.ndarray]) -> None:
+    def _load_resume_state(self, state: Mapping[str, np.ndarray]) -> None:
         turn = np.asarray(state["turn"])
         if turn.shape != () or turn.dtype.kind not in "iu" or int(turn) < 0:
             raise ValueRangeError(f"state['turn']: expected an int >= 0, got {turn!r}")

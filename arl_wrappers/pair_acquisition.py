@@ -102,7 +102,7 @@ class PairAcquisition:
     rule is the comparison form of the paper's noise threshold: ask only when
     σ_h/√(2β_c) > λ with σ_h² = Var(f_a − f_b) + 2β_c (the std of a comparison's
     latent judgement over its noise), so a pair the model already tells apart is
-    not shown. ``state()`` / ``load_state(state)`` carry the running state (random
+    not shown. ``resume_state()`` / ``load_resume_state(state)`` carry the running state (random
     generators) that the learner's progress record keeps, as for
     :class:`~arl_wrappers.acquisition.Acquisition` (default: none).
     """
@@ -153,15 +153,15 @@ class PairAcquisition:
     def after_query(self, model: GPRewardModel) -> None:  # noqa: B027 - optional hook
         """Called after a comparison was added to ``model``."""
 
-    def state(self) -> dict[str, np.ndarray]:
+    def resume_state(self) -> dict[str, np.ndarray]:
         """The running state a resumed run needs to go on as this one: names
         (identifiers, or identifiers joined by ``/``) to numeric arrays, read without
         drawing. The learner keeps it in the store's progress record (under
         ``pair_acquisition/``). Default: ``{}``, nothing."""
         return {}
 
-    def load_state(self, state: Mapping[str, np.ndarray]) -> None:  # noqa: B027 - optional hook
-        """Restore a :meth:`state` of a pair acquisition like this one (checked first:
+    def load_resume_state(self, state: Mapping[str, np.ndarray]) -> None:  # noqa: B027 - optional hook
+        """Restore a :meth:`resume_state` of a pair acquisition like this one (checked first:
         a refused state changes nothing). Default: nothing to do.
 
         Raises:
@@ -192,11 +192,11 @@ class RandomPairs(PairAcquisition):
     def _score(self, mean: torch.Tensor, var: torch.Tensor, noise: float) -> torch.Tensor:
         return torch.rand(len(mean), generator=self._gen, dtype=mean.dtype).to(mean.device)
 
-    def state(self) -> dict[str, np.ndarray]:
+    def resume_state(self) -> dict[str, np.ndarray]:
         """``{"gen": (n,) uint8}``: the generator's state."""
         return {"gen": torch_generator_state(self._gen)}
 
-    def load_state(self, state: Mapping[str, np.ndarray]) -> None:
+    def load_resume_state(self, state: Mapping[str, np.ndarray]) -> None:
         check_state_keys(state, ["gen"])
         load_torch_generator(self._gen, state["gen"], "state['gen']")
 

@@ -322,23 +322,24 @@ def test_state_reads_without_drawing_and_load_state_rewinds(index: int) -> None:
     obj, twin = build(), build()
     draw(obj)
     draw(twin)
-    state = obj.state()
+    state = obj.resume_state()
     assert state and all(isinstance(v, np.ndarray) for v in state.values())
     first = [draw(obj) for _ in range(4)]
-    assert [draw(twin) for _ in range(4)] == first  # state() drew nothing
-    obj.load_state(state)
+    assert [draw(twin) for _ in range(4)] == first  # resume_state() drew nothing
+    obj.load_resume_state(state)
     assert [draw(obj) for _ in range(4)] == first
     fresh = build()
-    fresh.load_state(state)  # into a fresh object, as on resume
+    fresh.load_resume_state(state)  # into a fresh object, as on resume
     assert [draw(fresh) for _ in range(4)] == first
 
 
 def test_only_running_state_is_kept() -> None:
-    assert EPD().state() == {} and EPD(strategy="mc").state() == {}  # re-seeded per call
-    assert PI().state() == {} and arl.acquisition.UCB().state() == {}
-    assert set(Hedge().state()) == {"gains", "rng"}
-    assert set(Hedge(portfolio=["pi", "random"]).state()) == {"gains", "rng", "member1/gen"}
-    assert arl.ConsoleOracle().state() == {}
+    # EPD (mc too) re-seeds on every call
+    assert EPD().resume_state() == {} and EPD(strategy="mc").resume_state() == {}
+    assert PI().resume_state() == {} and arl.acquisition.UCB().resume_state() == {}
+    assert set(Hedge().resume_state()) == {"gains", "rng"}
+    assert set(Hedge(portfolio=["pi", "random"]).resume_state()) == {"gains", "rng", "member1/gen"}
+    assert arl.ConsoleOracle().resume_state() == {}
 
 
 def test_a_refused_state_changes_nothing() -> None:
@@ -350,19 +351,19 @@ def test_a_refused_state_changes_nothing() -> None:
     )
     ep = arl.Episode(outcome=[0.5, 1.0], episode_id="e")
     panel.rate(ep)
-    before = panel.state()
+    before = panel.resume_state()
     bad = dict(before) | {"turn": np.asarray(7), "member1/rng": np.zeros(3, dtype=np.uint8)}
     with pytest.raises(ValueRangeError, match=r"^state\['rng'\]: not a state"):
-        panel.load_state(bad)
-    for key, value in panel.state().items():
+        panel.load_resume_state(bad)
+    for key, value in panel.resume_state().items():
         np.testing.assert_array_equal(value, before[key])
     with pytest.raises(ValueRangeError, match=r"^state: expected the keys"):
-        panel.load_state({"turn": np.asarray(1)})
+        panel.load_resume_state({"turn": np.asarray(1)})
     hedge = Hedge()
     with pytest.raises(ValueRangeError, match=r"^state\['gains'\]"):
-        hedge.load_state(hedge.state() | {"gains": np.array([1.0, np.nan, 0.0])})
+        hedge.load_resume_state(hedge.resume_state() | {"gains": np.array([1.0, np.nan, 0.0])})
     other = np.random.Generator(np.random.MT19937(0))
     with pytest.raises(ValueRangeError, match="not of 'PCG64'"):
-        arl.NoisyOracle(_truth, seed=0).load_state(
-            {"rng": arl.NoisyOracle(_truth, seed=other).state()["rng"]}
+        arl.NoisyOracle(_truth, seed=0).load_resume_state(
+            {"rng": arl.NoisyOracle(_truth, seed=other).resume_state()["rng"]}
         )
