@@ -323,11 +323,32 @@ def _text(name: str) -> np.ndarray:
 def query_state(learner: ActiveRewardLearner) -> dict[str, np.ndarray]:
     """The learner's query state for its progress record: each part's ``resume_state()``
     under ``<part>/`` (a part with an empty state adds nothing), with the part's
-    class name (``<part>/__type__``, UTF-8 bytes). Read without drawing."""
+    class name (``<part>/__type__``, UTF-8 bytes). Read without drawing.
+
+    A part whose state the store cannot keep (keys that are not identifiers, arrays
+    that are not finite numbers: a user's own ``resume_state``) is left out with a
+    ``RuntimeWarning``: the iteration's answers are already stored, and a resumed run
+    then starts that part afresh.
+    """
     out: dict[str, np.ndarray] = {}
     for prefix, part, klass in _query_parts(learner):
         state = nested_state(part, prefix)
-        if state:
+        bad = [
+            key
+            for key, value in state.items()
+            if not all(p.isidentifier() for p in key.split("/"))
+            or value.dtype.kind not in "iuf"
+            or not np.isfinite(value).all()
+        ]
+        if bad:
+            warnings.warn(
+                f"resume_state: the {prefix} ({_type_name(klass)}) gave entries the "
+                f"progress record cannot keep ({', '.join(map(repr, bad[:3]))}: expected "
+                "identifier names and finite numeric arrays); its state is not recorded",
+                RuntimeWarning,
+                stacklevel=3,
+            )
+        elif state:
             out[f"{prefix}/{_TYPE_KEY}"] = _text(_type_name(klass))
             out.update(state)
     return out

@@ -367,3 +367,24 @@ def test_a_refused_state_changes_nothing() -> None:
         arl.NoisyOracle(_truth, seed=0).load_resume_state(
             {"rng": arl.NoisyOracle(_truth, seed=other).resume_state()["rng"]}
         )
+
+
+def test_an_oracle_state_the_store_cannot_keep_warns_and_the_iteration_completes(
+    tmp_path: Path,
+) -> None:
+    class Texty(arl.NoisyOracle):
+        def resume_state(self):  # a user's own hook returning text
+            return {"status": np.asarray("waiting")}
+
+    store = RatingStore(tmp_path / "r.db", run_id="run", outcome_dim=2)
+    oracle = Texty(lambda ep: float(-np.sum(ep.outcome**2)), noise_std=1.0, seed=0)
+    learner = arl.ActiveRewardLearner(
+        arl.GPRewardModel(2, seed=0), oracle, store=store, max_queries_per_iteration=2
+    )
+    rng = np.random.default_rng(0)
+    episodes = [arl.Episode(outcome=rng.normal(size=2), episode_id=f"e{k}") for k in range(6)]
+    with pytest.warns(RuntimeWarning, match="resume_state: the oracle"):
+        queries = learner.update(episodes)
+    assert queries and store.n_ratings() == len(queries)
+    iterations, state = store.progress()
+    assert iterations == 1 and not any(key.startswith("oracle/") for key in state)
