@@ -30,6 +30,7 @@ import numpy as np
 
 from arl_wrappers._state import nested_state, sub_state
 from arl_wrappers.errors import ARLError, ConfigurationError, ShapeError, ValueRangeError
+from arl_wrappers.store import state_entry_problem
 
 if TYPE_CHECKING:
     from arl_wrappers.learner import ActiveRewardLearner
@@ -333,13 +334,7 @@ def query_state(learner: ActiveRewardLearner) -> dict[str, np.ndarray]:
     out: dict[str, np.ndarray] = {}
     for prefix, part, klass in _query_parts(learner):
         state = nested_state(part, prefix)
-        bad = [
-            key
-            for key, value in state.items()
-            if not all(p.isidentifier() for p in key.split("/"))
-            or value.dtype.kind not in "iuf"
-            or not np.isfinite(value).all()
-        ]
+        bad = [key for key, value in state.items() if state_entry_problem(key, value)]
         if bad:
             warnings.warn(
                 f"resume_state: the {prefix} ({_type_name(klass)}) gave entries the "

@@ -1070,6 +1070,18 @@ class RatingStore(ComparisonsMixin):
             ) from None
 
 
+def state_entry_problem(key: Any, value: Any) -> str | None:
+    """Why a progress record cannot keep the entry ``key: value`` (a message naming
+    it), or None: keys are identifiers or ``/``-joined identifiers, values finite int
+    or float arrays."""
+    if not isinstance(key, str) or not all(part.isidentifier() for part in key.split("/")):
+        return f"state: expected identifier keys (or '/'-joined identifiers), got {key!r}"
+    arr = np.asarray(value)
+    if arr.dtype.kind not in "iuf" or not np.isfinite(arr).all():
+        return f"state[{key!r}]: expected finite int or float values, got dtype {arr.dtype}"
+    return None
+
+
 def _pack_state(state: Any) -> bytes:
     """``state`` (names — identifiers, or identifiers joined by ``/`` — to finite
     int/float arrays) as the bytes of an ``.npz`` file."""
@@ -1077,16 +1089,10 @@ def _pack_state(state: Any) -> bytes:
         raise ValueRangeError(f"state: expected a non-empty mapping, got {type(state).__name__}")
     arrays: dict[str, np.ndarray] = {}
     for key, value in state.items():
-        if not isinstance(key, str) or not all(part.isidentifier() for part in key.split("/")):
-            raise ValueRangeError(
-                f"state: expected identifier keys (or '/'-joined identifiers), got {key!r}"
-            )
-        arr = np.asarray(value)
-        if arr.dtype.kind not in "iuf" or not np.isfinite(arr).all():
-            raise ValueRangeError(
-                f"state[{key!r}]: expected finite int or float values, got dtype {arr.dtype}"
-            )
-        arrays[key] = arr
+        problem = state_entry_problem(key, value)
+        if problem is not None:
+            raise ValueRangeError(problem)
+        arrays[key] = np.asarray(value)
     buf = io.BytesIO()
     np.savez(buf, **arrays)
     return buf.getvalue()
