@@ -29,6 +29,7 @@ from collections import deque
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
+from types import TracebackType
 from typing import Any
 
 import numpy as np
@@ -193,7 +194,8 @@ class ActiveRewardLearner:
         acquisition: an :class:`~arl_wrappers.acquisition.Acquisition`, or a name
             (``"epd"``, ``"pi"``, ...) built with default parameters; default EPD().
         store: a :class:`RatingStore`, a path to one, or None (ratings kept in memory
-            only — not recommended with a human rater).
+            only — not recommended with a human rater). A store opened from a path
+            belongs to the learner: :meth:`close` (or ``with learner:``) closes it.
         history: how many *earlier* iterations' episodes stay candidates besides the
             current ones (``None``: all; 0: only the current iteration — the paper's
             "history limited to the last iteration", Section 6.2.2).
@@ -380,26 +382,42 @@ class ActiveRewardLearner:
         self._rated_ids: dict[str, set[tuple[float, ...]]] = {}
         # earlier iterations' episodes, newest first; maxlen None keeps all, 0 none
         self._past: deque[list[Episode]] = deque(maxlen=history)
-        if resume or seed_runs:
-            try:
-                load_runs(self, bool(resume), seed_runs)
-            except BaseException:
-                if opened and store is not None:
-                    store.close()
-                raise
+        self._owns_store = opened and store is not None
         try:
+            if resume or seed_runs:
+                load_runs(self, bool(resume), seed_runs)
             self._oracle.attach(self)  # e.g. WebOracle: share this learner's store and model
-        except BaseException:  # e.g. a RaterPanel refusing a rater that stores
-            if opened and store is not None:
-                store.close()
+            own_store = self._oracle.store
+            if (
+                (self._oracle.stores_ratings or self._oracle.stores_comparisons)
+                and isinstance(own_store, RatingStore)
+                and own_store is not store
+            ):
+                self._check_store(own_store, "oracle")
+        except BaseException:  # a refused resume, a RaterPanel refusing a rater that
+            self.close()  # stores, the oracle's own store: the store opened here is closed
             raise
-        own_store = self._oracle.store
-        if (
-            (self._oracle.stores_ratings or self._oracle.stores_comparisons)
-            and isinstance(own_store, RatingStore)
-            and own_store is not store
-        ):
-            self._check_store(own_store, "oracle")
+
+    # ------------------------------------------------------------ lifetime
+    def close(self) -> None:
+        """Close the store this learner opened from a path (idempotent).
+
+        A :class:`RatingStore` object passed as ``store`` belongs to the caller and is
+        left open. Every answer is committed when it is stored, so closing loses nothing.
+        """
+        if getattr(self, "_owns_store", False) and self.store is not None:
+            self.store.close()
+
+    def __enter__(self) -> ActiveRewardLearner:
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.close()
 
     # ------------------------------------------------------------ validation
     @staticmethod

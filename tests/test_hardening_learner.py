@@ -530,3 +530,49 @@ def test_reps_agent_keeps_its_episode_prefix_through_save_and_load(tmp_path: Pat
     agent.save(tmp_path / "a.json")
     loaded = REPS.load(tmp_path / "a.json", _Bandit())
     assert loaded.episode_prefix == agent.episode_prefix and loaded.iteration == 2
+
+
+def test_a_learner_closes_the_store_it_opened_when_the_oracles_store_is_refused(
+    tmp_path: Path,
+) -> None:
+    """The last constructor check (the oracle's own store) closes the store the learner
+    opened from a path, as every earlier refusal does; ``close()`` and ``with`` close it
+    on a working learner, and a store object passed in stays the caller's."""
+    import arl_wrappers as arl
+
+    shut = RatingStore(tmp_path / "oracle.db")
+    shut.close()
+
+    class StoringOracle(arl.NoisyOracle):
+        stores_ratings = True
+        store = shut
+
+    opened: list[RatingStore] = []
+    init = RatingStore.__init__
+
+    def spy(self: RatingStore, *args: Any, **kwargs: Any) -> None:
+        init(self, *args, **kwargs)
+        opened.append(self)
+
+    mp = pytest.MonkeyPatch()
+    mp.setattr(RatingStore, "__init__", spy)
+    try:
+        with pytest.raises(StoreError, match="oracle: the rating store .* is closed"):
+            ActiveRewardLearner(
+                GPRewardModel(2), StoringOracle(lambda ep: 0.0, seed=0), store=tmp_path / "r.db"
+            )
+        assert len(opened) == 1 and opened[0].closed
+        with ActiveRewardLearner(
+            GPRewardModel(2), arl.NoisyOracle(lambda ep: 0.0, seed=0), store=tmp_path / "s.db"
+        ) as learner:
+            assert not learner.store.closed
+        assert learner.store.closed
+    finally:
+        mp.undo()
+    mine = RatingStore(tmp_path / "t.db")
+    learner = ActiveRewardLearner(
+        GPRewardModel(2), arl.NoisyOracle(lambda ep: 0.0, seed=0), store=mine
+    )
+    learner.close()
+    assert not mine.closed
+    mine.close()
