@@ -307,17 +307,18 @@ PANEL_NOISE = (5.0, 20.0, 60.0)
 
 def _raters_panel() -> Experiment:
     panel = {"rater": {"kind": "panel", "noise": list(PANEL_NOISE)}}
+    ml2 = tuple(
+        _epd(label, 0.02, options={**panel, "rater_model": model})
+        for label, model in (
+            ("EPD per-rater noise", "noise"),
+            ("EPD per-rater noise, offset, scale", "affine"),
+            ("EPD one noise (pooled)", "pooled"),
+        )
+    )
     return Experiment(
         name="raters_panel",
         title="Three raters (noise 5 / 20 / 60) taking turns: per-rater noise vs one noise",
-        methods=tuple(
-            _epd(label, 0.02, options={**panel, "rater_model": model})
-            for label, model in (
-                ("EPD per-rater noise", "noise"),
-                ("EPD per-rater noise, offset, scale", "affine"),
-                ("EPD one noise (pooled)", "pooled"),
-            )
-        ),
+        methods=(*ml2, *(_priors(m) for m in ml2)),
         paper="not in the paper (issue 17): the learned noise ranks the raters; the final "
         "reward is at least the pooled model's",
         **_FL,  # type: ignore[arg-type]
