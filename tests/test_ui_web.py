@@ -196,7 +196,7 @@ def test_ratings_are_validated_server_side(oracle: WebOracle) -> None:
         )[0]
         == 422
     )
-    assert api(port, "/api/rate", token, {"query_id": "other", "rating": 5})[0] == 409
+    assert api(port, "/api/rate", token, {"query_id": "other", "rating": 5})[0] == 404
     assert len(oracle.store) == 0  # nothing invalid was stored
     status, reply = api(port, "/api/rate", token, {"query_id": q["id"], "rating": 10})
     assert status == 200 and reply["status"] == "saved" and reply["rating"] == 10.0

@@ -2,8 +2,9 @@
 
 A query is one rating (an episode) or one comparison (episodes a and b) waiting on
 the page; :class:`Pending` holds it until the first valid answer, a skip, the
-timeout or the oracle's close. :func:`parse_rating` and :func:`parse_label` validate
-an answer as it arrives over HTTP (nothing is trusted from the browser);
+timeout or the oracle's close. :func:`parse_rating`, :func:`parse_label` and
+:func:`query_id_problem` validate an answer as it arrives over HTTP (nothing is
+trusted from the browser);
 :func:`query_json` is the query as ``/api/state`` shows it.
 """
 
@@ -23,18 +24,56 @@ from arl_wrappers.episode import Episode
 from arl_wrappers.errors import ARLError
 
 __all__ = [
+    "LABEL_TEXT",
+    "NO_QUERY_ID",
     "QUERY_KINDS",
     "Pending",
     "QueryKind",
     "Shown",
     "parse_label",
     "parse_rating",
+    "query_id_problem",
     "query_json",
 ]
 
 #: what a query asks: a rating of one episode, or a comparison of two
 QueryKind = Literal["rating", "comparison"]
 QUERY_KINDS: tuple[QueryKind, ...] = ("rating", "comparison")
+#: a comparison label as the page's buttons name it
+LABEL_TEXT = {1.0: "A better", 0.0: "B better", 0.5: "equal"}
+
+
+class _NoQueryId:
+    """The type of :data:`NO_QUERY_ID` (an answer without a ``query_id`` key)."""
+
+    def __repr__(self) -> str:
+        return "NO_QUERY_ID"
+
+
+#: stands for a ``query_id`` missing from an answer's JSON object
+NO_QUERY_ID: Any = _NoQueryId()
+
+
+def query_id_problem(raw: Any) -> str | None:
+    """None when ``raw`` is a query id (non-empty text), else why not (naming ``query_id``).
+
+    ``raw`` is the ``query_id`` of an answer as it arrived (:data:`NO_QUERY_ID`: the
+    key is missing). Numbers, null, lists and objects are refused rather than turned
+    into text, so that a client bug is not mistaken for an answer that came too late.
+    """
+    if isinstance(raw, str) and raw:
+        return None
+    if raw is NO_QUERY_ID:
+        got = "none (no query_id in the JSON object)"
+    elif raw is None:
+        got = "null"
+    elif isinstance(raw, str):
+        got = "an empty string"
+    elif isinstance(raw, bool | float) or (isinstance(raw, int) and abs(raw) < 10**40):
+        got = repr(raw)
+    else:
+        got = f"a {type(raw).__name__}"
+    return f"query_id: expected the id of the waiting query (a string, from /api/state), got {got}"
 
 
 @dataclass

@@ -15,8 +15,9 @@ page answered ``200 {"status": "saved"}`` and the value returned to the learner.
 Security: the server binds to 127.0.0.1 unless told otherwise (``allow_remote``),
 every request must carry a rater's token (``?token=``, an ``X-ARL-Token`` header or
 ``Authorization: Bearer``; a missing or unknown token is answered 401, the token of
-a rater registered in the store but not asked on this page 403), the ``Host`` header
-of a loopback server must name a loopback host, request bodies over
+a rater registered in the store but not asked on this page 403; tokens are never
+logged), the ``Host`` header of a loopback server must name a loopback host or the
+server's own ``host`` (against DNS rebinding), request bodies over
 ``max_body_bytes`` (64 KiB) are refused with 413 before they are read, answers are
 validated server-side, and only files inside the run's media folder can be served.
 
@@ -28,7 +29,9 @@ Routes (all need a token): ``GET /`` (the rating/comparison page, or the ratings
 table without a session), ``GET /ratings``, ``GET /ratings.csv``, ``GET /api/state``,
 ``GET /api/ratings``, ``POST /api/rate {"query_id", "rating"}``,
 ``POST /api/compare {"query_id", "label"}``, ``POST /api/skip {"query_id"}``,
-``GET /static/{name}``, ``GET /media/{path}``.
+``GET /static/{name}``, ``GET /media/{path}``. An answer without a text
+``query_id`` gets 422, one with an id the page never issued 404, one to a query that
+no longer waits 409 (``"saved": true`` when it was the same rater's own answer).
 
 Example (not run: it waits for a human)::
 
@@ -42,6 +45,7 @@ Example (not run: it waits for a human)::
 from __future__ import annotations
 
 import contextlib
+import ipaddress
 import logging
 import os
 import secrets
@@ -71,6 +75,7 @@ from arl_wrappers.ui._http import (
     is_loopback_literal,
     resolve_media,
 )
+from arl_wrappers.ui._queries import NO_QUERY_ID, query_id_problem
 
 with optional_imports("ui", feature="the rating page (arl_wrappers.ui.server)"):
     import jinja2
@@ -141,8 +146,37 @@ class _Session(Protocol):
         ...
 
 
+def _check_token(token: Any, rater: str | None = None) -> str:
+    """``token`` checked: text of at least 16 printable ASCII characters, no spaces.
+
+    The page script sends the token in the ``X-ARL-Token`` header, where HTTP strips
+    surrounding whitespace and browsers refuse text beyond Latin-1: a token with
+    either could open the page but never answer, so it is refused here. Generated
+    tokens (``secrets.token_urlsafe``) always pass. The message never repeats the
+    token; ``rater`` (with ``raters=``) is named in it.
+
+    Raises:
+        ConfigurationError: (naming ``token``) not such a string.
+    """
+    who = "" if rater is None else f" (rater {rater!r})"
+    if not isinstance(token, str) or len(token) < 16:
+        raise ConfigurationError(f"token: expected a string of at least 16 characters{who}")
+    if token != token.strip():
+        why = "leading/trailing whitespace"
+    else:
+        bad = next((c for c in token if not 33 <= ord(c) < 127), None)
+        why = "" if bad is None else f"the character {bad!r}"
+    if why:
+        raise ConfigurationError(
+            f"token: expected printable ASCII without spaces (got {why}){who}; the page "
+            "sends the token in an HTTP header, which cannot carry it"
+        )
+    return token
+
+
 def _check_raters(raters: Mapping[str, str]) -> dict[str, str]:
-    """``raters`` (name → token) checked: names non-empty text, tokens >= 16, distinct."""
+    """``raters`` (name → token) checked: names non-empty text, tokens as
+    :func:`_check_token` (>= 16 printable ASCII characters), distinct."""
     if not isinstance(raters, Mapping) or not raters:
         raise ConfigurationError(
             f"raters: expected a non-empty name → token mapping, got {raters!r}"
@@ -151,11 +185,7 @@ def _check_raters(raters: Mapping[str, str]) -> dict[str, str]:
     for name, token in raters.items():
         if not isinstance(name, str) or not name.strip():
             raise ConfigurationError(f"raters: expected non-empty rater names, got {name!r}")
-        if not isinstance(token, str) or len(token) < 16:
-            raise ConfigurationError(
-                f"token: expected a string of at least 16 characters (rater {name!r})"
-            )
-        out[name] = token
+        out[name] = _check_token(token, name)
     if len(set(out.values())) != len(out):
         raise ConfigurationError("raters: two raters have the same token")
     return out
@@ -174,11 +204,16 @@ class RatingServer:
         media_dir: the only folder the ``/media/`` route serves files from; default
             ``<store folder>/<store stem>-media/<run_id>``, or, with no store file, a
             temporary folder that :meth:`close` removes.
-        host: address to bind; must be a loopback address unless ``allow_remote``.
+        host: address to bind; must be a loopback address (or a name resolving only
+            to loopback addresses) unless ``allow_remote``. ``"[::1]"`` and ``"::1"``
+            are the same. A wildcard (``"0.0.0.0"``, ``"::"``, with ``allow_remote``)
+            listens on every interface, and the printed URLs name this machine
+            (``socket.getfqdn()``, else ``socket.gethostname()``).
         port: TCP port; 0 picks a free one (see :attr:`port` after :meth:`start`).
         token: the access token of a single rater (named ``"web"``); default
-            ``secrets.token_urlsafe(24)``. With ``raters``: None, or one of their
-            tokens (the one :attr:`url` carries).
+            ``secrets.token_urlsafe(24)``; at least 16 printable ASCII characters
+            without spaces. With ``raters``: None, or one of their tokens (the one
+            :attr:`url` carries).
         allow_remote: allow a non-loopback ``host`` (anyone who can reach it and
             knows a token can then rate).
         title: page title.
@@ -195,8 +230,9 @@ class RatingServer:
 
     Raises:
         ConfigurationError: a non-loopback ``host`` without ``allow_remote``, a bad
-            port, a token shorter than 16 characters (or shared by two raters), a
-            ``token`` that is none of ``raters``', or a bad ``max_body_bytes``.
+            port, a token shorter than 16 characters, with whitespace or characters
+            outside printable ASCII (or shared by two raters), a ``token`` that is
+            none of ``raters``', or a bad ``max_body_bytes``.
     """
 
     def __init__(
@@ -227,9 +263,7 @@ class RatingServer:
         if raters is None:
             if token is None:
                 token = secrets.token_urlsafe(24)
-            if not isinstance(token, str) or len(token) < 16:
-                raise ConfigurationError("token: expected a string of at least 16 characters")
-            raters = {DEFAULT_RATER: token}
+            raters = {DEFAULT_RATER: _check_token(token)}
         checked = _check_raters(raters)
         if token is None:
             token = next(iter(checked.values()))
@@ -261,6 +295,7 @@ class RatingServer:
         self._server: uvicorn.Server | None = None
         self._thread: threading.Thread | None = None
         self._socket: socket.socket | None = None
+        self._url_host: str | None = None  # the host part of the URLs (computed once)
 
     # ------------------------------------------------------------ lifecycle
     @property
@@ -281,9 +316,41 @@ class RatingServer:
         """Rater name → that rater's URL (token included)."""
         return {name: self._url(token) for name, token in self._raters.items()}
 
+    def _host_in_url(self) -> str:
+        """The host part of the page's URLs (computed once).
+
+        ``host`` without brackets, then bracketed if it is an IPv6 address
+        (``"[::1]"`` and ``"::1"`` both give ``[::1]``). A wildcard bind
+        (``0.0.0.0``, ``::``) cannot be opened from another machine: the URLs name
+        this machine instead, ``socket.getfqdn()`` unless that is only a loopback
+        name (``localhost``), else ``socket.gethostname()``.
+        """
+        if self._url_host is None:
+            bare = self.host.strip("[]")
+            try:
+                wildcard = ipaddress.ip_address(bare).is_unspecified
+            except ValueError:
+                wildcard = False
+            if wildcard:
+                name = ""
+                with contextlib.suppress(OSError):
+                    name = socket.getfqdn()
+                if not name or is_loopback_literal(name) or name.lower().startswith("localhost"):
+                    name = socket.gethostname() or bare
+                bare = name
+            self._url_host = f"[{bare}]" if ":" in bare else bare
+        return self._url_host
+
     def _url(self, token: str) -> str:
-        host = f"[{self.host}]" if ":" in self.host else self.host
-        return f"http://{host}:{self.port}/?{urlencode({'token': token})}"
+        return f"http://{self._host_in_url()}:{self.port}/?{urlencode({'token': token})}"
+
+    @property
+    def masked_url(self) -> str:
+        """The page's URL with the token masked (``?token=…``): for logs and reprs.
+
+        Only :attr:`url` / :attr:`urls` carry the tokens, to be handed to the raters.
+        """
+        return f"http://{self._host_in_url()}:{self.port}/?token=…"
 
     @property
     def url(self) -> str:
@@ -332,7 +399,8 @@ class RatingServer:
                 self.close()
                 raise ConfigurationError(f"port: the web server did not start on {self.url}")
             time.sleep(0.01)
-        logger.info("rating page at %s", self.url)
+        # never the token: a log file would keep a credential that works again
+        logger.info("rating page at %s (%d rater(s))", self.masked_url, len(self._raters))
         return self.url
 
     def close(self) -> None:
@@ -476,12 +544,20 @@ class RatingServer:
         return self._rater_of(self._supplied_token(request)) is not None
 
     def _host_ok(self, request: Request) -> bool:
-        """A loopback server answers only Host headers naming a loopback host (no DNS)."""
+        """A loopback server answers only Host headers naming a loopback host (no DNS)
+        or its configured ``host`` itself, so that the URL it printed opens.
+
+        The configured name was checked to resolve only to loopback addresses when the
+        server was built; a DNS-rebinding page sends its own host name, which is
+        neither, and gets 403.
+        """
         if not self.loopback:
             return True
         host = request.headers.get("host", "")
         name = host.rsplit(":", 1)[0] if not host.startswith("[") else host[1:].split("]")[0]
-        return is_loopback_literal(name)
+        return is_loopback_literal(name) or (
+            bool(name) and name.lower() == self.host.strip("[]").lower()
+        )
 
     # ------------------------------------------------------------- the app
     def _page(self, request: Request, template: str, **context: Any) -> HTMLResponse:
@@ -543,6 +619,11 @@ class RatingServer:
             status, body = call()
             return JSONResponse(body, status_code=status)
 
+        def bad_query_id(payload: Mapping[str, Any]) -> JSONResponse | None:
+            """The 422 for a missing or non-string ``query_id`` (None: it is text)."""
+            problem = query_id_problem(payload.get("query_id", NO_QUERY_ID))
+            return None if problem is None else JSONResponse({"detail": problem}, 422)
+
         @app.get("/", response_class=HTMLResponse)
         def index(request: Request, run: str | None = None) -> HTMLResponse:
             if server.session is None:
@@ -578,7 +659,9 @@ class RatingServer:
                 return JSONResponse(
                     {"detail": 'expected a JSON object {"query_id": ..., "rating": number}'}, 422
                 )
-            query_id, rating = str(payload.get("query_id", "")), payload.get("rating")
+            if (refused := bad_query_id(payload)) is not None:
+                return refused
+            query_id, rating = payload["query_id"], payload.get("rating")
             return answer(lambda: session.submit(query_id, rating, request.state.rater))
 
         @app.post("/api/compare")
@@ -594,7 +677,9 @@ class RatingServer:
                     },
                     422,
                 )
-            query_id, label = str(payload.get("query_id", "")), payload.get("label")
+            if (refused := bad_query_id(payload)) is not None:
+                return refused
+            query_id, label = payload["query_id"], payload.get("label")
             return answer(lambda: session.submit_comparison(query_id, label, request.state.rater))
 
         @app.post("/api/skip")
@@ -602,8 +687,12 @@ class RatingServer:
             session = server.session
             if session is None:
                 return JSONResponse({"detail": "no episode is waiting for a rating"}, 409)
-            query_id = payload.get("query_id", "") if isinstance(payload, Mapping) else ""
-            return answer(lambda: session.skip(str(query_id), request.state.rater))
+            if not isinstance(payload, Mapping):
+                return JSONResponse({"detail": 'expected a JSON object {"query_id": ...}'}, 422)
+            if (refused := bad_query_id(payload)) is not None:
+                return refused
+            query_id = payload["query_id"]
+            return answer(lambda: session.skip(query_id, request.state.rater))
 
         @app.get("/api/ratings")
         def api_ratings(run: str | None = None) -> JSONResponse:

@@ -48,11 +48,13 @@ from pathlib import Path
 from typing import Any, Unpack
 
 from arl_wrappers._atomic import atomic_open
+from arl_wrappers._validation import MAX_ABS, as_vector, check_max_abs
 from arl_wrappers.episode import Episode
 from arl_wrappers.errors import (
     ARLError,
     ConfigurationError,
     RatingRangeError,
+    ShapeError,
     StoreError,
     ValueRangeError,
 )
@@ -60,7 +62,15 @@ from arl_wrappers.oracle import ComparisonOracle, Oracle
 from arl_wrappers.store import ComparisonRecord, RatingRecord, RatingStore
 from arl_wrappers.store_records import _check_rater_name, _check_rating_range
 from arl_wrappers.ui._http import MEDIA_TYPES, as_store, same_text
-from arl_wrappers.ui._queries import Pending, QueryKind, Shown, parse_label, parse_rating
+from arl_wrappers.ui._queries import (
+    LABEL_TEXT,
+    Pending,
+    QueryKind,
+    Shown,
+    parse_label,
+    parse_rating,
+    query_id_problem,
+)
 from arl_wrappers.ui._queries import query_json as _query_json
 from arl_wrappers.ui.options import (
     _RENDER_FIELDS,
@@ -79,6 +89,9 @@ logger = logging.getLogger("arl_wrappers.ui.server")
 
 #: ``renderer(episode) -> video path | None``
 Renderer = Callable[[Episode], str | os.PathLike[str] | None]
+#: how many query ids the oracle remembers having issued (an answer to an older one
+#: gets 404 "unknown query" instead of 409 "no longer waiting")
+ISSUED_IDS = 1024
 
 
 def _check_rater_names(raters: Any) -> list[str]:
@@ -293,6 +306,8 @@ class WebOracle(Oracle, ComparisonOracle):
         self._rate_lock = threading.Lock()  # one query (rate or compare) at a time
         self._pending: Pending | None = None
         self._last_done: Pending | None = None
+        #: ids of the queries put on the page, oldest first (at most ISSUED_IDS)
+        self._issued: dict[str, None] = {}
         self._status = "waiting"
         self._rendering: str | None = None
         self._rendering_kind: QueryKind | None = None
@@ -421,8 +436,17 @@ class WebOracle(Oracle, ComparisonOracle):
         Returns:
             The rating (already committed to :attr:`store` when there is one), or
             None when the rater skipped, ``timeout`` passed, or the oracle closed.
+
+        Raises:
+            ConfigurationError: ``episode`` is not an :class:`~arl_wrappers.Episode`.
+            ShapeError: (naming ``episode``) its outcome has another number of entries
+                than the store's run (``store.outcome_dim``), or its step features
+                another p than the run's; refused before it is rendered or shown.
+            ValueRangeError: bad ``metadata``, or (naming ``episode``) outcome or step
+                entries beyond ``MAX_ABS``: what the store would refuse.
         """
         self._check_episode(episode, "episode")
+        self._check_storable((episode,), ("episode",))
         if self._multi:
             line = f"Episode {episode.episode_id} is waiting for a rating on the page"
         else:
@@ -448,9 +472,18 @@ class WebOracle(Oracle, ComparisonOracle):
             The label, 1.0 (a preferred), 0.0 (b preferred) or 0.5 (equal), already
             committed with ``store.add_comparison_episodes`` when there is a store;
             None when the rater skipped, ``timeout`` passed, or the oracle closed.
+
+        Raises:
+            ConfigurationError: an argument that is not an :class:`~arl_wrappers.Episode`.
+            ShapeError: (naming ``episode_a`` / ``episode_b``) an outcome with another
+                number of entries than the store's run or than ``episode_a``'s, or
+                step features of another p; refused before anything is rendered.
+            ValueRangeError: bad ``metadata``, only one episode with step features,
+                or entries beyond ``MAX_ABS`` (with a store: what it would refuse).
         """
         self._check_episode(episode_a, "episode_a")
         self._check_episode(episode_b, "episode_b")
+        self._check_storable((episode_a, episode_b), ("episode_a", "episode_b"))
         line = f"Episodes {episode_a.episode_id} and {episode_b.episode_id} are waiting for a " + (
             "comparison on the page" if self._multi else f"comparison at {self.url}"
         )
@@ -461,6 +494,58 @@ class WebOracle(Oracle, ComparisonOracle):
         if not isinstance(episode, Episode):
             raise ConfigurationError(
                 f"{name}: expected an arl_wrappers.Episode, got {type(episode).__name__}"
+            )
+
+    def _check_storable(self, episodes: tuple[Episode, ...], names: tuple[str, ...]) -> None:
+        """Refuse episodes the store would refuse with every answer, before anyone is asked.
+
+        With a store (without one the caller stores the answer, and its own checks
+        apply), each outcome must have the run's ``outcome_dim`` entries (a
+        comparison's two episodes the same number), entries within ``MAX_ABS``, and
+        step features the run's p; a comparison needs step features on both
+        episodes or on neither. The store checks again when it stores the answer (a
+        store that cannot be read now is left to that check).
+
+        Raises:
+            ShapeError: (naming the episode's argument) another outcome size or p.
+            ValueRangeError: (naming it) entries beyond ``MAX_ABS``, or only one
+                episode of a comparison with step features.
+        """
+        store = self.store
+        if store is None:
+            return
+        dim = steps_dim = None
+        with contextlib.suppress(StoreError):
+            dim = store.outcome_dim
+        if any(ep.steps is not None for ep in episodes):
+            with contextlib.suppress(StoreError):
+                steps_dim = store.step_dim
+        first = episodes[0].outcome_dim
+        for ep, name in zip(episodes, names, strict=True):
+            got = ep.outcome_dim
+            if dim is not None and got != dim:
+                raise ShapeError(
+                    f"{name}: outcome: expected {dim} entries (the outcome_dim of run "
+                    f"{store.run_id!r}), got {got}; the store would refuse every answer, "
+                    "so it is not shown to a rater"
+                )
+            if got != first:
+                raise ShapeError(
+                    f"{name}: outcome: expected {first} entries (as {names[0]}), got {got}"
+                )
+            as_vector(ep.outcome, f"{name}: outcome", max_abs=MAX_ABS)
+            if ep.steps is not None:
+                check_max_abs(ep.steps, f"{name}: steps", MAX_ABS)
+                if steps_dim is not None and ep.steps.shape[1] != steps_dim:
+                    raise ShapeError(
+                        f"{name}: steps: expected step features of {steps_dim} entries "
+                        f"(those of run {store.run_id!r}), got {ep.steps.shape[1]}"
+                    )
+        if len(episodes) == 2 and (episodes[0].steps is None) != (episodes[1].steps is None):
+            lacks, has = names if episodes[0].steps is None else names[::-1]
+            raise ValueRangeError(
+                f"{lacks}: steps: expected step features, as {has} has them (give both "
+                "episodes step features or neither)"
             )
 
     def _ask(
@@ -486,6 +571,9 @@ class WebOracle(Oracle, ComparisonOracle):
                 with self._lock:
                     if self._closed:
                         return None
+                    self._issued[pending.query_id] = None
+                    while len(self._issued) > ISSUED_IDS:
+                        del self._issued[next(iter(self._issued))]
                     self._pending = pending
                     self._status = "query"
                     self._rendering = None
@@ -709,12 +797,43 @@ class WebOracle(Oracle, ComparisonOracle):
             return None
         return {"rater": done.rater, "skipped": done.reason == "skipped", "kind": done.kind}
 
-    def _gone(self, query_id: str) -> tuple[int, dict[str, Any]]:
-        """The 409 for an answer to a query that no longer waits (caller holds the lock)."""
+    def _gone(
+        self,
+        query_id: str,
+        rater: str,
+        action: QueryKind | None = None,
+        value: float | None = None,
+    ) -> tuple[int, dict[str, Any]]:
+        """The refusal of an answer to a query that does not wait (caller holds the lock).
+
+        An id the page never issued (or one more than :data:`ISSUED_IDS` queries old)
+        gets 404 naming ``query_id``; an issued one 409. When ``rater`` itself finished
+        that query the 409 says so: ``"yours": true``, and for their own answer
+        ``"saved": true`` with its ``record_id`` (``"duplicate": true`` when ``value``
+        is that answer again: a resend, which is not stored a second time).
+
+        Args:
+            query_id: the id the answer names.
+            rater: the rater who sent it.
+            action: the kind of answer (``"rating"``, ``"comparison"``), None: a skip.
+            value: the answer's rating or label (None: a skip).
+        """
         for old in (self._pending, self._last_done):
             if old is None or not old.done or not same_text(old.query_id, query_id):
                 continue
             what = "episode" if old.kind == "rating" else "comparison"
+            yours = old.rater is not None and old.rater == rater
+            if old.reason in ("rated", "compared") and yours:
+                return self._own_answer(old, what, action, value)
+            if old.reason == "skipped" and yours:
+                detail = f"you already skipped this {what}" + (
+                    "" if action is None else ": nothing was stored for this answer"
+                )
+                return 409, {
+                    "detail": detail + "; the page shows the next one",
+                    "reason": old.reason,
+                    "yours": True,
+                }
             if old.reason in ("rated", "compared", "skipped") and old.rater is not None:
                 why = ("skipped" if old.reason == "skipped" else "answered") + f" by {old.rater}"
             else:
@@ -726,18 +845,69 @@ class WebOracle(Oracle, ComparisonOracle):
                 "answer; the page shows the next one",
                 "reason": old.reason,
             }
+        if query_id not in self._issued:
+            return 404, {
+                "detail": "query_id: unknown query (not one this page issued); "
+                "the page shows the waiting one"
+            }
         return 409, {
             "detail": "this query is no longer waiting for an answer (answered, skipped or "
             "timed out); the page shows the next one"
         }
 
+    @staticmethod
+    def _own_answer(
+        old: Pending, what: str, action: QueryKind | None, value: float | None
+    ) -> tuple[int, dict[str, Any]]:
+        """The 409 for an answer to a query the same rater already answered: their
+        answer is saved (``"saved": true``; without a store: received), and nothing
+        is stored again."""
+        answer = old.answer if old.answer is not None else math.nan
+
+        def text(x: float) -> str:
+            if old.kind == "rating":
+                return f"rating {x:g}"
+            return f"answer “{LABEL_TEXT.get(x, f'{x:g}')}”"
+
+        body: dict[str, Any] = {
+            "reason": old.reason,
+            "yours": True,
+            "saved": old.record is not None,
+            "record_id": getattr(old.record, "id", None),
+            "duplicate": False,
+        }
+        if old.kind == "rating":
+            body.update(episode_id=old.episode.episode_id, rating=old.answer)
+        else:
+            a, b = (s.episode.episode_id for s in old.shown)
+            body.update(episode_a=a, episode_b=b, label=old.answer)
+        kept = "saved" if old.record is not None else "received"
+        if action == old.kind and value is not None and value == answer:
+            body["duplicate"] = True
+            detail = (
+                f"you already answered this {what}: your {text(answer)} is {kept} "
+                "(nothing was stored a second time)"
+            )
+        elif action == old.kind and value is not None:
+            detail = (
+                f"this {what} was already answered by {old.rater} (you): your "
+                f"{text(answer)} is {kept}, this {text(value)} was not stored"
+            )
+        else:
+            detail = f"you already answered this {what}: your {text(answer)} is {kept}"
+            if action is None:
+                detail += " (it was not skipped)"
+        body["detail"] = detail + "; the page shows the next one"
+        return 409, body
+
     def _open_query(
-        self, query_id: str, kind: QueryKind
+        self, query_id: str, kind: QueryKind, rater: str, value: float
     ) -> tuple[Pending | None, tuple[int, dict[str, Any]] | None]:
-        """The waiting query ``query_id`` of ``kind``, or the 409 (caller holds the lock)."""
+        """The waiting query ``query_id`` of ``kind``, or the refusal (404/409) of
+        ``rater``'s answer ``value`` to it (caller holds the lock)."""
         pending = self._pending
         if pending is None or pending.done or not same_text(pending.query_id, query_id):
-            return None, self._gone(query_id)
+            return None, self._gone(query_id, rater, kind, value)
         if pending.kind != kind:
             route = "/api/rate" if pending.kind == "rating" else "/api/compare"
             return None, (
@@ -792,16 +962,20 @@ class WebOracle(Oracle, ComparisonOracle):
             rater: the answering rater (default the first).
 
         Returns:
-            ``(HTTP status, JSON body)``: 200 saved, 409 not waiting (any more), 422
-            invalid, 500 the store failed (nothing is confirmed).
+            ``(HTTP status, JSON body)``: 200 saved, 404 an id the page never issued,
+            409 not waiting (any more; ``"saved": true`` when the same rater's
+            answer to it is stored), 422 invalid, 500 the store failed (nothing is
+            confirmed).
         """
+        if (bad_id := query_id_problem(query_id)) is not None:
+            return 422, {"detail": bad_id}
         value, problem = parse_rating(rating, self.rating_range)
         if problem is not None:
             return 422, {"detail": problem}
         assert value is not None
         name = self._rater(rater)
         with self._lock:
-            pending, refused = self._open_query(query_id, "rating")
+            pending, refused = self._open_query(query_id, "rating", name, value)
             if refused is not None:
                 return refused
             assert pending is not None
@@ -842,13 +1016,15 @@ class WebOracle(Oracle, ComparisonOracle):
         Returns:
             ``(HTTP status, JSON body)`` as :meth:`submit`.
         """
+        if (bad_id := query_id_problem(query_id)) is not None:
+            return 422, {"detail": bad_id}
         value, problem = parse_label(label)
         if problem is not None:
             return 422, {"detail": problem}
         assert value is not None
         name = self._rater(rater)
         with self._lock:
-            pending, refused = self._open_query(query_id, "comparison")
+            pending, refused = self._open_query(query_id, "comparison", name, value)
             if refused is not None:
                 return refused
             assert pending is not None
@@ -876,12 +1052,19 @@ class WebOracle(Oracle, ComparisonOracle):
         }
 
     def skip(self, query_id: str, rater: str | None = None) -> tuple[int, dict[str, Any]]:
-        """A rater skipped the waiting query: ``rate``/``compare`` returns None."""
+        """A rater skipped the waiting query: ``rate``/``compare`` returns None.
+
+        Returns:
+            ``(HTTP status, JSON body)``: 200 skipped, 404 an id the page never
+            issued, 409 not waiting (any more), 422 not a query id.
+        """
+        if (bad_id := query_id_problem(query_id)) is not None:
+            return 422, {"detail": bad_id}
         name = self._rater(rater)
         with self._lock:
             pending = self._pending
             if pending is None or pending.done or not same_text(pending.query_id, query_id):
-                return self._gone(query_id)
+                return self._gone(query_id, name)
             self._finish(pending, None, "skipped", name)
         logger.info("%s skipped by %s", pending.describe(), name)
         if pending.kind == "rating":
@@ -890,8 +1073,10 @@ class WebOracle(Oracle, ComparisonOracle):
         return 200, {"status": "skipped", "episode_a": a, "episode_b": b}
 
     def __repr__(self) -> str:
+        # the URL with its token masked: reprs end up in logs and notebooks
+        url = self.server.masked_url if self.server.running else None
         return (
-            f"WebOracle(url={self.server.url if self.server.running else None!r}, "
+            f"WebOracle(url={url!r}, "
             f"rating_range={self.rating_range}, raters={self.raters}, "
             f"stores_ratings={self.stores_ratings})"
         )

@@ -104,6 +104,24 @@
     confirm.className = "confirm" + (notice ? " notice" : "");
   }
 
+  // A server message as a sentence of its own ("you already ..." -> "You already ...").
+  function sentence(text) {
+    return text.charAt(0).toUpperCase() + text.slice(1) + ".";
+  }
+
+  // A 404/409 to an answer: the query no longer waits (or was never this page's).
+  // When this rater finished it themselves ("yours"), their answer is saved: say so,
+  // not "Not saved". Returns true when the page should move on.
+  function refused(r, prefix, fallback) {
+    if (r.status !== 409 && r.status !== 404) return false;
+    if (r.data.yours && r.data.detail) {
+      confirmText(sentence(r.data.detail), false);
+    } else {
+      confirmText(prefix + (r.data.detail || fallback) + ".", true);
+    }
+    return true;
+  }
+
   // One episode's video, outcome table, replay warning and prediction.
   function fillEpisode(ids, ep, name) {
     ids.rows.replaceChildren(
@@ -300,8 +318,7 @@
           what + " rating " + format(r.data.rating) + " for episode " + r.data.episode_id + "."
         );
         moveOn();
-      } else if (r.status === 409) {
-        confirmText("Not saved: " + (r.data.detail || "this episode no longer waits") + ".", true);
+      } else if (refused(r, "Not saved: ", "this episode no longer waits")) {
         moveOn();
       } else {
         say("Not saved: " + (r.data.detail || r.status), "error");
@@ -325,8 +342,7 @@
             : "Skipped the comparison of " + r.data.episode_a + " and " + r.data.episode_b + "."
         );
         moveOn();
-      } else if (r.status === 409) {
-        confirmText("Not skipped: " + (r.data.detail || "this query no longer waits") + ".", true);
+      } else if (refused(r, "Not skipped: ", "this query no longer waits")) {
         moveOn();
       } else if (currentKind === "comparison") {
         compareMessage.textContent = "Could not skip: " + (r.data.detail || r.status);
@@ -367,8 +383,7 @@
             r.data.episode_b + " (B)."
         );
         moveOn("Waiting for the next comparison…");
-      } else if (r.status === 409) {
-        confirmText("Not saved: " + (r.data.detail || "this comparison no longer waits") + ".", true);
+      } else if (refused(r, "Not saved: ", "this comparison no longer waits")) {
         moveOn();
       } else {
         compareMessage.textContent = "Not saved: " + (r.data.detail || r.status);
