@@ -59,6 +59,11 @@ class Replay:
             restore after the reset, for envs whose reset is not seedable.
         env_id: optional registered id of the env that produced the episode.
         reset_options: the ``options`` passed to ``env.reset``.
+        env_kwargs: the ``gym.make`` keywords the env was made with (its
+            ``env.spec.kwargs`` without ``render_mode``, plus ``max_episode_steps``
+            when its time limit is not the registered one), or None when they are not
+            known (a handle made by hand or by an older version). The default replay
+            factory makes the env with them.
     """
 
     seed: int | None = None
@@ -66,6 +71,7 @@ class Replay:
     initial_state: Any = None
     env_id: str | None = None
     reset_options: dict[str, Any] | None = None
+    env_kwargs: dict[str, Any] | None = None
 
 
 def as_steps(steps: Any, name: str) -> np.ndarray:

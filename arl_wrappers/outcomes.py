@@ -24,6 +24,7 @@ Example:
 from __future__ import annotations
 
 import reprlib
+import sys
 from collections.abc import Callable, Sequence
 from typing import Any, Protocol, runtime_checkable
 
@@ -65,7 +66,9 @@ class OutcomeFn(Protocol):
     def __call__(self, traj: Trajectory) -> Any: ...
 
 
-def _index_dim(index: Index, shape: tuple[int, ...] | None) -> int | None:
+def _index_dim(
+    index: Index, shape: tuple[int, ...] | None, where: str = "the observation"
+) -> int | None:
     """Length of ``np.zeros(shape)[index].ravel()``; without ``shape``, the length on a
     flat (1-D) observation long enough for ``index`` where ``index`` alone tells it,
     else None.
@@ -73,10 +76,21 @@ def _index_dim(index: Index, shape: tuple[int, ...] | None) -> int | None:
     Only ``shape`` makes it exact: NumPy indexing picks whole rows of a
     multi-dimensional observation (``index=0`` on a ``(4, 3)`` observation gives 3
     numbers), and a slice is cut at the end of a shorter one.
+
+    Raises:
+        ShapeError: (naming ``index``, ``where`` and ``shape``) ``index`` does not fit
+            an observation of ``shape`` (e.g. 7 on a ``(4,)`` observation).
     """
     if shape is not None:
         probe = np.zeros(shape)
-        return int(probe.size if index is None else np.asarray(probe[index]).size)
+        if index is None:
+            return int(probe.size)
+        try:
+            return int(np.asarray(probe[index]).size)
+        except IndexError as exc:
+            raise ShapeError(
+                f"index: {index!r} is out of range for {where}, of shape {shape} ({exc})"
+            ) from exc
     if index is None:
         return None
     if is_int(index):
@@ -126,8 +140,42 @@ def _check_index(index: Index, name: str) -> Index:
     return [int(i) for i in entries]
 
 
-def _subspace_shape(observation_space: Any, key: str | None) -> tuple[int, ...] | None:
-    """Shape of the (keyed) observation space, or None when it has none."""
+def _composite_kind(space: Any) -> str | None:
+    """``"Dict"``/``"Tuple"`` for a Gymnasium Dict/Tuple space, else None.
+
+    Gymnasium is optional here: a space can only be one of its spaces when it has been
+    imported.
+    """
+    gym_spaces = sys.modules.get("gymnasium.spaces")
+    if gym_spaces is None:
+        return None
+    if isinstance(space, gym_spaces.Dict):
+        return "Dict"
+    if isinstance(space, gym_spaces.Tuple):
+        return "Tuple"
+    return None
+
+
+def _subspace_shape(
+    observation_space: Any, key: str | None, name: str = "key", who: str = "the extractor"
+) -> tuple[int, ...] | None:
+    """Shape of the (keyed) observation space, or None when it has none.
+
+    A Tuple space of scalar entries (Blackjack's ``Tuple(Discrete, Discrete,
+    Discrete)``) reads as a vector of one number per entry. A Dict space without a key,
+    and a Dict entry or Tuple of arrays (which give no array of numbers), are refused.
+
+    Args:
+        observation_space: the env's observation space, or None.
+        key: the Dict entry to read, or None for the whole observation.
+        name: the argument that gave ``key`` (``"key"``, ``"achieved_key"``, ...).
+        who: the extractor, for the messages.
+
+    Raises:
+        ConfigurationError: (naming ``name``) ``key`` is not a key of the space, or its
+            entry is a Dict or a Tuple of arrays; (naming ``key``) a Dict space without
+            ``key``; (naming ``observation_space``) a Tuple space of arrays.
+    """
     if observation_space is None:
         return None
     space = observation_space
@@ -136,14 +184,39 @@ def _subspace_shape(observation_space: Any, key: str | None) -> tuple[int, ...] 
             space = observation_space[key]
         except (KeyError, TypeError) as exc:
             raise ConfigurationError(
-                f"key: {key!r} is not a key of the observation space {observation_space}"
+                f"{name}: {key!r} is not a key of the observation space {observation_space}"
             ) from exc
     shape = getattr(space, "shape", None)
-    return tuple(shape) if shape is not None else None
+    if shape is not None:
+        return tuple(shape)
+    kind = _composite_kind(space)
+    if kind is None:
+        return None
+    if kind == "Tuple" and all(getattr(s, "shape", None) == () for s in space.spaces):
+        return (len(space.spaces),)  # a tuple of scalars reads as a vector
+    if key is None and kind == "Dict":
+        raise ConfigurationError(
+            f"key: the observation space is a Dict (keys {sorted(space.keys())}); pass "
+            f"key=... to pick the entry {who} reads"
+        )
+    hint = (
+        "pass an outcome_fn of your own (e.g. OutcomeFunction(lambda traj: ..., dim=d)) or "
+        "flatten the observations (gymnasium.wrappers.FlattenObservation inside the wrapper)"
+    )
+    if key is None:
+        raise ConfigurationError(
+            f"observation_space: {who} reads an array of numbers, but the observation "
+            f"space is {space}, a Tuple whose entries are not all scalars; {hint}"
+        )
+    raise ConfigurationError(
+        f"{name}: the observation entry {key!r} is a {kind} space ({space}), not an array "
+        f"of numbers that {who} can read; {hint}"
+    )
 
 
-def _select(obs: Any, key: str | None, what: str) -> Any:
-    """The ``key`` entry of a Dict observation (or ``obs`` itself when key is None)."""
+def _select(obs: Any, key: str | None, what: str, name: str = "key") -> Any:
+    """The ``key`` entry of a Dict observation (or ``obs`` itself when key is None);
+    errors name ``name``, the argument that gave ``key``."""
     if key is None:
         if isinstance(obs, dict):
             raise ConfigurationError(
@@ -152,7 +225,7 @@ def _select(obs: Any, key: str | None, what: str) -> Any:
         return obs
     if not isinstance(obs, dict) or key not in obs:
         have = sorted(obs) if isinstance(obs, dict) else type(obs).__name__
-        raise ConfigurationError(f"key: {key!r} not found in the {what} (got {have})")
+        raise ConfigurationError(f"{name}: {key!r} not found in the {what} (got {have})")
     return obs[key]
 
 
@@ -190,9 +263,16 @@ class ObservationStatistic(Extractor):
     observation). ``dim`` is d on a flat (1-D) observation where ``index`` tells it
     (None otherwise); :meth:`output_dim` with the env's observation space is exact.
 
+    A Tuple observation of scalars (Blackjack's) reads as a vector of its entries.
+
     Raises:
         ConfigurationError: (naming ``index``) bool or float entries, a slice step of
             0, or another kind of index; (naming ``statistic``) an unknown statistic.
+            With the env's observation space (:meth:`output_dim`, when a wrapper is
+            built): (naming ``key``) a Dict space without ``key``, an unknown key or a
+            Dict entry; (naming ``observation_space``) a Tuple of arrays.
+        ShapeError: (naming ``index``, with the observation space) an ``index``
+            outside the observation.
     """
 
     def __init__(self, index: Index = None, key: str | None = None, statistic: str = "final"):
@@ -204,10 +284,19 @@ class ObservationStatistic(Extractor):
         self.dim = _index_dim(self.index, None)  # on a flat observation; see output_dim
 
     def output_dim(self, observation_space: Any = None) -> int | None:
-        shape = _subspace_shape(observation_space, self.key)
+        """d on ``observation_space``; refuses what the space shows cannot work.
+
+        Raises:
+            ConfigurationError: (naming ``key``) a Dict space without ``key``, or a
+                ``key`` that is no key of it or picks a Dict entry; (naming
+                ``observation_space``) a Tuple space of arrays.
+            ShapeError: (naming ``index``) ``index`` does not fit the observation.
+        """
+        shape = _subspace_shape(observation_space, self.key, who=type(self).__name__)
         if shape is None:
             return self.dim
-        return _index_dim(self.index, shape)
+        where = "the observation" if self.key is None else f"the observation entry {self.key!r}"
+        return _index_dim(self.index, shape, where)
 
     def _take(self, obs: Any) -> np.ndarray:
         """``obs[index]`` flattened, ``(d,)`` float64: a copy, never a view of ``obs``."""
@@ -266,6 +355,12 @@ class FinalGoalOffset(Extractor):
     Args:
         achieved_key: the key of the achieved goal.
         desired_key: the key of the desired goal.
+
+    Raises:
+        ConfigurationError: (naming ``achieved_key``/``desired_key``) a key that is not
+            in the observation (space).
+        ShapeError: (naming both keys and shapes) goals of different shapes, from the
+            observation space when a wrapper is built, else when called.
     """
 
     def __init__(self, achieved_key: str = "achieved_goal", desired_key: str = "desired_goal"):
@@ -274,13 +369,34 @@ class FinalGoalOffset(Extractor):
         self.dim = None
 
     def output_dim(self, observation_space: Any = None) -> int | None:
-        shape = _subspace_shape(observation_space, self.achieved_key)
+        """d on ``observation_space`` (the size of the achieved goal).
+
+        Raises:
+            ConfigurationError: (naming ``achieved_key``/``desired_key``) a key that is
+                no key of the observation space, or picks no array entry.
+            ShapeError: (naming both keys and shapes) the two goals' shapes differ.
+        """
+        who = type(self).__name__
+        shape = _subspace_shape(observation_space, self.achieved_key, "achieved_key", who)
+        desired = _subspace_shape(observation_space, self.desired_key, "desired_key", who)
+        if shape is not None and desired is not None and shape != desired:
+            raise ShapeError(self._mismatch(shape, desired))
         return None if shape is None else int(np.prod(shape))
+
+    def _mismatch(self, achieved: tuple[int, ...], desired: tuple[int, ...]) -> str:
+        return (
+            f"achieved_key, desired_key: the achieved goal {self.achieved_key!r} has shape "
+            f"{achieved} but the desired goal {self.desired_key!r} has shape {desired}; "
+            "achieved − desired needs the same shape"
+        )
 
     def __call__(self, traj: Trajectory) -> np.ndarray:
         final = traj.observations[-1]
-        achieved = np.asarray(_select(final, self.achieved_key, "observation"), np.float64)
-        desired = np.asarray(_select(final, self.desired_key, "observation"), np.float64)
+        achieved = _select(final, self.achieved_key, "observation", "achieved_key")
+        desired = _select(final, self.desired_key, "observation", "desired_key")
+        achieved, desired = np.asarray(achieved, np.float64), np.asarray(desired, np.float64)
+        if achieved.shape != desired.shape:
+            raise ShapeError(self._mismatch(achieved.shape, desired.shape))
         return (achieved - desired).reshape(-1)
 
     def __repr__(self) -> str:

@@ -8,8 +8,10 @@ from __future__ import annotations
 
 import copy
 import itertools
+import math
 import numbers
 import os
+import pickle
 import uuid
 import warnings
 import weakref
@@ -61,10 +63,51 @@ _SEED_SALT = 0x41524C  # decorrelates the per-episode seeds from the env's own s
 _DROPS_BEFORE_WARNING = 10
 
 
-def _copy_obs(obs: Any) -> Any:
+def _copy_obs(obs: Any, space: Any = None) -> Any:
+    """A copy of an observation as it came: a dict stays a dict and a tuple a tuple
+    (recursively: nested Dict and Tuple spaces), each leaf ``np.array(leaf, copy=True)``.
+
+    ``space`` is the observation's (sub)space, or None when unknown: a tuple where the
+    space is an array space (a Box observation an env hands over as a tuple of
+    numbers) is copied into an array, as before Tuple spaces were copied as tuples.
+    """
     if isinstance(obs, dict):
-        return {k: np.array(v, copy=True) for k, v in obs.items()}
+        subspaces = getattr(space, "spaces", None)
+        if not isinstance(subspaces, dict):
+            subspaces = {}
+        return {k: _copy_obs(v, subspaces.get(k)) for k, v in obs.items()}
+    if isinstance(obs, tuple) and getattr(space, "shape", None) is None:
+        subspaces = getattr(space, "spaces", None)
+        if not isinstance(subspaces, tuple) or len(subspaces) != len(obs):
+            subspaces = (None,) * len(obs)
+        return tuple(_copy_obs(v, sub) for v, sub in zip(obs, subspaces, strict=True))
     return np.array(obs, copy=True)
+
+
+def _make_kwargs(spec: Any) -> dict[str, Any] | None:
+    """The ``gym.make`` keywords that make the env of ``spec`` again, or None.
+
+    ``spec.kwargs`` (the registered keywords updated with those given to ``gym.make``)
+    without ``render_mode`` (the replay picks its own), plus ``max_episode_steps`` when
+    the env's time limit (``spec.max_episode_steps``, set by a ``TimeLimit`` inside) is
+    not the registered one (``-1``: none, as ``gym.make`` reads it). None when the
+    keywords cannot be pickled: the record travels between processes (subprocess
+    vector envs) and must stay picklable.
+    """
+    kwargs = dict(getattr(spec, "kwargs", None) or {})
+    kwargs.pop("render_mode", None)
+    limit = getattr(spec, "max_episode_steps", None)
+    registered = gym.envs.registry.get(getattr(spec, "id", None))
+    if registered is None or registered.max_episode_steps != limit:
+        if limit is not None:
+            kwargs["max_episode_steps"] = limit
+        elif registered is not None:
+            kwargs["max_episode_steps"] = -1
+    try:
+        pickle.dumps(kwargs)
+    except Exception:  # a keyword that cannot travel: the kwargs stay unknown
+        return None
+    return kwargs
 
 
 def _simulator_state(env: gym.Env) -> dict[str, np.ndarray] | None:
@@ -222,10 +265,19 @@ class _EpisodeRecorder(gym.Wrapper, gym.utils.RecordConstructorArgs):
         reseed = _flag(reseed, "reseed")
         gym.Wrapper.__init__(self, env)
         inner: Any = env
+        autoreset = getattr(gym.wrappers, "Autoreset", None)
         while isinstance(inner, gym.Wrapper):
             if isinstance(inner, _EpisodeRecorder) and inner.info_key == info_key:
                 raise ConfigurationError(
                     f"env: already wrapped by an OutcomeWrapper writing info[{info_key!r}]"
+                )
+            if autoreset is not None and isinstance(inner, autoreset):
+                name = type(self).__name__
+                raise ConfigurationError(
+                    f"env: holds a gymnasium Autoreset wrapper inside the {name}: it "
+                    f"resets the env on the step after an episode ends, which the {name} "
+                    f"never sees (it records from its own reset()); put it outside: "
+                    f"Autoreset({name}(env, ...))"
                 )
             inner = inner.env
         self.outcome_fn = outcome_fn
@@ -244,6 +296,8 @@ class _EpisodeRecorder(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self.n_episodes = 0
         self.n_dropped = 0
         self._warned_drops = False
+        self._warned_reward = False
+        self._kwargs_of: tuple[Any, dict[str, Any] | None] | None = None
         self._seed_rng: np.random.Generator | None = None
         self._traj: Trajectory | None = None
         self._replay: Replay | None = None
@@ -270,7 +324,7 @@ class _EpisodeRecorder(gym.Wrapper, gym.utils.RecordConstructorArgs):
             episode_seed = None
         obs, info = self.env.reset(seed=episode_seed, options=options)
         spec = self.env.spec
-        self._traj = Trajectory(observations=[_copy_obs(obs)])
+        self._traj = Trajectory(observations=[_copy_obs(obs, self.observation_space)])
         self._steps = []
         self._replay = Replay(
             seed=episode_seed,
@@ -278,6 +332,7 @@ class _EpisodeRecorder(gym.Wrapper, gym.utils.RecordConstructorArgs):
             initial_state=_simulator_state(self.env) if self.record_state else None,
             env_id=spec.id if spec is not None else None,
             reset_options=dict(options) if options else None,
+            env_kwargs=self._env_kwargs(spec),
         )
         return obs, info
 
@@ -288,7 +343,7 @@ class _EpisodeRecorder(gym.Wrapper, gym.utils.RecordConstructorArgs):
         obs, reward, terminated, truncated, info = self.env.step(action)
         env_reward = float(reward)
         traj = self._traj
-        traj.observations.append(_copy_obs(obs))
+        traj.observations.append(_copy_obs(obs, self.observation_space))
         traj.actions.append(np.array(action, copy=True))
         traj.rewards.append(env_reward)
         traj.infos.append(dict(info))  # a copy: later keys (ours, the VecEnv's) stay out
@@ -308,6 +363,34 @@ class _EpisodeRecorder(gym.Wrapper, gym.utils.RecordConstructorArgs):
         return obs, (env_reward if self.env_reward else 0.0), terminated, truncated, info
 
     # ---------------------------------------------------------------- internals
+    def _env_kwargs(self, spec: Any) -> dict[str, Any] | None:
+        """:func:`_make_kwargs` of ``spec`` (worked out once per spec), a new dict each
+        call; None without a spec."""
+        if spec is None:
+            return None
+        cached = getattr(self, "_kwargs_of", None)
+        if cached is None or cached[0] is not spec:
+            cached = self._kwargs_of = (spec, _make_kwargs(spec))
+        return None if cached[1] is None else dict(cached[1])
+
+    def _true_return(self, rewards: list[float]) -> float | None:
+        """Σ of the env's rewards, or None (with a RuntimeWarning, once) when it is not
+        finite: the env's return is monitoring only, never the reward model's input."""
+        ret = float(np.sum(rewards))
+        if math.isfinite(ret):
+            return ret
+        if not getattr(self, "_warned_reward", False):
+            self._warned_reward = True
+            warnings.warn(
+                f"env reward: the env's rewards of an episode sum to {ret} (a non-finite "
+                f"env reward); its record is emitted with true_return=None (the env's "
+                f"return is monitoring only: it never reaches the reward model). "
+                f"{type(self).__name__} warns once",
+                RuntimeWarning,
+                stacklevel=4,
+            )
+        return None
+
     def _warn_dropped(self) -> None:
         """Warn (once) that episodes keep being abandoned before the wrapper sees an end."""
         if getattr(self, "_warned_drops", False):
@@ -342,7 +425,7 @@ class _EpisodeRecorder(gym.Wrapper, gym.utils.RecordConstructorArgs):
         return _SharedEpisode(
             outcome=outcome,
             episode_id=_new_episode_id(),
-            true_return=float(np.sum(traj.rewards)),
+            true_return=self._true_return(traj.rewards),
             trajectory=traj if self.keep_trajectory else None,
             replay=replay,
             info={"length": len(traj), "terminated": terminated, "truncated": truncated},
@@ -358,10 +441,14 @@ class OutcomeWrapper(_EpisodeRecorder):
 
     - ``outcome``: ``outcome_fn(trajectory)``, ``(d,)`` float64;
     - ``episode_id``: ``"<pid>-<counter>-<random hex>"``, unique across subprocesses;
-    - ``true_return``: Σ of the env's own rewards (monitoring; never the model's input);
-    - ``trajectory``: the :class:`~arl_wrappers.Trajectory` (``keep_trajectory``);
+    - ``true_return``: Σ of the env's own rewards (monitoring; never the model's input),
+      None when it is not finite (a ``RuntimeWarning`` says so, once per wrapper);
+    - ``trajectory``: the :class:`~arl_wrappers.Trajectory` (``keep_trajectory``); the
+      observations are copies as they came (a tuple stays a tuple, a dict a dict, also
+      nested, each array copied);
     - ``replay``: :class:`~arl_wrappers.Replay` with the reset seed, the actions, the
-      MuJoCo state after the reset (``initial_state``), the env id and reset options;
+      MuJoCo state after the reset (``initial_state``), the env id, its ``gym.make``
+      keywords (``env_kwargs``, from ``env.spec``) and the reset options;
     - ``info``: ``{"length": T, "terminated": bool, "truncated": bool}``.
 
     Every step's info also gets ``info["arl_env_reward"]`` (the env's own reward).
@@ -375,7 +462,8 @@ class OutcomeWrapper(_EpisodeRecorder):
     seed is then None except after an explicit seed).
 
     Args:
-        env: the env to wrap (Box, Dict or Discrete spaces; ``TimeLimit`` inside).
+        env: the env to wrap (Box, Discrete, Dict or Tuple spaces; ``TimeLimit``
+            inside, Gymnasium's ``Autoreset`` outside: one inside is refused).
         outcome_fn: ``outcome_fn(traj) -> (d,)`` (see :mod:`arl_wrappers.outcomes`).
         env_reward: pass the env's reward through as the step reward (default False:
             the wrapper's reward is 0.0; trainer-side relabelling supplies μ(o)).
@@ -528,10 +616,11 @@ class ActiveRewardWrapper(_EpisodeRecorder):
             callable ``(obs, action, next_obs) -> (p,)`` or ``"flat"``; not ``env_reward``).
 
     Raises:
-        ConfigurationError: (naming the argument) an env that is not a Gymnasium env,
-            a learner without ``update``/``reward``/``model.outcome_dim``, an
-            ``update_every`` that is not an int >= 1, a ``policy_update`` that is not
-            callable, a flag that is not a bool, an unknown keyword argument.
+        ConfigurationError: (naming the argument) an env that is not a Gymnasium env
+            (or holds Gymnasium's ``Autoreset``: it belongs outside), a learner without
+            ``update``/``reward``/``model.outcome_dim``, an ``update_every`` that is not
+            an int >= 1, a ``policy_update`` that is not callable, a flag that is not a
+            bool, an unknown keyword argument.
         ShapeError: ``outcome_fn`` produces outcomes of another length than the
             learner's model expects.
 

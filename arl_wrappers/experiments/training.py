@@ -8,7 +8,7 @@ from typing import Any
 
 import numpy as np
 
-from arl_wrappers.errors import ConfigurationError
+from arl_wrappers.errors import ConfigurationError, ValueRangeError
 from arl_wrappers.experiments.config import TASKS, Experiment, Method, Task
 
 __all__ = [
@@ -214,6 +214,11 @@ def make_learner(
     if task.expert_in_env:
 
         def rate(ep: Any) -> float:  # the env's reward is the expert rating
+            if ep.true_return is None:  # the recorder's mark of a non-finite env return
+                raise ValueRangeError(
+                    f"true_return: episode {ep.episode_id!r} has no finite env return, "
+                    f"which this task's expert rates by"
+                )
             return float(ep.true_return)
 
     else:

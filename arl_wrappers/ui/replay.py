@@ -118,8 +118,9 @@ class ReplayOptions:
         restore_state: ``restore_state(env, replay.initial_state)``; default
             :func:`restore_mujoco_state`.
         make_kwargs: extra ``gym.make`` keywords for the default factory (e.g.
-            ``{"width": 320, "height": 240}``, in pixels, for MuJoCo envs). Not with
-            ``env_factory`` (it would be ignored): the pair is refused.
+            ``{"width": 320, "height": 240}``, in pixels, for MuJoCo envs); they win
+            over the recorded ``replay.env_kwargs``. Not with ``env_factory`` (it would
+            be ignored): the pair is refused.
         frame_skip: render every ``frame_skip``-th step (an int >= 1; the reset frame
             and the last frame are always rendered).
         atol, rtol: tolerance of the replay check (``|a − b| ≤ atol + rtol·max|b|``,
@@ -312,7 +313,13 @@ class RenderedEpisode:
 
 # ------------------------------------------------------------------- the replay
 def _env_factory(replay: Replay, options: ReplayOptions) -> EnvFactory:
-    """``options.env_factory``, else one that makes the env from ``replay.env_id``."""
+    """``options.env_factory``, else one that makes the env from ``replay.env_id``.
+
+    The default factory calls ``gym.make(replay.env_id, **replay.env_kwargs,
+    render_mode="rgb_array", **make_kwargs)``: the keywords the recorded env was made
+    with (an older handle has none), the render mode, then the caller's
+    ``make_kwargs``, which win over both.
+    """
     if options.env_factory is not None:
         return options.env_factory
     if replay.env_id is None:
@@ -321,13 +328,30 @@ def _env_factory(replay: Replay, options: ReplayOptions) -> EnvFactory:
             "env_factory=lambda: gym.make(..., render_mode='rgb_array')"
         )
     make_kwargs = options.make_kwargs
+    # getattr: a Replay unpickled from an older version has no env_kwargs of its own
+    env_kwargs = getattr(replay, "env_kwargs", None)
 
     def make() -> Any:
         gym = require("gymnasium", ("envs", "sb3", "torchrl"), feature="replaying by env_id")
-        kwargs = {"render_mode": "rgb_array", **dict(make_kwargs or {})}
+        kwargs = {
+            **dict(env_kwargs or {}),
+            "render_mode": "rgb_array",
+            **dict(make_kwargs or {}),
+        }
         return gym.make(replay.env_id, **kwargs)
 
     return make
+
+
+def _unknown_kwargs_hint(replay: Replay, options: ReplayOptions) -> str:
+    """For a mismatch of a default-factory replay whose handle does not say which
+    ``gym.make`` keywords the env was made with: a hint to pass them ("" otherwise)."""
+    if options.env_factory is not None or getattr(replay, "env_kwargs", None) is not None:
+        return ""
+    return (
+        " (the replay handle does not record the gym.make keywords the env was made "
+        "with, replay.env_kwargs: if it had any, pass them as make_kwargs=...)"
+    )
 
 
 def restore_mujoco_state(env: Any, state: Any) -> None:
@@ -397,11 +421,16 @@ def _as_action(action: Any, space: Any) -> Any:
 
 
 def _max_abs_diff(a: Any, b: Any) -> float:
+    """Largest ``|a − b|`` (equal entries, an infinite env reward replayed as the same
+    infinity included, differ by 0); ``inf`` when the shapes differ."""
     x = np.asarray(a, dtype=np.float64).reshape(-1)
     y = np.asarray(b, dtype=np.float64).reshape(-1)
     if x.shape != y.shape:
         return math.inf
-    return float(np.max(np.abs(x - y))) if x.size else 0.0
+    if not x.size:
+        return 0.0
+    with np.errstate(invalid="ignore"):  # inf - inf
+        return float(np.max(np.where(x == y, 0.0, np.abs(x - y))))
 
 
 _LABELS = {
@@ -477,10 +506,10 @@ def replay_episode(
     """Re-simulate ``episode`` from its replay handle in a fresh env.
 
     The env is made by ``env_factory()`` (or ``gym.make(replay.env_id,
-    render_mode="rgb_array", **make_kwargs)``), reset with the recorded seed and
-    options, the recorded initial state restored (if any), then stepped through the
-    recorded actions until they run out or the env terminates/truncates. The env is
-    closed afterwards.
+    **replay.env_kwargs, render_mode="rgb_array", **make_kwargs)``), reset with the
+    recorded seed and options, the recorded initial state restored (if any), then
+    stepped through the recorded actions until they run out or the env
+    terminates/truncates. The env is closed afterwards.
 
     Args:
         episode: an :class:`~arl_wrappers.Episode` with a ``replay`` handle.
@@ -526,7 +555,8 @@ def replay_episode(
     episode_return = float(np.sum(traj.rewards)) if traj.rewards else 0.0
     check = _check(episode, traj, episode_return, len(actions), opts)
     if opts.warn and check.matched is False:
-        warnings.warn(f"episode {episode.episode_id!r}: {check.message}", ReplayWarning, 2)
+        hint = _unknown_kwargs_hint(replay, opts)
+        warnings.warn(f"episode {episode.episode_id!r}: {check.message}{hint}", ReplayWarning, 2)
     return ReplayResult(
         trajectory=traj,
         episode_return=episode_return,
