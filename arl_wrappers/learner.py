@@ -35,8 +35,8 @@ from typing import Any
 import numpy as np
 import torch
 
+from arl_wrappers._resume import _query_parts, load_runs, query_state
 from arl_wrappers._resume import digest as _digest
-from arl_wrappers._resume import load_runs, query_state
 from arl_wrappers._validation import (
     DEFAULT_MAX_PAIRS,
     as_matrix,
@@ -267,6 +267,14 @@ class ActiveRewardLearner:
             (read-only file or connection); checked here, before any oracle
             question, so no rating is asked for that could not be stored.
     """
+
+    #: the log of an iteration whose update raised after storing answers (a retry
+    #: continues it), or None
+    _unfinished: IterationLog | None = None
+    #: answers were added since the last fit (a fit that raised is made up)
+    _fit_owed: bool = False
+    #: the query state just after the last stored answer (or the update's start)
+    _query_mark: list[tuple[Any, dict[str, np.ndarray]]] = []  # noqa: RUF012 - replaced
 
     def __init__(
         self,
@@ -606,15 +614,28 @@ class ActiveRewardLearner:
                 ``|rating| > MAX_ABS``; (naming ``oracle``) its ``last_rater`` is not
                 valid Unicode text; nothing is stored or added to the model for it.
 
-        A call that raises before an answer was stored leaves the model's
-        outcome-scaling statistics (``observation_state``) as they were, so a retry
-        with the same episodes observes them once.
+        A call that raises (an oracle's error, Ctrl-C, a failed fit or progress record)
+        leaves the iteration unfinished: the answers stored so far stay stored and in
+        the model; the model's outcome-scaling statistics (``observation_state``) are
+        as at the start of the call; the query state (``resume_state()`` of the
+        acquisition, pair acquisition and oracle) is as just after the last stored
+        answer, unless the asking had finished. A retry with the same episodes then
+        observes them once and asks what the failed call would have asked from its
+        failed question on. A retry of an iteration that had stored answers continues
+        it: its answers, skipped questions and per-iteration caps carry over (no pair
+        is asked twice, the caps hold for the iteration), a finished asking is not
+        redone, and the re-fit its answers are owed is made even if it asks nothing
+        more.
         """
         t0 = time.perf_counter()
         current = self._episodes(episodes)
         uses_update = self._uses_policy_update()
         self._check_policy_update(policy_update, len(current), uses_update)
-        log = IterationLog(self.iteration, len(current), 0)
+        carried = self._unfinished
+        if carried is not None and carried.iteration != self.iteration:
+            carried = None
+        log = carried if carried is not None else IterationLog(self.iteration, len(current), 0)
+        log.n_episodes = len(current)
         pool: list[Episode] = list(current)
         seen = {ep.episode_id for ep in pool}
         for past in self._past:  # newest first: an episode handed in twice enters once
@@ -623,31 +644,66 @@ class ActiveRewardLearner:
                     seen.add(ep.episode_id)
                     pool.append(ep)
         snapshot = self._observation_snapshot() if current else None
+        self._query_mark = self._query_snapshot()  # (renewed after each answer)
         answered = self.total_queries
         try:
-            stop = self._ask(current, pool, policy_update, uses_update, log)
+            if carried is not None and carried.stop_reason:
+                # the interrupted call had finished asking (its fit or its progress
+                # record failed): observe again (undone below) and finish the iteration
+                if current:
+                    self.model.observe(self._inputs(current))
+            else:
+                log.stop_reason = self._ask(current, pool, policy_update, uses_update, log)
+            if self.refit and self._fit_owed:
+                self.model.fit()  # (a fit that raises leaves the model as it was)
+                self._fit_owed = False
+            log.total_queries = self.total_queries
+            log.hyperparameters = {
+                "lengthscale": self.model.lengthscale.tolist(),
+                "outputscale": self.model.outputscale,
+                "noise": self.model.noise,
+            }
+            self._save_progress()
         except BaseException:
-            # a refused update leaves the model's scaling statistics as they were, so
-            # a retry does not merge this iteration's episodes twice; once an answer
-            # is stored and in the model the observation stays (the answer needs it)
-            if snapshot is not None and self.total_queries == answered:
+            # the statistics of the call's start (a retry observes the episodes once)
+            # and, unless the asking had finished, the query state just after the last
+            # answer stored (a retry asks what the failed question would have been
+            # followed by); the answers stay stored and in the model
+            if snapshot is not None:
                 self._restore_observation(snapshot)
+            if not log.stop_reason:
+                self._restore_query_state(self._query_mark)
+            if self.total_queries != answered or carried is not None:
+                self._unfinished = log  # a retry of this iteration continues it
             raise
-        log.stop_reason = stop
-        if log.queries and self.refit:
-            self.model.fit()
+        self._unfinished = None
         self._past.appendleft(current)
-        log.total_queries = self.total_queries
-        log.hyperparameters = {
-            "lengthscale": self.model.lengthscale.tolist(),
-            "outputscale": self.model.outputscale,
-            "noise": self.model.noise,
-        }
-        log.seconds = time.perf_counter() - t0
+        log.seconds += time.perf_counter() - t0
         self.logs.append(log)
-        self._save_progress()
         self.iteration += 1
         return log.queries
+
+    def _query_snapshot(self) -> list[tuple[Any, dict[str, np.ndarray]]]:
+        """Each query part's ``resume_state()`` (copies), for :meth:`_restore_query_state`."""
+        out = []
+        for _, part, _ in _query_parts(self):
+            get = getattr(part, "resume_state", None)
+            state = dict(get()) if callable(get) else {}
+            if state:
+                out.append((part, {k: np.array(v, copy=True) for k, v in state.items()}))
+        return out
+
+    def _restore_query_state(self, saved: list[tuple[Any, dict[str, np.ndarray]]]) -> None:
+        """Put back a :meth:`_query_snapshot` after a failed update (a part that
+        refuses its own state keeps what it has, with a log line)."""
+        for part, state in saved:
+            try:
+                part.load_resume_state(state)
+            except (ARLError, ValueError, TypeError, KeyError):  # pragma: no cover
+                logger.warning("update: could not restore the query state", exc_info=True)
+        hedge_nominees = getattr(self.acquisition, "_nominees", None)
+        if hedge_nominees is not None:
+            self.acquisition._nominees = None  # a nominee of the failed call's scoring
 
     def _ask(
         self,
@@ -662,12 +718,18 @@ class ActiveRewardLearner:
         n_pool = len(pool)
         if current:
             self.model.observe(self._inputs(current))
-        candidates = self._candidates(pool)
+        # a retried iteration's candidates are those of its start: its own ratings
+        # (the last ones the model got) are in the pool already
+        own = sum(q.kind == "rating" for q in log.queries)
+        candidates = self._candidates(pool, own)
         rated = torch.zeros(len(candidates), dtype=torch.bool)
         rated[n_pool:] = True
         for i, ep in enumerate(pool):
             rated[i] = ep.episode_id in self._rated_ids
         excluded = torch.zeros_like(rated)  # skipped by the oracle this iteration
+        skipped = set(log.skipped)  # (a retried iteration's earlier skips too)
+        for i, ep in enumerate(pool):
+            excluded[i] = str(ep.episode_id) in skipped
         # the policy samples the update weighs: this iteration's episodes (for the
         # rating and/or the pair acquisition, whichever scores through the update)
         samples = candidates[: len(current)] if uses_update and current else None
@@ -678,8 +740,16 @@ class ActiveRewardLearner:
         n_pairs = n_pool if want_pairs else 0
         pairs = candidate_pairs(n_pairs, self.max_pairs, seed=self.iteration)
         asked = torch.zeros(len(pairs), dtype=torch.bool)  # pairs answered/skipped now
+        done_pairs = skipped | {
+            f"{q.episode_id}|{q.episode_b}" for q in log.queries if q.kind == "comparison"
+        }
+        if done_pairs:
+            for j, (a, b) in enumerate(pairs.tolist()):
+                asked[j] = f"{pool[a].episode_id}|{pool[b].episode_id}" in done_pairs
         reasons: dict[str, str] = {}
         made = {"rating": 0, "comparison": 0}
+        for q in log.queries:  # a retried iteration's answers count toward its caps
+            made[q.kind] += 1
         # mixed: a kind stopped by its rule is nominated again after the other kind's
         # answer changed the posterior (the mix stops only when neither passes)
         recheck = self.query == "mixed"
@@ -740,6 +810,7 @@ class ActiveRewardLearner:
                 made["rating"] += 1
                 rated[j] = True
                 self.acquisition.after_query(self.model)
+                self._query_mark = self._query_snapshot()
                 if recheck and reasons.get("comparison") == "threshold":
                     del reasons["comparison"]
                     want_pairs = True
@@ -753,6 +824,7 @@ class ActiveRewardLearner:
             log.queries.append(self._record_comparison(ep_a, ep_b, label, score))
             made["comparison"] += 1
             self.pair_acquisition.after_query(self.model)
+            self._query_mark = self._query_snapshot()
             if recheck and reasons.get("rating") in ("threshold", "rated"):
                 del reasons["rating"]
                 want_rating = True
@@ -942,6 +1014,7 @@ class ActiveRewardLearner:
             xa, xb = ep_a.outcome[None, :], ep_b.outcome[None, :]
         self.model.add_comparisons(xa, xb, [label], raters=rater, observe=False)
         self.total_queries += 1
+        self._fit_owed = True
         return Query(
             episode_id=str(ep_a.episode_id),
             outcome=ep_a.outcome.copy(),
@@ -962,13 +1035,16 @@ class ActiveRewardLearner:
             return _check_str(last, "oracle: last_rater")
         return rater_name(self.oracle)
 
-    def _candidates(self, pool: list[Episode]) -> Any:
-        """The pool's model inputs followed by the rated ones (``(N, d)`` or a StepBatch)."""
+    def _candidates(self, pool: list[Episode], leave_out: int = 0) -> Any:
+        """The pool's model inputs followed by the rated ones (``(N, d)`` or a StepBatch),
+        without the last ``leave_out`` ratings (a retried iteration's own: the
+        candidates are those of the iteration's start)."""
         rated_x = self.model.train_outcomes
+        n_rated = self.model.n_ratings - leave_out
+        if leave_out:
+            rated_x = rated_x[:n_rated]
         if self.per_step:
-            parts = ([self._inputs(pool)] if pool else []) + (
-                [rated_x] if self.model.n_ratings else []
-            )
+            parts = ([self._inputs(pool)] if pool else []) + ([rated_x] if n_rated else [])
             if not parts:
                 return torch.empty(0, 0, dtype=torch.float64)
             return self.model.concat_inputs(*parts)
@@ -1036,6 +1112,7 @@ class ActiveRewardLearner:
         self.model.add(x, np.array([rating]), observe=False, raters=rater)
         self._rated_ids.setdefault(str(episode.episode_id), set()).add(self._key(episode))
         self.total_queries += 1
+        self._fit_owed = True
         return Query(
             episode_id=str(episode.episode_id),
             outcome=episode.outcome.copy(),

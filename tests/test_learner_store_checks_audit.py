@@ -104,7 +104,7 @@ def test_refused_answer_restores_observation(answer: float) -> None:
     assert _same_state(lr.model.observation_state(), before)
 
 
-def test_update_refused_after_an_answer_keeps_observation() -> None:
+def test_update_refused_after_an_answer_restores_observation_for_the_retry() -> None:
     lr = _stat_learner()
     count, asked = lr.model.n_observed, lr.total_queries
     answers = iter([1.0, math.nan])
@@ -112,7 +112,13 @@ def test_update_refused_after_an_answer_keeps_observation() -> None:
     with pytest.raises(ValueRangeError, match="^rating"):
         lr.update(_episodes("c"))
     assert lr.total_queries == asked + 1  # this call's first answer was stored and added
+    # the statistics are as before the call (as a resume from the store sees them): the
+    # retry, which continues the iteration, observes the episodes once
+    assert lr.model.n_observed == count
+    lr.oracle.rate = lambda ep: 1.0  # type: ignore[method-assign]
+    lr.update(_episodes("c"))
     assert lr.model.n_observed == count + 6
+    assert len(lr.logs[-1].queries) >= 1 and lr.logs[-1].queries[0].rating == 1.0
 
 
 def test_refused_first_update_of_a_step_model_leaves_no_statistics() -> None:

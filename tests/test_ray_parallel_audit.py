@@ -145,9 +145,8 @@ def test_ray_collector_caps_the_seed_so_the_last_worker_seed_fits(no_ray) -> Non
         (
             FinalObservation(index=[5]),
             {},
-            ConfigurationError,
-            r"^outcome_fn: FinalObservation\(index=\[5\], key=None\) does not fit the "
-            r"observation spec of env_maker\(\)'s env \(IndexError: ",
+            ShapeError,
+            r"^index: \[5\] is out of range for the observation, of shape \(3,\)",
         ),
         (
             [0],
