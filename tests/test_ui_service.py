@@ -511,3 +511,33 @@ def test_an_ipv6_wildcard_bind_prints_the_machines_name(monkeypatch: pytest.Monk
     srv = RatingServer(host="::", allow_remote=True)
     assert srv.url.startswith("http://rater-box.example.org:0/?token=")
     assert "[::]" not in srv.url
+
+
+def test_an_answer_saved_just_before_ctrl_c_is_handed_to_the_retry_not_asked_again(
+    oracle: WebOracle, store: RatingStore, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The page commits ann's rating, then the operator's Ctrl-C reaches rate() before
+    it returns: the retry of the same question returns that rating at once (nothing
+    shown, nothing stored again); a different question is asked as usual."""
+    port, ann = oracle.server.port, oracle.tokens["ann"]
+    real_wait = oracle._wait
+
+    def wait_then_ctrl_c(pending: Any) -> None:
+        real_wait(pending)
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(oracle, "_wait", wait_then_ctrl_c)
+    job = Asking(oracle, episode("e1"))
+    q = wait_for_query(oracle)
+    assert call(port, "/api/rate", {"query_id": q["id"], "rating": 42}, token=ann)[0] == 200
+    with pytest.raises(KeyboardInterrupt):
+        job.value()
+    monkeypatch.setattr(oracle, "_wait", real_wait)
+    assert oracle.rate(episode("e1")) == 42.0  # returned without being shown again
+    assert oracle.last_rater == "ann" and oracle.state()["query"] is None
+    assert [(r.episode_id, r.rating) for r in store.records()] == [("e1", 42.0)]
+    # kept for that one question only: the next one is asked on the page
+    job = Asking(oracle, episode("e1"))
+    q = wait_for_query(oracle)
+    assert call(port, "/api/rate", {"query_id": q["id"], "rating": 7}, token=ann)[0] == 200
+    assert job.value() == 7.0 and len(store.records()) == 2

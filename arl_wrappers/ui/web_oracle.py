@@ -47,6 +47,8 @@ from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any, Unpack
 
+import numpy as np
+
 from arl_wrappers._atomic import atomic_open
 from arl_wrappers._validation import MAX_ABS, as_vector, check_max_abs
 from arl_wrappers.episode import Episode
@@ -306,6 +308,8 @@ class WebOracle(Oracle, ComparisonOracle):
         self._rate_lock = threading.Lock()  # one query (rate or compare) at a time
         self._pending: Pending | None = None
         self._last_done: Pending | None = None
+        #: a saved answer whose rate()/compare() raised before returning it
+        self._undelivered: Pending | None = None
         #: ids of the queries put on the page, oldest first (at most ISSUED_IDS)
         self._issued: dict[str, None] = {}
         self._status = "waiting"
@@ -560,6 +564,9 @@ class WebOracle(Oracle, ComparisonOracle):
         # the query lost): refuse it here, before a person is asked
         RatingStore.check_metadata(metadata)
         with self._rate_lock:
+            kept = self._take_undelivered(kind, episodes)
+            if kept is not None:
+                return kept
             self.start()
             with self._lock:
                 self._status = "rendering"
@@ -583,6 +590,14 @@ class WebOracle(Oracle, ComparisonOracle):
                 answered = pending.reason in ("rated", "compared")
                 self.last_rater = pending.rater if answered else None
                 return pending.answer
+            except BaseException:
+                # an answer the page committed just before the caller's Ctrl-C (or
+                # another error) reached this call: kept for the caller's retry (the
+                # lock waits for a submit that is storing one)
+                with self._lock:
+                    if pending is not None and pending.reason in ("rated", "compared"):
+                        self._undelivered = pending
+                raise
             finally:
                 # whatever happened (answer, timeout, close, KeyboardInterrupt), the
                 # query stops waiting: a late answer gets 409 and is not stored
@@ -596,6 +611,25 @@ class WebOracle(Oracle, ComparisonOracle):
                     self._rendering = None
                     if not self._closed:
                         self._status = "waiting"
+
+    def _take_undelivered(self, kind: QueryKind, episodes: tuple[Episode, ...]) -> float | None:
+        """The stored answer of a query whose call raised after the page had saved it,
+        when this call asks the same (same kind, episode ids and outcomes): returned
+        without asking again, as the retry of an interrupted learner update asks it.
+        Any other question drops it (it stays in the store, which a resume loads)."""
+        kept, self._undelivered = self._undelivered, None
+        if kept is None or kept.kind != kind:
+            return None
+        shown = tuple(s.episode for s in kept.shown)
+        same = len(shown) == len(episodes) and all(
+            str(a.episode_id) == str(b.episode_id) and np.array_equal(a.outcome, b.outcome)
+            for a, b in zip(shown, episodes, strict=True)
+        )
+        if not same:
+            logger.info("%s: its saved answer was not handed back (asked another)", kept.describe())
+            return None
+        self.last_rater = kept.rater
+        return kept.answer
 
     def _wait(self, pending: Pending) -> None:
         """Block until ``pending`` is answered, the timeout passes, or the oracle closes."""
