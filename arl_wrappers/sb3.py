@@ -457,8 +457,10 @@ class ActiveRewardCallback(BaseCallback):
         self._stored.extend(replace(e, episode=_light(e.episode)) for e in new)
         oldest = self._n_steps - self.model.replay_buffer.buffer_size
         if len(self._iteration) >= self.refit_every:
-            iteration, self._iteration = self._iteration, []
-            self._update([e.episode for e in iteration])
+            # cleared only once the update has returned: an interrupted one (Ctrl-C
+            # while the person rates) leaves the iteration's episodes for the next
+            self._update([e.episode for e in self._iteration])
+            self._iteration = []
             self._prune_stored(oldest)
             self._write_replay(list(self._stored), oldest)
         else:
@@ -492,9 +494,9 @@ class ActiveRewardCallback(BaseCallback):
         self._stored.extend(replace(e, episode=_light(e.episode)) for e in new)
         self._prune_stored(oldest)
         refit = len(self._iteration) >= self.refit_every
-        if refit:
-            iteration, self._iteration = self._iteration, []
-            self._update([e.episode for e in iteration])
+        if refit:  # cleared only once the update has returned (as above)
+            self._update([e.episode for e in self._iteration])
+            self._iteration = []
             rows = np.arange(min(self._n_steps, size))
         else:  # the rows written since the last call (a ring buffer)
             count = min(self._n_steps - self._written, size)
@@ -631,10 +633,14 @@ class ActiveRewardVecEnvWrapper(VecEnvWrapper):
         return self.venv.reset()
 
     def update(self) -> list[Query]:
-        """Run the query loop over the pending episodes now; clears them."""
-        episodes, self.pending = [ep for _, ep in self.pending], []
+        """Run the query loop over the pending episodes now; removes them once
+        ``learner.update`` has returned. An update that raises (Ctrl-C while the
+        person rates, an oracle's error) leaves them pending: the next update hands
+        them to the learner again, which continues its interrupted iteration."""
+        episodes = [ep for _, ep in self.pending]
         if episodes:
             self.last_queries = self.learner.update(episodes, policy_update=self.policy_update)
+        del self.pending[: len(episodes)]  # exactly those handed over
         return self.last_queries
 
     def step_wait(self) -> Any:
@@ -649,11 +655,16 @@ class ActiveRewardVecEnvWrapper(VecEnvWrapper):
             )
         rewards = np.zeros(self.num_envs, dtype=np.float32)
         finished = finished_episodes(infos, self.info_key)
-        for i, ep in finished:
-            if self.auto_update:
-                self.pending.append((i, ep))
+        if self.auto_update:
+            for n, item in enumerate(finished):
+                self.pending.append(item)
                 if len(self.pending) >= self.update_every:
-                    self.update()
+                    try:
+                        self.update()
+                    except BaseException:
+                        # the step's other finished episodes stay pending too
+                        self.pending.extend(finished[n + 1 :])
+                        raise
         if getattr(self.learner, "per_step", False):  # dense: μ_f(ψ_t) in every env
             missing = [i for i, info in enumerate(infos) if STEP_KEY not in info]
             if missing:

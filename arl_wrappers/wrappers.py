@@ -772,12 +772,15 @@ class ActiveRewardWrapper(_EpisodeRecorder):
         return super().reset(seed=seed, options=options)
 
     def update(self) -> list[Query]:
-        """Run the learner's query loop over the pending episodes now; clears them
-        (for every ActiveRewardWrapper on this learner)."""
+        """Run the learner's query loop over the pending episodes now; removes them
+        (for every ActiveRewardWrapper on this learner) once ``learner.update`` has
+        returned. An update that raises (Ctrl-C while the person rates, an oracle's
+        error) leaves them pending: the next update hands them to the learner again,
+        which continues its interrupted iteration."""
         episodes = list(self._pending)
-        self._pending.clear()
         if episodes:
             self.last_queries = self.learner.update(episodes, policy_update=self.policy_update)
+        del self._pending[: len(episodes)]  # exactly those handed over
         return self.last_queries
 
     def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:

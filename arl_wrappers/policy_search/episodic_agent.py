@@ -19,7 +19,7 @@ from scipy.optimize import brentq
 from arl_wrappers._atomic import atomic_open
 from arl_wrappers._validation import as_matrix, as_vector, check_int, check_positive
 from arl_wrappers.episode import Episode, Replay
-from arl_wrappers.errors import ConfigurationError, ShapeError, ValueRangeError
+from arl_wrappers.errors import ARLError, ConfigurationError, ShapeError, ValueRangeError
 from arl_wrappers.policy_search.logger import make_logger
 from arl_wrappers.policy_search.policies import (
     GaussianPolicy,
@@ -49,6 +49,34 @@ class _Batch:
     outcomes: np.ndarray | None
     rewards: np.ndarray
     seeds: list[int] | None = None
+
+
+@dataclass
+class _Unfinished:
+    """An iteration whose batch was collected but which has not finished (the learner's
+    update, ``rewards_for`` or the policy update raised: Ctrl-C, an oracle's error).
+
+    The next iteration continues it with the same samples and episodes instead of
+    drawing new ones (episode ids are per iteration: new samples under the same ids
+    would contradict the answers already stored about these).
+
+    Attributes:
+        batch: the collected samples.
+        update: the policy update built from them (``_make_update``: built once, it
+            may decide the agent's context mode).
+        episodes: the Episodes handed to the reward learner (built on first use).
+        n_queries: the queries of the iteration once its rating step returned (the
+            learner's update is then not run again), else None.
+        stored: an answer of the iteration may be stored (the batch must be kept).
+        seconds: the time the failed attempts spent.
+    """
+
+    batch: _Batch
+    update: Any
+    episodes: list[Episode] | None = None
+    n_queries: int | None = None
+    stored: bool = False
+    seconds: float = 0.0
 
 
 def _positive_number(value: Any, name: str, optional: bool = True) -> float | None:
@@ -275,6 +303,8 @@ class _EpisodicAgent:
         self.policy_update: Any = None
         self.last_weights: np.ndarray | None = None
         self._logger: Any = None
+        #: the iteration in progress that an exception interrupted (continued next)
+        self._unfinished: _Unfinished | None = None
 
     # ------------------------------------------------------------------ basics
     def _prior(self, d: int) -> tuple[np.ndarray, np.ndarray]:
@@ -384,63 +414,117 @@ class _EpisodicAgent:
     def _policy_kl(self, old: Any, batch: _Batch) -> float:
         raise NotImplementedError
 
+    def _episodes(self, batch: _Batch, k: int) -> list[Episode]:
+        """The Episodes of iteration ``k``'s ``batch`` for the reward learner."""
+        assert batch.outcomes is not None
+        env_id = getattr(getattr(self.env, "spec", None), "id", None)
+        return [
+            Episode(
+                outcome=batch.outcomes[i],
+                episode_id=f"{self.episode_prefix}it{k}-{i}",
+                true_return=float(batch.rewards[i]),
+                replay=Replay(
+                    seed=None if batch.seeds is None else batch.seeds[i],
+                    actions=[batch.omegas[i].copy()],
+                    env_id=env_id if isinstance(env_id, str) else None,
+                ),
+                info={"iteration": k, "index": i},
+            )
+            for i in range(self.n_samples)
+        ]
+
+    def _learner_update(self, pending: _Unfinished) -> int:
+        """``reward_learner.update`` over the pending iteration's episodes; its number
+        of queries.
+
+        When it raises, the batch is kept for the next iteration (which hands the same
+        episodes again, so the learner continues its iteration), unless nothing of it
+        can have been stored and the learner refused it (an :class:`ARLError`, e.g. an
+        invalid outcome): then the next iteration draws a new batch, as the same one
+        may be refused again. A learner whose iteration counter moved on although the
+        call raised (a failed progress write after the iteration) has taken the
+        iteration: it is not updated again.
+        """
+        learner = self.reward_learner
+        assert pending.episodes is not None
+        answers = getattr(learner, "total_queries", None)
+        iteration = getattr(learner, "iteration", None)
+        try:
+            queries = learner.update(pending.episodes, policy_update=pending.update)
+        except BaseException as exc:
+            if answers is None or getattr(learner, "total_queries", None) != answers:
+                pending.stored = True
+            if iteration is not None and getattr(learner, "iteration", None) != iteration:
+                log = getattr(learner, "last_log", None)
+                pending.n_queries = len(getattr(log, "queries", None) or [])
+            elif isinstance(exc, ARLError) and not pending.stored:
+                self._unfinished = None
+            raise
+        return len(queries) if queries is not None else 0
+
     def _train_iteration(self) -> dict[str, Any]:
         t0 = time.perf_counter()
         k = self.iteration
-        batch = self._collect()
-        update = self._make_update(batch)
+        pending = self._unfinished
+        if pending is None:
+            batch = self._collect()
+            pending = _Unfinished(batch, self._make_update(batch))
+            self._unfinished = pending
+        batch, update = pending.batch, pending.update
         self.policy_update = update
         record: dict[str, Any] = {"iteration": k}
-        if self.reward_learner is not None:
-            assert batch.outcomes is not None
-            env_id = getattr(getattr(self.env, "spec", None), "id", None)
-            episodes = [
-                Episode(
-                    outcome=batch.outcomes[i],
-                    episode_id=f"{self.episode_prefix}it{k}-{i}",
-                    true_return=float(batch.rewards[i]),
-                    replay=Replay(
-                        seed=None if batch.seeds is None else batch.seeds[i],
-                        actions=[batch.omegas[i].copy()],
-                        env_id=env_id if isinstance(env_id, str) else None,
-                    ),
-                    info={"iteration": k, "index": i},
+        try:
+            if self.reward_learner is not None:
+                if pending.episodes is None:
+                    pending.episodes = self._episodes(batch, k)
+                episodes = pending.episodes
+                if pending.n_queries is None:
+                    pending.n_queries = self._learner_update(pending)
+                n_queries = pending.n_queries
+                rewards = as_vector(
+                    self.reward_learner.rewards_for(episodes),
+                    "reward_learner.rewards_for()",
+                    length=self.n_samples,
                 )
-                for i in range(self.n_samples)
-            ]
-            queries = self.reward_learner.update(episodes, policy_update=update)
-            n_queries = len(queries) if queries is not None else 0
-            rewards = as_vector(
-                self.reward_learner.rewards_for(episodes),
-                "reward_learner.rewards_for()",
-                length=self.n_samples,
-            )
-            self.total_queries = int(
-                getattr(self.reward_learner, "total_queries", self.total_queries + n_queries)
-            )
-            record["learned_reward"] = float(rewards.mean())
-        else:
-            rewards = batch.rewards
-            n_queries = self.n_samples  # vanilla REPS rates every sample
-            self.total_queries += n_queries
-            record["learned_reward"] = None
-        old = self.policy.copy()
-        stats = self._apply_update(update, rewards, batch)
-        w = self.last_weights
-        assert w is not None
-        record.update(
-            true_reward=float(batch.rewards.mean()),
-            queries=n_queries,
-            total_queries=self.total_queries,
-            kl=self._policy_kl(old, batch),
-            sample_kl=_sample_kl(w),
-            n_eff=float(1.0 / np.sum(w * w)),
-            **stats,
-        )
+                self.total_queries = int(
+                    getattr(self.reward_learner, "total_queries", self.total_queries + n_queries)
+                )
+                record["learned_reward"] = float(rewards.mean())
+            else:
+                rewards = batch.rewards
+                if pending.n_queries is None:
+                    pending.n_queries = self.n_samples  # vanilla REPS rates every sample
+                    self.total_queries += pending.n_queries
+                n_queries = pending.n_queries
+                record["learned_reward"] = None
+            old = self.policy.copy()
+            extra = self._extra_state()
+            try:
+                stats = self._apply_update(update, rewards, batch)
+                w = self.last_weights
+                assert w is not None
+                record.update(
+                    true_reward=float(batch.rewards.mean()),
+                    queries=n_queries,
+                    total_queries=self.total_queries,
+                    kl=self._policy_kl(old, batch),
+                    sample_kl=_sample_kl(w),
+                    n_eff=float(1.0 / np.sum(w * w)),
+                    **stats,
+                )
+            except BaseException:
+                self.policy = old  # a retry updates the policy the batch was drawn from
+                self._set_extra_state(extra)
+                raise
+        except BaseException:
+            if self._unfinished is pending:
+                pending.seconds += time.perf_counter() - t0
+            raise
+        self._unfinished = None
         self.iteration += 1
         self.num_episodes += self.n_samples
         record["episodes"] = self.num_episodes
-        record["seconds"] = time.perf_counter() - t0
+        record["seconds"] = pending.seconds + time.perf_counter() - t0
         self.history.append(record)
         self._log(record)
         return {"batch": batch, "rewards": rewards, "record": record}
@@ -493,6 +577,14 @@ class _EpisodicAgent:
 
         Returns:
             ``self``.
+
+        An iteration interrupted after its samples were drawn (Ctrl-C or an exception
+        in the reward learner's update, ``rewards_for`` or the policy update) is
+        continued by the next call: the same samples, handed to the reward learner as
+        the same episodes (its stored answers stay about them), and the policy as it
+        was before the interrupted policy update. Only a batch the learner refused
+        before storing any answer of it (an :class:`~arl_wrappers.errors.ARLError`,
+        e.g. an invalid outcome) is drawn anew.
         """
         total = check_int(total_episodes, "total_episodes", 1, error=ValueRangeError)
         if callback is not None and not callable(callback):
@@ -549,6 +641,8 @@ class _EpisodicAgent:
         """Write config, policy, counters, generator state and history as JSON.
 
         The env, the reward learner (it has its own store) and the logger are not saved.
+        The batch of an iteration an exception interrupted is saved: the loaded agent
+        continues it (the same samples and episode ids).
         """
         doc = {
             "format": _FORMAT,
@@ -565,6 +659,7 @@ class _EpisodicAgent:
             "rng": self.rng.bit_generator.state,
             "extra": self._extra_state(),
             "history": self.history,
+            "unfinished": self._unfinished_state(),
         }
         with atomic_open(path, "w", name="path") as fh:
             json.dump(_jsonable(doc), fh)
@@ -616,7 +711,52 @@ class _EpisodicAgent:
         agent.rng.bit_generator.state = doc["rng"]
         agent.history = list(doc.get("history", []))
         agent._set_extra_state(doc.get("extra", {}))
+        agent._load_unfinished(doc.get("unfinished"))
         return agent
+
+    def _unfinished_state(self) -> dict[str, Any] | None:
+        """The interrupted iteration's batch for :meth:`save` (None: there is none)."""
+        pending = self._unfinished
+        if pending is None:
+            return None
+        b = pending.batch
+        return {
+            "omegas": b.omegas,
+            "contexts": b.contexts,
+            "outcomes": b.outcomes,
+            "rewards": b.rewards,
+            "seeds": b.seeds,
+            "n_queries": pending.n_queries,
+            "stored": pending.stored,
+            "seconds": pending.seconds,
+        }
+
+    def _load_unfinished(self, state: Any) -> None:
+        """Restore what :meth:`_unfinished_state` saved: the next iteration continues
+        the saved batch (its policy update is built again from it)."""
+        if not isinstance(state, dict):
+            return
+        N = self.n_samples
+        omegas = as_matrix(state["omegas"], "state['unfinished']['omegas']")
+        if omegas.shape[0] != N:
+            raise ShapeError(f"state['unfinished']['omegas']: expected {N} rows")
+        contexts, outcomes = state.get("contexts"), state.get("outcomes")
+        seeds = state.get("seeds")
+        batch = _Batch(
+            omegas,
+            None if contexts is None else as_matrix(contexts, "state['unfinished']['contexts']"),
+            None if outcomes is None else as_matrix(outcomes, "state['unfinished']['outcomes']"),
+            as_vector(state["rewards"], "state['unfinished']['rewards']", length=N),
+            None if seeds is None else [int(v) for v in seeds],
+        )
+        n_queries = state.get("n_queries")
+        self._unfinished = _Unfinished(
+            batch,
+            self._make_update(batch),
+            n_queries=None if n_queries is None else int(n_queries),
+            stored=bool(state.get("stored", True)),
+            seconds=float(state.get("seconds", 0.0)),
+        )
 
     @classmethod
     def _policy_from_state(cls, state: dict[str, Any]) -> Any:
