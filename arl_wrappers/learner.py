@@ -273,6 +273,8 @@ class ActiveRewardLearner:
     _unfinished: IterationLog | None = None
     #: answers were added since the last fit (a fit that raised is made up)
     _fit_owed: bool = False
+    #: an answer whose store write failed: (kind, ((episode id, key), ...), answer)
+    _unstored: tuple[str, tuple[tuple[str, Any], ...], float] | None = None
     #: the query state just after the last stored answer (or the update's start)
     _query_mark: list[tuple[Any, dict[str, np.ndarray]]] = []  # noqa: RUF012 - replaced
 
@@ -687,11 +689,17 @@ class ActiveRewardLearner:
         """Each query part's ``resume_state()`` (copies), for :meth:`_restore_query_state`."""
         out = []
         for _, part, _ in _query_parts(self):
-            get = getattr(part, "resume_state", None)
-            state = dict(get()) if callable(get) else {}
+            state = self._query_snapshot_of(part)
             if state:
-                out.append((part, {k: np.array(v, copy=True) for k, v in state.items()}))
+                out.append((part, state))
         return out
+
+    @staticmethod
+    def _query_snapshot_of(part: Any) -> dict[str, np.ndarray]:
+        """``part.resume_state()`` copied ({} without one)."""
+        get = getattr(part, "resume_state", None)
+        state = dict(get()) if callable(get) else {}
+        return {k: np.array(v, copy=True) for k, v in state.items()}
 
     def _restore_query_state(self, saved: list[tuple[Any, dict[str, np.ndarray]]]) -> None:
         """Put back a :meth:`_query_snapshot` after a failed update (a part that
@@ -795,7 +803,10 @@ class ActiveRewardLearner:
             kind, j, score, _ = pick
             if kind == "rating":
                 episode = pool[j]
-                if self._oracle_stores():
+                kept = self._take_unstored("rating", (episode,))
+                if kept is not None:  # answered, but the store could not keep it
+                    rating = kept
+                elif self._oracle_stores():
                     rating = self._oracle.rate(
                         episode, metadata={"iteration": self.iteration, "score": score}
                     )
@@ -817,7 +828,8 @@ class ActiveRewardLearner:
                 continue
             asked[j] = True
             ep_a, ep_b = pool[int(pairs[j, 0])], pool[int(pairs[j, 1])]
-            label = self._compare(ep_a, ep_b, score)
+            kept = self._take_unstored("comparison", (ep_a, ep_b))
+            label = kept if kept is not None else self._compare(ep_a, ep_b, score)
             if label is None:
                 log.skipped.append(f"{ep_a.episode_id}|{ep_b.episode_id}")
                 continue
@@ -984,6 +996,27 @@ class ActiveRewardLearner:
             return "threshold"
         return j, score
 
+    def _take_unstored(self, kind: str, episodes: tuple[Episode, ...]) -> float | None:
+        """The answer a failed store write left (:attr:`_unstored`) when this question
+        is the same (kind, episode ids and outcomes): a retry stores it instead of
+        asking again. Any other question drops it."""
+        kept, self._unstored = self._unstored, None
+        if kept is None or kept[0] != kind:
+            return None
+        same = kept[1] == tuple((str(ep.episode_id), self._key(ep)) for ep in episodes)
+        return kept[2] if same else None
+
+    def _keep_unstored(self, kind: str, episodes: tuple[Episode, ...], answer: float) -> None:
+        """Remember an answer whose store write failed, for :meth:`_take_unstored`."""
+        ids = tuple((str(ep.episode_id), self._key(ep)) for ep in episodes)
+        self._unstored = (kind, ids, answer)
+        # the retry takes this answer instead of asking: the oracle's state stays as
+        # after answering it (the acquisitions' go back to before the nomination)
+        self._query_mark = [
+            (part, self._query_snapshot_of(part) if part is self._oracle else state)
+            for part, state in self._query_mark
+        ]
+
     def _compare(self, ep_a: Episode, ep_b: Episode, score: float) -> float | None:
         """The oracle's comparison, checked (a bad answer raises naming ``label``)."""
         if self._oracle_stores("comparisons"):
@@ -1000,13 +1033,17 @@ class ActiveRewardLearner:
         """Store first (commit), then add the comparison to the GP."""
         rater = self._rater()
         if self.store is not None and not self._oracle_stores("comparisons"):
-            self.store.add_comparison_episodes(
-                ep_a,
-                ep_b,
-                label,
-                rater=rater,
-                metadata={"iteration": self.iteration, "score": score},
-            )
+            try:
+                self.store.add_comparison_episodes(
+                    ep_a,
+                    ep_b,
+                    label,
+                    rater=rater,
+                    metadata={"iteration": self.iteration, "score": score},
+                )
+            except StoreError:  # (a locked file): a retry stores it, not asking again
+                self._keep_unstored("comparison", (ep_a, ep_b), label)
+                raise
         if self.per_step:
             xa: Any = [ep_a.steps]
             xb: Any = [ep_b.steps]
@@ -1100,12 +1137,16 @@ class ActiveRewardLearner:
         """Store first (commit), then add to the GP."""
         rater = self._rater()
         if self.store is not None and not self._oracle_stores():
-            self.store.add_episode(
-                episode,
-                rating,
-                rater=rater,
-                metadata={"iteration": self.iteration, "score": score},
-            )
+            try:
+                self.store.add_episode(
+                    episode,
+                    rating,
+                    rater=rater,
+                    metadata={"iteration": self.iteration, "score": score},
+                )
+            except StoreError:  # (a locked file): a retry stores it, not asking again
+                self._keep_unstored("rating", (episode,), rating)
+                raise
         elif not np.isfinite(rating):
             raise ValueRangeError(f"rating: the oracle returned a non-finite rating {rating}")
         x = [episode.steps] if self.per_step else episode.outcome[None, :]

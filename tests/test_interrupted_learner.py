@@ -197,3 +197,34 @@ def test_a_retried_comparison_iteration_asks_no_pair_twice_and_keeps_its_cap() -
     assert [len(log.queries) for log in got.logs] == [len(log.queries) for log in ref.logs]
     assert answers(store) == answers(ref_store)
     assert person.asked == ref_person.asked
+
+
+@pytest.mark.parametrize("query", ["rating", "comparison"])
+def test_an_answer_the_store_could_not_write_is_stored_by_the_retry_not_asked_again(
+    query: str,
+) -> None:
+    """The store refuses one answer's write (a locked file): the retry stores that
+    answer instead of asking the person again, and the run is the one without it."""
+    opts: dict[str, Any] = {"acquisition": "random"}
+    if query == "comparison":
+        opts.update(query="comparison", pair_acquisition="variance")
+    ref, ref_person, ref_store = run(**opts)
+    method = "add_episode" if query == "rating" else "add_comparison_episodes"
+
+    def fail_fourth_write(store: RatingStore) -> None:
+        real = getattr(store, method)
+        calls = {"n": 0}
+
+        def add(*args: Any, **kwargs: Any) -> Any:
+            calls["n"] += 1
+            if calls["n"] == 4:
+                raise StoreError("path: cannot write: database is locked")
+            return real(*args, **kwargs)
+
+        setattr(store, method, add)
+
+    got, person, store = run(break_store=fail_fourth_write, **opts)
+    assert len(person.asked) == len(set(person.asked))  # nobody asked twice
+    assert person.asked == ref_person.asked
+    assert answers(store) == answers(ref_store)
+    same_model(got, ref)
