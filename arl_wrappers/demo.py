@@ -43,8 +43,11 @@ outcomes) after the checkpoint, so an episode rated or a pair compared before th
 crash is not asked about again: its stored answer is already in the model. (The
 reward model itself is rebuilt from the stored answers, with the outcome-scaling
 statistics of the last finished iteration (the store's progress record), and re-fitted
-from its defaults, so its hyper-parameters may differ slightly from those of the run
-that was never stopped, whose refits each started from the last.)
+from its defaults, so its hyper-parameters can differ from those of the run that was
+never stopped, whose refits each started from the last. A crash before any answer of
+the interrupted iteration then resumes exactly; after one, the questions that follow
+can differ a lot: in one scripted run of 3 iterations × 20 samples the resumed demo
+asked 21 questions where the run never stopped asked 5.)
 """
 
 from __future__ import annotations

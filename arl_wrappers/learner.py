@@ -141,7 +141,8 @@ class IterationLog:
         queries: ratings obtained this iteration.
         skipped: episode ids the oracle skipped.
         total_queries: ratings obtained so far (this run, resumed ones included).
-        stop_reason: why the loop stopped ("rated", "threshold", "budget", "no candidates").
+        stop_reason: why the loop stopped ("rated", "threshold", "budget", "no candidates";
+            "interrupted": an interrupted iteration finished without asking more).
         max_score: the last nominee's score (None if nothing was scored).
         hyperparameters: lengthscale (list), outputscale, noise after the update.
         seconds: wall time of the update.
@@ -271,6 +272,8 @@ class ActiveRewardLearner:
     #: the log of an iteration whose update raised after storing answers (a retry
     #: continues it), or None
     _unfinished: IterationLog | None = None
+    #: the episodes that iteration's update was called with
+    _unfinished_episodes: list[Episode] = []  # noqa: RUF012 - replaced, never mutated
     #: answers were added since the last fit (a fit that raised is made up)
     _fit_owed: bool = False
     #: an answer whose store write failed: (kind, ((episode id, key), ...), answer)
@@ -623,11 +626,13 @@ class ActiveRewardLearner:
         acquisition, pair acquisition and oracle) is as just after the last stored
         answer, unless the asking had finished. A retry with the same episodes then
         observes them once and asks what the failed call would have asked from its
-        failed question on. A retry of an iteration that had stored answers continues
-        it: its answers, skipped questions and per-iteration caps carry over (no pair
-        is asked twice, the caps hold for the iteration), a finished asking is not
-        redone, and the re-fit its answers are owed is made even if it asks nothing
-        more.
+        failed question on. A retry of an iteration that had stored answers (a call
+        with at least one of its episodes) continues it: its answers, skipped questions
+        and per-iteration caps carry over (no pair is asked twice, the caps hold for
+        the iteration), a finished asking is not redone, and the re-fit its answers are
+        owed is made even if it asks nothing more. A call with none of its episodes (a
+        loop that went on with new ones) first finishes that iteration without asking
+        more (its log's ``stop_reason`` "interrupted"), then runs its own.
         """
         t0 = time.perf_counter()
         current = self._episodes(episodes)
@@ -635,6 +640,14 @@ class ActiveRewardLearner:
         self._check_policy_update(policy_update, len(current), uses_update)
         carried = self._unfinished
         if carried is not None and carried.iteration != self.iteration:
+            carried = None
+        if carried is not None and {ep.episode_id for ep in self._unfinished_episodes}.isdisjoint(
+            ep.episode_id for ep in current
+        ):
+            # other episodes than the interrupted iteration's (a loop that went on):
+            # that iteration is finished first, its answers kept, nothing more asked
+            carried.stop_reason = carried.stop_reason or "interrupted"
+            self.update(self._unfinished_episodes)
             carried = None
         log = carried if carried is not None else IterationLog(self.iteration, len(current), 0)
         log.n_episodes = len(current)
@@ -677,6 +690,7 @@ class ActiveRewardLearner:
                 self._restore_query_state(self._query_mark)
             if self.total_queries != answered or carried is not None:
                 self._unfinished = log  # a retry of this iteration continues it
+                self._unfinished_episodes = current
             raise
         self._unfinished = None
         self._past.appendleft(current)

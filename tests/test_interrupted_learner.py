@@ -228,3 +228,44 @@ def test_an_answer_the_store_could_not_write_is_stored_by_the_retry_not_asked_ag
     assert person.asked == ref_person.asked
     assert answers(store) == answers(ref_store)
     same_model(got, ref)
+
+
+def test_an_update_with_other_episodes_first_finishes_the_interrupted_iteration() -> None:
+    """Ctrl-C after an answer of iteration 1, then the loop goes on with the next batch
+    (a collector loop): iteration 1 is finished with the answers it has (stop reason
+    "interrupted", observed once, fitted), and the new batch is iteration 2 with its
+    own cap of 3."""
+    warnings.simplefilter("ignore")
+    store = RatingStore(":memory:")
+    person = Interrupt(NoisyOracle(truth, 1.0, seed=1, name="alice"), 5)
+    learner = ActiveRewardLearner(
+        GPRewardModel(2, n_restarts=1, seed=0),
+        person,
+        acquisition="random",
+        store=store,
+        max_queries_per_iteration=3,
+    )
+    b0, b1, b2 = batches()
+    learner.update(b0)
+    with pytest.raises(KeyboardInterrupt):
+        learner.update(b1)
+    fits = {"n": 0}
+    real_fit = learner.model.fit
+
+    def counting_fit() -> Any:
+        fits["n"] += 1
+        return real_fit()
+
+    learner.model.fit = counting_fit  # type: ignore[method-assign]
+    learner.update(b2)
+    assert [(log.iteration, log.stop_reason) for log in learner.logs] == [
+        (0, "budget"),
+        (1, "interrupted"),
+        (2, "budget"),
+    ]
+    assert [len(log.queries) for log in learner.logs] == [3, 1, 3]
+    assert {q.episode_id[:3] for q in learner.logs[2].queries} == {"it2"}
+    assert fits["n"] == 2  # the interrupted iteration's owed fit, then iteration 2's
+    assert learner.iteration == 3 and learner.model.observation_state()["count"].item() == 24
+    assert len(store) == learner.model.n_ratings == learner.total_queries == 7
+    assert store.progress() is not None and store.progress()[0] == 3
