@@ -176,9 +176,8 @@ class Fitting:
         self._likelihood.eval()
         self._fitted = True
         self._cache = None
-        value_txt = f"{float(self._y[0]):.6g}"
         warnings.warn(
-            f"fit: all {self.n_ratings} ratings are equal ({value_txt}); ML-II would claim "
+            f"fit: {self._degenerate_reason()}; ML-II would claim "
             "certainty everywhere, so default hyper-parameters are kept "
             f"(outputscale {self.outputscale:.3g}, noise {self.noise:.3g} rating units²)",
             DegenerateRatingsWarning,

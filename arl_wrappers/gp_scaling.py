@@ -96,6 +96,10 @@ class Scaling:
         spread = float(y.max() - y.min())
         return spread <= _EQUAL_RTOL * max(1.0, float(y.abs().max()))
 
+    def _degenerate_reason(self) -> str:
+        """What :meth:`_degenerate` found, for the warning (ratings of one value)."""
+        return f"all {self.n_ratings} ratings are equal ({float(self._y[0]):.6g})"
+
     def _degenerate(self) -> bool:
         """The internal targets carry no signal: ML-II would collapse the outputscale.
 

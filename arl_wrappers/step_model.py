@@ -32,6 +32,7 @@ from arl_wrappers.errors import (
     StoreError,
     ValueRangeError,
 )
+from arl_wrappers.gp_scaling import _EQUAL_RTOL
 from arl_wrappers.model_state import LENGTHSCALE_BOUNDS, OUTPUTSCALE_BOUNDS, _state_array
 from arl_wrappers.model_state import validate_state as _validate_state
 from arl_wrappers.reward_model import (
@@ -656,6 +657,23 @@ class StepRewardModel(GPRewardModel):
         if self.standardize and self.n_ratings > 0:
             weight = float(self._x.segment_sum(self._x.weights).mean())
             self._y_mean = self._y_mean / weight
+
+    def _degenerate(self) -> bool:
+        """The step model fits y − c·W_i (the ratings less their prior mean): with two
+        or more ratings, those residuals all (near) zero carry no signal (ratings equal
+        to a constant reward per step, e.g. rating = length), while equal ratings of
+        episodes of unequal weight do."""
+        if self.n_ratings < 2:
+            return False
+        residual = self._y - self._offset(self._x)
+        scale = max(1.0, float(self._y.abs().max()))
+        return float(residual.abs().max()) <= _EQUAL_RTOL * scale
+
+    def _degenerate_reason(self) -> str:
+        return (
+            f"all {self.n_ratings} ratings equal their prior mean c·W_i (a constant reward "
+            f"of {float(self._y_mean):.6g} per unit of step weight)"
+        )
 
     def _offset(self, x: Any) -> torch.Tensor:
         return x.segment_sum(x.weights) * self._y_mean
