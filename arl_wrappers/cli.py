@@ -601,12 +601,22 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _print_notes(exc: BaseException) -> None:
+    """Print the exception's notes (``add_note``), one ``arl: note: ...`` line each: e.g.
+    the run that failed, or the folder ``arl reproduce`` kept the finished runs in."""
+    for note in getattr(exc, "__notes__", None) or ():
+        print(f"arl: note: {note}", file=sys.stderr)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``arl`` console script; returns the exit status.
 
     Returns 0 on success and 2 when the library refuses an argument (an
     :class:`~arl_wrappers.errors.ARLError`, printed as ``arl: error: MESSAGE``), 130
-    on Ctrl-C; argparse's own usage errors exit (``SystemExit``) with status 2.
+    on Ctrl-C (``arl: interrupted``); argparse's own usage errors exit
+    (``SystemExit``) with status 2. The error's notes follow, one ``arl: note: NOTE``
+    line each (``arl reproduce``: the run that failed, the folder that keeps the runs
+    that finished).
     """
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -614,9 +624,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         return int(args.func(args))
     except ARLError as exc:
         print(f"arl: error: {exc}", file=sys.stderr)
+        _print_notes(exc)
         return 2
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as exc:
         print("arl: interrupted", file=sys.stderr)
+        _print_notes(exc)
         return 130
 
 

@@ -9,13 +9,16 @@ Rationale and details: docs/integrations.md, "The TorchRL transform and relabell
 from __future__ import annotations
 
 import copy
+import hashlib
 import math
 import multiprocessing
 import os
 import uuid
 import warnings
+import weakref
 from collections import deque
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager, suppress
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
@@ -848,6 +851,101 @@ def _key(key: NestedKey) -> tuple[str, ...]:
     return (key,) if isinstance(key, str) else tuple(key)
 
 
+@dataclass
+class _EpisodeSpec:
+    """One episode :func:`relabel` hands over, before it is named ``{prefix}-{number}``."""
+
+    number: int  # the episode's done step's number among the batch's done steps
+    outcome: np.ndarray
+    true_return: float | None
+    index: tuple[int, ...]
+    steps: np.ndarray | None = None
+
+    def episode(self, prefix: str) -> Episode:
+        """The :class:`~arl_wrappers.Episode`, with id ``{prefix}-{number}``."""
+        return Episode(
+            outcome=self.outcome,
+            episode_id=f"{prefix}-{self.number}",
+            true_return=self.true_return,
+            info={"index": self.index},
+            steps=self.steps,
+        )
+
+
+def _digest(specs: Sequence[_EpisodeSpec]) -> str:
+    """A digest of the episodes' content (numbers, positions, returns, outcomes, steps)."""
+    h = hashlib.blake2b(digest_size=16)
+    for spec in specs:
+        steps = spec.steps
+        shapes = (spec.outcome.shape, None if steps is None else steps.shape)
+        h.update(repr((spec.number, spec.index, spec.true_return, shapes)).encode())
+        h.update(np.ascontiguousarray(spec.outcome, dtype=np.float64).tobytes())
+        if steps is not None:
+            h.update(np.ascontiguousarray(steps, dtype=np.float64).tobytes())
+    return h.hexdigest()
+
+
+#: per learner, the last :func:`relabel` call that raised once it had handed its episodes
+#: to ``learner.update``: (the digest of those episodes, their id prefix)
+_FAILED_CALLS: weakref.WeakKeyDictionary[Any, tuple[str, str]] = weakref.WeakKeyDictionary()
+
+
+def _failed_call(learner: Any) -> tuple[str, str] | None:
+    try:
+        return _FAILED_CALLS.get(learner)
+    except TypeError:  # a learner that cannot be weakly referenced (or hashed)
+        return None
+
+
+class _Naming:
+    """The id prefix of a :func:`relabel` call's episodes.
+
+    ``id_prefix`` when given; else the prefix of the learner's last failed call when
+    that call had the same episodes (a retry of an interrupted batch: the learner
+    continues its iteration, and asks nobody twice, only if it gets the same ids);
+    else a fresh random one.
+    """
+
+    def __init__(self, learner: Any, id_prefix: str | None, specs: Sequence[_EpisodeSpec]) -> None:
+        self.learner = learner
+        self.specs = specs
+        self._digest: str | None = None
+        failed = _failed_call(learner) if id_prefix is None and specs else None
+        if id_prefix is not None:
+            self.prefix = id_prefix
+        elif failed is not None and failed[0] == self.digest():
+            self.prefix = failed[1]
+        else:
+            self.prefix = f"trl-{uuid.uuid4().hex[:8]}"
+
+    def digest(self) -> str:
+        """:func:`_digest` of the call's episodes (computed once)."""
+        if self._digest is None:
+            self._digest = _digest(self.specs)
+        return self._digest
+
+    def episodes(self) -> list[Episode]:
+        """The call's episodes, named."""
+        return [spec.episode(self.prefix) for spec in self.specs]
+
+    @contextmanager
+    def updating(self, active: bool) -> Iterator[None]:
+        """Around ``learner.update`` and the rest of the call (``active``: the call
+        updates the learner): a call that raises is remembered (its digest and prefix),
+        one that returns forgets the learner's failed call."""
+        if not active:
+            yield
+            return
+        try:
+            yield
+        except BaseException:
+            with suppress(TypeError):  # a learner that cannot be weakly referenced
+                _FAILED_CALLS[self.learner] = (self.digest(), self.prefix)
+            raise
+        with suppress(TypeError):
+            _FAILED_CALLS.pop(self.learner, None)
+
+
 def relabel(
     batch: TensorDictBase,
     learner: ActiveRewardLearner,
@@ -883,7 +981,9 @@ def relabel(
         done_key: the entry marking episode ends.
         outcome_key: where the outcomes are.
         return_key: where the env's own returns are (``Episode.true_return``), or None.
-        id_prefix: episode id prefix (default a random one per call).
+        id_prefix: episode id prefix (default a random one per call; a retry of the
+            learner's last call that raised, with the same episodes, reuses that call's
+            prefix: see below).
         step_key: with a step-model learner (``learner.per_step``), where the step
             features ψ ``(*B, T, p)`` are (the transform needs step features).
         step_count_key: with a step model, the steps' numbers within their episodes
@@ -902,6 +1002,14 @@ def relabel(
 
     Episodes that have not ended inside the batch get no reward here (their steps
     are 0); their end, and μ, falls into a later batch.
+
+    A call that raises once it has handed its episodes to ``learner.update`` (Ctrl-C
+    while the person rates, an oracle's error) can be run again on the same batch:
+    episodes of the same content (outcomes, steps, returns, done positions) get that
+    call's ids again (without ``id_prefix``), so the learner continues its interrupted
+    iteration and asks nobody twice; any other batch, and a batch relabelled again
+    after a call that returned, gets a fresh prefix. ``carry`` is changed only when the
+    call returns, so a retry with it hands the same episodes.
 
     With a step model every step's reward is rewritten — μ_f(ψ_t), all steps in one
     batched ``learner.step_reward`` call, plus ``learner.model.episode_offset`` at done
@@ -940,31 +1048,33 @@ def relabel(
     returns = None
     if return_key is not None and _key(return_key) in batch.keys(True, True):
         returns = batch.get(_key(return_key))[mask].reshape(-1).detach().cpu().double()
-    prefix = id_prefix if id_prefix is not None else f"trl-{uuid.uuid4().hex[:8]}"
     positions = torch.nonzero(mask).tolist()
-    episodes = [
-        Episode(
+    specs = [
+        _EpisodeSpec(
+            number=k,
             outcome=outcomes[k].numpy(),
-            episode_id=f"{prefix}-{k}",
             true_return=float(returns[k]) if returns is not None else None,
-            info={"index": tuple(positions[k])},
+            index=tuple(positions[k]),
         )
         for k in range(outcomes.shape[0])
     ]
+    naming = _Naming(learner, id_prefix, specs)
+    episodes = naming.episodes()
     queries: list[Query] = []
-    if update and episodes:
-        queries = learner.update(episodes, policy_update=policy_update)
-    rewards = (
-        learner.reward(outcomes.numpy()).detach().cpu().double()
-        if episodes
-        else torch.empty(0, dtype=torch.float64)
-    )
-    old = batch.get(_key(reward_key))
-    new = torch.zeros_like(old)
-    if episodes:
-        target = new[mask]
-        new[mask] = rewards.to(new).reshape(-1, *([1] * (target.ndim - 1))).expand_as(target)
-    batch.set(_key(reward_key), new)
+    with naming.updating(update and bool(episodes)):
+        if update and episodes:
+            queries = learner.update(episodes, policy_update=policy_update)
+        rewards = (
+            learner.reward(outcomes.numpy()).detach().cpu().double()
+            if episodes
+            else torch.empty(0, dtype=torch.float64)
+        )
+        old = batch.get(_key(reward_key))
+        new = torch.zeros_like(old)
+        if episodes:
+            target = new[mask]
+            new[mask] = rewards.to(new).reshape(-1, *([1] * (target.ndim - 1))).expand_as(target)
+        batch.set(_key(reward_key), new)
     return RelabelResult(episodes=episodes, queries=queries, rewards=rewards)
 
 
@@ -1032,22 +1142,24 @@ def _relabel_steps(
         valid = batch.get(("collector", "mask")).reshape(*shape, -1).all(-1).cpu().bool()
         mask = mask & valid
     _check_ends(batch, mask, end_key, done_key)
-    episodes: list[Episode] = []
+    specs: list[_EpisodeSpec] = []
     spans: list[Any] = []
     earlier: list[np.ndarray] = []
     queries: list[Query] = []
     partial = 0
+    # carry changes only once the call has returned: a retry of a call that raised (in
+    # learner.update: Ctrl-C, an oracle's error) finds the carry it had
+    work = dict(carry) if carry is not None else None
     if build_episodes:
-        episodes, spans, earlier, partial = _step_episodes(
+        specs, spans, earlier, partial = _step_episodes(
             batch,
             flat,
             mask,
             valid,
-            carry,
+            work,
             outcome_key=outcome_key,
             return_key=return_key,
             step_count_key=step_count_key,
-            id_prefix=id_prefix,
         )
         if partial and carry is None:
             warnings.warn(
@@ -1063,24 +1175,30 @@ def _relabel_steps(
                 "batch was skipped, or the steps are not one trajectory's)",
                 stacklevel=3,
             )
+    naming = _Naming(learner, id_prefix, specs)
+    episodes = naming.episodes()
+    with naming.updating(update and bool(episodes)):
         if update and episodes:
             queries = learner.update(episodes, policy_update=policy_update)
-    done = mask.reshape(rows, horizon)
-    step_r = torch.as_tensor(
-        np.asarray(learner.step_reward(flat.numpy()), dtype=np.float64)
-    ).reshape(rows, horizon)
-    step_r[done] += float(learner.model.episode_offset)
-    if valid is not None:
-        step_r[~valid.reshape(rows, horizon)] = 0.0
-    flat_r = step_r.reshape(rows * horizon)
-    rewards = torch.tensor([float(flat_r[sel].sum()) for sel in spans], dtype=torch.float64)
-    for j, head in enumerate(earlier):  # the steps of earlier batches, as now rewarded
-        if len(head):
-            rewards[j] += float(np.sum(learner.step_reward(head)))
-    old = batch.get(_key(reward_key))
-    written = step_r.reshape(shape)
-    new = written.to(old).reshape(*shape, *([1] * (old.ndim - len(shape)))).expand_as(old)
-    batch.set(_key(reward_key), new.clone())
+        done = mask.reshape(rows, horizon)
+        step_r = torch.as_tensor(
+            np.asarray(learner.step_reward(flat.numpy()), dtype=np.float64)
+        ).reshape(rows, horizon)
+        step_r[done] += float(learner.model.episode_offset)
+        if valid is not None:
+            step_r[~valid.reshape(rows, horizon)] = 0.0
+        flat_r = step_r.reshape(rows * horizon)
+        rewards = torch.tensor([float(flat_r[sel].sum()) for sel in spans], dtype=torch.float64)
+        for j, head in enumerate(earlier):  # the steps of earlier batches, as now rewarded
+            if len(head):
+                rewards[j] += float(np.sum(learner.step_reward(head)))
+        old = batch.get(_key(reward_key))
+        written = step_r.reshape(shape)
+        new = written.to(old).reshape(*shape, *([1] * (old.ndim - len(shape)))).expand_as(old)
+        batch.set(_key(reward_key), new.clone())
+        if carry is not None and work is not None:
+            carry.clear()
+            carry.update(work)
     return RelabelResult(
         episodes=episodes,
         queries=queries,
@@ -1100,8 +1218,7 @@ def _step_episodes(
     outcome_key: NestedKey,
     return_key: NestedKey | None,
     step_count_key: NestedKey | None,
-    id_prefix: str | None,
-) -> tuple[list[Episode], list[Any], list[np.ndarray], int]:
+) -> tuple[list[_EpisodeSpec], list[Any], list[np.ndarray], int]:
     """The episodes ending in a step-model batch, each with exactly its own steps.
 
     The batch's N steps (``flat`` ``(N, p)`` float64, row-major) are grouped by
@@ -1112,8 +1229,11 @@ def _step_episodes(
     done step, the group's first step or (with step counts) a break in the counts; one
     from its group's first step is completed from ``carry`` when the counts say so.
 
+    ``carry`` is updated in place (the caller passes a copy).
+
     Returns:
-        the episodes (in row-major order of their done steps); per episode the index
+        the episodes, not yet named (in row-major order of their done steps; each
+        numbered by its done step among the batch's done steps); per episode the index
         of its steps into ``flat`` (a slice where contiguous) and its steps from earlier
         batches ``(h, p)``; the number of episodes dropped as partial.
 
@@ -1175,8 +1295,7 @@ def _step_episodes(
     returns = None
     if return_key is not None and _key(return_key) in keys:
         returns = batch.get(_key(return_key)).detach().cpu().double().reshape(n_steps)
-    prefix = id_prefix if id_prefix is not None else f"trl-{uuid.uuid4().hex[:8]}"
-    episodes: list[Episode] = []
+    specs: list[_EpisodeSpec] = []
     spans: list[Any] = []
     earlier: list[np.ndarray] = []
     partial = 0
@@ -1195,12 +1314,12 @@ def _step_episodes(
                 partial += 1
                 continue
         sel, steps = steps_of(a, j)
-        episodes.append(
-            Episode(
+        specs.append(
+            _EpisodeSpec(
+                number=k,
                 outcome=outcomes[f].numpy(),
-                episode_id=f"{prefix}-{k}",
                 true_return=float(returns[f]) if returns is not None else None,
-                info={"index": tuple(int(i) for i in np.unravel_index(f, shape))},
+                index=tuple(int(i) for i in np.unravel_index(f, shape)),
                 steps=np.concatenate([head, steps]) if len(head) else steps,
             )
         )
@@ -1215,4 +1334,4 @@ def _step_episodes(
             slot = (kind, int(group[e]))
             head = carry.pop(slot, None) if first[a] else None
             carry[slot] = tail if head is None else np.concatenate([head, tail])
-    return episodes, spans, earlier, partial
+    return specs, spans, earlier, partial
