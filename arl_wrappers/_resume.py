@@ -27,6 +27,7 @@ from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
+import torch
 
 from arl_wrappers._state import nested_state, sub_state
 from arl_wrappers.errors import ARLError, ConfigurationError, ShapeError, ValueRangeError
@@ -106,6 +107,8 @@ def load_runs(learner: ActiveRewardLearner, resume: bool, seed_runs: list[str]) 
     _refuse_held(learner, batches)
     model = learner.model
     loaded = 0
+    fitted: tuple[np.ndarray, float, float, np.ndarray, np.ndarray] | None = None
+    unfinished = False
     for batch in batches:
         recs = batch.comparisons
         if recs:
@@ -134,8 +137,23 @@ def load_runs(learner: ActiveRewardLearner, resume: bool, seed_runs: list[str]) 
                 model.load_observation_state(state)
                 learner.iteration = max(learner.iteration, iterations)
                 restore_query_state(learner, batch.run, query)
+                fitted = fit_state(learner, query)
+                unfinished = last is not None and last >= iterations
     if loaded:
-        model.fit()
+        if fitted is not None:
+            # the hyper-parameters the run had at its last finished iteration, where a
+            # re-fit from the defaults could land elsewhere and change the questions;
+            # answers of an unfinished iteration get their fit when it ends
+            ls, os_, noise, shift, scale = fitted
+            model._refresh_transforms()  # the ratings' scale; the outcomes' as recorded
+            model._x_shift = torch.as_tensor(shift, dtype=model.dtype, device=model.device)
+            model._x_scale = torch.as_tensor(scale, dtype=model.dtype, device=model.device)
+            model._set_internal(ls, os_, noise)
+            model._fitted = True
+            model._cache = None
+            learner._fit_owed = unfinished
+        else:
+            model.fit()
         logger.info("loaded %d answers from %s (runs %s)", loaded, store.path, runs)
 
 
@@ -291,6 +309,65 @@ def _comparison_inputs(
     if learner.per_step:
         return [r.steps_a for r in recs], [r.steps_b for r in recs]
     return np.stack([r.outcome_a for r in recs]), np.stack([r.outcome_b for r in recs])
+
+
+#: the progress record's keys of the model's fitted hyper-parameters (internal units)
+#: and of the outcome transforms they were fitted in
+FIT_KEYS = ("fit/lengthscale", "fit/outputscale", "fit/noise", "fit/x_shift", "fit/x_scale")
+
+
+def fit_record(learner: ActiveRewardLearner) -> dict[str, np.ndarray]:
+    """The model's fitted hyper-parameters for the progress record (internal units,
+    float64), or {} for a model that restores them otherwise (a step model, whose
+    fit also picks its inducing steps; several raters or comparisons, whose fit
+    also sets the raters' parameters; a model not fitted)."""
+    model = learner.model
+    if not fit_record_applies(learner) or not getattr(model, "_fitted", False):
+        return {}
+    ls, os_, noise = model._internal()
+    values = (
+        ls.detach().cpu().double().numpy(),
+        np.array(os_),
+        np.array(noise),
+        model._x_shift.detach().cpu().double().numpy(),
+        model._x_scale.detach().cpu().double().numpy(),
+    )
+    return {key: np.asarray(v, dtype=np.float64) for key, v in zip(FIT_KEYS, values, strict=True)}
+
+
+def fit_state(
+    learner: ActiveRewardLearner, query: Mapping[str, np.ndarray]
+) -> tuple[np.ndarray, float, float, np.ndarray, np.ndarray] | None:
+    """The recorded hyper-parameters (:func:`fit_record`) of a progress record's keys,
+    or None where there are none, they do not fit the model (another ``d``, values
+    that are not finite and > 0), or the model is one :func:`fit_record` leaves out
+    (it is then re-fitted from its defaults, as before such records)."""
+    if not all(key in query for key in FIT_KEYS) or not fit_record_applies(learner):
+        return None
+    ls, os_, noise, shift, scale = (
+        np.asarray(query[key], dtype=np.float64).reshape(-1) for key in FIT_KEYS
+    )
+    d = learner.model.outcome_dim
+    if ls.shape not in ((d,), (1,)) or os_.size != 1 or noise.size != 1:
+        return None
+    if shift.shape != (d,) or scale.shape != (d,) or not np.isfinite(shift).all():
+        return None
+    positive = np.concatenate([ls, os_, noise, scale])
+    if not np.isfinite(positive).all() or (positive <= 0).any():
+        return None
+    return ls, float(os_[0]), float(noise[0]), shift, scale
+
+
+def fit_record_applies(learner: ActiveRewardLearner) -> bool:
+    """Whether the model's hyper-parameters are what :func:`fit_record` keeps."""
+    from arl_wrappers.reward_model import GPRewardModel
+
+    model = learner.model
+    return (
+        not learner.per_step
+        and type(model) is GPRewardModel  # (a subclass may fit more than these three)
+        and not model._general()
+    )
 
 
 def _last_iteration(ratings: list[RatingRecord], comparisons: list[ComparisonRecord]) -> int | None:

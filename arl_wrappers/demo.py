@@ -42,12 +42,13 @@ remaining iterations. The restored generator gives the same episodes (same ids, 
 outcomes) after the checkpoint, so an episode rated or a pair compared before the
 crash is not asked about again: its stored answer is already in the model. (The
 reward model itself is rebuilt from the stored answers, with the outcome-scaling
-statistics of the last finished iteration (the store's progress record), and re-fitted
-from its defaults, so its hyper-parameters can differ from those of the run that was
-never stopped, whose refits each started from the last. A crash before any answer of
-the interrupted iteration then resumes exactly; after one, the questions that follow
-can differ a lot: in one scripted run of 3 iterations × 20 samples the resumed demo
-asked 21 questions where the run never stopped asked 5.)
+statistics and the fitted hyper-parameters of the last finished iteration (the store's
+progress record). A crash before any answer of the interrupted iteration resumes
+exactly; after one, the questions that follow can differ, as the run that never
+stopped had scaled that iteration's outcomes with its episodes already observed: in
+one scripted run of 3 iterations × 20 samples both asked 5 questions, and the final
+reward was 594.6 against 660.2. Before the record kept the hyper-parameters, the model
+was re-fitted from its defaults and that resumed run asked 21.)
 """
 
 from __future__ import annotations

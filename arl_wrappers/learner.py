@@ -35,7 +35,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from arl_wrappers._resume import _query_parts, load_runs, query_state
+from arl_wrappers._resume import _query_parts, fit_record, load_runs, query_state
 from arl_wrappers._resume import digest as _digest
 from arl_wrappers._validation import (
     DEFAULT_MAX_PAIRS,
@@ -903,7 +903,8 @@ class ActiveRewardLearner:
         if getattr(self.model, "outcome_dim", 0) is None:  # a step model before any episode
             return
         # the query state (read without drawing) beside it, under '/'-joined keys
-        self.store.save_progress(self.iteration + 1, {**state(), **query_state(self)})
+        record = {**state(), **query_state(self), **fit_record(self)}
+        self.store.save_progress(self.iteration + 1, record)
 
     def _check_mixed_score(self, score: float, acquisition: Any, name: str) -> None:
         """With ``query="mixed"`` a nominee's score is weighed per unit of effort, a

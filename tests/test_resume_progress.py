@@ -111,7 +111,13 @@ def test_iterations_that_asked_nothing_count_after_a_resume(tmp_path: Path) -> N
     assert learner.iteration == 4
     learner.store.close()
     again = arl.ActiveRewardLearner(
-        arl.GPRewardModel(2), _Rater(), store=tmp_path / "s.db", resume=True
+        arl.GPRewardModel(2),
+        _Rater(),
+        acquisition=arl.acquisition.EPD(kappa=0.0),  # asks whatever the model (the
+        sparse=False,  # resumed one keeps the fit of one rating: it scores all ~0)
+        max_queries_per_iteration=1,
+        store=tmp_path / "s.db",
+        resume=True,
     )
     assert again.iteration == 4 and again.total_queries == 1
     (q,) = again.update(_episodes(4, False))
@@ -193,3 +199,58 @@ def test_a_step_model_restores_its_reservoir_and_its_step_dim() -> None:
         arl.StepRewardModel().load_observation_state(state | {"reservoir_seen": np.asarray(1)})
     with pytest.raises(ValueRangeError, match="state: expected the keys"):
         arl.GPRewardModel(3).load_observation_state(state)
+
+
+def test_a_resume_keeps_the_hyperparameters_of_the_last_finished_iteration(
+    tmp_path: Path,
+) -> None:
+    """ML-II without priors: the progress record keeps the fitted hyper-parameters, and
+    a resumed model takes them (no re-fit from the defaults, which need not land on
+    them): at an iteration boundary it equals the unstopped model to rounding, and the
+    answers of an unfinished iteration are added without a fit, as in the run."""
+
+    def learner(path: Path, resume: bool = False) -> arl.ActiveRewardLearner:
+        model = arl.GPRewardModel(2, n_restarts=2, max_iter=60, seed=0)
+        return arl.ActiveRewardLearner(
+            model, _Rater(), store=path, resume=resume, max_queries_per_iteration=3
+        )
+
+    whole = learner(tmp_path / "a.db")
+    for it in range(4):
+        whole.update(_episodes(it, False))
+    record = whole.store.progress()
+    assert record is not None and {"fit/lengthscale", "fit/noise"} <= set(record[1])
+    whole.store.close()
+    fits: list[int] = []
+    real_fit = arl.GPRewardModel.fit
+
+    def counting_fit(self: arl.GPRewardModel) -> object:
+        fits.append(1)
+        return real_fit(self)
+
+    mp = pytest.MonkeyPatch()
+    mp.setattr(arl.GPRewardModel, "fit", counting_fit)
+    try:
+        resumed = learner(tmp_path / "a.db", resume=True)
+    finally:
+        mp.undo()
+    assert fits == []  # the recorded hyper-parameters, no re-fit
+    np.testing.assert_allclose(resumed.model.lengthscale, whole.model.lengthscale, rtol=1e-12)
+    assert resumed.model.noise == pytest.approx(whole.model.noise, rel=1e-12)
+    np.testing.assert_allclose(
+        resumed.model.mean(TEST).numpy(), whole.model.mean(TEST).numpy(), rtol=0, atol=1e-9
+    )
+    assert not resumed._fit_owed
+    resumed.store.close()
+
+    # an answer stored in iteration 4 but the iteration not finished (a crash): it is
+    # added with the hyper-parameters of iteration 3's end, and its fit is owed
+    store = RatingStore(tmp_path / "a.db")
+    store.add([0.5, 0.5], -3.0, episode_id="crash-4", rater="det", metadata={"iteration": 4})
+    store.close()
+    later = learner(tmp_path / "a.db", resume=True)
+    np.testing.assert_allclose(later.model.lengthscale, whole.model.lengthscale, rtol=1e-12)
+    assert later._fit_owed and later.iteration == 5  # after the last stored answer's
+    later.update(_episodes(4, False))
+    assert not later._fit_owed  # the iteration ended with its fit
+    later.store.close()
