@@ -483,6 +483,7 @@ class Hedge(_NoiseThresholded):
         self.gains = gains.astype(np.float64)
         for j, member in enumerate(self.portfolio):
             load_nested(member, state, f"member{j}", "state")
+        self._nominees = None  # nominees of a scoring before this state: not its gains'
 
     def __repr__(self) -> str:
         extra = "" if self.update == "all" else f", update={self.update!r}"

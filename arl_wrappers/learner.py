@@ -723,9 +723,6 @@ class ActiveRewardLearner:
                 part.load_resume_state(state)
             except (ARLError, ValueError, TypeError, KeyError):  # pragma: no cover
                 logger.warning("update: could not restore the query state", exc_info=True)
-        hedge_nominees = getattr(self.acquisition, "_nominees", None)
-        if hedge_nominees is not None:
-            self.acquisition._nominees = None  # a nominee of the failed call's scoring
 
     def _ask(
         self,
