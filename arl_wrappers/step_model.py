@@ -58,6 +58,27 @@ _JITTER = 1e-6
 _RESERVOIR = 4096
 
 
+class _Embedded:
+    """Scaled episodes under the inducing construction (docs/algorithms.md §11.2).
+
+    ``emb`` Φ̃ ``(N, M)``: their Nyström embeddings, for the kernel; ``steps``: their
+    scaled steps, for each one's exact prior variance. Rows index both, as a
+    :class:`StepBatch` does.
+    """
+
+    __slots__ = ("emb", "steps")
+
+    def __init__(self, emb: torch.Tensor, steps: StepBatch) -> None:
+        self.emb = emb
+        self.steps = steps
+
+    def __len__(self) -> int:
+        return int(self.emb.shape[0])
+
+    def __getitem__(self, idx: Any) -> _Embedded:
+        return _Embedded(self.emb[idx], self.steps[idx])
+
+
 class _StepTerms(NamedTuple):
     """What :meth:`StepRewardModel.step_mean` reuses between two changes of the posterior.
 
@@ -691,7 +712,7 @@ class StepRewardModel(GPRewardModel):
         scaled = x.with_features((x.features - self._x_shift) / self._x_scale)
         if self._inducing is None:
             return scaled
-        return self._embed(scaled)
+        return _Embedded(self._embed(scaled), scaled)
 
     def _inducing_factor(self) -> torch.Tensor:
         z = self._inducing
@@ -714,8 +735,8 @@ class StepRewardModel(GPRewardModel):
 
     def _kernel(self, z1: Any, z2: Any) -> torch.Tensor:
         os_ = self._internal()[1]
-        if isinstance(z1, torch.Tensor):  # embeddings (inducing)
-            return (z1 @ z2.T).mul_(os_)
+        if isinstance(z1, _Embedded):  # inducing: the Nyström kernel
+            return (z1.emb @ z2.emb.T).mul_(os_)
         out = torch.zeros(len(z1), len(z2), dtype=self.dtype, device=self.device)
         side = max(1, math.isqrt(_BLOCK))  # blocks of about side × side steps
         for lo2, hi2 in _chunks(z2, side):
@@ -731,8 +752,8 @@ class StepRewardModel(GPRewardModel):
         """Σ_t Σ_t' w w k(ψ_1it, ψ_2it') of each pair i, ``(n,)``, without the n × n
         episode kernel: the pairs' step blocks, padded to the longest episode."""
         os_ = self._internal()[1]
-        if isinstance(z1, torch.Tensor):  # embeddings (inducing)
-            return (z1 * z2).sum(-1).mul_(os_)
+        if isinstance(z1, _Embedded):  # inducing: the Nyström kernel
+            return (z1.emb * z2.emb).sum(-1).mul_(os_)
         out = torch.empty(len(z1), dtype=self.dtype, device=self.device)
         a_all, b_all = _padded(z1), _padded(z2)
         t = a_all[0].shape[1] * b_all[0].shape[1]
@@ -751,15 +772,25 @@ class StepRewardModel(GPRewardModel):
         return out.mul_(os_)
 
     def _prior_variance(self, z: Any) -> torch.Tensor:
-        os_ = self._internal()[1]
-        if isinstance(z, torch.Tensor):
-            return (z * z).sum(-1).mul_(os_)
+        """Σ_t Σ_t' w w k(ψ_it, ψ_it') of each query episode, ``(n,)`` (exact, with the
+        inducing construction too: :meth:`_prior_residual`); episodes of one length at a
+        time, as pairs with themselves (:meth:`_pair_kernel`, so nothing is padded)."""
+        z = z.steps if isinstance(z, _Embedded) else z
         out = torch.empty(len(z), dtype=self.dtype, device=self.device)
-        for i in range(len(z)):
-            ep = z[i]
-            k = self._unit_kernel(ep.features, ep.features)
-            out[i] = ep.weights @ k @ ep.weights
-        return out.mul_(os_)
+        lengths = z.lengths.to(self.device)
+        for t in torch.unique(lengths).tolist():
+            idx = torch.nonzero(lengths == t).reshape(-1)
+            part = z[idx]
+            out[idx] = self._pair_kernel(part, part)
+        return out
+
+    def _prior_residual(self, z: Any) -> torch.Tensor | None:
+        """With inducing points, each query episode's exact prior variance less its
+        Nyström one, ``(n,)`` ≥ 0 (internal units; docs/algorithms.md §11.2); else None."""
+        if not isinstance(z, _Embedded):
+            return None
+        nystrom = (z.emb * z.emb).sum(-1).mul_(self._internal()[1])
+        return (self._prior_variance(z) - nystrom).clamp_min_(0.0)
 
     # ------------------------------------------------------------------- fit
     def _weight_space(self) -> bool:
@@ -886,7 +917,7 @@ class StepRewardModel(GPRewardModel):
             points = scaled.features
             coef = scaled.weights * alpha[scaled.episode_index] * os_
         else:
-            emb = self._scale_x(obs)  # (n_obs, M)
+            emb = self._scale_x(obs).emb  # (n_obs, M)
             chol = self._inducing_factor()
             coef = torch.linalg.solve_triangular(chol.T, (emb.T @ alpha)[:, None], upper=True)
             points, coef = self._inducing, coef[:, 0] * os_

@@ -3,8 +3,9 @@
 The references: the episode kernel K_ij = Σ_t Σ_t' w_it w_jt' k(ψ_it, ψ_jt') as a
 double loop over steps; the GP posterior from that kernel by a dense K + βI solve; the
 per-step mean k(ψ, steps) (w ⊙ α); the Nyström form of k on the model's own inducing
-points; and the naive EPD loop of ``benchmarks.reference`` (a conditioned model per
-candidate and sigma point, REPS weights solved per fantasy) that EPD batches.
+points, with the queries' exact prior variance; and the naive EPD loop of
+``benchmarks.reference`` (a conditioned model per candidate and sigma point, REPS weights
+solved per fantasy) that EPD batches.
 """
 
 from __future__ import annotations
@@ -28,7 +29,7 @@ from arl_wrappers.errors import (
     ValueRangeError,
 )
 from arl_wrappers.step_model import StepBatch, StepRewardModel, _thin
-from benchmarks.reference import naive_epd
+from benchmarks.reference import naive_epd, scipy_reps_weights
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
@@ -71,6 +72,52 @@ def prior_means(model, episodes):
     the constant per-step reward (Σ_t w_t = T for "sum", 1 for "mean")."""
     weight = [len(e) if model.aggregate == "sum" else 1.0 for e in episodes]
     return model.prior_mean * np.asarray(weight, dtype=np.float64)
+
+
+def inducing_moments(model, X, y, Q):
+    """Closed-form posterior of the query episodes ``Q`` given ratings ``y`` of ``X`` on
+    the model's own inducing points Z and hyper-parameters: the step kernel k(ψ, Z)
+    (K_ZZ + jI)⁻¹ k(Z, ψ'), except that each query's prior variance is its exact double
+    sum (the Nyström prior's diagonal corrected, as in FITC's predictive).
+
+    Returns mean ``(N,)``, covariance ``(N, N)`` (latent, rating units) and α.
+    """
+    ls_raw, os_, beta = model.lengthscale.numpy(), model.outputscale, model.noise
+    shift, scale = model._x_shift.numpy(), model._x_scale.numpy()
+    z = model._inducing.numpy() * scale + shift  # the inducing points in raw units
+    k_zz = se(z, z, ls_raw, 1.0) + step_module._JITTER * np.eye(len(z))
+
+    def phi(eps):  # Σ_t w_t k(Z, ψ_t) per episode, (N, M)
+        w = (lambda e: 1.0) if model.aggregate == "sum" else (lambda e: 1.0 / len(e))
+        return np.stack([w(e) * se(e, z, ls_raw, 1.0).sum(0) for e in eps])
+
+    px, pq = phi(X), phi(Q)
+    inv = np.linalg.inv(k_zz)
+    k_xx, k_xq = os_ * px @ inv @ px.T, os_ * px @ inv @ pq.T
+    k_qq = os_ * pq @ inv @ pq.T
+    exact = np.diag(brute_kernel(Q, Q, ls_raw, os_, model.aggregate))
+    k_qq += np.diag(exact - np.diag(k_qq))  # each query's exact prior variance
+    mean, _, alpha = gp_posterior(
+        k_xx, k_xq, np.diag(k_qq), y, beta, prior_means(model, X), prior_means(model, Q)
+    )
+    cov = k_qq - k_xq.T @ np.linalg.solve(k_xx + beta * np.eye(len(y)), k_xq)
+    return mean, cov, alpha, (z, inv, px)
+
+
+def joint_epd(mean, cov, noise, cands, samples, weigh):
+    """EPD of candidate rows ``cands`` over sample rows ``samples`` by conditioning the
+    joint Gaussian (mean, cov) on each fantasy rating μ_j ± σ_j (σ² = C_jj + β), in a
+    loop: the sample means move by C_sj (R − μ_j) / σ²."""
+    base = weigh(mean[samples])
+    out = np.empty(len(cands))
+    for k, j in enumerate(cands):
+        var = cov[j, j] + noise
+        kls = []
+        for r in (math.sqrt(var), -math.sqrt(var)):
+            w = weigh(mean[samples] + cov[samples, j] * r / var)
+            kls.append(float(np.sum(w * (np.log(w) - np.log(base)))))
+        out[k] = np.mean(kls)
+    return out
 
 
 def walks(rng, n, p, lengths=(1, 7), scale=0.3):
@@ -232,8 +279,10 @@ def test_blockwise_kernel_sums_do_not_change_the_result(monkeypatch):
 
 # ------------------------------------------------------- the inducing construction
 @pytest.mark.parametrize("aggregate", ["sum", "mean"])
-def test_inducing_posterior_equals_the_nystrom_closed_form(aggregate):
-    """With inducing points Z the step kernel is k(ψ, Z) (K_ZZ + jI)⁻¹ k(Z, ψ')."""
+def test_inducing_posterior_equals_the_closed_form(aggregate):
+    """With inducing points Z the step kernel is k(ψ, Z) (K_ZZ + jI)⁻¹ k(Z, ψ'), and a
+    query episode keeps its exact prior variance (a diagonal correction of the Nyström
+    prior): mean, std, covariance and pairs against the closed form."""
     rng = np.random.default_rng(6)
     p = 2
     X, Q = walks(rng, 10, p, lengths=(2, 8)), walks(rng, 6, p, lengths=(1, 8))
@@ -246,25 +295,17 @@ def test_inducing_posterior_equals_the_nystrom_closed_form(aggregate):
     model.fit()
     assert model.uses_inducing and model._inducing.shape == (9, p)
     model.set_hyperparameters(lengthscale=[0.7, 1.1], outputscale=1.5, noise=0.03)
-    ls_raw, os_, beta = model.lengthscale.numpy(), model.outputscale, model.noise
-    shift, scale = model._x_shift.numpy(), model._x_scale.numpy()
-    z = model._inducing.numpy() * scale + shift  # the inducing points in raw units
-    k_zz = se(z, z, ls_raw, 1.0) + step_module._JITTER * np.eye(len(z))
-
-    def phi(eps):  # Σ_t w_t k(Z, ψ_t) per episode, (N, M)
-        w = (lambda e: 1.0) if aggregate == "sum" else (lambda e: 1.0 / len(e))
-        return np.stack([w(e) * se(e, z, ls_raw, 1.0).sum(0) for e in eps])
-
-    px, pq = phi(X), phi(Q)
-    inv = np.linalg.inv(k_zz)
-    k_xx, k_xq = os_ * px @ inv @ px.T, os_ * px @ inv @ pq.T
-    k_qq = os_ * np.einsum("im,mn,in->i", pq, inv, pq)
-    mean, var, alpha = gp_posterior(
-        k_xx, k_xq, k_qq, y, beta, prior_means(model, X), prior_means(model, Q)
-    )
+    mean, cov, alpha, (z, inv, px) = inducing_moments(model, X, y, Q)
+    ls_raw, os_ = model.lengthscale.numpy(), model.outputscale
     mu, sd = model.predict(Q)
     np.testing.assert_allclose(mu.numpy(), mean, rtol=0, atol=1e-8)
-    np.testing.assert_allclose(sd.numpy(), np.sqrt(var), rtol=0, atol=1e-8)
+    np.testing.assert_allclose(sd.numpy(), np.sqrt(np.diag(cov)), rtol=0, atol=1e-8)
+    post = model.posterior(Q)
+    np.testing.assert_allclose(post.covariance().numpy(), cov, rtol=0, atol=1e-8)
+    a, b = torch.tensor([0, 2, 5, 1]), torch.tensor([3, 2, 4, 0])
+    np.testing.assert_allclose(
+        post.covariance_pairs(a, b).numpy(), cov[a.numpy(), b.numpy()], rtol=0, atol=1e-8
+    )
     # the per-step mean on Z: os · k(ψ, Z) K_ZZ⁻¹ Φᵀ α
     psi = rng.normal(0, 0.6, size=(11, p))
     ref = os_ * se(psi, z, ls_raw, 1.0) @ inv @ px.T @ alpha + model.prior_mean
@@ -273,14 +314,37 @@ def test_inducing_posterior_equals_the_nystrom_closed_form(aggregate):
     np.testing.assert_allclose([agg(r) for r in model.step_rewards(Q)], mean, atol=1e-9)
 
 
+def test_inducing_variance_of_a_far_episode_returns_to_its_prior():
+    """400 rated steps (20 × 20, 2-D iid): an episode far from every rated step and
+    inducing point has the exact path's latent std, its prior's (the Nyström prior
+    alone gave 0 there), and a shifted one the exact path's to 1e-3 relative."""
+    rng = np.random.default_rng(8)
+    X = [rng.normal(size=(20, 2)) for _ in range(20)]
+    y = np.array([np.sin(e).sum() for e in X]) + 0.1 * rng.normal(size=20)
+    far, moved = np.full((50, 2), 6.0), rng.normal(size=(20, 2)) + np.array([3.0, 0.0])
+    models = [StepRewardModel(2, method=m, n_restarts=1, max_iter=5) for m in ("auto", "exact")]
+    for model in models:
+        model.add(X, y)
+        model.fit()
+        model.set_hyperparameters(lengthscale=[1.0, 1.0], outputscale=1.0, noise=0.01)
+    auto, exact = models
+    assert auto.uses_inducing and not exact.uses_inducing
+    sd_auto, sd_exact = auto.predict([far, moved])[1].numpy(), exact.predict([far, moved])[1]
+    prior = np.sqrt(brute_kernel([far], [far], np.ones(2), 1.0, "sum")[0, 0])
+    assert prior == pytest.approx(50.0)
+    np.testing.assert_allclose(sd_auto[0], prior, rtol=1e-9)
+    np.testing.assert_allclose(sd_auto, sd_exact.numpy(), rtol=1e-3)
+
+
 def test_inducing_error_against_exact_is_small():
     """30 episodes × 20 steps, p = 3, f(ψ) = sin ψ1 + cos ψ2 − ψ3²/2: M = 256 inducing
     points (600 rated steps) with the exact fit's hyper-parameters.
 
-    Measured (seed 0): max |Δmean| / prior std 8.7e-6, max |Δstd| / prior std 1.2e-5
-    (prior std of a 20-step episode ≈ 64, posterior std 0.24-4.1; |Δstd| / posterior
-    std ≤ 3.2e-3); seeds 1-2 gave ≤ 2.1e-5 on both. Asserted: < 2e-4 (≈ 10× the worst),
-    and |Δstd| < 3 % of the posterior std.
+    Measured (seed 0, the queries' exact prior): max |Δmean| / prior std 8.7e-6, max
+    |Δstd| / prior std 1.0e-5 (prior std of a 20-step episode ≈ 64, posterior std
+    0.24-4.1; |Δstd| / posterior std ≤ 8.2e-4, 3.2e-3 with the Nyström prior); seeds 1-2
+    gave ≤ 2.1e-5 on both, |Δstd| / posterior std ≤ 1.4e-3. Asserted: < 2e-4 (≈ 10× the
+    worst), and |Δstd| < 0.5 % of the posterior std.
     """
     rng = np.random.default_rng(0)
     p, T = 3, 20
@@ -315,7 +379,7 @@ def test_inducing_error_against_exact_is_small():
     std_err = float((np.abs((se_ - si).numpy()) / prior).max())
     print(f"inducing vs exact: mean err/prior std {mean_err:.2e}, std err/prior std {std_err:.2e}")
     assert mean_err < 2e-4 and std_err < 2e-4
-    assert float((np.abs((se_ - si).numpy()) / se_.numpy()).max()) < 0.03
+    assert float((np.abs((se_ - si).numpy()) / se_.numpy()).max()) < 0.005
 
 
 def test_auto_switches_to_inducing_beyond_n_inducing_steps():
@@ -374,7 +438,13 @@ def _reps(epsilon):
 def test_batched_epd_equals_the_naive_loop(method, epsilon):
     """Naive: for each candidate j and sigma point R = μ_j ± σ_j (σ with β),
     ``model.condition([candidate], [R])``, REPS weights of the samples under the
-    fantasised mean, KL against the current weights, averaged over the points."""
+    fantasised mean, KL against the current weights, averaged over the points.
+
+    Inducing: a fantasy conditions the joint posterior of the candidates and samples,
+    whose variances are the episodes' exact prior ones less the reduction (as after the
+    next fit, whose inducing points cover the rated episode), where ``condition`` keeps
+    Z frozen until the fit (docs/algorithms.md §11.2); the reference is the joint
+    Gaussian of the closed form (:func:`inducing_moments`) conditioned in a loop."""
     rng = np.random.default_rng(3)
     p = 2
     X, C = walks(rng, 12, p, lengths=(2, 9)), walks(rng, 10, p, lengths=(1, 9))
@@ -388,13 +458,23 @@ def test_batched_epd_equals_the_naive_loop(method, epsilon):
     cand = model.as_outcomes(C)
     batched = EPD(epsilon=epsilon).score(model, C).numpy()  # a list of (T, p) arrays
     assert batched.shape == (10,) and np.all(batched >= 0) and batched.max() > 1e-3
+    S_eps = walks(rng, 7, p, lengths=(1, 9))
+    S = model.as_outcomes(S_eps)
+    sep = EPD(epsilon=epsilon).score(model, cand, samples=S).numpy()
+    if method == "inducing":
+        mean, cov, _, _ = inducing_moments(model, X, y, C + S_eps)
+        own, other = list(range(10)), list(range(10, 17))
+        for weigh in (_reps(epsilon), lambda r: scipy_reps_weights(r, epsilon)):
+            ref = joint_epd(mean, cov, model.noise, own, own, weigh)
+            np.testing.assert_allclose(batched, ref, rtol=1e-6, atol=1e-9)
+        ref = joint_epd(mean, cov, model.noise, own, other, _reps(epsilon))
+        np.testing.assert_allclose(sep, ref, rtol=1e-6, atol=1e-9)
+        return
     np.testing.assert_allclose(batched, naive_epd(model, cand, cand, epsilon), rtol=1e-6, atol=1e-9)
     np.testing.assert_allclose(
         batched, naive_epd(model, cand, cand, epsilon, update=_reps(epsilon)), rtol=1e-6, atol=1e-9
     )
     # policy samples other than the candidates
-    S = model.as_outcomes(walks(rng, 7, p, lengths=(1, 9)))
-    sep = EPD(epsilon=epsilon).score(model, cand, samples=S).numpy()
     np.testing.assert_allclose(sep, naive_epd(model, cand, S, epsilon), rtol=1e-6, atol=1e-9)
 
 
