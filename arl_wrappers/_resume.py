@@ -107,7 +107,7 @@ def load_runs(learner: ActiveRewardLearner, resume: bool, seed_runs: list[str]) 
     _refuse_held(learner, batches)
     model = learner.model
     loaded = 0
-    fitted: tuple[np.ndarray, float, float, np.ndarray, np.ndarray] | None = None
+    fitted: _Fit | None = None
     unfinished = False
     for batch in batches:
         recs = batch.comparisons
@@ -144,10 +144,13 @@ def load_runs(learner: ActiveRewardLearner, resume: bool, seed_runs: list[str]) 
             # the hyper-parameters the run had at its last finished iteration, where a
             # re-fit from the defaults could land elsewhere and change the questions;
             # answers of an unfinished iteration get their fit when it ends
-            ls, os_, noise, shift, scale = fitted
+            ls, os_, noise, shift, scale, inducing = fitted
+            kw = {"dtype": model.dtype, "device": model.device}
             model._refresh_transforms()  # the ratings' scale; the outcomes' as recorded
-            model._x_shift = torch.as_tensor(shift, dtype=model.dtype, device=model.device)
-            model._x_scale = torch.as_tensor(scale, dtype=model.dtype, device=model.device)
+            model._x_shift = torch.as_tensor(shift, **kw)
+            model._x_scale = torch.as_tensor(scale, **kw)
+            if learner.per_step:  # the step model's construction, frozen until a fit
+                model._inducing = None if inducing is None else torch.as_tensor(inducing, **kw)
             model._set_internal(ls, os_, noise)
             model._fitted = True
             model._cache = None
@@ -314,13 +317,18 @@ def _comparison_inputs(
 #: the progress record's keys of the model's fitted hyper-parameters (internal units)
 #: and of the outcome transforms they were fitted in
 FIT_KEYS = ("fit/lengthscale", "fit/outputscale", "fit/noise", "fit/x_shift", "fit/x_scale")
+#: a step model's key besides: its inducing points ``(M, p)``, scaled (``(0, p)``: exact)
+INDUCING_KEY = "fit/inducing"
+
+#: lengthscales, outputscale, noise, x_shift, x_scale, a step model's inducing points
+_Fit = tuple[np.ndarray, float, float, np.ndarray, np.ndarray, np.ndarray | None]
 
 
 def fit_record(learner: ActiveRewardLearner) -> dict[str, np.ndarray]:
     """The model's fitted hyper-parameters for the progress record (internal units,
-    float64), or {} for a model that restores them otherwise (a step model, whose
-    fit also picks its inducing steps; several raters or comparisons, whose fit
-    also sets the raters' parameters; a model not fitted)."""
+    float64), a step model's inducing points too, or {} for a model that restores
+    them otherwise (several raters or comparisons, whose fit also sets the raters'
+    parameters; a model not fitted)."""
     model = learner.model
     if not fit_record_applies(learner) or not getattr(model, "_fitted", False):
         return {}
@@ -332,17 +340,22 @@ def fit_record(learner: ActiveRewardLearner) -> dict[str, np.ndarray]:
         model._x_shift.detach().cpu().double().numpy(),
         model._x_scale.detach().cpu().double().numpy(),
     )
-    return {key: np.asarray(v, dtype=np.float64) for key, v in zip(FIT_KEYS, values, strict=True)}
+    out = {key: np.asarray(v, dtype=np.float64) for key, v in zip(FIT_KEYS, values, strict=True)}
+    if learner.per_step:
+        z = model._inducing
+        d = int(model.outcome_dim)
+        out[INDUCING_KEY] = np.empty((0, d)) if z is None else z.detach().cpu().double().numpy()
+    return out
 
 
-def fit_state(
-    learner: ActiveRewardLearner, query: Mapping[str, np.ndarray]
-) -> tuple[np.ndarray, float, float, np.ndarray, np.ndarray] | None:
+def fit_state(learner: ActiveRewardLearner, query: Mapping[str, np.ndarray]) -> _Fit | None:
     """The recorded hyper-parameters (:func:`fit_record`) of a progress record's keys,
     or None where there are none, they do not fit the model (another ``d``, values
-    that are not finite and > 0), or the model is one :func:`fit_record` leaves out
+    that are not finite and > 0, inducing points the model's ``method`` and
+    ``n_inducing`` would not have), or the model is one :func:`fit_record` leaves out
     (it is then re-fitted from its defaults, as before such records)."""
-    if not all(key in query for key in FIT_KEYS) or not fit_record_applies(learner):
+    keys = (*FIT_KEYS, INDUCING_KEY) if learner.per_step else FIT_KEYS
+    if not all(key in query for key in keys) or not fit_record_applies(learner):
         return None
     ls, os_, noise, shift, scale = (
         np.asarray(query[key], dtype=np.float64).reshape(-1) for key in FIT_KEYS
@@ -355,19 +368,30 @@ def fit_state(
     positive = np.concatenate([ls, os_, noise, scale])
     if not np.isfinite(positive).all() or (positive <= 0).any():
         return None
-    return ls, float(os_[0]), float(noise[0]), shift, scale
+    inducing = None
+    if learner.per_step:
+        model = learner.model
+        z = np.asarray(query[INDUCING_KEY], dtype=np.float64)
+        if z.ndim != 2 or z.shape[1] != d or z.shape[0] > model.n_inducing:
+            return None
+        if not np.isfinite(z).all() or (model.method, len(z) > 0) in {
+            ("exact", True),
+            ("inducing", False),
+        }:
+            return None
+        inducing = z if len(z) else None
+    return ls, float(os_[0]), float(noise[0]), shift, scale, inducing
 
 
 def fit_record_applies(learner: ActiveRewardLearner) -> bool:
     """Whether the model's hyper-parameters are what :func:`fit_record` keeps."""
     from arl_wrappers.reward_model import GPRewardModel
+    from arl_wrappers.step_model import StepRewardModel
 
     model = learner.model
-    return (
-        not learner.per_step
-        and type(model) is GPRewardModel  # (a subclass may fit more than these three)
-        and not model._general()
-    )
+    # (a subclass may fit more than these)
+    own = StepRewardModel if learner.per_step else GPRewardModel
+    return type(model) is own and not model._general()
 
 
 def _last_iteration(ratings: list[RatingRecord], comparisons: list[ComparisonRecord]) -> int | None:

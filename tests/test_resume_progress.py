@@ -254,3 +254,71 @@ def test_a_resume_keeps_the_hyperparameters_of_the_last_finished_iteration(
     later.update(_episodes(4, False))
     assert not later._fit_owed  # the iteration ended with its fit
     later.store.close()
+
+
+@pytest.mark.parametrize("method", ["inducing", "exact"])
+def test_a_step_model_resumes_with_its_fit_and_inducing_points(tmp_path: Path, method) -> None:
+    """A step model's progress record keeps its fitted hyper-parameters and its inducing
+    points (the construction the fit chose): a resumed model takes them without a fit,
+    equals the unstopped model, and the rest of the run asks what that one asks. A
+    record without them (older) or with points the model's ``method`` would not have is
+    re-fitted from the defaults, as before."""
+
+    def learner(path: Path, resume: bool = False, how: str = method) -> arl.ActiveRewardLearner:
+        model = arl.StepRewardModel(
+            step_dim=2, method=how, n_inducing=8, n_restarts=1, max_iter=60, seed=0
+        )
+        return arl.ActiveRewardLearner(
+            model, _Rater(), store=path, resume=resume, max_queries_per_iteration=3
+        )
+
+    whole = learner(tmp_path / "a.db")
+    asked_whole = [[q.episode_id for q in whole.update(_episodes(it, True))] for it in range(6)]
+    part = learner(tmp_path / "b.db")
+    asked = [[q.episode_id for q in part.update(_episodes(it, True))] for it in range(3)]
+    record = part.store.progress()
+    assert record is not None
+    z = record[1]["fit/inducing"]
+    assert z.shape == ((8, 2) if method == "inducing" else (0, 2))
+    part.store.close()
+    fits: list[int] = []
+    real_fit = arl.StepRewardModel.fit
+
+    def counting_fit(self: arl.StepRewardModel) -> object:
+        fits.append(1)
+        return real_fit(self)
+
+    mp = pytest.MonkeyPatch()
+    mp.setattr(arl.StepRewardModel, "fit", counting_fit)
+    try:
+        resumed = learner(tmp_path / "b.db", resume=True)
+    finally:
+        mp.undo()
+    assert fits == []  # the recorded fit, no re-fit from the defaults
+    assert resumed.model.uses_inducing == (method == "inducing") == part.model.uses_inducing
+    if method == "inducing":
+        np.testing.assert_array_equal(resumed.model._inducing.numpy(), part.model._inducing)
+    np.testing.assert_allclose(resumed.model.lengthscale, part.model.lengthscale, rtol=1e-12)
+    test = _test_inputs(True)
+    np.testing.assert_allclose(
+        resumed.model.mean(test).numpy(), part.model.mean(test).numpy(), rtol=0, atol=1e-9
+    )
+    psi = np.concatenate(test)
+    np.testing.assert_allclose(
+        resumed.model.step_mean(psi).numpy(), part.model.step_mean(psi).numpy(), atol=1e-9
+    )
+    asked += [[q.episode_id for q in resumed.update(_episodes(it, True))] for it in range(3, 6)]
+    assert asked == asked_whole
+    np.testing.assert_allclose(
+        resumed.model.mean(test).numpy(), whole.model.mean(test).numpy(), rtol=0, atol=1e-9
+    )
+    resumed.store.close()
+    # a model whose method would not have these points fits again from its defaults
+    other = "exact" if method == "inducing" else "inducing"
+    mp = pytest.MonkeyPatch()
+    mp.setattr(arl.StepRewardModel, "fit", counting_fit)
+    try:
+        learner(tmp_path / "b.db", resume=True, how=other).store.close()
+    finally:
+        mp.undo()
+    assert fits == [1]

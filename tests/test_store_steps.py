@@ -21,6 +21,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+import torch
 
 import arl_wrappers as arl
 from arl_wrappers.episode import Episode
@@ -550,7 +551,9 @@ def test_a_step_learner_killed_after_storing_a_rating_resumes_exactly(tmp_path: 
         assert model.train_ratings.detach().cpu().numpy().tolist() == [r.rating for r in records]
 
         # the reference: the killed run's model after the iterations it finished (0
-        # and 1; their progress record restores these statistics, unrated steps too)
+        # and 1; their progress record restores these statistics, unrated steps too,
+        # and iteration 1's fit: hyper-parameters, transforms, inducing points), with
+        # the answers of the unfinished iteration 2 added without a fit (owed to its end)
         fresh = StepRewardModel(seed=0)
         for it in ("it0", "it1"):
             fresh.observe([v for k, v in generated.items() if k.startswith(f"{it}-")])
@@ -559,7 +562,23 @@ def test_a_step_learner_killed_after_storing_a_rating_resumes_exactly(tmp_path: 
         assert resumed.iteration == 3  # after the interrupted iteration 2's stored answers
         ratings = np.array([r.rating for r in records])
         fresh.add([r.steps for r in records], ratings, observe=False)
-        fresh.fit()
+        with RatingStore(path, run_id="r") as store:
+            progress = store.progress()
+        assert progress is not None and progress[0] == 2
+        fit = progress[1]
+        fresh._refresh_transforms()
+        fresh._x_shift = torch.as_tensor(fit["fit/x_shift"], dtype=torch.float64)
+        fresh._x_scale = torch.as_tensor(fit["fit/x_scale"], dtype=torch.float64)
+        z = fit["fit/inducing"]
+        fresh._inducing = torch.as_tensor(z, dtype=torch.float64) if len(z) else None
+        fresh._set_internal(
+            torch.as_tensor(fit["fit/lengthscale"], dtype=torch.float64),
+            float(fit["fit/outputscale"]),
+            float(fit["fit/noise"]),
+        )
+        fresh._fitted, fresh._cache = True, None
+        assert resumed._fit_owed
+        np.testing.assert_allclose(model.lengthscale, fresh.lengthscale, rtol=1e-12)
         rng = np.random.default_rng(99)
         test = [rng.normal(size=(t, 2)) for t in (1, 3, 6, 2)]
         mean, std = model.predict(test)
