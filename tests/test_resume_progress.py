@@ -4,7 +4,9 @@ the iteration it stopped in. References: the same run without a stop."""
 
 from __future__ import annotations
 
+import contextlib
 import sqlite3
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -50,6 +52,23 @@ def _learner(step: bool, path: Path, resume: bool = False) -> arl.ActiveRewardLe
     return arl.ActiveRewardLearner(
         model, _Rater(), store=path, resume=resume, max_queries_per_iteration=3
     )
+
+
+@contextlib.contextmanager
+def _fits_counted(cls: type, fits: list[int]) -> Iterator[None]:
+    """Within the block, each ``cls.fit`` call appends 1 to ``fits`` (and fits)."""
+    real_fit = cls.fit
+
+    def counting_fit(self: object) -> object:
+        fits.append(1)
+        return real_fit(self)
+
+    mp = pytest.MonkeyPatch()
+    mp.setattr(cls, "fit", counting_fit)
+    try:
+        yield
+    finally:
+        mp.undo()
 
 
 def _test_inputs(step: bool):
@@ -222,18 +241,8 @@ def test_a_resume_keeps_the_hyperparameters_of_the_last_finished_iteration(
     assert record is not None and {"fit/lengthscale", "fit/noise"} <= set(record[1])
     whole.store.close()
     fits: list[int] = []
-    real_fit = arl.GPRewardModel.fit
-
-    def counting_fit(self: arl.GPRewardModel) -> object:
-        fits.append(1)
-        return real_fit(self)
-
-    mp = pytest.MonkeyPatch()
-    mp.setattr(arl.GPRewardModel, "fit", counting_fit)
-    try:
+    with _fits_counted(arl.GPRewardModel, fits):
         resumed = learner(tmp_path / "a.db", resume=True)
-    finally:
-        mp.undo()
     assert fits == []  # the recorded hyper-parameters, no re-fit
     np.testing.assert_allclose(resumed.model.lengthscale, whole.model.lengthscale, rtol=1e-12)
     assert resumed.model.noise == pytest.approx(whole.model.noise, rel=1e-12)
@@ -282,18 +291,8 @@ def test_a_step_model_resumes_with_its_fit_and_inducing_points(tmp_path: Path, m
     assert z.shape == ((8, 2) if method == "inducing" else (0, 2))
     part.store.close()
     fits: list[int] = []
-    real_fit = arl.StepRewardModel.fit
-
-    def counting_fit(self: arl.StepRewardModel) -> object:
-        fits.append(1)
-        return real_fit(self)
-
-    mp = pytest.MonkeyPatch()
-    mp.setattr(arl.StepRewardModel, "fit", counting_fit)
-    try:
+    with _fits_counted(arl.StepRewardModel, fits):
         resumed = learner(tmp_path / "b.db", resume=True)
-    finally:
-        mp.undo()
     assert fits == []  # the recorded fit, no re-fit from the defaults
     assert resumed.model.uses_inducing == (method == "inducing") == part.model.uses_inducing
     if method == "inducing":
@@ -315,10 +314,6 @@ def test_a_step_model_resumes_with_its_fit_and_inducing_points(tmp_path: Path, m
     resumed.store.close()
     # a model whose method would not have these points fits again from its defaults
     other = "exact" if method == "inducing" else "inducing"
-    mp = pytest.MonkeyPatch()
-    mp.setattr(arl.StepRewardModel, "fit", counting_fit)
-    try:
+    with _fits_counted(arl.StepRewardModel, fits):
         learner(tmp_path / "b.db", resume=True, how=other).store.close()
-    finally:
-        mp.undo()
     assert fits == [1]
