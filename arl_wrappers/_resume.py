@@ -317,8 +317,10 @@ def _comparison_inputs(
 #: the progress record's keys of the model's fitted hyper-parameters (internal units)
 #: and of the outcome transforms they were fitted in
 FIT_KEYS = ("fit/lengthscale", "fit/outputscale", "fit/noise", "fit/x_shift", "fit/x_scale")
-#: a step model's key besides: its inducing points ``(M, p)``, scaled (``(0, p)``: exact)
+#: a step model's keys besides: its inducing points ``(M, p)``, scaled (``(0, p)``:
+#: exact), and the settings that chose them, ``[index in METHODS, n_inducing]``
 INDUCING_KEY = "fit/inducing"
+CONSTRUCTION_KEY = "fit/construction"
 
 #: lengthscales, outputscale, noise, x_shift, x_scale, a step model's inducing points
 _Fit = tuple[np.ndarray, float, float, np.ndarray, np.ndarray, np.ndarray | None]
@@ -345,16 +347,23 @@ def fit_record(learner: ActiveRewardLearner) -> dict[str, np.ndarray]:
         z = model._inducing
         d = int(model.outcome_dim)
         out[INDUCING_KEY] = np.empty((0, d)) if z is None else z.detach().cpu().double().numpy()
+        out[CONSTRUCTION_KEY] = _construction(model)
     return out
+
+
+def _construction(model: Any) -> np.ndarray:
+    from arl_wrappers.reward_model import METHODS
+
+    return np.array([METHODS.index(model.method), model.n_inducing], dtype=np.int64)
 
 
 def fit_state(learner: ActiveRewardLearner, query: Mapping[str, np.ndarray]) -> _Fit | None:
     """The recorded hyper-parameters (:func:`fit_record`) of a progress record's keys,
     or None where there are none, they do not fit the model (another ``d``, values
-    that are not finite and > 0, inducing points the model's ``method`` and
-    ``n_inducing`` would not have), or the model is one :func:`fit_record` leaves out
+    that are not finite and > 0, a step model's inducing points chosen under another
+    ``method`` or ``n_inducing``), or the model is one :func:`fit_record` leaves out
     (it is then re-fitted from its defaults, as before such records)."""
-    keys = (*FIT_KEYS, INDUCING_KEY) if learner.per_step else FIT_KEYS
+    keys = (*FIT_KEYS, INDUCING_KEY, CONSTRUCTION_KEY) if learner.per_step else FIT_KEYS
     if not all(key in query for key in keys) or not fit_record_applies(learner):
         return None
     ls, os_, noise, shift, scale = (
@@ -374,6 +383,9 @@ def fit_state(learner: ActiveRewardLearner, query: Mapping[str, np.ndarray]) -> 
         z = np.asarray(query[INDUCING_KEY], dtype=np.float64)
         if z.ndim != 2 or z.shape[1] != d or z.shape[0] > model.n_inducing:
             return None
+        how = np.asarray(query[CONSTRUCTION_KEY])
+        if how.shape != (2,) or not np.array_equal(how, _construction(model)):
+            return None  # the model would choose its construction otherwise
         if not np.isfinite(z).all() or (model.method, len(z) > 0) in {
             ("exact", True),
             ("inducing", False),

@@ -302,7 +302,9 @@ class GPPosterior:
         )
         self.noise = model.noise
         self._se: tuple[int, tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None] | None = None
-        self._residual = model._prior_residual(self._z)  # (N,) or None
+        # the prior variance the kernel leaves out (N,), and each input's first copy
+        # among the N (a sample that is also a candidate is one variable), or None
+        self._residual = model._prior_residual(self._z)
 
     def __len__(self) -> int:
         return int(self.outcomes.shape[0])
@@ -325,9 +327,9 @@ class GPPosterior:
         rows = slice(None) if rows is None else rows
         k = self._model._kernel(self._z[rows], self._z[cols])
         if self._residual is not None:  # the prior variance the kernel leaves out
-            every = torch.arange(len(self), device=k.device)
-            r, c = every[rows], every[cols]
-            k.add_(torch.where(r[:, None] == c[None, :], self._residual[r][:, None], 0.0))
+            res, first = self._residual
+            same = first[rows][:, None] == first[cols][None, :]
+            k.add_(torch.where(same, res[rows][:, None], 0.0))
         if self._v is not None:
             k.addmm_(self._v[:, rows].T, self._v[:, cols], alpha=-1.0)
         return k.mul_(self._model._y_std**2)
@@ -432,7 +434,8 @@ class GPPosterior:
             r, c = rows[lo : lo + step], cols[lo : lo + step]
             k = self._model._pair_kernel(self._z[r], self._z[c])
             if self._residual is not None:
-                k = k + torch.where(r == c, self._residual[r], 0.0)
+                res, first = self._residual
+                k = k + torch.where(first[r] == first[c], res[r], 0.0)
             if self._v is not None:
                 k = k - (self._v[:, r] * self._v[:, c]).sum(0)
             out[lo : lo + step] = k
@@ -772,10 +775,12 @@ class GPRewardModel(Scaling, Fitting, Answers):
         os_ = self._internal()[1]
         return torch.full((len(z),), os_, dtype=self.dtype, device=self.device)
 
-    def _prior_residual(self, z: Any) -> torch.Tensor | None:
+    def _prior_residual(self, z: Any) -> tuple[torch.Tensor, torch.Tensor] | None:
         """The prior variance at each scaled query input that :meth:`_kernel` leaves out,
-        ``(n,)`` internal units, or None where it leaves none (here: it is exact). The
-        posterior covariance adds it on its diagonal (:class:`GPPosterior`)."""
+        ``(n,)`` internal units, and ``(n,)`` the index of each input's first equal copy
+        among ``z``; or None where the kernel leaves none out (here: it is exact). The
+        posterior covariance adds it between each input and its copies (its diagonal,
+        :class:`GPPosterior`)."""
         return None
 
     def _factor(self) -> tuple[torch.Tensor, torch.Tensor] | _Inducing | None:

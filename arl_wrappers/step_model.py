@@ -784,13 +784,25 @@ class StepRewardModel(GPRewardModel):
             out[idx] = self._pair_kernel(part, part)
         return out
 
-    def _prior_residual(self, z: Any) -> torch.Tensor | None:
-        """With inducing points, each query episode's exact prior variance less its
-        Nyström one, ``(n,)`` ≥ 0 (internal units; docs/algorithms.md §11.2); else None."""
+    def _prior_residual(self, z: Any) -> tuple[torch.Tensor, torch.Tensor] | None:
+        """With inducing points: each query episode's exact prior variance less its
+        Nyström one, ``(n,)`` ≥ 0 (internal units; docs/algorithms.md §11.2), and the
+        index of its first copy among ``z`` (the same steps and weights: an EPD sample
+        that is also a candidate); else None."""
         if not isinstance(z, _Embedded):
             return None
         nystrom = (z.emb * z.emb).sum(-1).mul_(self._internal()[1])
-        return (self._prior_variance(z) - nystrom).clamp_min_(0.0)
+        residual = (self._prior_variance(z) - nystrom).clamp_min_(0.0)
+        steps = z.steps
+        bounds = steps.offsets.tolist()
+        feats = steps.features.detach().cpu().numpy()
+        weights = steps.weights.detach().cpu().numpy()
+        seen: dict[bytes, int] = {}
+        first = [
+            seen.setdefault(feats[lo:hi].tobytes() + weights[lo:hi].tobytes(), i)
+            for i, (lo, hi) in enumerate(zip(bounds[:-1], bounds[1:], strict=True))
+        ]
+        return residual, torch.tensor(first, dtype=torch.long, device=residual.device)
 
     # ------------------------------------------------------------------- fit
     def _weight_space(self) -> bool:

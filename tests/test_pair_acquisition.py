@@ -149,6 +149,32 @@ def test_random_pairs_is_seeded_and_bad_pairs_are_refused():
 
 
 @pytest.mark.parametrize("method", ["exact", "inducing"])
+def test_step_pair_scores_see_a_sample_and_its_candidate_as_one_episode(method):
+    """The learner scores pairs with the candidates as the policy samples too: on the
+    inducing path as on the exact one, that equals ``samples=None``, and a pair of one
+    episode with itself has a difference of variance 0 (each query episode keeps its
+    exact prior variance, added between its copies)."""
+    rng = np.random.default_rng(3)
+    rated = [rng.normal(size=(6, 2)) for _ in range(12)]
+    y = np.array([np.sin(e).sum() for e in rated]) + 0.05 * rng.normal(size=12)
+    cands = [rng.normal(size=(5, 2)) for _ in range(5)]
+    cands += [np.full((5, 2), 4.0) + 0.1 * rng.normal(size=(5, 2)) for _ in range(2)]
+    model = arl.StepRewardModel(2, method=method, n_inducing=10, n_restarts=1, max_iter=5)
+    model.add(rated, y)
+    model.add_comparisons(rated[:3], rated[3:6], [1.0, 0.0, 0.5])
+    model.fit()
+    model.set_hyperparameters(lengthscale=[1.0, 1.0], outputscale=1.0, noise=0.05)
+    assert model.uses_inducing == (method == "inducing")
+    pairs = candidate_pairs(len(cands))
+    alone = PairEPD().score(model, cands, pairs)
+    assert float(alone.max()) > 0.1  # pairs with a far episode carry signal
+    both = PairEPD().score(model, cands, pairs, samples=cands)
+    torch.testing.assert_close(both, alone, rtol=1e-9, atol=1e-12)
+    _, var, _ = model.difference_moments(cands[5:], cands[5:])
+    assert float(var.abs().max()) < 1e-9
+
+
+@pytest.mark.parametrize("method", ["exact", "inducing"])
 def test_step_pair_kernel_is_the_diagonal_of_the_episode_kernel(method):
     rng = np.random.default_rng(7)
     eps = [rng.normal(size=(int(rng.integers(1, 7)), 3)) for _ in range(30)]

@@ -312,8 +312,13 @@ def test_a_step_model_resumes_with_its_fit_and_inducing_points(tmp_path: Path, m
         resumed.model.mean(test).numpy(), whole.model.mean(test).numpy(), rtol=0, atol=1e-9
     )
     resumed.store.close()
-    # a model whose method would not have these points fits again from its defaults
+    # a model whose method or n_inducing would not have chosen this construction fits
+    # again from its defaults
     other = "exact" if method == "inducing" else "inducing"
     with _fits_counted(arl.StepRewardModel, fits):
         learner(tmp_path / "b.db", resume=True, how=other).store.close()
     assert fits == [1]
+    model = arl.StepRewardModel(step_dim=2, method=method, n_inducing=64, n_restarts=1, seed=0)
+    with _fits_counted(arl.StepRewardModel, fits):
+        arl.ActiveRewardLearner(model, _Rater(), store=tmp_path / "b.db", resume=True).close()
+    assert fits == [1, 1]

@@ -302,9 +302,17 @@ def test_inducing_posterior_equals_the_closed_form(aggregate):
     np.testing.assert_allclose(sd.numpy(), np.sqrt(np.diag(cov)), rtol=0, atol=1e-8)
     post = model.posterior(Q)
     np.testing.assert_allclose(post.covariance().numpy(), cov, rtol=0, atol=1e-8)
-    a, b = torch.tensor([0, 2, 5, 1]), torch.tensor([3, 2, 4, 0])
+    a, b = torch.tensor([0, 2, 5, 1, -1, 3]), torch.tensor([3, 2, 4, 0, 5, -3])
     np.testing.assert_allclose(
         post.covariance_pairs(a, b).numpy(), cov[a.numpy(), b.numpy()], rtol=0, atol=1e-8
+    )
+    # an episode asked about twice is one variable: its copies covary by its variance
+    twice = model.posterior(Q + Q[:2])
+    full = np.block([[cov, cov[:, :2]], [cov[:2], cov[:2, :2]]])
+    np.testing.assert_allclose(twice.covariance().numpy(), full, rtol=0, atol=1e-8)
+    i, j = torch.tensor([0, 1, 6, 2]), torch.tensor([6, 7, 0, 7])
+    np.testing.assert_allclose(
+        twice.covariance_pairs(i, j).numpy(), full[i.numpy(), j.numpy()], rtol=0, atol=1e-8
     )
     # the per-step mean on Z: os · k(ψ, Z) K_ZZ⁻¹ Φᵀ α
     psi = rng.normal(0, 0.6, size=(11, p))
@@ -461,6 +469,10 @@ def test_batched_epd_equals_the_naive_loop(method, epsilon):
     S_eps = walks(rng, 7, p, lengths=(1, 9))
     S = model.as_outcomes(S_eps)
     sep = EPD(epsilon=epsilon).score(model, cand, samples=S).numpy()
+    # the samples the candidates themselves (the learner's call): each sample and its
+    # candidate copy are one episode, on the inducing path too
+    same = EPD(epsilon=epsilon).score(model, cand, samples=cand).numpy()
+    np.testing.assert_allclose(same, batched, rtol=1e-9, atol=1e-12)
     if method == "inducing":
         mean, cov, _, _ = inducing_moments(model, X, y, C + S_eps)
         own, other = list(range(10)), list(range(10, 17))
