@@ -327,12 +327,28 @@ class GPPosterior:
         rows = slice(None) if rows is None else rows
         k = self._model._kernel(self._z[rows], self._z[cols])
         if self._residual is not None:  # the prior variance the kernel leaves out
-            res, first = self._residual
-            same = first[rows][:, None] == first[cols][None, :]
-            k.add_(torch.where(same, res[rows][:, None], 0.0))
+            self._add_residual(k, rows, cols)
         if self._v is not None:
             k.addmm_(self._v[:, rows].T, self._v[:, cols], alpha=-1.0)
         return k.mul_(self._model._y_std**2)
+
+    def _add_residual(self, k: torch.Tensor, rows: Any, cols: Any) -> None:
+        """``k[i, j] += r`` where row i and column j are copies of one input (its first
+        copy's index equal), in O((R + C) log C) memory: matches found by sorting the
+        columns' first copies (no R × C mask)."""
+        assert self._residual is not None
+        res, first = self._residual
+        gr, gc = first[rows].contiguous(), first[cols].contiguous()
+        order = torch.argsort(gc)
+        sorted_gc = gc[order]
+        lo = torch.searchsorted(sorted_gc, gr)
+        count = torch.searchsorted(sorted_gc, gr, right=True) - lo
+        i = torch.repeat_interleave(torch.arange(len(gr), device=gr.device), count)
+        within = torch.arange(len(i), device=gr.device) - torch.repeat_interleave(
+            torch.cumsum(count, 0) - count, count
+        )
+        j = order[lo[i] + within]
+        k.index_put_((i, j), res[rows][i], accumulate=True)
 
     def divided_rows(
         self, r0: int, r1: int, n_cols: int, denom: torch.Tensor, out: torch.Tensor

@@ -52,6 +52,9 @@ __all__ = ["StepBatch", "StepRewardModel"]
 _AGGREGATES = ("sum", "mean")
 #: kernel entries per block when the exact episode kernel is summed blockwise
 _BLOCK = 2**22
+#: kernel entries per block of the query episodes' prior variances (EPD forms them in
+#: each of its worker threads)
+_VARIANCE_BLOCK = 2**18
 #: relative jitter on K_ZZ of the inducing construction
 _JITTER = 1e-6
 #: capacity of the reservoir of observed steps the inducing points are chosen from
@@ -748,16 +751,17 @@ class StepRewardModel(GPRewardModel):
                 out[lo1:hi1, lo2:hi2] = b.segment_sum(a.segment_sum(k).T).T
         return out.mul_(os_)
 
-    def _pair_kernel(self, z1: Any, z2: Any) -> torch.Tensor:
+    def _pair_kernel(self, z1: Any, z2: Any, block: int = _BLOCK) -> torch.Tensor:
         """Σ_t Σ_t' w w k(ψ_1it, ψ_2it') of each pair i, ``(n,)``, without the n × n
-        episode kernel: the pairs' step blocks, padded to the longest episode."""
+        episode kernel: the pairs' step blocks, padded to the longest episode, about
+        ``block`` kernel entries at a time."""
         os_ = self._internal()[1]
         if isinstance(z1, _Embedded):  # inducing: the Nyström kernel
             return (z1.emb * z2.emb).sum(-1).mul_(os_)
         out = torch.empty(len(z1), dtype=self.dtype, device=self.device)
         a_all, b_all = _padded(z1), _padded(z2)
         t = a_all[0].shape[1] * b_all[0].shape[1]
-        per = max(1, _BLOCK // max(1, t))
+        per = max(1, block // max(1, t))
         ls = self._internal()[0]
         for lo in range(0, len(z1), per):
             fa, wa = a_all[0][lo : lo + per] / ls, a_all[1][lo : lo + per]
@@ -781,7 +785,7 @@ class StepRewardModel(GPRewardModel):
         for t in torch.unique(lengths).tolist():
             idx = torch.nonzero(lengths == t).reshape(-1)
             part = z[idx]
-            out[idx] = self._pair_kernel(part, part)
+            out[idx] = self._pair_kernel(part, part, _VARIANCE_BLOCK)
         return out
 
     def _prior_residual(self, z: Any) -> tuple[torch.Tensor, torch.Tensor] | None:

@@ -10,7 +10,7 @@ uses RL-Zoo's Pendulum settings.
 
 Not measured at its full budget here; the peer benchmark's ``step-flat`` arm (the same
 model and default features, 4 sub-envs through the SB3 callback, 98k steps) reached
-−218.7 ± 28.8 over 3 seeds with 11.7 ratings.
+−162.5 ± 8.7 over 3 seeds with 12.7 ratings.
 
 Run: ``python examples/sb3_ppo_pendulum_steps.py [--total-timesteps 100000]``.
 """

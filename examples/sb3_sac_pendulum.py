@@ -15,7 +15,7 @@ on Pendulum: this example shows the off-policy relabelling, not a tuned agent.
 ``--step-model true`` rates the same episodes but learns a per-step reward (a
 :class:`arl_wrappers.StepRewardModel` over (θ², θ̇², u²)); every stored transition is
 relabelled after each refit. The peer benchmark's SAC arm (SB3's default SAC, 20k
-steps, ``benchmarks/peers``) reached −145.4 ± 6.8 over 3 seeds with 7.7 ratings that way.
+steps, ``benchmarks/peers``) reached −148.2 ± 5.8 over 3 seeds with 7.0 ratings that way.
 
 Outcome: (mean cos θ over the episode, final cos θ, final angular velocity) — how
 upright the pole was on average and at the end, and whether it ended still.

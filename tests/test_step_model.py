@@ -310,6 +310,13 @@ def test_inducing_posterior_equals_the_closed_form(aggregate):
     twice = model.posterior(Q + Q[:2])
     full = np.block([[cov, cov[:, :2]], [cov[:2], cov[:2, :2]]])
     np.testing.assert_allclose(twice.covariance().numpy(), full, rtol=0, atol=1e-8)
+    rows = torch.tensor([6, 0, 0, -1, 7])  # repeated, negative; columns strided
+    np.testing.assert_allclose(
+        twice.covariance(slice(None, None, 2), rows=rows).numpy(),
+        full[rows.numpy()][:, ::2],
+        rtol=0,
+        atol=1e-8,
+    )
     i, j = torch.tensor([0, 1, 6, 2]), torch.tensor([6, 7, 0, 7])
     np.testing.assert_allclose(
         twice.covariance_pairs(i, j).numpy(), full[i.numpy(), j.numpy()], rtol=0, atol=1e-8

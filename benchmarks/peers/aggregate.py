@@ -648,6 +648,9 @@ def write_md(summary: list[dict[str, Any]], rows: list[dict[str, Any]], args: Ar
     versions_i = imit_rows[0]["versions"] if imit_rows else {}
     versions_o = (ours_rows or rows)[0]["versions"] if rows else {}
     total_wall = sum(r["wall_s"] for r in rows)
+    # rows carried over from an earlier results.csv (per seed, walls = that arm's mean)
+    carried = sorted({(r["task"], r["arm"]) for r in rows if r.get("rebuilt_from")})
+    ran = [r for r in rows if not r.get("rebuilt_from")]
     md = [
         "# Peer comparison: arl_wrappers vs HumanCompatibleAI `imitation` (issue 9)",
         "",
@@ -741,10 +744,23 @@ def write_md(summary: list[dict[str, Any]], rows: list[dict[str, Any]], args: Ar
         "",
         f"- Machine: {machine}. Torch on 1 thread per run, at most two runs at a time"
         " (the machine was shared with other work, so wall times are indicative).",
-        f"- Wall time: {args.total_wall_s / 60:.1f} min for the whole benchmark"
+        (
+            f"- Wall time: {args.total_wall_s / 60:.1f} min for the whole benchmark"
+            if not carried
+            else f"- Wall time: {args.total_wall_s / 60:.1f} min for the {len(ran)} runs made"
+        )
         if args.total_wall_s
         else "- Wall time: see the per-run column",
-        f"  (sum of per-run training walls {total_wall / 60:.1f} min).",
+        f"  (sum of per-run training walls {total_wall / 60:.1f} min"
+        + (
+            f"; of the runs made {sum(r['wall_s'] for r in ran) / 60:.1f} min). Not re-run, "
+            "their per-seed rows rebuilt from the previous results.csv (returns to 2 "
+            "decimals, each seed given the arm's mean wall): "
+            + ", ".join(f"{t}/{a}" for t, a in carried)
+            + "."
+            if carried
+            else ")."
+        ),
         f"- imitation's environment: {_versions(versions_i)}.",
         f"- Our environment: {_versions(versions_o)}.",
     ]
@@ -789,6 +805,16 @@ def write_md(summary: list[dict[str, Any]], rows: list[dict[str, Any]], args: Ar
         "  with the library's hyper-priors (`hyperpriors=GP_PRIORS`, MAP): with ML-II its",
         "  seed 0 stopped after 4 ratings with lengthscales collapsed to 0.02 (row",
         "  `step-user-ml`); the Pendulum arms fit by ML-II.",
+        "- `step-cmp` (Reacher, issue 17): `step-user` with comparisons instead of",
+        "  ratings (`query='comparison'`): the learner asks which of two of the",
+        "  rollout's episodes is better, chosen by `PairEPD(kappa=0.02, epsilon=0.5)`",
+        "  over the rollout's pairs; `NoisyOracle.compare` answers by comparing two",
+        "  noisy perceptions of the true returns (each + N(0, σ²), σ = 1: Thurstone,",
+        "  P(a ≻ b) = Φ(ΔR/√2)); the same `StepRewardModel` (with `GP_PRIORS`) learns",
+        "  from the comparisons alone, its comparison noise β_c held at the default",
+        "  `comparison_noise=1.0` (with no rating the internal units are return",
+        "  units, so β_c = σ² = 1 is the oracle's own noise); at most 100 comparisons",
+        "  (`tasks.STEP_BUDGETS`), no per-iteration cap.",
         "- `sac-step-user` (Pendulum only): SB3's `SAC('MlpPolicy')` defaults on one env,",
         "  20,000 steps, with the `step-user` features, model, acquisition and oracle, at",
         "  most 30 ratings; one learner iteration per 5 finished episodes",
