@@ -20,6 +20,7 @@ with the helpers of :mod:`arl_wrappers._state`.
 from __future__ import annotations
 
 import hashlib
+import json
 import logging
 import warnings
 from collections.abc import Mapping
@@ -144,7 +145,7 @@ def load_runs(learner: ActiveRewardLearner, resume: bool, seed_runs: list[str]) 
             # the hyper-parameters the run had at its last finished iteration, where a
             # re-fit from the defaults could land elsewhere and change the questions;
             # answers of an unfinished iteration get their fit when it ends
-            ls, os_, noise, shift, scale, inducing = fitted
+            ls, os_, noise, shift, scale, inducing, raters = fitted
             kw = {"dtype": model.dtype, "device": model.device}
             model._refresh_transforms()  # the ratings' scale; the outcomes' as recorded
             model._x_shift = torch.as_tensor(shift, **kw)
@@ -152,6 +153,12 @@ def load_runs(learner: ActiveRewardLearner, resume: bool, seed_runs: list[str]) 
             if learner.per_step:  # the step model's construction, frozen until a fit
                 model._inducing = None if inducing is None else torch.as_tensor(inducing, **kw)
             model._set_internal(ls, os_, noise)
+            if raters is not None:  # each recorded rater's parameters, by name
+                rp = {k: v.clone() for k, v in model._rp.items()}
+                for slot, row in raters:
+                    for j, key in enumerate(RATER_KEYS):
+                        rp[key][slot] = float(row[j])
+                model._rp, model._mode = rp, None
             model._fitted = True
             model._cache = None
             learner._fit_owed = unfinished
@@ -322,15 +329,30 @@ FIT_KEYS = ("fit/lengthscale", "fit/outputscale", "fit/noise", "fit/x_shift", "f
 INDUCING_KEY = "fit/inducing"
 CONSTRUCTION_KEY = "fit/construction"
 
-#: lengthscales, outputscale, noise, x_shift, x_scale, a step model's inducing points
-_Fit = tuple[np.ndarray, float, float, np.ndarray, np.ndarray, np.ndarray | None]
+#: a model with several raters or comparisons: the raters' names (JSON text) and their
+#: parameters ``(n, 4)``, the columns :data:`RATER_KEYS` (internal units)
+RATERS_KEY = "fit/raters"
+RATER_PARAMS_KEY = "fit/rater_params"
+RATER_KEYS = ("noise", "offset", "scale", "cnoise")
+
+#: lengthscales, outputscale, noise, x_shift, x_scale, a step model's inducing points,
+#: and (several raters or comparisons) the model's parameter slot and recorded row of
+#: each rater
+_Fit = tuple[
+    np.ndarray,
+    float,
+    float,
+    np.ndarray,
+    np.ndarray,
+    np.ndarray | None,
+    list[tuple[int, np.ndarray]] | None,
+]
 
 
 def fit_record(learner: ActiveRewardLearner) -> dict[str, np.ndarray]:
     """The model's fitted hyper-parameters for the progress record (internal units,
-    float64), a step model's inducing points too, or {} for a model that restores
-    them otherwise (several raters or comparisons, whose fit also sets the raters'
-    parameters; a model not fitted)."""
+    float64), a step model's inducing points and the raters' parameters (several
+    raters or comparisons) too, or {} for a model not fitted or of a subclass."""
     model = learner.model
     if not fit_record_applies(learner) or not getattr(model, "_fitted", False):
         return {}
@@ -348,6 +370,11 @@ def fit_record(learner: ActiveRewardLearner) -> dict[str, np.ndarray]:
         d = int(model.outcome_dim)
         out[INDUCING_KEY] = np.empty((0, d)) if z is None else z.detach().cpu().double().numpy()
         out[CONSTRUCTION_KEY] = _construction(model)
+    if model._general():
+        out[RATERS_KEY] = _text(json.dumps(list(model._rater_list)))
+        out[RATER_PARAMS_KEY] = np.stack(
+            [model._rp[key].detach().cpu().double().numpy() for key in RATER_KEYS], 1
+        ).reshape(-1, len(RATER_KEYS))
     return out
 
 
@@ -364,7 +391,11 @@ def fit_state(learner: ActiveRewardLearner, query: Mapping[str, np.ndarray]) -> 
     ``method`` or ``n_inducing``), or the model is one :func:`fit_record` leaves out
     (it is then re-fitted from its defaults, as before such records)."""
     keys = (*FIT_KEYS, INDUCING_KEY, CONSTRUCTION_KEY) if learner.per_step else FIT_KEYS
-    if not all(key in query for key in keys) or not fit_record_applies(learner):
+    if not fit_record_applies(learner):
+        return None
+    if learner.model._general():
+        keys = (*keys, RATERS_KEY, RATER_PARAMS_KEY)
+    if not all(key in query for key in keys):
         return None
     ls, os_, noise, shift, scale = (
         np.asarray(query[key], dtype=np.float64).reshape(-1) for key in FIT_KEYS
@@ -392,7 +423,33 @@ def fit_state(learner: ActiveRewardLearner, query: Mapping[str, np.ndarray]) -> 
         }:
             return None
         inducing = z if len(z) else None
-    return ls, float(os_[0]), float(noise[0]), shift, scale, inducing
+    raters = _rater_rows(learner.model, query) if learner.model._general() else None
+    if learner.model._general() and raters is None:
+        return None
+    return ls, float(os_[0]), float(noise[0]), shift, scale, inducing, raters
+
+
+def _rater_rows(model: Any, query: Mapping[str, np.ndarray]) -> list[tuple[int, np.ndarray]] | None:
+    """``(slot, row)`` of each recorded rater in the model (rows of :data:`RATER_KEYS`),
+    or None where the record does not fit it (a rater it lacks, values out of range).
+    Pooled raters share slot 0: the record's first row is its parameters."""
+    try:
+        names = json.loads(np.asarray(query[RATERS_KEY]).astype(np.uint8).tobytes())
+    except (ValueError, UnicodeDecodeError):
+        return None
+    rows = np.asarray(query[RATER_PARAMS_KEY], dtype=np.float64)
+    if (
+        not isinstance(names, list)
+        or not all(isinstance(n, str) for n in names)
+        or rows.shape != (len(names), len(RATER_KEYS))
+        or not np.isfinite(rows).all()
+        or (rows[:, [0, 2, 3]] <= 0).any()
+        or not set(names) <= set(model._rater_list)
+    ):
+        return None
+    if model.rater_model == "pooled":
+        return [(0, rows[0])] if len(names) else []
+    return [(model._rater_list.index(name), row) for name, row in zip(names, rows, strict=True)]
 
 
 def fit_record_applies(learner: ActiveRewardLearner) -> bool:
@@ -402,8 +459,7 @@ def fit_record_applies(learner: ActiveRewardLearner) -> bool:
 
     model = learner.model
     # (a subclass may fit more than these)
-    own = StepRewardModel if learner.per_step else GPRewardModel
-    return type(model) is own and not model._general()
+    return type(model) is (StepRewardModel if learner.per_step else GPRewardModel)
 
 
 def _last_iteration(ratings: list[RatingRecord], comparisons: list[ComparisonRecord]) -> int | None:

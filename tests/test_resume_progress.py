@@ -14,6 +14,7 @@ import pytest
 
 import arl_wrappers as arl
 from arl_wrappers.errors import ConfigurationError, StoreError, ValueRangeError
+from arl_wrappers.pair_acquisition import PairEPD
 from arl_wrappers.store import RatingStore
 
 HYPERPRIORS = {"lengthscale": (0.0, 0.5), "outputscale": (0.0, 0.5), "noise": (-2.0, 0.5)}
@@ -322,3 +323,65 @@ def test_a_step_model_resumes_with_its_fit_and_inducing_points(tmp_path: Path, m
     with _fits_counted(arl.StepRewardModel, fits):
         arl.ActiveRewardLearner(model, _Rater(), store=tmp_path / "b.db", resume=True).close()
     assert fits == [1, 1]
+
+
+class _Noisy(arl.NoisyOracle):
+    """A deterministic rater (no noise) under its own name, with a rating offset."""
+
+    def __init__(self, name: str, offset: float) -> None:
+        super().__init__(lambda ep: _truth(ep) + offset, 0.0, seed=0, name=name)
+
+
+@pytest.mark.parametrize(
+    ("rater_model", "query"),
+    [("noise", "rating"), ("affine", "rating"), ("pooled", "mixed"), ("noise", "mixed")],
+)
+def test_several_raters_and_comparisons_resume_with_their_fit(
+    tmp_path: Path, rater_model: str, query: str
+) -> None:
+    """Several raters (a panel) and comparisons: the progress record keeps each rater's
+    parameters by name beside the kernel's, and a resumed model takes them without a
+    fit (its raters' slots may come in another order: comparisons load first), equals
+    the unstopped model and asks what it asks."""
+
+    def learner(path: Path, resume: bool = False) -> arl.ActiveRewardLearner:
+        model = arl.GPRewardModel(
+            2,
+            n_restarts=1,
+            max_iter=60,
+            seed=0,
+            rater_model=rater_model,
+            hyperpriors=HYPERPRIORS,
+        )
+        panel = arl.RaterPanel([_Noisy("a", 0.0), _Noisy("b", 3.0)])
+        kw = {"query": query, "pair_acquisition": PairEPD(kappa=0.0)} if query == "mixed" else {}
+        return arl.ActiveRewardLearner(
+            model, panel, store=path, resume=resume, max_queries_per_iteration=3, **kw
+        )
+
+    whole = learner(tmp_path / "a.db")
+    asked_whole = [[q.episode_id for q in whole.update(_episodes(it, False))] for it in range(5)]
+    part = learner(tmp_path / "b.db")
+    asked = [[q.episode_id for q in part.update(_episodes(it, False))] for it in range(3)]
+    record = part.store.progress()
+    assert record is not None and record[1]["fit/rater_params"].shape == (2, 4)
+    expected = part.model.rater_parameters()
+    part.store.close()
+    fits: list[int] = []
+    with _fits_counted(arl.GPRewardModel, fits):
+        resumed = learner(tmp_path / "b.db", resume=True)
+    assert fits == []
+    got = resumed.model.rater_parameters()
+    assert got.keys() == expected.keys()
+    for name, params in expected.items():
+        for key, value in params.items():
+            assert got[name][key] == pytest.approx(value, rel=1e-12, abs=1e-12), (name, key)
+    np.testing.assert_allclose(
+        resumed.model.mean(TEST).numpy(), part.model.mean(TEST).numpy(), rtol=0, atol=1e-8
+    )
+    asked += [[q.episode_id for q in resumed.update(_episodes(it, False))] for it in range(3, 5)]
+    assert asked == asked_whole
+    np.testing.assert_allclose(
+        resumed.model.mean(TEST).numpy(), whole.model.mean(TEST).numpy(), rtol=0, atol=1e-6
+    )
+    resumed.store.close()
