@@ -145,26 +145,38 @@ def load_runs(learner: ActiveRewardLearner, resume: bool, seed_runs: list[str]) 
             # the hyper-parameters the run had at its last finished iteration, where a
             # re-fit from the defaults could land elsewhere and change the questions;
             # answers of an unfinished iteration get their fit when it ends
-            ls, os_, noise, shift, scale, inducing, raters = fitted
-            kw = {"dtype": model.dtype, "device": model.device}
-            model._refresh_transforms()  # the ratings' scale; the outcomes' as recorded
-            model._x_shift = torch.as_tensor(shift, **kw)
-            model._x_scale = torch.as_tensor(scale, **kw)
-            if learner.per_step:  # the step model's construction, frozen until a fit
-                model._inducing = None if inducing is None else torch.as_tensor(inducing, **kw)
-            model._set_internal(ls, os_, noise)
-            if raters is not None:  # each recorded rater's parameters, by name
-                rp = {k: v.clone() for k, v in model._rp.items()}
-                for slot, row in raters:
-                    for j, key in enumerate(RATER_KEYS):
-                        rp[key][slot] = float(row[j])
-                model._rp, model._mode = rp, None
-            model._fitted = True
-            model._cache = None
+            _apply_fit(model, fitted, learner.per_step)
             learner._fit_owed = unfinished
         else:
             model.fit()
         logger.info("loaded %d answers from %s (runs %s)", loaded, store.path, runs)
+
+
+def _apply_fit(model: Any, fit: _Fit, per_step: bool) -> None:
+    """Give ``model`` (its answers loaded) the recorded fit, as the stopped run had it."""
+    kw = {"dtype": model.dtype, "device": model.device}
+    model._refresh_transforms()  # without a recorded rating scale: the answers' own
+    if fit.y is not None:  # the rating scale the fit was made in (frozen until a fit)
+        model._y_mean, model._y_std = fit.y
+    model._x_shift = torch.as_tensor(fit.x_shift, **kw)
+    model._x_scale = torch.as_tensor(fit.x_scale, **kw)
+    if per_step:  # the step model's construction, frozen until a fit
+        model._inducing = None if fit.inducing is None else torch.as_tensor(fit.inducing, **kw)
+    model._set_internal(fit.lengthscale, fit.outputscale, fit.noise)
+    if fit.raters is not None:
+        # each recorded rater's parameters, by name; a rater first seen after the
+        # record gets what the stopped run gave it: the likelihood's noise, no offset,
+        # scale 1, the initial comparison noise in the recorded rating scale
+        default = (fit.noise, 0.0, 1.0, model.comparison_noise_init / model._y_std**2)
+        rp = {k: v.clone() for k, v in model._rp.items()}
+        recorded = dict(fit.raters)
+        for slot in range(len(model._rater_list)):
+            row = recorded.get(slot, default)
+            for j, key in enumerate(RATER_KEYS):
+                rp[key][slot] = float(row[j])
+        model._rp, model._mode = rp, None
+    model._fitted = True
+    model._cache = None
 
 
 def _checked_run(learner: ActiveRewardLearner, run: str, resume: bool) -> _RunAnswers:
@@ -334,19 +346,26 @@ CONSTRUCTION_KEY = "fit/construction"
 RATERS_KEY = "fit/raters"
 RATER_PARAMS_KEY = "fit/rater_params"
 RATER_KEYS = ("noise", "offset", "scale", "cnoise")
+#: the largest noise a record may give a rater (internal units; the store's own bound)
+_MAX_VALUE = 1e100
 
-#: lengthscales, outputscale, noise, x_shift, x_scale, a step model's inducing points,
-#: and (several raters or comparisons) the model's parameter slot and recorded row of
-#: each rater
-_Fit = tuple[
-    np.ndarray,
-    float,
-    float,
-    np.ndarray,
-    np.ndarray,
-    np.ndarray | None,
-    list[tuple[int, np.ndarray]] | None,
-]
+#: the rating scale the fit was made in, ``[ȳ, s_y]`` (absent in older records: the
+#: scale is then recomputed from the answers)
+Y_KEY = "fit/y"
+
+
+@dataclass
+class _Fit:
+    """A progress record's fit (internal units), checked against the model."""
+
+    lengthscale: np.ndarray
+    outputscale: float
+    noise: float
+    x_shift: np.ndarray
+    x_scale: np.ndarray
+    y: tuple[float, float] | None = None
+    inducing: np.ndarray | None = None  # a step model's, None: exact
+    raters: list[tuple[int, np.ndarray]] | None = None  # (slot, row) per recorded rater
 
 
 def fit_record(learner: ActiveRewardLearner) -> dict[str, np.ndarray]:
@@ -365,6 +384,7 @@ def fit_record(learner: ActiveRewardLearner) -> dict[str, np.ndarray]:
         model._x_scale.detach().cpu().double().numpy(),
     )
     out = {key: np.asarray(v, dtype=np.float64) for key, v in zip(FIT_KEYS, values, strict=True)}
+    out[Y_KEY] = np.array([model._y_mean, model._y_std], dtype=np.float64)
     if learner.per_step:
         z = model._inducing
         d = int(model.outcome_dim)
@@ -393,8 +413,6 @@ def fit_state(learner: ActiveRewardLearner, query: Mapping[str, np.ndarray]) -> 
     keys = (*FIT_KEYS, INDUCING_KEY, CONSTRUCTION_KEY) if learner.per_step else FIT_KEYS
     if not fit_record_applies(learner):
         return None
-    if learner.model._general():
-        keys = (*keys, RATERS_KEY, RATER_PARAMS_KEY)
     if not all(key in query for key in keys):
         return None
     ls, os_, noise, shift, scale = (
@@ -408,6 +426,12 @@ def fit_state(learner: ActiveRewardLearner, query: Mapping[str, np.ndarray]) -> 
     positive = np.concatenate([ls, os_, noise, scale])
     if not np.isfinite(positive).all() or (positive <= 0).any():
         return None
+    y = None
+    if Y_KEY in query:
+        ys = np.asarray(query[Y_KEY], dtype=np.float64).reshape(-1)
+        if ys.shape != (2,) or not np.isfinite(ys).all() or ys[1] <= 0:
+            return None
+        y = (float(ys[0]), float(ys[1]))
     inducing = None
     if learner.per_step:
         model = learner.model
@@ -423,28 +447,53 @@ def fit_state(learner: ActiveRewardLearner, query: Mapping[str, np.ndarray]) -> 
         }:
             return None
         inducing = z if len(z) else None
-    raters = _rater_rows(learner.model, query) if learner.model._general() else None
-    if learner.model._general() and raters is None:
-        return None
-    return ls, float(os_[0]), float(noise[0]), shift, scale, inducing, raters
+    raters = None
+    if learner.model._general():
+        # a record without raters was made by one rater's ratings (the model became
+        # several raters' or took comparisons after it): every rater then has the
+        # parameters that run gave it, the defaults
+        has = (RATERS_KEY in query, RATER_PARAMS_KEY in query)
+        if has == (False, False):
+            raters = []
+        elif has == (True, True):
+            raters = _rater_rows(learner.model, query)
+        if raters is None:
+            return None
+    return _Fit(ls, float(os_[0]), float(noise[0]), shift, scale, y, inducing, raters)
 
 
 def _rater_rows(model: Any, query: Mapping[str, np.ndarray]) -> list[tuple[int, np.ndarray]] | None:
     """``(slot, row)`` of each recorded rater in the model (rows of :data:`RATER_KEYS`),
-    or None where the record does not fit it (a rater it lacks, values out of range).
-    Pooled raters share slot 0: the record's first row is its parameters."""
+    or None where the record does not fit it (no raters, names repeated or the model
+    lacks, values outside the fit's bounds). Pooled raters share slot 0: the record's
+    first row is its parameters."""
+    from arl_wrappers.answers import _OFFSET_BOUND, _SCALE_BOUNDS
+
     try:
         names = json.loads(np.asarray(query[RATERS_KEY]).astype(np.uint8).tobytes())
-    except (ValueError, UnicodeDecodeError):
+    except (ValueError, UnicodeDecodeError, RecursionError):
         return None
     rows = np.asarray(query[RATER_PARAMS_KEY], dtype=np.float64)
     if (
         not isinstance(names, list)
+        or not names
         or not all(isinstance(n, str) for n in names)
+        or len(set(names)) != len(names)
+        or not set(names) <= set(model._rater_list)
         or rows.shape != (len(names), len(RATER_KEYS))
         or not np.isfinite(rows).all()
-        or (rows[:, [0, 2, 3]] <= 0).any()
-        or not set(names) <= set(model._rater_list)
+    ):
+        return None
+    noise, offset, scale, cnoise = rows.T
+    floor = model.noise_floor * (1.0 - 1e-9)
+    if (
+        (noise < floor).any()
+        or (noise > _MAX_VALUE).any()
+        or (np.abs(offset) > _OFFSET_BOUND).any()
+        or (scale < _SCALE_BOUNDS[0]).any()
+        or (scale > _SCALE_BOUNDS[1]).any()
+        or (cnoise <= 0).any()
+        or (cnoise > _MAX_VALUE).any()
     ):
         return None
     if model.rater_model == "pooled":

@@ -43,12 +43,12 @@ outcomes) after the checkpoint, so an episode rated or a pair compared before th
 crash is not asked about again: its stored answer is already in the model. (The
 reward model itself is rebuilt from the stored answers, with the outcome-scaling
 statistics and the fitted hyper-parameters of the last finished iteration (the store's
-progress record). A crash before any answer of the interrupted iteration resumes
-exactly; after one, the questions that follow can differ, as the run that never
-stopped had scaled that iteration's outcomes with its episodes already observed: in
-one scripted run of 3 iterations × 20 samples both asked 5 questions, and the final
-reward was 594.6 against 660.2. Before the record kept the hyper-parameters, the model
-was re-fitted from its defaults and that resumed run asked 21.)
+progress record), and the interrupted iteration's stored answers are added to it as
+the stopped run had added them. In one scripted run of 3 iterations × 20 samples, a
+crash after one answer of iteration 1 resumed to the same 5 questions and the same
+final reward as the run that never stopped (660.2). Before the record kept the rating
+scale the fit was made in, that resumed run ended at 594.6; before it kept the
+hyper-parameters, the model was re-fitted from its defaults and the run asked 21.)
 """
 
 from __future__ import annotations

@@ -332,6 +332,31 @@ class _Noisy(arl.NoisyOracle):
         super().__init__(lambda ep: _truth(ep) + offset, 0.0, seed=0, name=name)
 
 
+def _panel_learner(
+    path: Path,
+    raters: tuple[str, ...],
+    resume: bool,
+    rater_model: str,
+    tie: bool = True,
+    **kw: object,
+) -> arl.ActiveRewardLearner:
+    """A learner of a panel of :class:`_Noisy` raters (offsets 0, 3, 6, ...) over a
+    GP with hyper-priors, at most 3 answers per iteration."""
+    model = arl.GPRewardModel(
+        2,
+        n_restarts=1,
+        max_iter=60,
+        seed=0,
+        rater_model=rater_model,
+        tie_comparison_noise=tie,
+        hyperpriors=HYPERPRIORS,
+    )
+    panel = arl.RaterPanel([_Noisy(n, 3.0 * i) for i, n in enumerate(raters)])
+    return arl.ActiveRewardLearner(
+        model, panel, store=path, resume=resume, max_queries_per_iteration=3, **kw
+    )
+
+
 @pytest.mark.parametrize(
     ("rater_model", "query"),
     [("noise", "rating"), ("affine", "rating"), ("pooled", "mixed"), ("noise", "mixed")],
@@ -345,19 +370,8 @@ def test_several_raters_and_comparisons_resume_with_their_fit(
     the unstopped model and asks what it asks."""
 
     def learner(path: Path, resume: bool = False) -> arl.ActiveRewardLearner:
-        model = arl.GPRewardModel(
-            2,
-            n_restarts=1,
-            max_iter=60,
-            seed=0,
-            rater_model=rater_model,
-            hyperpriors=HYPERPRIORS,
-        )
-        panel = arl.RaterPanel([_Noisy("a", 0.0), _Noisy("b", 3.0)])
         kw = {"query": query, "pair_acquisition": PairEPD(kappa=0.0)} if query == "mixed" else {}
-        return arl.ActiveRewardLearner(
-            model, panel, store=path, resume=resume, max_queries_per_iteration=3, **kw
-        )
+        return _panel_learner(path, ("a", "b"), resume, rater_model=rater_model, **kw)
 
     whole = learner(tmp_path / "a.db")
     asked_whole = [[q.episode_id for q in whole.update(_episodes(it, False))] for it in range(5)]
@@ -384,4 +398,58 @@ def test_several_raters_and_comparisons_resume_with_their_fit(
     np.testing.assert_allclose(
         resumed.model.mean(TEST).numpy(), whole.model.mean(TEST).numpy(), rtol=0, atol=1e-6
     )
+    resumed.store.close()
+
+
+@pytest.mark.parametrize(
+    ("raters", "kind", "who", "rater_model", "tie"),
+    [
+        (("a", "b"), "rating", "n", "noise", True),  # a rater first seen after the record
+        (("a", "b"), "comparison", "n", "noise", True),  # ... who only compares
+        (("a", "b"), "comparison", "n", "noise", False),
+        (("a", "b"), "rating", "b", "affine", True),  # a known rater
+        (("a",), "rating", "a", "noise", True),  # one rater: the rating scale as recorded
+        (("a",), "rating", "n", "noise", True),  # one rater's record, a second after it
+    ],
+)
+def test_answers_after_the_last_record_resume_as_the_stopped_model(
+    tmp_path: Path, raters: tuple[str, ...], kind: str, who: str, rater_model: str, tie: bool
+) -> None:
+    """A crash in mid-iteration leaves answers stored after the last progress record.
+    The stopped model had added them without a fit (the learner fits at the iteration's
+    end). The resumed one adds them to the recorded fit the same way: the recorded
+    rating scale (not one recomputed with the new ratings), and a rater first seen
+    after the record gets what the stopped model gave it (the likelihood's noise, the
+    initial comparison noise in that scale). The fit stays owed."""
+
+    def learner(path: Path, resume: bool = False) -> arl.ActiveRewardLearner:
+        return _panel_learner(path, raters, resume, rater_model=rater_model, tie=tie)
+
+    part = learner(tmp_path / "b.db")
+    for it in range(3):
+        part.update(_episodes(it, False))
+    a, b = np.array([0.5, 0.5]), np.array([1.2, 0.8])
+    meta = {"iteration": 3}
+    if kind == "rating":
+        part.store.add(a, -40.0, episode_id="crash", rater=who, metadata=meta)
+        part.model.add(a[None], [-40.0], observe=False, raters=[who])
+    else:
+        part.store.add_comparison(
+            a, b, 1.0, episode_a="ca", episode_b="cb", rater=who, metadata=meta
+        )
+        part.model.add_comparisons(a[None], b[None], [1.0], raters=[who], observe=False)
+    part.store.close()
+    fits: list[int] = []
+    with _fits_counted(arl.GPRewardModel, fits):
+        resumed = learner(tmp_path / "b.db", resume=True)
+    assert fits == [] and resumed._fit_owed
+    mean, std = resumed.model.predict(TEST)
+    ref_mean, ref_std = part.model.predict(TEST)
+    np.testing.assert_allclose(mean.numpy(), ref_mean.numpy(), rtol=0, atol=1e-9)
+    np.testing.assert_allclose(std.numpy(), ref_std.numpy(), rtol=0, atol=1e-9)
+    got, want = resumed.model.rater_parameters(), part.model.rater_parameters()
+    assert got.keys() == want.keys()
+    for name in want:
+        for key, value in want[name].items():
+            assert got[name][key] == pytest.approx(value, rel=1e-9, abs=1e-12), (name, key)
     resumed.store.close()

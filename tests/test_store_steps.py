@@ -567,6 +567,7 @@ def test_a_step_learner_killed_after_storing_a_rating_resumes_exactly(tmp_path: 
         assert progress is not None and progress[0] == 2
         fit = progress[1]
         fresh._refresh_transforms()
+        fresh._y_mean, fresh._y_std = (float(v) for v in fit["fit/y"])  # the fit's scale
         fresh._x_shift = torch.as_tensor(fit["fit/x_shift"], dtype=torch.float64)
         fresh._x_scale = torch.as_tensor(fit["fit/x_scale"], dtype=torch.float64)
         z = fit["fit/inducing"]
