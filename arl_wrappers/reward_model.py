@@ -293,6 +293,10 @@ class GPPosterior:
         self._model = model
         self.outcomes = outcomes.clone()  # the caller's own array/tensor stays theirs
         self._z = model._scale_x(outcomes)
+        # the prior variance the kernel leaves out (N,), and each input's first copy
+        # among the N (a sample that is also a candidate is one variable), or None;
+        # first, so that a model may keep what it computed for it on ``self._z``
+        self._residual = model._prior_residual(self._z)
         self.mean, self.variance, self._v = model._latent_moments(
             self._z,
             keep_factor=True,
@@ -302,9 +306,6 @@ class GPPosterior:
         )
         self.noise = model.noise
         self._se: tuple[int, tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None] | None = None
-        # the prior variance the kernel leaves out (N,), and each input's first copy
-        # among the N (a sample that is also a candidate is one variable), or None
-        self._residual = model._prior_residual(self._z)
 
     def __len__(self) -> int:
         return int(self.outcomes.shape[0])

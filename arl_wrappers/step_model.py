@@ -65,21 +65,27 @@ class _Embedded:
     """Scaled episodes under the inducing construction (docs/algorithms.md §11.2).
 
     ``emb`` Φ̃ ``(N, M)``: their Nyström embeddings, for the kernel; ``steps``: their
-    scaled steps, for each one's exact prior variance. Rows index both, as a
+    scaled steps, for each one's exact prior variance; ``variance``: that variance
+    ``(N,)`` once :meth:`StepRewardModel._prior_variance` has formed it (None before),
+    under the hyper-parameters of the moment. Rows index all three, as a
     :class:`StepBatch` does.
     """
 
-    __slots__ = ("emb", "steps")
+    __slots__ = ("emb", "steps", "variance")
 
-    def __init__(self, emb: torch.Tensor, steps: StepBatch) -> None:
+    def __init__(
+        self, emb: torch.Tensor, steps: StepBatch, variance: torch.Tensor | None = None
+    ) -> None:
         self.emb = emb
         self.steps = steps
+        self.variance = variance
 
     def __len__(self) -> int:
         return int(self.emb.shape[0])
 
     def __getitem__(self, idx: Any) -> _Embedded:
-        return _Embedded(self.emb[idx], self.steps[idx])
+        variance = None if self.variance is None else self.variance[idx]
+        return _Embedded(self.emb[idx], self.steps[idx], variance)
 
 
 class _StepTerms(NamedTuple):
@@ -778,14 +784,22 @@ class StepRewardModel(GPRewardModel):
     def _prior_variance(self, z: Any) -> torch.Tensor:
         """Σ_t Σ_t' w w k(ψ_it, ψ_it') of each query episode, ``(n,)`` (exact, with the
         inducing construction too: :meth:`_prior_residual`); episodes of one length at a
-        time, as pairs with themselves (:meth:`_pair_kernel`, so nothing is padded)."""
-        z = z.steps if isinstance(z, _Embedded) else z
+        time, as pairs with themselves (:meth:`_pair_kernel`, so nothing is padded).
+        Embedded episodes keep it (``z.variance``): a posterior forms it once for its
+        residual and its blocks of moments."""
+        embedded = z if isinstance(z, _Embedded) else None
+        if embedded is not None:
+            if embedded.variance is not None:
+                return embedded.variance
+            z = embedded.steps
         out = torch.empty(len(z), dtype=self.dtype, device=self.device)
         lengths = z.lengths.to(self.device)
         for t in torch.unique(lengths).tolist():
             idx = torch.nonzero(lengths == t).reshape(-1)
             part = z[idx]
             out[idx] = self._pair_kernel(part, part, _VARIANCE_BLOCK)
+        if embedded is not None:
+            embedded.variance = out
         return out
 
     def _prior_residual(self, z: Any) -> tuple[torch.Tensor, torch.Tensor] | None:
