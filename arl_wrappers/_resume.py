@@ -31,6 +31,7 @@ import numpy as np
 import torch
 
 from arl_wrappers._state import nested_state, sub_state
+from arl_wrappers.answers import RATER_KEYS
 from arl_wrappers.errors import ARLError, ConfigurationError, ShapeError, ValueRangeError
 from arl_wrappers.store import state_entry_problem
 
@@ -166,8 +167,8 @@ def _apply_fit(model: Any, fit: _Fit, per_step: bool) -> None:
     if fit.raters is not None:
         # each recorded rater's parameters, by name; a rater first seen after the
         # record gets what the stopped run gave it: the likelihood's noise, no offset,
-        # scale 1, the initial comparison noise in the recorded rating scale
-        default = (fit.noise, 0.0, 1.0, model.comparison_noise_init / model._y_std**2)
+        # scale 1, the initial comparison noise
+        default = model._new_rater(fit.noise)
         rp = {k: v.clone() for k, v in model._rp.items()}
         recorded = dict(fit.raters)
         for slot in range(len(model._rater_list)):
@@ -345,7 +346,6 @@ CONSTRUCTION_KEY = "fit/construction"
 #: parameters ``(n, 4)``, the columns :data:`RATER_KEYS` (internal units)
 RATERS_KEY = "fit/raters"
 RATER_PARAMS_KEY = "fit/rater_params"
-RATER_KEYS = ("noise", "offset", "scale", "cnoise")
 #: the largest noise a record may give a rater (internal units; the store's own bound)
 _MAX_VALUE = 1e100
 

@@ -27,7 +27,11 @@ from arl_wrappers.errors import (
 )
 from arl_wrappers.step_batch import StepBatch
 
-__all__ = ["RATER_MODELS", "Answers"]
+__all__ = ["RATER_KEYS", "RATER_MODELS", "Answers"]
+
+#: each rater's parameters, in this order (internal units): rating noise β_r, offset
+#: o_r, scale s_r, comparison noise β_c,r
+RATER_KEYS = ("noise", "offset", "scale", "cnoise")
 
 #: how ratings of several raters are modelled: "affine" — each rater's own noise,
 #: offset and scale (the first rater who rated is the reference, offset 0 and scale 1);
@@ -251,16 +255,17 @@ class Answers:
             if name not in self._rater_list:
                 self._rater_list.append(name)
                 noise = float(self._likelihood.noise.detach())  # type: ignore[attr-defined]
-                for key, value in (
-                    ("noise", noise),
-                    ("offset", 0.0),
-                    ("scale", 1.0),
-                    ("cnoise", self.comparison_noise_init / self._y_std**2),  # type: ignore[attr-defined]
-                ):
+                for key, value in zip(RATER_KEYS, self._new_rater(noise), strict=True):
                     v = torch.tensor([value], dtype=self.dtype, device=self.device)
                     self._rp[key] = torch.cat([self._rp[key], v])
         lookup = {n: i for i, n in enumerate(self._rater_list)}
         return torch.tensor([lookup[n] for n in names], dtype=torch.long, device=self.device)
+
+    def _new_rater(self, noise: float) -> tuple[float, float, float, float]:
+        """A rater's parameters until a fit, in the order of :data:`RATER_KEYS`: the
+        rating noise ``noise`` (internal units), no offset, scale 1, and the comparison
+        noise ``comparison_noise`` (internal units, whatever the rating scale then)."""
+        return noise, 0.0, 1.0, self.comparison_noise_init
 
     def _sync_reference_noise(self) -> None:
         """Give the reference rater's slot the likelihood's noise (called whenever that
@@ -268,13 +273,16 @@ class Answers:
         a restored state). Without it the slot kept the noise of the moment the rater
         was first seen, and the first comparison, a second rater's first answer, or a
         fantasised comparison changed the posterior of every rating."""
-        if not hasattr(self, "_rp") or not len(self._r):
+        if not hasattr(self, "_rp"):
+            return
+        noise = self._rp["noise"]
+        value = self._likelihood.noise.detach().reshape(1).to(noise)  # type: ignore[attr-defined]
+        if not len(self._r):  # no ratings yet: every rater's first rating has this noise
+            self._rp = {**self._rp, "noise": value.expand(len(noise)).clone()}
             return
         ref = self._group(int(self._r[0]))
-        noise = self._rp["noise"]
         if ref >= len(noise):  # raters not restored yet (a state being applied)
             return
-        value = self._likelihood.noise.detach().reshape(1).to(noise)  # type: ignore[attr-defined]
         index = torch.tensor([ref], device=noise.device)
         self._rp = {**self._rp, "noise": noise.index_put((index,), value)}
 
@@ -543,6 +551,7 @@ class Answers:
                 )
             )
         rp0 = {k: v.detach().clone() for k, v in self._rp.items()}
+        noise0 = self._likelihood.noise.detach().clone()  # type: ignore[attr-defined]
         best: tuple[float, np.ndarray] | None = None
         for ls, os_, noise in starts:
             self._set_internal(ls, os_, noise)  # type: ignore[attr-defined]
@@ -590,6 +599,8 @@ class Answers:
                 self._likelihood.noise = self._rp["noise"][ref].clamp_min(  # type: ignore[attr-defined]
                     self.noise_floor * 1.0001  # type: ignore[attr-defined]
                 )
+            else:  # no ratings: no rating noise was fitted (the starts only moved it)
+                self._likelihood.noise = noise0  # type: ignore[attr-defined]
         self._fitted = True  # type: ignore[attr-defined]
         self._cache = None
         self._mode = None

@@ -202,3 +202,70 @@ def test_a_comparison_fantasy_is_refused_by_the_inducing_posterior():
     a, b = model.as_outcomes([[0.0, 0.0]]), model.as_outcomes([[1.0, 0.0]])
     with pytest.raises(arl.errors.ConfigurationError, match="^method: 'inducing' takes"):
         model.condition_comparisons(a, b, [1.0])
+
+
+def _compared(seed: int = 0, n: int = 12) -> arl.GPRewardModel:
+    rng = np.random.default_rng(seed)
+    a, b = rng.uniform(-2, 2, size=(2, n, 2))
+    labels = (3 * np.sin(2 * a[:, 0]) + a[:, 1] > 3 * np.sin(2 * b[:, 0]) + b[:, 1]).astype(float)
+    model = arl.GPRewardModel(2, n_restarts=3)
+    model.add_comparisons(a, b, labels)
+    return model
+
+
+def _conditioned_vs_closed_form(model: arl.GPRewardModel) -> tuple[np.ndarray, np.ndarray]:
+    """condition() on one rating against the Gaussian update with β = ``model.noise``."""
+    rng = np.random.default_rng(5)
+    pts = rng.uniform(-2, 2, size=(4, 2))
+    post = model.posterior(pts)
+    mu, cov = post.mean.numpy(), post.covariance().numpy()
+    y0 = mu[0] + 1.0
+    closed = mu + cov[:, 0] / (cov[0, 0] + model.noise) * (y0 - mu[0])
+    return model.condition(pts[:1], np.array([y0])).mean(pts).numpy(), closed
+
+
+def test_a_comparisons_only_fit_leaves_the_rating_noise_where_it_was():
+    # the restarts once left model.noise at the last random start's value while the
+    # rater's slot (what the next rating is modelled with) kept its own
+    model = _compared()
+    before = model.noise
+    model.fit()
+    assert model.noise == before
+    assert model.rater_parameters()[""]["noise"] == pytest.approx(model.noise, rel=1e-12)
+    got, closed = _conditioned_vs_closed_form(model)
+    np.testing.assert_allclose(got, closed, rtol=1e-9, atol=1e-9)
+
+
+def test_set_hyperparameters_noise_reaches_every_rater_before_any_rating():
+    model = _compared()
+    model.add_comparisons([[0.5, 0.5]], [[-0.5, 0.0]], [1.0], raters="bob")
+    model.fit()
+    model.set_hyperparameters(noise=2.0)
+    params = model.rater_parameters()
+    assert [params[r]["noise"] for r in ("", "bob")] == pytest.approx([2.0, 2.0], rel=1e-12)
+    got, closed = _conditioned_vs_closed_form(model)
+    np.testing.assert_allclose(got, closed, rtol=1e-9, atol=1e-9)
+
+
+def test_a_new_comparers_default_noise_does_not_depend_on_the_order_of_answers():
+    # its default β_c is ``comparison_noise`` in internal units; it was divided by the
+    # rating scale² of the moment the rater was first seen (1 or 1249 rating units²)
+    rng = np.random.default_rng(0)
+    x = rng.uniform(-2, 2, size=(10, 2))
+    y = 50.0 * np.sin(x[:, 0]) + rng.normal(size=10)
+    a, b = rng.uniform(-2, 2, size=(2, 4, 2))
+    labels = np.array([1.0, 0.0, 1.0, 0.5])
+    test = rng.uniform(-2, 2, size=(3, 2))
+    got = []
+    for ratings_first in (True, False):
+        model = arl.GPRewardModel(2, seed=0)
+        if ratings_first:
+            model.add(x, y, raters="alice")
+        model.add_comparisons(a, b, labels, raters="carol")
+        if not ratings_first:
+            model.add(x, y, raters="alice")
+        model.set_hyperparameters(lengthscale=[1.0, 1.0], outputscale=1000.0, noise=4.0)
+        cnoise = model.rater_parameters()["carol"]["comparison_noise"]
+        assert cnoise == pytest.approx(model.rating_scale**2, rel=1e-9)  # 1 internal unit²
+        got.append(model.mean(test).numpy())
+    np.testing.assert_allclose(got[0], got[1], rtol=1e-9, atol=1e-9)
