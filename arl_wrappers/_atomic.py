@@ -18,13 +18,15 @@ from arl_wrappers.errors import StoreError
 __all__ = ["atomic_open", "atomic_write", "default_permissions", "fsync_folder"]
 
 
-def _check_folder(path: Path, name: str) -> None:
+def check_folder(path: Path, name: str, writable: bool = True) -> None:
+    """Refuse, naming ``name``, a file ``path`` in a missing (or, with ``writable``,
+    read-only) folder, or one that names a folder."""
     folder = path.parent
     if not folder.is_dir():
         raise StoreError(f"{name}: folder {str(folder)!r} does not exist")
     if path.is_dir():
         raise StoreError(f"{name}: {str(path)!r} is a folder, expected a file path")
-    if not os.access(folder, os.W_OK | os.X_OK):
+    if writable and not os.access(folder, os.W_OK | os.X_OK):
         raise StoreError(f"{name}: folder {str(folder)!r} is not writable")
 
 
@@ -50,7 +52,7 @@ def atomic_open(
     if mode not in ("w", "wb"):
         raise ValueError(f"mode: expected 'w' or 'wb', got {mode!r}")
     target = Path(path)
-    _check_folder(target, name)
+    check_folder(target, name)
     try:
         fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
     except OSError as exc:

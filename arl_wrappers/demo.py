@@ -58,6 +58,7 @@ import csv
 import os
 import platform
 import time
+import uuid
 from collections.abc import Iterator
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -502,7 +503,9 @@ def run_demo(cfg: DemoConfig, print_fn: Any = _say) -> dict[str, Any]:
     out.mkdir(parents=True, exist_ok=True)
     db = out / "ratings.db"
     checkpoint = out / "agent.json"
-    run_id = f"demo-web-seed{cfg.seed}" if web else f"demo-seed{cfg.seed}-{int(time.time())}"
+    # a run of its own: two demos started in one second into one --out once shared one
+    fresh = f"demo-seed{cfg.seed}-{int(time.time())}-{uuid.uuid4().hex[:8]}"
+    run_id = f"demo-web-seed{cfg.seed}" if web else fresh
     store = RatingStore(db, run_id=run_id, outcome_dim=5)
     page: Any = None
     guard: _AnsweredBefore | None = None

@@ -30,7 +30,7 @@ from typing import Any
 
 import numpy as np
 
-from arl_wrappers._atomic import atomic_open
+from arl_wrappers._atomic import atomic_open, check_folder
 from arl_wrappers._validation import (
     MAX_ABS,
     as_vector,
@@ -123,8 +123,9 @@ def _read_header(conn: sqlite3.Connection) -> tuple[int, int, int]:
     return int(app_id), int(version), int(n_tables)
 
 
-def _set_wal(conn: sqlite3.Connection) -> str:
-    """Switch ``conn`` to WAL and return the journal mode SQLite reports.
+def _set_wal(conn: sqlite3.Connection) -> str | None:
+    """Switch ``conn`` to WAL and return the journal mode SQLite reports; None for a
+    file that cannot be written (it keeps its journal mode, and reads).
 
     SQLite takes the exclusive lock of a rollback-to-WAL switch without calling the
     busy handler, so a process opening a brand-new file while another one reads it
@@ -135,6 +136,8 @@ def _set_wal(conn: sqlite3.Connection) -> str:
         try:
             return str(conn.execute("PRAGMA journal_mode = WAL").fetchone()[0])
         except sqlite3.OperationalError as exc:
+            if _is_read_only(exc):  # e.g. a read-only snapshot made by VACUUM INTO
+                return None
             busy = "locked" in str(exc) or "busy" in str(exc)
             if not busy or _time.monotonic() >= deadline:
                 raise
@@ -211,6 +214,8 @@ class RatingStore(ComparisonsMixin):
         self._conn: sqlite3.Connection | None = None
         #: the additive tables the file has (fewer: a read-only older file)
         self._tables: frozenset[str] = frozenset()
+        if isinstance(self.path, Path):  # SQLite would say "unable to open database file"
+            check_folder(self.path, "path", writable=False)
         try:
             self._conn = sqlite3.connect(
                 str(self.path),
@@ -222,7 +227,15 @@ class RatingStore(ComparisonsMixin):
             self._check_declared_dim()
         except sqlite3.Error as exc:
             self._abandon()
-            raise StoreError(f"path: cannot open rating store {str(self.path)!r}: {exc}") from exc
+            why = str(exc)
+            folder = self.path.parent if isinstance(self.path, Path) else None
+            if folder is not None and _is_read_only(exc) and not os.access(folder, os.W_OK):
+                why = (
+                    f"its folder {str(folder)!r} is not writable, and SQLite must create "
+                    "the -wal and -shm files beside a store to read it; copy the store "
+                    f"into a writable folder ({exc})"
+                )
+            raise StoreError(f"path: cannot open rating store {str(self.path)!r}: {why}") from exc
         except (StoreError, ShapeError):
             self._abandon()
             raise
@@ -251,7 +264,7 @@ class RatingStore(ComparisonsMixin):
                 "arl_wrappers to read it"
             )
         mode = _set_wal(conn)
-        if not self._in_memory and str(mode).lower() != "wal":
+        if not self._in_memory and mode is not None and mode.lower() != "wal":
             warnings.warn(
                 f"path: WAL journal mode is not available for {where} (got {mode!r}); "
                 "ratings are still committed with synchronous=FULL",

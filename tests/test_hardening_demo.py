@@ -280,6 +280,24 @@ def test_demo_twice_in_one_process_is_identical_and_restores_threads(tmp_path: P
     assert set(env["env"]) == {"OPENBLAS_CORETYPE", "MKL_CBWR"}
 
 
+def test_two_demos_started_in_one_second_into_one_folder_keep_their_own_runs(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # the run id was demo-seed{seed}-{int(time.time())}: both demos wrote into one run,
+    # and each summary counted the other's ratings too
+    import arl_wrappers.demo as demo
+
+    monkeypatch.setattr(demo.time, "time", lambda: 1_800_000_000.0)
+    out = str(tmp_path / "d")
+    a = run_demo(DemoConfig(out=out, progress_bar=False, **_QUICK))
+    b = run_demo(DemoConfig(out=out, progress_bar=False, **_QUICK))
+    with RatingStore(tmp_path / "d" / "ratings.db") as store:
+        runs = store.runs()
+        counts = [len(store.records(run)) for run in runs]
+    assert len(runs) == 2 and all(run.startswith("demo-seed0-1800000000-") for run in runs)
+    assert counts == [a["ratings"], b["ratings"]] and a["ratings"] == b["ratings"] > 0
+
+
 class _Stop(Exception):
     """Raised where the demo would start building its env (validation passed)."""
 

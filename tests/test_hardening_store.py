@@ -5,9 +5,14 @@ from __future__ import annotations
 
 import csv
 import math
+import os
 import re
+import shutil
 import sqlite3
+import subprocess
+import sys
 import tempfile
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -188,6 +193,80 @@ def test_check_writable_refuses_read_only_connections(tmp_path: Path) -> None:
         store._conn.execute("PRAGMA query_only = 1")
         with pytest.raises(StoreError, match="^path:.*cannot be written"):
             store.check_writable()
+
+
+def _snapshot(path: Path, copy: Path) -> None:
+    """``VACUUM INTO`` ``copy``: SQLite's snapshot of a live store, in rollback-journal mode."""
+    conn = sqlite3.connect(path)
+    try:
+        conn.execute(f"VACUUM INTO '{copy}'")
+    finally:
+        conn.close()
+
+
+def test_a_read_only_snapshot_in_rollback_journal_mode_reads_and_exports(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # every open switched the file to WAL, which a read-only file refused: the open failed
+    path, copy = tmp_path / "s.db", tmp_path / "snap.db"
+    _store_with_one_row(path)
+    _snapshot(path, copy)
+    before = copy.read_bytes()
+    real_connect = sqlite3.connect
+    monkeypatch.setattr(  # read-only, as chmod 0444 would make it for a user other than root
+        sqlite3,
+        "connect",
+        lambda database, *a, **kw: real_connect(f"file:{database}?mode=ro", *a, uri=True, **kw),
+    )
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # and no warning about the journal mode
+        store = RatingStore(copy, run_id="r")
+    with store:
+        assert [(r.episode_id, r.rating) for r in store.records()] == [("ep-a", 7.0)]
+        assert store.export_csv(tmp_path / "out.csv") == 1
+        with pytest.raises(StoreError, match=r"^path: cannot write to .*snap\.db.*readonly"):
+            store.add([0.0, 0.0], 1.0, episode_id="ep-b")
+    monkeypatch.undo()
+    assert copy.read_bytes() == before
+    with RatingStore(copy, run_id="r") as store:  # writable: it becomes a WAL store
+        assert store.journal_mode == "wal" and len(store) == 1
+
+
+def test_a_store_path_in_a_missing_folder_or_naming_a_folder_says_so(tmp_path: Path) -> None:
+    with pytest.raises(StoreError, match=r"^path: folder '.*nope' does not exist$"):
+        RatingStore(tmp_path / "nope" / "s.db")
+    with pytest.raises(StoreError, match=r"^path: '.*' is a folder, expected a file path$"):
+        RatingStore(tmp_path)
+    assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.skipif(
+    not (hasattr(os, "geteuid") and os.geteuid() == 0 and shutil.which("setpriv")),
+    reason="needs root and setpriv to make file modes apply",
+)
+def test_a_store_in_a_read_only_folder_names_the_folder(tmp_path: Path) -> None:
+    # a cleanly closed WAL store has no -shm file, which SQLite must create to read it
+    folder = tmp_path / "ro"
+    folder.mkdir()
+    _store_with_one_row(folder / "s.db")
+    folder.chmod(0o555)
+    try:
+        code = (
+            "from arl_wrappers.store import RatingStore\n"
+            "from arl_wrappers.errors import StoreError\n"
+            "try:\n"
+            f"    RatingStore({str(folder / 's.db')!r})\n"
+            "except StoreError as exc:\n"
+            "    print(exc)\n"
+        )
+        nocap = ["setpriv", "--bounding-set=-dac_override,-dac_read_search,-fowner"]
+        out = subprocess.run(
+            [*nocap, sys.executable, "-c", code], capture_output=True, text=True, check=True
+        ).stdout
+    finally:
+        folder.chmod(0o755)
+    assert re.match(r"^path: cannot open rating store .*: its folder '.*ro' is not writable", out)
+    assert sorted(p.name for p in folder.iterdir()) == ["s.db"]
 
 
 # ------------------------------------------------------------------ export_csv
