@@ -259,8 +259,11 @@ class ActiveRewardLearner:
             ``refit``, ``resume`` not True/False; ``history``,
             ``max_queries_per_iteration``, ``max_queries`` not None or an int >= 0
             (NumPy ints pass, bools do not; ``history`` at most ``sys.maxsize``);
-            (naming ``oracle``) an oracle whose ratings may leave a store's
-            ``rating_range`` (``check_answer_range``).
+            (naming ``oracle``) an oracle whose declared answer range (a person's
+            page or console, a clipped or quantised simulated rater) is not inside a
+            store's ``rating_range`` (``check_answer_range``); an unclipped simulated
+            rater's ratings are checked one by one, and one outside the range raises
+            ``RatingRangeError`` before it is stored.
         ValueRangeError: (naming ``oracle``) the oracle's rater name (a
             :class:`~arl_wrappers.oracle.RaterPanel`'s members' too) is not text a
             store can keep (not valid Unicode, e.g. a lone surrogate).

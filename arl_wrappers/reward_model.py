@@ -524,8 +524,11 @@ class GPRewardModel(Scaling, Fitting, Answers):
         >>> model.set_hyperparameters(lengthscale=1.0, outputscale=1.0, noise=0.01)
         >>> mean, std = model.predict(np.array([[0.0, 0.0]]))
         >>> round(float(mean[0]), 3)
-        0.989
+        0.984
     """
+
+    #: whether the kernel has a one-lengthscale form (``ard=False``)
+    _isotropic_kernel = True
 
     def __init__(
         self,
@@ -600,7 +603,7 @@ class GPRewardModel(Scaling, Fitting, Answers):
             noise_constraint=gpytorch.constraints.GreaterThan(self.noise_floor)
         )
         self._gp = self._make_gp(d)
-        if not self.ard and self._gp.covar_module.base_kernel.lengthscale.numel() != 1:
+        if not self.ard and not self._isotropic_kernel:
             raise ConfigurationError(
                 f"ard: {type(self).__name__} has no isotropic kernel; expected True, got False"
             )

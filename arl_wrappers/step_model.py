@@ -274,6 +274,8 @@ class StepRewardModel(GPRewardModel):
     #: the answers' fit keeps every episode (its steps are thinned to ``fit_steps``
     #: instead; ``_fit_gram`` builds the functionals itself)
     _fit_by_subset = False
+    #: the step kernel keeps one lengthscale per step feature: ``ard=False`` is refused
+    _isotropic_kernel = False
 
     def __init__(
         self,

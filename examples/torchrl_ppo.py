@@ -37,8 +37,9 @@ one torch thread; "final policy" = the 10-episode evaluation):
   training batches' mean true return −1329 → −229; 530 s wall time.
 - ``--true-reward true`` (reference): final policy −142.4; −1329 → −217; 656 s.
 
-(SB3 PPO with the same StepRewardModel and settings reached −247 with these default
-features after 98,304 steps: ``examples/sb3_ppo_pendulum_steps.py``.)
+(SB3 PPO with a StepRewardModel on these default features, the peer benchmark's
+``step-flat`` arm, reached −162.5 ± 8.7 over 3 seeds after 98k steps:
+``examples/sb3_ppo_pendulum_steps.py``.)
 
 Run: ``python examples/torchrl_ppo.py --step-model true`` (``--true-reward true`` for the
 reference, neither for the outcome GP); a quick wiring check: ``--iterations 2 --horizon

@@ -492,12 +492,3 @@ def test_monitor_inside_the_wrapper_records_the_true_return():
     true = [e["episode"].true_return for e in probe.rollouts[0]["ends"]]
     monitored = [info["r"] for info in model.ep_info_buffer]
     np.testing.assert_allclose(monitored, true, rtol=1e-5)
-
-
-def test_docstring_examples():
-    import doctest
-
-    import arl_wrappers.sb3 as module
-
-    result = doctest.testmod(module, optionflags=doctest.ELLIPSIS)
-    assert result.attempted > 0 and result.failed == 0

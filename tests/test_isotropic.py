@@ -93,6 +93,8 @@ def test_isotropic_refusals_name_the_argument() -> None:
         GPRewardModel(2, ard="no")
     with pytest.raises(ConfigurationError, match="ard"):
         StepRewardModel(step_dim=2, ard=False)
+    with pytest.raises(ConfigurationError, match="ard"):  # before its first episodes too
+        StepRewardModel(ard=False)
 
 
 def test_isotropic_model_file_round_trip(tmp_path) -> None:

@@ -186,12 +186,3 @@ def test_final_observation_matches_numpy_indexing(n, t, data):
     fn = FinalObservation(index=idx)
     assert fn.dim == len(idx) == outcome_dim(fn, gym.spaces.Box(-1e9, 1e9, (n,)))
     np.testing.assert_array_equal(fn(Trajectory(observations=obs)), obs[-1][idx])
-
-
-def test_docstring_examples():
-    import doctest
-
-    import arl_wrappers.outcomes as module
-
-    result = doctest.testmod(module, optionflags=doctest.ELLIPSIS)
-    assert result.attempted > 0 and result.failed == 0

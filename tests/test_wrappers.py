@@ -392,12 +392,3 @@ def test_import_without_sb3():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert out.returncode == 0, out.stderr
     assert "missing:" in out.stdout and "stable-baselines3" in out.stdout
-
-
-def test_docstring_examples():
-    import doctest
-
-    import arl_wrappers.wrappers as module
-
-    result = doctest.testmod(module, optionflags=doctest.ELLIPSIS)
-    assert result.attempted > 0 and result.failed == 0

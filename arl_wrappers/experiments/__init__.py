@@ -6,8 +6,8 @@ of the results and :mod:`.paper` for the experiments.
 
 Example:
     >>> from arl_wrappers.experiments import EXPERIMENTS, run_experiment
-    >>> sorted(EXPERIMENTS)[:2]
-    ['fig10_epd_vs_pi', 'fig11_unconstrained']
+    >>> "fig10_epd_vs_pi" in EXPERIMENTS
+    True
     >>> # run_experiment(EXPERIMENTS["fig10_epd_vs_pi"], seeds=3, out="results")
 """
 
