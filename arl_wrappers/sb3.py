@@ -401,6 +401,13 @@ class ActiveRewardCallback(BaseCallback):
         else:
             self._relabel_replay()
 
+    def _on_training_end(self) -> None:
+        # a callback that stops learn() early skips the rollout's end: the replay rows
+        # stored since then would keep the env's reward until the next learn(), so they
+        # get μ now (no update: the learner's iteration waits for the next rollout end)
+        if not self._on_policy:
+            self._relabel_replay(update=False)
+
     # ------------------------------------------------------------- on-policy
     def _relabel_rollout(self) -> None:
         buffer: RolloutBuffer = self.model.rollout_buffer
@@ -445,9 +452,11 @@ class ActiveRewardCallback(BaseCallback):
         return values.cpu().numpy().reshape(-1).astype(np.float64)
 
     # ------------------------------------------------------------ off-policy
-    def _relabel_replay(self) -> None:
+    def _relabel_replay(self, update: bool = True) -> None:
+        """Write μ into the replay rows of the episodes that ended since the last call;
+        with ``update``, run the learner's iteration first once ``refit_every`` have."""
         if self.reward_mode == "dense":
-            self._relabel_replay_dense()
+            self._relabel_replay_dense(update)
             return
         new, self._new = self._new, []
         if not new:
@@ -456,7 +465,7 @@ class ActiveRewardCallback(BaseCallback):
         # the stored ends keep only what relabelling needs (not the trajectories)
         self._stored.extend(replace(e, episode=_light(e.episode)) for e in new)
         oldest = self._n_steps - self.model.replay_buffer.buffer_size
-        if len(self._iteration) >= self.refit_every:
+        if update and len(self._iteration) >= self.refit_every:
             # cleared only once the update has returned: an interrupted one (Ctrl-C
             # while the person rates) leaves the iteration's episodes for the next
             self._update([e.episode for e in self._iteration])
@@ -476,7 +485,7 @@ class ActiveRewardCallback(BaseCallback):
         while stored and stored[0].step < oldest:
             stored.popleft()
 
-    def _relabel_replay_dense(self) -> None:
+    def _relabel_replay_dense(self, update: bool = True) -> None:
         """Write μ_f(ψ) into the new replay rows; after a refit, into every stored row.
 
         Between refits the work is that of the rows written since the last call and the
@@ -493,7 +502,7 @@ class ActiveRewardCallback(BaseCallback):
         oldest = self._n_steps - size
         self._stored.extend(replace(e, episode=_light(e.episode)) for e in new)
         self._prune_stored(oldest)
-        refit = len(self._iteration) >= self.refit_every
+        refit = update and len(self._iteration) >= self.refit_every
         if refit:  # cleared only once the update has returned (as above)
             self._update([e.episode for e in self._iteration])
             self._iteration = []

@@ -583,3 +583,31 @@ def test_sac_dense_replay_relabelled_under_the_final_model(model_cls):
     np.testing.assert_allclose(buf.rewards[:filled], final, rtol=1e-6, atol=1e-6)
     assert np.std(final) > 0.1  # a per-step reward with structure, not a constant
     assert np.all(buf.rewards[filled:] == 0.0)
+
+
+def test_sac_stopped_early_gets_mu_in_the_rows_stored_since_the_last_rollout_end():
+    # a callback that stops learn() skips the rollout's end: rows 20..28 kept the env's
+    # reward until the next learn() (seen when the buffer is saved or the run ends there;
+    # SB3 does not store the transition of the step that stopped it)
+    from stable_baselines3.common.callbacks import CallbackList, StopTrainingOnMaxEpisodes
+
+    venv = step_venv("Pendulum-v1", 1, 10)
+    learner = step_learner(fitted_pendulum_model(n_restarts=1, max_iter=50))
+    callback = ActiveRewardCallback(learner, refit_every=1000)  # no update in this run
+    model = SAC(
+        "MlpPolicy",
+        venv,
+        buffer_size=200,
+        learning_starts=5,
+        train_freq=20,  # rollout ends at step 20; the third episode ends at step 30
+        batch_size=8,
+        seed=0,
+        policy_kwargs=small(),
+    )
+    model.learn(1000, callback=CallbackList([callback, StopTrainingOnMaxEpisodes(3)]))
+    buf = model.replay_buffer
+    assert buf.pos == 29 and learner.total_queries == 0
+    psi = np.concatenate([buf.observations[:29, 0], 2.0 * buf.actions[:29, 0]], axis=1)
+    expected = learner.step_reward(psi)
+    assert np.std(expected[20:]) > 0.1
+    np.testing.assert_allclose(buf.rewards[:29, 0], expected, rtol=1e-5, atol=1e-5)
