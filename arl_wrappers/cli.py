@@ -22,10 +22,11 @@ errors (``arl reproduce: error: argument --seeds: ...``) and library errors
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import sys
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Collection, Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -103,6 +104,8 @@ def _check_store_file(store: str) -> Path:
         raise StoreError(f"--store: {store!r} is a folder, expected a rating store file")
     if not path.is_file():
         raise StoreError(f"--store: no rating store at {store!r}")
+    if path.stat().st_size == 0:  # SQLite would make it a new, empty store
+        raise StoreError(f"--store: {store!r} is an empty file, not a rating store")
     return path
 
 
@@ -129,7 +132,7 @@ def _same_file(a: Path, b: Path) -> bool:
 def _check_csv_out(out: str, store: Path) -> None:
     """``ratings export --out``: a file path in an existing folder, not the store."""
     path = Path(out)
-    if path.is_dir():
+    if path.is_dir() or out.endswith(("/", os.sep)):
         raise ConfigurationError(f"--out: {out!r} is a folder, expected a CSV file path")
     if path.parent.exists() and not path.parent.is_dir():
         raise ConfigurationError(f"--out: {str(path.parent)!r} is a file, not a folder")
@@ -163,9 +166,10 @@ def _ratings(args: argparse.Namespace) -> int:
     store = _open_store(path)
     try:
         if args.action == "list":
-            if args.run_id is not None:
+            every = args.run_id in (None, "all")  # "all": every run, as in export and ui
+            if not every:
                 _runs_or_error(store, args.run_id)
-            for run in store.runs() if args.run_id is None else [args.run_id]:
+            for run in store.runs() if every else [args.run_id]:
                 n_r, n_c = store.n_ratings(run), store.n_comparisons(run)
                 print(f"{run}\t{n_r} ratings, {n_c} comparisons")
         else:
@@ -197,16 +201,17 @@ def _ui(args: argparse.Namespace) -> int:
             raise
     media = media_arg if media_arg is not None else path.parent / f"{path.stem}-media"
     try:
-        server = RatingServer(
-            store,
-            media_dir=media,
-            host=args.host,
-            port=args.port,
-            allow_remote=args.allow_remote,
-            title="Ratings",
-            default_run=args.run_id or "all",
-        )
-        url = server.start()
+        with _as_flags({"host", "port"}):
+            server = RatingServer(
+                store,
+                media_dir=media,
+                host=args.host,
+                port=args.port,
+                allow_remote=args.allow_remote,
+                title="Ratings",
+                default_run=args.run_id or "all",
+            )
+            url = server.start()
         print(f"Ratings of {path} at {url}", flush=True)
         if args.open:
             import webbrowser
@@ -265,6 +270,19 @@ _REPRODUCE_OUT = "results"
 _REPRODUCE_WORKERS = 2
 
 
+@contextlib.contextmanager
+def _as_flags(fields: Collection[str]) -> Iterator[None]:
+    """Re-raise an error that names a field of ``fields`` (``"samples: ..."``) as one
+    naming its flag (``"--samples: ..."``), of the same class."""
+    try:
+        yield
+    except ARLError as exc:
+        field, sep, rest = str(exc).partition(":")
+        if not (sep and field in fields):
+            raise
+        raise type(exc)(f"--{field.replace('_', '-')}:{rest}") from exc
+
+
 def _given(value: Any) -> bool:
     """A flag with default None (or a ``store_true`` one) was given."""
     return value is not None and value is not False
@@ -298,12 +316,8 @@ def _demo(args: argparse.Namespace) -> int:
         if _given(value):
             setattr(cfg, name, value)
     try:
-        s = run_demo(cfg)
-    except ConfigurationError as exc:  # "samples: ..." -> "--samples: ..." (its flag)
-        field, sep, rest = str(exc).partition(":")
-        if sep and field in _DEMO_FLAGS:
-            raise ConfigurationError(f"--{field.replace('_', '-')}:{rest}") from exc
-        raise
+        with _as_flags(_DEMO_FLAGS):
+            s = run_demo(cfg)
     except KeyboardInterrupt:
         if cfg.oracle == "web":
             print(
@@ -408,15 +422,16 @@ def _reproduce(args: argparse.Namespace) -> int:
     for exp in exps:
         if args.all:
             print(f"== {exp.name}: {exp.title}", flush=True)
-        res = run_experiment(
-            exp,
-            _reproduce_seeds(args, exp),
-            quick=args.quick,
-            out=out,
-            workers=workers,
-            progress_bar=not args.no_progress,
-            overwrite=args.overwrite,
-        )
+        with _as_flags({"out"}):
+            res = run_experiment(
+                exp,
+                _reproduce_seeds(args, exp),
+                quick=args.quick,
+                out=out,
+                workers=workers,
+                progress_bar=not args.no_progress,
+                overwrite=args.overwrite,
+            )
         _print_summary(res)
     if args.all:
         wall = time.perf_counter() - t0
@@ -565,7 +580,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="what export writes: one row per rating (default) or per comparison",
     )
     ratings.add_argument(
-        "--run-id", type=_text, default=None, help="only this run (default: every run)"
+        "--run-id", type=_text, default=None, help="only this run (default or all: every run)"
     )
     ratings.set_defaults(func=_ratings)
     ui = sub.add_parser(

@@ -500,6 +500,10 @@ def run_demo(cfg: DemoConfig, print_fn: Any = _say) -> dict[str, Any]:
 
     out = Path(cfg.out)
     env = FiveLinkReachEpisodicEnv()
+    if web:  # a busy port or a host that does not resolve: refused before any file
+        from arl_wrappers.ui.server import listen
+
+        listen(cfg.host, cfg.port).close()
     out.mkdir(parents=True, exist_ok=True)
     db = out / "ratings.db"
     checkpoint = out / "agent.json"

@@ -711,3 +711,60 @@ def test_property_run_experiment_runs_or_refuses_before_any_file(seeds: Any, wor
         assert type(workers) is int and workers >= 1
         assert rec.calls == [(m.label, s) for m in _EXP.methods for s in wanted]
         assert (Path(tmp) / "fig6_sparse" / "summary.json").is_file()
+
+
+# ------------------------------------------------------------- audit AE (session 20)
+def test_ratings_list_run_id_all_lists_every_run_as_export_does(tmp_path: Path) -> None:
+    db = tmp_path / "r.db"
+    _store(db, {"a": 1, "b": 2})
+    code, out, err = _call(["ratings", "list", "--store", str(db), "--run-id", "all"])
+    assert code == 0, err
+    assert out.splitlines() == ["a\t1 ratings, 0 comparisons", "b\t2 ratings, 0 comparisons"]
+
+
+@pytest.mark.parametrize("command", [["ratings", "list"], ["ratings", "export"], ["ui"]])
+def test_an_empty_store_file_is_refused_and_left_empty(tmp_path: Path, command: list[str]) -> None:
+    # SQLite made a 0-byte file a new store: `ratings list` wrote 57 KB of tables into it
+    db = tmp_path / "ratings.db"
+    db.touch()
+    code, _, err = _call([*command, "--store", str(db)])
+    assert code == 2 and "--store: " in err and "is an empty file, not a rating store" in err
+    assert db.stat().st_size == 0 and sorted(p.name for p in tmp_path.iterdir()) == ["ratings.db"]
+
+
+def test_ratings_export_to_a_path_ending_in_a_slash_is_refused(tmp_path: Path) -> None:
+    db = tmp_path / "r.db"
+    _store(db, {"a": 1})
+    out = str(tmp_path / "newdir") + "/"
+    code, _, err = _call(["ratings", "export", "--store", str(db), "--out", out])
+    assert code == 2 and "--out: " in err and "is a folder, expected a CSV file path" in err
+    assert not (tmp_path / "newdir").exists()
+
+
+def test_reproduce_names_the_out_flag_for_the_runners_folder_errors(tmp_path: Path) -> None:
+    (tmp_path / "fig6_sparse").write_text("not a folder")
+    code, _, err = _call(["reproduce", "fig6_sparse", "--quick", "--out", str(tmp_path)])
+    assert code == 2 and err.startswith("arl: error: --out: "), err
+    assert (tmp_path / "fig6_sparse").read_text() == "not a folder"
+
+
+def test_ui_and_web_demo_name_the_flag_of_a_busy_port_or_unknown_host(tmp_path: Path) -> None:
+    import socket
+
+    db = tmp_path / "r.db"
+    _store(db, {"default": 1})
+    with socket.create_server(("127.0.0.1", 0)) as busy:
+        port = str(busy.getsockname()[1])
+        code, _, err = _call(["ui", "--store", str(db), "--port", port])
+        assert code == 2 and err.startswith("arl: error: --port: cannot listen on"), err
+        out = tmp_path / "demo"
+        code, _, err = _call(
+            ["demo", "--oracle", "web", "--quick", "--out", str(out)]
+            + ["--port", port, "--no-progress"]
+        )
+        assert code == 2 and err.startswith("arl: error: --port: cannot listen on"), err
+        assert not out.exists()  # refused before the folder, the store or the media
+    for command in (["ui", "--store", str(db)], ["demo", "--oracle", "web", "--out", str(out)]):
+        code, _, err = _call([*command, "--host", "nosuch.invalid", "--allow-remote"])
+        assert code == 2 and err.startswith("arl: error: --host: cannot listen on"), err
+    assert not out.exists()

@@ -45,6 +45,7 @@ Example (not run: it waits for a human)::
 from __future__ import annotations
 
 import contextlib
+import errno
 import ipaddress
 import logging
 import os
@@ -189,6 +190,31 @@ def _check_raters(raters: Mapping[str, str]) -> dict[str, str]:
     if len(set(out.values())) != len(out):
         raise ConfigurationError("raters: two raters have the same token")
     return out
+
+
+#: errnos of a host that does not resolve or is no address of this machine
+_HOST_ERRORS = {errno.EADDRNOTAVAIL} | {
+    getattr(socket, name)
+    for name in ("EAI_NONAME", "EAI_AGAIN", "EAI_FAIL", "EAI_NODATA", "EAI_ADDRFAMILY")
+    if hasattr(socket, name)
+}
+
+
+def listen(host: str, port: int) -> socket.socket:
+    """A socket listening on ``host:port`` (``[::1]`` or ``::1``: IPv6; port 0: a free one).
+
+    Raises:
+        ConfigurationError: naming ``host`` when it does not resolve or is no address of
+            this machine, ``port`` when the port cannot be had (in use, privileged).
+    """
+    bare = host.strip("[]")
+    family = socket.AF_INET6 if ":" in bare else socket.AF_INET
+    try:
+        return socket.create_server((bare, port), family=family)
+    except OSError as exc:  # create_server re-raises a resolver's error as an OSError
+        bad_host = isinstance(exc, socket.gaierror) or exc.errno in _HOST_ERRORS
+        name = "host" if bad_host else "port"
+        raise ConfigurationError(f"{name}: cannot listen on {host}:{port}: {exc}") from exc
 
 
 class RatingServer:
@@ -370,13 +396,7 @@ class RatingServer:
         """
         if self.running:
             return self.url
-        family = socket.AF_INET6 if ":" in self.host.strip("[]") else socket.AF_INET
-        try:
-            sock = socket.create_server((self.host.strip("[]"), self.port), family=family)
-        except OSError as exc:
-            raise ConfigurationError(
-                f"port: cannot listen on {self.host}:{self.port}: {exc}"
-            ) from exc
+        sock = listen(self.host, self.port)
         self._socket = sock
         self.port = int(sock.getsockname()[1])
         config = uvicorn.Config(
