@@ -72,10 +72,18 @@ def _like(value: Any, template: Any) -> Any:
             raise ValueError(f"expected the fields {sorted(template)}")
         return {key: _like(value[key], template[key]) for key in template}
     if isinstance(template, np.ndarray):
-        arr = np.asarray(value)
-        if arr.shape != template.shape or arr.dtype.kind not in "iu":
+        # as objects: a uint64 word >= 2**63 (Philox, SFC64) would become a float64
+        items = np.asarray(value, dtype=object)
+        info = np.iinfo(template.dtype)
+        ints = all(
+            isinstance(v, int | np.integer) and not isinstance(v, bool | np.bool_)
+            for v in items.flat
+        )
+        if items.shape != template.shape or not ints:
             raise ValueError(f"expected {template.shape} integers")
-        return arr.astype(template.dtype)
+        if not all(info.min <= int(v) <= info.max for v in items.flat):
+            raise ValueError(f"expected {template.shape} integers of {template.dtype}")
+        return np.array(items.tolist(), dtype=template.dtype).reshape(template.shape)
     return value
 
 

@@ -237,10 +237,11 @@ _INCUMBENTS = ("mean", "rating")
 
 
 def _best_rating(model: GPRewardModel) -> float:
-    """f(o*) read literally: the best rating in D (prior mean with none)."""
+    """f(o*) read literally: the best rating in D (prior mean with none), in the
+    reference rater's units (several raters' offsets and scales taken out)."""
     if model.n_ratings == 0:
         return model.prior_mean
-    return float(model.train_ratings.max())
+    return float(model.reference_ratings().max())
 
 
 class PI(_NoiseThresholded):

@@ -129,6 +129,18 @@ class Answers:
             return self.comparison_noise_init * self._y_std**2  # type: ignore[attr-defined]
         return float(self._comparison_noises()[slot]) * self._y_std**2  # type: ignore[attr-defined]
 
+    def reference_ratings(self) -> torch.Tensor:
+        """``(m,)`` the ratings in the reference rater's units (rating units): each
+        rater's offset o_r and scale s_r taken out, as the likelihood does
+        (s_r f + o_r); the ratings themselves with one rater or no affine raters."""
+        y = self._y  # type: ignore[attr-defined]
+        if not len(y):
+            return y.clone()
+        groups = self._groups(self._r)
+        t = self._scaled_y()  # type: ignore[attr-defined]
+        ref = (t - self._rp["offset"][groups]) / self._rp["scale"][groups]
+        return y + self._y_std * (ref - t)  # type: ignore[attr-defined]
+
     def rater_parameters(self) -> dict[str, dict[str, float]]:
         """Per rater: ``noise`` β_r and ``comparison_noise`` β_c,r (rating units²),
         ``offset`` o_r (rating units) and ``scale`` s_r of their ratings."""

@@ -29,6 +29,7 @@ from arl_wrappers.oracle import (
     RewardFn,
     SeedLike,
     _check_reward,
+    _finite_return,
     _label_of,
     _make_rng,
     _myopic_weights,
@@ -63,7 +64,8 @@ class PreferenceTeacher(ComparisonOracle):
     ``compare(a, b)``, with plain returns ``R`` and myopic returns
     ``R_γ = Σ_t γ^(T−1−t) r_t`` (the last step weighs 1; ``R_γ = R`` when γ = 1):
 
-    1. None (skipped) when both ``R_a`` and ``R_b`` are ``< skip_threshold``;
+    1. None (skipped) when both ``R_a`` and ``R_b`` are ``<= skip_threshold`` (B-Pref
+       keeps a pair only when its larger return exceeds the threshold);
     2. 0.5 when ``|R_a − R_b| < equal_threshold`` (never flipped by a mistake);
     3. else 1.0 with probability ``σ(β (R_γa − R_γb))`` (σ the logistic function),
        0.0 otherwise; with ``beta=inf`` the larger ``R_γ`` wins, an exact tie is 0.5;
@@ -79,8 +81,8 @@ class PreferenceTeacher(ComparisonOracle):
         beta: rationality β > 0, in 1 / return units; ``math.inf`` is deterministic.
         gamma: myopic discount in (0, 1]; < 1 needs per-step rewards, not reward_fn.
         eps_mistake: probability in [0, 1] that an answer is flipped.
-        skip_threshold: return below which an episode is not worth a comparison
-            (skipped when both are below); None never skips.
+        skip_threshold: return at or below which an episode is not worth a
+            comparison (skipped when both are); None never skips.
         equal_threshold: return gap >= 0 under which the answer is 0.5.
         step_reward_fn: ``step_reward_fn(episode) -> (T,)`` per-step rewards, used
             when ``reward_fn`` is None; None uses ``episode.trajectory.rewards``.
@@ -161,10 +163,11 @@ class PreferenceTeacher(ComparisonOracle):
             value = _check_reward(self.reward_fn(episode))
             return value, value
         rewards = _step_rewards(episode, self.step_reward_fn, type(self).__name__)
-        total = float(rewards.sum())
+        total = _finite_return(float(rewards.sum()), episode)
         if self.gamma == 1:
             return total, total
-        return total, float(_myopic_weights(rewards.shape[0], self.gamma) @ rewards)
+        weighted = float(_myopic_weights(rewards.shape[0], self.gamma) @ rewards)
+        return total, _finite_return(weighted, episode)
 
     def preference_probability(self, return_a: float, return_b: float) -> float:
         """P(a ≻ b) = σ(β (return_a − return_b)) of step 3 (1.0, 0.0 or 0.5 for β = inf)."""
@@ -178,7 +181,7 @@ class PreferenceTeacher(ComparisonOracle):
         plain_a, myopic_a = self.returns(episode_a)
         plain_b, myopic_b = self.returns(episode_b)
         skip = self.skip_threshold
-        if skip is not None and plain_a < skip and plain_b < skip:
+        if skip is not None and plain_a <= skip and plain_b <= skip:
             return None
         if abs(plain_a - plain_b) < self.equal_threshold:
             return 0.5

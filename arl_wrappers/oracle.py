@@ -17,6 +17,7 @@ Example:
 
 from __future__ import annotations
 
+import math
 from abc import ABCMeta, abstractmethod
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
@@ -364,6 +365,17 @@ def _check_reward(value: Any) -> float:
     return float(arr.reshape(()))
 
 
+def _finite_return(value: float, episode: Episode) -> float:
+    """A return summed from finite per-step rewards, refused (naming ``step rewards``)
+    when the sum overflows the float range."""
+    if not math.isfinite(value):
+        raise ValueRangeError(
+            f"step rewards: the per-step rewards of episode {episode.episode_id!r} are finite "
+            f"but their (weighted) sum is {value}: it overflows the float range"
+        )
+    return value
+
+
 def _step_rewards(
     episode: Episode, step_reward_fn: Callable[[Episode], Any] | None, owner: str
 ) -> np.ndarray:
@@ -614,7 +626,7 @@ class MyopicRater(SimulatedRater):
         value = float(w @ rewards)
         if self.normalize:
             value *= rewards.shape[0] / float(w.sum())
-        return value
+        return _finite_return(value, episode)
 
 
 class SkippingRater(SimulatedRater):
@@ -765,7 +777,20 @@ class BiasedRater(SimulatedRater):
         self.offset = check_finite_scalar(offset, "offset")
 
     def perceive(self, episode: Episode) -> float:
-        return self.scale * super().perceive(episode) + self.offset
+        value = super().perceive(episode)
+        biased = self.scale * value + self.offset
+        if not math.isfinite(biased):
+            raise ValueRangeError(
+                f"scale: {self.scale} * {value} + offset {self.offset} overflows the float range"
+            )
+        return biased
+
+
+def _answer_names(member: Any) -> list[str]:
+    """The rater names ``member``'s answers are labelled with (a panel: its members')."""
+    if isinstance(member, RaterPanel):
+        return [name for r in member.raters for name in _answer_names(r)]
+    return [rater_name(member)]
 
 
 def _refuse_self_storing(members: Sequence[Any]) -> None:
@@ -819,7 +844,8 @@ class RaterPanel(Oracle, ComparisonOracle):
         members = list(raters) if not isinstance(raters, str | bytes) else []
         if len(members) < 1:
             raise ConfigurationError("raters: expected a non-empty list of raters")
-        names = [rater_name(r) for r in members]
+        # a nested panel's answers carry its members' names: those must be distinct too
+        names = [name for r in members for name in _answer_names(r)]
         if len(set(names)) != len(names):
             raise ConfigurationError(f"raters: expected distinct names, got {names}")
         for r in members:

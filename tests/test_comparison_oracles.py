@@ -275,11 +275,15 @@ def test_skip_threshold_is_exact() -> None:
     teacher = PreferenceTeacher(first, skip_threshold=1.0, seed=0)
     assert teacher.compare(ep(0.999), ep(0.5)) is None
     assert teacher.compare(ep(-5.0), ep(0.999)) is None
-    assert teacher.compare(ep(1.0), ep(0.5)) == 1.0  # 1.0 is not below the threshold
+    # as B-Pref, a pair is kept only when its larger return exceeds the threshold
+    assert teacher.compare(ep(1.0), ep(0.5)) is None
+    assert teacher.compare(ep(1.0), ep(1.0)) is None
+    assert teacher.compare(ep(1.0000001), ep(0.5)) == 1.0
     assert teacher.compare(ep(0.5), ep(2.0)) == 0.0
     preset = bpref_teacher("skip", first, skip_threshold=-1.0)
     assert preset.compare(ep(-1.5), ep(-1.25)) is None
-    assert preset.compare(ep(-1.5), ep(-1.0)) == 0.0
+    assert preset.compare(ep(-1.5), ep(-1.0)) is None
+    assert preset.compare(ep(-1.5), ep(-0.5)) == 0.0
 
 
 def test_equal_threshold_is_exact_and_never_flipped() -> None:
@@ -429,3 +433,40 @@ def test_per_step_reward_errors() -> None:
         PreferenceTeacher().compare(traj([]), traj([1.0]))
     with pytest.raises(ValueRangeError, match="^step rewards:"):
         PreferenceTeacher().compare(traj([1.0, math.nan]), traj([1.0]))
+
+
+# --------------------------------------------------------- audit AH (session 20)
+@pytest.mark.parametrize("gamma", [1.0, 0.9])
+def test_finite_step_rewards_whose_return_overflows_are_refused(gamma: float) -> None:
+    # the sum was inf: P(a > b) nan, and the answer always 0.0 whichever order
+    teacher = PreferenceTeacher(beta=1.0, gamma=gamma, seed=0)
+    big, other = traj([1e308, 1e308], "big"), traj([1e308, 9e307], "other")
+    for a, b in ((big, other), (other, big)):
+        with pytest.raises(ValueRangeError, match=r"^step rewards: .* overflows"):
+            teacher.compare(a, b)
+    with pytest.raises(ValueRangeError, match=r"^step rewards: .* overflows"):
+        MyopicRater(gamma=gamma).rate(big)
+    with pytest.raises(ValueRangeError, match=r"^scale: .* overflows"):
+        BiasedRater(first, scale=1e300).rate(ep(1e10))
+    assert teacher.compare(traj([1.0, 2.0], "a"), traj([0.5], "b")) in (0.0, 1.0)
+
+
+def test_a_nested_panel_may_not_repeat_a_name() -> None:
+    from arl_wrappers.oracle import RaterPanel
+
+    inner = RaterPanel([NoisyOracle(first, 1.0, name="alice"), NoisyOracle(first, 1.0, name="bob")])
+    with pytest.raises(ConfigurationError, match=r"^raters: expected distinct names"):
+        RaterPanel([inner, NoisyOracle(first, 50.0, name="alice")])
+    RaterPanel([inner, NoisyOracle(first, 50.0, name="carol")])  # distinct: accepted
+
+
+@pytest.mark.parametrize("bits", ["Philox", "SFC64", "PCG64", "MT19937"])
+def test_an_oracles_generator_state_round_trips_for_every_bit_generator(bits: str) -> None:
+    # a uint64 word >= 2**63 came back as a float64 and the state was refused
+    rng = np.random.Generator(getattr(np.random, bits)(12345))
+    rater = NoisyOracle(first, 20.0, seed=rng)
+    rater.rate(ep(0.0))
+    state = rater.resume_state()
+    twin = NoisyOracle(first, 20.0, seed=np.random.Generator(getattr(np.random, bits)(7)))
+    twin.load_resume_state(state)
+    assert [twin.rate(ep(0.0)) for _ in range(5)] == [rater.rate(ep(0.0)) for _ in range(5)]

@@ -228,3 +228,37 @@ def test_literal_pi_variants_exclude_rated_nominees() -> None:
         assert pis and all(
             not m.sparse and dict(m.params) == {"threshold": 1.1, **PI_PAPER} for m in pis
         )
+
+
+def test_the_rating_incumbent_takes_out_each_raters_offset_and_scale():
+    # the best raw rating of a rater with an offset of +3 was f(o*): PI scored ~0 everywhere
+    from arl_wrappers.acquisition import EI, PI
+    from arl_wrappers.reward_model import GPRewardModel
+
+    rng = np.random.default_rng(4)
+    xa, xb = rng.uniform(-2, 2, size=(2, 8, 1))
+    ya = np.sin(2 * xa[:, 0]) + 0.05 * rng.normal(size=8)
+    yb = 2.0 * np.sin(2 * xb[:, 0]) + 3.0 + 0.05 * rng.normal(size=8)
+    model = GPRewardModel(1, seed=0)
+    model.add(xa, ya, raters="A")
+    model.add(xb, yb, raters="B")
+    model.fit()
+    p = model.rater_parameters()["B"]
+    m = model.prior_mean  # the likelihood: y − m = s_r (f − m) + o_r (rating units)
+    ref = np.concatenate([ya, m + (yb - m - p["offset"]) / p["scale"]])
+    np.testing.assert_allclose(model.reference_ratings().numpy(), ref, rtol=1e-9, atol=1e-9)
+    assert abs(p["scale"] - 2.0) < 0.5
+    candidates = np.linspace(-2, 2, 9)[:, None]
+    mu, sd = model.predict(candidates)
+    best = float(ref.max())
+    xi = 0.01 * model.rating_scale
+    from scipy import stats
+
+    expected = stats.norm.cdf((mu.numpy() - best - xi) / np.maximum(sd.numpy(), 1e-12))
+    got = PI(xi=0.01, incumbent="rating").score(model, candidates).numpy()
+    np.testing.assert_allclose(got, expected, rtol=1e-6, atol=1e-9)
+    assert got.max() > 0.5  # before: about 1e-55 at best
+    assert EI(incumbent="rating").score(model, candidates).numpy().max() > 0.01
+    one = GPRewardModel(1, seed=0)
+    one.add(xa, ya)
+    assert torch.equal(one.reference_ratings(), one.train_ratings)  # one rater: the ratings
