@@ -132,7 +132,7 @@ def _same_file(a: Path, b: Path) -> bool:
 def _check_csv_out(out: str, store: Path) -> None:
     """``ratings export --out``: a file path in an existing folder, not the store."""
     path = Path(out)
-    if path.is_dir() or out.endswith(("/", os.sep)):
+    if path.is_dir() or os.path.basename(out) in ("", ".", ".."):  # "dir/", "dir/."
         raise ConfigurationError(f"--out: {out!r} is a folder, expected a CSV file path")
     if path.parent.exists() and not path.parent.is_dir():
         raise ConfigurationError(f"--out: {str(path.parent)!r} is a file, not a folder")
@@ -278,9 +278,9 @@ def _as_flags(fields: Collection[str]) -> Iterator[None]:
         yield
     except ARLError as exc:
         field, sep, rest = str(exc).partition(":")
-        if not (sep and field in fields):
-            raise
-        raise type(exc)(f"--{field.replace('_', '-')}:{rest}") from exc
+        if sep and field in fields:  # the same exception: its class and notes are kept
+            exc.args = (f"--{field.replace('_', '-')}:{rest}", *exc.args[1:])
+        raise
 
 
 def _given(value: Any) -> bool:

@@ -406,6 +406,7 @@ class ActiveRewardCallback(BaseCallback):
         # stored since then would keep the env's reward until the next learn(), so they
         # get μ now (no update: the learner's iteration waits for the next rollout end)
         if not self._on_policy:
+            self._match_buffer(self.model.replay_buffer)  # the step never stored: out
             self._relabel_replay(update=False)
 
     # ------------------------------------------------------------- on-policy

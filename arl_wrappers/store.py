@@ -214,6 +214,7 @@ class RatingStore(ComparisonsMixin):
         self._conn: sqlite3.Connection | None = None
         #: the additive tables the file has (fewer: a read-only older file)
         self._tables: frozenset[str] = frozenset()
+        self._read_only_file = False  # set on open: the file refused the switch to WAL
         if isinstance(self.path, Path):  # SQLite would say "unable to open database file"
             check_folder(self.path, "path", writable=False)
         try:
@@ -264,6 +265,8 @@ class RatingStore(ComparisonsMixin):
                 "arl_wrappers to read it"
             )
         mode = _set_wal(conn)
+        #: the file refused the switch to WAL: it, or its folder, cannot be written
+        self._read_only_file = mode is None
         if not self._in_memory and mode is not None and mode.lower() != "wal":
             warnings.warn(
                 f"path: WAL journal mode is not available for {where} (got {mode!r}); "
@@ -532,6 +535,11 @@ class RatingStore(ComparisonsMixin):
         """
         with self._lock:
             conn = self._connection()
+            if self._read_only_file:  # a write here would need a journal file it cannot make
+                raise StoreError(
+                    f"path: the rating store {str(self.path)!r} cannot be written: it refused "
+                    "the switch to WAL (the file or its folder is read-only)"
+                )
             try:
                 conn.execute("BEGIN IMMEDIATE")
                 try:

@@ -611,3 +611,30 @@ def test_sac_stopped_early_gets_mu_in_the_rows_stored_since_the_last_rollout_end
     expected = learner.step_reward(psi)
     assert np.std(expected[20:]) > 0.1
     np.testing.assert_allclose(buf.rewards[:29, 0], expected, rtol=1e-5, atol=1e-5)
+
+
+def test_sac_stopped_early_with_a_wrapped_buffer_keeps_its_oldest_row():
+    # the step that stopped learn() is never stored: its row (buffer.pos) holds the
+    # oldest valid transition once the buffer wrapped, and must keep that one's reward
+    from stable_baselines3.common.callbacks import CallbackList, StopTrainingOnMaxEpisodes
+
+    venv = step_venv("Pendulum-v1", 1, 10)
+    learner = step_learner(fitted_pendulum_model(OffsetStepModel, n_restarts=1, max_iter=50))
+    callback = ActiveRewardCallback(learner, refit_every=1000)
+    model = SAC(
+        "MlpPolicy",
+        venv,
+        buffer_size=25,
+        learning_starts=5,
+        train_freq=20,
+        batch_size=8,
+        seed=0,
+        policy_kwargs=small(),
+    )
+    model.learn(1000, callback=CallbackList([callback, StopTrainingOnMaxEpisodes(3)]))
+    buf = model.replay_buffer
+    assert buf.full and int(buf.pos) == 29 % 25  # 29 transitions stored in 25 rows
+    psi = np.concatenate([buf.observations[:, 0], 2.0 * buf.actions[:, 0]], axis=1)
+    expected = learner.step_reward(psi)
+    expected[[9, 19]] += OffsetStepModel.OFFSET  # the two stored episode ends (steps 10, 20)
+    np.testing.assert_allclose(buf.rewards[:, 0], expected, rtol=1e-5, atol=1e-5)

@@ -735,10 +735,11 @@ def test_an_empty_store_file_is_refused_and_left_empty(tmp_path: Path, command: 
 def test_ratings_export_to_a_path_ending_in_a_slash_is_refused(tmp_path: Path) -> None:
     db = tmp_path / "r.db"
     _store(db, {"a": 1})
-    out = str(tmp_path / "newdir") + "/"
-    code, _, err = _call(["ratings", "export", "--store", str(db), "--out", out])
-    assert code == 2 and "--out: " in err and "is a folder, expected a CSV file path" in err
-    assert not (tmp_path / "newdir").exists()
+    for suffix in ("/", "/.", "/./"):
+        out = str(tmp_path / "newdir") + suffix
+        code, _, err = _call(["ratings", "export", "--store", str(db), "--out", out])
+        assert code == 2 and "--out: " in err and "is a folder, expected a CSV file path" in err
+        assert not (tmp_path / "newdir").exists()
 
 
 def test_reproduce_names_the_out_flag_for_the_runners_folder_errors(tmp_path: Path) -> None:
@@ -768,3 +769,30 @@ def test_ui_and_web_demo_name_the_flag_of_a_busy_port_or_unknown_host(tmp_path: 
         code, _, err = _call([*command, "--host", "nosuch.invalid", "--allow-remote"])
         assert code == 2 and err.startswith("arl: error: --host: cannot listen on"), err
     assert not out.exists()
+
+
+def test_a_renamed_error_keeps_its_notes(tmp_path: Path) -> None:
+    # naming --out re-raised a new error and lost the note on where finished runs are kept
+    def run_method(exp: Any, method: Any, seed: int, quick: bool, out: str) -> Any:
+        slug = runner.method_slug(method.label)
+        path = Path(out) / exp.name / "runs" / f"{slug}_seed{seed}.csv"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text("method,seed\n")
+        record = {"method": method.label, "seed": seed, "iteration": 0, "episodes": 12}
+        record |= {"true_reward": 1.0, "total_queries": 0}
+        return runner.RunResult(method.label, seed, [record], 0.0)
+
+    def failing_replace(new: Any, folder: Any, scratch: Any) -> None:
+        raise StoreError(f"out: cannot move the new results to {str(folder)!r}: simulated")
+
+    with (
+        mock.patch.object(runner, "run_method", run_method),
+        mock.patch.object(runner, "_replace_folder", failing_replace),
+        mock.patch.object(runner, "plot_experiment", lambda exp, res, path: str(path)),
+    ):
+        code, _, err = _call(
+            ["reproduce", "fig6_sparse", "--quick", "--workers", "1", "--no-progress"]
+            + ["--out", str(tmp_path)]
+        )
+    assert code == 2 and err.startswith("arl: error: --out: cannot move the new results"), err
+    assert "arl: note: the 2 runs that finished are kept in" in err, err

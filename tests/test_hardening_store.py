@@ -269,6 +269,41 @@ def test_a_store_in_a_read_only_folder_names_the_folder(tmp_path: Path) -> None:
     assert sorted(p.name for p in folder.iterdir()) == ["s.db"]
 
 
+@pytest.mark.skipif(
+    not (hasattr(os, "geteuid") and os.geteuid() == 0 and shutil.which("setpriv")),
+    reason="needs root and setpriv to make file modes apply",
+)
+def test_a_rollback_journal_store_in_a_read_only_folder_reads_but_is_not_writable(
+    tmp_path: Path,
+) -> None:
+    # it opened and passed check_writable (that write needs no journal file), and the
+    # first add then failed: a learner would have asked a person and lost the answer
+    folder = tmp_path / "ro"
+    folder.mkdir()
+    _store_with_one_row(tmp_path / "s.db")
+    _snapshot(tmp_path / "s.db", folder / "snap.db")
+    folder.chmod(0o555)
+    try:
+        code = (
+            "from arl_wrappers.store import RatingStore\n"
+            "from arl_wrappers.errors import StoreError\n"
+            f"store = RatingStore({str(folder / 'snap.db')!r}, run_id='r')\n"
+            "print(len(store))\n"
+            "try:\n"
+            "    store.check_writable()\n"
+            "except StoreError as exc:\n"
+            "    print(exc)\n"
+        )
+        nocap = ["setpriv", "--bounding-set=-dac_override,-dac_read_search,-fowner"]
+        out = subprocess.run(
+            [*nocap, sys.executable, "-c", code], capture_output=True, text=True, check=True
+        ).stdout.splitlines()
+    finally:
+        folder.chmod(0o755)
+    assert out[0] == "1"
+    assert re.match(r"^path: the rating store .*snap\.db' cannot be written: .*read-only", out[1])
+
+
 # ------------------------------------------------------------------ export_csv
 def test_export_csv_refuses_an_unknown_run_and_lists_the_runs(tmp_path: Path) -> None:
     path = tmp_path / "s.db"
