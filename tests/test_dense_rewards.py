@@ -585,19 +585,23 @@ def test_sac_dense_replay_relabelled_under_the_final_model(model_cls):
     assert np.all(buf.rewards[filled:] == 0.0)
 
 
-def test_sac_stopped_early_gets_mu_in_the_rows_stored_since_the_last_rollout_end():
+@pytest.mark.parametrize("buffer_size", [200, 25], ids=["unwrapped", "wrapped"])
+def test_sac_stopped_early_gets_mu_in_the_rows_stored_since_the_last_rollout_end(
+    buffer_size: int,
+) -> None:
     # a callback that stops learn() skips the rollout's end: rows 20..28 kept the env's
-    # reward until the next learn() (seen when the buffer is saved or the run ends there;
-    # SB3 does not store the transition of the step that stopped it)
+    # reward until the next learn() (seen when the buffer is saved or the run ends
+    # there). SB3 does not store the transition of the step that stopped it: its row
+    # (buffer.pos) holds, once the buffer wrapped, the oldest transition, left as it is
     from stable_baselines3.common.callbacks import CallbackList, StopTrainingOnMaxEpisodes
 
     venv = step_venv("Pendulum-v1", 1, 10)
-    learner = step_learner(fitted_pendulum_model(n_restarts=1, max_iter=50))
+    learner = step_learner(fitted_pendulum_model(OffsetStepModel, n_restarts=1, max_iter=50))
     callback = ActiveRewardCallback(learner, refit_every=1000)  # no update in this run
     model = SAC(
         "MlpPolicy",
         venv,
-        buffer_size=200,
+        buffer_size=buffer_size,
         learning_starts=5,
         train_freq=20,  # rollout ends at step 20; the third episode ends at step 30
         batch_size=8,
@@ -606,35 +610,10 @@ def test_sac_stopped_early_gets_mu_in_the_rows_stored_since_the_last_rollout_end
     )
     model.learn(1000, callback=CallbackList([callback, StopTrainingOnMaxEpisodes(3)]))
     buf = model.replay_buffer
-    assert buf.pos == 29 and learner.total_queries == 0
-    psi = np.concatenate([buf.observations[:29, 0], 2.0 * buf.actions[:29, 0]], axis=1)
-    expected = learner.step_reward(psi)
-    assert np.std(expected[20:]) > 0.1
-    np.testing.assert_allclose(buf.rewards[:29, 0], expected, rtol=1e-5, atol=1e-5)
-
-
-def test_sac_stopped_early_with_a_wrapped_buffer_keeps_its_oldest_row():
-    # the step that stopped learn() is never stored: its row (buffer.pos) holds the
-    # oldest valid transition once the buffer wrapped, and must keep that one's reward
-    from stable_baselines3.common.callbacks import CallbackList, StopTrainingOnMaxEpisodes
-
-    venv = step_venv("Pendulum-v1", 1, 10)
-    learner = step_learner(fitted_pendulum_model(OffsetStepModel, n_restarts=1, max_iter=50))
-    callback = ActiveRewardCallback(learner, refit_every=1000)
-    model = SAC(
-        "MlpPolicy",
-        venv,
-        buffer_size=25,
-        learning_starts=5,
-        train_freq=20,
-        batch_size=8,
-        seed=0,
-        policy_kwargs=small(),
-    )
-    model.learn(1000, callback=CallbackList([callback, StopTrainingOnMaxEpisodes(3)]))
-    buf = model.replay_buffer
-    assert buf.full and int(buf.pos) == 29 % 25  # 29 transitions stored in 25 rows
-    psi = np.concatenate([buf.observations[:, 0], 2.0 * buf.actions[:, 0]], axis=1)
+    rows = min(29, buffer_size)  # 29 transitions stored
+    assert int(buf.pos) == 29 % buffer_size and learner.total_queries == 0
+    psi = np.concatenate([buf.observations[:rows, 0], 2.0 * buf.actions[:rows, 0]], axis=1)
     expected = learner.step_reward(psi)
     expected[[9, 19]] += OffsetStepModel.OFFSET  # the two stored episode ends (steps 10, 20)
-    np.testing.assert_allclose(buf.rewards[:, 0], expected, rtol=1e-5, atol=1e-5)
+    assert np.std(expected[20:]) > 0.1
+    np.testing.assert_allclose(buf.rewards[:rows, 0], expected, rtol=1e-5, atol=1e-5)
