@@ -80,7 +80,10 @@ class FormerDenseCallback(ActiveRewardCallback):
     """The dense off-policy relabel as it was: every call filters the stored ends and
     looks each of them up among the rows written (work linear in the ends held)."""
 
-    def _relabel_replay_dense(self) -> None:
+    def _on_training_end(self) -> None:  # the former callback had no training-end write
+        pass
+
+    def _relabel_replay_dense(self, update: bool = True) -> None:
         buffer = self.model.replay_buffer
         new, self._new = self._new, []
         self._iteration.extend(new)
