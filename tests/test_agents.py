@@ -570,3 +570,81 @@ def test_a_diagonal_policy_made_contextual_is_announced():
 def test_gaussian_policy_diagonal_must_be_a_bool(flag):
     with pytest.raises(ConfigurationError, match="^diagonal: expected True or False"):
         GaussianPolicy(np.zeros(2), np.eye(2), diagonal=flag)
+
+
+def test_contextual_true_makes_the_default_policy_linear_as_contextual_none_does():
+    """contextual=True once fitted C-REPS weights to a context-free GaussianPolicy
+    (predict ignored s); it now runs the same C-REPS as contextual=None on that env."""
+    A, a = np.array([[1.0, 0.0], [0.0, -1.0]]), np.array([0.5, 0.2])
+    runs = {}
+    for mode in (True, None):
+        agent = REPS(ContextualBandit(A, a), epsilon=0.5, n_samples=30, seed=3, contextual=mode)
+        agent.learn(30 * 6)
+        assert isinstance(agent.policy, LinearGaussianPolicy)
+        runs[mode] = agent
+    np.testing.assert_array_equal(runs[True].policy.A, runs[None].policy.A)
+    np.testing.assert_array_equal(runs[True].policy.a, runs[None].policy.a)
+    np.testing.assert_array_equal(runs[True].policy.cov, runs[None].policy.cov)
+    s = np.array([0.7, -0.4])
+    assert np.linalg.norm(runs[True].policy.A) > 0.1  # the context moves the action
+    np.testing.assert_array_equal(runs[True].predict(s), runs[None].predict(s))
+
+
+class _WideContextBandit(ContextualBandit):
+    """ContextualBandit with a 5-D context (quadratic value features: 20 columns)."""
+
+    def __init__(self):
+        super().__init__(np.eye(2, 5), np.zeros(2))
+
+
+def test_creps_value_features_of_rank_n_minus_one_are_refused():
+    """20 quadratic features of 20 contexts leave only the uniform weights (KL 0 every
+    iteration, nothing learned): refused naming value_features; 40 samples learn."""
+    agent = REPS(_WideContextBandit(), epsilon=0.5, n_samples=20, seed=0)
+    with pytest.raises(ConfigurationError, match=r"value_features: .*rank 19.*n_samples > 20"):
+        agent.learn(20)
+    agent = REPS(_WideContextBandit(), epsilon=0.5, n_samples=40, seed=0)
+    agent.learn(40 * 2)
+    assert [round(h["sample_kl"], 6) for h in agent.history] == [0.5, 0.5]
+
+
+class _BadContextBandit(ContextualBandit):
+    """Reset observations NaN (``kind="nan"``) or growing by one value each episode."""
+
+    def __init__(self, kind):
+        super().__init__(np.eye(2), np.zeros(2))
+        self.kind, self.n = kind, 0
+
+    def reset(self, *, seed=None, options=None):
+        s, info = super().reset(seed=seed)
+        self.n += 1
+        return (np.full_like(s, np.nan) if self.kind == "nan" else np.zeros(self.n)), info
+
+
+@pytest.mark.parametrize("agent_cls", ["REPS", "HiREPS"])
+def test_bad_reset_observations_are_refused_naming_the_episode(agent_cls):
+    """A NaN context was blamed on varying contexts (HiREPS) or switched REPS to
+    contextual for good before it was refused; ragged ones raised a bare numpy error."""
+    cls = REPS if agent_cls == "REPS" else HiREPS
+    agent = cls(_BadContextBandit("nan"), epsilon=0.5, n_samples=10, seed=0)
+    with pytest.raises(ValueRangeError, match=r"env: reset\(\) observation of episode 0 is not"):
+        agent.learn(10)
+    if agent_cls == "REPS":
+        assert agent.contextual is None and isinstance(agent.policy, GaussianPolicy)
+    agent = cls(_BadContextBandit("ragged"), epsilon=0.5, n_samples=10, seed=0)
+    with pytest.raises(ShapeError, match=r"episode 1 has 2 values, the first episode's had 1"):
+        agent.learn(10)
+
+
+def test_creps_weights_with_a_bound_beyond_log_n_are_the_log_n_solution():
+    """KL(w||u) <= log N always, so eps = 1e20 is the constraint of eps = 5 (N = 50);
+    the solver once returned weights on one sample off the feature constraint (0.72)."""
+    rng = np.random.default_rng(0)
+    S = rng.uniform(-1, 1, (50, 2))
+    r = rng.normal(size=50) - S[:, 0]
+    F = quadratic_features(S)
+    ref = creps_weights(r, F, 5.0).numpy()
+    for eps in (1e15, 1e20):
+        w = creps_weights(r, F, eps).numpy()
+        np.testing.assert_allclose(w, ref, atol=1e-9)
+        np.testing.assert_allclose(w @ F, F.mean(axis=0), atol=1e-8)

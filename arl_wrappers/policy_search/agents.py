@@ -29,6 +29,7 @@ from arl_wrappers._validation import (
     check_probability,
 )
 from arl_wrappers.errors import ConfigurationError, ShapeError, ValueRangeError
+from arl_wrappers.policy_search.creps import _whiten_features
 from arl_wrappers.policy_search.episodic_agent import (
     _M_STEPS,
     _MAX_MIN_STD,
@@ -278,34 +279,51 @@ class REPS(_EpisodicAgent):
         return F
 
     def _decide(self, batch: _Batch) -> None:
-        """First iteration with ``contextual=None``: decide from the sampled contexts."""
-        if self.contextual is not None:
-            return
+        """First iteration: with ``contextual=None`` decide from the sampled contexts;
+        a contextual agent's ``GaussianPolicy`` becomes a ``LinearGaussianPolicy``."""
         S = batch.contexts
-        assert S is not None
-        varies = S.shape[1] > 0 and not np.all(S[0:1] == S)
-        self.contextual = bool(varies)
-        if varies:
-            pol = self.policy
-            assert isinstance(pol, GaussianPolicy)
+        why = "the agent is contextual"
+        if self.contextual is None:
+            assert S is not None
+            self.contextual = bool(S.shape[1] > 0 and not np.all(S[0:1] == S))
+            why = "the contexts vary"
+            if not self.contextual:
+                batch.contexts = None
+        pol = self.policy
+        if self.contextual and isinstance(pol, GaussianPolicy):
+            assert S is not None
             if pol.diagonal:
                 warnings.warn(
-                    "policy: the contexts vary, so the diagonal GaussianPolicy becomes a "
-                    "LinearGaussianPolicy, whose covariance is full (pass contextual=False "
-                    "to keep the context-free diagonal policy)",
+                    f"policy: {why}, so the diagonal GaussianPolicy becomes a "
+                    "LinearGaussianPolicy, whose covariance is full (pass "
+                    "contextual=False to keep the context-free diagonal policy)",
                     UserWarning,
                     stacklevel=4,
                 )
             self.policy = LinearGaussianPolicy(pol.mean, np.zeros((pol.dim, S.shape[1])), pol.cov)
-        else:
-            batch.contexts = None
 
     def _make_update(self, batch: _Batch) -> REPSUpdate:
         self._decide(batch)
         if self.contextual:
             assert batch.contexts is not None
-            return REPSUpdate(self.epsilon, self.n_samples, self._features(batch.contexts))
+            F = self._features(batch.contexts)
+            self._check_feature_rank(F)
+            return REPSUpdate(self.epsilon, self.n_samples, F)
         return REPSUpdate(self.epsilon, self.n_samples)
+
+    def _check_feature_rank(self, F: np.ndarray) -> None:
+        """Refuse value features (N, k) whose centred rank is N - 1: C-REPS's
+        constraint sum_i w_i phi(s_i) = mean phi then leaves only the uniform weights,
+        and the agent would learn nothing."""
+        N = F.shape[0]
+        rank = _whiten_features(torch.as_tensor(F, dtype=torch.float64))[0].shape[1]
+        if rank >= N - 1:
+            name = self.value_features if isinstance(self.value_features, str) else "callable"
+            raise ConfigurationError(
+                f"value_features: the {name!s} features of the {N} contexts have rank {rank} "
+                f"after centring, so C-REPS's feature constraint leaves only uniform weights "
+                f"and nothing would be learned; use n_samples > {rank + 1} or fewer features"
+            )
 
     def _apply_update(
         self, update: REPSUpdate, rewards: np.ndarray, batch: _Batch

@@ -175,6 +175,9 @@ def _solve_creps(
     B, N = r.shape
     k = Fw.shape[1]
     log_n = math.log(N)
+    # KL(w || uniform) <= log N for every w: a larger bound is the same constraint, and
+    # keeping eps at most log N keeps the dual's eta * eps term in range
+    eps = min(eps, log_n)
     dev, dt = r.device, r.dtype
     FF = (Fw[:, :, None] * Fw[:, None, :]).reshape(N, k * k)
     # Start from the non-contextual solution (xi = 0), but keep eta off the bound so the

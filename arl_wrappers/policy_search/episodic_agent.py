@@ -132,6 +132,18 @@ def _batch_rollout_fn(env: Any) -> Callable[[Any], Any] | None:
     return fn if callable(fn) else None
 
 
+def _check_context(s: np.ndarray, first: np.ndarray | None, i: int) -> None:
+    """Refuse a reset observation (the context, flattened (k,)) of episode ``i`` that is
+    not finite or not the size of the first one's (``first``), before the agent uses it."""
+    if first is not None and s.shape != first.shape:
+        raise ShapeError(
+            f"env: reset() observation of episode {i} has {s.size} values, the first "
+            f"episode's had {first.size}"
+        )
+    if not np.all(np.isfinite(s)):
+        raise ValueRangeError(f"env: reset() observation of episode {i} is not finite")
+
+
 def _check_learner(learner: Any) -> Any:
     if learner is None:
         return None
@@ -390,6 +402,8 @@ class _EpisodicAgent:
         for i in range(N):
             obs, _ = self.env.reset(seed=seeds[i])
             s = np.asarray(obs, dtype=np.float64).reshape(-1)
+            if mode is not False:
+                _check_context(s, contexts_l[0] if contexts_l else None, i)
             ctx = s[None, :] if mode else None
             omega = omegas[i] if mode is False else self._sample(1, ctx)[0]
             r, info = self._step(omega)
