@@ -18,6 +18,10 @@ __all__ = ["Scaling"]
 
 #: Ratings count as all equal when max − min <= _EQUAL_RTOL · max(1, max |rating|).
 _EQUAL_RTOL = 1e-12
+#: the internal lengthscales and outputscale a set or loaded model keeps (just inside
+#: the kernel constraints' bounds, whose inverse transforms are infinite at the bound)
+_LENGTHSCALE_BOUNDS = (1.0001e-3, 0.9999e3)
+_OUTPUTSCALE_BOUNDS = (1.0001e-6, 1e6)
 
 
 def _check_variance(value: Any, name: str) -> float:
@@ -127,12 +131,30 @@ class Scaling:
             if not self.ard:  # one lengthscale: the geometric mean of those given
                 ls = ls.reshape(-1)
                 ls = ls[:1] if bool((ls == ls[0]).all()) else ls.log().mean().exp()
-            lo, hi = 1.0001e-3, 0.9999e3
-            kern.base_kernel.lengthscale = ls.clamp(lo, hi).reshape(1, -1)
-            kern.outputscale = torch.as_tensor(outputscale, dtype=self.dtype).clamp(1.0001e-6, 1e6)
+            kern.base_kernel.lengthscale = ls.clamp(*_LENGTHSCALE_BOUNDS).reshape(1, -1)
+            kern.outputscale = torch.as_tensor(outputscale, dtype=self.dtype).clamp(
+                *_OUTPUTSCALE_BOUNDS
+            )
             floor = self.noise_floor * 1.0001
             self._likelihood.noise = torch.as_tensor(max(float(noise), floor), dtype=self.dtype)
         self._sync_reference_noise()  # type: ignore[attr-defined]
+        self._cache = None
+
+    def _clamp_kernel(self) -> None:
+        """Bring a lengthscale or outputscale an optimiser left outside the bounds
+        :meth:`_set_internal` keeps back to them (values within are left untouched: a
+        re-assignment could move them by an ulp), so that a save, load or copy of the
+        model gives back the same hyper-parameters."""
+        kern = self._gp.covar_module
+        with torch.no_grad():
+            ls = kern.base_kernel.lengthscale
+            lo, hi = _LENGTHSCALE_BOUNDS
+            if bool(((ls < lo) | (ls > hi)).any()):
+                kern.base_kernel.lengthscale = ls.clamp(lo, hi)
+            os_ = kern.outputscale
+            lo, hi = _OUTPUTSCALE_BOUNDS
+            if bool(((os_ < lo) | (os_ > hi)).any()):
+                kern.outputscale = os_.clamp(lo, hi)
         self._cache = None
 
     def _internal(self) -> tuple[torch.Tensor, float, float]:

@@ -706,3 +706,36 @@ def test_a_state_without_raters_loads_as_the_default_raters():
     torch.testing.assert_close(mean, ref_mean, rtol=0, atol=1e-12)
     torch.testing.assert_close(std, ref_std, rtol=0, atol=1e-12)
     assert model.raters == [""]
+
+
+def test_a_several_rater_fit_reloads_and_conditions_to_the_same_model(tmp_path):
+    """The general (several raters) fit once left unused lengthscales at ~999.98 while
+    every load or copy clamps them to 999.9: a reloaded model predicted 1.4e-5 apart
+    and condition() changed the hyper-parameters it keeps fixed. Both paths now match."""
+    from arl_wrappers import StepRewardModel
+
+    rng = np.random.default_rng(3)
+    x = rng.normal(size=(120, 3))
+    y = 100.0 * np.sin(x[:, 0]) + 5.0 * rng.normal(size=120)  # dims 1, 2 unused
+    xs = rng.normal(size=(64, 3))
+    model = GPRewardModel(3)
+    model.add(x[:60], y[:60], raters="a")
+    model.add(x[60:], 2.0 * y[60:] + 5.0, raters="b")
+    model.fit()
+    assert float(model._internal()[0].max()) <= 0.9999e3
+    model.save(tmp_path / "m.pt")
+    back = GPRewardModel.load(tmp_path / "m.pt")
+    for a, b in zip(model.predict(xs), back.predict(xs), strict=True):
+        assert torch.equal(a, b)
+    fantasy = model.condition(np.full((1, 3), 50.0), [0.0])
+    assert torch.equal(fantasy.lengthscale, model.lengthscale)
+
+    eps = [rng.normal(size=(4, 3)) for _ in range(40)]
+    r = np.array([10.0 * e[:, 0].sum() for e in eps]) + rng.normal(size=40)
+    step = StepRewardModel(3, method="exact", n_restarts=1)
+    step.add(eps[:20], r[:20], raters="a")
+    step.add(eps[20:], 2.0 * r[20:] + 3.0, raters="b")
+    step.fit()
+    step.save(tmp_path / "s.pt")
+    q = [rng.normal(size=(4, 3)) for _ in range(10)]
+    assert torch.equal(step.predict(q)[0], StepRewardModel.load(tmp_path / "s.pt").predict(q)[0])
