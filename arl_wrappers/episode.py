@@ -64,6 +64,10 @@ class Replay:
             when its time limit is not the registered one), or None when they are not
             known (a handle made by hand or by an older version). The default replay
             factory makes the env with them.
+        env_wrappers: the Gymnasium wrappers between ``gym.make``'s env and the
+            recorder (``env.spec.additional_wrappers``: ``WrapperSpec`` s, e.g. a
+            ``RescaleAction``), which the default replay factory applies again; None
+            when there are none, or when one cannot be made again from its spec.
     """
 
     seed: int | None = None
@@ -72,6 +76,7 @@ class Replay:
     env_id: str | None = None
     reset_options: dict[str, Any] | None = None
     env_kwargs: dict[str, Any] | None = None
+    env_wrappers: tuple[Any, ...] | None = None
 
 
 def as_steps(steps: Any, name: str) -> np.ndarray:

@@ -167,7 +167,8 @@ class ActiveRewardCallback(BaseCallback):
             sub-envs that are ``ActiveRewardWrapper(auto_update=True)``, a VecEnv
             wrapped in ``ActiveRewardVecEnvWrapper(auto_update=True)``, an off-policy
             replay buffer already holding transitions this callback did not record (pass
-            the same callback to every ``learn`` of a model).
+            the same callback to every ``learn`` of a model), another replay buffer than
+            the one this callback relabels (a new model, or one loaded: a new callback).
 
     Attributes:
         n_episodes: episodes seen so far.
@@ -278,12 +279,19 @@ class ActiveRewardCallback(BaseCallback):
         """
         if self._buffer is buffer:  # the same callback again (learn() continued)
             return
-        if self._buffer is not None or buffer.full or int(buffer.pos) > 0:
+        if self._buffer is not None:
+            raise ConfigurationError(
+                "model: this ActiveRewardCallback already relabels another replay buffer "
+                "(another model's, or one replaced by model.load or load_replay_buffer), "
+                "whose rows it counts; create a new ActiveRewardCallback(learner) for this "
+                "model (the learner and its store carry over)"
+            )
+        if buffer.full or int(buffer.pos) > 0:
             held = buffer.buffer_size if buffer.full else int(buffer.pos)
             raise ConfigurationError(
                 f"model: its replay buffer already holds {held} transitions this "
                 "ActiveRewardCallback did not record (a learn() with another callback, "
-                "load_replay_buffer, or another model), so their rewards could not be "
+                "load_replay_buffer), so their rewards could not be "
                 "relabelled after a refit; pass the same callback to every learn() of "
                 "a model, or start from an empty buffer (model.replay_buffer.reset())"
             )
@@ -391,8 +399,11 @@ class ActiveRewardCallback(BaseCallback):
                 )
             rows.append(np.asarray(psi, dtype=np.float64))
         step = np.stack(rows)
-        if self._psi is None:
-            self._psi = np.zeros((buffer.buffer_size, len(infos), step.shape[1]))
+        shape = (buffer.buffer_size, len(infos), step.shape[1])
+        # on-policy, every row is written again each rollout: a new rollout buffer (a
+        # loaded model with another n_steps or n_envs) gets a new array
+        if self._psi is None or (self._on_policy and self._psi.shape != shape):
+            self._psi = np.zeros(shape)
         self._psi[int(buffer.pos)] = step
 
     def _on_rollout_end(self) -> None:

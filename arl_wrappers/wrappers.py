@@ -110,6 +110,21 @@ def _make_kwargs(spec: Any) -> dict[str, Any] | None:
     return kwargs
 
 
+def _make_wrappers(spec: Any) -> tuple[Any, ...] | None:
+    """The Gymnasium wrappers between ``gym.make``'s env and the recorder
+    (``spec.additional_wrappers``, e.g. a ``RescaleAction``), which the replay must apply
+    again; None when there are none, or when one cannot be made again (a wrapper
+    that does not record its arguments) or cannot be pickled."""
+    wrappers = tuple(getattr(spec, "additional_wrappers", None) or ())
+    if not wrappers or any(getattr(w, "kwargs", None) is None for w in wrappers):
+        return None
+    try:
+        pickle.dumps(wrappers)
+    except Exception:  # a wrapper argument that cannot travel (e.g. a lambda)
+        return None
+    return wrappers
+
+
 def _simulator_state(env: gym.Env) -> dict[str, np.ndarray] | None:
     """MuJoCo ``qpos``/``qvel`` of the unwrapped env, or None for other envs."""
     data = getattr(env.unwrapped, "data", None)
@@ -297,7 +312,7 @@ class _EpisodeRecorder(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self.n_dropped = 0
         self._warned_drops = False
         self._warned_reward = False
-        self._kwargs_of: tuple[Any, dict[str, Any] | None] | None = None
+        self._kwargs_of: tuple[Any, dict[str, Any] | None, tuple[Any, ...] | None] | None = None
         self._seed_rng: np.random.Generator | None = None
         self._traj: Trajectory | None = None
         self._replay: Replay | None = None
@@ -333,6 +348,7 @@ class _EpisodeRecorder(gym.Wrapper, gym.utils.RecordConstructorArgs):
             env_id=spec.id if spec is not None else None,
             reset_options=dict(options) if options else None,
             env_kwargs=self._env_kwargs(spec),
+            env_wrappers=self._make_info(spec)[1],
         )
         return obs, info
 
@@ -344,7 +360,7 @@ class _EpisodeRecorder(gym.Wrapper, gym.utils.RecordConstructorArgs):
         env_reward = float(reward)
         traj = self._traj
         traj.observations.append(_copy_obs(obs, self.observation_space))
-        traj.actions.append(np.array(action, copy=True))
+        traj.actions.append(_copy_obs(action, self.action_space))  # a dict stays a dict
         traj.rewards.append(env_reward)
         traj.infos.append(dict(info))  # a copy: later keys (ours, the VecEnv's) stay out
         info[ENV_REWARD_KEY] = env_reward
@@ -363,15 +379,21 @@ class _EpisodeRecorder(gym.Wrapper, gym.utils.RecordConstructorArgs):
         return obs, (env_reward if self.env_reward else 0.0), terminated, truncated, info
 
     # ---------------------------------------------------------------- internals
-    def _env_kwargs(self, spec: Any) -> dict[str, Any] | None:
-        """:func:`_make_kwargs` of ``spec`` (worked out once per spec), a new dict each
-        call; None without a spec."""
+    def _make_info(self, spec: Any) -> tuple[dict[str, Any] | None, tuple[Any, ...] | None]:
+        """(:func:`_make_kwargs`, :func:`_make_wrappers`) of ``spec``, worked out once
+        per spec; (None, None) without a spec."""
         if spec is None:
-            return None
+            return None, None
         cached = getattr(self, "_kwargs_of", None)
         if cached is None or cached[0] is not spec:
-            cached = self._kwargs_of = (spec, _make_kwargs(spec))
-        return None if cached[1] is None else dict(cached[1])
+            cached = self._kwargs_of = (spec, _make_kwargs(spec), _make_wrappers(spec))
+        return cached[1], cached[2]
+
+    def _env_kwargs(self, spec: Any) -> dict[str, Any] | None:
+        """The ``gym.make`` keywords of ``spec``: a new dict each call; None without a
+        spec or when they are not known."""
+        kwargs = self._make_info(spec)[0]
+        return None if kwargs is None else dict(kwargs)
 
     def _true_return(self, rewards: list[float]) -> float | None:
         """Σ of the env's rewards, or None (with a RuntimeWarning, once) when it is not
@@ -448,7 +470,8 @@ class OutcomeWrapper(_EpisodeRecorder):
       nested, each array copied);
     - ``replay``: :class:`~arl_wrappers.Replay` with the reset seed, the actions, the
       MuJoCo state after the reset (``initial_state``), the env id, its ``gym.make``
-      keywords (``env_kwargs``, from ``env.spec``) and the reset options;
+      keywords (``env_kwargs``, from ``env.spec``), the Gymnasium wrappers inside this
+      one (``env_wrappers``) and the reset options;
     - ``info``: ``{"length": T, "terminated": bool, "truncated": bool}``.
 
     Every step's info also gets ``info["arl_env_reward"]`` (the env's own reward).
@@ -477,7 +500,8 @@ class OutcomeWrapper(_EpisodeRecorder):
             next_obs) -> (p,)`` or ``"flat"`` (:class:`~arl_wrappers.step_features.
             FlatStepFeatures` of the env's spaces). Every step's info then gets
             ``info["arl_step"]`` and the record ``steps`` ``(T, p)``; ``outcome_fn`` may
-            be None (the outcome is then the mean step features).
+            be None (the outcome is then the mean step features). With neither
+            ``outcome_fn`` nor ``step_features``: ``"flat"``.
 
     The constructor arguments are recorded (the outcome function by reference, not
     copied), so ``env.spec.make()`` re-creates the wrapped env (``check_env`` does).
@@ -537,7 +561,10 @@ class OutcomeWrapper(_EpisodeRecorder):
             keep_trajectory=keep_trajectory,
             record_state=record_state,
             reseed=reseed,
-            step_features=_step_features(step_features, env),
+            # neither given: the flat step features, as ActiveRewardWrapper's default
+            step_features=_step_features(
+                "flat" if outcome_fn is None and step_features is None else step_features, env
+            ),
         )
 
 

@@ -141,7 +141,13 @@ def test_a_callback_on_a_replay_buffer_it_did_not_record_is_refused():
     np.testing.assert_array_equal(model.replay_buffer.rewards, before)  # nothing written
     # the same callback on another model (its step count belongs to the first) is refused too
     _, other = _sac_learner()
-    with pytest.raises(ConfigurationError, match=r"^model: its replay buffer already holds 0"):
+    # (the message once said the empty buffer "already holds 0 transitions" and advised
+    # model.replay_buffer.reset(), which changed nothing)
+    with pytest.raises(
+        ConfigurationError,
+        match=r"^model: this ActiveRewardCallback already relabels another replay buffer.*"
+        r"create a new ActiveRewardCallback\(learner\)",
+    ):
         other.learn(10, callback=first)
 
 

@@ -196,11 +196,17 @@ def test_bad_step_features_are_refused(bad):
         OutcomeWrapper(gym.make("CartPole-v1"), step_features=bad)
 
 
-def test_no_outcome_fn_and_no_step_features_is_refused():
-    with pytest.raises(ConfigurationError, match=r"^outcome_fn: "):
-        OutcomeWrapper(gym.make("CartPole-v1"))
-    with pytest.raises(ConfigurationError, match=r"^outcome_fn: "):
-        OutcomeWrapper(gym.make("CartPole-v1"), outcome_fn=None, step_features=None)
+def test_no_outcome_fn_and_no_step_features_records_the_flat_step_features():
+    """The API contract's ``OutcomeWrapper(gym.make("Pendulum-v1"))`` (the SB3 callback
+    form, ActiveRewardWrapper's defaults) was refused; it records flat step features."""
+    records = []
+    for kwargs in ({}, {"step_features": "flat"}):
+        env = OutcomeWrapper(gym.make("Pendulum-v1", max_episode_steps=5), **kwargs)
+        records.append(run_episode(env, seed=3)[3][-1]["arl_episode"])
+    plain, flat = records
+    assert plain.steps.shape == (5, 4)
+    np.testing.assert_array_equal(plain.steps, flat.steps)
+    np.testing.assert_array_equal(plain.outcome, plain.steps.mean(axis=0))
 
 
 # ------------------------------------------------ 2. ActiveRewardWrapper dense
@@ -617,3 +623,25 @@ def test_sac_stopped_early_gets_mu_in_the_rows_stored_since_the_last_rollout_end
     expected[[9, 19]] += OffsetStepModel.OFFSET  # the two stored episode ends (steps 10, 20)
     assert np.std(expected[20:]) > 0.1
     np.testing.assert_allclose(buf.rewards[:rows, 0], expected, rtol=1e-5, atol=1e-5)
+
+
+def test_a_dense_callback_on_a_loaded_ppo_with_a_longer_rollout_relabels_every_cell(tmp_path):
+    """The dense callback kept ψ in an array sized by the first rollout buffer: a PPO
+    loaded with n_steps 32 instead of 16 crashed (IndexError at row 16). Every cell of
+    the new rollouts now gets μ_f(ψ) (+ the offset at the ends), as in the first."""
+    venv = step_venv("Pendulum-v1", 2, 7)
+    learner = step_learner(
+        arl.StepRewardModel(seed=0, n_restarts=1, max_iter=50), max_queries_per_iteration=2
+    )
+    probe = DenseRolloutProbe(learner, bootstrap_truncated=False)
+    kw = dict(batch_size=32, n_epochs=1, gamma=0.9, seed=0, policy_kwargs=small())
+    model = PPO("MlpPolicy", venv, n_steps=16, **kw)
+    model.learn(32, callback=probe)
+    model.save(tmp_path / "ppo")
+    loaded = PPO.load(tmp_path / "ppo", env=venv, custom_objects={"n_steps": 32})
+    loaded.learn(64, callback=probe, reset_num_timesteps=False)
+    assert [snap["buffer"].buffer_size for snap in probe.rollouts] == [16, 32]
+    for snap in probe.rollouts:
+        expect = expected_dense(snap, loaded.gamma, bootstrap=False)
+        np.testing.assert_allclose(snap["buffer"].rewards, expect, rtol=1e-6, atol=1e-6)
+    assert np.std(probe.rollouts[-1]["step_reward"]) > 1e-4

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import ctypes.util
 import os
 import warnings
@@ -298,3 +299,94 @@ def test_renderer_is_lazy_cached_and_feeds_console_oracle(tmp_path: Path) -> Non
     )
     assert oracle.rate(ep) == 7.0
     assert "GL context lost" in printed[1]
+
+
+def test_the_replay_applies_the_gymnasium_wrappers_inside_the_recorder() -> None:
+    """A RescaleAction inside OutcomeWrapper was lost: the replay stepped raw Pendulum
+    with actions in [-1, 1] (return -122.45 for a recorded -129.27), so a person rated
+    a video of another episode. The handle now keeps the wrappers and the replay
+    applies them."""
+    from arl_wrappers import OutcomeWrapper
+    from arl_wrappers.outcomes import FinalObservation
+
+    one = np.ones(1, np.float32)
+    inner = gym.wrappers.RescaleAction(gym.make("Pendulum-v1", max_episode_steps=20), -one, one)
+    env = OutcomeWrapper(inner, FinalObservation())
+    env.reset(seed=0)
+    done = False
+    while not done:
+        _, _, terminated, truncated, info = env.step(np.array([0.9], np.float32))
+        done = terminated or truncated
+    episode = info["arl_episode"]
+    assert [w.name for w in episode.replay.env_wrappers] == ["RescaleAction"]
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", ReplayWarning)
+        result = replay_episode(episode)
+    assert result.check.matched and result.check.error == 0.0
+    assert result.episode_return == episode.true_return
+    # an env made by gym.make alone records no wrappers (the handle as before)
+    env = OutcomeWrapper(gym.make("Pendulum-v1", max_episode_steps=3), FinalObservation())
+    env.reset(seed=0)
+    for _ in range(3):
+        info = env.step(np.array([0.5], np.float32))[4]
+    assert info["arl_episode"].replay.env_wrappers is None
+
+
+class _SpacesEnv(gym.Env):
+    """Box observations, any action space (checked at every step), 3 steps."""
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 4}
+
+    def __init__(self, action_space: Any, render_mode: str | None = None) -> None:
+        self.observation_space = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
+        self.action_space = action_space
+        self.render_mode = render_mode
+
+    def reset(self, *, seed: int | None = None, options: Any = None) -> tuple[Any, dict]:
+        super().reset(seed=seed)
+        self.t, self.total = 0, 0.0
+        return np.zeros(2, np.float32), {}
+
+    def step(self, action: Any) -> tuple[Any, float, bool, bool, dict]:
+        assert self.action_space.contains(action), action
+        leaves = action.values() if isinstance(action, dict) else action
+        self.t += 1
+        reward = float(sum(np.sum(leaf) for leaf in leaves))
+        return np.full(2, 0.1 * self.t, np.float32), reward, self.t >= 3, False, {}
+
+    def render(self) -> np.ndarray:
+        return np.zeros((8, 8, 3), np.uint8)
+
+
+@pytest.mark.parametrize("kind", ["dict", "tuple"])
+def test_dict_and_tuple_actions_are_recorded_as_copies_and_replay(kind: str) -> None:
+    """A Tuple action crashed every wrapped step (an inhomogeneous np.array); a Dict
+    action was kept as a 0-d object array holding the agent's own dict (an agent
+    reusing its buffers rewrote the record) that the replay could not step."""
+    from arl_wrappers import OutcomeWrapper
+    from arl_wrappers.outcomes import EpisodeLength
+
+    box = gym.spaces.Box(-1.0, 1.0, (3,), np.float32)
+    space: Any = (
+        gym.spaces.Dict({"x": box, "y": gym.spaces.Discrete(2)})
+        if kind == "dict"
+        else gym.spaces.Tuple((gym.spaces.Discrete(2), box))
+    )
+    env = OutcomeWrapper(_SpacesEnv(space), EpisodeLength())
+    env.reset(seed=0)
+    space.seed(0)
+    taken = []
+    for _ in range(3):
+        action = space.sample()
+        info = env.step(action)[4]
+        taken.append(copy.deepcopy(action))
+        leaf = action["x"] if kind == "dict" else action[1]
+        leaf[:] = 0.5  # the agent reuses its action buffer in place
+    episode = info["arl_episode"]
+    for got, want in zip(episode.replay.actions, taken, strict=True):
+        assert type(got) is type(want)
+        keys = want.keys() if kind == "dict" else range(len(want))
+        for k in keys:
+            np.testing.assert_array_equal(got[k], want[k])
+    result = replay_episode(episode, env_factory=lambda: _SpacesEnv(space, "rgb_array"))
+    assert result.check.matched and result.episode_return == episode.true_return

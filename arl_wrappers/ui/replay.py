@@ -318,7 +318,8 @@ def _env_factory(replay: Replay, options: ReplayOptions) -> EnvFactory:
     The default factory calls ``gym.make(replay.env_id, **replay.env_kwargs,
     render_mode="rgb_array", **make_kwargs)``: the keywords the recorded env was made
     with (an older handle has none), the render mode, then the caller's
-    ``make_kwargs``, which win over both.
+    ``make_kwargs``, which win over both; with ``replay.env_wrappers`` the registered
+    spec with those wrappers is made instead of the id, so they are applied again.
     """
     if options.env_factory is not None:
         return options.env_factory
@@ -330,6 +331,7 @@ def _env_factory(replay: Replay, options: ReplayOptions) -> EnvFactory:
     make_kwargs = options.make_kwargs
     # getattr: a Replay unpickled from an older version has no env_kwargs of its own
     env_kwargs = getattr(replay, "env_kwargs", None)
+    env_wrappers = getattr(replay, "env_wrappers", None)
 
     def make() -> Any:
         gym = require("gymnasium", ("envs", "sb3", "torchrl"), feature="replaying by env_id")
@@ -338,6 +340,9 @@ def _env_factory(replay: Replay, options: ReplayOptions) -> EnvFactory:
             "render_mode": "rgb_array",
             **dict(make_kwargs or {}),
         }
+        if env_wrappers:  # the wrappers inside the recorder, applied by gym.make
+            spec = dataclasses.replace(gym.spec(replay.env_id), additional_wrappers=env_wrappers)
+            return gym.make(spec, **kwargs)
         return gym.make(replay.env_id, **kwargs)
 
     return make
