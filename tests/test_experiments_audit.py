@@ -140,6 +140,31 @@ def test_another_run_is_refused_and_the_same_run_replaces_the_folder(tmp_path: P
     _no_scratch(tmp_path)
 
 
+def test_another_configuration_under_the_same_name_is_refused(tmp_path: Path) -> None:
+    """Only the quick flag, seeds, labels and budget were compared: a run with another
+    noise or another method parameter silently replaced the folder (the audit changed
+    noise_std 20 -> 5 and PI's xi 0.5 -> 0.01 without overwrite)."""
+    from dataclasses import replace
+
+    run_experiment(_EXP, [0], quick=True, out=tmp_path, workers=1, progress_bar=False)
+    before = _snapshot(tmp_path)
+    noisy = replace(_EXP, noise_std=5.0)
+    with pytest.raises(StoreError, match=r"^out: .*noise_std 20\.0 there, 5\.0 here"):
+        run_experiment(noisy, [0], quick=True, out=tmp_path, workers=1, progress_bar=False)
+    epd = replace(_EXP.methods[1], params={"kappa": 0.05})
+    other = replace(_EXP, methods=(_EXP.methods[0], epd))
+    with pytest.raises(StoreError, match=r"the settings of methods \['EPD'\] differ"):
+        run_experiment(other, [0], quick=True, out=tmp_path, workers=1, progress_bar=False)
+    assert _snapshot(tmp_path) == before
+    # a stored config without a field (another version's) is not known to differ in it
+    summary = tmp_path / "audit" / "summary.json"
+    doc = json.loads(summary.read_text())
+    del doc["config"]["noise_std"]
+    summary.write_text(json.dumps(doc))
+    run_experiment(noisy, [0], quick=True, out=tmp_path, workers=1, progress_bar=False)
+    assert json.loads(summary.read_text())["config"]["noise_std"] == 5.0
+
+
 def test_overwrite_replaces_the_whole_folder_with_the_new_run(tmp_path: Path) -> None:
     run_experiment(_EXP, [0, 1, 2], out=tmp_path, workers=1, progress_bar=False)
     folder = tmp_path / "audit"

@@ -386,9 +386,9 @@ def _check_previous(
     hint: str,
 ) -> None:
     """Refuse (naming ``name``) to replace ``folder`` when its ``summary.json`` says
-    it holds another run of ``exp``: another quick flag, seed set, method set or
-    budget. A summary that cannot be read, or lacks a field, is not known to differ
-    in it."""
+    it holds another run of ``exp``: another quick flag, seed set, method set, budget
+    or configuration (the experiment's settings and its methods' parameters). A summary
+    that cannot be read, or lacks a field, is not known to differ in it."""
     summary = folder / "summary.json"
     try:
         doc = json.loads(summary.read_text(encoding="utf-8"))
@@ -414,11 +414,37 @@ def _check_previous(
             diffs.append(f"methods {sorted(old_methods)} there, {sorted(labels)} here")
     if "budget" in doc and doc["budget"] != budget:
         diffs.append(f"budget {doc['budget']} there, {budget} here")
+    if isinstance(doc.get("config"), dict):
+        diffs += _config_diffs(doc["config"], exp)
     if diffs:
         raise StoreError(
             f"{name}: {str(folder)!r} holds another run of {exp.name!r} ({'; '.join(diffs)}); "
             f"give another {name} folder, or {hint} to replace it"
         )
+
+
+def _config_diffs(old: dict[str, Any], exp: Experiment) -> list[str]:
+    """How a stored ``summary.json`` config differs from ``exp``'s: the settings (and
+    the methods, by label) whose values differ, compared as JSON. A field only one side
+    has (a config of another version) is not known to differ."""
+    new = json.loads(json.dumps(_config_doc(exp), default=str))
+    diffs = [
+        f"{key} {old[key]!r} there, {new[key]!r} here"
+        for key in new
+        if key not in ("methods", "name") and key in old and old[key] != new[key]
+    ]
+    if isinstance(old.get("methods"), list):
+        mine = {m.get("label"): m for m in new["methods"]}
+        changed = sorted(
+            str(m.get("label"))
+            for m in old["methods"]
+            if isinstance(m, dict)
+            and m.get("label") in mine
+            and any(k in m and m[k] != v for k, v in mine[m.get("label")].items())
+        )
+        if changed:
+            diffs.append(f"the settings of methods {changed} differ")
+    return diffs
 
 
 def check_previous_results(
