@@ -48,8 +48,8 @@ PI_XI = 0.5
 #: outcome stds (95 %: 0.6-12), output variance median 1, noise variance median 0.2 of
 #: the ratings' variance (95 %: 0.03-1.4). They keep a fit to 2-5 ratings from putting
 #: everything into noise or into extreme lengthscales (PI's stall, see REPRODUCTION.md).
-#: Chosen once from a probe of five candidates on Table 2's 1-VP task (5 ratings) and
-#: not tuned per experiment.
+#: Chosen once from a probe of eight candidates on Table 2's 1-VP task (5 ratings; the
+#: best of the first four, REPRODUCTION.md) and not tuned per experiment.
 GP_PRIORS: dict[str, tuple[float, float]] = {
     "lengthscale": (1.0, 0.75),
     "outputscale": (0.0, 1.0),
