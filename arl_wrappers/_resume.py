@@ -163,7 +163,7 @@ def _apply_fit(model: Any, fit: _Fit, per_step: bool) -> None:
     model._x_scale = torch.as_tensor(fit.x_scale, **kw)
     if per_step:  # the step model's construction, frozen until a fit
         model._inducing = None if fit.inducing is None else torch.as_tensor(fit.inducing, **kw)
-    model._set_internal(fit.lengthscale, fit.outputscale, fit.noise)
+    model._set_internal(fit.lengthscale, fit.outputscale, fit.noise, restore=True)
     if fit.raters is not None:
         # each recorded rater's parameters, by name; a rater first seen after the
         # record gets what the stopped run gave it: the likelihood's noise, no offset,

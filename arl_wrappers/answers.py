@@ -605,7 +605,6 @@ class Answers:
         self._mode = None
         fit_mode[0] = None
         loss_and_grad(best[1])
-        self._clamp_kernel()  # type: ignore[attr-defined]
         with torch.no_grad():
             self._rp = {k: v.detach().clone() for k, v in self._rp.items()}
             if ref is not None:

@@ -18,10 +18,15 @@ __all__ = ["Scaling"]
 
 #: Ratings count as all equal when max − min <= _EQUAL_RTOL · max(1, max |rating|).
 _EQUAL_RTOL = 1e-12
-#: the internal lengthscales and outputscale a set or loaded model keeps (just inside
-#: the kernel constraints' bounds, whose inverse transforms are infinite at the bound)
+#: the internal lengthscales and outputscale a set model keeps (just inside the kernel
+#: constraints' bounds, whose inverse transforms are infinite at the bound)
 _LENGTHSCALE_BOUNDS = (1.0001e-3, 0.9999e3)
 _OUTPUTSCALE_BOUNDS = (1.0001e-6, 1e6)
+#: those a restored model keeps: any value the constraints' open intervals hold (a
+#: several-rater or comparison fit moves the kernel's raw parameters itself, and may
+#: leave a lengthscale of 999.98: a load or copy gives it back, not 999.9)
+_RESTORED_LENGTHSCALE_BOUNDS = (1e-3 * (1 + 1e-12), 1e3 * (1 - 1e-12))
+_RESTORED_OUTPUTSCALE_BOUNDS = (1e-6 * (1 + 1e-12), 1e6)
 
 
 def _check_variance(value: Any, name: str) -> float:
@@ -124,37 +129,25 @@ class Scaling:
         return (self._y - self._y_mean) / self._y_std
 
     # ------------------------------------------------------- hyper-parameters
-    def _set_internal(self, lengthscale: Any, outputscale: float, noise: float) -> None:
+    def _set_internal(
+        self, lengthscale: Any, outputscale: float, noise: float, *, restore: bool = False
+    ) -> None:
+        """Set the internal hyper-parameters, clamped to the bounds a set model keeps
+        (``restore``: those of a saved or copied model, which may lie closer to the
+        constraints' bounds)."""
+        ls_bounds = _RESTORED_LENGTHSCALE_BOUNDS if restore else _LENGTHSCALE_BOUNDS
+        os_bounds = _RESTORED_OUTPUTSCALE_BOUNDS if restore else _OUTPUTSCALE_BOUNDS
         kern = self._gp.covar_module
         with torch.no_grad():
             ls = torch.as_tensor(lengthscale, dtype=self.dtype, device=self.device)
             if not self.ard:  # one lengthscale: the geometric mean of those given
                 ls = ls.reshape(-1)
                 ls = ls[:1] if bool((ls == ls[0]).all()) else ls.log().mean().exp()
-            kern.base_kernel.lengthscale = ls.clamp(*_LENGTHSCALE_BOUNDS).reshape(1, -1)
-            kern.outputscale = torch.as_tensor(outputscale, dtype=self.dtype).clamp(
-                *_OUTPUTSCALE_BOUNDS
-            )
+            kern.base_kernel.lengthscale = ls.clamp(*ls_bounds).reshape(1, -1)
+            kern.outputscale = torch.as_tensor(outputscale, dtype=self.dtype).clamp(*os_bounds)
             floor = self.noise_floor * 1.0001
             self._likelihood.noise = torch.as_tensor(max(float(noise), floor), dtype=self.dtype)
         self._sync_reference_noise()  # type: ignore[attr-defined]
-        self._cache = None
-
-    def _clamp_kernel(self) -> None:
-        """Bring a lengthscale or outputscale an optimiser left outside the bounds
-        :meth:`_set_internal` keeps back to them (values within are left untouched: a
-        re-assignment could move them by an ulp), so that a save, load or copy of the
-        model gives back the same hyper-parameters."""
-        kern = self._gp.covar_module
-        with torch.no_grad():
-            ls = kern.base_kernel.lengthscale
-            lo, hi = _LENGTHSCALE_BOUNDS
-            if bool(((ls < lo) | (ls > hi)).any()):
-                kern.base_kernel.lengthscale = ls.clamp(lo, hi)
-            os_ = kern.outputscale
-            lo, hi = _OUTPUTSCALE_BOUNDS
-            if bool(((os_ < lo) | (os_ > hi)).any()):
-                kern.outputscale = os_.clamp(lo, hi)
         self._cache = None
 
     def _internal(self) -> tuple[torch.Tensor, float, float]:

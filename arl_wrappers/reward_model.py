@@ -1161,6 +1161,7 @@ class GPRewardModel(Scaling, Fitting, Answers):
             torch.as_tensor(state["lengthscale"]).to(**kw),
             float(state["outputscale"]),
             float(state["noise"]),
+            restore=True,
         )
         self._restore_answers(state.get("answers"))
 

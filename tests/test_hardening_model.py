@@ -709,9 +709,9 @@ def test_a_state_without_raters_loads_as_the_default_raters():
 
 
 def test_a_several_rater_fit_reloads_and_conditions_to_the_same_model(tmp_path):
-    """The general (several raters) fit once left unused lengthscales at ~999.98 while
-    every load or copy clamps them to 999.9: a reloaded model predicted 1.4e-5 apart
-    and condition() changed the hyper-parameters it keeps fixed. Both paths now match."""
+    """The general (several raters) fit leaves unused lengthscales at ~999.98, which
+    every load or copy clamped to 999.9: a reloaded model predicted 1.4e-5 apart and
+    condition() changed the hyper-parameters it keeps fixed. A restore keeps them."""
     from arl_wrappers import StepRewardModel
 
     rng = np.random.default_rng(3)
@@ -722,13 +722,14 @@ def test_a_several_rater_fit_reloads_and_conditions_to_the_same_model(tmp_path):
     model.add(x[:60], y[:60], raters="a")
     model.add(x[60:], 2.0 * y[60:] + 5.0, raters="b")
     model.fit()
-    assert float(model._internal()[0].max()) <= 0.9999e3
     model.save(tmp_path / "m.pt")
     back = GPRewardModel.load(tmp_path / "m.pt")
+    # (a restore assigns through the kernel constraints' transforms: near the bound
+    # their round trip may move a lengthscale by a few ulps, not by 0.08)
     for a, b in zip(model.predict(xs), back.predict(xs), strict=True):
-        assert torch.equal(a, b)
+        np.testing.assert_allclose(a.numpy(), b.numpy(), rtol=1e-10, atol=1e-9)
     fantasy = model.condition(np.full((1, 3), 50.0), [0.0])
-    assert torch.equal(fantasy.lengthscale, model.lengthscale)
+    np.testing.assert_allclose(fantasy.lengthscale.numpy(), model.lengthscale.numpy(), rtol=1e-10)
 
     eps = [rng.normal(size=(4, 3)) for _ in range(40)]
     r = np.array([10.0 * e[:, 0].sum() for e in eps]) + rng.normal(size=40)
@@ -738,4 +739,5 @@ def test_a_several_rater_fit_reloads_and_conditions_to_the_same_model(tmp_path):
     step.fit()
     step.save(tmp_path / "s.pt")
     q = [rng.normal(size=(4, 3)) for _ in range(10)]
-    assert torch.equal(step.predict(q)[0], StepRewardModel.load(tmp_path / "s.pt").predict(q)[0])
+    again = StepRewardModel.load(tmp_path / "s.pt")
+    np.testing.assert_allclose(step.predict(q)[0].numpy(), again.predict(q)[0].numpy(), atol=1e-8)
