@@ -88,7 +88,13 @@ class Answers:
                 f"rater_model: expected one of {RATER_MODELS}, got {rater_model!r}"
             )
         self.rater_model = rater_model
-        self.comparison_noise_init = check_positive(comparison_noise, "comparison_noise")
+        cnoise = check_positive(comparison_noise, "comparison_noise")
+        if not _CNOISE_BOUNDS[0] <= cnoise <= _CNOISE_BOUNDS[1]:  # the bounds fit keeps
+            raise ValueRangeError(
+                f"comparison_noise: expected a value in [{_CNOISE_BOUNDS[0]:g}, "
+                f"{_CNOISE_BOUNDS[1]:g}] (internal units: the bounds a fit keeps), got {cnoise:g}"
+            )
+        self.comparison_noise_init = cnoise
         kw = {"dtype": self.dtype, "device": self.device}
         self._rater_list: list[str] = []
         self._r = torch.empty(0, dtype=torch.long, device=self.device)
@@ -213,6 +219,12 @@ class Answers:
         lab = torch.as_tensor(check_labels(labels, "labels", length=len(a)), dtype=self.dtype)
         lab = lab.to(self.device)
         mean, var, cnoise = self.difference_moments(a, b)
+        same = (var <= 0.0).nonzero().reshape(-1)
+        if len(same):  # f(a) − f(b) is 0 for sure: its answer says nothing, no site fits
+            raise ValueRangeError(
+                f"outcomes_b: comparison {int(same[0])} compares an outcome with itself (the "
+                "difference has no variance): nothing to condition on"
+            )
         y_std = self._y_std  # type: ignore[attr-defined]
         # internal units: the site is on (f_a − f_b − prior offset difference) / y_std
         delta = self._delta(a, b)
@@ -873,6 +885,7 @@ def check_answers_state(
         fit_bounds,
     )
     check_bounds(state["rater_scale"], "state: answers rater_scale", *_SCALE_BOUNDS, fit_bounds)
+    check_bounds(state["rater_cnoise"], "state: answers rater_cnoise", *_CNOISE_BOUNDS, fit_bounds)
     check_bounds(
         state["rater_noise"],
         "state: answers rater_noise",

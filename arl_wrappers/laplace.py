@@ -26,21 +26,43 @@ _LOG_2PI = math.log(2.0 * math.pi)
 _MIN_W = 1e-12
 
 
+#: below z = −_SERIES_T, φ(z)/Φ(z) and z + φ(z)/Φ(z) come from their asymptotic series
+#: (directly, z + φ/Φ sums two nearly opposite terms and loses log10(t²) digits)
+_SERIES_T = 20.0
+#: coefficients of z + φ(z)/Φ(z) = Σ_k c_k t^−(2k+1) at z = −t → −∞ (relative error
+#: below 5e-14 for t >= 20, checked against mpmath; the direct form is off by ~1e-11 there)
+_SERIES = (1.0, -2.0, 10.0, -74.0, 706.0, -8162.0, 110410.0, -1708394.0)
+
+
+def _ratio_terms(z: torch.Tensor, log_cdf: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(φ(z)/Φ(z), z + φ(z)/Φ(z)), given log Φ(z): directly where z >= −_SERIES_T, else
+    from the asymptotic series (the direct ratio is a difference of two huge logs, and
+    z + ratio the sum of two nearly opposite terms, there)."""
+    ratio = torch.exp(-0.5 * z * z - 0.5 * _LOG_2PI - log_cdf)
+    t = torch.clamp(-z, min=_SERIES_T)  # the series only sees t >= T (finite gradients)
+    u = 1.0 / (t * t)
+    series = torch.zeros_like(t)
+    for c in reversed(_SERIES):
+        series = series * u + c
+    series = series / t
+    far = z < -_SERIES_T
+    return torch.where(far, t + series, ratio), torch.where(far, series, z + ratio)
+
+
 def probit_terms(z: torch.Tensor, label: torch.Tensor) -> tuple[torch.Tensor, ...]:
     """log p, d log p / dz and −d² log p / dz² of l log Φ(z) + (1 − l) log Φ(−z).
 
     ``label`` l is 1 (a preferred), 0 (b preferred) or 0.5 (equal: half of each, the
     soft label of Bradley–Terry style preference learning). All ``(n,)``, stable for
-    large |z| (ratios φ/Φ through log Φ).
+    large |z| (ratios φ/Φ through log Φ; the curvature's z + φ/Φ by its series).
     """
     log_pos = torch.special.log_ndtr(z)
     log_neg = torch.special.log_ndtr(-z)
-    log_phi = -0.5 * z * z - 0.5 * _LOG_2PI
-    r_pos = torch.exp(log_phi - log_pos)  # φ(z)/Φ(z)
-    r_neg = torch.exp(log_phi - log_neg)  # φ(z)/Φ(−z)
+    r_pos, zr_pos = _ratio_terms(z, log_pos)  # φ(z)/Φ(z), z + φ(z)/Φ(z)
+    r_neg, zr_neg = _ratio_terms(-z, log_neg)  # φ(z)/Φ(−z), φ(z)/Φ(−z) − z
     logp = label * log_pos + (1.0 - label) * log_neg
     grad = label * r_pos - (1.0 - label) * r_neg
-    curv = label * r_pos * (z + r_pos) + (1.0 - label) * r_neg * (r_neg - z)
+    curv = label * r_pos * zr_pos + (1.0 - label) * r_neg * zr_neg
     return logp, grad, curv
 
 

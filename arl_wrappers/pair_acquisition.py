@@ -23,7 +23,7 @@ from arl_wrappers.acquisition import (
     build_named,
     policy_divergence,
 )
-from arl_wrappers.errors import ConfigurationError, ShapeError
+from arl_wrappers.errors import ConfigurationError, ShapeError, ValueRangeError
 from arl_wrappers.laplace import probit_terms
 from arl_wrappers.policy_search.reps_update import REPSUpdate
 
@@ -43,7 +43,15 @@ __all__ = [
 
 def candidate_pairs(n: int, max_pairs: int = 2000, seed: int | None = 0) -> torch.Tensor:
     """``(P, 2)`` index pairs i < j among n candidates: all of them when there are at
-    most ``max_pairs``, else ``max_pairs`` distinct pairs drawn uniformly (seeded)."""
+    most ``max_pairs``, else ``max_pairs`` distinct pairs drawn uniformly (seeded).
+
+    Raises:
+        ValueRangeError: naming the argument: ``n`` not an int >= 0, ``max_pairs``
+            not an int >= 1, ``seed`` neither None nor an int >= 0.
+    """
+    n = check_int(n, "n", minimum=0, error=ValueRangeError)
+    max_pairs = check_int(max_pairs, "max_pairs", minimum=1, error=ValueRangeError)
+    check_int(seed, "seed", minimum=0, optional=True, error=ValueRangeError)
     if n < 2:
         return torch.empty(0, 2, dtype=torch.long)
     total = n * (n - 1) // 2

@@ -489,10 +489,10 @@ class GPRewardModel(Scaling, Fitting, Answers):
             offset and scale (the first rater is the reference); ``"noise"``: own noise
             only; ``"pooled"``: one noise for all (one rater: all three are the same).
         comparison_noise: β_c, a comparison's noise (P(a ≻ b) = Φ(Δf/√(2β_c)), internal
-            units); held fixed when there are no ratings (only its ratio to the
-            outputscale is identifiable then; 1.0 is BoTorch PairwiseGP's convention),
-            fitted per rater otherwise (for a rater who also rates, see
-            ``tie_comparison_noise``).
+            units, in [1e-4, 1e4], the bounds a fit keeps); held fixed when there are no
+            ratings (only its ratio to the outputscale is identifiable then; 1.0 is
+            BoTorch PairwiseGP's convention), fitted per rater otherwise (for a rater
+            who also rates, see ``tie_comparison_noise``).
         tie_comparison_noise: ``True`` (default) — a rater who also rates compares
             with the noise of their ratings, β_c,r = β_r / s_r² (Thurstone's two
             perceptions, each as noisy as a rating), so it is not fitted on its own:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import gpytorch
 import numpy as np
 import pytest
@@ -259,3 +261,93 @@ def test_step_model_comparisons_are_signed_episode_sums():
         ]
     )
     assert np.allclose(k, ref, atol=1e-12)
+
+
+def test_probit_terms_stay_exact_far_in_the_tails():
+    """The curvature summed z and φ/Φ, two nearly opposite terms, when an answer
+    contradicts the model strongly: 1e-5 off at |z| = 1e3, negative at 1e9. Now it and
+    the gradient match mpmath to 1e-10 from z = 0 to ±1e9, with finite gradients."""
+    mp = pytest.importorskip("mpmath")
+    mp.mp.dps = 60
+    zs = [0.0, 3.0, 19.9, 20.1, 40.0, 1e3, 1e5, 1e7, 1e9]
+    z = torch.tensor([s * v for v in zs for s in (-1.0, 1.0)], dtype=torch.float64)
+    for label in (0.0, 0.5, 1.0):
+        logp, grad, curv = laplace.probit_terms(z, torch.full_like(z, label))
+        for i, zi in enumerate(z.tolist()):
+            terms = []
+            for sign, weight in ((1, label), (-1, 1.0 - label)):  # l log Φ(z) + (1-l) log Φ(-z)
+                x = mp.mpf(sign * zi)
+                r = mp.npdf(x) / mp.ncdf(x)
+                terms.append((weight * mp.log(mp.ncdf(x)), weight * sign * r, weight * r * (x + r)))
+            ref = [float(sum(t[k] for t in terms)) for k in range(3)]
+            for got, want in zip((logp[i], grad[i], curv[i]), ref, strict=True):
+                assert abs(float(got) - want) <= 1e-10 * max(1.0, abs(want)), (label, zi)
+    zg = z.clone().requires_grad_(True)
+    sum(laplace.probit_terms(zg, torch.full_like(zg, 0.0))).sum().backward()
+    assert bool(torch.isfinite(zg.grad).all())
+
+
+def test_a_comparison_that_contradicts_large_ratings_gets_the_laplace_posterior():
+    """Ratings 0 and 1e4 (raw units, noise 0.01) and one comparison saying the first is
+    better: the mode sits at z ~ 3.5e4, where the cancelled curvature was -402 instead
+    of ~ +50 and Newton stopped at a mean of 2207. Reference: Newton on the two latent
+    values in NumPy with the curvature's series (the mode: 2500, 7500)."""
+    x = np.array([[0.0], [1.0]])
+    y = np.array([0.0, 1e4])
+    beta, os_, c = 1e-2, 1e6, math.sqrt(2e-2)
+    model = arl.GPRewardModel(1, standardize=False, scale_outcomes=False)
+    model.add(x, y)
+    model.add_comparisons(x[1:2], x[0:1], [0.0])
+    model.set_hyperparameters(lengthscale=1.0, outputscale=os_, noise=beta)
+    mean, std = model.predict(x)
+    K = os_ * np.exp(-0.5 * (x - x.T) ** 2)
+    f = y.astype(float).copy()
+    for _ in range(100):  # Newton on log p(y, label | f) - f K^-1 f / 2
+        zt = torch.tensor([(f[1] - f[0]) / c], dtype=torch.float64)
+        _, g, w = (float(v) for v in laplace.probit_terms(zt, torch.zeros(1, dtype=torch.float64)))
+        grad = (y - f) / beta + np.array([-g, g]) / c - np.linalg.solve(K, f)
+        W = np.eye(2) / beta + (w / c**2) * np.array([[1.0, -1.0], [-1.0, 1.0]])
+        f = f + np.linalg.solve(W + np.linalg.inv(K), grad)
+    cov = np.linalg.inv(np.linalg.inv(K) + W)
+    np.testing.assert_allclose(f, [2500.0, 7500.0], rtol=1e-6)
+    np.testing.assert_allclose(mean.numpy(), f, rtol=1e-7)
+    np.testing.assert_allclose(std.numpy(), np.sqrt(np.diag(cov)), rtol=1e-6)
+
+
+def test_comparison_arguments_out_of_reach_are_refused_naming_them():
+    """A fantasy of an outcome against itself gave NaN sites and a kernel error naming
+    nothing; a comparison noise of 1e-20 failed the fit ("check the answers"), one of
+    1e-300 in a saved state loaded; candidate_pairs raised bare TypeErrors."""
+    from arl_wrappers.pair_acquisition import candidate_pairs
+
+    x = np.random.default_rng(0).uniform(-1, 1, size=(5, 2))
+    model = arl.GPRewardModel(2)
+    model.add_comparisons(x[[0, 1, 2]], x[[1, 2, 3]], [1.0, 1.0, 0.5])
+    model.fit()
+    with pytest.raises(ValueRangeError, match=r"^outcomes_b: comparison 1 compares an outcome"):
+        model.condition_comparisons(x[[0, 4]], x[[1, 4]], [1.0, 0.5])
+    near = model.condition_comparisons(x[[4]], x[[4]] + 1e-6, [1.0])  # a difference: fine
+    assert bool(torch.isfinite(near.predict(x)[0]).all())
+    for bad in (1e-20, 1e5):
+        with pytest.raises(ValueRangeError, match=r"^comparison_noise: expected a value in"):
+            arl.GPRewardModel(2, comparison_noise=bad)
+    state = model.state_dict()
+    state["answers"]["rater_cnoise"] = torch.tensor([1e-300], dtype=torch.float64)
+    with pytest.raises(ValueRangeError, match=r"^state: answers rater_cnoise expected values"):
+        arl.GPRewardModel(2).load_state_dict(state)
+    for kwargs, name in (
+        ({"n": 2.5}, "n"),
+        ({"n": 4, "max_pairs": 1.5}, "max_pairs"),
+        ({"n": 4, "max_pairs": 0}, "max_pairs"),
+        ({"n": 4, "seed": "a"}, "seed"),
+    ):
+        with pytest.raises(ValueRangeError, match=rf"^{name}: expected an int"):
+            candidate_pairs(**kwargs)
+    assert candidate_pairs(4, 10, seed=None).tolist() == [
+        [0, 1],
+        [0, 2],
+        [0, 3],
+        [1, 2],
+        [1, 3],
+        [2, 3],
+    ]
