@@ -352,6 +352,17 @@ _MAX_VALUE = 1e100
 #: the rating scale the fit was made in, ``[ȳ, s_y]`` (absent in older records: the
 #: scale is then recomputed from the answers)
 Y_KEY = "fit/y"
+#: the model settings the recorded numbers mean something under, ``[standardize,
+#: scale_outcomes, aggregate]`` (aggregate: 0 "sum", 1 "mean", -1 none); a model of other
+#: settings is re-fitted (absent in older records: not known to differ)
+SETTINGS_KEY = "fit/settings"
+_AGGREGATES = ("sum", "mean")
+
+
+def _settings(model: Any) -> np.ndarray:
+    aggregate = getattr(model, "aggregate", None)
+    code = _AGGREGATES.index(aggregate) if aggregate in _AGGREGATES else -1
+    return np.array([bool(model.standardize), bool(model.scale_outcomes), code], dtype=np.int64)
 
 
 @dataclass
@@ -385,6 +396,7 @@ def fit_record(learner: ActiveRewardLearner) -> dict[str, np.ndarray]:
     )
     out = {key: np.asarray(v, dtype=np.float64) for key, v in zip(FIT_KEYS, values, strict=True)}
     out[Y_KEY] = np.array([model._y_mean, model._y_std], dtype=np.float64)
+    out[SETTINGS_KEY] = _settings(model)
     if learner.per_step:
         z = model._inducing
         d = int(model.outcome_dim)
@@ -407,14 +419,19 @@ def _construction(model: Any) -> np.ndarray:
 def fit_state(learner: ActiveRewardLearner, query: Mapping[str, np.ndarray]) -> _Fit | None:
     """The recorded hyper-parameters (:func:`fit_record`) of a progress record's keys,
     or None where there are none, they do not fit the model (another ``d``, values
-    that are not finite and > 0, a step model's inducing points chosen under another
-    ``method`` or ``n_inducing``), or the model is one :func:`fit_record` leaves out
+    that are not finite and > 0, a model of other settings (``standardize``,
+    ``scale_outcomes``, a step model's ``aggregate``), a step model's inducing points
+    chosen under another ``method`` or ``n_inducing``), or the model is one :func:`fit_record` leaves out
     (it is then re-fitted from its defaults, as before such records)."""
     keys = (*FIT_KEYS, INDUCING_KEY, CONSTRUCTION_KEY) if learner.per_step else FIT_KEYS
     if not fit_record_applies(learner):
         return None
     if not all(key in query for key in keys):
         return None
+    if SETTINGS_KEY in query and not np.array_equal(
+        np.asarray(query[SETTINGS_KEY]).reshape(-1), _settings(learner.model)
+    ):
+        return None  # another standardize / scale_outcomes / aggregate: another meaning
     ls, os_, noise, shift, scale = (
         np.asarray(query[key], dtype=np.float64).reshape(-1) for key in FIT_KEYS
     )

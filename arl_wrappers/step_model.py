@@ -1044,6 +1044,11 @@ class StepRewardModel(GPRewardModel):
         """
         clean = _validate_step_state(state, self.outcome_dim)
         self._check_config(clean)
+        if clean["step"]["aggregate"] != self.aggregate:  # what every number means
+            raise StoreError(
+                f"state: step aggregate is {clean['step']['aggregate']!r}, the model's is "
+                f"{self.aggregate!r}"
+            )
         self._restore(clean)
 
     def _restore(self, state: Mapping[str, Any]) -> None:
@@ -1130,15 +1135,21 @@ def _validate_step_state(state: Any, step_dim: int | None) -> dict[str, Any]:
     for key in ("inducing",):
         if step[key] is not None:
             z = step[key]
-            if not isinstance(z, torch.Tensor) or z.ndim != 2 or z.shape[1] != d:
-                raise ShapeError(f"state: step {key} expected (M, {d})")
-            step[key] = _state_array(step, key, tuple(z.shape))
+            # (an exact model's is None: a model never holds 0 inducing points)
+            if not isinstance(z, torch.Tensor) or z.ndim != 2 or z.shape[1] != d or not len(z):
+                raise ShapeError(f"state: step {key} expected (M >= 1, {d})")
+            step[key] = _state_array(step, key, tuple(z.shape), max_abs=MAX_ABS)
     res = step["reservoir"]
     if not isinstance(res, torch.Tensor) or res.ndim != 2 or res.shape[1] != d:
         raise ShapeError(f"state: step reservoir expected (n, {d})")
+    if res.shape[0] > _RESERVOIR:  # the rules of check_observation_state
+        raise ShapeError(f"state: step reservoir expected at most {_RESERVOIR} rows")
     step["reservoir"] = _state_array(step, "reservoir", tuple(res.shape), max_abs=MAX_ABS)
     seen = step["reservoir_seen"]
-    if not (is_int(seen) and seen >= 0):
-        raise StoreError(f"state: step reservoir_seen expected an int >= 0, got {seen!r}")
+    if not (is_int(seen) and seen >= res.shape[0]):
+        raise StoreError(
+            f"state: step reservoir_seen expected an int >= the reservoir's {res.shape[0]} "
+            f"rows, got {seen!r}"
+        )
     clean["step"] = step
     return clean

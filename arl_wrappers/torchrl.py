@@ -831,8 +831,9 @@ class RelabelResult:
             only the episodes wholly inside the batch, each with its ``steps``).
         queries: the learner's queries (empty when ``update=False``).
         rewards: ``(M,)`` float64 μ(o) written at the M done steps; with a step
-            model, each of ``episodes``' predicted rating (the sum of the rewards
-            written over its steps, offset included).
+            model, the sum of the rewards written over each of ``episodes``' steps,
+            offset included: its predicted rating with ``aggregate="sum"``, T times
+            it with ``"mean"`` (T: the episode's length).
         step_rewards: with a step model, the ``batch.batch_size`` float64 rewards
             written at every step (before the cast to the reward's dtype); else None.
         partial: with a step model, the episodes ending in the batch that began

@@ -798,3 +798,93 @@ def test_step_dim_none_takes_p_from_the_first_add():
     with pytest.raises(ShapeError, match="3 entries"):
         lazy.add([np.zeros((2, 2))], [0.0])
     assert lazy.lengthscale.shape == (3,)
+
+
+def test_a_run_resumed_with_another_aggregate_refits_instead_of_taking_the_old_fit(tmp_path):
+    """The progress record's fit of an aggregate="sum" run (its per-step constant and
+    hyper-parameters) was applied to an aggregate="mean" model resumed from it: every
+    episode was predicted at the sum model's per-step constant (-1.93 for ratings of
+    -51.9 and -19.5). A model of other settings is re-fitted on the answers."""
+    import arl_wrappers as arl
+
+    rng = np.random.default_rng(0)
+
+    def episodes(it):
+        out = []
+        for i in range(6):
+            st = rng.normal(size=(int(rng.integers(5, 30)), 2))
+            ret = float(-(st**2).sum())
+            out.append(
+                arl.Episode(outcome=st.mean(0), steps=st, true_return=ret, episode_id=f"{it}-{i}")
+            )
+        return out
+
+    path = tmp_path / "r.db"
+    oracle = arl.NoisyOracle(lambda ep: ep.true_return, noise_std=1.0, seed=0)
+    learner = arl.ActiveRewardLearner(
+        StepRewardModel(aggregate="sum", seed=0),
+        oracle,
+        store=arl.RatingStore(path, run_id="r"),
+        max_queries=8,
+        acquisition=UCB(),
+    )
+    for it in range(3):
+        learner.update(episodes(it))
+    learner.store.close()
+    resumed = arl.ActiveRewardLearner(
+        StepRewardModel(aggregate="mean", seed=0),
+        oracle,
+        store=arl.RatingStore(path, run_id="r"),
+        resume=True,
+        max_queries=8,
+        acquisition=UCB(),
+    )
+    model = resumed.model
+    y = model.train_ratings.numpy()
+    assert model.n_ratings >= 2 and math.isclose(model.prior_mean, float(y.mean()), rel_tol=1e-12)
+    far = [np.full((10, 2), 50.0)]  # a far episode: the prior, the mean rating
+    assert math.isclose(float(model.mean(far)[0]), float(y.mean()), rel_tol=1e-6)
+    resumed.store.close()
+
+
+def test_a_state_whose_step_part_the_model_cannot_use_is_refused(tmp_path):
+    """0 inducing points (later a ZeroDivisionError), inducing values of 1e200, a
+    reservoir beyond its 4096 rows or seen fewer times than it holds rows, and a state of
+    another aggregate given to load_state_dict (it switched the model) all loaded."""
+    import copy
+
+    rng = np.random.default_rng(7)
+    eps = [rng.normal(size=(t, 2)) for t in (3, 6, 2, 9)]
+    model = StepRewardModel(method="inducing", n_inducing=5, seed=0)
+    model.add(eps, np.array([e.sum() for e in eps]))
+    model.fit()
+
+    def bad_inducing_rows(s):
+        s["step"]["inducing"] = torch.zeros(0, 2, dtype=torch.float64)
+
+    def bad_inducing_value(s):
+        s["step"]["inducing"][0, 0] = 1e200
+
+    def bad_reservoir_rows(s):
+        s["step"]["reservoir"] = torch.zeros(5000, 2, dtype=torch.float64)
+        s["step"]["reservoir_seen"] = 5000
+
+    def bad_seen(s):
+        s["step"]["reservoir_seen"] = 1
+
+    cases = (
+        (bad_inducing_rows, r"step inducing expected \(M >= 1, 2\)"),
+        (bad_inducing_value, r"inducing: expected \|values\| <= 1e\+100"),
+        (bad_reservoir_rows, r"step reservoir expected at most 4096 rows"),
+        (bad_seen, r"step reservoir_seen expected an int >= the reservoir's \d+ rows"),
+    )
+    for mutate, match in cases:
+        state = copy.deepcopy(model.state_dict())
+        mutate(state)
+        torch.save(state, tmp_path / "m.pt")
+        with pytest.raises(StoreError, match=match):
+            StepRewardModel.load(tmp_path / "m.pt")
+    other = StepRewardModel(method="inducing", n_inducing=5, seed=0, aggregate="mean")
+    with pytest.raises(StoreError, match=r"^state: step aggregate is 'sum', the model's is 'mean'"):
+        other.load_state_dict(model.state_dict())
+    assert other.aggregate == "mean" and other.n_ratings == 0
