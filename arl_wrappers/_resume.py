@@ -421,8 +421,9 @@ def fit_state(learner: ActiveRewardLearner, query: Mapping[str, np.ndarray]) -> 
     or None where there are none, they do not fit the model (another ``d``, values
     that are not finite and > 0, a model of other settings (``standardize``,
     ``scale_outcomes``, a step model's ``aggregate``), a step model's inducing points
-    chosen under another ``method`` or ``n_inducing``), or the model is one :func:`fit_record` leaves out
-    (it is then re-fitted from its defaults, as before such records)."""
+    chosen under another ``method`` or ``n_inducing``), or the model is one
+    :func:`fit_record` leaves out (it is then re-fitted from its defaults, as before
+    such records)."""
     keys = (*FIT_KEYS, INDUCING_KEY, CONSTRUCTION_KEY) if learner.per_step else FIT_KEYS
     if not fit_record_applies(learner):
         return None

@@ -22,11 +22,12 @@ _EQUAL_RTOL = 1e-12
 #: constraints' bounds, whose inverse transforms are infinite at the bound)
 _LENGTHSCALE_BOUNDS = (1.0001e-3, 0.9999e3)
 _OUTPUTSCALE_BOUNDS = (1.0001e-6, 1e6)
-#: those a restored model keeps: any value the constraints' open intervals hold (a
-#: several-rater or comparison fit moves the kernel's raw parameters itself, and may
-#: leave a lengthscale of 999.98: a load or copy gives it back, not 999.9)
-_RESTORED_LENGTHSCALE_BOUNDS = (1e-3 * (1 + 1e-12), 1e3 * (1 - 1e-12))
-_RESTORED_OUTPUTSCALE_BOUNDS = (1e-6 * (1 + 1e-12), 1e6)
+#: those a restored model keeps: the constraints' intervals less the margins their
+#: inverse transforms still take (a several-rater or comparison fit moves the kernel's
+#: raw parameters itself, and may leave a lengthscale of 999.98: a load or copy gives it
+#: back, not 999.9)
+_RESTORED_LENGTHSCALE_BOUNDS = (1e-3 * (1 + 1e-6), 1e3 * (1 - 1e-9))
+_RESTORED_OUTPUTSCALE_BOUNDS = (1e-6 * (1 + 1e-6), 1e6)
 
 
 def _check_variance(value: Any, name: str) -> float:

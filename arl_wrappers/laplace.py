@@ -34,19 +34,20 @@ _SERIES_T = 20.0
 _SERIES = (1.0, -2.0, 10.0, -74.0, 706.0, -8162.0, 110410.0, -1708394.0)
 
 
-def _ratio_terms(z: torch.Tensor, log_cdf: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """(φ(z)/Φ(z), z + φ(z)/Φ(z)), given log Φ(z): directly where z >= −_SERIES_T, else
-    from the asymptotic series (the direct ratio is a difference of two huge logs, and
-    z + ratio the sum of two nearly opposite terms, there)."""
-    ratio = torch.exp(-0.5 * z * z - 0.5 * _LOG_2PI - log_cdf)
-    t = torch.clamp(-z, min=_SERIES_T)  # the series only sees t >= T (finite gradients)
+def _tail_terms(
+    x: torch.Tensor, ratio: torch.Tensor, x_plus_ratio: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """(φ(x)/Φ(x), x + φ(x)/Φ(x)) from the asymptotic series where x < −_SERIES_T, the
+    given direct values elsewhere (there the direct ratio is a difference of two huge
+    logs, and x + ratio the sum of two nearly opposite terms)."""
+    t = torch.clamp(-x, min=_SERIES_T)  # the series only sees t >= T (finite gradients)
     u = 1.0 / (t * t)
     series = torch.zeros_like(t)
     for c in reversed(_SERIES):
         series = series * u + c
     series = series / t
-    far = z < -_SERIES_T
-    return torch.where(far, t + series, ratio), torch.where(far, series, z + ratio)
+    far = x < -_SERIES_T
+    return torch.where(far, t + series, ratio), torch.where(far, series, x_plus_ratio)
 
 
 def probit_terms(z: torch.Tensor, label: torch.Tensor) -> tuple[torch.Tensor, ...]:
@@ -54,13 +55,21 @@ def probit_terms(z: torch.Tensor, label: torch.Tensor) -> tuple[torch.Tensor, ..
 
     ``label`` l is 1 (a preferred), 0 (b preferred) or 0.5 (equal: half of each, the
     soft label of Bradley–Terry style preference learning). All ``(n,)``, stable for
-    large |z| (ratios φ/Φ through log Φ; the curvature's z + φ/Φ by its series).
+    large |z| (ratios φ/Φ through log Φ; beyond |z| = _SERIES_T the ratio and the
+    curvature's z + φ/Φ by their asymptotic series).
     """
     log_pos = torch.special.log_ndtr(z)
     log_neg = torch.special.log_ndtr(-z)
-    r_pos, zr_pos = _ratio_terms(z, log_pos)  # φ(z)/Φ(z), z + φ(z)/Φ(z)
-    r_neg, zr_neg = _ratio_terms(-z, log_neg)  # φ(z)/Φ(−z), φ(z)/Φ(−z) − z
+    log_phi = -0.5 * z * z - 0.5 * _LOG_2PI
+    r_pos = torch.exp(log_phi - log_pos)  # φ(z)/Φ(z)
+    r_neg = torch.exp(log_phi - log_neg)  # φ(z)/Φ(−z)
     logp = label * log_pos + (1.0 - label) * log_neg
+    if not bool((z.abs() > _SERIES_T).any()):  # the direct forms (the usual case)
+        grad = label * r_pos - (1.0 - label) * r_neg
+        curv = label * r_pos * (z + r_pos) + (1.0 - label) * r_neg * (r_neg - z)
+        return logp, grad, curv
+    r_pos, zr_pos = _tail_terms(z, r_pos, z + r_pos)
+    r_neg, zr_neg = _tail_terms(-z, r_neg, r_neg - z)
     grad = label * r_pos - (1.0 - label) * r_neg
     curv = label * r_pos * zr_pos + (1.0 - label) * r_neg * zr_neg
     return logp, grad, curv

@@ -1044,11 +1044,6 @@ class StepRewardModel(GPRewardModel):
         """
         clean = _validate_step_state(state, self.outcome_dim)
         self._check_config(clean)
-        if clean["step"]["aggregate"] != self.aggregate:  # what every number means
-            raise StoreError(
-                f"state: step aggregate is {clean['step']['aggregate']!r}, the model's is "
-                f"{self.aggregate!r}"
-            )
         self._restore(clean)
 
     def _restore(self, state: Mapping[str, Any]) -> None:

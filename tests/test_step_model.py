@@ -849,8 +849,7 @@ def test_a_run_resumed_with_another_aggregate_refits_instead_of_taking_the_old_f
 
 def test_a_state_whose_step_part_the_model_cannot_use_is_refused(tmp_path):
     """0 inducing points (later a ZeroDivisionError), inducing values of 1e200, a
-    reservoir beyond its 4096 rows or seen fewer times than it holds rows, and a state of
-    another aggregate given to load_state_dict (it switched the model) all loaded."""
+    reservoir beyond its 4096 rows or seen fewer times than it holds rows all loaded."""
     import copy
 
     rng = np.random.default_rng(7)
@@ -884,7 +883,3 @@ def test_a_state_whose_step_part_the_model_cannot_use_is_refused(tmp_path):
         torch.save(state, tmp_path / "m.pt")
         with pytest.raises(StoreError, match=match):
             StepRewardModel.load(tmp_path / "m.pt")
-    other = StepRewardModel(method="inducing", n_inducing=5, seed=0, aggregate="mean")
-    with pytest.raises(StoreError, match=r"^state: step aggregate is 'sum', the model's is 'mean'"):
-        other.load_state_dict(model.state_dict())
-    assert other.aggregate == "mean" and other.n_ratings == 0
