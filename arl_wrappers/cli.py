@@ -5,6 +5,7 @@ Subcommands:
     arl demo --oracle web [--query comparison] [--raters ann,bo]
                                                           ... with people on a web page
     arl reproduce NAME [--seeds K] [--quick] [--out results] [--workers 2] [--overwrite]
+                       [--resume]
                                                           one of the paper's experiments
     arl reproduce --all [--seeds K] [--quick]             every experiment (--quick: 1 seed)
     arl reproduce --list                                  the experiments
@@ -380,6 +381,7 @@ def _reproduce(args: argparse.Namespace) -> int:
             ("--workers", args.workers),
             ("--no-progress", args.no_progress),
             ("--overwrite", args.overwrite),
+            ("--resume", args.resume),
         )
         if _given(value)
     ]
@@ -431,6 +433,7 @@ def _reproduce(args: argparse.Namespace) -> int:
                 workers=workers,
                 progress_bar=not args.no_progress,
                 overwrite=args.overwrite,
+                resume=args.resume,
             )
         _print_summary(res)
     if args.all:
@@ -560,6 +563,12 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="replace OUT/NAME even when it holds another run (another --quick, seeds, "
         "methods or budget); the same run again replaces it without this",
+    )
+    rep.add_argument(
+        "--resume",
+        action="store_true",
+        help="reuse the runs an interrupted run of the same experiment, code and settings "
+        "finished (kept in OUT/.NAME.tmp-*); run only the others",
     )
     rep.set_defaults(func=_reproduce)
     ratings = sub.add_parser("ratings", help="inspect or export a rating store")

@@ -32,6 +32,7 @@ import numpy as np
 import pytest
 from _cli import call_cli as _call
 from _cli import snapshot as _snapshot
+from _runs import fake_run as _fake_run
 
 import arl_wrappers.experiments.runner as runner
 from arl_wrappers.errors import ConfigurationError, StoreError, ValueRangeError
@@ -82,30 +83,6 @@ def _consistent(folder: Path) -> set[tuple[str, int]]:
 def _no_scratch(out: Path) -> None:
     """No scratch folder (``.NAME.tmp-*``) is left under ``out``."""
     assert [p.name for p in out.iterdir() if ".tmp-" in p.name] == []
-
-
-def _fake_run(shift: float = 0.0) -> Any:
-    """A ``run_method`` stand-in: three records (true rewards ``10 i + seed + shift``),
-    writes its CSV like the real one."""
-
-    def run(exp: Any, method: Any, seed: int, quick: bool, out: str) -> RunResult:
-        recs = [
-            {
-                "method": method.label,
-                "seed": seed,
-                "iteration": i,
-                "episodes": 4 * (i + 1),
-                "true_reward": 10.0 * i + seed + shift,
-                "total_queries": i,
-            }
-            for i in range(3)
-        ]
-        runner._write_csv(
-            Path(out) / exp.name / "runs" / f"{method_slug(method.label)}_seed{seed}.csv", recs
-        )
-        return RunResult(method.label, seed, recs, 1.0)
-
-    return run
 
 
 # ------------------------------------------------------------------ 1. overwrite
@@ -211,7 +188,12 @@ def test_a_failing_or_interrupted_run_leaves_the_previous_folder_as_it_was(
         now = _snapshot(tmp_path)
         assert {k: v for k, v in now.items() if not k.startswith(".audit.tmp-")} == before
         kept = sorted(k.split("/", 1)[1] for k in now if k.startswith(".audit.tmp-"))
-        assert kept == ["audit/runs/vanilla_seed0.csv", "audit/runs/vanilla_seed1.csv"]
+        assert kept == [
+            "audit/.resume/vanilla_seed0.json",
+            "audit/.resume/vanilla_seed1.json",
+            "audit/runs/vanilla_seed0.csv",
+            "audit/runs/vanilla_seed1.csv",
+        ]
         (scratch,) = tmp_path.glob(".audit.tmp-*")
         note = f"the 2 runs that finished are kept in {str(scratch / 'audit' / 'runs')!r}"
         assert note in info.value.__notes__[-1]

@@ -29,6 +29,7 @@ import numpy as np
 from arl_wrappers._atomic import atomic_open
 from arl_wrappers._validation import check_int, is_int
 from arl_wrappers.errors import StoreError
+from arl_wrappers.experiments import _run_cache
 from arl_wrappers.experiments.config import (
     MAX_SEED,
     MAX_SEEDS,
@@ -520,10 +521,12 @@ def _run_jobs(
     out: str,
     workers: int,
     bar: Any,
+    on_done: Any = None,
 ) -> list[RunResult]:
     """Every (method, seed) of ``jobs`` (``workers`` > 1: in spawned processes); their
-    results in the order of ``jobs``. The first failure is raised at once, with a note
-    naming its run; the other runs are cancelled."""
+    results in the order of ``jobs``, each passed to ``on_done`` (if given) as it
+    arrives. The first failure is raised at once, with a note naming its run; the other
+    runs are cancelled."""
     if workers <= 1:
         done: list[RunResult] = []
         for m, s in jobs:
@@ -532,6 +535,8 @@ def _run_jobs(
             except Exception as exc:
                 exc.add_note(f"in run {m.label!r} seed {s}")
                 raise
+            if on_done is not None:
+                on_done(done[-1])
             if bar is not None:
                 bar.update(1)
         return done
@@ -551,6 +556,8 @@ def _run_jobs(
             except Exception as exc:
                 exc.add_note(f"in run {jobs[i][0].label!r} seed {jobs[i][1]}")
                 raise
+            if on_done is not None:
+                on_done(results[i])
             if bar is not None:
                 bar.update(1)
     except BaseException:
@@ -591,7 +598,8 @@ def _warn_left_scratch(folder: Path) -> None:
         warnings.warn(
             f"out: {str(folder.parent)!r} holds {len(left)} scratch folder(s) of an earlier "
             f"run of {folder.name!r} that did not finish ({', '.join(left)}); they keep "
-            "that run's finished CSVs, if any; remove them when done with them",
+            "that run's finished CSVs, if any (resume=True, arl reproduce --resume, "
+            "reuses them); remove them when done with them",
             RuntimeWarning,
             stacklevel=3,
         )
@@ -603,7 +611,8 @@ def _keep_finished_runs(exc: BaseException, scratch: Path, runs: Path) -> None:
     finished = sorted(runs.glob("*.csv")) if runs.is_dir() else []
     if finished:
         exc.add_note(
-            f"the {len(finished)} runs that finished are kept in {str(runs)!r} (remove "
+            f"the {len(finished)} runs that finished are kept in {str(runs)!r}: the same "
+            "run again with resume=True (arl reproduce --resume) reuses them (or remove "
             f"{str(scratch)!r} when done with them)"
         )
     else:
@@ -620,6 +629,7 @@ def run_experiment(
     progress_bar: bool = True,
     methods: Sequence[str] | None = None,
     overwrite: bool = False,
+    resume: bool = False,
 ) -> dict[str, Any]:
     """Run every (method, seed) of ``exp`` in parallel and write CSVs, figure, summary.
 
@@ -635,6 +645,14 @@ def run_experiment(
             another run (another quick flag, seed set, method set or budget; see
             :func:`check_previous_results`). A re-run of the same configuration
             replaces it without this.
+        resume: reuse the runs that an interrupted run of ``exp`` finished (kept in
+            its scratch folders ``out/.NAME.tmp-*``) when they were made by the same
+            code (digest), quick flag, budget and settings; only the other runs are
+            run. The results equal those of a run never interrupted (every column,
+            ``seconds`` included, as the first run measured it); ``summary.json``'s
+            ``wall_s`` is this call's and ``resumed`` names what it reused. Scratch
+            folders that held only reused runs are removed once the results are in
+            place.
 
     Returns:
         ``{"summary": ..., "figure": path, "records": path, "wall_s": ...}``.
@@ -670,6 +688,7 @@ def run_experiment(
     seeds_ = seed_list(exp.seeds if seeds is None else seeds)
     workers = check_int(workers, "workers", error=ValueRangeError)
     overwrite = check_flag(overwrite, "overwrite")
+    resume = check_flag(resume, "resume")
     chosen = _chosen_methods(exp, methods)
     for m in chosen:
         check_method(m, exp)
@@ -685,8 +704,18 @@ def run_experiment(
         )
     jobs = [(m, s) for m in chosen for s in seeds_]
     digest = code_digest()
+    config = json.loads(json.dumps(_config_doc(exp), default=str))
+    budget = exp.budget(quick)
+    keys = {
+        (m.label, s): _run_cache.run_key(config, m.label, budget, quick, digest) for m, s in jobs
+    }
     _make_folder(folder.parent)
-    _warn_left_scratch(folder)
+    found: dict[tuple[str, int], _run_cache.CachedRun] = {}
+    scratches: list[Path] = []
+    if resume:
+        found, scratches = _run_cache.find_runs(folder, keys)
+    else:
+        _warn_left_scratch(folder)
     try:
         scratch = Path(tempfile.mkdtemp(prefix=f".{exp.name}.tmp-", dir=folder.parent))
     except OSError as exc:
@@ -695,16 +724,29 @@ def run_experiment(
         work = scratch / exp.name  # run_method writes to OUT/NAME/runs: OUT is scratch here
         _make_folder(work)
         t0 = time.perf_counter()
+        reused = {k: _run_cache.adopt_run(run, work) for k, run in found.items()}
+        todo = [(m, s) for m, s in jobs if (m.label, s) not in reused]
         bar = None
         if progress_bar:
             from tqdm.auto import tqdm
 
-            bar = tqdm(total=len(jobs), unit="run", desc=exp.name)
+            bar = tqdm(total=len(jobs), initial=len(reused), unit="run", desc=exp.name)
         try:
-            results = _run_jobs(exp, jobs, quick, str(scratch), workers, bar)
+            new = iter(
+                _run_jobs(
+                    exp,
+                    todo,
+                    quick,
+                    str(scratch),
+                    workers,
+                    bar,
+                    on_done=lambda r: _run_cache.save_run(work, keys[(r.method, r.seed)], r),
+                )
+            )
         finally:
             if bar is not None:
                 bar.close()
+        results = [reused[(m.label, s)] if (m.label, s) in reused else next(new) for m, s in jobs]
         wall = time.perf_counter() - t0
         for r in results:  # a transfer run's store: its path once the folder is in place
             store = r.extra.get("store")
@@ -726,6 +768,11 @@ def run_experiment(
             "config": _config_doc(exp),
             "code_sha256": digest,
         }
+        if reused:
+            doc["resumed"] = {
+                "runs": [f"{label}/seed{s}" for label, s in keys if (label, s) in reused],
+                "from": sorted({found[k].work.parent.name for k in reused}),
+            }
         digest_end = code_digest()
         if digest_end != digest:
             warnings.warn(
@@ -738,11 +785,15 @@ def run_experiment(
             doc["code_sha256_end"] = digest_end
         with atomic_open(work / "summary.json", "w", name="out") as fh:
             json.dump(doc, fh, indent=2, default=str)
+        _run_cache.drop_cache(work)
         _replace_folder(work, folder, scratch)
     except BaseException as exc:
         _keep_finished_runs(exc, scratch, work / "runs")
         raise
     shutil.rmtree(scratch, ignore_errors=True)
+    if reused:
+        for spent in _run_cache.spent_scratches(scratches, exp.name, set(reused), keys):
+            shutil.rmtree(spent, ignore_errors=True)
     final = root / exp.name
     return {
         "summary": summary,
