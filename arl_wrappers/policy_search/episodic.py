@@ -20,7 +20,7 @@ with optional_imports(GYM_EXTRAS, feature="arl_wrappers.policy_search.episodic")
     import gymnasium as gym
     from gymnasium import spaces
 
-from arl_wrappers._validation import as_matrix, as_vector, check_positive
+from arl_wrappers._validation import as_matrix, as_vector, check_flag, check_positive
 from arl_wrappers.episode import Trajectory
 from arl_wrappers.errors import ConfigurationError
 from arl_wrappers.policy_search.dmp import DMP
@@ -101,7 +101,7 @@ class EpisodicDMPEnv(gym.Env[np.ndarray, np.ndarray]):
         self.step_env = step_env
         self.dmp = dmp
         self.outcome_key = outcome_key
-        self.record_trajectory = bool(record_trajectory)
+        self.record_trajectory = check_flag(record_trajectory, "record_trajectory")
         self._context_fn = context_fn
         self.action_space = spaces.Box(-bound, bound, shape=(dmp.n_params,), dtype=np.float64)
         if context_fn is None:

@@ -32,7 +32,7 @@ with optional_imports("envs", feature="arl_envs (the paper's MuJoCo tasks)"):
     from mujoco import rollout as _rollout
 
 from arl_wrappers._gl import release_gl_import_frames
-from arl_wrappers._validation import as_matrix, as_vector, check_int
+from arl_wrappers._validation import as_matrix, as_vector, check_flag, check_int
 from arl_wrappers.errors import ConfigurationError, DependencyNotInstalled, ShapeError
 from arl_wrappers.policy_search.episodic import EpisodicDMPEnv
 
@@ -176,6 +176,18 @@ class BatchRollout:
             self._pool.close()
             self._pool = None
 
+    def __getstate__(self) -> dict[str, Any]:
+        # the thread pool cannot be pickled: a copy (deepcopy, pickle) starts its own
+        state = self.__dict__.copy()
+        state["_pool"] = state["_pool"] is not None
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        open_ = state.pop("_pool")
+        self.__dict__.update(state)
+        n = self.n_threads
+        self._pool = _rollout.Rollout(nthread=0 if n == 1 else n) if open_ else None
+
 
 # ``import mujoco`` imports its GL backend (PyOpenGL for MUJOCO_GL=osmesa / egl), which
 # pins the importer's frames; see release_gl_import_frames.
@@ -186,8 +198,15 @@ def _free_renderer(renderer: Any) -> None:
     """Free a ``mujoco.Renderer``'s GL context and MuJoCo render context (idempotent).
 
     Called by :meth:`OffscreenRenderer.close`, or by the renderer's ``weakref.finalize``
-    when the :class:`OffscreenRenderer` is collected or the interpreter exits.
+    when the :class:`OffscreenRenderer` is collected or the interpreter exits. Its own
+    GL context is made current first: ``mujoco.Renderer.close`` frees the render
+    context's GL objects in whichever context is current, and under OSMesa another
+    env's (the last one to render) would lose its framebuffer and textures, whose ids
+    are the same.
     """
+    context = getattr(renderer, "_gl_context", None)
+    if context is not None:
+        context.make_current()
     renderer.close()
 
 
@@ -259,6 +278,10 @@ class OffscreenRenderer:
         finalizer, self._finalizer, self._renderer = self._finalizer, None, None
         if finalizer is not None:
             finalizer()  # runs _free_renderer once and detaches it from the exit hook
+
+    def __getstate__(self) -> dict[str, Any]:
+        # a GL context cannot be pickled: a copy opens its own at its first frame
+        return {**self.__dict__, "_renderer": None, "_finalizer": None}
 
 
 class MujocoEnv(gym.Env[np.ndarray, np.ndarray]):
@@ -394,7 +417,7 @@ class FastEpisodicEnv(EpisodicDMPEnv):
     def _init_fast(self, inner: MujocoStepEnv, fast: bool, n_threads: int) -> None:
         """Set ``fast``, the rollout pool ``_runner`` on ``inner``'s model, the start
         state ``_x0`` and its ``_qpos`` / ``_qvel`` slices, and ``_last_state``."""
-        self.fast = bool(fast)
+        self.fast = check_flag(fast, "fast")
         self._runner = BatchRollout(inner.model, n_threads=n_threads)
         self._x0 = get_state(inner.model, inner.data)  # the start at rest, t = 0
         sl = state_slices(inner.model)
@@ -406,7 +429,12 @@ class FastEpisodicEnv(EpisodicDMPEnv):
     ) -> tuple[np.ndarray, dict[str, Any]]:
         """Seed ``np_random`` and reset the inner env (its fixed start; no context)."""
         self._last_state = None
+        self._shown_over = False
         return super().reset(seed=seed, options=options)
+
+    def _reset_inner(self, options: dict[str, Any] | None = None) -> None:
+        self._inner_options = options
+        super()._reset_inner(options)
 
     def _generic_batch(self, w: np.ndarray, return_trajectories: bool) -> dict[str, Any]:
         """The base class's step loop over the ``(B, n_params)`` rows ``w`` (the
@@ -439,6 +467,7 @@ class FastEpisodicEnv(EpisodicDMPEnv):
         if self._last_state is not None:
             self.step_env.set_physics_state(self._last_state)
             self._last_state = None
+            self._shown_over = True  # the inner env no longer holds its reset's start
         return super().render()
 
     def close(self) -> None:
@@ -449,6 +478,13 @@ class FastEpisodicEnv(EpisodicDMPEnv):
     def _run(self, omega: np.ndarray) -> tuple[float, dict[str, Any]]:
         if not self.fast or self.record_trajectory:
             self._last_state = None
+            if self._fresh and getattr(self, "_shown_over", False):
+                # a render showed a fast rollout's end: back to the reset's start (the
+                # same seed and options give the same inner reset)
+                self._inner_reset = self.step_env.reset(
+                    seed=self._inner_seed, options=self._inner_options
+                )
+            self._shown_over = False
             return super()._run(omega)
         if not self._fresh:  # draw the inner seed as the generic path does (the start is fixed)
             self._inner_seed = int(self.np_random.integers(2**31 - 1))

@@ -13,7 +13,8 @@ Model (all lengths in the task's length unit, "units"; angles in rad)
   angle to the previous one) and unlimited, so the tip is at
   ``sum_i L_i (cos(q_1 + .. + q_i), sin(q_1 + .. + q_i))`` (:func:`forward_kinematics`).
 - Joints: armature (reflected rotor inertia) ``ARMATURE = 1`` per joint, which dominates
-  the joint-space inertia and lets one pair of gains serve all joints.
+  the joint-space inertia of joints 3-5 (the links add about 2.1 at joint 1 and 1.1 at
+  joint 2 in the straight start pose) and lets one pair of gains serve all joints.
 - Control: one MuJoCo ``position`` actuator per joint, a PD servo
   ``tau = KP (q_des - q) - KV dq/dt`` with ``KP = 2e4`` N m/rad, ``KV = 300`` N m s/rad;
   targets are clamped to ``ctrlrange = [-pi, pi]`` (``JOINT_TARGET_LIMIT``). With these
