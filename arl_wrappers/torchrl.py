@@ -13,6 +13,7 @@ import hashlib
 import math
 import multiprocessing
 import os
+import secrets
 import uuid
 import warnings
 import weakref
@@ -57,6 +58,7 @@ __all__ = [
     "END_KEY",
     "OUTCOME_KEY",
     "RETURN_KEY",
+    "EPISODE_KEY",
     "STEP_COUNT_KEY",
     "STEP_KEY",
     "ActiveRewardTransform",
@@ -73,6 +75,11 @@ STEP_KEY = "arl_step"
 STEP_COUNT_KEY = "arl_step_count"
 """Observation entry ``(*batch, 1)`` int64: the step's number within its episode (1 … T; 0
 after a reset); :func:`relabel` finds where an episode began with it."""
+EPISODE_KEY = "arl_episode_uid"
+"""Observation entry ``(*batch, 1)`` int64 (with step features): a random 63-bit id of the
+step's episode (at a reset: of the episode it begins), drawn where the transform runs, so
+unique across workers and processes; :func:`relabel` groups a step model's steps by it
+(the collectors' trajectory ids repeat across Ray workers)."""
 END_KEY = "arl_episode_end"
 """Observation entry ``(*batch, 1)`` bool: True at the steps where the transform saw the
 episode end (its ``done_key``) and wrote the outcome; :func:`relabel` refuses done steps
@@ -81,6 +88,16 @@ without it (a transform after this one ended the episode, e.g. a ``StepCounter``
 #: entries of an observation key that make the outcome (never None: see outcomes.Index)
 EntryIndex = int | slice | Sequence[int]
 NestedKey = str | tuple[str, ...]
+
+
+def _entry(td: TensorDictBase, key: Any, name: str, where: str = "batch") -> torch.Tensor:
+    """``td[key]``; refuses (naming ``name``) a key ``td`` lacks, which TensorDict's
+    ``get`` answers with None (failing later, far from the cause)."""
+    value = td.get(key, None)
+    if value is None:
+        keys = sorted(str(k) for k in td.keys(True, True))
+        raise ConfigurationError(f"{name}: {key!r} is not in the {where} (keys {keys})")
+    return value
 
 
 def _is_index(value: Any) -> bool:
@@ -95,8 +112,24 @@ def _is_index(value: Any) -> bool:
     )
 
 
-def _index_len(index: EntryIndex, size: int) -> int:
-    return int(np.arange(size)[index].size)
+def _index_len(index: EntryIndex, key: Any, shape: tuple[int, ...], where: str = "the env") -> int:
+    """How many entries ``index`` picks of the flattened final observation ``key`` of
+    ``shape``; refuses (naming ``outcome_fn``) an index that reaches past it or picks
+    nothing (what would otherwise be an IndexError at the first episode end)."""
+    size = math.prod(shape)
+    try:
+        picked = int(np.arange(size)[index].size)
+    except IndexError as exc:
+        raise ConfigurationError(
+            f"outcome_fn: index {index!r} is out of range for the final observation "
+            f"{key!r} of {where}, which has {size} entries (shape {shape})"
+        ) from exc
+    if picked == 0:
+        raise ConfigurationError(
+            f"outcome_fn: index {index!r} selects no entries of the final observation "
+            f"{key!r} of {where}, which has {size} entries (shape {shape})"
+        )
+    return picked
 
 
 def _numpy(x: torch.Tensor) -> np.ndarray:
@@ -112,6 +145,14 @@ class _Record:
     steps: list[np.ndarray] = field(default_factory=list)
     prev_obs: Any = None
     n: int = 0  # steps recorded
+    uid: int = field(default_factory=lambda: secrets.randbits(63))  # EPISODE_KEY
+
+
+def _uids(records: list[_Record], batch: Any, device: Any) -> torch.Tensor:
+    """The records' episode ids as :data:`EPISODE_KEY` ``(*batch, 1)`` int64."""
+    return torch.tensor([r.uid for r in records], dtype=torch.int64, device=device).reshape(
+        *batch, 1
+    )
 
 
 class ActiveRewardTransform(Transform):
@@ -165,7 +206,8 @@ class ActiveRewardTransform(Transform):
     :data:`OUTCOME_KEY` ``(*batch, d)`` float64 and :data:`RETURN_KEY`
     ``(*batch, 1)`` float64 (the env's own return, monitoring only), :data:`END_KEY`
     ``(*batch, 1)`` bool; with step features also :data:`STEP_KEY` ``(*batch, p)``
-    float64 and :data:`STEP_COUNT_KEY` ``(*batch, 1)`` int64.
+    float64, :data:`STEP_COUNT_KEY` ``(*batch, 1)`` int64 and :data:`EPISODE_KEY`
+    ``(*batch, 1)`` int64.
     """
 
     def __init__(
@@ -418,7 +460,8 @@ class ActiveRewardTransform(Transform):
                 )
             shapes[key] = tuple(observation_spec[key].shape[len(batch) :])
         if self.final_index is not None:
-            dim = _index_len(self.final_index, math.prod(shapes[self.observation_keys[0]]))
+            key = self.observation_keys[0]
+            dim = _index_len(self.final_index, key, shapes[key])
         elif self.outcome_from_steps:
             dim = self._step_dim
         else:
@@ -457,7 +500,7 @@ class ActiveRewardTransform(Transform):
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
         """Adds :data:`OUTCOME_KEY` ``(*batch, d)``, :data:`RETURN_KEY` ``(*batch, 1)`` and
         :data:`END_KEY` ``(*batch, 1)`` bool (with step features also :data:`STEP_KEY`
-        ``(*batch, p)`` and :data:`STEP_COUNT_KEY` ``(*batch, 1)``)."""
+        ``(*batch, p)``, :data:`STEP_COUNT_KEY` and :data:`EPISODE_KEY` ``(*batch, 1)``)."""
         dim = self._resolve_dim(observation_spec)
         batch = tuple(observation_spec.shape)
         device = observation_spec.device
@@ -477,10 +520,18 @@ class ActiveRewardTransform(Transform):
             observation_spec[STEP_COUNT_KEY] = Unbounded(
                 shape=(*batch, 1), dtype=torch.int64, device=device
             )
+            observation_spec[EPISODE_KEY] = Unbounded(
+                shape=(*batch, 1), dtype=torch.int64, device=device
+            )
         return observation_spec
 
     def transform_reward_spec(self, reward_spec: Composite) -> Composite:
         """The reward becomes unbounded (μ(o) has no a-priori range); shape/dtype kept."""
+        if self.reward_key not in reward_spec.keys(True, True):
+            keys = sorted(str(k) for k in reward_spec.keys(True, True))
+            raise ConfigurationError(
+                f"reward_key: {self.reward_key!r} is not in the env's reward spec (keys {keys})"
+            )
         old = reward_spec[self.reward_key]
         reward_spec[self.reward_key] = Unbounded(
             shape=old.shape, dtype=old.dtype, device=old.device
@@ -632,6 +683,7 @@ class ActiveRewardTransform(Transform):
             tensordict_reset.set(
                 STEP_COUNT_KEY, torch.zeros((*batch, 1), dtype=torch.int64, device=device)
             )
+            tensordict_reset.set(EPISODE_KEY, _uids(records, batch, device))
         if missed:
             warnings.warn(
                 f"ActiveRewardTransform: {missed} episode(s) were reset before this transform "
@@ -683,21 +735,18 @@ class ActiveRewardTransform(Transform):
         batch = next_tensordict.batch_size
         n = math.prod(batch)
         records = self._ensure_records(n)
-        reward = next_tensordict.get(self.reward_key)
+        reward = _entry(next_tensordict, self.reward_key, "reward_key", "step's tensordict")
         env_reward = reward.reshape(n, -1).sum(-1).detach().cpu().double()
-        done = next_tensordict.get(self.done_key).reshape(n, -1).any(-1).cpu()
-        action = tensordict.get(self.action_key, None)
-        if action is None and self.records_steps:
-            raise ConfigurationError(
-                f"action_key: {self.action_key!r} is not in the step's tensordict (the step "
-                "features need the action)"
-            )
+        done = _entry(next_tensordict, self.done_key, "done_key", "step's tensordict")
+        done = done.reshape(n, -1).any(-1).cpu()
+        action = _entry(tensordict, self.action_key, "action_key", "step's tensordict")
         dim = self._current_dim()
         outcomes = torch.zeros((n, dim), dtype=torch.float64)
         returns = torch.zeros((n, 1), dtype=torch.float64)
         p = self._step_dim if self.records_steps else 0
         psi = np.zeros((n, p), dtype=np.float64)
         counts = torch.zeros((n, 1), dtype=torch.int64)
+        uids = _uids(records, batch, device=None) if self.records_steps else None
         for i in range(n):
             record = records[i]
             record.ret += float(env_reward[i])
@@ -717,7 +766,7 @@ class ActiveRewardTransform(Transform):
                 traj.rewards.append(float(env_reward[i]))
                 info = {}
                 for key in self.info_keys:
-                    value = next_tensordict.get(key)
+                    value = _entry(next_tensordict, key, "info_keys", "step's tensordict")
                     info[key] = _numpy(value.reshape(n, *value.shape[len(batch) :])[i])
                 traj.infos.append(info)
             if self.records_steps:
@@ -751,6 +800,7 @@ class ActiveRewardTransform(Transform):
         if self.records_steps:
             next_tensordict.set(STEP_KEY, torch.from_numpy(psi).reshape(*batch, p).to(device))
             next_tensordict.set(STEP_COUNT_KEY, counts.reshape(*batch, 1).to(device))
+            next_tensordict.set(EPISODE_KEY, uids.to(device))  # type: ignore[union-attr]
         return next_tensordict
 
     def _finish(self, record: _Record, outcome: np.ndarray, i: int) -> None:
@@ -962,6 +1012,7 @@ def relabel(
     step_count_key: NestedKey | None = ("next", STEP_COUNT_KEY),
     carry: dict[Any, np.ndarray] | None = None,
     end_key: NestedKey | None = ("next", END_KEY),
+    episode_key: NestedKey | None = ("next", EPISODE_KEY),
 ) -> RelabelResult:
     """Trainer-side relabelling of a collected batch (in place).
 
@@ -972,8 +1023,9 @@ def relabel(
             written by an :class:`ActiveRewardTransform` (outcome-only mode is fine).
             A step model also reads flat ``(frames,)`` batches of several workers
             (``MultiSyncCollector(cat_results=0)``) and ``split_trajs=True`` batches
-            (rows padded, ``("collector", "mask")`` False at the padding): where the
-            batch has ``("collector", "traj_ids")`` the steps are grouped by trajectory.
+            (rows padded, ``("collector", "mask")`` False at the padding): the steps are
+            grouped by episode (``episode_key``), else by the collector's trajectory
+            (``("collector", "traj_ids")``) where the batch has them, else by row.
         learner: the trainer's :class:`~arl_wrappers.ActiveRewardLearner`.
         update: run ``learner.update(episodes, policy_update)`` once over the batch's
             finished episodes before computing μ (skipped when there are none).
@@ -994,12 +1046,16 @@ def relabel(
             (``carry = {}`` before the loop): the step features of episodes still
             running at a batch's end are kept there, and an episode that began in an
             earlier batch is handed to the learner whole when it ends. Keyed by the
-            collector's trajectory id (``("collector", "traj_ids")``) where the batch
-            has one, else by batch row (the same env in every batch). None: such
+            episode's id (``episode_key``), else the collector's trajectory id
+            (``("collector", "traj_ids")``: these repeat across Ray workers) where the
+            batch has one, else by batch row (the same env in every batch). None: such
             episodes are rewarded per step but not handed to the learner (``partial``;
             a warning says so, as it does when ``carry`` lacks an episode's earlier steps).
         end_key: the transform's :data:`END_KEY` (True where it saw an episode end);
             a done step without it is refused. None or absent: not checked.
+        episode_key: with a step model, the transform's :data:`EPISODE_KEY` (an id of
+            each step's episode, unique across workers). None or absent: the steps are
+            grouped by trajectory id or row as above.
 
     Episodes that have not ended inside the batch get no reward here (their steps
     are 0); their end, and μ, falls into a later batch.
@@ -1041,11 +1097,12 @@ def relabel(
             step_count_key=step_count_key,
             carry=carry,
             end_key=end_key,
+            episode_key=episode_key,
         )
-    done = batch.get(_key(done_key))
+    done = _entry(batch, _key(done_key), "done_key")
     mask = done.reshape(*batch.batch_size, -1).any(-1)
     _check_ends(batch, mask, end_key, done_key)
-    outcomes = batch.get(_key(outcome_key))[mask].detach().cpu().double()
+    outcomes = _entry(batch, _key(outcome_key), "outcome_key")[mask].detach().cpu().double()
     returns = None
     if return_key is not None and _key(return_key) in batch.keys(True, True):
         returns = batch.get(_key(return_key))[mask].reshape(-1).detach().cpu().double()
@@ -1070,7 +1127,7 @@ def relabel(
             if episodes
             else torch.empty(0, dtype=torch.float64)
         )
-        old = batch.get(_key(reward_key))
+        old = _entry(batch, _key(reward_key), "reward_key")
         new = torch.zeros_like(old)
         if episodes:
             target = new[mask]
@@ -1113,6 +1170,7 @@ def _relabel_steps(
     carry: dict[Any, np.ndarray] | None,
     end_key: NestedKey | None,
     build_episodes: bool = True,
+    episode_key: NestedKey | None = ("next", EPISODE_KEY),
 ) -> RelabelResult:
     """:func:`relabel` for a step-model learner: a reward at every step.
 
@@ -1137,7 +1195,7 @@ def _relabel_steps(
     feats = batch.get(_key(step_key)).detach().cpu().double()
     p = int(feats.shape[-1])
     flat = feats.reshape(rows * horizon, p)
-    mask = batch.get(_key(done_key)).reshape(*shape, -1).any(-1).cpu()
+    mask = _entry(batch, _key(done_key), "done_key").reshape(*shape, -1).any(-1).cpu()
     valid = None  # split_trajs=True batches: False at the padding
     if ("collector", "mask") in keys:
         valid = batch.get(("collector", "mask")).reshape(*shape, -1).all(-1).cpu().bool()
@@ -1161,6 +1219,7 @@ def _relabel_steps(
             outcome_key=outcome_key,
             return_key=return_key,
             step_count_key=step_count_key,
+            episode_key=episode_key,
         )
         if partial and carry is None:
             warnings.warn(
@@ -1193,7 +1252,7 @@ def _relabel_steps(
         for j, head in enumerate(earlier):  # the steps of earlier batches, as now rewarded
             if len(head):
                 rewards[j] += float(np.sum(learner.step_reward(head)))
-        old = batch.get(_key(reward_key))
+        old = _entry(batch, _key(reward_key), "reward_key")
         written = step_r.reshape(shape)
         new = written.to(old).reshape(*shape, *([1] * (old.ndim - len(shape)))).expand_as(old)
         batch.set(_key(reward_key), new.clone())
@@ -1219,12 +1278,14 @@ def _step_episodes(
     outcome_key: NestedKey,
     return_key: NestedKey | None,
     step_count_key: NestedKey | None,
+    episode_key: NestedKey | None = None,
 ) -> tuple[list[_EpisodeSpec], list[Any], list[np.ndarray], int]:
     """The episodes ending in a step-model batch, each with exactly its own steps.
 
     The batch's N steps (``flat`` ``(N, p)`` float64, row-major) are grouped by
-    trajectory — by ``("collector", "traj_ids")`` where the batch has them (a flat batch
-    of several workers, ``split_trajs`` rows), else by row — with the padding (``valid``
+    episode — by ``episode_key`` where the batch has it, else by ``("collector",
+    "traj_ids")`` where the batch has them (a flat batch of several workers,
+    ``split_trajs`` rows), else by row — with the padding (``valid``
     False) left out, each group in row-major (= time) order. An episode is the run of
     its group's steps up to a done step (``mask``, the batch's shape) from the previous
     done step, the group's first step or (with step counts) a break in the counts; one
@@ -1249,9 +1310,13 @@ def _step_episodes(
     done_f = mask.reshape(n_steps).numpy()
     ok = valid.reshape(n_steps).numpy() if valid is not None else np.ones(n_steps, dtype=bool)
     idx = np.flatnonzero(ok)
-    if ("collector", "traj_ids") in keys:
-        kind = "traj"
-        tid = batch.get(("collector", "traj_ids")).detach().cpu().reshape(n_steps).numpy()[idx]
+    by = None
+    if episode_key is not None and _key(episode_key) in keys:
+        kind, by = "episode", _key(episode_key)
+    elif ("collector", "traj_ids") in keys:
+        kind, by = "traj", ("collector", "traj_ids")
+    if by is not None:
+        tid = batch.get(by).detach().cpu().reshape(n_steps).numpy()[idx]
         order = np.argsort(tid, kind="stable")
         seq, group = idx[order], tid[order]
     else:
@@ -1292,7 +1357,8 @@ def _step_episodes(
         sel = seq[a : b + 1]
         return torch.from_numpy(sel), feats[sel]
 
-    outcomes = batch.get(_key(outcome_key)).detach().cpu().double().reshape(n_steps, -1)
+    outcomes = _entry(batch, _key(outcome_key), "outcome_key")
+    outcomes = outcomes.detach().cpu().double().reshape(n_steps, -1)
     returns = None
     if return_key is not None and _key(return_key) in keys:
         returns = batch.get(_key(return_key)).detach().cpu().double().reshape(n_steps)

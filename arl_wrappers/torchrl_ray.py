@@ -12,19 +12,16 @@ each batch with :func:`arl_wrappers.torchrl.relabel`. Set-up and rationale:
 
 from __future__ import annotations
 
-import math
 import sys
 from collections.abc import Callable, Mapping
 from types import ModuleType
 from typing import TYPE_CHECKING, Any
 
-import numpy as np
-
 from arl_wrappers._optional import require
 from arl_wrappers._validation import MAX_SEED, check_flag, check_int
 from arl_wrappers.errors import ARLError, ConfigurationError, DependencyNotInstalled
 from arl_wrappers.outcomes import OutcomeFn
-from arl_wrappers.torchrl import ActiveRewardTransform, EntryIndex
+from arl_wrappers.torchrl import ActiveRewardTransform, EntryIndex, _index_len
 
 if TYPE_CHECKING:
     from torchrl.collectors.distributed import RayCollector
@@ -57,24 +54,12 @@ def _check_seed(seed: Any) -> int | None:
 
 def _check_index(index: EntryIndex, key: Any, observation_spec: Any) -> None:
     """Refuse an outcome index that selects nothing of, or reaches past, the flattened
-    final observation ``key`` of ``observation_spec`` (what a worker would find only at
-    its first reset or episode end, as an IndexError)."""
+    final observation ``key`` of ``observation_spec`` (in the trainer, before a worker
+    starts)."""
     if key not in observation_spec.keys(True, True):
         return  # ActiveRewardTransform names observation_keys for this one
     shape = tuple(observation_spec[key].shape[len(observation_spec.shape) :])
-    size = math.prod(shape)
-    try:
-        picked = int(np.arange(size)[index].size)
-    except IndexError as exc:
-        raise ConfigurationError(
-            f"outcome_fn: index {index!r} is out of range for the final observation "
-            f"{key!r} of env_maker()'s env, which has {size} entries (shape {shape})"
-        ) from exc
-    if picked == 0:
-        raise ConfigurationError(
-            f"outcome_fn: index {index!r} selects no entries of the final observation "
-            f"{key!r} of env_maker()'s env, which has {size} entries (shape {shape})"
-        )
+    _index_len(index, key, shape, where="env_maker()'s env")
 
 
 def _check_against_env(
@@ -265,8 +250,10 @@ def ray_collector(
             (see :class:`OutcomeEnvFactory`); False where the env can only be built on
             the workers.
         **kwargs: passed on to ``RayCollector`` (``exploration_type``,
-            ``max_frames_per_traj``, ``collector_kwargs`` of the workers' inner collectors,
-            ...).
+            ``collector_kwargs`` of the workers' inner collectors, ...); not
+            ``max_frames_per_traj``, which ends episodes after the workers' transform
+            (limit them in ``env_maker``: ``max_episode_steps``, a ``StepCounter``
+            before the transform).
 
     Returns:
         The RayCollector. Iterate it in the trainer and call
@@ -285,6 +272,13 @@ def ray_collector(
     ):
         if value is not None and not isinstance(value, Mapping):
             raise ConfigurationError(f"{name}: expected a dict or None, got {value!r}")
+    if kwargs.get("max_frames_per_traj") not in (None, -1):
+        raise ConfigurationError(
+            "max_frames_per_traj: ends episodes after the workers' ActiveRewardTransform, "
+            "which writes no outcome for them (relabel refuses those ends); limit the "
+            "episodes in env_maker instead (GymEnv(..., max_episode_steps=T), or a "
+            "StepCounter(T) before the transform)"
+        )
     num_workers = check_int(num_workers, "num_workers")
     seed = _check_seed(seed)
     if seed is not None and seed + num_workers - 1 > MAX_SEED:

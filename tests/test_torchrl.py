@@ -279,3 +279,52 @@ def test_relabel_with_no_finished_episode_writes_zeros_and_skips_update():
     result = relabel(roll, spy)
     assert result.episodes == [] and spy.calls == [] and result.rewards.shape == (0,)
     assert torch.all(roll["next", "reward"] == 0)
+
+
+# ----------------------------------------------------------- keys it cannot find
+def _four_step_env(transform: ActiveRewardTransform) -> TransformedEnv:
+    return TransformedEnv(GymEnv("Pendulum-v1", max_episode_steps=4), transform)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        ({"outcome_fn": 5}, r"^outcome_fn: index 5 is out of range .* 3 entries"),
+        ({"outcome_fn": slice(5, 9)}, r"^outcome_fn: index slice\(5, 9, None\) selects no"),
+        ({"action_key": "act"}, r"^action_key: 'act' is not in the step's tensordict"),
+        ({"reward_key": "rew"}, r"^reward_key: 'rew' is not in the env's reward spec"),
+        ({"done_key": "finished"}, r"^done_key: 'finished' is not in the step's tensordict"),
+        ({"info_keys": ["cost"]}, r"^info_keys: 'cost' is not in the step's tensordict"),
+    ],
+)
+def test_a_key_or_index_the_env_lacks_is_refused_naming_its_argument(kwargs, message):
+    """A wrong action_key gave every episode no actions (EpisodeLength 0.0 for 4
+    steps); the others failed with IndexError/KeyError/AttributeError naming nothing."""
+    from arl_wrappers.outcomes import EpisodeLength
+
+    outcome_fn = kwargs.pop("outcome_fn", EpisodeLength())
+    env = _four_step_env(ActiveRewardTransform(outcome_fn, **kwargs))
+    with pytest.raises(ConfigurationError, match=message):
+        env.rollout(4)
+
+
+def test_episode_length_counts_the_actions():
+    from arl_wrappers.outcomes import EpisodeLength
+
+    roll = _four_step_env(ActiveRewardTransform(EpisodeLength())).rollout(4)
+    assert roll["next", OUTCOME_KEY][-1].tolist() == [4.0]
+
+
+@pytest.mark.parametrize("name", ["outcome_key", "done_key", "reward_key"])
+def test_relabel_refuses_a_key_the_batch_lacks_naming_it(name):
+    batch = _four_step_env(ActiveRewardTransform(slice(0, 3))).rollout(4)
+    with pytest.raises(ConfigurationError, match=rf"^{name}: \('next', 'typo'\) is not in the"):
+        relabel(batch, frozen_learner(3), **{name: ("next", "typo")})
+
+
+def test_ray_collector_refuses_max_frames_per_traj():
+    pytest.importorskip("ray")
+    from arl_wrappers.torchrl_ray import ray_collector
+
+    with pytest.raises(ConfigurationError, match=r"^max_frames_per_traj: ends episodes after"):
+        ray_collector(base_env, slice(0, 2), frames_per_batch=10, max_frames_per_traj=8)

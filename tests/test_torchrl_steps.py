@@ -383,3 +383,62 @@ def test_other_refusals_name_their_argument():
     roll = TransformedEnv(base_env(), ActiveRewardTransform(slice(0, 2))).rollout(HORIZON)
     with pytest.raises(ConfigurationError, match="step_key"):
         relabel(roll, step_learner())
+
+
+# ------------------------------------------- workers with their own trajectory ids
+def _two_workers_batches(frames: int, n_batches: int) -> list[list]:
+    """Batches of two independent collectors (each numbers its trajectories from 0, as
+    every Ray worker does), per batch one sub-batch of ``frames`` steps per worker."""
+    out = []
+    collectors = []
+    for w in range(2):
+        env = make_step_worker()
+        env.set_seed(10 + w)
+        collectors.append(
+            Collector(
+                env,
+                policy=random_policy(w),
+                frames_per_batch=frames,
+                total_frames=frames * n_batches,
+            )
+        )
+    try:
+        for pair in zip(*collectors, strict=True):
+            out.append([b.clone() for b in pair])
+    finally:
+        for c in collectors:
+            c.shutdown()
+    return out
+
+
+def _true_episodes(batches: list[list], worker: int) -> list[np.ndarray]:
+    """Worker ``worker``'s episodes, by hand: its timeline cut after each done step."""
+    steps = torch.cat([b[worker]["next", STEP_KEY] for b in batches]).numpy()
+    done = torch.cat([b[worker]["next", "done"] for b in batches]).reshape(-1).numpy()
+    ends = np.flatnonzero(done)
+    starts = np.concatenate([[0], ends[:-1] + 1])
+    return [steps[a : e + 1] for a, e in zip(starts, ends, strict=True)]
+
+
+@pytest.mark.parametrize("stacked", [True, False], ids=["sync-stacked", "async-one-at-a-time"])
+def test_carry_keeps_each_workers_episodes_apart_when_trajectory_ids_repeat(stacked):
+    """Ray's workers each number their trajectories 0, 1, ...: grouped by those ids, an
+    episode spanning two batches was completed with the other worker's steps (sync) or
+    every spanning episode dropped (async). Grouped by the transform's episode ids,
+    each handed episode is one worker's, step for step."""
+    frames = 2 * HORIZON - 4  # 6 steps per batch: episodes of 5 span batches
+    batches = _two_workers_batches(frames, 4)
+    assert batches[0][0]["collector", "traj_ids"][0] == batches[0][1]["collector", "traj_ids"][0]
+    spy = SpyLearner(step_learner())
+    carry: dict = {}
+    handed, partial = [], 0
+    for pair in batches:
+        for b in [torch.stack(pair)] if stacked else pair:
+            result = relabel(b, spy, carry=carry, update=True)
+            handed += result.episodes
+            partial += result.partial
+    truth = _true_episodes(batches, 0) + _true_episodes(batches, 1)
+    assert partial == 0 and len(handed) == len(truth) == 8
+    got = sorted(ep.steps.tobytes() for ep in handed)
+    assert got == sorted(t.tobytes() for t in truth)
+    assert all(ep.steps.shape == (HORIZON, P) for ep in handed)
