@@ -408,7 +408,11 @@ class Hedge(_NoiseThresholded):
         update: whose gain grows after a query — ``"all"``: every member's, by the
             mean at its own nominee (Hoffman et al.'s GP-Hedge); ``"selected"``: only
             the picked member's (the paper's Section 5.4: g^j += μ(o^j), the others
-            unchanged).
+            unchanged). The gains are μ / s_y, not centred on the mean rating, as in
+            both sources: with ``"all"`` an offset of the ratings shifts every gain
+            alike and the softmax ignores it; with ``"selected"`` it does not (ratings
+            of one sign lock the first member picked in when positive, rotate the
+            members when negative).
     """
 
     def __init__(

@@ -561,19 +561,7 @@ class Answers:
             return out, grad.cpu().numpy()
 
         rng = np.random.default_rng(self.seed + self.n_ratings + 7919 * self.n_comparisons)  # type: ignore[attr-defined]
-        d = self.outcome_dim  # type: ignore[attr-defined]
-        current = self._internal()  # type: ignore[attr-defined]
-        starts = [(current[0].cpu().numpy(), current[1], current[2])]
-        if self._fitted is False:  # type: ignore[attr-defined]
-            starts[0] = (np.full(d, math.sqrt(d) * 0.5), 1.0, 0.1)
-        for _ in range(self.n_restarts - 1):  # type: ignore[attr-defined]
-            starts.append(
-                (
-                    np.exp(rng.uniform(math.log(0.1), math.log(5.0), size=d)),
-                    float(np.exp(rng.uniform(math.log(0.3), math.log(3.0)))),
-                    float(np.exp(rng.uniform(math.log(1e-3), math.log(0.5)))),
-                )
-            )
+        starts = self._fit_starts(rng)  # type: ignore[attr-defined]
         rp0 = {k: v.detach().clone() for k, v in self._rp.items()}
         noise0 = self._likelihood.noise.detach().clone()  # type: ignore[attr-defined]
         best: tuple[float, np.ndarray] | None = None
@@ -628,6 +616,8 @@ class Answers:
         self._fitted = True  # type: ignore[attr-defined]
         self._cache = None
         self._mode = None
+        if self.n_ratings:  # type: ignore[attr-defined]
+            self._warn_raw_bound()  # type: ignore[attr-defined]
         out = dict(self._raw_hyperparameters())  # type: ignore[attr-defined]
         out["mll"] = -best[0]
         out["raters"] = self.rater_parameters()

@@ -13,6 +13,7 @@ import numpy as np
 import torch
 
 from arl_wrappers.errors import NotFittedError, ValueRangeError
+from arl_wrappers.model_state import OUTPUTSCALE_BOUNDS
 from arl_wrappers.step_batch import StepBatch
 
 __all__ = ["DegenerateRatingsWarning", "Fitting", "NumericalWarning", "robust_cholesky"]
@@ -95,22 +96,7 @@ class Fitting:
         mll = gpytorch.mlls.ExactMarginalLogLikelihood(self._likelihood, self._gp)
         if self._degenerate():
             return self._fit_degenerate(mll, x, y)
-        d = self.outcome_dim
-        rng = np.random.default_rng(self.seed + self.n_ratings)
-        current = self._internal()
-        starts: list[tuple[Any, float, float]] = [
-            (current[0].cpu().numpy(), current[1], current[2]),
-        ]
-        if self._fitted is False:
-            starts[0] = (np.full(d, math.sqrt(d) * 0.5), 1.0, 0.1)
-        for _ in range(self.n_restarts - 1):
-            starts.append(
-                (
-                    np.exp(rng.uniform(math.log(0.1), math.log(5.0), size=d)),
-                    float(np.exp(rng.uniform(math.log(0.3), math.log(3.0)))),
-                    float(np.exp(rng.uniform(math.log(1e-3), math.log(0.5)))),
-                )
-            )
+        starts = self._fit_starts(np.random.default_rng(self.seed + self.n_ratings))
         best: tuple[float, dict[str, torch.Tensor]] | None = None
         self._gp.train()
         self._likelihood.train()
@@ -137,9 +123,54 @@ class Fitting:
         self._load_state(best[1])
         self._fitted = True
         self._cache = None
+        self._warn_raw_bound()
         out = {k: v for k, v in self._raw_hyperparameters().items()}
         out["mll"] = best[0]
         return out
+
+    def _warn_raw_bound(self) -> None:
+        """Warn when a raw (``standardize=False``) fit ends with θ0² at its upper bound:
+        the ratings are on a scale the raw model cannot fit (its fit then puts their
+        spread into the noise)."""
+        high = OUTPUTSCALE_BOUNDS[1]
+        if self.standardize or self._internal()[1] < high * (1 - 1e-6):
+            return
+        warnings.warn(
+            f"fit: the outputscale θ0² ended at its upper bound {high:g} (rating units², "
+            "standardize=False): the ratings are on a larger scale than the raw model "
+            "fits, and their spread is taken for noise; use standardize=True (the "
+            "default), or ratings in smaller units",
+            RuntimeWarning,
+            stacklevel=4,
+        )
+
+    def _fit_starts(self, rng: np.random.Generator) -> list[tuple[Any, float, float]]:
+        """The (lengthscales, θ0², β) internal starting points of a fit: the current
+        values (the defaults before the first fit), ``n_restarts - 1`` random ones drawn
+        from ``rng`` for targets of unit scale, and with ``standardize=False`` (raw
+        targets, whose scale is the user's) one more at the defaults scaled by the
+        targets' mean square m when m is outside [0.1, 10]: the unit-scale starts
+        leave L-BFGS in a basin of near-zero noise for ratings of spread ≳ 1e3."""
+        d = self.outcome_dim
+        current = self._internal()
+        starts: list[tuple[Any, float, float]] = [
+            (current[0].cpu().numpy(), current[1], current[2]),
+        ]
+        if self._fitted is False:
+            starts[0] = (np.full(d, math.sqrt(d) * 0.5), 1.0, 0.1)
+        for _ in range(self.n_restarts - 1):
+            starts.append(
+                (
+                    np.exp(rng.uniform(math.log(0.1), math.log(5.0), size=d)),
+                    float(np.exp(rng.uniform(math.log(0.3), math.log(3.0)))),
+                    float(np.exp(rng.uniform(math.log(1e-3), math.log(0.5)))),
+                )
+            )
+        if not self.standardize and self.n_ratings > 0:
+            m = float(torch.mean(self._scaled_y() ** 2))
+            if math.isfinite(m) and not 0.1 <= m <= 10.0:
+                starts.append((np.full(d, math.sqrt(d) * 0.5), m, 0.1 * m))
+        return starts
 
     def _fit_inputs(self) -> torch.Tensor:
         """The training inputs of the GPyTorch model (the scaled rated outcomes)."""
