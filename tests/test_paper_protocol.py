@@ -71,9 +71,11 @@ def test_hedge_selected_updates_only_the_picked_member(model_and_candidates) -> 
     model, cand = model_and_candidates
     for update in ("selected", "all"):
         hedge = Hedge([PI(), EI(), UCB()], eta=1.0, seed=3, update=update)
+        picks = set()
         for _ in range(4):
             before = hedge.gains.copy()
             hedge.score(model, cand)
+            picks.add(hedge.last_choice)
             nominees = torch.stack(
                 [cand[int(m.score(model, cand).argmax())] for m in hedge.portfolio]
             )
@@ -84,8 +86,8 @@ def test_hedge_selected_updates_only_the_picked_member(model_and_candidates) -> 
                 expected = before.copy()
                 expected[hedge.last_choice] += gain[hedge.last_choice]
             np.testing.assert_allclose(hedge.gains, expected, rtol=1e-12)
-        changed = np.count_nonzero(hedge.gains)
-        assert changed == 3 if update == "all" else changed <= 3
+        changed = np.flatnonzero(hedge.gains).tolist()
+        assert changed == ([0, 1, 2] if update == "all" else sorted(picks))
     assert "update='selected'" in repr(Hedge(update="selected"))
 
 
