@@ -40,7 +40,10 @@ class Fitting:
         """Maximise the log marginal likelihood over (lengthscale, outputscale, β).
 
         Runs L-BFGS-B (BoTorch's ``fit_gpytorch_mll_scipy``) from ``n_restarts``
-        starting points and keeps the best. Refreshes the frozen transforms first.
+        starting points (one more for raw ratings far from unit scale, see
+        docs/algorithms.md §2.4) and keeps the best. Refreshes the frozen transforms
+        first. A raw (``standardize=False``) fit whose outputscale ends at its upper
+        bound warns (RuntimeWarning).
 
         Returns:
             dict with the fitted hyper-parameters (user units) and ``mll`` (the

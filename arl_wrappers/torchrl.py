@@ -58,7 +58,7 @@ __all__ = [
     "END_KEY",
     "OUTCOME_KEY",
     "RETURN_KEY",
-    "EPISODE_KEY",
+    "EPISODE_UID_KEY",
     "STEP_COUNT_KEY",
     "STEP_KEY",
     "ActiveRewardTransform",
@@ -75,7 +75,7 @@ STEP_KEY = "arl_step"
 STEP_COUNT_KEY = "arl_step_count"
 """Observation entry ``(*batch, 1)`` int64: the step's number within its episode (1 … T; 0
 after a reset); :func:`relabel` finds where an episode began with it."""
-EPISODE_KEY = "arl_episode_uid"
+EPISODE_UID_KEY = "arl_episode_uid"
 """Observation entry ``(*batch, 1)`` int64 (with step features): a random 63-bit id of the
 step's episode (at a reset: of the episode it begins), drawn where the transform runs, so
 unique across workers and processes; :func:`relabel` groups a step model's steps by it
@@ -145,11 +145,11 @@ class _Record:
     steps: list[np.ndarray] = field(default_factory=list)
     prev_obs: Any = None
     n: int = 0  # steps recorded
-    uid: int = field(default_factory=lambda: secrets.randbits(63))  # EPISODE_KEY
+    uid: int = field(default_factory=lambda: secrets.randbits(63))  # EPISODE_UID_KEY
 
 
 def _uids(records: list[_Record], batch: Any, device: Any) -> torch.Tensor:
-    """The records' episode ids as :data:`EPISODE_KEY` ``(*batch, 1)`` int64."""
+    """The records' episode ids as :data:`EPISODE_UID_KEY` ``(*batch, 1)`` int64."""
     return torch.tensor([r.uid for r in records], dtype=torch.int64, device=device).reshape(
         *batch, 1
     )
@@ -206,7 +206,7 @@ class ActiveRewardTransform(Transform):
     :data:`OUTCOME_KEY` ``(*batch, d)`` float64 and :data:`RETURN_KEY`
     ``(*batch, 1)`` float64 (the env's own return, monitoring only), :data:`END_KEY`
     ``(*batch, 1)`` bool; with step features also :data:`STEP_KEY` ``(*batch, p)``
-    float64, :data:`STEP_COUNT_KEY` ``(*batch, 1)`` int64 and :data:`EPISODE_KEY`
+    float64, :data:`STEP_COUNT_KEY` ``(*batch, 1)`` int64 and :data:`EPISODE_UID_KEY`
     ``(*batch, 1)`` int64.
     """
 
@@ -500,7 +500,7 @@ class ActiveRewardTransform(Transform):
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
         """Adds :data:`OUTCOME_KEY` ``(*batch, d)``, :data:`RETURN_KEY` ``(*batch, 1)`` and
         :data:`END_KEY` ``(*batch, 1)`` bool (with step features also :data:`STEP_KEY`
-        ``(*batch, p)``, :data:`STEP_COUNT_KEY` and :data:`EPISODE_KEY` ``(*batch, 1)``)."""
+        ``(*batch, p)``, :data:`STEP_COUNT_KEY` and :data:`EPISODE_UID_KEY` ``(*batch, 1)``)."""
         dim = self._resolve_dim(observation_spec)
         batch = tuple(observation_spec.shape)
         device = observation_spec.device
@@ -520,7 +520,7 @@ class ActiveRewardTransform(Transform):
             observation_spec[STEP_COUNT_KEY] = Unbounded(
                 shape=(*batch, 1), dtype=torch.int64, device=device
             )
-            observation_spec[EPISODE_KEY] = Unbounded(
+            observation_spec[EPISODE_UID_KEY] = Unbounded(
                 shape=(*batch, 1), dtype=torch.int64, device=device
             )
         return observation_spec
@@ -683,7 +683,7 @@ class ActiveRewardTransform(Transform):
             tensordict_reset.set(
                 STEP_COUNT_KEY, torch.zeros((*batch, 1), dtype=torch.int64, device=device)
             )
-            tensordict_reset.set(EPISODE_KEY, _uids(records, batch, device))
+            tensordict_reset.set(EPISODE_UID_KEY, _uids(records, batch, device))
         if missed:
             warnings.warn(
                 f"ActiveRewardTransform: {missed} episode(s) were reset before this transform "
@@ -800,7 +800,7 @@ class ActiveRewardTransform(Transform):
         if self.records_steps:
             next_tensordict.set(STEP_KEY, torch.from_numpy(psi).reshape(*batch, p).to(device))
             next_tensordict.set(STEP_COUNT_KEY, counts.reshape(*batch, 1).to(device))
-            next_tensordict.set(EPISODE_KEY, uids.to(device))  # type: ignore[union-attr]
+            next_tensordict.set(EPISODE_UID_KEY, uids.to(device))  # type: ignore[union-attr]
         return next_tensordict
 
     def _finish(self, record: _Record, outcome: np.ndarray, i: int) -> None:
@@ -1012,7 +1012,7 @@ def relabel(
     step_count_key: NestedKey | None = ("next", STEP_COUNT_KEY),
     carry: dict[Any, np.ndarray] | None = None,
     end_key: NestedKey | None = ("next", END_KEY),
-    episode_key: NestedKey | None = ("next", EPISODE_KEY),
+    episode_uid_key: NestedKey | None = ("next", EPISODE_UID_KEY),
 ) -> RelabelResult:
     """Trainer-side relabelling of a collected batch (in place).
 
@@ -1024,7 +1024,7 @@ def relabel(
             A step model also reads flat ``(frames,)`` batches of several workers
             (``MultiSyncCollector(cat_results=0)``) and ``split_trajs=True`` batches
             (rows padded, ``("collector", "mask")`` False at the padding): the steps are
-            grouped by episode (``episode_key``), else by the collector's trajectory
+            grouped by episode (``episode_uid_key``), else by the collector's trajectory
             (``("collector", "traj_ids")``) where the batch has them, else by row.
         learner: the trainer's :class:`~arl_wrappers.ActiveRewardLearner`.
         update: run ``learner.update(episodes, policy_update)`` once over the batch's
@@ -1046,16 +1046,16 @@ def relabel(
             (``carry = {}`` before the loop): the step features of episodes still
             running at a batch's end are kept there, and an episode that began in an
             earlier batch is handed to the learner whole when it ends. Keyed by the
-            episode's id (``episode_key``), else the collector's trajectory id
+            episode's id (``episode_uid_key``), else the collector's trajectory id
             (``("collector", "traj_ids")``: these repeat across Ray workers) where the
             batch has one, else by batch row (the same env in every batch). None: such
             episodes are rewarded per step but not handed to the learner (``partial``;
             a warning says so, as it does when ``carry`` lacks an episode's earlier steps).
         end_key: the transform's :data:`END_KEY` (True where it saw an episode end);
             a done step without it is refused. None or absent: not checked.
-        episode_key: with a step model, the transform's :data:`EPISODE_KEY` (an id of
-            each step's episode, unique across workers). None or absent: the steps are
-            grouped by trajectory id or row as above.
+        episode_uid_key: with a step model, the transform's :data:`EPISODE_UID_KEY` (an
+            id of each step's episode, unique across workers). None or absent: the steps
+            are grouped by trajectory id or row as above.
 
     Episodes that have not ended inside the batch get no reward here (their steps
     are 0); their end, and μ, falls into a later batch.
@@ -1097,7 +1097,7 @@ def relabel(
             step_count_key=step_count_key,
             carry=carry,
             end_key=end_key,
-            episode_key=episode_key,
+            episode_uid_key=episode_uid_key,
         )
     done = _entry(batch, _key(done_key), "done_key")
     mask = done.reshape(*batch.batch_size, -1).any(-1)
@@ -1170,7 +1170,7 @@ def _relabel_steps(
     carry: dict[Any, np.ndarray] | None,
     end_key: NestedKey | None,
     build_episodes: bool = True,
-    episode_key: NestedKey | None = ("next", EPISODE_KEY),
+    episode_uid_key: NestedKey | None = ("next", EPISODE_UID_KEY),
 ) -> RelabelResult:
     """:func:`relabel` for a step-model learner: a reward at every step.
 
@@ -1219,7 +1219,7 @@ def _relabel_steps(
             outcome_key=outcome_key,
             return_key=return_key,
             step_count_key=step_count_key,
-            episode_key=episode_key,
+            episode_uid_key=episode_uid_key,
         )
         if partial and carry is None:
             warnings.warn(
@@ -1278,12 +1278,12 @@ def _step_episodes(
     outcome_key: NestedKey,
     return_key: NestedKey | None,
     step_count_key: NestedKey | None,
-    episode_key: NestedKey | None = None,
+    episode_uid_key: NestedKey | None = None,
 ) -> tuple[list[_EpisodeSpec], list[Any], list[np.ndarray], int]:
     """The episodes ending in a step-model batch, each with exactly its own steps.
 
     The batch's N steps (``flat`` ``(N, p)`` float64, row-major) are grouped by
-    episode — by ``episode_key`` where the batch has it, else by ``("collector",
+    episode — by ``episode_uid_key`` where the batch has it, else by ``("collector",
     "traj_ids")`` where the batch has them (a flat batch of several workers,
     ``split_trajs`` rows), else by row — with the padding (``valid``
     False) left out, each group in row-major (= time) order. An episode is the run of
@@ -1311,8 +1311,8 @@ def _step_episodes(
     ok = valid.reshape(n_steps).numpy() if valid is not None else np.ones(n_steps, dtype=bool)
     idx = np.flatnonzero(ok)
     by = None
-    if episode_key is not None and _key(episode_key) in keys:
-        kind, by = "episode", _key(episode_key)
+    if episode_uid_key is not None and _key(episode_uid_key) in keys:
+        kind, by = "episode", _key(episode_uid_key)
     elif ("collector", "traj_ids") in keys:
         kind, by = "traj", ("collector", "traj_ids")
     if by is not None:

@@ -32,7 +32,7 @@ from arl_wrappers.errors import ConfigurationError  # noqa: E402
 from arl_wrappers.step_model import StepRewardModel  # noqa: E402
 from arl_wrappers.torchrl import (  # noqa: E402
     END_KEY,
-    EPISODE_KEY,
+    EPISODE_UID_KEY,
     OUTCOME_KEY,
     RETURN_KEY,
     STEP_COUNT_KEY,
@@ -212,7 +212,7 @@ def _flat_batches(frames: int, n_batches: int) -> tuple[list[TensorDict], list[T
 def test_relabel_groups_a_flat_batch_of_two_workers_by_trajectory(by):
     workers, batches = _flat_batches(7, 3)  # 4 whole episodes of 5 steps per worker
     if by == "trajectory ids":  # a batch without the transform's episode ids
-        batches = [b.exclude(("next", EPISODE_KEY)) for b in batches]
+        batches = [b.exclude(("next", EPISODE_UID_KEY)) for b in batches]
     # worker 0's episode 2 runs into worker 1's episode 1 (no done step between)
     assert batches[1]["collector", "traj_ids"][6:8].tolist() == [4, 3]
     learner = step_learner()
@@ -252,7 +252,7 @@ def test_relabel_warns_about_partial_episodes_also_with_carry():
 
 def test_relabel_refuses_a_row_of_several_timelines_without_trajectory_ids():
     _, batches = _flat_batches(7, 2)
-    batch = batches[1].exclude("collector", ("next", EPISODE_KEY))
+    batch = batches[1].exclude("collector", ("next", EPISODE_UID_KEY))
     with pytest.raises(ConfigurationError, match=r"row \(\) jump from 4 to 3 at step 7"):
         relabel(batch, step_learner(), carry={}, update=False)
 
