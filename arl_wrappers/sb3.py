@@ -6,6 +6,7 @@ never imports SB3.
 
 from __future__ import annotations
 
+import inspect
 import numbers
 from collections import deque
 from dataclasses import dataclass, replace
@@ -20,8 +21,10 @@ from arl_wrappers.episode import EPISODE_KEY, Episode
 from arl_wrappers.errors import ConfigurationError
 from arl_wrappers.policy_search.reps_update import REPSUpdate
 from arl_wrappers.wrappers import (
+    HER_REFUSAL,
     STEP_KEY,
     ActiveRewardWrapper,
+    OutcomeWrapper,
     _check_info_key,
     _check_policy_update,
     finished_episodes,
@@ -34,6 +37,7 @@ with optional_imports("sb3", feature="ActiveRewardCallback"):
     from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
     from stable_baselines3.common.on_policy_algorithm import OnPolicyAlgorithm
     from stable_baselines3.common.vec_env import VecEnvWrapper, VecNormalize, unwrap_vec_wrapper
+    from stable_baselines3.her.her_replay_buffer import HerReplayBuffer
 
 if TYPE_CHECKING:
     from arl_wrappers.learner import ActiveRewardLearner, Query
@@ -240,6 +244,13 @@ class ActiveRewardCallback(BaseCallback):
 
     # -------------------------------------------------------------- SB3 hooks
     def _init_callback(self) -> None:
+        if self.parent is not None:
+            raise ConfigurationError(
+                f"callback: ActiveRewardCallback is inside {type(self.parent).__name__}, "
+                "which passes it only some steps and no rollout ends, so it would see few "
+                "episodes and never update the learner; pass it to learn() directly or in "
+                "a CallbackList"
+            )
         if isinstance(self.model, OnPolicyAlgorithm):
             self._on_policy = True
             if not isinstance(self.model.rollout_buffer, RolloutBuffer):
@@ -247,10 +258,18 @@ class ActiveRewardCallback(BaseCallback):
                     "model: expected a RolloutBuffer, got "
                     f"{type(self.model.rollout_buffer).__name__}"
                 )
+            predict = inspect.signature(self.model.policy.predict_values).parameters
+            if self.bootstrap_truncated and len(predict) > 1:  # e.g. RecurrentPPO's LSTM
+                raise ConfigurationError(
+                    f"bootstrap_truncated: {type(self.model.policy).__name__}."
+                    "predict_values needs more than the observation (a recurrent policy's "
+                    "states), so the callback cannot recompute SB3's bootstrap of truncated "
+                    "episodes; pass bootstrap_truncated=False"
+                )
         elif isinstance(self.model, OffPolicyAlgorithm):
             self._on_policy = False
             buffer = self.model.replay_buffer
-            if type(buffer).__name__ == "HerReplayBuffer" or not isinstance(buffer, ReplayBuffer):
+            if isinstance(buffer, HerReplayBuffer) or not isinstance(buffer, ReplayBuffer):
                 raise ConfigurationError(
                     "model: ActiveRewardCallback relabels a ReplayBuffer/DictReplayBuffer; "
                     f"got {type(buffer).__name__} (HER recomputes rewards itself)"
@@ -268,6 +287,28 @@ class ActiveRewardCallback(BaseCallback):
                 "with statistics of the env's zero rewards; use norm_reward=False"
             )
         self._refuse_auto_update()
+        self._refuse_env_reward()
+
+    def _sub_envs_set(self, wrapper: type, flag: str) -> bool:
+        """Whether a sub-env of the training env wrapped in ``wrapper`` has ``flag`` set."""
+        env = self.training_env
+        wrapped = [i for i, w in enumerate(env.env_is_wrapped(wrapper)) if w]
+        return bool(wrapped) and any(env.get_attr(flag, wrapped))
+
+    def _refuse_env_reward(self) -> None:
+        """Off-policy sparse/uniform: refuse sub-envs that pass their own reward through
+        (``OutcomeWrapper(env_reward=True)``): the callback rewrites only the episodes'
+        rows it credits, so the task reward would stay in the others (on-policy, the
+        rollout is rebuilt from zeros; dense rewrites every row)."""
+        if self._on_policy or self.reward_mode == "dense":
+            return
+        if self._sub_envs_set(OutcomeWrapper, "env_reward"):
+            raise ConfigurationError(
+                "env: its sub-envs pass their own reward through (OutcomeWrapper("
+                "env_reward=True)); an off-policy buffer would keep that task reward in "
+                f"the rows the {self.reward_mode!r} mode does not rewrite; train on "
+                "env_reward=False (the default)"
+            )
 
     def _check_buffer(self, buffer: ReplayBuffer) -> None:
         """Refuse a replay buffer this callback cannot relabel whole.
@@ -328,8 +369,7 @@ class ActiveRewardCallback(BaseCallback):
         run every iteration a second time (the same episodes handed to ``update``).
         """
         env = self.training_env
-        wrapped = [i for i, w in enumerate(env.env_is_wrapped(ActiveRewardWrapper)) if w]
-        if wrapped and any(env.get_attr("auto_update", wrapped)):
+        if self._sub_envs_set(ActiveRewardWrapper, "auto_update"):
             raise ConfigurationError(
                 "env: its sub-envs are ActiveRewardWrapper(auto_update=True), which run "
                 "the learner's iterations themselves, so every iteration would run twice; "
@@ -652,6 +692,12 @@ class ActiveRewardVecEnvWrapper(VecEnvWrapper):
 
     def reset(self) -> Any:
         return self.venv.reset()
+
+    def env_method(self, method_name: str, *args: Any, **kwargs: Any) -> list[Any]:
+        """The sub-envs' ``method_name``; ``compute_reward`` (HER's) is refused."""
+        if method_name == "compute_reward":
+            raise ConfigurationError(HER_REFUSAL)
+        return self.venv.env_method(method_name, *args, **kwargs)
 
     def update(self) -> list[Query]:
         """Run the query loop over the pending episodes now; removes them once

@@ -48,6 +48,13 @@ __all__ = [
 
 #: info key of the env's own reward at every step (a float).
 ENV_REWARD_KEY = "arl_env_reward"
+
+#: Why a learned-reward env has no ``compute_reward`` (HER's goal relabelling).
+HER_REFUSAL = (
+    "env: compute_reward would give the goal env's task reward, which the learned "
+    "reward replaces; a reward learned from whole episodes cannot be recomputed for "
+    "relabelled goals, so HER (HerReplayBuffer) cannot train on it"
+)
 #: info key of the step features ψ_t at every step (a ``(p,)`` float64 array), when recorded.
 STEP_KEY = "arl_step"
 
@@ -622,7 +629,10 @@ class ActiveRewardWrapper(_EpisodeRecorder):
     it serves the same learned reward μ(o) but never adds its episodes to
     :attr:`pending` (do not call its :meth:`update`: that runs the training envs'
     pending iteration). To evaluate on the env's own reward, use the bare env or
-    ``OutcomeWrapper(env, outcome_fn, env_reward=True)``.
+    ``OutcomeWrapper(env, outcome_fn, env_reward=True)``. SB3's ``evaluate_policy``
+    scores the ``Monitor``'s return: μ(o) with ``Monitor(ActiveRewardWrapper(...))``,
+    the env's own with the ``Monitor`` inside (``make_vec_env(...,
+    wrapper_class=ActiveRewardWrapper)``).
 
     Other wrappers that end episodes (``TimeLimit`` & co.) belong inside it: one outside
     ends episodes it never sees, so none is recorded (it warns when the 10th episode is
@@ -797,6 +807,11 @@ class ActiveRewardWrapper(_EpisodeRecorder):
             self._process = os.getpid()
             _warn_if_copied_learner(self.learner, stacklevel=2)
         return super().reset(seed=seed, options=options)
+
+    def compute_reward(self, *args: Any, **kwargs: Any) -> Any:
+        """Refused: a goal env's ``compute_reward`` (what SB3's ``HerReplayBuffer``
+        relabels goals with) is the task reward, which this env replaces."""
+        raise ConfigurationError(HER_REFUSAL)
 
     def update(self) -> list[Query]:
         """Run the learner's query loop over the pending episodes now; removes them

@@ -631,7 +631,7 @@ def test_outcome_wrapper_arguments_property(data: st.DataObject) -> None:
     }
     invalid = {
         "env": st.sampled_from([None, 3, TINY_ID, "tiny-object"]),
-        "outcome_fn": st.sampled_from([None, "final", 3]),
+        "outcome_fn": st.sampled_from(["final", 3]),  # None: flat step features (valid)
         "info_key": st.sampled_from([None, "", 3, b"k", ("a",)]),
         **{f: _NOT_BOOL for f in flags},
     }
