@@ -353,6 +353,9 @@ def _print_summary(res: dict[str, Any]) -> None:
             f"{label}: final true reward {r['mean']:.1f} +- {r['std']:.1f}, "
             f"queries {q['mean']:.1f} +- {q['std']:.1f} (seeds {s['seeds']})"
         )
+    if res.get("complete"):
+        print(f"already complete (same code and settings): {res['records']}", flush=True)
+        return
     print(f"wrote {res['records']} and {res['figure']} in {res['wall_s']:.0f} s", flush=True)
 
 

@@ -739,7 +739,11 @@ class ActiveRewardTransform(Transform):
         env_reward = reward.reshape(n, -1).sum(-1).detach().cpu().double()
         done = _entry(next_tensordict, self.done_key, "done_key", "step's tensordict")
         done = done.reshape(n, -1).any(-1).cpu()
-        action = _entry(tensordict, self.action_key, "action_key", "step's tensordict")
+        action = tensordict.get(self.action_key, None)
+        if action is None and (self.records_steps or self.final_index is None):
+            # the step features and trajectory outcome functions read the actions (an
+            # index into the final observation does not)
+            action = _entry(tensordict, self.action_key, "action_key", "step's tensordict")
         dim = self._current_dim()
         outcomes = torch.zeros((n, dim), dtype=torch.float64)
         returns = torch.zeros((n, 1), dtype=torch.float64)

@@ -12,6 +12,7 @@ each batch with :func:`arl_wrappers.torchrl.relabel`. Set-up and rationale:
 
 from __future__ import annotations
 
+import numbers
 import sys
 from collections.abc import Callable, Mapping
 from types import ModuleType
@@ -272,7 +273,8 @@ def ray_collector(
     ):
         if value is not None and not isinstance(value, Mapping):
             raise ConfigurationError(f"{name}: expected a dict or None, got {value!r}")
-    if kwargs.get("max_frames_per_traj") not in (None, -1):
+    limit = kwargs.get("max_frames_per_traj")
+    if isinstance(limit, numbers.Real) and not isinstance(limit, bool) and limit > 0:
         raise ConfigurationError(
             "max_frames_per_traj: ends episodes after the workers' ActiveRewardTransform, "
             "which writes no outcome for them (relabel refuses those ends); limit the "

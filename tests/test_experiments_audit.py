@@ -189,6 +189,7 @@ def test_a_failing_or_interrupted_run_leaves_the_previous_folder_as_it_was(
         assert {k: v for k, v in now.items() if not k.startswith(".audit.tmp-")} == before
         kept = sorted(k.split("/", 1)[1] for k in now if k.startswith(".audit.tmp-"))
         assert kept == [
+            ".lock",  # released: a resume may remove the folder once it has used it
             "audit/.resume/vanilla_seed0.json",
             "audit/.resume/vanilla_seed1.json",
             "audit/runs/vanilla_seed0.csv",

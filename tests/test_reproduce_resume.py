@@ -20,6 +20,7 @@ import arl_wrappers.experiments.runner as runner
 from arl_wrappers.errors import ConfigurationError
 from arl_wrappers.experiments import EXPERIMENTS, Experiment, Method, run_experiment
 from arl_wrappers.experiments._run_cache import _decode, _encode
+from arl_wrappers.experiments.config import RunResult, method_slug
 
 #: two cheap methods on the one-via-point task (a run: about a second)
 _METHODS = (Method("vanilla", acquisition="none"), Method("EPD", params={"kappa": 0.02}))
@@ -121,6 +122,7 @@ def test_runs_made_otherwise_are_not_reused(tmp_path: Path, change: str) -> None
     with (
         mock.patch.object(runner, "run_method", _counting(calls)),
         mock.patch.object(runner, "code_digest", return_value=digest),
+        pytest.warns(RuntimeWarning, match=r"1 scratch folder\(s\) of an earlier run"),
     ):
         run_experiment(exp, [0, 1], out=tmp_path, workers=1, progress_bar=False, resume=True)
     assert len(calls) == 4  # every run again
@@ -209,3 +211,133 @@ def test_a_cache_file_that_cannot_be_written_is_warned_and_the_run_goes_on(
         run_experiment(_EXP, [0], out=tmp_path, workers=1, progress_bar=False)
     assert (tmp_path / "resume" / "records.csv").is_file()
     assert not (tmp_path / "resume" / ".resume").exists()
+
+
+# ------------------------------------------------------- audit BA: resume hardening
+def _with_store(exp: Any, method: Any, seed: int, quick: bool, out: str) -> RunResult:
+    """A transfer-like run: its rating store is a file in the run's folder."""
+    result = _fake(exp, method, seed, quick, out)
+    db = Path(out) / exp.name / "stores" / f"{method_slug(method.label)}_seed{seed}.db"
+    db.parent.mkdir(parents=True, exist_ok=True)
+    db.write_bytes(f"store of {method.label} {seed}".encode())
+    result.extra = {"box_ratings": 3, "store": str(db)}
+    return result
+
+
+def test_a_run_with_a_store_survives_two_interruptions_and_another_spelling_of_out(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The cached store path named the first scratch folder: resumed twice (or with
+    ``out`` spelled otherwise) the store was not copied, the scratch folders holding it
+    were removed, and summary.json named a deleted file."""
+    monkeypatch.chdir(tmp_path)
+    _interrupted(Path("out"), fail_at=2, real=_with_store)  # vanilla/seed0 kept in A
+    firsts = iter([("vanilla", 1), ("EPD", 0)])  # the first run each resume has to do
+    for out in (tmp_path / "out", Path("out")):  # absolute, then relative again
+        calls: list[tuple[str, int]] = []
+        with (
+            mock.patch.object(runner, "run_method", _counting(calls, 2, _with_store)),
+            pytest.raises(RuntimeError, match="went down"),
+        ):
+            run_experiment(_EXP, [0, 1], out=out, workers=1, progress_bar=False, resume=True)
+        assert calls[0] == next(firsts)  # the runs before it were reused
+    calls = []
+    with mock.patch.object(runner, "run_method", _counting(calls, None, _with_store)):
+        run_experiment(_EXP, [0, 1], out="out", workers=1, progress_bar=False, resume=True)
+    folder = tmp_path / "out" / "resume"
+    extra = json.loads((folder / "summary.json").read_text())["extra"]
+    for key, ex in extra.items():
+        label, seed = key.split("/seed")
+        store = Path(ex["store"])
+        assert store.resolve() == (folder / "stores" / store.name).resolve()
+        assert store.read_bytes() == f"store of {label} {seed}".encode()
+    assert sorted(p.name for p in (folder / "stores").iterdir()) == [
+        "epd_seed0.db",
+        "epd_seed1.db",
+        "vanilla_seed0.db",
+        "vanilla_seed1.db",
+    ]
+    assert [p.name for p in (tmp_path / "out").iterdir()] == ["resume"]  # all spent
+
+
+def test_a_resume_leaves_the_scratch_folder_of_a_running_experiment_alone(
+    tmp_path: Path,
+) -> None:
+    """A resume removed a live run's scratch folder once it had reused its runs; that
+    run then finished with runs/ missing CSVs of its records.csv."""
+    from arl_wrappers.experiments import _run_cache
+
+    scratch = _interrupted(tmp_path)
+    held = _run_cache.hold(scratch)  # as the running experiment holds it
+    try:
+        calls: list[tuple[str, int]] = []
+        with (
+            mock.patch.object(runner, "run_method", _counting(calls)),
+            pytest.warns(RuntimeWarning, match="1 scratch folder"),
+        ):
+            run_experiment(_EXP, [0, 1], out=tmp_path, workers=1, progress_bar=False, resume=True)
+        assert calls == [("EPD", 0), ("EPD", 1)]  # its finished runs were reused ...
+        assert scratch.is_dir()  # ... and its folder kept
+    finally:
+        held.close()
+
+
+def test_resume_of_a_finished_experiment_runs_nothing(tmp_path: Path) -> None:
+    """``arl reproduce --all --resume`` re-ran every experiment that had finished."""
+    run_experiment(_EXP, [0, 1], out=tmp_path, workers=1, progress_bar=False)
+    before = (tmp_path / "resume" / "records.csv").read_bytes()
+    calls: list[tuple[str, int]] = []
+    with mock.patch.object(runner, "run_method", _counting(calls)):
+        res = run_experiment(_EXP, [0, 1], out=tmp_path, workers=1, progress_bar=False, resume=True)
+        assert res["complete"] is True and res["records"] == tmp_path / "resume" / "records.csv"
+        with mock.patch.dict(EXPERIMENTS, {"resume": _EXP}):
+            argv = ["reproduce", "resume", "--seeds", "2", "--out", str(tmp_path)]
+            code, printed, err = call_cli([*argv, "--no-progress", "--resume"])
+        assert code == 0, err
+        assert "already complete (same code and settings)" in printed
+        # another seed set is another run: it runs
+        run_experiment(
+            _EXP, [0], out=tmp_path, workers=1, progress_bar=False, resume=True, overwrite=True
+        )
+    assert calls == [("vanilla", 0), ("EPD", 0)]
+    assert before != (tmp_path / "resume" / "records.csv").read_bytes()
+
+
+def test_resume_through_a_symlinked_results_folder(tmp_path: Path) -> None:
+    """OUT/NAME a link to a folder of another name: the scratch folders sit beside the
+    target, named after the experiment, and a resume found none of them."""
+    (tmp_path / "target").mkdir()
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "resume").symlink_to(tmp_path / "target")
+    with (
+        mock.patch.object(runner, "run_method", _counting([], 3)),
+        pytest.raises(RuntimeError, match="went down"),
+    ):
+        run_experiment(_EXP, [0, 1], out=out, workers=1, progress_bar=False)
+    assert len(list(tmp_path.glob(".resume.tmp-*"))) == 1  # beside the link's target
+    calls: list[tuple[str, int]] = []
+    with mock.patch.object(runner, "run_method", _counting(calls)):
+        run_experiment(_EXP, [0, 1], out=out, workers=1, progress_bar=False, resume=True)
+    assert calls == [("EPD", 0), ("EPD", 1)]
+    assert (out / "resume").is_symlink() and (tmp_path / "target" / "records.csv").is_file()
+    assert list(tmp_path.glob(".resume.tmp-*")) == []  # spent: removed
+
+
+def test_a_failed_final_move_keeps_every_run_for_the_resume(tmp_path: Path) -> None:
+    """The cache was dropped before the move into OUT/NAME: a failure there lost it."""
+    from arl_wrappers.errors import StoreError
+
+    def fails(*args: Any) -> None:
+        raise StoreError("out: the disk went away")
+
+    with (
+        mock.patch.object(runner, "run_method", _fake),
+        mock.patch.object(runner, "_replace_folder", fails),
+        pytest.raises(StoreError, match="disk went away"),
+    ):
+        run_experiment(_EXP, [0, 1], out=tmp_path, workers=1, progress_bar=False)
+    calls: list[tuple[str, int]] = []
+    with mock.patch.object(runner, "run_method", _counting(calls)):
+        run_experiment(_EXP, [0, 1], out=tmp_path, workers=1, progress_bar=False, resume=True)
+    assert calls == []

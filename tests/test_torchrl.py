@@ -328,3 +328,24 @@ def test_ray_collector_refuses_max_frames_per_traj():
 
     with pytest.raises(ConfigurationError, match=r"^max_frames_per_traj: ends episodes after"):
         ray_collector(base_env, slice(0, 2), frames_per_batch=10, max_frames_per_traj=8)
+
+
+def test_an_index_outcome_needs_no_action_key():
+    """An index into the final observation reads no action: an env whose action sits
+    under another key (nested, multi-agent) works without naming it."""
+    env = _four_step_env(ActiveRewardTransform(slice(0, 2), action_key=("agents", "action")))
+    roll = env.rollout(4)
+    np.testing.assert_array_equal(
+        roll["next", OUTCOME_KEY][-1].numpy(), roll["next", "observation"][-1, :2].double().numpy()
+    )
+
+
+@pytest.mark.parametrize("no_limit", [0, -1, None])
+def test_ray_collector_takes_torchrls_no_limit_values(no_limit):
+    pytest.importorskip("ray")
+    from arl_wrappers.torchrl_ray import ray_collector
+
+    with pytest.raises(ConfigurationError, match=r"^num_workers"):  # past the limit's check
+        ray_collector(
+            base_env, slice(0, 2), frames_per_batch=10, max_frames_per_traj=no_limit, num_workers=0
+        )

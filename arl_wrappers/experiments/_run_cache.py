@@ -106,10 +106,26 @@ def cache_path(work: Path, label: str, seed: int) -> Path:
     return work / CACHE_DIR / f"{method_slug(label)}_seed{seed}.json"
 
 
+def _work_files(work: Path, extra: Mapping[str, Any]) -> dict[str, str]:
+    """The entries of ``extra`` that name a file inside ``work`` (a transfer run's
+    ``store``), as paths relative to it: a cached run must not depend on how ``out`` was
+    spelled, nor on which scratch folder holds it."""
+    files = {}
+    for k, v in extra.items():
+        if isinstance(v, str) and v:
+            try:
+                rel = Path(v).resolve().relative_to(work.resolve())
+            except (OSError, ValueError):
+                continue
+            files[k] = rel.as_posix()
+    return files
+
+
 def save_run(work: Path, key: Mapping[str, Any], result: RunResult) -> bool:
     """Cache ``result`` (finished, its CSV written) in ``work`` atomically; False (and
     nothing written) when a value of it cannot be kept exactly, or (with a warning) the
-    file cannot be written."""
+    file cannot be written. Files the run made in ``work`` are named relative to it."""
+    files = _work_files(work, result.extra)
     try:
         doc = {
             "key": dict(key),
@@ -117,7 +133,8 @@ def save_run(work: Path, key: Mapping[str, Any], result: RunResult) -> bool:
             "method": result.method,
             "wall_s": float(result.wall_s),
             "records": _encode(list(result.records)),
-            "extra": _encode(dict(result.extra)),
+            "extra": _encode({k: v for k, v in result.extra.items() if k not in files}),
+            "work_files": files,
         }
     except _NotCacheable:
         return False
@@ -140,22 +157,28 @@ def save_run(work: Path, key: Mapping[str, Any], result: RunResult) -> bool:
 class CachedRun:
     """A finished run found in an earlier scratch folder."""
 
-    result: RunResult
-    json_path: Path
+    result: RunResult  # its extra's files named in ``work``
+    key: dict[str, Any]
     work: Path  # the earlier scratch folder's SCRATCH/NAME
+    files: dict[str, str]  # extra entries that are files in ``work``, relative to it
+
+
+def scratch_folders(parent: Path, name: str) -> list[Path]:
+    """The scratch folders (``PARENT/.NAME.tmp-*``) of experiment ``name``."""
+    return sorted(p for p in parent.glob(f".{name}.tmp-*") if p.is_dir())
 
 
 def find_runs(
-    folder: Path, keys: Mapping[tuple[str, int], Mapping[str, Any]]
+    parent: Path, name: str, keys: Mapping[tuple[str, int], Mapping[str, Any]]
 ) -> tuple[dict[tuple[str, int], CachedRun], list[Path]]:
     """The runs of ``keys`` (``(label, seed)`` → :func:`run_key`) that scratch folders of
-    ``folder``'s experiment (``OUT/.NAME.tmp-*``) cached with the same key (the newest
-    where several did), and the scratch folders searched."""
+    experiment ``name`` under ``parent`` cached with the same key, whole (their CSV and
+    their files there; the newest where several did), and the scratch folders searched."""
     found: dict[tuple[str, int], CachedRun] = {}
     found_mtime: dict[tuple[str, int], float] = {}
-    scratches = sorted(p for p in folder.parent.glob(f".{folder.name}.tmp-*") if p.is_dir())
+    scratches = scratch_folders(parent, name)
     for scratch in scratches:
-        work = scratch / folder.name
+        work = scratch / name
         for path in sorted((work / CACHE_DIR).glob("*.json")):
             try:
                 doc = json.loads(path.read_text(encoding="utf-8"))
@@ -163,41 +186,73 @@ def find_runs(
                 if (label, seed) not in keys or doc["key"] != keys[(label, seed)]:
                     continue
                 csv_path = work / "runs" / f"{method_slug(label)}_seed{seed}.csv"
-                if not csv_path.is_file():
+                files = {str(k): str(v) for k, v in doc.get("work_files", {}).items()}
+                if not csv_path.is_file() or not all((work / v).is_file() for v in files.values()):
                     continue
                 mtime = path.stat().st_mtime
                 records = _decode(doc["records"])
                 extra = _decode(doc["extra"])
+                extra.update({k: str(work / v) for k, v in files.items()})
                 wall = float(doc["wall_s"])
             except (OSError, ValueError, KeyError, TypeError, AttributeError):
                 continue  # unreadable, or not a file this version wrote: run it again
             if (label, seed) in found and found_mtime[(label, seed)] >= mtime:
                 continue
             found[(label, seed)] = CachedRun(
-                RunResult(label, seed, records, wall, extra), path, work
+                RunResult(label, seed, records, wall, extra), doc["key"], work, files
             )
             found_mtime[(label, seed)] = mtime
     return found, scratches
 
 
 def adopt_run(run: CachedRun, work: Path) -> RunResult:
-    """Copy ``run``'s CSV, cache file and store (a transfer run's) into ``work``; its
-    result with the store's path in ``work``."""
+    """Copy ``run``'s CSV and files (a transfer run's store) into ``work`` and cache it
+    there anew; its result with the files' paths in ``work``."""
     res = run.result
     name = f"{method_slug(res.method)}_seed{res.seed}"
     (work / "runs").mkdir(parents=True, exist_ok=True)
     shutil.copy2(run.work / "runs" / f"{name}.csv", work / "runs" / f"{name}.csv")
-    dest = cache_path(work, res.method, res.seed)
-    dest.parent.mkdir(parents=True, exist_ok=True)
-    shutil.copy2(run.json_path, dest)
     extra = dict(res.extra)
-    store = extra.get("store")
-    if isinstance(store, str) and Path(store).is_relative_to(run.work):
-        rel = Path(store).relative_to(run.work)
+    for k, rel in run.files.items():
         (work / rel).parent.mkdir(parents=True, exist_ok=True)
-        shutil.copy2(store, work / rel)
-        extra["store"] = str(work / rel)
-    return RunResult(res.method, res.seed, res.records, res.wall_s, extra)
+        shutil.copy2(run.work / rel, work / rel)
+        extra[k] = str(work / rel)
+    adopted = RunResult(res.method, res.seed, res.records, res.wall_s, extra)
+    save_run(work, run.key, adopted)
+    return adopted
+
+
+def hold(scratch: Path) -> Any:
+    """Mark ``scratch`` as in use by this process (an exclusive ``flock`` on its
+    ``.lock``, released when the returned file is closed or the process ends); None
+    where the platform has no ``flock``."""
+    try:
+        import fcntl
+    except ImportError:  # pragma: no cover - not POSIX
+        return None
+    fh = (scratch / ".lock").open("w")
+    fcntl.flock(fh, fcntl.LOCK_EX)
+    return fh
+
+
+def in_use(scratch: Path) -> bool:
+    """Whether a live process holds ``scratch`` (see :func:`hold`); True where that
+    cannot be told (no ``flock``), so that nothing is removed on a guess."""
+    try:
+        import fcntl
+    except ImportError:  # pragma: no cover - not POSIX
+        return True
+    lock = scratch / ".lock"
+    if not lock.exists():
+        return False
+    try:
+        with lock.open("a") as fh:
+            fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        return True
+    except OSError:
+        return True
+    return False
 
 
 def spent_scratches(
@@ -206,8 +261,9 @@ def spent_scratches(
     reused: Collection[tuple[str, int]],
     keys: Mapping[tuple[str, int], Mapping[str, Any]],
 ) -> list[Path]:
-    """The scratch folders that hold nothing but cached runs of ``reused`` made with
-    their ``keys`` (safe to remove once the experiment that reused them is in place)."""
+    """The scratch folders that no live process holds and that hold nothing but cached
+    runs of ``reused`` made with their ``keys`` (safe to remove once the experiment that
+    reused them is in place)."""
     spent = []
     for scratch in scratches:
         work = scratch / folder_name
@@ -223,6 +279,6 @@ def spent_scratches(
             )
         except (OSError, ValueError, KeyError, TypeError):
             ok = False
-        if ok:
+        if ok and not in_use(scratch):
             spent.append(scratch)
     return spent

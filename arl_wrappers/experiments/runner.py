@@ -424,6 +424,50 @@ def _check_previous(
         )
 
 
+def _complete_results(
+    exp: Experiment,
+    folder: Path,
+    quick: bool,
+    seeds: Sequence[int],
+    labels: Sequence[str],
+    digest: str,
+) -> dict[str, Any] | None:
+    """With ``resume``: the results ``folder`` already holds when they are of this very
+    run (the same code digest, quick flag, seeds, methods, budget and settings), as
+    :func:`run_experiment` returns them (``"complete": True``, ``wall_s`` 0); None
+    otherwise."""
+    try:
+        doc = json.loads((folder / "summary.json").read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+    if not isinstance(doc, dict) or not (folder / "records.csv").is_file():
+        return None
+    iterations, samples = exp.budget(quick)
+    same = (
+        doc.get("code_sha256") == digest
+        and doc.get("code_sha256_end", digest) == digest
+        and doc.get("quick") is bool(quick)
+        and sorted(map(str, doc.get("seeds") or [])) == sorted(map(str, seeds))
+        and doc.get("budget") == {"iterations": iterations, "samples": samples}
+        and isinstance(doc.get("methods"), dict)
+        and sorted(_curve_methods(map(str, doc["methods"]), [m.label for m in exp.methods]))
+        == sorted(labels)
+        and isinstance(doc.get("config"), dict)
+        and not _config_diffs(doc["config"], exp)
+    )
+    if not same:
+        return None
+    figures = sorted(folder.glob("*.png"))
+    figure = folder / f"{exp.name}.png"
+    return {
+        "summary": doc["methods"],
+        "figure": figure if figure.is_file() or not figures else figures[0],
+        "records": folder / "records.csv",
+        "wall_s": 0.0,
+        "complete": True,
+    }
+
+
 def _config_diffs(old: dict[str, Any], exp: Experiment) -> list[str]:
     """How a stored ``summary.json`` config differs from ``exp``'s: the settings (and
     the methods, by label) whose values differ, compared as JSON. A field only one side
@@ -589,15 +633,15 @@ def _replace_folder(new: Path, folder: Path, scratch: Path) -> None:
         raise StoreError(f"out: cannot move the new results to {str(folder)!r}: {exc}") from exc
 
 
-def _warn_left_scratch(folder: Path) -> None:
-    """Warn about scratch folders of ``folder``'s experiment that a killed run (SIGKILL,
-    power loss) left behind: they may hold its finished runs' CSVs, so they are named,
-    not removed."""
-    left = sorted(p.name for p in folder.parent.glob(f".{folder.name}.tmp-*") if p.is_dir())
+def _warn_left_scratch(parent: Path, name: str) -> None:
+    """Warn about scratch folders of experiment ``name`` under ``parent`` that a killed
+    run (SIGKILL, power loss) left behind: they may hold its finished runs' CSVs, so they
+    are named, not removed."""
+    left = [p.name for p in _run_cache.scratch_folders(parent, name)]
     if left:
         warnings.warn(
-            f"out: {str(folder.parent)!r} holds {len(left)} scratch folder(s) of an earlier "
-            f"run of {folder.name!r} that did not finish ({', '.join(left)}); they keep "
+            f"out: {str(parent)!r} holds {len(left)} scratch folder(s) of an earlier "
+            f"run of {name!r} that did not finish ({', '.join(left)}); they keep "
             "that run's finished CSVs, if any (resume=True, arl reproduce --resume, "
             "reuses them); remove them when done with them",
             RuntimeWarning,
@@ -651,8 +695,10 @@ def run_experiment(
             run. The results equal those of a run never interrupted (every column,
             ``seconds`` included, as the first run measured it); ``summary.json``'s
             ``wall_s`` is this call's and ``resumed`` names what it reused. Scratch
-            folders that held only reused runs are removed once the results are in
-            place.
+            folders that held only reused runs, and that no running process holds,
+            are removed once the results are in place. When ``out/NAME`` already holds
+            this very run's results (same digest, quick flag, seeds, methods, budget and
+            settings), nothing runs and they are returned with ``"complete": True``.
 
     Returns:
         ``{"summary": ..., "figure": path, "records": path, "wall_s": ...}``.
@@ -709,15 +755,20 @@ def run_experiment(
     keys = {
         (m.label, s): _run_cache.run_key(config, m.label, budget, quick, digest) for m, s in jobs
     }
+    if resume:
+        complete = _complete_results(exp, folder, quick, seeds_, [m.label for m in chosen], digest)
+        if complete is not None:
+            return complete
     _make_folder(folder.parent)
     found: dict[tuple[str, int], _run_cache.CachedRun] = {}
     scratches: list[Path] = []
     if resume:
-        found, scratches = _run_cache.find_runs(folder, keys)
+        found, scratches = _run_cache.find_runs(folder.parent, exp.name, keys)
     else:
-        _warn_left_scratch(folder)
+        _warn_left_scratch(folder.parent, exp.name)
     try:
         scratch = Path(tempfile.mkdtemp(prefix=f".{exp.name}.tmp-", dir=folder.parent))
+        lock = _run_cache.hold(scratch)  # a resume elsewhere leaves this folder alone
     except OSError as exc:
         raise StoreError(f"out: cannot create a folder in {str(folder.parent)!r}: {exc}") from exc
     try:
@@ -785,15 +836,20 @@ def run_experiment(
             doc["code_sha256_end"] = digest_end
         with atomic_open(work / "summary.json", "w", name="out") as fh:
             json.dump(doc, fh, indent=2, default=str)
-        _run_cache.drop_cache(work)
         _replace_folder(work, folder, scratch)
+        _run_cache.drop_cache(folder)  # after the move: until then a resume can reuse it
     except BaseException as exc:
         _keep_finished_runs(exc, scratch, work / "runs")
         raise
+    finally:
+        if lock is not None:
+            lock.close()
     shutil.rmtree(scratch, ignore_errors=True)
     if reused:
         for spent in _run_cache.spent_scratches(scratches, exp.name, set(reused), keys):
             shutil.rmtree(spent, ignore_errors=True)
+    if resume:  # what it could not use stays, named as a plain run names it
+        _warn_left_scratch(folder.parent, exp.name)
     final = root / exp.name
     return {
         "summary": summary,
