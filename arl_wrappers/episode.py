@@ -11,6 +11,8 @@ recorded :class:`Trajectory`).
 from __future__ import annotations
 
 import itertools
+import os
+import uuid
 from dataclasses import dataclass, field, fields, is_dataclass
 from typing import Any
 
@@ -26,6 +28,11 @@ __all__ = ["EPISODE_KEY", "Episode", "Replay", "Trajectory"]
 EPISODE_KEY = "arl_episode"
 
 _counter = itertools.count()
+
+
+def new_episode_id() -> str:
+    """pid, a process-local counter and 32 random bits: unique across workers and runs."""
+    return f"{os.getpid()}-{next(_counter)}-{uuid.uuid4().hex[:8]}"
 
 
 @dataclass
@@ -98,7 +105,9 @@ class Episode:
 
     Attributes:
         outcome: ``(d,)`` float64 outcome vector o = φ(τ) (a copy of the array given).
-        episode_id: unique id (a string); generated when not given.
+        episode_id: unique id (a string); generated when not given (``ep-`` + pid, a
+            counter and 32 random bits: unique across processes, e.g. a resumed run
+            or workers).
         true_return: the env's own return (monitoring only), or None.
         trajectory: the recorded :class:`Trajectory`, or None.
         replay: a :class:`Replay` handle, or None.
@@ -130,7 +139,7 @@ class Episode:
         if self.steps is not None:
             self.steps = as_steps(self.steps, "steps")
         if self.episode_id is None:
-            self.episode_id = f"ep-{next(_counter)}"
+            self.episode_id = f"ep-{new_episode_id()}"  # unique across processes
         elif not isinstance(self.episode_id, str) or not self.episode_id:
             raise ValueRangeError(
                 f"episode_id: expected a non-empty string, got {self.episode_id!r}"

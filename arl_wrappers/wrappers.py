@@ -7,12 +7,10 @@ one line for an in-process env); the SB3 VecEnv wrapper is in :mod:`arl_wrappers
 from __future__ import annotations
 
 import copy
-import itertools
 import math
 import numbers
 import os
 import pickle
-import uuid
 import warnings
 import weakref
 from collections.abc import Callable
@@ -28,7 +26,7 @@ with optional_imports(GYM_EXTRAS, feature="arl_wrappers.wrappers (the Gymnasium 
     import gymnasium as gym
 
 from arl_wrappers.acquisition import PolicyUpdateLike
-from arl_wrappers.episode import EPISODE_KEY, Episode, Replay, Trajectory
+from arl_wrappers.episode import EPISODE_KEY, Episode, Replay, Trajectory, new_episode_id
 from arl_wrappers.errors import ConfigurationError, ShapeError, ValueRangeError
 from arl_wrappers.outcomes import compute_outcome, outcome_dim
 from arl_wrappers.policy_search.reps_update import REPSUpdate
@@ -63,7 +61,6 @@ _RECORDER_KWARGS = frozenset(
     {"info_key", "keep_trajectory", "record_state", "reseed", "step_features"}
 )
 
-_ids = itertools.count()
 _SEED_SALT = 0x41524C  # decorrelates the per-episode seeds from the env's own stream
 #: episodes abandoned by ``reset()`` (none having ended through the wrapper) before it
 #: warns that something outside ends them (Gymnasium's ``check_env`` abandons 4)
@@ -213,11 +210,6 @@ class _SharedArgs(dict):  # type: ignore[type-arg]
 
     def __deepcopy__(self, memo: dict[int, Any]) -> _SharedArgs:
         return _SharedArgs(self)
-
-
-def _new_episode_id() -> str:
-    """pid, a process-local counter and 32 random bits: unique across workers and runs."""
-    return f"{os.getpid()}-{next(_ids)}-{uuid.uuid4().hex[:8]}"
 
 
 class _SharedEpisode(Episode):
@@ -453,7 +445,7 @@ class _EpisodeRecorder(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self._traj = self._replay = None
         return _SharedEpisode(
             outcome=outcome,
-            episode_id=_new_episode_id(),
+            episode_id=new_episode_id(),
             true_return=self._true_return(traj.rewards),
             trajectory=traj if self.keep_trajectory else None,
             replay=replay,

@@ -174,7 +174,7 @@ def _write_csv(path: Path, records: Sequence[Mapping[str, Any]]) -> Path:
     keys = list(RECORD_KEYS)
     for r in records:
         keys += [k for k in r if k not in keys]
-    with atomic_open(path, "w", name="out", newline="") as fh:
+    with atomic_open(path, "w", name="out", newline="", encoding="utf-8") as fh:
         writer = csv.DictWriter(fh, fieldnames=keys, extrasaction="ignore")
         writer.writeheader()
         for r in records:
@@ -259,7 +259,7 @@ def seed_list(seeds: Any, name: str = "seeds") -> list[int]:
 def read_records(path: str | Path) -> list[dict[str, Any]]:
     """Rows of a CSV written by the runner, numbers parsed (empty cells: None)."""
     rows = []
-    with Path(path).open(newline="") as fh:
+    with Path(path).open(newline="", encoding="utf-8") as fh:
         for row in csv.DictReader(fh):
             parsed: dict[str, Any] = {}
             for k, v in row.items():
@@ -422,6 +422,18 @@ def _check_previous(
             f"{name}: {str(folder)!r} holds another run of {exp.name!r} ({'; '.join(diffs)}); "
             f"give another {name} folder, or {hint} to replace it"
         )
+
+
+def _strict_json(value: Any) -> Any:
+    """``value`` with every non-finite float (a curve with no finite value) as None:
+    ``NaN`` is not JSON, and strict readers refuse a file that holds it."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, Mapping):
+        return {k: _strict_json(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_strict_json(v) for v in value]
+    return value
 
 
 def _complete_results(
@@ -834,8 +846,8 @@ def run_experiment(
                 stacklevel=2,
             )
             doc["code_sha256_end"] = digest_end
-        with atomic_open(work / "summary.json", "w", name="out") as fh:
-            json.dump(doc, fh, indent=2, default=str)
+        with atomic_open(work / "summary.json", "w", name="out", encoding="utf-8") as fh:
+            json.dump(_strict_json(doc), fh, indent=2, default=str, allow_nan=False)
         _replace_folder(work, folder, scratch)
         _run_cache.drop_cache(folder)  # after the move: until then a resume can reuse it
     except BaseException as exc:

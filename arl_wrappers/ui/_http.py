@@ -95,13 +95,17 @@ def is_loopback_host(host: str) -> bool:
 
 
 def default_media_dir(store: RatingStore | None) -> Path:
-    """The media folder of a run: ``<store folder>/<store stem>-media/<run_id>``.
+    """The media folder of a run: ``<store folder>/<store stem>-media/<run_id>``, the run
+    id made one safe path component (as episode ids are for their videos: ``..``, ``/``
+    or a NUL in a run id must not lead out of the media folder).
 
     A store in memory (or no store) gets a fresh temporary folder.
     """
+    from arl_wrappers.ui.replay import video_filename
+
     if store is None or not isinstance(store.path, Path):
         return Path(tempfile.mkdtemp(prefix="arl-media-"))
-    return store.path.parent / f"{store.path.stem}-media" / store.run_id
+    return store.path.parent / f"{store.path.stem}-media" / video_filename(store.run_id)
 
 
 def resolve_media(root: Path, name: str) -> Path | None:

@@ -147,6 +147,23 @@ class _Session(Protocol):
         ...
 
 
+def _time_text(seconds: float) -> str:
+    """Local ``YYYY-MM-DD HH:MM:SS`` of a unix time; the number itself where the
+    platform cannot represent it (the store takes any finite time)."""
+    try:
+        return time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(seconds))
+    except (OverflowError, OSError, ValueError):
+        return repr(float(seconds))
+
+
+def _attachment(filename: str) -> str:
+    """A ``Content-Disposition`` for ``filename``: an ASCII fallback name and the
+    UTF-8 name (RFC 6266; headers are Latin-1, so a run id like ``日本`` must not
+    reach them raw)."""
+    fallback = "".join(c if c.isascii() and (c.isalnum() or c in "-_.") else "_" for c in filename)
+    return f"attachment; filename=\"{fallback}\"; filename*=UTF-8''{quote(filename, safe='')}"
+
+
 def _check_token(token: Any, rater: str | None = None) -> str:
     """``token`` checked: text of at least 16 printable ASCII characters, no spaces.
 
@@ -504,7 +521,7 @@ class RatingServer:
             "rating": record.rating,
             "rater": record.rater,
             "time": record.time,
-            "time_text": time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(record.time)),
+            "time_text": _time_text(record.time),
             "outcome": [float(x) for x in record.outcome],
             "iteration": record.metadata.get("iteration"),
             "video_url": url,
@@ -733,11 +750,10 @@ class RatingServer:
                     unknown = selected not in ("all", server.store.run_id, *server.store.runs())
                     return JSONResponse({"detail": str(exc)}, 404 if unknown else 500)
                 text = out.read_text(encoding="utf-8")
-            safe = "".join(c if c.isalnum() or c in "-_." else "_" for c in selected)
             return Response(
                 text,
                 media_type="text/csv; charset=utf-8",
-                headers={"Content-Disposition": f'attachment; filename="ratings-{safe}.csv"'},
+                headers={"Content-Disposition": _attachment(f"ratings-{selected}.csv")},
             )
 
         @app.get("/static/{name}")
