@@ -76,6 +76,13 @@ def _seed_list(text: str) -> list[int]:
     return seeds
 
 
+def _run_id(text: str) -> str:
+    """An argparse ``type``: a run id, any non-empty string (as the store takes them)."""
+    if not text:
+        raise argparse.ArgumentTypeError("expected a non-empty run id")
+    return text
+
+
 def _text(text: str) -> str:
     """An argparse ``type``: a non-empty string (run ids, paths, host names)."""
     if not text.strip():
@@ -172,7 +179,8 @@ def _ratings(args: argparse.Namespace) -> int:
                 _runs_or_error(store, args.run_id)
             for run in store.runs() if every else [args.run_id]:
                 n_r, n_c = store.n_ratings(run), store.n_comparisons(run)
-                print(f"{run}\t{n_r} ratings, {n_c} comparisons")
+                shown = run if run.isprintable() else repr(run)  # a tab or newline in it
+                print(f"{shown}\t{n_r} ratings, {n_c} comparisons")
         else:
             run = "all" if args.run_id is None else args.run_id
             if run != "all":
@@ -592,7 +600,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="what export writes: one row per rating (default) or per comparison",
     )
     ratings.add_argument(
-        "--run-id", type=_text, default=None, help="only this run (default or all: every run)"
+        "--run-id", type=_run_id, default=None, help="only this run (default or all: every run)"
     )
     ratings.set_defaults(func=_ratings)
     ui = sub.add_parser(
@@ -606,7 +614,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--store", type=_text, required=True, help="path of an existing SQLite rating store"
     )
     ui.add_argument(
-        "--run-id", type=_text, default=None, help="run shown first (default: every run)"
+        "--run-id", type=_run_id, default=None, help="run shown first (default: every run)"
     )
     ui.add_argument(
         "--media-dir",

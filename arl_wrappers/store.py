@@ -448,28 +448,33 @@ class RatingStore(ComparisonsMixin):
             return self._declared_dim
         return self._stored_dim()
 
-    def _first_row(self, conn: sqlite3.Connection | None, sql: str) -> tuple[Any, ...] | None:
-        """The first row of ``sql`` (one ``?``: this run id) on ``conn`` or via ``_query``."""
-        if conn is None:
-            rows = self._query(sql, (self.run_id,))
-        else:
-            rows = conn.execute(sql, (self.run_id,)).fetchall()
+    def _first_row(
+        self, conn: sqlite3.Connection | None, sql: str, run_id: str | None = None
+    ) -> tuple[Any, ...] | None:
+        """The first row of ``sql`` (one ``?``: ``run_id``, default this run's) on
+        ``conn`` or via ``_query``."""
+        args = (self.run_id if run_id is None else run_id,)
+        rows = self._query(sql, args) if conn is None else conn.execute(sql, args).fetchall()
         return rows[0] if rows else None
 
-    def _stored_dim(self, conn: sqlite3.Connection | None = None) -> int | None:
-        """d of this run's first rating, else of its first comparison (None: neither).
-
-        :meth:`add` and :meth:`add_comparison` keep the two equal.
+    def _stored_dim(
+        self, conn: sqlite3.Connection | None = None, run_id: str | None = None
+    ) -> int | None:
+        """d of the run's (default this run's) first rating, else of its first
+        comparison (None: neither). :meth:`add` and :meth:`add_comparison` keep the two
+        equal.
         """
         row = self._first_row(
             conn,
             "SELECT id, episode_id, outcome_dim FROM ratings WHERE run_id = ? ORDER BY id LIMIT 1",
+            run_id,
         )
         if row is None and "comparisons" in self._tables:
             row = self._first_row(
                 conn,
                 "SELECT id, episode_a, outcome_dim, episode_b FROM comparisons WHERE run_id = ? "
                 "ORDER BY id LIMIT 1",
+                run_id,
             )
         return self._checked_dim(row, "outcome_dim")
 
@@ -888,7 +893,7 @@ class RatingStore(ComparisonsMixin):
         """
         self._check_export(path, run_id)
         records = self.records(run_id, with_steps=False)
-        dim = max((r.outcome_dim for r in records), default=self.outcome_dim or 0)
+        dim = max((r.outcome_dim for r in records), default=self._export_dim(run_id))
         header = ["id", "run_id", "episode_id", "rating", "rater", "time"]
         header += [f"o_{i}" for i in range(dim)] + ["metadata"]
         with atomic_open(path, "w", name="path", newline="", encoding="utf-8") as fh:
@@ -908,6 +913,13 @@ class RatingStore(ComparisonsMixin):
                 cells.append(json.dumps(r.metadata))
                 writer.writerow(cells)
         return len(records)
+
+    def _export_dim(self, run_id: str | None) -> int:
+        """The outcome columns of an export of ``run_id`` that has no rows of its kind:
+        that run's d (from its other answers), 0 when it has none."""
+        if run_id is None or run_id in (_ALL_RUNS, self.run_id):
+            return self.outcome_dim or 0
+        return self._stored_dim(run_id=run_id) or 0
 
     def _check_export(self, path: Any, run_id: str | None) -> None:
         """Refuse an export to the store's own files or of a run that is not there."""

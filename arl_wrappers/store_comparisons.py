@@ -459,7 +459,8 @@ class ComparisonsMixin:
         """
         self._check_export(path, run_id)
         records = self.comparisons(run_id, with_steps=False)
-        dim = max((r.outcome_dim for r in records), default=self.outcome_dim or 0)
+        empty = self._export_dim(run_id)  # type: ignore[attr-defined]
+        dim = max((r.outcome_dim for r in records), default=empty)
         header = ["id", "run_id", "episode_a", "episode_b", "label", "rater", "time"]
         header += [f"a_{i}" for i in range(dim)] + [f"b_{i}" for i in range(dim)]
         with atomic_open(path, "w", name="path", newline="", encoding="utf-8") as fh:

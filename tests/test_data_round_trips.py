@@ -97,3 +97,40 @@ def test_the_runners_files_are_utf8_and_strict_json(tmp_path: Path) -> None:
         "a": [None, 1.0, None],
         "b": {"c": None},
     }
+
+
+def test_an_empty_export_of_another_run_has_that_runs_columns(tmp_path: Path) -> None:
+    """The header's outcome columns came from the run the store was opened on."""
+    db = tmp_path / "s.db"
+    with RatingStore(db, run_id="wide") as store:
+        store.add([0.0] * 5, 1.0, episode_id="w")
+    with RatingStore(db, run_id="narrow") as store:
+        store.add_comparison([0.0, 1.0], [1.0, 0.0], 1.0)  # comparisons only: no ratings
+    with RatingStore(db, run_id="wide") as store:
+        store.export_csv(tmp_path / "r.csv", run_id="narrow")
+        store.export_comparisons_csv(tmp_path / "c.csv", run_id="wide")
+    header = (tmp_path / "r.csv").read_text(encoding="utf-8").splitlines()[0].split(",")
+    assert [h for h in header if h.startswith("o_")] == ["o_0", "o_1"]
+    header = (tmp_path / "c.csv").read_text(encoding="utf-8").splitlines()[0].split(",")
+    assert [h for h in header if h.startswith("a_")] == [f"a_{i}" for i in range(5)]
+
+
+def test_cli_lists_run_ids_with_control_characters_quoted(tmp_path: Path) -> None:
+    """A run id with a newline printed as two lines (one of them a fake run)."""
+    from _cli import call_cli
+
+    db = tmp_path / "s.db"
+    for run in ("plain", "two\nlines\tfake 9", " "):
+        with RatingStore(db, run_id=run) as store:
+            store.add([0.0], 1.0, episode_id=f"e{len(run)}")
+    code, out, err = call_cli(["ratings", "list", "--store", str(db)])
+    assert code == 0, err
+    assert sorted(out.splitlines()) == sorted(
+        [
+            "plain\t1 ratings, 0 comparisons",
+            "'two\\nlines\\tfake 9'\t1 ratings, 0 comparisons",
+            " \t1 ratings, 0 comparisons",
+        ]
+    )
+    code, out, err = call_cli(["ratings", "list", "--store", str(db), "--run-id", " "])
+    assert code == 0 and out == " \t1 ratings, 0 comparisons\n", err
