@@ -341,3 +341,21 @@ def test_a_failed_final_move_keeps_every_run_for_the_resume(tmp_path: Path) -> N
     with mock.patch.object(runner, "run_method", _counting(calls)):
         run_experiment(_EXP, [0, 1], out=tmp_path, workers=1, progress_bar=False, resume=True)
     assert calls == []
+
+
+def test_a_file_system_without_locks_runs_and_keeps_the_folder(tmp_path: Path) -> None:
+    """flock failing (ENOLCK on some NFS) would have failed every run as 'cannot create
+    a folder'; the run goes on unmarked, and a resume keeps such a folder."""
+    import fcntl
+
+    from arl_wrappers.experiments import _run_cache
+
+    def no_locks(*args: Any) -> None:
+        raise OSError(37, "No locks available")
+
+    with mock.patch.object(fcntl, "flock", no_locks):
+        scratch = _interrupted(tmp_path)
+        assert _run_cache.in_use(scratch)  # cannot tell: kept
+        with mock.patch.object(runner, "run_method", _counting([])):
+            run_experiment(_EXP, [0, 1], out=tmp_path, workers=1, progress_bar=False, resume=True)
+    assert scratch.is_dir() and (tmp_path / "resume" / "records.csv").is_file()

@@ -225,13 +225,18 @@ def adopt_run(run: CachedRun, work: Path) -> RunResult:
 def hold(scratch: Path) -> Any:
     """Mark ``scratch`` as in use by this process (an exclusive ``flock`` on its
     ``.lock``, released when the returned file is closed or the process ends); None
-    where the platform has no ``flock``."""
+    where the platform or the file system has no ``flock`` (then :func:`in_use` finds
+    the folder in use, so that a resume keeps it)."""
     try:
         import fcntl
     except ImportError:  # pragma: no cover - not POSIX
         return None
     fh = (scratch / ".lock").open("w")
-    fcntl.flock(fh, fcntl.LOCK_EX)
+    try:
+        fcntl.flock(fh, fcntl.LOCK_EX)  # waits out a resume's probe of it, if any
+    except OSError:  # a file system without locks (some NFS): run unmarked
+        fh.close()
+        return None
     return fh
 
 
