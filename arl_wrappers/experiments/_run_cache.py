@@ -23,7 +23,7 @@ from arl_wrappers.errors import StoreError
 from arl_wrappers.experiments.config import RunResult, method_slug
 
 #: The folder (inside ``SCRATCH/NAME``) that holds one JSON file per finished run;
-#: removed before the finished experiment replaces ``OUT/NAME``.
+#: removed from ``OUT/NAME`` once the finished experiment has moved there.
 CACHE_DIR = ".resume"
 
 #: Version of the cached run's layout; another version is not reused.
@@ -93,7 +93,7 @@ def run_key(
 
 
 def drop_cache(work: Path) -> None:
-    """Remove ``work``'s cache (before ``work`` becomes ``OUT/NAME``)."""
+    """Remove the cache of ``work`` (``OUT/NAME``, once the finished folder is there)."""
     path = work / CACHE_DIR
     if path.is_dir() and not path.is_symlink():
         shutil.rmtree(path, ignore_errors=True)

@@ -423,6 +423,7 @@ class FastEpisodicEnv(EpisodicDMPEnv):
         sl = state_slices(inner.model)
         self._qpos, self._qvel = sl["qpos"], sl["qvel"]
         self._last_state: np.ndarray | None = None  # final state of the last fast rollout
+        self._shown_over = False  # a render put a fast rollout's end into the inner env
 
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
@@ -478,7 +479,7 @@ class FastEpisodicEnv(EpisodicDMPEnv):
     def _run(self, omega: np.ndarray) -> tuple[float, dict[str, Any]]:
         if not self.fast or self.record_trajectory:
             self._last_state = None
-            if self._fresh and getattr(self, "_shown_over", False):
+            if self._fresh and self._shown_over:
                 # a render showed a fast rollout's end: back to the reset's start (the
                 # same seed and options give the same inner reset)
                 self._inner_reset = self.step_env.reset(
